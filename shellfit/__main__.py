@@ -1,0 +1,5 @@
+import sys
+
+from shellfit.cli import main
+
+sys.exit(main())

@@ -1,0 +1,102 @@
+"""Differentiable mesh geometry in torch, batched over leading dimensions.
+
+Every function takes ``verts : (..., V, 3)`` float tensor and integer index tensors from
+:class:`shellfit.mesh.topology.MeshTopology`; outputs keep the leading batch dimensions and the
+dtype/device of ``verts``.
+"""
+from __future__ import annotations
+
+import torch
+
+__all__ = [
+    "face_normals",
+    "face_areas",
+    "edge_lengths",
+    "dihedral_angles",
+    "vertex_areas",
+    "mesh_area",
+]
+
+
+def _corners(verts: torch.Tensor, faces: torch.Tensor):
+    faces = faces.to(verts.device)
+    return verts[..., faces[:, 0], :], verts[..., faces[:, 1], :], verts[..., faces[:, 2], :]
+
+
+def face_normals(verts: torch.Tensor, faces: torch.Tensor, unit: bool = True) -> torch.Tensor:
+    """Face normals ``(x1 - x0) x (x2 - x0)``.
+
+    Parameters
+    ----------
+    verts : (..., V, 3) float tensor
+    faces : (F, 3) long tensor
+    unit : bool
+        Normalise to unit length (otherwise the length is twice the face area).
+
+    Returns
+    -------
+    (..., F, 3) float tensor
+    """
+    a, b, c = _corners(verts, faces)
+    n = torch.cross(b - a, c - a, dim=-1)
+    return n / n.norm(dim=-1, keepdim=True) if unit else n
+
+
+def face_areas(verts: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
+    """Triangle areas ``|T| = |(x1 - x0) x (x2 - x0)| / 2``; ``(..., V, 3) -> (..., F)``."""
+    return 0.5 * face_normals(verts, faces, unit=False).norm(dim=-1)
+
+
+def mesh_area(verts: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
+    """Total surface area; ``(..., V, 3) -> (...)``."""
+    return face_areas(verts, faces).sum(-1)
+
+
+def edge_lengths(verts: torch.Tensor, edges: torch.Tensor) -> torch.Tensor:
+    """Lengths of the edges ``(E, 2)``; ``(..., V, 3) -> (..., E)``."""
+    edges = edges.to(verts.device)
+    return (verts[..., edges[:, 1], :] - verts[..., edges[:, 0], :]).norm(dim=-1)
+
+
+def dihedral_angles(verts: torch.Tensor, hinge_verts: torch.Tensor) -> torch.Tensor:
+    """Signed dihedral angles of the hinges ``(i, j, k, l)``.
+
+    With ``e = x_j - x_i``, ``n1 = e x (x_k - x_i)`` (normal of ``T1 = (i, j, k)``) and
+    ``n2 = (x_l - x_i) x e`` (normal of ``T2 = (j, i, l)``):
+
+    .. math:: \\theta = \\operatorname{atan2}\\big((n_1 \\times n_2)\\cdot e/|e|,\\; n_1 \\cdot n_2\\big)
+              \\in (-\\pi, \\pi]
+
+    zero when the two faces are coplanar, positive on a convex fold (outward normals).
+
+    Parameters
+    ----------
+    verts : (..., V, 3) float tensor
+    hinge_verts : (H, 4) long tensor
+
+    Returns
+    -------
+    (..., H) float tensor, radians
+    """
+    h = hinge_verts.to(verts.device)
+    xi, xj = verts[..., h[:, 0], :], verts[..., h[:, 1], :]
+    xk, xl = verts[..., h[:, 2], :], verts[..., h[:, 3], :]
+    e = xj - xi
+    n1 = torch.cross(e, xk - xi, dim=-1)
+    n2 = torch.cross(xl - xi, e, dim=-1)
+    sin = (torch.cross(n1, n2, dim=-1) * e).sum(-1) / e.norm(dim=-1)
+    cos = (n1 * n2).sum(-1)
+    return torch.atan2(sin, cos)
+
+
+def vertex_areas(verts: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
+    """Lumped (barycentric) vertex areas: a third of the area of every incident face.
+
+    ``(..., V, 3) -> (..., V)``; sums to the total surface area.
+    """
+    faces = faces.to(verts.device)
+    a = face_areas(verts, faces) / 3.0  # (..., F)
+    out = torch.zeros(verts.shape[:-1], dtype=verts.dtype, device=verts.device)
+    idx = faces.reshape(-1)
+    src = a.unsqueeze(-1).expand(*a.shape, 3).reshape(*a.shape[:-1], -1)
+    return out.index_add_(out.dim() - 1, idx, src)

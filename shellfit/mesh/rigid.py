@@ -1,0 +1,144 @@
+"""Rigid-body tools: the six linearised rigid-motion constraints and Procrustes alignment.
+
+Degree-of-freedom ordering (used by every sparse matrix in shellfit): a ``(V, 3)`` vertex array is
+flattened row-major, so coordinate ``c`` of vertex ``i`` is entry ``3 * i + c``.
+"""
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+import torch
+
+from .validation import as_numpy
+
+__all__ = [
+    "rigid_constraints",
+    "rigid_nullspace",
+    "procrustes",
+    "apply_rigid",
+    "generalized_procrustes",
+]
+
+
+def rigid_constraints(verts, weights=None) -> sp.csr_matrix:
+    """The 6 x 3V matrix ``C`` of linearised rigid motions about ``verts``.
+
+    ``C d = 0`` says that the displacement ``d`` has no (mass-weighted) net translation,
+    ``sum_i m_i d_i = 0``, and no linearised rotation, ``sum_i m_i (x_i - c) x d_i = 0`` with
+    ``c`` the weighted centre. Rows are ordered (tx, ty, tz, rx, ry, rz).
+
+    Parameters
+    ----------
+    verts : (V, 3) array or tensor
+        Positions the rotation is linearised about.
+    weights : (V,) array, optional
+        Lumped vertex masses (e.g. :func:`shellfit.mesh.geometry.vertex_areas`); uniform if omitted.
+
+    Returns
+    -------
+    scipy.sparse.csr_matrix of shape (6, 3V)
+    """
+    x = as_numpy(verts).astype(np.float64)
+    nv = x.shape[0]
+    m = np.ones(nv) if weights is None else as_numpy(weights).astype(np.float64)
+    m = m / m.sum()
+    c = (m[:, None] * x).sum(0)
+    y = x - c
+    rows = np.zeros((6, nv, 3))
+    for k in range(3):
+        rows[k, :, k] = m
+    # (y x d) . a = d . (a x y): axis x -> (0, -z, y), axis y -> (z, 0, -x), axis z -> (-y, x, 0)
+    rows[3, :, 1], rows[3, :, 2] = -m * y[:, 2], m * y[:, 1]
+    rows[4, :, 0], rows[4, :, 2] = m * y[:, 2], -m * y[:, 0]
+    rows[5, :, 0], rows[5, :, 1] = -m * y[:, 1], m * y[:, 0]
+    return sp.csr_matrix(rows.reshape(6, 3 * nv))
+
+
+def rigid_nullspace(verts) -> np.ndarray:
+    """Infinitesimal rigid motions of ``verts`` as columns of a ``(3V, 6)`` array
+    (three translations, then rotations about the centroid's axes)."""
+    x = as_numpy(verts).astype(np.float64)
+    nv = x.shape[0]
+    y = x - x.mean(0)
+    n = np.zeros((nv, 3, 6))
+    for k in range(3):
+        n[:, k, k] = 1.0
+        a = np.zeros(3)
+        a[k] = 1.0
+        n[:, :, 3 + k] = np.cross(a, y)
+    return n.reshape(3 * nv, 6)
+
+
+def procrustes(source: torch.Tensor, target: torch.Tensor, weights=None, scale: bool = False):
+    """Rigid (optionally similarity) transform that best maps ``source`` onto ``target``.
+
+    Minimises ``sum_i w_i |s R x_i + t - y_i|^2`` over rotations ``R`` (det +1), translation ``t``
+    and, if ``scale``, a scale ``s > 0`` (Umeyama 1991), batched over leading dims.
+
+    Parameters
+    ----------
+    source, target : (..., V, 3) float tensors
+    weights : (V,) or (..., V) float tensor, optional
+
+    Returns
+    -------
+    R : (..., 3, 3), t : (..., 3), s : (...) float tensors; apply with :func:`apply_rigid`.
+    """
+    if source.shape != target.shape:
+        raise ValueError(f"procrustes: source shape {tuple(source.shape)} != target shape {tuple(target.shape)}")
+    if weights is None:
+        w = torch.ones(source.shape[:-1], dtype=source.dtype, device=source.device)
+    else:
+        w = torch.as_tensor(weights, dtype=source.dtype, device=source.device).expand(source.shape[:-1])
+    w = w / w.sum(-1, keepdim=True)
+    mx = (w[..., None] * source).sum(-2, keepdim=True)
+    my = (w[..., None] * target).sum(-2, keepdim=True)
+    x, y = source - mx, target - my
+    cov = torch.einsum("...v,...vi,...vj->...ij", w, y, x)  # (..., 3, 3)
+    u, sig, vh = torch.linalg.svd(cov)
+    d = torch.sign(torch.linalg.det(u @ vh))
+    dm = torch.ones_like(sig)
+    dm[..., 2] = d
+    r = u @ (dm[..., None] * vh)
+    if scale:
+        var = (w * (x * x).sum(-1)).sum(-1)
+        s = (sig * dm).sum(-1) / var
+    else:
+        s = torch.ones(source.shape[:-2], dtype=source.dtype, device=source.device)
+    t = my.squeeze(-2) - s[..., None] * torch.einsum("...ij,...j->...i", r, mx.squeeze(-2))
+    return r, t, s
+
+
+def apply_rigid(verts: torch.Tensor, R: torch.Tensor, t: torch.Tensor, s=None) -> torch.Tensor:
+    """``s R x + t`` for ``verts (..., V, 3)``, ``R (..., 3, 3)``, ``t (..., 3)``, ``s (...)``."""
+    out = torch.einsum("...ij,...vj->...vi", R, verts)
+    if s is not None:
+        out = out * torch.as_tensor(s, dtype=verts.dtype, device=verts.device)[..., None, None]
+    return out + t[..., None, :]
+
+
+def generalized_procrustes(verts: torch.Tensor, weights=None, scale: bool = False,
+                           iters: int = 50, tol: float = 1e-12):
+    """Generalised Procrustes analysis: align ``N`` shapes ``(N, V, 3)`` to their common mean.
+
+    Alternates aligning every shape to the current mean and re-averaging, starting from shape 0,
+    until the mean changes by less than ``tol`` (relative). Returns ``(aligned (N, V, 3), mean (V, 3))``.
+    The mean is kept in the frame of the first shape (no arbitrary re-centring beyond translation).
+    """
+    if verts.dim() != 3 or verts.shape[-1] != 3:
+        raise ValueError(f"verts: expected shape (N, V, 3), got {tuple(verts.shape)}")
+    mean = verts[0]
+    aligned = verts
+    for _ in range(iters):
+        R, t, s = procrustes(verts, mean.expand_as(verts), weights=weights, scale=scale)
+        aligned = apply_rigid(verts, R, t, s)
+        new = aligned.mean(0)
+        if scale:  # fix the overall scale to that of the first shape
+            c = new - new.mean(0)
+            c0 = verts[0] - verts[0].mean(0)
+            new = c * (c0.norm() / c.norm()) + new.mean(0)
+        delta = (new - mean).norm() / mean.norm().clamp_min(1e-300)
+        mean = new
+        if delta < tol:
+            break
+    return aligned, mean

@@ -1,0 +1,48 @@
+"""Differentiable SMPL-like body models (LBS), model files, the bundled open Anny model, marker sets."""
+from shellfit.body.model import BodyModel, BodyOutput, RestShape, DEFAULT_MODEL_PATH
+from shellfit.body.io import load_body_model, save_body_model, read_model_arrays, validate_model_arrays
+from shellfit.body.lbs import (
+    KinematicTree,
+    build_kinematic_tree,
+    blend_shapes,
+    forward_kinematics,
+    skinning_transforms,
+    linear_blend_skinning,
+    linear_blend_skinning_sparse,
+    dual_quaternion_skinning,
+)
+from shellfit.body.rotations import (
+    axis_angle_to_matrix,
+    matrix_to_axis_angle,
+    rot6d_to_matrix,
+    matrix_to_rot6d,
+    special_procrustes,
+)
+from shellfit.body.anny import phenotype_to_betas, anny_pose_to_local, local_to_anny_pose
+
+__all__ = [
+    "BodyModel",
+    "BodyOutput",
+    "RestShape",
+    "DEFAULT_MODEL_PATH",
+    "load_body_model",
+    "save_body_model",
+    "read_model_arrays",
+    "validate_model_arrays",
+    "KinematicTree",
+    "build_kinematic_tree",
+    "blend_shapes",
+    "forward_kinematics",
+    "skinning_transforms",
+    "linear_blend_skinning",
+    "linear_blend_skinning_sparse",
+    "dual_quaternion_skinning",
+    "axis_angle_to_matrix",
+    "matrix_to_axis_angle",
+    "rot6d_to_matrix",
+    "matrix_to_rot6d",
+    "special_procrustes",
+    "phenotype_to_betas",
+    "anny_pose_to_local",
+    "local_to_anny_pose",
+]

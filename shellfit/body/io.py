@@ -1,0 +1,338 @@
+r"""Reading and writing body model files.
+
+Two families of files are read, given by path (nothing downloads):
+
+**Our format** (``.npz``, ``format = "shellfit-body-1"``), arrays by key:
+
+==================  ==================  =====================================================
+key                 shape / dtype       meaning
+==================  ==================  =====================================================
+format              str                 ``"shellfit-body-1"``
+v_template          (V, 3) float        template (rest) vertices, metres
+faces               (F, 3) int          triangles
+parents             (J,) int            kinematic tree, ``parents[0] = -1``
+weights             (V, J) or (V, k)    skinning weights (dense, or sparse with skin_indices)
+skin_indices        (V, k) int          optional: bone of each sparse weight
+shapedirs           (V, 3, K) float     optional: shape blend shapes (SMPL layout)
+J_regressor         (J, V) float        joints regressed from the shaped vertices, or
+joint_template      (J, 3) float        blend-shaped joints ``joint_template +``
+joint_shapedirs     (J, 3, K) float     ``joint_shapedirs @ betas``
+posedirs            (V, 3, 9(J-1))      optional: pose correctives driven by vec(R - I)
+joint_names         (J,) str            optional
+beta_names          (K,) str            optional
+meta                str (JSON)          optional: name, units, licence, pose convention...
+anny_*              arrays              optional extras (see :mod:`shellfit.body.anny`)
+==================  ==================  =====================================================
+
+**SMPL / SMPL-H files** (``.npz`` or ``.pkl``) with keys ``v_template, shapedirs, posedirs,
+J_regressor, weights, kintree_table, f``. Pickles written with chumpy arrays are read *without*
+chumpy: a restricted unpickler maps chumpy classes to a stub from which the stored array is
+recovered, and scipy sparse matrices are densified.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import pickle
+from pathlib import Path
+
+import numpy as np
+import torch
+
+__all__ = [
+    "FORMAT",
+    "load_body_model",
+    "save_body_model",
+    "read_model_arrays",
+    "read_smpl_arrays",
+    "validate_model_arrays",
+    "model_arrays",
+]
+
+log = logging.getLogger(__name__)
+
+FORMAT = "shellfit-body-1"
+SMPL_KEYS = ("v_template", "shapedirs", "J_regressor", "weights", "kintree_table", "f")
+
+
+# ---------------------------------------------------------------------------------- validation
+def _dense(x):
+    if x is None:
+        return None
+    if hasattr(x, "toarray"):  # scipy sparse
+        return np.asarray(x.toarray())
+    if isinstance(x, torch.Tensor):
+        return x.detach().cpu().numpy()
+    return np.asarray(x)
+
+
+def _check_shape(name, arr, shape):
+    if arr.ndim != len(shape) or any(s is not None and a != s for a, s in zip(arr.shape, shape)):
+        want = "(" + ", ".join("?" if s is None else str(s) for s in shape) + ")"
+        raise ValueError(f"{name}: expected shape {want}, got {tuple(arr.shape)}")
+
+
+def validate_model_arrays(a: dict) -> dict:
+    """Check (and densify) the arrays of a body model; raise ``ValueError`` naming the key.
+
+    Parameters
+    ----------
+    a : dict
+        Keys as in :class:`shellfit.body.BodyModel` (``shapedirs`` as ``(K, V, 3)``).
+
+    Returns
+    -------
+    dict of numpy arrays (None for absent optional keys)
+    """
+    out = {k: _dense(a.get(k)) for k in ("v_template", "faces", "parents", "weights", "shapedirs", "skin_indices",
+                                          "J_regressor", "joint_template", "joint_shapedirs", "posedirs")}
+    for k in ("v_template", "faces", "parents", "weights"):
+        if out[k] is None:
+            raise ValueError(f"{k}: missing (required)")
+    _check_shape("v_template", out["v_template"], (None, 3))
+    V = out["v_template"].shape[0]
+    _check_shape("faces", out["faces"], (None, 3))
+    if out["faces"].size and (out["faces"].min() < 0 or out["faces"].max() >= V):
+        raise ValueError(f"faces: indices must lie in [0, {V}), got [{out['faces'].min()}, {out['faces'].max()}]")
+    parents = out["parents"].astype(np.int64).reshape(-1)
+    out["parents"] = parents
+    J = len(parents)
+    if out["skin_indices"] is not None:
+        _check_shape("skin_indices", out["skin_indices"], (V, None))
+        _check_shape("weights", out["weights"], (V, out["skin_indices"].shape[1]))
+        if out["skin_indices"].min() < 0 or out["skin_indices"].max() >= J:
+            raise ValueError(f"skin_indices: must lie in [0, {J})")
+    else:
+        _check_shape("weights", out["weights"], (V, J))
+    if out["shapedirs"] is not None:
+        _check_shape("shapedirs", out["shapedirs"], (None, V, 3))
+    K = 0 if out["shapedirs"] is None else out["shapedirs"].shape[0]
+    if out["J_regressor"] is not None:
+        _check_shape("J_regressor", out["J_regressor"], (J, V))
+    elif out["joint_template"] is not None:
+        _check_shape("joint_template", out["joint_template"], (J, 3))
+        if out["joint_shapedirs"] is not None:
+            _check_shape("joint_shapedirs", out["joint_shapedirs"], (K, J, 3))
+        elif K:
+            raise ValueError("joint_shapedirs: missing (required with joint_template and shapedirs)")
+    else:
+        raise ValueError("J_regressor: missing (give J_regressor or joint_template + joint_shapedirs)")
+    if out["posedirs"] is not None:
+        _check_shape("posedirs", out["posedirs"], (9 * (J - 1), V, 3))
+    return out
+
+
+# ---------------------------------------------------------------------------------- chumpy-free pickle
+class _ChumpyStub:
+    """Stands in for any chumpy class while unpickling; keeps the pickled state."""
+
+    def __init__(self, *args, **kwargs):
+        self._state = {}
+
+    def __setstate__(self, state):
+        self._state = state if isinstance(state, dict) else {"_raw": state}
+
+    def to_array(self, name: str) -> np.ndarray:
+        st = self._state
+        if "x" in st:
+            return np.asarray(st["x"])
+        raise ValueError(f"{name}: a chumpy expression ({sorted(st)[:5]}) that is not a plain array; "
+                         "re-save the model with numpy arrays")
+
+
+class _NoChumpyUnpickler(pickle.Unpickler):
+    """An unpickler that resolves ``chumpy.*`` classes to :class:`_ChumpyStub`."""
+
+    def find_class(self, module, name):
+        if module.split(".")[0] == "chumpy":
+            return _ChumpyStub
+        return super().find_class(module, name)
+
+
+def _unstub(name, x):
+    if isinstance(x, _ChumpyStub):
+        return x.to_array(name)
+    return x
+
+
+def _read_pickle(path: Path) -> dict:
+    with open(path, "rb") as fh:
+        try:
+            d = _NoChumpyUnpickler(fh, encoding="latin1").load()
+        except (pickle.UnpicklingError, EOFError, AttributeError, ImportError, ModuleNotFoundError) as exc:
+            raise ValueError(f"{path}: not a readable model pickle ({exc})") from exc
+    if not isinstance(d, dict):
+        raise ValueError(f"{path}: expected a pickled dict of arrays, got {type(d).__name__}")
+    return {k: _unstub(k, v) for k, v in d.items()}
+
+
+def _read_raw(path) -> dict:
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"body model file not found: {path}")
+    if path.suffix == ".pkl":
+        return _read_pickle(path)
+    if path.suffix == ".npz":
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                return {k: z[k] for k in z.files}
+        except ValueError:
+            # SMPL .npz exports sometimes hold object arrays (e.g. a sparse J_regressor)
+            with np.load(path, allow_pickle=True) as z:
+                return {k: (z[k].item() if z[k].dtype == object and z[k].shape == () else z[k]) for k in z.files}
+        except (OSError, EOFError) as exc:
+            raise ValueError(f"{path}: not a readable .npz file ({exc})") from exc
+    raise ValueError(f"path: expected a .npz or .pkl body model, got {path.name!r}")
+
+
+def read_smpl_arrays(raw: dict, source: str = "model") -> dict:
+    """Convert SMPL/SMPL-H keys to the :class:`BodyModel` keyword arguments.
+
+    Parameters
+    ----------
+    raw : dict
+        ``v_template (V,3), shapedirs (V,3,K), posedirs (V,3,P), J_regressor (J,V),
+        weights (V,J), kintree_table (2,J), f (F,3)``; ``posedirs`` is optional.
+    source : str
+        Used in error messages.
+
+    Returns
+    -------
+    dict
+    """
+    missing = [k for k in SMPL_KEYS if k not in raw]
+    if missing:
+        raise ValueError(f"{source}: missing SMPL key(s) {missing}; expected {list(SMPL_KEYS)}")
+    v = _dense(raw["v_template"]).astype(np.float64)
+    sd = _dense(raw["shapedirs"]).astype(np.float64)
+    if sd.ndim != 3 or sd.shape[:2] != v.shape:
+        raise ValueError(f"shapedirs: expected shape ({v.shape[0]}, 3, K), got {tuple(sd.shape)}")
+    kt = _dense(raw["kintree_table"]).astype(np.int64)
+    if kt.ndim != 2 or kt.shape[0] != 2:
+        raise ValueError(f"kintree_table: expected shape (2, J), got {tuple(kt.shape)}")
+    parents = kt[0].copy()
+    parents[0] = -1
+    parents[parents >= kt.shape[1]] = -1
+    out = dict(v_template=v, faces=_dense(raw["f"]).astype(np.int64), parents=parents,
+               weights=_dense(raw["weights"]).astype(np.float64), shapedirs=np.moveaxis(sd, 2, 0),
+               J_regressor=_dense(raw["J_regressor"]).astype(np.float64))
+    if raw.get("posedirs") is not None:
+        pd = _dense(raw["posedirs"]).astype(np.float64)
+        if pd.ndim != 3 or pd.shape[:2] != v.shape:
+            raise ValueError(f"posedirs: expected shape ({v.shape[0]}, 3, P), got {tuple(pd.shape)}")
+        out["posedirs"] = np.moveaxis(pd, 2, 0)
+    return out
+
+
+def read_model_arrays(path) -> tuple[dict, dict, dict]:
+    """Read a body model file into ``(kwargs, meta, extras)``.
+
+    Parameters
+    ----------
+    path : str or Path
+        Our ``.npz`` format, or an SMPL/SMPL-H ``.npz``/``.pkl``.
+
+    Returns
+    -------
+    kwargs : dict
+        Arrays for :class:`BodyModel` (``shapedirs`` as ``(K, V, 3)``).
+    meta : dict
+    extras : dict
+        ``anny_*`` arrays of an exported Anny model.
+    """
+    raw = _read_raw(path)
+    if "format" in raw:
+        fmt = str(np.asarray(raw["format"]))
+        if fmt != FORMAT:
+            raise ValueError(f"{path}: unsupported body model format {fmt!r}, expected {FORMAT!r}")
+        missing = [k for k in ("v_template", "faces", "parents", "weights") if k not in raw]
+        if missing:
+            raise ValueError(f"{path}: missing key(s) {missing}")
+        kw = {k: raw.get(k) for k in ("v_template", "faces", "parents", "weights", "skin_indices",
+                                       "J_regressor", "joint_template", "posedirs")}
+        if "shapedirs" in raw:
+            _check_shape("shapedirs", np.asarray(raw["shapedirs"]), (np.asarray(raw["v_template"]).shape[0], 3, None))
+            kw["shapedirs"] = np.moveaxis(raw["shapedirs"], 2, 0)
+        if "joint_shapedirs" in raw:
+            kw["joint_shapedirs"] = np.moveaxis(raw["joint_shapedirs"], 2, 0)
+        if kw.get("posedirs") is not None:
+            kw["posedirs"] = np.moveaxis(kw["posedirs"], 2, 0)
+        for k in ("joint_names", "beta_names"):
+            if k in raw:
+                kw[k] = [str(s) for s in raw[k]]
+        meta = json.loads(str(raw["meta"])) if "meta" in raw else {}
+        extras = {k: raw[k] for k in raw if k.startswith("anny_")}
+        return kw, meta, extras
+    kw = read_smpl_arrays(raw, source=str(path))
+    meta = {"source": "smpl", "path": str(path)}
+    return kw, meta, {}
+
+
+def load_body_model(path, dtype: torch.dtype = torch.float32, skinning: str = "lbs"):
+    """Load a :class:`BodyModel` from our ``.npz`` or an SMPL/SMPL-H ``.npz``/``.pkl``.
+
+    Parameters
+    ----------
+    path : str or Path
+    dtype : torch dtype
+        Storage dtype of the buffers.
+    skinning : {"lbs", "dqs"}
+
+    Returns
+    -------
+    BodyModel
+    """
+    from shellfit.body.model import BodyModel
+    kw, meta, extras = read_model_arrays(path)
+    return BodyModel(**kw, dtype=dtype, skinning=skinning, meta=meta, extras=extras)
+
+
+def model_arrays(model) -> dict:
+    """The arrays of a :class:`BodyModel` in our file layout (numpy, SMPL axis order)."""
+    def npy(t):
+        return t.detach().cpu().numpy()
+    out = {"format": np.asarray(FORMAT), "v_template": npy(model.v_template), "faces": npy(model.faces),
+           "parents": np.asarray(model.parents, dtype=np.int64),
+           "skin_indices": npy(model.skin_indices), "weights": npy(model.skin_weights),
+           "shapedirs": np.moveaxis(npy(model.shapedirs), 0, 2),
+           "joint_names": np.asarray(model.joint_names), "beta_names": np.asarray(model.beta_names),
+           "meta": np.asarray(json.dumps(model.meta))}
+    if model.joint_mode == "regressor":
+        out["J_regressor"] = npy(model.J_regressor)
+    else:
+        out["joint_template"] = npy(model.joint_template)
+        out["joint_shapedirs"] = np.moveaxis(npy(model.joint_shapedirs), 0, 2)
+    if model.posedirs is not None:
+        out["posedirs"] = np.moveaxis(npy(model.posedirs), 0, 2)
+    out.update(model.extras)
+    return out
+
+
+def save_body_model(path, model_or_arrays, compressed: bool = True) -> Path:
+    """Write a model in our ``.npz`` format (atomically).
+
+    Parameters
+    ----------
+    path : str or Path
+        Destination, ending in ``.npz``.
+    model_or_arrays : BodyModel or dict
+        A model, or a dict in the file layout (see the module docstring).
+    compressed : bool
+
+    Returns
+    -------
+    Path
+    """
+    from shellfit.mesh.io import atomic_path
+    path = Path(path)
+    if path.suffix != ".npz":
+        raise ValueError(f"path: expected a .npz file name, got {path.name!r}")
+    arrays = model_or_arrays if isinstance(model_or_arrays, dict) else model_arrays(model_or_arrays)
+    arrays = dict(arrays)
+    arrays.setdefault("format", np.asarray(FORMAT))
+    if isinstance(arrays.get("meta"), dict):
+        arrays["meta"] = np.asarray(json.dumps(arrays["meta"]))
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as fh:
+            (np.savez_compressed if compressed else np.savez)(fh, **arrays)
+    return path

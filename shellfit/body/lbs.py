@@ -1,0 +1,271 @@
+r"""Pure functions of linear blend skinning (LBS) and dual-quaternion skinning (DQS).
+
+The model (Loper et al., "SMPL: A Skinned Multi-Person Linear Model", SIGGRAPH Asia 2015):
+
+.. math::
+    \bar v(\beta) = \bar T + S \beta, \qquad
+    j(\beta) = \mathcal J(\bar v(\beta)) \text{ (regressed) or } \bar j + S_J \beta \text{ (blend-shaped)},
+
+    v_p = \bar v(\beta) + P\,\mathrm{vec}(R_{1:} - I), \qquad
+    G_c = G_{p(c)} \begin{bmatrix} R_c & j_c - j_{p(c)} \\ 0 & 1 \end{bmatrix},\ G_0 = \begin{bmatrix} R_0 & j_0 \\ 0 & 1\end{bmatrix},
+
+    A_c = G_c \begin{bmatrix} I & -j_c \\ 0 & 1 \end{bmatrix}, \qquad
+    v_i' = \sum_c w_{ic} A_c\, v_{p,i} + t.
+
+The rotations ``R_c`` are relative to the parent, expressed in the world axes of the rest pose
+(``R_c = I`` for every ``c`` leaves the shaped rest mesh unchanged). The kinematic chain is
+evaluated one depth level at a time (one batched product per level, not per joint).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from shellfit.body.rotations import matrix_to_quaternion, quaternion_multiply
+
+__all__ = [
+    "KinematicTree",
+    "build_kinematic_tree",
+    "blend_shapes",
+    "forward_kinematics",
+    "skinning_transforms",
+    "linear_blend_skinning",
+    "linear_blend_skinning_sparse",
+    "dual_quaternion_skinning",
+    "pose_feature",
+]
+
+
+@dataclass(frozen=True)
+class KinematicTree:
+    """A kinematic tree sorted by depth.
+
+    Attributes
+    ----------
+    parents : tuple of int, length J
+        Parent of each joint, ``-1`` for the root (joint 0).
+    levels : tuple of (LongTensor, LongTensor)
+        For each depth >= 1: the joints of that depth and their parents.
+    """
+
+    parents: tuple
+    levels: tuple
+
+    @property
+    def num_joints(self) -> int:
+        return len(self.parents)
+
+
+def build_kinematic_tree(parents) -> KinematicTree:
+    """Group the joints of a tree by depth.
+
+    Parameters
+    ----------
+    parents : sequence of int, length J
+        ``parents[0] < 0`` (the root); every other joint's parent must be a valid joint index and
+        the parent graph must be acyclic.
+
+    Returns
+    -------
+    KinematicTree
+    """
+    parents = [int(p) for p in parents]
+    J = len(parents)
+    if J == 0 or parents[0] >= 0:
+        raise ValueError(f"parents: expected joint 0 to be the root (parent -1), got {parents[:1]}")
+    if any(p < 0 or p >= J for p in parents[1:]):
+        raise ValueError(f"parents: expected one root at index 0 and parents in [0, {J}), got {parents}")
+    depth = [-1] * J
+    depth[0] = 0
+    for _ in range(J):
+        changed = False
+        for c in range(1, J):
+            if depth[c] < 0 and depth[parents[c]] >= 0:
+                depth[c] = depth[parents[c]] + 1
+                changed = True
+        if not changed:
+            break
+    if min(depth) < 0:
+        raise ValueError("parents: the kinematic tree has a cycle or joints not connected to the root")
+    levels = []
+    for d in range(1, max(depth) + 1):
+        idx = [c for c in range(J) if depth[c] == d]
+        levels.append((torch.tensor(idx, dtype=torch.long), torch.tensor([parents[c] for c in idx], dtype=torch.long)))
+    return KinematicTree(parents=tuple(parents), levels=tuple(levels))
+
+
+def blend_shapes(coeffs: torch.Tensor, template: torch.Tensor, dirs: torch.Tensor) -> torch.Tensor:
+    r"""Linear blend shapes ``template + sum_k coeffs_k dirs_k``.
+
+    Parameters
+    ----------
+    coeffs : (B, K) float tensor
+    template : (N, 3) float tensor
+    dirs : (K, N, 3) float tensor
+
+    Returns
+    -------
+    (B, N, 3) float tensor
+    """
+    K, N = dirs.shape[0], dirs.shape[1]
+    if K == 0:
+        return template.expand(coeffs.shape[0], N, 3)
+    return template + (coeffs @ dirs.reshape(K, N * 3)).reshape(-1, N, 3)
+
+
+def pose_feature(rotmats: torch.Tensor) -> torch.Tensor:
+    """SMPL's pose-corrective feature ``vec(R_c - I)`` for the non-root joints.
+
+    Parameters
+    ----------
+    rotmats : (B, J, 3, 3) float tensor
+
+    Returns
+    -------
+    (B, 9 (J - 1)) float tensor
+    """
+    eye = torch.eye(3, dtype=rotmats.dtype, device=rotmats.device)
+    return (rotmats[:, 1:] - eye).reshape(rotmats.shape[0], -1)
+
+
+def forward_kinematics(rotmats: torch.Tensor, joints: torch.Tensor, tree: KinematicTree):
+    """World rotations and positions of the joints, one batched product per depth level.
+
+    Parameters
+    ----------
+    rotmats : (B, J, 3, 3) float tensor
+        Local rotations (joint 0: the global orientation).
+    joints : (B, J, 3) float tensor
+        Rest joint positions.
+    tree : KinematicTree
+
+    Returns
+    -------
+    world_rot : (B, J, 3, 3) float tensor
+    world_pos : (B, J, 3) float tensor
+        Posed joint positions (before the global translation).
+    """
+    J = rotmats.shape[1]
+    parents = torch.tensor(tree.parents, device=joints.device)
+    rel = torch.cat([joints[:, :1], joints[:, 1:] - joints[:, parents[1:]]], 1)  # (B, J, 3)
+    slot = torch.empty(J, dtype=torch.long)                  # position of each joint in world_R/world_t
+    slot[0] = 0
+    filled = 1
+    world_R = rotmats[:, :1]                                 # (B, 1, 3, 3), grows level by level
+    world_t = joints[:, :1]                                  # (B, 1, 3)
+    for idx, par in tree.levels:
+        idx_d, par_slot = idx.to(joints.device), slot[par].to(joints.device)
+        Rp = world_R[:, par_slot]                            # (B, n, 3, 3)
+        Rc = Rp @ rotmats[:, idx_d]
+        tc = world_t[:, par_slot] + (Rp @ rel[:, idx_d, :, None])[..., 0]
+        slot[idx] = torch.arange(filled, filled + len(idx))
+        filled += len(idx)
+        world_R = torch.cat([world_R, Rc], 1)
+        world_t = torch.cat([world_t, tc], 1)
+    inv = slot.to(joints.device)
+    return world_R[:, inv], world_t[:, inv]
+
+
+def skinning_transforms(world_rot: torch.Tensor, world_pos: torch.Tensor, joints: torch.Tensor,
+                        transl: torch.Tensor | None = None) -> torch.Tensor:
+    """Rest-to-posed rigid transforms ``A_c = G_c [I | -j_c]`` (plus the global translation).
+
+    Parameters
+    ----------
+    world_rot : (B, J, 3, 3) float tensor
+    world_pos : (B, J, 3) float tensor
+    joints : (B, J, 3) float tensor
+        Rest joint positions.
+    transl : (B, 3) float tensor or None
+
+    Returns
+    -------
+    (B, J, 4, 4) float tensor
+    """
+    t = world_pos - (world_rot @ joints[..., None])[..., 0]  # (B, J, 3)
+    if transl is not None:
+        t = t + transl[:, None]
+    top = torch.cat([world_rot, t[..., None]], -1)          # (B, J, 3, 4)
+    bottom = torch.zeros_like(top[..., :1, :])
+    bottom[..., 0, 3] = 1.0
+    return torch.cat([top, bottom], -2)
+
+
+def linear_blend_skinning(verts: torch.Tensor, weights: torch.Tensor, transforms: torch.Tensor) -> torch.Tensor:
+    r"""LBS with dense weights, one matrix product per batch: ``v' = (\sum_c w_c A_c) v``.
+
+    Parameters
+    ----------
+    verts : (B, V, 3) float tensor
+    weights : (V, J) float tensor
+    transforms : (B, J, 4, 4) float tensor
+
+    Returns
+    -------
+    (B, V, 3) float tensor
+    """
+    B, J = transforms.shape[:2]
+    blend = (weights @ transforms[:, :, :3, :].reshape(B, J, 12)).reshape(B, -1, 3, 4)
+    return (blend[..., :3] @ verts[..., None])[..., 0] + blend[..., 3]
+
+
+def linear_blend_skinning_sparse(verts: torch.Tensor, indices: torch.Tensor, weights: torch.Tensor,
+                                 transforms: torch.Tensor) -> torch.Tensor:
+    """LBS with at most ``k`` influences per vertex (gathered, no dense ``(V, J)`` matrix).
+
+    Parameters
+    ----------
+    verts : (B, V, 3) float tensor
+    indices : (V, k) long tensor
+    weights : (V, k) float tensor
+    transforms : (B, J, 4, 4) float tensor
+
+    Returns
+    -------
+    (B, V, 3) float tensor
+    """
+    B = transforms.shape[0]
+    A = transforms[:, :, :3, :][:, indices]                  # (B, V, k, 3, 4)
+    blend = (weights[None, :, :, None, None] * A).sum(2)     # (B, V, 3, 4)
+    return (blend[..., :3] @ verts[..., None])[..., 0] + blend[..., 3]
+
+
+def dual_quaternion_skinning(verts: torch.Tensor, indices: torch.Tensor, weights: torch.Tensor,
+                             transforms: torch.Tensor) -> torch.Tensor:
+    r"""Dual-quaternion skinning (Kavan et al., "Skinning with Dual Quaternions", I3D 2007).
+
+    Each transform becomes a unit dual quaternion ``q + eps q_t``, ``q_t = (t/2, 1) q`` (Hamilton
+    product, quaternions ``(x, y, z, w)``); a vertex blends its influences after flipping each to
+    the hemisphere of its first influence (sign of the 8D dot product), normalises by ``|q|``
+    and applies the resulting rigid motion. This follows ``anny.skinning.dual_quaternion_skinning``.
+
+    Parameters
+    ----------
+    verts : (B, V, 3) float tensor
+    indices : (V, k) long tensor
+    weights : (V, k) float tensor
+    transforms : (B, J, 4, 4) float tensor
+
+    Returns
+    -------
+    (B, V, 3) float tensor
+    """
+    q = matrix_to_quaternion(transforms[..., :3, :3])        # (B, J, 4)
+    t = transforms[..., :3, 3]
+    tq = torch.cat([0.5 * t, torch.ones_like(t[..., :1])], -1)
+    qt = quaternion_multiply(tq, q)                          # (B, J, 4)
+    qv, qtv = q[:, indices], qt[:, indices]                  # (B, V, k, 4)
+    dot = (qv * qv[:, :, :1]).sum(-1, keepdim=True) + (qtv * qtv[:, :, :1]).sum(-1, keepdim=True)
+    sign = (dot >= 0).to(q.dtype) * 2.0 - 1.0
+    w = weights[None, :, :, None] * sign
+    qb = (w * qv).sum(2)                                     # (B, V, 4)
+    qtb = (w * qtv).sum(2)
+    n = qb.norm(dim=-1, keepdim=True)
+    qb, qtb = qb / n, qtb / n
+    conj = torch.cat([-qb[..., :3], qb[..., 3:]], -1)
+    tr = 2.0 * quaternion_multiply(qtb, conj)[..., :3]
+    # rotate: v' = v + 2 w (u x v) + 2 u x (u x v)
+    u, s = qb[..., :3], qb[..., 3:]
+    uv = torch.linalg.cross(u, verts, dim=-1)
+    return verts + 2.0 * s * uv + 2.0 * torch.linalg.cross(u, uv, dim=-1) + tr

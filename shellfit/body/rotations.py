@@ -1,0 +1,220 @@
+"""Rotation parameterisations used by the body layer, in torch.
+
+Conventions: rotation matrices act on column vectors (``x' = R x``); axis-angle vectors are
+``theta * axis`` with ``theta`` in radians, right-handed; the 6D representation is the first two
+*columns* of the matrix (Zhou et al., "On the Continuity of Rotation Representations in Neural
+Networks", CVPR 2019), flattened as ``(c1x, c1y, c1z, c2x, c2y, c2z)``. Quaternions are ``(x, y, z, w)``.
+"""
+from __future__ import annotations
+
+import torch
+
+__all__ = [
+    "axis_angle_to_matrix",
+    "matrix_to_axis_angle",
+    "rot6d_to_matrix",
+    "matrix_to_rot6d",
+    "matrix_to_quaternion",
+    "quaternion_to_matrix",
+    "quaternion_multiply",
+    "special_procrustes",
+    "to_rotation_matrix",
+]
+
+_SMALL = 1e-6
+
+
+def axis_angle_to_matrix(aa: torch.Tensor) -> torch.Tensor:
+    r"""Rodrigues' formula, smooth (and twice differentiable) at the zero rotation.
+
+    .. math:: R = I + \frac{\sin\theta}{\theta} K + \frac{1 - \cos\theta}{\theta^2} K^2,
+              \quad K = [a]_\times,\ \theta = |a|
+
+    The two coefficients switch to their Taylor series below ``theta^2 = 1e-6``.
+
+    Parameters
+    ----------
+    aa : (..., 3) float tensor
+        Axis-angle vectors (radians).
+
+    Returns
+    -------
+    (..., 3, 3) float tensor
+    """
+    if aa.shape[-1] != 3:
+        raise ValueError(f"aa: expected shape (..., 3), got {tuple(aa.shape)}")
+    t2 = (aa * aa).sum(-1)                                   # (...)
+    small = t2 < _SMALL
+    t2_safe = torch.where(small, torch.ones_like(t2), t2)
+    t = t2_safe.sqrt()
+    a = torch.where(small, 1.0 - t2 / 6.0 + t2 * t2 / 120.0, torch.sin(t) / t)
+    b = torch.where(small, 0.5 - t2 / 24.0 + t2 * t2 / 720.0, (1.0 - torch.cos(t)) / t2_safe)
+    x, y, z = aa.unbind(-1)
+    zero = torch.zeros_like(x)
+    K = torch.stack([zero, -z, y, z, zero, -x, -y, x, zero], -1).reshape(aa.shape[:-1] + (3, 3))
+    eye = torch.eye(3, dtype=aa.dtype, device=aa.device)
+    return eye + a[..., None, None] * K + b[..., None, None] * (K @ K)
+
+
+def matrix_to_quaternion(R: torch.Tensor) -> torch.Tensor:
+    """Unit quaternion ``(x, y, z, w)`` of rotation matrices (Shepperd's branch on the largest term).
+
+    Parameters
+    ----------
+    R : (..., 3, 3) float tensor
+
+    Returns
+    -------
+    (..., 4) float tensor, ``w >= 0`` is not enforced (sign is arbitrary).
+    """
+    m = R
+    tr = m[..., 0, 0] + m[..., 1, 1] + m[..., 2, 2]
+    cand = torch.stack([
+        torch.stack([1 + m[..., 0, 0] - m[..., 1, 1] - m[..., 2, 2], m[..., 1, 0] + m[..., 0, 1],
+                     m[..., 0, 2] + m[..., 2, 0], m[..., 2, 1] - m[..., 1, 2]], -1),
+        torch.stack([m[..., 1, 0] + m[..., 0, 1], 1 - m[..., 0, 0] + m[..., 1, 1] - m[..., 2, 2],
+                     m[..., 2, 1] + m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0]], -1),
+        torch.stack([m[..., 0, 2] + m[..., 2, 0], m[..., 2, 1] + m[..., 1, 2],
+                     1 - m[..., 0, 0] - m[..., 1, 1] + m[..., 2, 2], m[..., 1, 0] - m[..., 0, 1]], -1),
+        torch.stack([m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0],
+                     m[..., 1, 0] - m[..., 0, 1], 1 + tr], -1),
+    ], -2)                                                   # (..., 4, 4), row k has 4 q_k q
+    diag = torch.stack([cand[..., 0, 0], cand[..., 1, 1], cand[..., 2, 2], cand[..., 3, 3]], -1)
+    k = diag.argmax(-1)                                      # (...)
+    q = torch.gather(cand, -2, k[..., None, None].expand(k.shape + (1, 4))).squeeze(-2)
+    return q / q.norm(dim=-1, keepdim=True)
+
+
+def quaternion_to_matrix(q: torch.Tensor) -> torch.Tensor:
+    """Rotation matrices of (not necessarily unit) quaternions ``(x, y, z, w)``.
+
+    Parameters
+    ----------
+    q : (..., 4) float tensor
+
+    Returns
+    -------
+    (..., 3, 3) float tensor
+    """
+    q = q / q.norm(dim=-1, keepdim=True)
+    x, y, z, w = q.unbind(-1)
+    return torch.stack([
+        1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
+        2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
+        2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y),
+    ], -1).reshape(q.shape[:-1] + (3, 3))
+
+
+def quaternion_multiply(p: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
+    """Hamilton product ``p q`` of quaternions ``(x, y, z, w)``, shapes ``(..., 4)`` broadcast."""
+    px, py, pz, pw = p.unbind(-1)
+    qx, qy, qz, qw = q.unbind(-1)
+    return torch.stack([
+        pw * qx + px * qw + py * qz - pz * qy,
+        pw * qy - px * qz + py * qw + pz * qx,
+        pw * qz + px * qy - py * qx + pz * qw,
+        pw * qw - px * qx - py * qy - pz * qz,
+    ], -1)
+
+
+def matrix_to_axis_angle(R: torch.Tensor) -> torch.Tensor:
+    """Axis-angle vectors (angle in [0, pi]) of rotation matrices, via the quaternion.
+
+    Parameters
+    ----------
+    R : (..., 3, 3) float tensor
+
+    Returns
+    -------
+    (..., 3) float tensor
+    """
+    q = matrix_to_quaternion(R)
+    q = torch.where(q[..., 3:] < 0, -q, q)
+    s = q[..., :3].norm(dim=-1)
+    angle = 2.0 * torch.atan2(s, q[..., 3])
+    scale = torch.where(s < 1e-12, 2.0 * torch.ones_like(s), angle / s.clamp_min(1e-12))
+    return q[..., :3] * scale[..., None]
+
+
+def rot6d_to_matrix(d6: torch.Tensor) -> torch.Tensor:
+    """Rotation matrices from the 6D representation by Gram-Schmidt (Zhou et al. 2019).
+
+    Parameters
+    ----------
+    d6 : (..., 6) float tensor
+        Two 3-vectors, the (unnormalised) first and second columns.
+
+    Returns
+    -------
+    (..., 3, 3) float tensor whose columns are ``b1, b2, b1 x b2``.
+    """
+    if d6.shape[-1] != 6:
+        raise ValueError(f"d6: expected shape (..., 6), got {tuple(d6.shape)}")
+    a1, a2 = d6[..., :3], d6[..., 3:]
+    b1 = a1 / a1.norm(dim=-1, keepdim=True)
+    a2 = a2 - (b1 * a2).sum(-1, keepdim=True) * b1
+    b2 = a2 / a2.norm(dim=-1, keepdim=True)
+    b3 = torch.linalg.cross(b1, b2, dim=-1)
+    return torch.stack([b1, b2, b3], -1)
+
+
+def matrix_to_rot6d(R: torch.Tensor) -> torch.Tensor:
+    """The 6D representation (first two columns) of ``(..., 3, 3)`` matrices, shape ``(..., 6)``."""
+    return torch.cat([R[..., :, 0], R[..., :, 1]], -1)
+
+
+def special_procrustes(M: torch.Tensor) -> torch.Tensor:
+    r"""The rotation nearest to ``M`` in Frobenius norm (Schönemann 1966), by SVD.
+
+    .. math:: M = U \Sigma V^T,\quad R = U \operatorname{diag}(1, 1, \det(U V^T)) V^T
+
+    Parameters
+    ----------
+    M : (..., 3, 3) float tensor
+
+    Returns
+    -------
+    (..., 3, 3) float tensor
+    """
+    U, _, Vh = torch.linalg.svd(M)
+    d = torch.det(U @ Vh)                                    # (...)
+    ones = torch.ones_like(d)
+    D = torch.diag_embed(torch.stack([ones, ones, d], -1))
+    return U @ D @ Vh
+
+
+def to_rotation_matrix(rot: torch.Tensor, repr: str = "auto", name: str = "pose") -> torch.Tensor:
+    """Convert axis-angle ``(..., 3)``, 6D ``(..., 6)`` or matrices ``(..., 3, 3)`` to matrices.
+
+    Parameters
+    ----------
+    rot : float tensor
+    repr : {"auto", "axis_angle", "rot6d", "matrix"}
+        ``"auto"`` reads the trailing shape: ``(..., 3, 3)`` -> matrix, ``(..., 6)`` -> 6D,
+        ``(..., 3)`` -> axis-angle.
+    name : str
+        Argument name used in error messages.
+
+    Returns
+    -------
+    (..., 3, 3) float tensor
+    """
+    if repr == "auto":
+        if rot.dim() >= 2 and rot.shape[-2:] == (3, 3):
+            repr = "matrix"
+        elif rot.shape[-1] == 6:
+            repr = "rot6d"
+        elif rot.shape[-1] == 3:
+            repr = "axis_angle"
+        else:
+            raise ValueError(f"{name}: cannot infer the rotation representation from shape "
+                             f"{tuple(rot.shape)}; expected (..., 3), (..., 6) or (..., 3, 3)")
+    if repr == "matrix":
+        if rot.dim() < 2 or rot.shape[-2:] != (3, 3):
+            raise ValueError(f"{name}: expected (..., 3, 3) matrices, got {tuple(rot.shape)}")
+        return rot
+    if repr == "rot6d":
+        return rot6d_to_matrix(rot)
+    if repr == "axis_angle":
+        return axis_angle_to_matrix(rot)
+    raise ValueError(f"repr: expected 'auto', 'axis_angle', 'rot6d' or 'matrix', got {repr!r}")

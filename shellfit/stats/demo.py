@@ -1,0 +1,143 @@
+"""The built-in demo: a procedurally generated articulated shape (a bending, bulging tube) and
+the ``shellfit demo`` job that builds a Shell PGA model from it and writes meshes and a report.
+
+Nothing is downloaded: the data set is generated here, deterministically from a seed.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from shellfit.mesh import atomic_path, bend_cylinder, cylinder, save_mesh
+
+__all__ = ["tube_shapes", "run_demo"]
+
+log = logging.getLogger(__name__)
+
+
+def _rot_z(phi: float) -> torch.Tensor:
+    c, s = math.cos(phi), math.sin(phi)
+    return torch.tensor([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
+
+
+def _random_rotation(gen: torch.Generator) -> torch.Tensor:
+    q, r = torch.linalg.qr(torch.randn(3, 3, generator=gen, dtype=torch.float64))
+    q = q * torch.sign(torch.diagonal(r))
+    if torch.linalg.det(q) < 0:
+        q[:, 0] = -q[:, 0]
+    return q
+
+
+def tube_shapes(num: int = 8, n_around: int = 12, n_along: int = 13, max_angle: float = 1.6,
+                max_bulge: float = 0.35, rigid: bool = True, seed: int = 0):
+    """A data set of ``num`` tubes in dense correspondence: an open cylinder (radius 0.25,
+    length 2) bent by an angle in ``[0, max_angle]`` towards a direction in the plane orthogonal to
+    its axis (articulation) and thickened by a Gaussian bulge of relative height in
+    ``[0, max_bulge]`` around its middle (shape change); with ``rigid=True`` each copy is also
+    placed by a random rotation and translation (to show that shell models need no alignment).
+
+    Returns
+    -------
+    verts : (num, V, 3) float64 tensor, ``V = n_around * n_along``
+    faces : (F, 3) long tensor
+    params : (num, 3) float64 array of (bend angle, bend direction, bulge)
+    """
+    if num < 2:
+        raise ValueError(f"num: expected at least 2 shapes, got {num}")
+    gen = torch.Generator().manual_seed(seed)
+    v0, faces = cylinder(n_around=n_around, n_along=n_along, radius=0.25, length=2.0)
+    z = v0[:, 2]
+    shapes, params = [], []
+    for i in range(num):
+        angle = max_angle * float(torch.rand((), generator=gen, dtype=torch.float64))
+        # two principal bending directions (x and y) with a little jitter: a 2-3 mode data set
+        direction = (math.pi / 2) * (i % 2) + 0.15 * float(torch.randn((), generator=gen, dtype=torch.float64))
+        bulge = max_bulge * float(torch.rand((), generator=gen, dtype=torch.float64))
+        v = v0.clone()
+        v[:, :2] = v[:, :2] * (1.0 + bulge * torch.exp(-((z - 1.0) / 0.35) ** 2))[:, None]
+        r = _rot_z(direction)
+        v = bend_cylinder(v @ r, angle, length=2.0) @ r.T  # bend towards `direction`
+        if rigid:
+            rot = _random_rotation(gen)
+            v = v @ rot.T + torch.randn(3, generator=gen, dtype=torch.float64)
+        shapes.append(v)
+        params.append((angle, direction, bulge))
+    return torch.stack(shapes), faces, np.asarray(params)
+
+
+def _render_pictures(out: Path, meshes: dict, faces, title: str) -> list[str]:
+    """Render ``meshes`` (name -> (V, 3)) and an HTML report with the viewer package, if present."""
+    try:
+        import viewer
+    except Exception as exc:  # viewer or its rendering backend is optional
+        log.warning("pictures skipped: the viewer package is not usable (%s); pip install 'shellfit[render]'", exc)
+        return []
+    written = []
+    try:
+        f = faces.cpu().numpy()
+        names = list(meshes)
+        grid_path = out / "variations.png"
+        viewer.render_grid([meshes[k].cpu().numpy() for k in names], f, path=str(grid_path), titles=names)
+        written.append(str(grid_path))
+        report = viewer.Report(title)
+        report.add_image(str(grid_path), caption="mean and principal variations")
+        html = out / "report.html"
+        report.save(str(html))
+        written.append(str(html))
+    except Exception as exc:  # rendering is a convenience: never fail the demo for it
+        log.warning("pictures skipped: rendering failed (%s)", exc)
+    return written
+
+
+def run_demo(out_dir, method: str = "pga", num: int = 8, steps: int = 4, eta: float = 1e-3,
+             n_modes: int | None = 3, executor: str = "serial", seed: int = 0) -> dict:
+    """Build a model of the procedural tube data set and write everything to ``out_dir``.
+
+    Writes ``inputs/shape_XX.ply``, ``model.npz``, ``mean.ply``, ``pv_+J.ply`` / ``pv_-J.ply``
+    (principal variations, Shell PGA) or ``mode_J_+2sd.ply`` / ``mode_J_-2sd.ply`` (linear models),
+    ``summary.json`` and, when rendering is available, ``variations.png`` and ``report.html``.
+
+    Returns the summary dict (eigenvalues, explained variance, seconds, written paths).
+    """
+    from .io import make_model
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    verts, faces, params = tube_shapes(num, seed=seed)
+    for i, v in enumerate(verts):
+        save_mesh(out / "inputs" / f"shape_{i:02d}.ply", v, faces)
+    kwargs = {"executor": executor} if method == "pga" else {}
+    model = make_model(method, eta=eta, steps=steps, n_modes=n_modes, **kwargs).fit(verts, faces)
+    model.save(out / "model.npz")
+    meshes = {"mean": model.mean}
+    save_mesh(out / "mean.ply", model.mean, faces)
+    for j in range(model.n_modes):
+        if method == "pga":
+            pair = {f"pv_+{j + 1}": model.variations[j, 0], f"pv_-{j + 1}": model.variations[j, 1]}
+            pair.update({f"mode_{j + 1}_+2sd": model.mode_shape(j, 2.0), f"mode_{j + 1}_-2sd": model.mode_shape(j, -2.0)})
+        else:
+            pair = {f"mode_{j + 1}_+2sd": model.mode_shape(j, 2.0), f"mode_{j + 1}_-2sd": model.mode_shape(j, -2.0)}
+        for name, v in pair.items():
+            save_mesh(out / f"{name}.ply", v, faces)
+        meshes.update(pair)
+    pictures = _render_pictures(out, meshes, faces, f"shellfit demo: {method} model of a bending tube")
+    summary = model.summary()
+    summary.update({
+        "data": {"num_shapes": num, "num_vertices": int(verts.shape[1]), "seed": seed,
+                 "bend_angle": params[:, 0].tolist(), "bend_direction": params[:, 1].tolist(),
+                 "bulge": params[:, 2].tolist()},
+        "out": str(out),
+        "meshes": sorted(str(out / f"{k}.ply") for k in meshes),
+        "pictures": pictures,
+        "total_seconds": time.perf_counter() - t0,
+    })
+    with atomic_path(out / "summary.json") as tmp:
+        tmp.write_text(json.dumps(summary, indent=2))
+    return summary

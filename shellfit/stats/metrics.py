@@ -1,0 +1,192 @@
+"""Quality measures of statistical shape models (Davies, Twining, Taylor 2002; Styner et al. 2003).
+
+- **Compactness** ``C(J) = sum_{j <= J} lambda_j``: variance captured by the first ``J`` modes
+  (also returned as a fraction of the total).
+- **Generalisation** ``G(J)``: leave-one-out; fit the model without shape ``i``, reconstruct shape
+  ``i`` with ``J`` modes and average the error over ``i``.
+- **Specificity** ``S(J)``: draw random shapes from the model with ``J`` modes and average the error
+  to the nearest training shape.
+
+Errors are measured two ways: :class:`VertexDistance`, the mean Euclidean vertex distance after
+rigid (Procrustes) alignment of the reconstruction onto the true shape, and :class:`ElasticError`,
+the shell energy ``W[true, reconstruction]``. Both are picklable callables ``fn(true, other)``
+so that folds can run in parallel processes. Models are anything with ``fit(verts, faces)``,
+``reconstruct(verts, n_modes)``, ``sample(num, n_modes, generator)``, ``eigenvalues`` and
+``num_modes_available`` (the three models of :mod:`shellfit.stats`).
+"""
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+import torch
+
+from shellfit.mesh import apply_rigid, procrustes
+
+from ._base import validate_shapes
+from ._tasks import loo_task
+from .parallel import ShellSpec, parallel_map
+
+__all__ = [
+    "VertexDistance",
+    "ElasticError",
+    "mean_vertex_distance",
+    "compactness",
+    "generalisation",
+    "specificity",
+    "default_errors",
+]
+
+log = logging.getLogger(__name__)
+
+
+def mean_vertex_distance(true, other, align: bool = True) -> float:
+    """Mean over vertices of ``|true_v - other_v|`` after rigidly aligning ``other`` onto ``true``.
+
+    Parameters
+    ----------
+    true, other : (V, 3) float tensors
+    align : bool
+        Remove the best rigid motion first (Procrustes, no scale). Default True.
+    """
+    true = torch.as_tensor(true, dtype=torch.float64)
+    other = torch.as_tensor(other, dtype=torch.float64)
+    if true.shape != other.shape:
+        raise ValueError(f"other: expected shape {tuple(true.shape)} like true, got {tuple(other.shape)}")
+    if align:
+        R, t, _ = procrustes(other, true)
+        other = apply_rigid(other, R, t)
+    return float((true - other).norm(dim=-1).mean())
+
+
+class VertexDistance:
+    """``fn(true, other)``: :func:`mean_vertex_distance` (in the data's units)."""
+
+    name = "vertex_distance"
+
+    def __init__(self, align: bool = True):
+        self.align = bool(align)
+
+    def __call__(self, true, other) -> float:
+        return mean_vertex_distance(true, other, self.align)
+
+
+class ElasticError:
+    """``fn(true, other)``: the shell energy ``W[true, other]`` (rigid-motion invariant).
+
+    Parameters
+    ----------
+    faces : (F, 3) integer array or tensor
+    eta, mu, lam : float, shell constants
+    """
+
+    name = "elastic_energy"
+
+    def __init__(self, faces, eta: float = 1e-3, mu: float = 1.0, lam: float = 1.0):
+        self.spec = ShellSpec.of(faces, eta, mu, lam)
+
+    def __call__(self, true, other) -> float:
+        with torch.no_grad():
+            return float(self.spec.build()(torch.as_tensor(true, dtype=torch.float64),
+                                           torch.as_tensor(other, dtype=torch.float64)))
+
+
+def default_errors(faces, eta: float | None = None, mu: float = 1.0, lam: float = 1.0) -> dict:
+    """``{"vertex_distance": VertexDistance()}`` plus ``"elastic_energy"`` when ``eta`` is given."""
+    out = {"vertex_distance": VertexDistance()}
+    if eta is not None:
+        out["elastic_energy"] = ElasticError(faces, eta, mu, lam)
+    return out
+
+
+def compactness(model) -> dict:
+    """``{"n_modes": [1..r], "cumulative_variance": C(J), "explained_variance": C(J) / C(r)}``."""
+    lam = np.asarray(model.eigenvalues, dtype=np.float64)
+    cum = np.cumsum(lam)
+    total = cum[-1] if cum.size and cum[-1] > 0 else 1.0
+    return {"n_modes": list(range(1, lam.size + 1)), "cumulative_variance": cum.tolist(),
+            "explained_variance": (cum / total).tolist()}
+
+
+def _validate_modes_list(n_modes_list, max_modes: int) -> list[int]:
+    if n_modes_list is None:
+        return list(range(0, max_modes + 1))
+    out = [int(j) for j in n_modes_list]
+    if any(j < 0 for j in out):
+        raise ValueError(f"n_modes_list: expected non-negative mode counts, got {out}")
+    return out
+
+
+def generalisation(factory, verts, faces, n_modes_list=None, errors: dict | None = None,
+                   executor: str = "serial", max_workers: int | None = None) -> dict:
+    """Leave-one-out generalisation error as a function of the number of modes.
+
+    Parameters
+    ----------
+    factory : callable
+        ``factory()`` returns a fresh, unfitted model (picklable, e.g. ``functools.partial`` of a
+        model class, for ``executor="process"``).
+    verts : (N, V, 3) float tensor, faces : (F, 3) long tensor
+    n_modes_list : list of int, optional
+        Mode counts to evaluate (default ``0 .. N - 2``); counts beyond what a fold's model has are
+        clipped to its number of modes.
+    errors : dict name -> fn(true, other), optional
+        Default :func:`default_errors` (vertex distance only).
+    executor : {"serial", "process", "ray"}
+        The ``N`` folds are independent and run through :func:`~shellfit.stats.parallel.parallel_map`.
+
+    Returns
+    -------
+    dict with ``n_modes`` and, per error name, ``mean``, ``std`` (lists over ``n_modes``) and
+    ``per_shape`` (``N x len(n_modes)`` nested list).
+    """
+    verts, faces = validate_shapes(verts, faces, min_shapes=3)
+    n = verts.shape[0]
+    modes = _validate_modes_list(n_modes_list, n - 2)
+    errors = errors if errors is not None else default_errors(faces)
+    tasks = [(factory, verts, faces, i, modes, errors) for i in range(n)]
+    folds = parallel_map(loo_task, tasks, executor, max_workers)
+    out = {"n_modes": modes}
+    for name in errors:
+        e = np.asarray([f[name] for f in folds])  # (N, len(modes))
+        out[name] = {"mean": e.mean(0).tolist(), "std": e.std(0).tolist(), "per_shape": e.tolist()}
+    return out
+
+
+def specificity(model, train_verts, n_modes_list=None, num_samples: int = 20, errors: dict | None = None,
+                generator: torch.Generator | None = None, seed: int = 0) -> dict:
+    """Specificity: mean error of random model samples to their nearest training shape.
+
+    Parameters
+    ----------
+    model : a fitted model
+    train_verts : (N, V, 3) float tensor, the training shapes
+    n_modes_list : list of int, optional (default ``1 .. model.num_modes_available``)
+    num_samples : int
+        Samples per mode count.
+    errors : dict name -> fn(true, other); the nearest shape is chosen per error.
+    generator : torch.Generator, optional (default: seeded with ``seed``)
+
+    Returns
+    -------
+    dict with ``n_modes`` and, per error name, ``mean`` and ``std`` over samples.
+    """
+    train = torch.as_tensor(train_verts, dtype=torch.float64)
+    if train.dim() != 3:
+        raise ValueError(f"train_verts: expected shape (N, V, 3), got {tuple(train.shape)}")
+    if num_samples < 1:
+        raise ValueError(f"num_samples: expected a positive integer, got {num_samples}")
+    avail = model.num_modes_available
+    modes = _validate_modes_list(n_modes_list, avail) if n_modes_list is not None else list(range(1, avail + 1))
+    errors = errors if errors is not None else default_errors(model.faces)
+    gen = generator if generator is not None else torch.Generator().manual_seed(seed)
+    out = {"n_modes": modes}
+    res = {name: {"mean": [], "std": []} for name in errors}
+    for j in modes:
+        samples = model.sample(num_samples, n_modes=min(j, avail), generator=gen)  # (S, V, 3)
+        for name, fn in errors.items():
+            best = np.array([min(fn(t, s) for t in train) for s in samples])
+            res[name]["mean"].append(float(best.mean()))
+            res[name]["std"].append(float(best.std()))
+    out.update(res)
+    return out

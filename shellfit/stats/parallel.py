@@ -1,0 +1,136 @@
+"""Running independent shell computations (one per input shape, per mode, per fold) in parallel.
+
+Three executors share one API, :func:`parallel_map`:
+
+``"serial"``
+    a plain loop in this process (the reference result);
+``"process"``
+    :class:`concurrent.futures.ProcessPoolExecutor` with the ``spawn`` start method (safe with
+    torch's OpenMP threads); each worker uses one torch thread;
+``"ray"``
+    Ray tasks (``pip install 'shellfit[ray]'``), on a local or an existing cluster
+    (``ray.init(address=...)`` before calling, or the ``RAY_ADDRESS`` variable Ray itself reads).
+
+Tasks receive plain tensors and a :class:`ShellSpec` (faces and material constants) from which
+each worker builds its :class:`~shellfit.shell.DiscreteShell` once and caches it, so nothing
+unpicklable crosses process boundaries. The solvers are deterministic, so every executor returns
+the same numbers as the serial loop (up to floating-point summation order in multi-threaded BLAS).
+"""
+from __future__ import annotations
+
+import logging
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field
+import multiprocessing as mp
+
+import numpy as np
+import torch
+
+__all__ = ["ShellSpec", "parallel_map", "EXECUTORS", "validate_executor"]
+
+log = logging.getLogger(__name__)
+
+EXECUTORS = ("serial", "process", "ray")
+
+
+def validate_executor(executor) -> str:
+    """Check an executor name (``None`` means ``"serial"``)."""
+    if executor is None:
+        return "serial"
+    if executor not in EXECUTORS:
+        raise ValueError(f"executor: expected one of {EXECUTORS}, got {executor!r}")
+    return executor
+
+
+@dataclass(frozen=True, eq=False)
+class ShellSpec:
+    """Everything needed to rebuild a :class:`~shellfit.shell.DiscreteShell` in another process.
+
+    Attributes
+    ----------
+    faces : (F, 3) int64 array
+    eta : float, bending weight
+    mu, lam : float, Lamé constants of the membrane energy
+    """
+
+    faces: np.ndarray
+    eta: float = 1e-3
+    mu: float = 1.0
+    lam: float = 1.0
+    key: tuple = field(init=False, repr=False)
+
+    def __post_init__(self):
+        f = np.ascontiguousarray(np.asarray(self.faces, dtype=np.int64))
+        object.__setattr__(self, "faces", f)
+        object.__setattr__(self, "key", (hash(f.tobytes()), f.shape, float(self.eta), float(self.mu), float(self.lam)))
+
+    def build(self):
+        """The shell for this spec, built once per process and cached."""
+        shell = _SHELL_CACHE.get(self.key)
+        if shell is None:
+            from shellfit.shell import DiscreteShell
+
+            shell = DiscreteShell(torch.as_tensor(self.faces), eta=self.eta, mu=self.mu, lam=self.lam)
+            _SHELL_CACHE.clear()  # one topology at a time is what model building needs
+            _SHELL_CACHE[self.key] = shell
+        return shell
+
+    @classmethod
+    def of(cls, faces, eta, mu=1.0, lam=1.0) -> "ShellSpec":
+        f = faces.cpu().numpy() if isinstance(faces, torch.Tensor) else np.asarray(faces)
+        return cls(f, float(eta), float(mu), float(lam))
+
+
+_SHELL_CACHE: dict = {}
+
+
+def _worker_init():
+    torch.set_num_threads(1)
+
+
+def _call(packed):
+    fn, args = packed
+    return fn(*args)
+
+
+def parallel_map(fn, tasks, executor: str | None = "serial", max_workers: int | None = None) -> list:
+    """``[fn(*args) for args in tasks]``, possibly in parallel; results keep the order of ``tasks``.
+
+    Parameters
+    ----------
+    fn : callable
+        A module-level (picklable) function.
+    tasks : sequence of tuples
+        Positional arguments of each call.
+    executor : {"serial", "process", "ray"}
+    max_workers : int, optional
+        Processes for ``"process"`` (default: ``min(len(tasks), os.cpu_count())``).
+    """
+    executor = validate_executor(executor)
+    tasks = [tuple(t) for t in tasks]
+    if not tasks:
+        return []
+    if executor == "serial" or len(tasks) == 1 and executor == "process":
+        return [fn(*t) for t in tasks]
+    if executor == "process":
+        import os
+
+        workers = max_workers or min(len(tasks), os.cpu_count() or 1)
+        log.info("parallel_map: %d tasks on %d processes", len(tasks), workers)
+        with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
+                                 initializer=_worker_init) as pool:
+            return list(pool.map(_call, [(fn, t) for t in tasks]))
+    try:
+        import ray
+    except ImportError as exc:
+        raise RuntimeError("executor='ray' needs Ray: pip install 'shellfit[ray]'") from exc
+    if not ray.is_initialized():
+        ray.init(ignore_reinit_error=True, log_to_driver=False)
+    remote = ray.remote(num_cpus=1)(_ray_call)
+    log.info("parallel_map: %d Ray tasks", len(tasks))
+    return ray.get([remote.remote(fn, t) for t in tasks])
+
+
+def _ray_call(fn, args):
+    torch.set_num_threads(1)
+    return fn(*args)

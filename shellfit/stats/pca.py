@@ -1,0 +1,140 @@
+"""Euclidean PCA of vertex positions after generalised Procrustes alignment (the classical
+point-distribution model, Cootes et al. 1995), computed through the ``n x n`` Gram matrix
+because ``n << 3V``.
+"""
+from __future__ import annotations
+
+import logging
+import time
+
+import torch
+
+from shellfit.mesh import apply_rigid, generalized_procrustes, procrustes
+
+from ._base import ShapeModel, validate_n_modes, validate_shapes
+
+__all__ = ["EuclideanPCA"]
+
+log = logging.getLogger(__name__)
+
+
+class EuclideanPCA(ShapeModel):
+    r"""Linear vertex-displacement model ``s(z) = mean + sum_j z_j sqrt(lambda_j) m_j``.
+
+    The shapes are aligned by generalised Procrustes analysis (rotation + translation, optionally
+    scale), ``d_i = s_i - mean`` are flattened to ``(n, 3V)`` and the Gram matrix
+
+    .. math:: G_{ij} = \frac{1}{n} \langle d_i, d_j \rangle
+
+    is diagonalised, ``G = A \Lambda A^T``. Eigenvalues are the variances (population
+    normalisation ``1/n``); unit modes are ``m_j = D^T a_j / \sqrt{n \lambda_j}`` (orthonormal in
+    the Euclidean inner product on ``R^{3V}``).
+
+    Parameters
+    ----------
+    n_modes : int, optional
+        Modes to keep by default; ``variance`` (fraction in (0, 1]) picks them by explained variance
+        instead. Default: all non-zero modes (at most ``n - 1``).
+    align : bool
+        Generalised Procrustes alignment before PCA (and Procrustes of every new shape onto the
+        mean before projection). Default True.
+    scale : bool
+        Also remove scale in the alignment. Default False (units are the data's own).
+
+    Attributes (after :meth:`fit`)
+    ------------------------------
+    mean : (V, 3) float64 tensor
+    modes : (r, V, 3) float64 tensor, orthonormal unit modes
+    eigenvalues : (r,) float64 array, variances, descending
+    eigenvectors : (n, r) float64 array
+    """
+
+    kind = "pca"
+
+    def __init__(self, n_modes: int | None = None, variance: float | None = None, align: bool = True,
+                 scale: bool = False):
+        super().__init__(n_modes, variance)
+        self.align = bool(align)
+        self.scale = bool(scale)
+        self.modes = None
+
+    def _params(self):
+        return {"align": self.align, "scale": self.scale}
+
+    def _extra_arrays(self):
+        return {"modes": self.modes}
+
+    def _restore(self, meta, arrays):
+        self.align = bool(meta.get("align", True))
+        self.scale = bool(meta.get("scale", False))
+        self.modes = torch.as_tensor(arrays["modes"], dtype=torch.float64)
+
+    def fit(self, verts, faces) -> "EuclideanPCA":
+        """Build the model from ``verts (N, V, 3)`` in dense correspondence with faces ``(F, 3)``."""
+        t0 = time.perf_counter()
+        verts, faces = validate_shapes(verts, faces)
+        n, nv = verts.shape[:2]
+        if self.align:
+            aligned, _ = generalized_procrustes(verts, scale=self.scale)
+        else:
+            aligned = verts
+        mean = aligned.mean(0)  # (V, 3)
+        d = (aligned - mean).reshape(n, 3 * nv)  # (n, 3V)
+        gram = (d @ d.T).numpy()
+        self.faces, self.mean = faces, mean
+        size = float(((mean - mean.mean(0)) ** 2).sum(-1).mean())
+        self._set_spectrum(gram, n, abs_tol=1e-20 * size)
+        a = torch.as_tensor(self.eigenvectors)
+        lam = torch.as_tensor(self.eigenvalues)
+        self.modes = (d.T @ a / torch.sqrt(n * lam)).T.reshape(-1, nv, 3)  # (r, V, 3)
+        self.fit_seconds = time.perf_counter() - t0
+        log.info("EuclideanPCA: %d shapes, %d vertices, %d modes in %.2fs", n, nv, self.n_modes, self.fit_seconds)
+        return self
+
+    # ----------------------------------------------------------------- coordinates
+    def align_to_mean(self, verts) -> torch.Tensor:
+        """Rigidly align ``verts (V, 3)`` onto the mean (identity when ``align=False``)."""
+        verts = self._check_mesh(verts)
+        if not self.align:
+            return verts
+        R, t, s = procrustes(verts, self.mean, scale=self.scale)
+        return apply_rigid(verts, R, t, s)
+
+    def coordinates(self, verts, n_modes: int | None = None) -> torch.Tensor:
+        """Model coordinates ``z (J,)`` (standard deviations) of a shape: ``z_j = <s - mean, m_j> / sqrt(lambda_j)``."""
+        self._check_fitted()
+        j = validate_n_modes(n_modes if n_modes is not None else self.n_modes, self.modes.shape[0])
+        x = self.align_to_mean(verts) - self.mean
+        c = torch.einsum("jvk,vk->j", self.modes[:j], x)
+        return c / torch.sqrt(torch.as_tensor(self.eigenvalues[:j]))
+
+    def shape(self, z) -> torch.Tensor:
+        """Shape ``(..., V, 3)`` at model coordinates ``z (..., J)`` (differentiable in ``z``)."""
+        self._check_fitted()
+        z = torch.as_tensor(z, dtype=torch.float64)
+        j = validate_n_modes(z.shape[-1], self.modes.shape[0], name="z.shape[-1]")
+        sd = torch.sqrt(torch.as_tensor(self.eigenvalues[:j]))
+        return self.mean + torch.einsum("...j,jvk->...vk", z * sd, self.modes[:j])
+
+    def reconstruct(self, verts, n_modes: int | None = None) -> torch.Tensor:
+        """Orthogonal projection of a (rigidly aligned) shape onto the first ``n_modes`` modes, ``(V, 3)``."""
+        return self.shape(self.coordinates(verts, n_modes))
+
+    def project(self, verts, n_modes: int | None = None) -> dict:
+        """``{"coordinates": z (J,), "reconstruction": (V, 3)}`` for a new shape."""
+        z = self.coordinates(verts, n_modes)
+        return {"coordinates": z, "weights": z, "reconstruction": self.shape(z)}
+
+    def sample(self, num: int, n_modes: int | None = None, generator: torch.Generator | None = None) -> torch.Tensor:
+        """``num`` random shapes ``(num, V, 3)`` with ``z ~ N(0, I_J)``."""
+        self._check_fitted()
+        j = validate_n_modes(n_modes if n_modes is not None else self.n_modes, self.modes.shape[0])
+        z = torch.randn(num, j, generator=generator, dtype=torch.float64)
+        return self.shape(z)
+
+    def mode_shape(self, j: int, t: float) -> torch.Tensor:
+        """Shape at ``t`` standard deviations along mode ``j`` (0-based), ``(V, 3)``."""
+        z = torch.zeros(j + 1, dtype=torch.float64)
+        z[j] = t
+        return self.shape(z)
+

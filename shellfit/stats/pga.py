@@ -1,0 +1,380 @@
+"""Shell PGA (Heeren, Zhang, Rumpf, Smith, "Principal geodesic analysis in the space of discrete
+shells", Computer Graphics Forum / SGP 2018): principal geodesic analysis at the geodesic mean,
+with principal variations and a nonlinear submanifold built from weighted elastic averages.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import time
+
+import numpy as np
+import torch
+
+from ._base import ShapeModel, validate_n_modes, validate_shapes
+from ._tasks import elastic_average_task, reflect_task
+from .parallel import ShellSpec, parallel_map, validate_executor
+
+__all__ = ["ShellPGA"]
+
+log = logging.getLogger(__name__)
+
+
+class ShellPGA(ShapeModel):
+    r"""Principal geodesic analysis in the space of discrete shells.
+
+    Fitting (``n`` shapes, ``K`` time steps):
+
+    1. Geodesic mean ("spider"): ``mean`` and ``n`` discrete geodesics ``(mean = s_i0, s_i1, ...,
+       s_iK = s_i)`` minimising the sum of path energies ``K sum_k W[s_{i,k-1}, s_{ik}]``.
+    2. Log shells ``s_i1`` (first inner shapes); the discrete logarithm is ``log_i = K (s_i1 - mean)``.
+    3. Discrete Gram matrix by polarisation,
+
+       .. math::
+           D_{ii} = K^2 W[\bar s, s_{i1}], \quad
+           D_{ij} = \tfrac{K^2}{2} (W[s_{i1}, s_{j1}] + W[s_{j1}, s_{i1}]), \quad
+           C_{ij} = \tfrac12 (D_{ii} + D_{jj} - D_{ij}),
+
+       so that ``C_ij ~ g(log_i, log_j)`` with the metric ``g(v, v) = 1/2 v^T Hess W v`` for which
+       ``W[s, s + v] ~ g(v, v)``. The covariance is ``C / n`` (population normalisation); its
+       eigenvalues ``lambda_j`` are the variances and its unit eigenvectors ``a_j`` the columns of
+       ``eigenvectors``. The number of modes ``J`` is given or chosen by explained variance.
+    4. Principal variations: ``p_{+j}`` is the elastic average of the log shells ``s_i1`` with
+       ``a_ij > 0`` and of their geodesic reflections through the mean, ``reflect(mean, s_i1)``, for
+       ``a_ij < 0``, with weights ``|a_ij| / sum_i |a_ij|``; ``p_{-j}`` swaps the roles. To first
+       order ``K (p_{+j} - mean) = rho_j e_j`` with ``e_j`` the unit principal direction and
+       ``rho_j = sqrt(n lambda_j) / sum_i |a_ij|``.
+    5. The nonlinear submanifold ``M_J`` = weighted elastic averages of the ``2J + 1`` anchors
+       ``{mean, p_{+1}, p_{-1}, ..., p_{+J}, p_{-J}}`` (weights on the simplex); shapes further away
+       are reached by shooting the exponential map from the mean through a point of ``M_J``.
+
+    Projection of a shape ``s`` (:meth:`project`): compute its log shell (first step of the
+    ``K``-step geodesic from the mean); scale it down linearly by an integer ``m`` so that its
+    tangent coordinates lie in the local polyhedron ``sum_j |x_j| / rho_{+-j} < 1`` spanned by the
+    anchors; minimise ``W[q, x(w)]`` over the simplex weights ``w`` (softmax parametrisation, L-BFGS,
+    gradients through the implicit adjoint of the elastic average); shoot ``m K`` steps from the mean
+    through ``x(w*)`` to rescale. The result is the weights, model coordinates and reconstruction.
+
+    Parameters
+    ----------
+    eta, mu, lam : float
+        Shell energy constants (bending weight, Lamé constants).
+    steps : int
+        ``K``, time steps of each geodesic from the mean.
+    n_modes, variance : see :class:`~shellfit.stats.EuclideanPCA`.
+    settings : shellfit.geodesic.NewtonSettings, optional
+    executor : {"serial", "process", "ray"}
+        Where the independent computations (one reflection per shape, one elastic average per
+        principal variation) run; results are the same for every executor.
+    max_workers : int, optional
+    projection_iters : int
+        L-BFGS iterations of the projection onto ``M_J``.
+
+    Attributes (after :meth:`fit`)
+    ------------------------------
+    mean : (V, 3); log_shells : (n, V, 3); reflections : (n, V, 3)
+    variations : (J, 2, V, 3), ``variations[j, 0] = p_{+j}``, ``variations[j, 1] = p_{-j}``
+    gram : (n, n) polarised Gram matrix ``C``; eigenvalues (r,), eigenvectors (n, r)
+    mean_energy : float, the spider's total path energy
+    """
+
+    kind = "pga"
+
+    def __init__(self, eta: float = 1e-3, mu: float = 1.0, lam: float = 1.0, steps: int = 4,
+                 n_modes: int | None = None, variance: float | None = None, settings=None,
+                 executor: str = "serial", max_workers: int | None = None, projection_iters: int = 25):
+        super().__init__(n_modes, variance)
+        if not eta >= 0:
+            raise ValueError(f"eta: expected a non-negative bending weight, got {eta}")
+        if not isinstance(steps, (int, np.integer)) or steps < 1:
+            raise ValueError(f"steps: expected a positive integer number of time steps, got {steps!r}")
+        self.eta, self.mu, self.lam, self.steps = float(eta), float(mu), float(lam), int(steps)
+        self.settings = settings
+        self.executor = validate_executor(executor)
+        self.max_workers = max_workers
+        self.projection_iters = int(projection_iters)
+        self.log_shells = self.reflections = self.variations = self.gram = None
+        self.mean_energy = float("nan")
+        self._shell = None
+        self._anchor_coords = None
+
+    # ----------------------------------------------------------------- persistence
+    def _params(self):
+        return {"eta": self.eta, "mu": self.mu, "lam": self.lam, "steps": self.steps,
+                "projection_iters": self.projection_iters, "mean_energy": float(self.mean_energy)}
+
+    def _extra_arrays(self):
+        return {"log_shells": self.log_shells, "reflections": self.reflections,
+                "variations": self.variations, "gram": self.gram}
+
+    def _restore(self, meta, arrays):
+        self.eta, self.mu, self.lam = float(meta["eta"]), float(meta["mu"]), float(meta["lam"])
+        self.steps = int(meta["steps"])
+        self.projection_iters = int(meta.get("projection_iters", 25))
+        self.mean_energy = float(meta.get("mean_energy", float("nan")))
+        self.settings, self.executor, self.max_workers = None, "serial", None
+        for k in ("log_shells", "reflections", "variations"):
+            setattr(self, k, torch.as_tensor(arrays[k], dtype=torch.float64))
+        self.gram = np.asarray(arrays["gram"], dtype=np.float64)
+        self._shell, self._anchor_coords = None, None
+
+    @property
+    def spec(self) -> ShellSpec:
+        return ShellSpec.of(self.faces, self.eta, self.mu, self.lam)
+
+    @property
+    def shell(self):
+        """The :class:`~shellfit.shell.DiscreteShell` of the model's topology (built on first use)."""
+        if self.faces is None:
+            raise RuntimeError("ShellPGA: call fit() first")
+        if self._shell is None:
+            self._shell = self.spec.build()
+        return self._shell
+
+    @property
+    def num_modes_available(self) -> int:
+        self._check_fitted()
+        return int(self.variations.shape[0])
+
+    # ----------------------------------------------------------------- fitting
+    def fit(self, verts, faces) -> "ShellPGA":
+        """Build the model from ``verts (N, V, 3)`` in dense correspondence with ``faces (F, 3)``."""
+        from shellfit.geodesic import geodesic_mean
+
+        t0 = time.perf_counter()
+        verts, faces = validate_shapes(verts, faces)
+        n = verts.shape[0]
+        self.faces, self._shell, self._anchor_coords = faces, None, None
+        res = geodesic_mean(self.shell, verts, steps=self.steps, settings=self.settings)
+        self.mean = torch.as_tensor(res.mean, dtype=torch.float64).detach()
+        self.mean_energy = float(res.energy)
+        self.log_shells = torch.as_tensor(res.paths, dtype=torch.float64)[:, 1].detach().clone()  # (n, V, 3)
+        self.gram = self._polarised_gram(self.log_shells)
+        self._set_spectrum(self.gram, n, abs_tol=1e-12 * float(self._mean_area()))
+        t1 = time.perf_counter()
+        spec = self.spec
+        refl = parallel_map(reflect_task, [(spec, self.mean, s) for s in self.log_shells],
+                            self.executor, self.max_workers)
+        self.reflections = torch.stack(refl) if refl else torch.zeros_like(self.log_shells)
+        self.variations = self._principal_variations(self.n_modes)
+        self.fit_seconds = time.perf_counter() - t0
+        log.info("ShellPGA: %d shapes, %d modes: mean %.2fs, variations %.2fs", n, self.n_modes,
+                 t1 - t0, self.fit_seconds - (t1 - t0))
+        return self
+
+    def _mean_area(self):
+        from shellfit.mesh import mesh_area
+
+        return mesh_area(self.mean, self.faces)
+
+    @torch.no_grad()
+    def _energy(self, ref, deformed) -> np.ndarray:
+        return torch.as_tensor(self.shell(ref, deformed)).detach().double().numpy()
+
+    def _polarised_gram(self, s1) -> np.ndarray:
+        k2 = self.steps ** 2
+        n = s1.shape[0]
+        dii = k2 * self._energy(self.mean.expand_as(s1), s1)  # (n,)
+        wij = self._energy(s1[:, None].expand(n, n, *s1.shape[1:]), s1[None].expand(n, n, *s1.shape[1:]))
+        dij = 0.5 * k2 * (wij + wij.T)
+        np.fill_diagonal(dij, 0.0)
+        return 0.5 * (dii[:, None] + dii[None, :] - dij)
+
+    def tangent_coordinates(self, first, n_modes: int | None = None) -> np.ndarray:
+        """Coordinates ``x_j = g(K (first - mean), e_j)`` of a first-step shape ``first (..., V, 3)``
+        along the unit principal directions, by polarisation against the log shells, ``(..., J)``."""
+        first = torch.as_tensor(first, dtype=torch.float64)
+        j = validate_n_modes(n_modes if n_modes is not None else self.eigenvalues.shape[0], self.eigenvalues.shape[0])
+        batch = first.shape[:-2]
+        q = first.reshape(-1, *first.shape[-2:])  # (b, V, 3)
+        b, n = q.shape[0], self.log_shells.shape[0]
+        k2 = self.steps ** 2
+        dqq = k2 * self._energy(self.mean.expand_as(q), q)  # (b,)
+        dii = np.diag(self.gram)  # (n,)
+        qe = q[:, None].expand(b, n, *q.shape[1:])
+        se = self.log_shells[None].expand(b, n, *q.shape[1:])
+        dqi = 0.5 * k2 * (self._energy(qe, se) + self._energy(se, qe))  # (b, n)
+        cqi = 0.5 * (dqq[:, None] + dii[None, :] - dqi)
+        x = cqi @ self.eigenvectors[:, :j] / np.sqrt(n * self.eigenvalues[:j])
+        return x.reshape(*batch, j)
+
+    def _principal_variations(self, n_modes: int) -> torch.Tensor:
+        nv = self.mean.shape[0]
+        if n_modes == 0:
+            return torch.zeros(0, 2, nv, 3, dtype=torch.float64)
+        tasks = []
+        for j in range(n_modes):
+            for sign in (1.0, -1.0):
+                a = torch.as_tensor(sign * self.eigenvectors[:, j])
+                shapes = torch.where((a >= 0)[:, None, None], self.log_shells, self.reflections)
+                w = a.abs() / a.abs().sum()
+                init = self.mean + torch.einsum("i,ivk->vk", a / a.abs().sum(), self.log_shells - self.mean)
+                tasks.append((self.spec, shapes, w, init, self.settings))
+        out = parallel_map(elastic_average_task, tasks, self.executor, self.max_workers)
+        return torch.stack(out).reshape(n_modes, 2, nv, 3)
+
+    # ----------------------------------------------------------------- submanifold
+    def anchors(self, n_modes: int | None = None) -> torch.Tensor:
+        """``{mean, p_+1, p_-1, ..., p_+J, p_-J}`` as ``(2J + 1, V, 3)``."""
+        j = validate_n_modes(n_modes if n_modes is not None else self.n_modes, self.num_modes_available)
+        return torch.cat([self.mean[None], self.variations[:j].reshape(2 * j, *self.mean.shape)])
+
+    def _radii(self, j: int) -> np.ndarray:
+        """``rho (J, 2)``: tangent coordinate of ``p_{+j}`` (``> 0``) and ``-`` that of ``p_{-j}``."""
+        if self._anchor_coords is None or self._anchor_coords.shape[0] < 2 * self.num_modes_available:
+            pv = self.variations.reshape(-1, *self.mean.shape)
+            self._anchor_coords = self.tangent_coordinates(pv, self.num_modes_available)  # (2J_all, J_all)
+        idx = np.arange(j)
+        rho = np.stack([self._anchor_coords[2 * idx, idx], -self._anchor_coords[2 * idx + 1, idx]], 1)
+        return np.maximum(rho, 1e-12)
+
+    def submanifold_point(self, weights, differentiable: bool = False) -> torch.Tensor:
+        """The point of ``M_J`` with simplex ``weights (2J + 1,)`` (order of :meth:`anchors`), ``(V, 3)``.
+
+        With ``differentiable=True`` the result carries gradients w.r.t. ``weights`` (implicit
+        adjoint of the elastic average).
+        """
+        from shellfit.geodesic import elastic_average, elastic_average_diff
+
+        self._check_fitted()
+        w = torch.as_tensor(weights, dtype=torch.float64)
+        if w.dim() != 1 or w.shape[0] % 2 != 1:
+            raise ValueError(f"weights: expected shape (2J + 1,), got {tuple(w.shape)}")
+        anchors = self.anchors((w.shape[0] - 1) // 2)
+        if differentiable:
+            return elastic_average_diff(self.shell, anchors, w)
+        if (w.detach() < -1e-12).any():
+            raise ValueError("weights: expected non-negative weights on the simplex")
+        init = anchors[0] + torch.einsum("a,avk->vk", w.detach(), anchors - anchors[0])
+        res = elastic_average(self.shell, anchors, weights=w.detach() / w.detach().sum(), init=init,
+                              settings=self.settings)
+        return torch.as_tensor(res.x).detach()
+
+    def _linear_weights(self, x: np.ndarray):
+        """Simplex weights ``(2J+1,)`` and integer scale ``m`` placing tangent coordinates ``x (J,)``."""
+        j = x.shape[0]
+        rho = self._radii(j)
+        ratio = np.where(x >= 0, x / rho[:, 0], -x / rho[:, 1])
+        m = max(1, int(math.ceil(ratio.sum() / 0.9))) if j else 1
+        w = np.zeros(2 * j + 1)
+        w[1::2] = np.where(x >= 0, ratio, 0.0) / m
+        w[2::2] = np.where(x < 0, ratio, 0.0) / m
+        w[0] = 1.0 - w[1:].sum()
+        return w, m
+
+    def _shoot(self, first, total_steps: int) -> torch.Tensor:
+        from shellfit.geodesic import exp_map
+
+        if total_steps == 1:
+            return first
+        return torch.as_tensor(exp_map(self.shell, self.mean, first, total_steps)[-1]).detach()
+
+    def shape(self, z, method: str = "submanifold") -> torch.Tensor:
+        """Shape ``(V, 3)`` at model coordinates ``z (J,)`` (standard deviations along the modes).
+
+        ``method="submanifold"``: the point of ``M_J`` with the linearly predicted weights, shot
+        ``m K`` steps; ``"tangent"``: shoot ``K`` steps along ``sum_j z_j sqrt(lambda_j) e_j``.
+        """
+        self._check_fitted()
+        z = np.asarray(torch.as_tensor(z, dtype=torch.float64).detach().numpy(), dtype=np.float64).reshape(-1)
+        j = validate_n_modes(z.shape[0], self.num_modes_available, name="z.shape[0]")
+        x = z * np.sqrt(self.eigenvalues[:j])
+        if j == 0:
+            return self.mean.clone()
+        if method == "tangent":
+            return self._shoot(self.mean + self.tangent_direction(x), self.steps)
+        if method != "submanifold":
+            raise ValueError(f"method: expected 'submanifold' or 'tangent', got {method!r}")
+        w, m = self._linear_weights(x)
+        return self._shoot(self.submanifold_point(w), m * self.steps)
+
+    def tangent_direction(self, x) -> torch.Tensor:
+        """First-step displacement ``sum_j x_j e_j / K`` (vertex space) for tangent coordinates ``x (J,)``."""
+        x = torch.as_tensor(np.asarray(x, dtype=np.float64))
+        j = x.shape[0]
+        n = self.log_shells.shape[0]
+        a = torch.as_tensor(self.eigenvectors[:, :j] / np.sqrt(n * self.eigenvalues[:j]))  # (n, J)
+        logs = self.steps * (self.log_shells - self.mean)  # (n, V, 3)
+        return torch.einsum("ij,j,ivk->vk", a, x, logs) / self.steps
+
+    def project(self, verts, n_modes: int | None = None, method: str = "submanifold") -> dict:
+        """Project a shape onto the model.
+
+        Returns
+        -------
+        dict with ``weights (2J+1,)`` (simplex weights on :meth:`anchors`; linear prediction for
+        ``method="tangent"``), ``coordinates (J,)`` (standard deviations), ``reconstruction (V, 3)``,
+        ``log_shell (V, 3)``, ``projected (V, 3)`` (the point of ``M_J``), ``scale`` (``m``) and
+        ``energy`` (``W[q, x(w*)]`` at the optimum).
+        """
+        from shellfit.geodesic import geodesic
+
+        verts = self._check_mesh(verts)
+        j = validate_n_modes(n_modes if n_modes is not None else self.n_modes, self.num_modes_available)
+        path = geodesic(self.shell, self.mean, verts, steps=self.steps, settings=self.settings)
+        s1 = torch.as_tensor(path.path)[1].detach()
+        x = self.tangent_coordinates(s1, j) if j else np.zeros(0)
+        sd = np.sqrt(self.eigenvalues[:j])
+        if j == 0:
+            return {"weights": torch.ones(1, dtype=torch.float64), "coordinates": torch.zeros(0, dtype=torch.float64),
+                    "reconstruction": self.mean.clone(), "log_shell": s1, "projected": self.mean.clone(),
+                    "scale": 1, "energy": float(self._energy(s1, self.mean))}
+        w0, m = self._linear_weights(x)
+        if method == "tangent":
+            rec = self._shoot(self.mean + self.tangent_direction(x), self.steps)
+            return {"weights": torch.as_tensor(w0), "coordinates": torch.as_tensor(x / sd), "reconstruction": rec,
+                    "log_shell": s1, "projected": self.mean + self.tangent_direction(x), "scale": 1,
+                    "energy": float("nan")}
+        if method != "submanifold":
+            raise ValueError(f"method: expected 'submanifold' or 'tangent', got {method!r}")
+        q = self.mean + (s1 - self.mean) / m
+        w, energy = self._optimise_weights(q, w0)
+        p = self.submanifold_point(w)
+        rec = self._shoot(p, m * self.steps)
+        xz = self.tangent_coordinates(p, j) * m / sd
+        return {"weights": torch.as_tensor(w), "coordinates": torch.as_tensor(xz), "reconstruction": rec,
+                "log_shell": s1, "projected": p, "scale": m, "energy": energy}
+
+    def _optimise_weights(self, q, w0: np.ndarray):
+        """``argmin_w W[q, x(w)]`` over the simplex, softmax-parametrised, L-BFGS with adjoint gradients."""
+        from shellfit.geodesic import elastic_average_diff
+
+        anchors = self.anchors((w0.shape[0] - 1) // 2)
+        theta = torch.tensor(np.log(np.maximum(w0, 1e-4)), dtype=torch.float64, requires_grad=True)
+        opt = torch.optim.LBFGS([theta], lr=1.0, max_iter=self.projection_iters, tolerance_grad=1e-10,
+                                tolerance_change=1e-14, line_search_fn="strong_wolfe")
+        scale = 1.0 / max(float(self._energy(self.mean, q)), 1e-30)  # O(1) objective for the tolerances
+
+        def closure():
+            opt.zero_grad()
+            w = torch.softmax(theta, 0)
+            f = self.shell(q, elastic_average_diff(self.shell, anchors, w)) * scale
+            f.backward()
+            return f
+
+        try:
+            opt.step(closure)
+        except RuntimeError as exc:  # a failed inner solve: keep the best weights found so far
+            log.warning("ShellPGA projection: weight optimisation stopped early (%s)", exc)
+        w = torch.softmax(theta.detach(), 0).numpy()
+        with torch.no_grad():
+            f = float(self._energy(q, self.submanifold_point(w)))
+        return w, f
+
+    def reconstruct(self, verts, n_modes: int | None = None, method: str = "submanifold") -> torch.Tensor:
+        """Reconstruction ``(V, 3)`` of a shape with ``n_modes`` modes (see :meth:`project`)."""
+        return self.project(verts, n_modes, method)["reconstruction"]
+
+    def sample(self, num: int, n_modes: int | None = None, generator: torch.Generator | None = None,
+               method: str = "submanifold") -> torch.Tensor:
+        """``num`` random shapes ``(num, V, 3)``: ``z ~ N(0, I_J)`` mapped by :meth:`shape`."""
+        self._check_fitted()
+        j = validate_n_modes(n_modes if n_modes is not None else self.n_modes, self.num_modes_available)
+        z = torch.randn(num, j, generator=generator, dtype=torch.float64)
+        return torch.stack([self.shape(zi, method) for zi in z])
+
+    def mode_shape(self, j: int, t: float, method: str = "submanifold") -> torch.Tensor:
+        """``t`` standard deviations along mode ``j`` (0-based), ``(V, 3)``."""
+        z = torch.zeros(j + 1, dtype=torch.float64)
+        z[j] = t
+        return self.shape(z, method)

@@ -1,0 +1,194 @@
+"""Shell PCA (Zhang, Heeren, Rumpf, Smith, "Shell PCA: statistical shape modelling in shell
+space", ICCV 2015): PCA of displacements from the elastic average, with the inner product given
+by the Hessian of the discrete shell energy at the mean.
+"""
+from __future__ import annotations
+
+import logging
+import time
+
+import numpy as np
+import torch
+
+from shellfit.mesh import apply_rigid, procrustes
+
+from ._base import ShapeModel, validate_n_modes, validate_shapes
+from .parallel import ShellSpec
+
+__all__ = ["ShellPCA"]
+
+log = logging.getLogger(__name__)
+
+
+class ShellPCA(ShapeModel):
+    r"""Linear shape model in the tangent space of shell space at the elastic average.
+
+    1. Mean: the elastic average ``mean = argmin_s sum_i W[s_i, s]`` (rigid-motion invariant, no
+       alignment needed to compute it).
+    2. Displacements ``u_i = R_i s_i + t_i - mean``, where ``(R_i, t_i)`` rigidly aligns ``s_i`` to
+       the mean (``align=True``; a linear model cannot represent finite rotations, and the Hessian
+       below only annihilates infinitesimal ones).
+    3. Metric: ``g(u, v) = 1/2 u^T H v`` with ``H = d^2 W[mean, S~] / dS~^2`` at ``S~ = mean``. The
+       factor 1/2 makes ``g(u, u) = W[mean, mean + u] + O(|u|^3)``, the same scale as the discrete
+       metric of :class:`~shellfit.stats.ShellPGA`, so that the variances of the two models compare.
+    4. Gram matrix ``C_ij = g(u_i, u_j)``; covariance ``C / n`` diagonalised as ``A Lambda A^T``;
+       modes ``m_j = sum_i A_ij u_i / sqrt(n lambda_j)`` are ``g``-orthonormal.
+
+    Modes are shown both linearly, ``mean + t sqrt(lambda_j) m_j`` (:meth:`shape`), and
+    nonlinearly by shooting the discrete exponential map from the mean with initial velocity
+    ``t sqrt(lambda_j) m_j`` (:meth:`shoot`).
+
+    Parameters
+    ----------
+    eta : float
+        Bending weight of the shell energy (relative to the membrane term).
+    mu, lam : float
+        Lamé constants of the membrane energy.
+    n_modes, variance : see :class:`~shellfit.stats.EuclideanPCA`.
+    align : bool
+        Rigidly align shapes to the mean before taking displacements (default True).
+    settings : shellfit.geodesic.NewtonSettings, optional
+        Solver settings for the elastic average and the exponential map.
+
+    Attributes (after :meth:`fit`)
+    ------------------------------
+    mean : (V, 3) float64 tensor
+    modes : (r, V, 3) float64 tensor, ``g``-orthonormal
+    eigenvalues : (r,), eigenvectors : (n, r)
+    mean_energy : float, ``sum_i W[s_i, mean]`` at the average
+    """
+
+    kind = "shell-pca"
+
+    def __init__(self, eta: float = 1e-3, mu: float = 1.0, lam: float = 1.0, n_modes: int | None = None,
+                 variance: float | None = None, align: bool = True, settings=None):
+        super().__init__(n_modes, variance)
+        if not eta >= 0:
+            raise ValueError(f"eta: expected a non-negative bending weight, got {eta}")
+        self.eta, self.mu, self.lam = float(eta), float(mu), float(lam)
+        self.align = bool(align)
+        self.settings = settings
+        self.modes = None
+        self.mean_energy = float("nan")
+        self._shell = None
+        self._hess = None
+
+    # ----------------------------------------------------------------- persistence
+    def _params(self):
+        return {"eta": self.eta, "mu": self.mu, "lam": self.lam, "align": self.align,
+                "mean_energy": float(self.mean_energy)}
+
+    def _extra_arrays(self):
+        return {"modes": self.modes}
+
+    def _restore(self, meta, arrays):
+        self.eta, self.mu, self.lam = float(meta["eta"]), float(meta["mu"]), float(meta["lam"])
+        self.align = bool(meta.get("align", True))
+        self.mean_energy = float(meta.get("mean_energy", float("nan")))
+        self.settings = None
+        self.modes = torch.as_tensor(arrays["modes"], dtype=torch.float64)
+        self._shell = None
+        self._hess = None
+
+    @property
+    def shell(self):
+        """The :class:`~shellfit.shell.DiscreteShell` of the model's topology (built on first use)."""
+        self._check_fitted()
+        if self._shell is None:
+            self._shell = ShellSpec.of(self.faces, self.eta, self.mu, self.lam).build()
+        return self._shell
+
+    @property
+    def metric(self):
+        """``1/2 H`` as a ``(3V, 3V)`` scipy sparse matrix (the inner product ``g``)."""
+        if self._hess is None:
+            self._hess = 0.5 * self.shell.hessian_deformed(self.mean, self.mean)
+        return self._hess
+
+    def inner(self, u, v) -> np.ndarray:
+        """``g(u_a, v_b)`` for displacement stacks ``u (A, V, 3)``, ``v (B, V, 3)``: ``(A, B)`` array."""
+        ua = np.asarray(torch.as_tensor(u).detach().reshape(-1, self.mean.numel()).cpu().numpy())
+        vb = np.asarray(torch.as_tensor(v).detach().reshape(-1, self.mean.numel()).cpu().numpy())
+        return ua @ (self.metric @ vb.T)
+
+    # ----------------------------------------------------------------- fitting
+    def fit(self, verts, faces) -> "ShellPCA":
+        """Build the model from ``verts (N, V, 3)`` in dense correspondence with ``faces (F, 3)``."""
+        from shellfit.geodesic import elastic_average
+
+        t0 = time.perf_counter()
+        verts, faces = validate_shapes(verts, faces)
+        n, nv = verts.shape[:2]
+        self.faces = faces
+        self._shell, self._hess = None, None
+        self.mean = verts[0]  # provisional, so that .shell can be built
+        res = elastic_average(self.shell, verts, settings=self.settings)
+        if not res.converged:
+            log.warning("ShellPCA: elastic average did not converge (|grad| = %.3g)", res.grad_norm)
+        self.mean = torch.as_tensor(res.x, dtype=torch.float64).detach()
+        self.mean_energy = float(res.energy)
+        u = self._aligned(verts) - self.mean  # (n, V, 3)
+        gram = self.inner(u, u)
+        from shellfit.mesh import mesh_area
+
+        self._set_spectrum(gram, n, abs_tol=1e-12 * float(mesh_area(self.mean, faces)))
+        a = torch.as_tensor(self.eigenvectors)
+        lam = torch.as_tensor(self.eigenvalues)
+        self.modes = torch.einsum("ir,ivk->rvk", a / torch.sqrt(n * lam), u)  # (r, V, 3)
+        self.fit_seconds = time.perf_counter() - t0
+        log.info("ShellPCA: %d shapes, %d vertices, %d modes in %.2fs", n, nv, self.n_modes, self.fit_seconds)
+        return self
+
+    def _aligned(self, verts):
+        if not self.align:
+            return verts
+        R, t, _ = procrustes(verts, self.mean.expand_as(verts))
+        return apply_rigid(verts, R, t)
+
+    # ----------------------------------------------------------------- coordinates
+    def coordinates(self, verts, n_modes: int | None = None) -> torch.Tensor:
+        """Model coordinates ``z_j = g(s - mean, m_j) / sqrt(lambda_j)``, ``(J,)``."""
+        verts = self._check_mesh(verts)
+        j = validate_n_modes(n_modes if n_modes is not None else self.n_modes, self.modes.shape[0])
+        u = self._aligned(verts[None])[0] - self.mean
+        c = torch.as_tensor(self.inner(u[None], self.modes[:j])[0]) if j else torch.zeros(0, dtype=torch.float64)
+        return c / torch.sqrt(torch.as_tensor(self.eigenvalues[:j]))
+
+    def shape(self, z) -> torch.Tensor:
+        """Linear shape ``mean + sum_j z_j sqrt(lambda_j) m_j``, ``(..., V, 3)``, differentiable in ``z``."""
+        self._check_fitted()
+        z = torch.as_tensor(z, dtype=torch.float64)
+        j = validate_n_modes(z.shape[-1], self.modes.shape[0], name="z.shape[-1]")
+        sd = torch.sqrt(torch.as_tensor(self.eigenvalues[:j]))
+        return self.mean + torch.einsum("...j,jvk->...vk", z * sd, self.modes[:j])
+
+    def shoot(self, z, steps: int = 8) -> torch.Tensor:
+        """Nonlinear shape: the discrete exponential map from the mean with initial velocity
+        ``v = sum_j z_j sqrt(lambda_j) m_j`` (first step ``mean + v / steps``), ``(V, 3)``."""
+        from shellfit.geodesic import exp_map
+
+        if steps < 1:
+            raise ValueError(f"steps: expected a positive integer, got {steps}")
+        first = self.mean + (self.shape(z) - self.mean) / steps
+        return torch.as_tensor(exp_map(self.shell, self.mean, first, steps)[-1]).detach()
+
+    def reconstruct(self, verts, n_modes: int | None = None) -> torch.Tensor:
+        """``g``-orthogonal projection onto the first ``n_modes`` modes (linear), ``(V, 3)``."""
+        return self.shape(self.coordinates(verts, n_modes))
+
+    def project(self, verts, n_modes: int | None = None) -> dict:
+        """``{"coordinates": z (J,), "reconstruction": (V, 3)}``."""
+        z = self.coordinates(verts, n_modes)
+        return {"coordinates": z, "weights": z, "reconstruction": self.shape(z)}
+
+    def sample(self, num: int, n_modes: int | None = None, generator: torch.Generator | None = None) -> torch.Tensor:
+        """``num`` random linear shapes ``(num, V, 3)`` with ``z ~ N(0, I_J)``."""
+        self._check_fitted()
+        j = validate_n_modes(n_modes if n_modes is not None else self.n_modes, self.modes.shape[0])
+        return self.shape(torch.randn(num, j, generator=generator, dtype=torch.float64))
+
+    def mode_shape(self, j: int, t: float, shoot_steps: int | None = None) -> torch.Tensor:
+        """``t`` standard deviations along mode ``j``: linear, or shot with ``shoot_steps`` steps."""
+        z = torch.zeros(j + 1, dtype=torch.float64)
+        z[j] = t
+        return self.shape(z) if shoot_steps is None else self.shoot(z, shoot_steps)

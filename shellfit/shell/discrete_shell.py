@@ -1,0 +1,346 @@
+"""The discrete shell deformation energy ``W[S, S~]`` as a torch module.
+
+.. math::
+    W[S, \\tilde S] = \\sum_T |T|\\, W_m(g_T^{-1}\\tilde g_T)
+        + \\eta \\sum_e \\frac{(\\theta_e - \\tilde\\theta_e)^2 |e|^2}{|T_1^e| + |T_2^e|}
+
+(Heeren, Rumpf, Wardetzky, Wirth 2014; Zhang, Heeren, Rumpf, Smith 2015). The first argument
+``S`` is the stress-free reference: areas, lengths and the reference angles are measured on it.
+See :mod:`shellfit.shell.elements` for the element terms and the relation to the thesis's
+``D_e = (|T_1| + |T_2|) / 3`` notation (thesis ``eta`` = 3 x ``eta`` here).
+"""
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from ..mesh.topology import MeshTopology, build_topology
+from ..mesh.validation import validate_verts
+from . import kernels
+from .assembly import BlockPattern
+from .elements import bending_stencil, membrane_stencil
+
+__all__ = ["DiscreteShell", "shell_energy", "gather_stencils", "scatter_stencils"]
+
+
+def gather_stencils(verts: torch.Tensor, idx_t: torch.Tensor) -> torch.Tensor:
+    """Component-major stencil coordinates.
+
+    verts : (..., V, 3) float tensor; idx_t : (k, N) long tensor (transposed element indices).
+    Returns a ``(3, k, ..., N)`` view.
+    """
+    k, n = idx_t.shape
+    xt = verts.movedim(-1, 0)  # (3, ..., V)
+    g = xt.index_select(-1, idx_t.reshape(-1))  # (3, ..., k*N)
+    g = g.reshape(*g.shape[:-1], k, n)  # (3, ..., k, N)
+    return g.movedim(-2, 1)  # (3, k, ..., N)
+
+
+def scatter_stencils(g: torch.Tensor, idx_t: torch.Tensor, num_verts: int, out: torch.Tensor | None = None):
+    """Sum component-major corner values ``g (3, k, ..., N)`` into vertices ``(..., V, 3)``."""
+    k, n = idx_t.shape
+    batch = g.shape[2:-1]
+    vals = g.movedim(1, -2).reshape(3, *batch, k * n)  # (3, ..., k*N)
+    acc = torch.zeros(3, *batch, num_verts, dtype=g.dtype, device=g.device)
+    acc.index_add_(acc.dim() - 1, idx_t.reshape(-1), vals)
+    acc = acc.movedim(0, -1)
+    return acc if out is None else out.add_(acc)
+
+
+class _ShellEnergyFn(torch.autograd.Function):
+    """Energy with analytic first derivatives in the backward pass (fast autograd)."""
+
+    @staticmethod
+    def forward(ctx, ref, deformed, shell):
+        ctx.shell = shell
+        ctx.save_for_backward(ref, deformed)
+        return shell._energy(ref, deformed)
+
+    @staticmethod
+    def backward(ctx, grad_out):
+        ref, deformed = ctx.saved_tensors
+        shell = ctx.shell
+        need_r, need_d = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
+        wrt = "both" if (need_r and need_d) else ("ref" if need_r else "deformed")
+        _, g = shell._energy_grad(ref, deformed, wrt)
+        go = grad_out[..., None, None]
+        if wrt == "both":
+            return g[0] * go, g[1] * go, None
+        return (g * go, None, None) if need_r else (None, g * go, None)
+
+
+class DiscreteShell(nn.Module):
+    """Discrete shell energy ``W[S, S~]`` for one fixed mesh topology.
+
+    Parameters
+    ----------
+    faces : (F, 3) long tensor or array
+        Consistently oriented, manifold triangles.
+    eta : float
+        Bending weight (GOAST convention, see module docstring). Default 1e-3.
+    mu, lam : float
+        Membrane constants (default 1, 1).
+    num_verts : int, optional
+        Vertex count (defaults to ``faces.max() + 1``).
+    reference : (V, 3) float tensor, optional
+        A default reference shape, used when ``ref=None`` is passed.
+
+    Notes
+    -----
+    ``shell(ref, deformed)`` is differentiable in both arguments through autograd (analytic
+    first derivatives); exact sparse Hessians come from :meth:`hessian`, :meth:`hessian_deformed`,
+    :meth:`hessian_ref`, :meth:`hessian_mixed`, Hessian-vector products from :meth:`hvp`.
+    Everything is batched over leading dimensions except the assembled Hessians; dtype and
+    device follow the inputs.
+    """
+
+    def __init__(self, faces, eta: float = 1e-3, mu: float = 1.0, lam: float = 1.0,
+                 num_verts: int | None = None, reference: torch.Tensor | None = None,
+                 topology: MeshTopology | None = None):
+        super().__init__()
+        if eta < 0 or mu <= 0 or lam < 0:
+            raise ValueError(f"DiscreteShell: expected eta >= 0, mu > 0, lam >= 0, got eta={eta}, mu={mu}, lam={lam}")
+        if topology is None:
+            if num_verts is None and reference is not None:
+                num_verts = reference.shape[-2]
+            topology = build_topology(faces, num_verts)
+        self.topology = topology
+        self.eta, self.mu, self.lam = float(eta), float(mu), float(lam)
+        self.num_verts = topology.num_verts
+        self.register_buffer("faces_t", topology.faces.t().contiguous(), persistent=False)  # (3, F)
+        self.register_buffer("hinges_t", topology.hinge_verts.t().contiguous(), persistent=False)  # (4, H)
+        if reference is not None:
+            validate_verts(reference, "reference", self.num_verts)
+            self.register_buffer("reference", reference.detach().clone())
+        else:
+            self.reference = None
+        self._pattern = None
+
+    # ------------------------------------------------------------------ helpers
+    @property
+    def faces(self) -> torch.Tensor:
+        return self.faces_t.t()
+
+    def extra_repr(self) -> str:
+        return (f"num_verts={self.num_verts}, num_faces={self.topology.num_faces}, "
+                f"num_hinges={self.topology.num_hinges}, eta={self.eta}, mu={self.mu}, lam={self.lam}")
+
+    def _prep(self, ref, deformed):
+        if ref is None:
+            if self.reference is None:
+                raise ValueError("ref: no reference shape given and none stored in the module")
+            ref = self.reference
+        for name, x in (("ref", ref), ("deformed", deformed)):
+            if x.dim() < 2 or x.shape[-1] != 3 or x.shape[-2] != self.num_verts:
+                raise ValueError(f"{name}: expected shape (..., {self.num_verts}, 3), got {tuple(x.shape)}")
+        ref = ref.to(device=deformed.device, dtype=deformed.dtype)
+        if ref.shape != deformed.shape:
+            ref, deformed = torch.broadcast_tensors(ref, deformed)
+        return ref, deformed
+
+    def _idx(self, device):
+        if self.faces_t.device != device:
+            self.faces_t, self.hinges_t = self.faces_t.to(device), self.hinges_t.to(device)
+        return self.faces_t, self.hinges_t
+
+    def pattern(self) -> BlockPattern:
+        """Sparsity pattern of the Hessians (built on first use)."""
+        if self._pattern is None:
+            self._pattern = BlockPattern(self.num_verts, [self.topology.faces, self.topology.hinge_verts],
+                                         device=self.faces_t.device)
+        return self._pattern
+
+    # ------------------------------------------------------------------ energies
+    def _energy_parts(self, ref, deformed):
+        ft, ht = self._idx(deformed.device)
+        mem = membrane_stencil(gather_stencils(ref, ft), gather_stencils(deformed, ft), self.mu, self.lam).sum(-1)
+        if ht.shape[1] == 0 or self.eta == 0:
+            return mem, torch.zeros_like(mem)
+        ben = bending_stencil(gather_stencils(ref, ht), gather_stencils(deformed, ht), self.eta).sum(-1)
+        return mem, ben
+
+    def _energy(self, ref, deformed):
+        mem, ben = self._energy_parts(ref, deformed)
+        return mem + ben
+
+    def forward(self, ref: torch.Tensor | None, deformed: torch.Tensor) -> torch.Tensor:
+        """Total energy ``W[ref, deformed]``.
+
+        Parameters
+        ----------
+        ref : (..., V, 3) float tensor or None (use the stored reference)
+        deformed : (..., V, 3) float tensor
+
+        Returns
+        -------
+        (...) float tensor
+        """
+        ref, deformed = self._prep(ref, deformed)
+        return _ShellEnergyFn.apply(ref, deformed, self)
+
+    def membrane(self, ref, deformed) -> torch.Tensor:
+        """Membrane part ``sum_T |T| W_m(G_T)``; ``(...)`` tensor, autograd-differentiable."""
+        ref, deformed = self._prep(ref, deformed)
+        ft, _ = self._idx(deformed.device)
+        return membrane_stencil(gather_stencils(ref, ft), gather_stencils(deformed, ft), self.mu, self.lam).sum(-1)
+
+    def bending(self, ref, deformed) -> torch.Tensor:
+        """Bending part ``eta sum_e (theta - theta~)^2 |e|^2 / (|T1| + |T2|)``; ``(...)`` tensor."""
+        ref, deformed = self._prep(ref, deformed)
+        _, ht = self._idx(deformed.device)
+        if ht.shape[1] == 0:
+            return torch.zeros(deformed.shape[:-2], dtype=deformed.dtype, device=deformed.device)
+        return bending_stencil(gather_stencils(ref, ht), gather_stencils(deformed, ht), self.eta).sum(-1)
+
+    def energy_parts(self, ref, deformed) -> dict:
+        """``{"membrane", "bending", "total"}`` as tensors (no autograd graph)."""
+        with torch.no_grad():
+            ref, deformed = self._prep(ref, deformed)
+            mem, ben = self._energy_parts(ref, deformed)
+        return {"membrane": mem, "bending": ben, "total": mem + ben}
+
+    # ------------------------------------------------------------------ densities
+    def face_energy(self, ref, deformed) -> torch.Tensor:
+        """Energy per face ``(..., F)``: the membrane term of the face plus half of the bending term
+        of each of its interior edges (sums to the total energy)."""
+        with torch.no_grad():
+            ref, deformed = self._prep(ref, deformed)
+            ft, ht = self._idx(deformed.device)
+            e = membrane_stencil(gather_stencils(ref, ft), gather_stencils(deformed, ft), self.mu, self.lam)
+            if ht.shape[1]:
+                b = 0.5 * bending_stencil(gather_stencils(ref, ht), gather_stencils(deformed, ht), self.eta)
+                hf = self.topology.hinge_faces.to(deformed.device)
+                e = e.index_add(e.dim() - 1, hf[:, 0], b).index_add(e.dim() - 1, hf[:, 1], b)
+        return e
+
+    def face_energy_density(self, ref, deformed) -> torch.Tensor:
+        """Energy per unit reference area on each face, ``(..., F)``."""
+        from ..mesh.geometry import face_areas
+
+        ref, deformed = self._prep(ref, deformed)
+        return self.face_energy(ref, deformed) / face_areas(ref, self.faces.to(ref.device))
+
+    def vertex_energy_density(self, ref, deformed) -> torch.Tensor:
+        """Energy per unit (lumped) reference area at each vertex, ``(..., V)``."""
+        from ..mesh.geometry import vertex_areas
+
+        ref, deformed = self._prep(ref, deformed)
+        fe = self.face_energy(ref, deformed) / 3.0
+        faces = self.faces.to(ref.device)
+        out = torch.zeros(fe.shape[:-1] + (self.num_verts,), dtype=fe.dtype, device=fe.device)
+        for c in range(3):
+            out.index_add_(out.dim() - 1, faces[:, c], fe)
+        return out / vertex_areas(ref, faces)
+
+    # ------------------------------------------------------------------ gradients
+    def _energy_grad(self, ref, deformed, wrt):
+        ft, ht = self._idx(deformed.device)
+        nv = self.num_verts
+        fr, fd = gather_stencils(ref, ft), gather_stencils(deformed, ft)
+        em, gm = kernels.membrane_grad(fr, fd, self.mu, self.lam, wrt)
+        energy = em.sum(-1)
+        has_b = ht.shape[1] > 0 and self.eta > 0
+        if has_b:
+            hr, hd = gather_stencils(ref, ht), gather_stencils(deformed, ht)
+            eb, gb = kernels.bending_grad(hr, hd, self.eta, wrt)
+            energy = energy + eb.sum(-1)
+        if wrt == "both":
+            outs = []
+            for i in range(2):
+                g = scatter_stencils(gm[i], ft, nv)
+                outs.append(scatter_stencils(gb[i], ht, nv, out=g) if has_b else g)
+            return energy, tuple(outs)
+        g = scatter_stencils(gm, ft, nv)
+        if has_b:
+            g = scatter_stencils(gb, ht, nv, out=g)
+        return energy, g
+
+    def energy_and_grad(self, ref, deformed, wrt: str = "deformed"):
+        """Energy ``(...)`` and analytic gradient(s) ``(..., V, 3)``.
+
+        wrt : {"deformed", "ref", "both"}; for "both" the gradient is ``(d/dref, d/ddeformed)``.
+        """
+        with torch.no_grad():
+            ref, deformed = self._prep(ref, deformed)
+            return self._energy_grad(ref, deformed, wrt)
+
+    def grad_deformed(self, ref, deformed) -> torch.Tensor:
+        """``dW/dS~ (..., V, 3)``."""
+        return self.energy_and_grad(ref, deformed, "deformed")[1]
+
+    def grad_ref(self, ref, deformed) -> torch.Tensor:
+        """``dW/dS (..., V, 3)``."""
+        return self.energy_and_grad(ref, deformed, "ref")[1]
+
+    # ------------------------------------------------------------------ Hessians
+    def element_hessians(self, ref, deformed, block: str = "dd"):
+        """Exact element Hessians: ``[(0, H_faces (3,3,3,3,F)), (1, H_hinges (3,3,4,4,H))]``."""
+        ref, deformed = self._prep(ref, deformed)
+        if ref.dim() != 2:
+            raise ValueError(f"Hessians are assembled for single meshes (V, 3), got shape {tuple(ref.shape)}")
+        ft, ht = self._idx(deformed.device)
+        with torch.no_grad():
+            out = [(0, kernels.membrane_hessian(gather_stencils(ref, ft), gather_stencils(deformed, ft),
+                                                self.mu, self.lam, block))]
+            if ht.shape[1] and self.eta > 0:
+                out.append((1, kernels.bending_hessian(gather_stencils(ref, ht), gather_stencils(deformed, ht),
+                                                       self.eta, block)))
+        return out
+
+    def hessian(self, ref, deformed, block: str = "dd", layout: str = "scipy"):
+        """Assembled exact Hessian block of ``W[ref, deformed]``.
+
+        Parameters
+        ----------
+        ref, deformed : (V, 3) float tensors
+        block : {"dd", "rr", "rd"}
+            ``d2W/dS~2`` ("dd"), ``d2W/dS2`` ("rr") or the mixed ``d2W/dS dS~`` ("rd": rows are the
+            reference's degrees of freedom, columns the deformed shape's).
+        layout : {"scipy", "torch"}
+            ``scipy.sparse.csr_matrix`` or ``torch.sparse_csr_tensor`` (on the input device).
+
+        Returns
+        -------
+        (3V, 3V) sparse matrix, dof ``3 * i + c``.
+        """
+        contrib = self.element_hessians(ref, deformed, block)
+        return self.pattern().assemble(contrib, dtype=deformed.dtype, device=deformed.device, layout=layout)
+
+    def hessian_deformed(self, ref, deformed, layout: str = "scipy"):
+        """``d2W/dS~2`` (symmetric), see :meth:`hessian`."""
+        return self.hessian(ref, deformed, "dd", layout)
+
+    def hessian_ref(self, ref, deformed, layout: str = "scipy"):
+        """``d2W/dS2`` (symmetric), see :meth:`hessian`."""
+        return self.hessian(ref, deformed, "rr", layout)
+
+    def hessian_mixed(self, ref, deformed, layout: str = "scipy"):
+        """``d2W/dS dS~`` (rows: reference dofs), see :meth:`hessian`."""
+        return self.hessian(ref, deformed, "rd", layout)
+
+    def hvp(self, ref, deformed, v: torch.Tensor, block: str = "dd") -> torch.Tensor:
+        """Matrix-free Hessian-vector product ``H v`` with ``v (V, 3)`` (no global assembly).
+
+        For ``block="rd"`` this is ``d2W/dS dS~ v`` (``v`` a deformed-shape direction, result a
+        reference-shape covector); use ``transpose=True`` semantics via ``block="dr"``.
+        """
+        transpose = block == "dr"
+        blk = "rd" if transpose else block
+        ft, ht = self._idx(deformed.device)
+        out = torch.zeros_like(deformed)
+        for s, h in self.element_hessians(ref, deformed, blk):
+            idx = ft if s == 0 else ht
+            ve = gather_stencils(v, idx)  # (3, k, N)
+            if transpose:
+                hv = torch.einsum("cdabn,can->dbn", h, ve)
+            else:
+                hv = torch.einsum("cdabn,dbn->can", h, ve)
+            scatter_stencils(hv, idx, self.num_verts, out=out)
+        return out
+
+
+def shell_energy(ref: torch.Tensor, deformed: torch.Tensor, faces, eta: float = 1e-3,
+                 mu: float = 1.0, lam: float = 1.0) -> torch.Tensor:
+    """One-shot ``W[ref, deformed]`` (builds the topology each call; use :class:`DiscreteShell`
+    when evaluating many times). Shapes as in :meth:`DiscreteShell.forward`."""
+    return DiscreteShell(faces, eta=eta, mu=mu, lam=lam, num_verts=ref.shape[-2])(ref, deformed)

@@ -173,14 +173,21 @@ def _read_raw(path) -> dict:
     if path.suffix == ".pkl":
         return _read_pickle(path)
     if path.suffix == ".npz":
+        import zipfile
+        if not zipfile.is_zipfile(path):
+            raise ValueError(f"{path}: not a readable .npz file (not a zip archive)")
         try:
             with np.load(path, allow_pickle=False) as z:
                 return {k: z[k] for k in z.files}
         except ValueError:
             # SMPL .npz exports sometimes hold object arrays (e.g. a sparse J_regressor)
-            with np.load(path, allow_pickle=True) as z:
-                return {k: (z[k].item() if z[k].dtype == object and z[k].shape == () else z[k]) for k in z.files}
-        except (OSError, EOFError) as exc:
+            try:
+                with np.load(path, allow_pickle=True) as z:
+                    return {k: (z[k].item() if z[k].dtype == object and z[k].shape == () else z[k])
+                            for k in z.files}
+            except (pickle.UnpicklingError, OSError, EOFError) as exc:
+                raise ValueError(f"{path}: not a readable .npz file ({exc})") from exc
+        except (OSError, EOFError, zipfile.BadZipFile) as exc:
             raise ValueError(f"{path}: not a readable .npz file ({exc})") from exc
     raise ValueError(f"path: expected a .npz or .pkl body model, got {path.name!r}")
 

@@ -9,7 +9,7 @@ import scipy.sparse as sp
 import torch
 
 from shellfit.body import BodyModel, load_body_model, save_body_model
-from _body_helpers import tiny_arrays
+from test_body import tiny_arrays
 
 
 def smpl_dict(a):

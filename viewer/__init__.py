@@ -1,0 +1,47 @@
+"""Offscreen rendering and visual reports for shape models (pyrender on EGL or OSMesa).
+
+The viewer takes plain numpy arrays (vertices, faces, colours, scalar fields, points) and depends
+on nothing else in shellfit. Importing it is cheap and changes nothing: the GL platform
+(``PYOPENGL_PLATFORM``) is chosen, and pyrender imported, when the first renderer is created.
+
+Main entry points
+-----------------
+- :func:`render_mesh` -- one mesh (scalar field + colour bar, markers, lines) to an image.
+- :func:`render_grid`, :func:`render_strip` -- meshes side by side with one shared camera.
+- :func:`render_sequence`, :func:`turntable`, :func:`animate` -- frames and GIF/MP4 files.
+- :class:`OffscreenRenderer` -- set up once, reuse for fast frames.
+- :class:`Report`, :func:`build_report` -- HTML pages with images, tables and plots.
+"""
+from .api import (animate, default_renderer, load_mesh_file, render_grid, render_mesh,
+                  render_sequence, render_strip, save_image, tile_images, turntable)
+from .camera import VIEWS, Camera, fit_camera, view_direction
+from .colors import draw_colorbar, scalar_colors
+from .plots import figure_to_image, plot_cumulative_error, plot_curves
+from .renderer import OffscreenRenderer, RenderSettings
+from .report import Report, build_report
+
+__all__ = [
+    "render_mesh",
+    "render_grid",
+    "render_strip",
+    "render_sequence",
+    "turntable",
+    "tile_images",
+    "save_image",
+    "animate",
+    "load_mesh_file",
+    "default_renderer",
+    "OffscreenRenderer",
+    "RenderSettings",
+    "Camera",
+    "fit_camera",
+    "view_direction",
+    "VIEWS",
+    "scalar_colors",
+    "draw_colorbar",
+    "plot_curves",
+    "plot_cumulative_error",
+    "figure_to_image",
+    "Report",
+    "build_report",
+]

@@ -1,0 +1,16 @@
+"""Shell PGA of the cactus data set (10 poses, 5261 vertices, eta = 1e-3), with Shell PCA and
+Euclidean PCA alongside: eigenvalues, explained variance, wall times, mean and principal variations.
+
+    python experiments/stats_cactus.py [--data ../shared/data] [--out experiments/results/stats_cactus]
+"""
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from stats_faust import main  # noqa: E402
+
+if __name__ == "__main__":
+    main(name="cactus", description=__doc__)

@@ -1,0 +1,328 @@
+"""Motion-capture marker sets attached to a body surface.
+
+A marker sits at a barycentric point of a triangle, pushed out along the interpolated vertex
+normal by an offset (metres; markers sit on the skin plus the marker radius, typically
+0.0095 m for 14 mm markers). A marker given on a vertex is the barycentric point ``(1, 0, 0)`` of
+a triangle containing it.
+
+The CMU (42 markers) and MPI (90 markers) layouts are read *at run time* from a JSON file of
+``name -> vertex index`` on the 6890-vertex SMPL/FAUST topology (the project data folder's
+``mocap/markers_smpl_topology.json``; the MPI layout is for research use, so it is not copied into
+this package) and carried to other topologies by :meth:`MarkerSet.transfer`: a rough similarity
+alignment of the two bodies (centroids, scale, optional user rotation, then a few ICP steps)
+followed by closest-point projection onto the target surface.
+
+Labels in C3D files often carry a ``Subject:`` prefix; :func:`match_labels` strips it and
+reports labels it does not know.
+"""
+from __future__ import annotations
+
+import json
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from shellfit.mesh.geometry import face_normals
+
+__all__ = ["MarkerSet", "LabelMatch", "load_marker_layout", "match_labels", "strip_label", "vertex_normals"]
+
+log = logging.getLogger(__name__)
+
+
+def vertex_normals(verts: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
+    """Area-weighted unit vertex normals.
+
+    Parameters
+    ----------
+    verts : (..., V, 3) float tensor
+    faces : (F, 3) long tensor
+
+    Returns
+    -------
+    (..., V, 3) float tensor
+    """
+    fn = face_normals(verts, faces, unit=False)              # (..., F, 3), |n| = 2 area
+    n = torch.zeros_like(verts)
+    idx = faces.to(verts.device).reshape(-1)                 # (3F,)
+    n = n.index_add(-2, idx, fn.repeat_interleave(3, dim=-2))
+    return n / n.norm(dim=-1, keepdim=True).clamp_min(1e-20)
+
+
+@dataclass(frozen=True)
+class MarkerSet:
+    """Named markers on a mesh topology.
+
+    Attributes
+    ----------
+    names : tuple of str, length M
+    faces : (M,) long tensor
+        Triangle of each marker (index into the topology's faces).
+    bary : (M, 3) float64 tensor
+        Barycentric coordinates in that triangle.
+    offsets : (M,) float64 tensor
+        Distance along the interpolated normal (metres for metric meshes).
+    """
+
+    names: tuple
+    faces: torch.Tensor
+    bary: torch.Tensor
+    offsets: torch.Tensor
+
+    def __len__(self) -> int:
+        return len(self.names)
+
+    @classmethod
+    def from_vertices(cls, names, vertex_ids, faces, offsets=0.0) -> "MarkerSet":
+        """Markers on vertices.
+
+        Parameters
+        ----------
+        names : sequence of str, length M
+        vertex_ids : (M,) int array
+        faces : (F, 3) int array or tensor
+        offsets : float or (M,) array
+        """
+        f = torch.as_tensor(np.asarray(faces), dtype=torch.long)
+        vid = torch.as_tensor(np.asarray(vertex_ids), dtype=torch.long).reshape(-1)
+        names = tuple(str(n) for n in names)
+        if len(names) != vid.numel():
+            raise ValueError(f"vertex_ids: expected {len(names)} indices (one per name), got {vid.numel()}")
+        V = int(f.max()) + 1
+        if vid.numel() and (vid.min() < 0 or vid.max() >= V):
+            raise ValueError(f"vertex_ids: must lie in [0, {V}), got [{int(vid.min())}, {int(vid.max())}]")
+        big = len(f)
+        face_of = torch.full((V,), big, dtype=torch.long).scatter_reduce(
+            0, f.reshape(-1), torch.arange(len(f)).repeat_interleave(3), reduce="amin")   # first face of each vertex
+        face_of[face_of == big] = -1
+        fi = face_of[vid]
+        if (fi < 0).any():
+            bad = vid[fi < 0].tolist()
+            raise ValueError(f"vertex_ids: vertices {bad[:5]} belong to no face")
+        corner = (f[fi] == vid[:, None]).float().argmax(1)
+        bary = torch.zeros(len(vid), 3, dtype=torch.float64)
+        bary[torch.arange(len(vid)), corner] = 1.0
+        off = torch.as_tensor(offsets, dtype=torch.float64).expand(len(vid)).clone()
+        return cls(names=names, faces=fi, bary=bary, offsets=off)
+
+    @classmethod
+    def from_layout(cls, path, layout: str, faces, offsets=0.0) -> "MarkerSet":
+        """Markers from a ``name -> vertex`` JSON layout (see :func:`load_marker_layout`)."""
+        d = load_marker_layout(path, layout)
+        return cls.from_vertices(list(d), list(d.values()), faces, offsets)
+
+    def index(self, name: str) -> int:
+        """Position of marker ``name`` (``Subject:`` prefix stripped)."""
+        try:
+            return self.names.index(strip_label(name))
+        except ValueError:
+            raise ValueError(f"name: unknown marker {name!r}") from None
+
+    def subset(self, names) -> "MarkerSet":
+        """The markers ``names`` in that order."""
+        idx = [self.index(n) for n in names]
+        return MarkerSet(tuple(self.names[i] for i in idx), self.faces[idx], self.bary[idx], self.offsets[idx])
+
+    def positions(self, verts: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
+        r"""Marker positions on posed meshes, differentiable in ``verts``.
+
+        .. math:: m = \sum_k b_k x_{f_k} + o\, \frac{\sum_k b_k n_{f_k}}{|\sum_k b_k n_{f_k}|}
+
+        Parameters
+        ----------
+        verts : (..., V, 3) float tensor
+        faces : (F, 3) long tensor
+            The topology the markers were defined on.
+
+        Returns
+        -------
+        (..., M, 3) float tensor
+        """
+        faces = torch.as_tensor(faces, dtype=torch.long, device=verts.device)
+        if self.faces.numel() and int(self.faces.max()) >= faces.shape[0]:
+            raise ValueError(f"faces: markers refer to face {int(self.faces.max())} but the mesh has {faces.shape[0]}")
+        tri = faces[self.faces.to(verts.device)]             # (M, 3)
+        b = self.bary.to(device=verts.device, dtype=verts.dtype)
+        p = (verts[..., tri, :] * b[:, :, None]).sum(-2)     # (..., M, 3)
+        if torch.any(self.offsets != 0):
+            n = vertex_normals(verts, faces)[..., tri, :]
+            n = (n * b[:, :, None]).sum(-2)
+            n = n / n.norm(dim=-1, keepdim=True).clamp_min(1e-20)
+            p = p + self.offsets.to(device=verts.device, dtype=verts.dtype)[:, None] * n
+        return p
+
+    def transfer(self, src_verts, src_faces, dst_verts, dst_faces, rotation=None, align: str = "similarity",
+                 icp_iters: int = 10, scale: bool = True) -> "MarkerSet":
+        """Carry the markers to another mesh of the same body by surface proximity.
+
+        Parameters
+        ----------
+        src_verts : (V, 3) array/tensor
+            The mesh the markers are defined on.
+        src_faces : (F, 3) int array/tensor
+        dst_verts : (V', 3) array/tensor
+            A mesh of (roughly) the same body and pose, any topology.
+        dst_faces : (F', 3) int array/tensor
+        rotation : (3, 3) array or None
+            Rough rotation taking the source frame to the target frame (e.g. Y-up to Z-up).
+        align : {"similarity", "none"}
+            ``"similarity"``: match the area-weighted centroids and RMS radii (independent of the
+            meshing) before ICP; ``"none"``: the meshes already share a frame.
+        icp_iters : int
+            ICP iterations (area-weighted, source vertices to nearest target surface points);
+            0 keeps the rough alignment.
+        scale : bool
+            Allow a scale in the alignment.
+
+        Returns
+        -------
+        MarkerSet on ``dst_faces`` (offsets unchanged).
+        """
+        import igl
+
+        from shellfit.mesh.geometry import vertex_areas
+        from shellfit.mesh.rigid import procrustes
+        if align not in ("similarity", "none"):
+            raise ValueError(f"align: expected 'similarity' or 'none', got {align!r}")
+        sv = torch.as_tensor(np.asarray(src_verts), dtype=torch.float64)
+        sf = torch.as_tensor(np.asarray(src_faces), dtype=torch.long)
+        dv = np.ascontiguousarray(np.asarray(dst_verts, dtype=np.float64))
+        df = np.ascontiguousarray(np.asarray(dst_faces, dtype=np.int64))
+        pts = self._surface_points(sv, sf)                   # (M, 3) on the source surface
+        x = sv.numpy()
+        wx = vertex_areas(sv, sf).numpy()
+        wy = vertex_areas(torch.from_numpy(dv), torch.from_numpy(df)).numpy()
+        if rotation is not None:
+            Rr = np.asarray(rotation, dtype=np.float64)
+            if Rr.shape != (3, 3):
+                raise ValueError(f"rotation: expected shape (3, 3), got {Rr.shape}")
+            x, pts = x @ Rr.T, pts @ Rr.T
+        if align == "similarity":
+            cx, cy = (wx[:, None] * x).sum(0) / wx.sum(), (wy[:, None] * dv).sum(0) / wy.sum()
+            rx = np.sqrt((wx * ((x - cx) ** 2).sum(1)).sum() / wx.sum())
+            ry = np.sqrt((wy * ((dv - cy) ** 2).sum(1)).sum() / wy.sum())
+            s = ry / rx if scale else 1.0
+            x, pts = (x - cx) * s + cy, (pts - cx) * s + cy
+        for _ in range(icp_iters):
+            _, _, near = igl.point_mesh_squared_distance(np.ascontiguousarray(x), dv, df)
+            R, t, sc = procrustes(torch.from_numpy(x), torch.from_numpy(near), weights=torch.from_numpy(wx),
+                                  scale=scale)
+            R, t, sc = R.numpy(), t.numpy(), float(sc)
+            x, pts = sc * x @ R.T + t, sc * pts @ R.T + t
+        d2, tri, closest = igl.point_mesh_squared_distance(np.ascontiguousarray(pts), dv, df)
+        a, b, c = (dv[df[tri, k]] for k in range(3))
+        bary = igl.barycentric_coordinates(np.ascontiguousarray(closest), np.ascontiguousarray(a),
+                                           np.ascontiguousarray(b), np.ascontiguousarray(c))
+        bary = np.clip(np.asarray(bary, dtype=np.float64).reshape(-1, 3), 0.0, None)
+        bary /= bary.sum(1, keepdims=True)
+        log.info("marker transfer: median distance to the target surface %.4g", float(np.median(np.sqrt(d2))))
+        return MarkerSet(self.names, torch.as_tensor(np.asarray(tri), dtype=torch.long).reshape(-1),
+                         torch.as_tensor(bary, dtype=torch.float64), self.offsets.clone())
+
+    def _surface_points(self, verts: torch.Tensor, faces: torch.Tensor) -> np.ndarray:
+        tri = faces[self.faces]
+        return (verts[tri] * self.bary[:, :, None]).sum(1).numpy()
+
+    def to_dict(self) -> dict:
+        """JSON-friendly description (``name -> {face, bary, offset}``)."""
+        return {n: {"face": int(f), "bary": [float(v) for v in b], "offset": float(o)}
+                for n, f, b, o in zip(self.names, self.faces, self.bary, self.offsets)}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "MarkerSet":
+        """Inverse of :meth:`to_dict`."""
+        names = tuple(d)
+        return cls(names, torch.tensor([d[n]["face"] for n in names], dtype=torch.long),
+                   torch.tensor([d[n]["bary"] for n in names], dtype=torch.float64).reshape(-1, 3),
+                   torch.tensor([d[n].get("offset", 0.0) for n in names], dtype=torch.float64))
+
+
+def load_marker_layout(path, layout: str) -> dict:
+    """Read one layout (``"CMU"``, ``"MPI"``) of a ``{layout: {name: vertex}}`` JSON file.
+
+    Parameters
+    ----------
+    path : str or Path
+    layout : str
+
+    Returns
+    -------
+    dict name -> int vertex index
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"marker layout file not found: {path}")
+    try:
+        d = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{path}: not valid JSON ({exc})") from exc
+    layouts = [k for k, v in d.items() if isinstance(v, dict)]
+    if layout not in layouts:
+        raise ValueError(f"layout: {layout!r} not in {path.name}; available: {layouts}")
+    return {str(k): int(v) for k, v in d[layout].items()}
+
+
+def strip_label(label: str) -> str:
+    """Drop a ``Subject:`` prefix (everything up to the last colon) and surrounding spaces."""
+    return str(label).rsplit(":", 1)[-1].strip()
+
+
+@dataclass(frozen=True)
+class LabelMatch:
+    """Result of :func:`match_labels`.
+
+    Attributes
+    ----------
+    label_index : (n,) long tensor
+        Positions in the C3D label list of the matched labels.
+    marker_index : (n,) long tensor
+        The matching marker positions in the marker set.
+    unknown : tuple of str
+        Labels (prefix stripped) that match no marker.
+    missing : tuple of str
+        Markers with no label.
+    """
+
+    label_index: torch.Tensor
+    marker_index: torch.Tensor
+    unknown: tuple
+    missing: tuple
+
+
+def match_labels(labels, marker_names) -> LabelMatch:
+    """Match C3D labels to marker names, stripping ``Subject:`` prefixes.
+
+    Exact matches first, then case-insensitive ones; a marker matches at most one label (the
+    first). Unknown labels are reported (and logged), never silently dropped.
+
+    Parameters
+    ----------
+    labels : sequence of str
+    marker_names : sequence of str
+
+    Returns
+    -------
+    LabelMatch
+    """
+    names = [str(n) for n in marker_names]
+    exact = {n: i for i, n in enumerate(names)}
+    lower = {}
+    for i, n in enumerate(names):
+        lower.setdefault(n.lower(), i)
+    used, li, mi, unknown = set(), [], [], []
+    for j, lab in enumerate(labels):
+        s = strip_label(lab)
+        i = exact.get(s, lower.get(s.lower()))
+        if i is None or i in used:
+            unknown.append(s)
+            continue
+        used.add(i)
+        li.append(j)
+        mi.append(i)
+    if unknown:
+        log.info("unknown marker labels: %s", ", ".join(unknown))
+    missing = tuple(n for i, n in enumerate(names) if i not in used)
+    return LabelMatch(torch.tensor(li, dtype=torch.long), torch.tensor(mi, dtype=torch.long),
+                      tuple(unknown), missing)

@@ -260,3 +260,13 @@ def test_cli_build_and_project(tmp_path, capsys):
     assert "topology" in capsys.readouterr().err
     assert main(["project", str(tmp_path / "nope.npz"), paths[0]]) == 2
     assert "not found" in capsys.readouterr().err
+
+
+def test_project_many_serial_and_process_agree():
+    verts, faces, _ = tube_shapes(6)
+    m = EuclideanPCA(n_modes=3).fit(verts[:5], faces)
+    a = m.project_many(verts[3:], executor="serial")
+    b = m.project_many(verts[3:], executor="process", max_workers=2)
+    for x, y, v in zip(a, b, verts[3:]):
+        torch.testing.assert_close(x["reconstruction"], y["reconstruction"], atol=0, rtol=0)
+        torch.testing.assert_close(x["reconstruction"], m.reconstruct(v), atol=0, rtol=0)

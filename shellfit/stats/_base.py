@@ -245,6 +245,27 @@ class ShapeModel:
             **self._params(),
         }
 
+    def project_many(self, verts, n_modes: int | None = None, executor: str = "serial",
+                     max_workers: int | None = None) -> list[dict]:
+        """:meth:`project` every shape of ``verts (M, V, 3)``; the ``M`` projections are independent
+        and run through :func:`~shellfit.stats.parallel.parallel_map` (same results for every executor)."""
+        from ._tasks import project_task
+        from .parallel import parallel_map
+
+        self._check_fitted()
+        verts = torch.as_tensor(verts, dtype=torch.float64)
+        if verts.dim() != 3:
+            raise ValueError(f"verts: expected a stack of shapes (M, V, 3), got {tuple(verts.shape)}")
+        return parallel_map(project_task, [(self, v, n_modes) for v in verts], executor, max_workers)
+
+    def __getstate__(self):
+        # caches (the shell module, sparse Hessians) are rebuilt on demand after unpickling
+        state = dict(self.__dict__)
+        for k in ("_shell", "_hess", "_anchor_coords"):
+            if k in state:
+                state[k] = None
+        return state
+
     # ----------------------------------------------------------------- persistence
     def _params(self) -> dict:
         """Hyper-parameters stored in the metadata (overridden by subclasses)."""

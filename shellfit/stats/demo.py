@@ -16,7 +16,7 @@ import torch
 
 from shellfit.mesh import atomic_path, bend_cylinder, cylinder, save_mesh
 
-__all__ = ["tube_shapes", "run_demo"]
+__all__ = ["tube_shapes", "run_demo", "render_model_report"]
 
 log = logging.getLogger(__name__)
 
@@ -71,28 +71,65 @@ def tube_shapes(num: int = 8, n_around: int = 12, n_along: int = 13, max_angle: 
     return torch.stack(shapes), faces, np.asarray(params)
 
 
-def _render_pictures(out: Path, meshes: dict, faces, title: str) -> list[str]:
-    """Render ``meshes`` (name -> (V, 3)) and an HTML report with the viewer package, if present."""
+def render_model_report(out, model, faces, title: str, rows=None, up: str = "y", table: dict | None = None,
+                        inputs=None) -> list[str]:
+    """Pictures and an HTML report of a model through the optional ``viewer`` package.
+
+    One grid row per mode: ``-2 sd``, (``p_-j``), mean, (``p_+j``), ``+2 sd``; optionally a row of
+    the input shapes. Writes ``variations.png`` and ``report.html`` into ``out``; returns the
+    written paths, or ``[]`` with a logged warning when rendering is unavailable.
+    """
     try:
         import viewer
     except Exception as exc:  # viewer or its rendering backend is optional
         log.warning("pictures skipped: the viewer package is not usable (%s); pip install 'shellfit[render]'", exc)
         return []
+    out = Path(out)
+    f = faces.cpu().numpy() if isinstance(faces, torch.Tensor) else np.asarray(faces)
+    rows = rows if rows is not None else _mode_rows(model)
     written = []
     try:
-        f = faces.cpu().numpy()
-        names = list(meshes)
-        grid_path = out / "variations.png"
-        viewer.render_grid([meshes[k].cpu().numpy() for k in names], f, path=str(grid_path), titles=names)
-        written.append(str(grid_path))
-        report = viewer.Report(title)
-        report.add_image(str(grid_path), caption="mean and principal variations")
-        html = out / "report.html"
-        report.save(str(html))
-        written.append(str(html))
-    except Exception as exc:  # rendering is a convenience: never fail the demo for it
+        cols = max(len(r) for r in rows.values())
+        meshes, labels = [], []
+        for cells in rows.values():
+            for k in range(cols):
+                name, v = cells[min(k, len(cells) - 1)]
+                meshes.append((torch.as_tensor(v).detach().cpu().numpy(), f))
+                labels.append(name if k < len(cells) else "")
+        img = viewer.render_grid(meshes, cols, labels=labels, row_labels=list(rows), up=up, cell_size=(240, 240))
+        viewer.save_image(out / "variations.png", img)
+        written.append(str(out / "variations.png"))
+        rep = viewer.Report(title)
+        rep.add_text(f"{model.kind} model: {int(model.eigenvectors.shape[0])} shapes, "
+                     f"{int(model.mean.shape[0])} vertices, {model.n_modes} modes, fitted in {model.fit_seconds:.1f} s.")
+        rep.add_image(img, "rows: modes; columns: -2 sd, principal variations / mean, +2 sd", name="variations")
+        if inputs is not None:
+            ins = [(torch.as_tensor(v).detach().cpu().numpy(), f) for v in inputs]
+            rep.add_image(viewer.render_grid(ins, min(len(ins), 8), up=up, cell_size=(200, 200),
+                                             shared_camera=False), "input shapes", name="inputs")
+        rep.add_table([{"mode": j + 1, "variance": float(lam), "explained": float(ev)}
+                       for j, (lam, ev) in enumerate(zip(model.eigenvalues, model.explained_variance()))],
+                      "eigenvalues of the covariance (Gram / n) and cumulative explained variance")
+        if table:
+            rep.add_table(table, "numbers")
+        written.append(str(rep.write(out)))
+    except Exception as exc:  # rendering is a convenience: never fail the job for it
         log.warning("pictures skipped: rendering failed (%s)", exc)
     return written
+
+
+def _mode_rows(model, sd: float = 2.0) -> dict:
+    rows = {}
+    for j in range(model.n_modes):
+        cells = [(f"-{sd:g} sd", model.mode_shape(j, -sd))]
+        if model.kind == "pga":
+            cells.append((f"p-{j + 1}", model.variations[j, 1]))
+        cells.append(("mean", model.mean))
+        if model.kind == "pga":
+            cells.append((f"p+{j + 1}", model.variations[j, 0]))
+        cells.append((f"+{sd:g} sd", model.mode_shape(j, sd)))
+        rows[f"mode {j + 1}"] = cells
+    return rows
 
 
 def run_demo(out_dir, method: str = "pga", num: int = 8, steps: int = 4, eta: float = 1e-3,
@@ -118,16 +155,17 @@ def run_demo(out_dir, method: str = "pga", num: int = 8, steps: int = 4, eta: fl
     model.save(out / "model.npz")
     meshes = {"mean": model.mean}
     save_mesh(out / "mean.ply", model.mean, faces)
-    for j in range(model.n_modes):
-        if method == "pga":
-            pair = {f"pv_+{j + 1}": model.variations[j, 0], f"pv_-{j + 1}": model.variations[j, 1]}
-            pair.update({f"mode_{j + 1}_+2sd": model.mode_shape(j, 2.0), f"mode_{j + 1}_-2sd": model.mode_shape(j, -2.0)})
-        else:
-            pair = {f"mode_{j + 1}_+2sd": model.mode_shape(j, 2.0), f"mode_{j + 1}_-2sd": model.mode_shape(j, -2.0)}
-        for name, v in pair.items():
-            save_mesh(out / f"{name}.ply", v, faces)
-        meshes.update(pair)
-    pictures = _render_pictures(out, meshes, faces, f"shellfit demo: {method} model of a bending tube")
+    rows = _mode_rows(model)
+    for j, cells in enumerate(rows.values()):
+        for name, v in cells:
+            if name == "mean":
+                continue
+            fname = name.replace(" ", "").replace("p+", "pv_+").replace("p-", "pv_-")
+            fname = fname if fname.startswith("pv_") else f"mode_{j + 1}_{fname}"
+            save_mesh(out / f"{fname}.ply", v, faces)
+            meshes[fname] = v
+    pictures = render_model_report(out, model, faces, f"shellfit demo: {method} model of a bending tube",
+                                   rows=rows, up="z", inputs=verts)
     summary = model.summary()
     summary.update({
         "data": {"num_shapes": num, "num_vertices": int(verts.shape[1]), "seed": seed,

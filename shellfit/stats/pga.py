@@ -328,15 +328,17 @@ class ShellPGA(ShapeModel):
         if method != "submanifold":
             raise ValueError(f"method: expected 'submanifold' or 'tangent', got {method!r}")
         q = self.mean + (s1 - self.mean) / m
-        w, energy = self._optimise_weights(q, w0)
-        p = self.submanifold_point(w)
+        w, p, energy = self._optimise_weights(q, w0)
         rec = self._shoot(p, m * self.steps)
         xz = self.tangent_coordinates(p, j) * m / sd
         return {"weights": torch.as_tensor(w), "coordinates": torch.as_tensor(xz), "reconstruction": rec,
                 "log_shell": s1, "projected": p, "scale": m, "energy": energy}
 
     def _optimise_weights(self, q, w0: np.ndarray):
-        """``argmin_w W[q, x(w)]`` over the simplex, softmax-parametrised, L-BFGS with adjoint gradients."""
+        """``argmin_w W[q, x(w)]`` over the simplex (softmax-parametrised, L-BFGS, adjoint gradients).
+
+        Returns ``(weights (2J+1,), x(w*) (V, 3), W[q, x(w*)])``.
+        """
         from shellfit.geodesic import elastic_average_diff
 
         anchors = self.anchors((w0.shape[0] - 1) // 2)
@@ -357,9 +359,8 @@ class ShellPGA(ShapeModel):
         except RuntimeError as exc:  # a failed inner solve: keep the best weights found so far
             log.warning("ShellPGA projection: weight optimisation stopped early (%s)", exc)
         w = torch.softmax(theta.detach(), 0).numpy()
-        with torch.no_grad():
-            f = float(self._energy(q, self.submanifold_point(w)))
-        return w, f
+        p = self.submanifold_point(w)
+        return w, p, float(self._energy(q, p))
 
     def reconstruct(self, verts, n_modes: int | None = None, method: str = "submanifold") -> torch.Tensor:
         """Reconstruction ``(V, 3)`` of a shape with ``n_modes`` modes (see :meth:`project`)."""

@@ -46,7 +46,10 @@ def register(sub) -> None:
     p.add_argument("--method", choices=["pca", "shell-pca", "pga"], default="pga", help="model (default pga)")
     p.add_argument("--shapes", type=int, default=8, help="number of generated shapes (default 8)")
     p.add_argument("--steps", type=int, default=4, help="K, geodesic time steps (default 4)")
-    p.add_argument("--eta", type=float, default=1e-3, help="bending weight (default 1e-3)")
+    p.add_argument("--dataset", choices=["tube", "body"], default="tube",
+                   help="generated data: a bending, bulging tube (default) or posed bodies of the bundled "
+                        "low-resolution body model")
+    p.add_argument("--eta", type=float, default=None, help="bending weight (default 1e-3 tube, 1e-4 body)")
     p.add_argument("--modes", type=int, default=3, help="modes to keep (default 3)")
     p.add_argument("--seed", type=int, default=0, help="random seed of the data set (default 0)")
     p.add_argument("--executor", choices=["serial", "process", "ray"], default="serial")
@@ -123,8 +126,8 @@ def _demo(args) -> int:
     if args.shapes < 2:
         raise CLIError(f"--shapes: need at least 2, got {args.shapes}")
     s = run_demo(args.out, method=args.method, num=args.shapes, steps=args.steps, eta=args.eta,
-                 n_modes=args.modes, executor=args.executor, seed=args.seed)
-    lines = [f"built a {s['kind']} model of {s['data']['num_shapes']} tubes ({s['data']['num_vertices']} vertices) "
+                 n_modes=args.modes, executor=args.executor, seed=args.seed, dataset=args.dataset)
+    lines = [f"built a {s['kind']} model of {s['data']['num_shapes']} generated {s['data']['dataset']} shapes ({s['data']['num_vertices']} vertices) "
              f"in {s['seconds']:.1f}s",
              "eigenvalues: " + " ".join(f"{x:.4g}" for x in s["eigenvalues"]),
              "explained variance: " + " ".join(f"{x:.3f}" for x in s["explained_variance"]),

@@ -16,7 +16,7 @@ import torch
 
 from shellfit.mesh import atomic_path, bend_cylinder, cylinder, save_mesh
 
-__all__ = ["tube_shapes", "run_demo", "render_model_report"]
+__all__ = ["tube_shapes", "body_shapes", "run_demo", "render_model_report"]
 
 log = logging.getLogger(__name__)
 
@@ -69,6 +69,32 @@ def tube_shapes(num: int = 8, n_around: int = 12, n_along: int = 13, max_angle: 
         shapes.append(v)
         params.append((angle, direction, bulge))
     return torch.stack(shapes), faces, np.asarray(params)
+
+
+def body_shapes(num: int = 8, max_angle: float = 0.6, seed: int = 0):
+    """Articulated bodies from the bundled low-resolution Anny body model (1229 vertices, metres,
+    Z up): the rest shape with random arm abduction (both shoulders), elbow bend and a sideways
+    spine bend in ``[-max_angle, max_angle]`` radians (the spine with half that range).
+
+    Returns ``(verts (num, V, 3) float64, faces (F, 3) long, params (num, 4))`` with columns
+    (left arm, right arm, left elbow, spine).
+    """
+    from shellfit.body import BodyModel
+
+    if num < 2:
+        raise ValueError(f"num: expected at least 2 shapes, got {num}")
+    body = BodyModel.default(dtype=torch.float64)
+    names = list(body.joint_names)
+    gen = torch.Generator().manual_seed(seed)
+    params = (2 * torch.rand(num, 4, generator=gen, dtype=torch.float64) - 1) * max_angle
+    params[:, 3] *= 0.5
+    pose = torch.zeros(num, body.num_joints, 3, dtype=torch.float64)
+    pose[:, names.index("upperarm01.L"), 1] = params[:, 0]
+    pose[:, names.index("upperarm01.R"), 1] = -params[:, 1]
+    pose[:, names.index("lowerarm01.L"), 2] = params[:, 2].abs()
+    pose[:, names.index("spine03"), 1] = params[:, 3]
+    verts = body(pose=pose).vertices.detach()
+    return verts, body.faces.clone().long(), params.numpy()
 
 
 def render_model_report(out, model, faces, title: str, rows=None, up: str = "y", table: dict | None = None,
@@ -132,9 +158,12 @@ def _mode_rows(model, sd: float = 2.0) -> dict:
     return rows
 
 
-def run_demo(out_dir, method: str = "pga", num: int = 8, steps: int = 4, eta: float = 1e-3,
-             n_modes: int | None = 3, executor: str = "serial", seed: int = 0) -> dict:
-    """Build a model of the procedural tube data set and write everything to ``out_dir``.
+def run_demo(out_dir, method: str = "pga", num: int = 8, steps: int = 4, eta: float | None = None,
+             n_modes: int | None = 3, executor: str = "serial", seed: int = 0, dataset: str = "tube") -> dict:
+    """Build a model of a generated data set and write everything to ``out_dir``.
+
+    ``dataset="tube"`` (:func:`tube_shapes`, 156 vertices, default ``eta = 1e-3``) or ``"body"``
+    (:func:`body_shapes`, 1229 vertices, default ``eta = 1e-4``).
 
     Writes ``inputs/shape_XX.ply``, ``model.npz``, ``mean.ply``, ``pv_+J.ply`` / ``pv_-J.ply``
     (principal variations, Shell PGA) or ``mode_J_+2sd.ply`` / ``mode_J_-2sd.ply`` (linear models),
@@ -147,7 +176,14 @@ def run_demo(out_dir, method: str = "pga", num: int = 8, steps: int = 4, eta: fl
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    verts, faces, params = tube_shapes(num, seed=seed)
+    if dataset == "tube":
+        verts, faces, params = tube_shapes(num, seed=seed)
+        names, up, eta = ("bend_angle", "bend_direction", "bulge"), "z", 1e-3 if eta is None else eta
+    elif dataset == "body":
+        verts, faces, params = body_shapes(num, seed=seed)
+        names, up, eta = ("left_arm", "right_arm", "left_elbow", "spine"), "z", 1e-4 if eta is None else eta
+    else:
+        raise ValueError(f"dataset: expected 'tube' or 'body', got {dataset!r}")
     for i, v in enumerate(verts):
         save_mesh(out / "inputs" / f"shape_{i:02d}.ply", v, faces)
     kwargs = {"executor": executor} if method == "pga" else {}
@@ -164,13 +200,12 @@ def run_demo(out_dir, method: str = "pga", num: int = 8, steps: int = 4, eta: fl
             fname = fname if fname.startswith("pv_") else f"mode_{j + 1}_{fname}"
             save_mesh(out / f"{fname}.ply", v, faces)
             meshes[fname] = v
-    pictures = render_model_report(out, model, faces, f"shellfit demo: {method} model of a bending tube",
-                                   rows=rows, up="z", inputs=verts)
+    pictures = render_model_report(out, model, faces, f"shellfit demo: {method} model of generated {dataset} shapes",
+                                   rows=rows, up=up, inputs=verts)
     summary = model.summary()
     summary.update({
-        "data": {"num_shapes": num, "num_vertices": int(verts.shape[1]), "seed": seed,
-                 "bend_angle": params[:, 0].tolist(), "bend_direction": params[:, 1].tolist(),
-                 "bulge": params[:, 2].tolist()},
+        "data": {"dataset": dataset, "num_shapes": num, "num_vertices": int(verts.shape[1]), "seed": seed,
+                 "eta": eta, **{k: params[:, i].tolist() for i, k in enumerate(names)}},
         "out": str(out),
         "meshes": sorted(str(out / f"{k}.ply") for k in meshes),
         "pictures": pictures,

@@ -354,3 +354,53 @@ def test_python_m_viewer_exit_code(tmp_path):
     out = subprocess.run([sys.executable, "-m", "viewer", "report", str(tmp_path / "none")],
                          capture_output=True, text=True)
     assert out.returncode == 2 and "results folder not found" in out.stderr
+
+
+def test_open_surface_visible_from_both_sides_and_winding_irrelevant(renderer, sphere):
+    v, f = sphere
+    plane_v = np.array([[-1.0, -1, 0], [1, -1, 0], [1, 1, 0], [-1, 1, 0]])
+    plane_f = np.array([[0, 1, 2], [0, 2, 3]])
+    front = renderer.render(plane_v, plane_f, view="front", colors=(0.8, 0.3, 0.3))
+    back = renderer.render(plane_v, plane_f, view="back", colors=(0.8, 0.3, 0.3))
+    fg_front, fg_back = np.any(front < 250, -1).mean(), np.any(back < 250, -1).mean()
+    assert fg_front > 0.5 and abs(fg_front - fg_back) < 0.02
+    # the lit back side is not black: its normal is flipped towards the viewer
+    assert back[100, 100].astype(int).sum() > 150
+    a = renderer.render(v, f, view="iso")
+    b = renderer.render(v, f[:, ::-1], view="iso")  # inward winding: flipped for rendering
+    assert np.abs(a.astype(int) - b.astype(int)).max() <= 2
+
+
+def test_odd_sizes_and_settings(sphere):
+    v, f = sphere
+    try:
+        r = viewer.OffscreenRenderer((101, 67), viewer.RenderSettings(msaa=0, shader="pbr"))
+    except RuntimeError as exc:
+        pytest.skip(f"no offscreen GL platform: {exc}")
+    try:
+        img = r.render(v, f, colors=RED, shading="none")
+        assert img.shape == (67, 101, 3)
+        cam = r.fit(v, size=(101, 67))
+        c_col, c_row = cam.project(np.zeros((1, 3)), (101, 67))[0]
+        rows, cols = np.nonzero(_mask(img))
+        assert abs(cols.mean() + 0.5 - c_col) < 1.0 and abs(rows.mean() + 0.5 - c_row) < 1.0
+        lit = r.render(v, f)
+        assert lit.std() > 10
+    finally:
+        r.close()
+    with pytest.raises(ValueError, match="msaa"):
+        viewer.OffscreenRenderer(64, viewer.RenderSettings(msaa=3))
+
+
+def test_osmesa_fallback_renders(tmp_path):
+    import ctypes.util
+    if not ctypes.util.find_library("OSMesa"):
+        pytest.skip("libOSMesa not installed (apt-get install libosmesa6)")
+    code = ("import numpy as np, viewer; from viewer.geometry import _icosphere; v, f = _icosphere(2); "
+            "img = viewer.render_mesh(v, f, size=64, colors=(1.0, 0, 0), shading='none'); "
+            "from viewer._backend import gl_platform; print(gl_platform(), int((img[..., 1] < 50).sum()))")
+    env = dict(os.environ, PYOPENGL_PLATFORM="osmesa")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    platform, red = out.stdout.split()
+    assert platform == "osmesa" and int(red) > 500

@@ -22,6 +22,7 @@ __all__ = ["OffscreenRenderer", "RenderSettings", "validate_size"]
 logger = logging.getLogger(__name__)
 
 SHADINGS = ("smooth", "faceted", "none")
+_LIVE: set = set()  # ids of open renderers (they share one EGL display)
 
 
 @dataclass(frozen=True)
@@ -44,6 +45,12 @@ class RenderSettings:
         Ambient light level.
     colorbar_fraction : float
         Width of the colour bar strip as a fraction of the image width.
+    msaa : int
+        Multisample anti-aliasing samples (0 = off). pyrender's own choice is 4; on a software
+        rasteriser each sample costs, see the viewer benchmark.
+    shader : {'lean', 'pbr'}
+        Lit shading: the viewer's Lambert + Blinn-Phong shader (fast on llvmpipe) or pyrender's
+        metallic-roughness shader.
     """
 
     background: tuple = (1.0, 1.0, 1.0)
@@ -55,6 +62,8 @@ class RenderSettings:
     rim_light: float = 0.8
     ambient: float = 0.22
     colorbar_fraction: float = 0.16
+    msaa: int = 4
+    shader: str = "lean"
 
 
 def validate_size(size) -> tuple[int, int]:
@@ -78,6 +87,12 @@ def _rot(axis: str, deg: float) -> np.ndarray:
     else:  # y
         m[0, 0], m[0, 2], m[2, 0], m[2, 2] = c, s, -s, c
     return m
+
+
+def _signed_volume(verts: np.ndarray, faces: np.ndarray) -> float:
+    """Signed volume of a closed triangle mesh (positive when faces wind outwards)."""
+    a, b, c = verts[faces[:, 0]], verts[faces[:, 1]], verts[faces[:, 2]]
+    return float(np.einsum("ij,ij->", a, np.cross(b, c))) / 6.0
 
 
 def _srgb_to_linear(rgba: np.ndarray) -> np.ndarray:
@@ -112,6 +127,10 @@ class OffscreenRenderer:
     def __init__(self, size=(800, 800), settings: RenderSettings | None = None):
         self.size = validate_size(size)
         self.settings = settings if settings is not None else RenderSettings()
+        if self.settings.msaa not in (0, 2, 4, 8):
+            raise ValueError(f"settings.msaa must be 0, 2, 4 or 8, got {self.settings.msaa}")
+        if self.settings.shader not in ("lean", "pbr"):
+            raise ValueError(f"settings.shader must be 'lean' or 'pbr', got {self.settings.shader!r}")
         pyrender = import_pyrender()
         self._pr = pyrender
         try:
@@ -119,7 +138,9 @@ class OffscreenRenderer:
         except Exception as exc:  # EGL/OSMesa errors come in many types
             raise RuntimeError(f"could not create an offscreen GL context with PYOPENGL_PLATFORM="
                                f"{gl_platform()} ({type(exc).__name__}: {exc}); {GL_INSTALL_HINT}") from exc
+        _LIVE.add(id(self))
         s = self.settings
+        self._patch()
         self._scene = pyrender.Scene(bg_color=np.r_[np.asarray(s.background, float), 1.0],
                                      ambient_light=np.full(3, s.ambient))
         self._camera = pyrender.PerspectiveCamera(yfov=np.deg2rad(s.yfov_deg), znear=0.01,
@@ -134,17 +155,48 @@ class OffscreenRenderer:
                                                                      intensity=float(intensity)),
                                      matrix=rel)
                 self._scene.add_node(node, parent_node=self._cam_node)
-        self._material = pyrender.MetallicRoughnessMaterial(
-            baseColorFactor=[1.0, 1.0, 1.0, 1.0], metallicFactor=0.0,
-            roughnessFactor=float(s.roughness), doubleSided=True)
+        self._materials = {
+            ds: pyrender.MetallicRoughnessMaterial(baseColorFactor=[1.0, 1.0, 1.0, 1.0], metallicFactor=0.0,
+                                                   roughnessFactor=float(s.roughness), doubleSided=ds)
+            for ds in (False, True)}
         self._nodes: list = []
+        self._closed_cache: dict = {}
+
+    def _patch(self) -> None:
+        from . import _patches
+        _patches.install(self._gl._renderer, int(self.settings.msaa))
+        if self.settings.shader == "lean" and not _patches.use_lean_shader(self._gl._renderer):
+            logger.warning("viewer shaders not found in %s; using pyrender's PBR shader", _patches.SHADER_DIR)
+
+    def _resize(self, w: int, h: int) -> None:
+        gl = self._gl
+        if (gl.viewport_width, gl.viewport_height) == (w, h):
+            return
+        gl.viewport_width, gl.viewport_height = w, h
+        if not gl._platform.supports_framebuffers():  # OSMesa: a new context of the new size
+            gl.delete()
+            gl._create()
+            self._patch()
 
     # ------------------------------------------------------------------ lifetime
     def close(self) -> None:
         """Free the GL context (the renderer cannot be used afterwards)."""
-        if getattr(self, "_gl", None) is not None:
-            self._gl.delete()
-            self._gl = None
+        gl = getattr(self, "_gl", None)
+        if gl is None:
+            return
+        _LIVE.discard(id(self))
+        plat = gl._platform
+        if _LIVE and hasattr(plat, "_egl_display"):
+            # pyrender terminates the EGL display, which all renderers of the process share:
+            # destroy only this context while other renderers are alive
+            def _destroy_context_only(p=plat):
+                from OpenGL.EGL import eglDestroyContext
+                if p._egl_context is not None:
+                    eglDestroyContext(p._egl_display, p._egl_context)
+                p._egl_context = p._egl_display = None
+            plat.delete_context = _destroy_context_only
+        gl.delete()
+        self._gl = None
 
     def __enter__(self):
         return self
@@ -153,7 +205,18 @@ class OffscreenRenderer:
         self.close()
 
     # ------------------------------------------------------------------ geometry
-    def _primitive(self, verts, faces, normals, rgba, shading: str):
+    def _is_closed(self, faces: np.ndarray, n_verts: int) -> bool:
+        """Whether every edge has exactly two faces (cached per face array), so back faces can be culled."""
+        key = (n_verts, faces.shape, hash(faces.tobytes()))
+        if key not in self._closed_cache:
+            e = np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)  # (3F, 2)
+            _, counts = np.unique(e[:, 0] * np.int64(n_verts) + e[:, 1], return_counts=True)
+            if len(self._closed_cache) > 32:
+                self._closed_cache.clear()
+            self._closed_cache[key] = bool(len(faces)) and bool(np.all(counts == 2))
+        return self._closed_cache[key]
+
+    def _primitive(self, verts, faces, normals, rgba, shading: str, double_sided: bool = True):
         pr = self._pr
         rgba = rgba if shading == "none" else _srgb_to_linear(rgba)
         if shading == "faceted":
@@ -167,7 +230,7 @@ class OffscreenRenderer:
                             normals=np.ascontiguousarray(normals, dtype=np.float32),
                             indices=np.ascontiguousarray(faces, dtype=np.uint32),
                             color_0=np.ascontiguousarray(rgba, dtype=np.float32),
-                            material=self._material, mode=4)  # 4 = GL_TRIANGLES
+                            material=self._materials[bool(double_sided)], mode=4)  # 4 = GL_TRIANGLES
 
     def set_geometry(self, verts=None, faces=None, *, colors=None, scalars=None, cmap="viridis",
                      vmin=None, vmax=None, symmetric: bool = False, points=None, point_colors=None,
@@ -222,7 +285,11 @@ class OffscreenRenderer:
             else:
                 rgba = to_float_rgba(DEFAULT_COLOR if colors is None else colors, len(v), "colors")
             if len(f):
-                prims.append(self._primitive(v, f, vertex_normals(v, f), rgba, shading))
+                closed = self._is_closed(f, len(v))
+                if closed and _signed_volume(v, f) < 0:  # inward-facing closed surface: flip to cull right
+                    f = f[:, ::-1]
+                prims.append(self._primitive(v, f, vertex_normals(v, f), rgba, shading,
+                                             double_sided=not closed))
             fit.append(v)
         elif verts is not None:  # a point cloud given as verts without faces
             points = verts if points is None else np.concatenate([validate_points(verts, "verts"),
@@ -254,7 +321,8 @@ class OffscreenRenderer:
             tv, tf, tn = tubes(pts[both], obs[both], 0.3 * point_radius)
             if len(tf):
                 prims.append(self._primitive(tv, tf, tn, to_float_rgba(line_color, len(tv),
-                                                                       "line_color"), shading))
+                                                                       "line_color"), shading,
+                                             double_sided=False))
         for centers, col, mask in marker_sets:
             if len(centers) == 0:
                 continue
@@ -266,7 +334,7 @@ class OffscreenRenderer:
                 rgba = np.repeat(c, per, axis=0)
             else:
                 rgba = to_float_rgba(c, len(sv), "point_colors")
-            prims.append(self._primitive(sv, sf, sn, rgba, shading))
+            prims.append(self._primitive(sv, sf, sn, rgba, shading, double_sided=False))
         for prim in prims:
             self._nodes.append(self._scene.add(self._pr.Mesh([prim])))
         return {"fit_points": fit_points, "range": rng}
@@ -299,9 +367,9 @@ class OffscreenRenderer:
         self._camera.znear = float(camera.znear)
         self._camera.zfar = float(camera.zfar)
         self._scene.set_pose(self._cam_node, camera.pose)
-        self._gl.viewport_width, self._gl.viewport_height = w, h
+        self._resize(w, h)
         flags = self._pr.RenderFlags.FLAT if shading == "none" else self._pr.RenderFlags.NONE
-        color, _ = self._gl.render(self._scene, flags=flags)
+        color, _ = self._gl.render(self._scene, flags=flags)  # depth is not read back (_patches)
         return np.ascontiguousarray(color[..., :3])
 
     def render(self, verts=None, faces=None, *, view="front", up="y", azimuth: float = 0.0,

@@ -1,0 +1,99 @@
+"""Per-instance adjustments of pyrender 0.1.45's renderer: MSAA samples, colour-only read-back and
+a lean lit shader.
+
+pyrender 0.1.45 always renders into a 4x multisampled framebuffer and reads back colour *and* depth
+(converting depth to metric units on the CPU). On a software rasteriser (Mesa llvmpipe) the
+multisampling is the largest cost of a frame, and the depth read-back is wasted work for images.
+:func:`install` replaces those two steps on one ``pyrender.Renderer`` instance (not the class):
+``samples`` MSAA samples (0 = none, render straight into the read-back buffer) and colour-only
+read-back. :func:`use_lean_shader` makes the lit pass use ``viewer/shaders/viewer_mesh.*``
+(Lambert + Blinn-Phong for directional lights; pyrender's metallic-roughness shader, with a 4x4
+inverse per vertex, is several times slower on llvmpipe). Everything else of pyrender is untouched.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from pathlib import Path
+
+__all__ = ["install", "use_lean_shader", "SHADER_DIR"]
+
+SHADER_DIR = Path(__file__).resolve().parent / "shaders"
+
+
+def use_lean_shader(renderer) -> bool:
+    """Serve ``mesh.vert``/``mesh.frag`` from :data:`SHADER_DIR` to ``renderer``; False if absent."""
+    vert, frag = SHADER_DIR / "viewer_mesh.vert", SHADER_DIR / "viewer_mesh.frag"
+    if not (vert.is_file() and frag.is_file()):
+        return False
+    from pyrender.shader_program import ShaderProgramCache
+
+    class _LeanShaders(ShaderProgramCache):
+        def get_program(self, vertex_shader, fragment_shader, geometry_shader=None, defines=None):
+            if vertex_shader == "mesh.vert" and fragment_shader == "mesh.frag" and geometry_shader is None:
+                vertex_shader, fragment_shader = str(vert), str(frag)  # absolute: join keeps them
+            return super().get_program(vertex_shader, fragment_shader, geometry_shader, defines)
+
+    renderer._program_cache = _LeanShaders()
+    return True
+
+
+def install(renderer, samples: int) -> None:
+    """Patch ``renderer`` (a ``pyrender.Renderer``) to use ``samples`` MSAA samples, colour only."""
+    from OpenGL import GL as gl
+
+    def _storage(width, height, fmt):
+        rb = gl.glGenRenderbuffers(1)
+        gl.glBindRenderbuffer(gl.GL_RENDERBUFFER, rb)
+        if samples > 0:
+            gl.glRenderbufferStorageMultisample(gl.GL_RENDERBUFFER, samples, fmt, width, height)
+        else:
+            gl.glRenderbufferStorage(gl.GL_RENDERBUFFER, fmt, width, height)
+        return rb
+
+    def _framebuffer(cb, db):
+        fb = gl.glGenFramebuffers(1)
+        gl.glBindFramebuffer(gl.GL_DRAW_FRAMEBUFFER, fb)
+        gl.glFramebufferRenderbuffer(gl.GL_DRAW_FRAMEBUFFER, gl.GL_COLOR_ATTACHMENT0, gl.GL_RENDERBUFFER, cb)
+        gl.glFramebufferRenderbuffer(gl.GL_DRAW_FRAMEBUFFER, gl.GL_DEPTH_ATTACHMENT, gl.GL_RENDERBUFFER, db)
+        return fb
+
+    def configure_main_framebuffer():
+        r = renderer
+        dims = (r.viewport_width, r.viewport_height)
+        if r._main_fb is not None and tuple(r._main_fb_dims) != dims:
+            r._delete_main_framebuffer()
+        if r._main_fb is not None:
+            return
+        w, h = dims
+        cb = gl.glGenRenderbuffers(1)
+        gl.glBindRenderbuffer(gl.GL_RENDERBUFFER, cb)
+        gl.glRenderbufferStorage(gl.GL_RENDERBUFFER, gl.GL_RGBA8, w, h)
+        db = gl.glGenRenderbuffers(1)
+        gl.glBindRenderbuffer(gl.GL_RENDERBUFFER, db)
+        gl.glRenderbufferStorage(gl.GL_RENDERBUFFER, gl.GL_DEPTH_COMPONENT24, w, h)
+        r._main_cb, r._main_db, r._main_fb = cb, db, _framebuffer(cb, db)
+        if samples > 0:
+            cb_ms = _storage(w, h, gl.GL_RGBA8)
+            db_ms = _storage(w, h, gl.GL_DEPTH_COMPONENT24)
+            r._main_cb_ms, r._main_db_ms = cb_ms, db_ms
+            r._main_fb_ms = _framebuffer(cb_ms, db_ms)
+        else:  # draw straight into the single-sample buffer (deleting a name twice is harmless)
+            r._main_cb_ms, r._main_db_ms, r._main_fb_ms = cb, db, r._main_fb
+        r._main_fb_dims = dims
+
+    def read_main_framebuffer(scene, flags):
+        r = renderer
+        w, h = r._main_fb_dims
+        if r._main_fb_ms != r._main_fb:  # resolve the multisampled colour buffer
+            gl.glBindFramebuffer(gl.GL_READ_FRAMEBUFFER, r._main_fb_ms)
+            gl.glBindFramebuffer(gl.GL_DRAW_FRAMEBUFFER, r._main_fb)
+            gl.glBlitFramebuffer(0, 0, w, h, 0, 0, w, h, gl.GL_COLOR_BUFFER_BIT, gl.GL_NEAREST)
+        gl.glBindFramebuffer(gl.GL_READ_FRAMEBUFFER, r._main_fb)
+        gl.glPixelStorei(gl.GL_PACK_ALIGNMENT, 1)
+        buf = gl.glReadPixels(0, 0, w, h, gl.GL_RGB, gl.GL_UNSIGNED_BYTE)
+        color = np.frombuffer(buf, dtype=np.uint8).reshape(h, w, 3)[::-1]  # GL rows start at the bottom
+        return color, None
+
+    renderer._configure_main_framebuffer = configure_main_framebuffer
+    renderer._read_main_framebuffer = read_main_framebuffer

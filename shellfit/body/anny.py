@@ -69,18 +69,27 @@ def _extra(model, key, ref):
     return cache[ck]
 
 
-def _interp_weights(value: torch.Tensor, anchors: torch.Tensor, extrapolate: bool) -> torch.Tensor:
-    """Hat-function weights of ``value (B,)`` on increasing ``anchors (n,)``, shape ``(B, n)``."""
-    if not extrapolate:
-        value = torch.where(value < anchors[0], anchors[0], value)
-        value = torch.where(value > anchors[-1], anchors[-1], value)
-    n = anchors.shape[0]
-    idx = torch.searchsorted(anchors, value.contiguous(), side="left").clamp(1, n - 1)
-    lo, hi = anchors[idx - 1], anchors[idx]
-    alpha = (value - lo) / (hi - lo)
-    cols = torch.arange(n, device=value.device)
-    return torch.where(cols == idx[:, None] - 1, 1.0 - alpha[:, None], torch.zeros_like(alpha[:, None])) + \
-        torch.where(cols == idx[:, None], alpha[:, None], torch.zeros_like(alpha[:, None]))
+def _variation_layout(model, feats, order, anchor):
+    """Per variation column: index of its feature's value, clamp range and anchor spacing."""
+    cache = model.__dict__.setdefault("_anny_cache", {})
+    key = ("layout", anchor.dtype, anchor.device)
+    if key not in cache:
+        a = anchor.detach().cpu().double().numpy()
+        col, lo, hi, step = [], [], [], []
+        for i, f in enumerate(feats):
+            if f == "race":
+                col.append(len(order) + sum(1 for g in feats[:i] if g == "race"))
+                lo.append(0.0), hi.append(1.0), step.append(1.0)
+                continue
+            idx = [j for j, g in enumerate(feats) if g == f]
+            gaps = np.diff(a[idx])
+            if not np.allclose(gaps, gaps[0]):
+                raise ValueError(f"model: anchors of {f!r} are not evenly spaced")
+            col.append(order.index(f))
+            lo.append(a[idx].min()), hi.append(a[idx].max()), step.append(gaps[0])
+        t = lambda x: torch.tensor(x, dtype=anchor.dtype, device=anchor.device)  # noqa: E731
+        cache[key] = (torch.tensor(col, device=anchor.device), t(lo), t(hi), t(step))
+    return cache[key]
 
 
 def phenotype_to_betas(model, phenotypes=None, dtype: torch.dtype | None = None, **values) -> torch.Tensor:
@@ -127,23 +136,23 @@ def phenotype_to_betas(model, phenotypes=None, dtype: torch.dtype | None = None,
     anchor = _extra(model, "anny_variation_anchor", ref)               # (N,)
     feats = [str(s) for s in model.extras["anny_variation_feature"]]   # (N,)
     extrapolate = bool(model.meta.get("anny_extrapolate_phenotypes", False))
-    weights = [None] * len(feats)
-    race = [i for i, f in enumerate(feats) if f == "race"]
-    order = []
-    for f in feats:
-        if f != "race" and f not in order:
-            order.append(f)
-    for f in order:
-        cols_f = [i for i, g in enumerate(feats) if g == f]
-        w = _interp_weights(get.get(f, half), anchor[cols_f], extrapolate)  # (B, n)
-        for j, i in enumerate(cols_f):
-            weights[i] = w[:, j]
-    if race:
-        rv = torch.stack([get.get(n, half) for n in ("african", "asian", "caucasian")], 1)
-        rw = torch.nan_to_num(rv / rv.sum(1, keepdim=True), 1 / 3, 1 / 3, 1 / 3)
-        for j, i in enumerate(race):
-            weights[i] = rw[:, j]
-    phens = torch.stack(weights, 1)                                     # (B, N)
+    race_names = ("african", "asian", "caucasian")
+    order = list(dict.fromkeys(f for f in feats if f != "race"))
+    names = order + list(race_names)
+    vals = torch.stack([get.get(n, half) for n in names], 1)           # (B, n_names)
+    col, lo, hi, step = _variation_layout(model, feats, order, anchor)
+    P = vals[:, col]                                                   # (B, N) value of each variation's feature
+    if extrapolate:
+        raise ValueError("model: phenotype extrapolation is not supported by this export")
+    P = torch.minimum(torch.maximum(P, lo), hi)
+    phens = torch.clamp(1.0 - (P - torch.nan_to_num(anchor)).abs() / step, min=0.0)  # hat functions = linear interp.
+    race = torch.tensor([f == "race" for f in feats], device=ref.device)
+    if race.any():
+        rv = vals[:, len(order):]
+        rw = torch.nan_to_num(rv / rv.sum(1, keepdim=True), 1 / 3, 1 / 3, 1 / 3)   # (B, 3)
+        race_cols = torch.zeros(B, len(feats), dtype=ref.dtype, device=ref.device)
+        race_cols[:, race] = rw
+        phens = torch.where(race, race_cols, phens)
     coeffs = torch.prod(phens[:, None, :] * mask[None] + (1 - mask[None]), dim=-1)  # (B, R)
     if "anny_phenotype_projection" in model.extras:
         coeffs = coeffs @ _extra(model, "anny_phenotype_projection", ref)

@@ -46,11 +46,21 @@ class KinematicTree:
     parents : tuple of int, length J
         Parent of each joint, ``-1`` for the root (joint 0).
     levels : tuple of (LongTensor, LongTensor)
-        For each depth >= 1: the joints of that depth and their parents.
+        For each depth >= 1: the joints of that depth and the positions of their parents within
+        the previous depth level.
+    order : (J,) LongTensor
+        Joints sorted by depth (root first).
+    inverse : (J,) LongTensor
+        Position of each joint in ``order``.
+    parent_index : (J,) LongTensor
+        ``parents`` with the root mapped to itself.
     """
 
     parents: tuple
     levels: tuple
+    order: torch.Tensor
+    inverse: torch.Tensor
+    parent_index: torch.Tensor
 
     @property
     def num_joints(self) -> int:
@@ -76,23 +86,23 @@ def build_kinematic_tree(parents) -> KinematicTree:
         raise ValueError(f"parents: expected joint 0 to be the root (parent -1), got {parents[:1]}")
     if any(p < 0 or p >= J for p in parents[1:]):
         raise ValueError(f"parents: expected one root at index 0 and parents in [0, {J}), got {parents}")
-    depth = [-1] * J
-    depth[0] = 0
-    for _ in range(J):
-        changed = False
-        for c in range(1, J):
-            if depth[c] < 0 and depth[parents[c]] >= 0:
-                depth[c] = depth[parents[c]] + 1
-                changed = True
-        if not changed:
+    children = [[] for _ in range(J)]
+    for c in range(1, J):
+        children[parents[c]].append(c)
+    order, levels, prev = [0], [], [0]
+    while True:
+        pos = {j: i for i, j in enumerate(prev)}
+        cur = [c for j in prev for c in children[j]]
+        if not cur:
             break
-    if min(depth) < 0:
+        levels.append((torch.tensor(cur, dtype=torch.long), torch.tensor([pos[parents[c]] for c in cur], dtype=torch.long)))
+        order += cur
+        prev = cur
+    if len(order) != J:
         raise ValueError("parents: the kinematic tree has a cycle or joints not connected to the root")
-    levels = []
-    for d in range(1, max(depth) + 1):
-        idx = [c for c in range(J) if depth[c] == d]
-        levels.append((torch.tensor(idx, dtype=torch.long), torch.tensor([parents[c] for c in idx], dtype=torch.long)))
-    return KinematicTree(parents=tuple(parents), levels=tuple(levels))
+    order_t = torch.tensor(order, dtype=torch.long)
+    return KinematicTree(parents=tuple(parents), levels=tuple(levels), order=order_t, inverse=torch.argsort(order_t),
+                         parent_index=torch.tensor([0] + parents[1:], dtype=torch.long))
 
 
 def blend_shapes(coeffs: torch.Tensor, template: torch.Tensor, dirs: torch.Tensor) -> torch.Tensor:
@@ -146,25 +156,23 @@ def forward_kinematics(rotmats: torch.Tensor, joints: torch.Tensor, tree: Kinema
     world_pos : (B, J, 3) float tensor
         Posed joint positions (before the global translation).
     """
-    J = rotmats.shape[1]
-    parents = torch.tensor(tree.parents, device=joints.device)
-    rel = torch.cat([joints[:, :1], joints[:, 1:] - joints[:, parents[1:]]], 1)  # (B, J, 3)
-    slot = torch.empty(J, dtype=torch.long)                  # position of each joint in world_R/world_t
-    slot[0] = 0
-    filled = 1
-    world_R = rotmats[:, :1]                                 # (B, 1, 3, 3), grows level by level
-    world_t = joints[:, :1]                                  # (B, 1, 3)
+    B, J = rotmats.shape[:2]
+    dev = joints.device
+    rel = joints - joints[:, tree.parent_index.to(dev)]
+    rel = torch.cat([joints[:, :1], rel[:, 1:]], 1)          # (B, J, 3), root: its position
+    L = torch.cat([rotmats, rel[..., None]], -1)             # (B, J, 3, 4) local [R | j_c - j_p]
+    bottom = torch.zeros(1, 1, 1, 4, dtype=L.dtype, device=dev)
+    bottom[..., 3] = 1.0
+    L = torch.cat([L, bottom.expand(B, J, 1, 4)], -2)        # (B, J, 4, 4)
+    L = L[:, tree.order.to(dev)]                             # depth order
+    G = [L[:, :1]]                                           # per level (B, n, 4, 4)
+    first = 1
     for idx, par in tree.levels:
-        idx_d, par_slot = idx.to(joints.device), slot[par].to(joints.device)
-        Rp = world_R[:, par_slot]                            # (B, n, 3, 3)
-        Rc = Rp @ rotmats[:, idx_d]
-        tc = world_t[:, par_slot] + (Rp @ rel[:, idx_d, :, None])[..., 0]
-        slot[idx] = torch.arange(filled, filled + len(idx))
-        filled += len(idx)
-        world_R = torch.cat([world_R, Rc], 1)
-        world_t = torch.cat([world_t, tc], 1)
-    inv = slot.to(joints.device)
-    return world_R[:, inv], world_t[:, inv]
+        n = idx.shape[0]
+        G.append(G[-1][:, par.to(dev)] @ L[:, first:first + n])
+        first += n
+    G = torch.cat(G, 1)[:, tree.inverse.to(dev), :3]         # (B, J, 3, 4) joint order
+    return G[..., :3], G[..., 3]
 
 
 def skinning_transforms(world_rot: torch.Tensor, world_pos: torch.Tensor, joints: torch.Tensor,
@@ -192,13 +200,19 @@ def skinning_transforms(world_rot: torch.Tensor, world_pos: torch.Tensor, joints
     return torch.cat([top, bottom], -2)
 
 
+def _apply_blend(blend: torch.Tensor, verts: torch.Tensor) -> torch.Tensor:
+    """``blend[..., :3] @ v + blend[..., 3]`` for ``blend (B, V, 3, 4)``, elementwise (no tiny matmuls)."""
+    return blend[..., 3] + blend[..., 0] * verts[..., 0:1] + blend[..., 1] * verts[..., 1:2] \
+        + blend[..., 2] * verts[..., 2:3]
+
+
 def linear_blend_skinning(verts: torch.Tensor, weights: torch.Tensor, transforms: torch.Tensor) -> torch.Tensor:
-    r"""LBS with dense weights, one matrix product per batch: ``v' = (\sum_c w_c A_c) v``.
+    r"""LBS ``v' = (\sum_c w_c A_c) v``: one (sparse or dense) matrix product for the blend.
 
     Parameters
     ----------
     verts : (B, V, 3) float tensor
-    weights : (V, J) float tensor
+    weights : (V, J) float tensor, strided or sparse CSR
     transforms : (B, J, 4, 4) float tensor
 
     Returns
@@ -206,8 +220,12 @@ def linear_blend_skinning(verts: torch.Tensor, weights: torch.Tensor, transforms
     (B, V, 3) float tensor
     """
     B, J = transforms.shape[:2]
-    blend = (weights @ transforms[:, :, :3, :].reshape(B, J, 12)).reshape(B, -1, 3, 4)
-    return (blend[..., :3] @ verts[..., None])[..., 0] + blend[..., 3]
+    A = transforms[:, :, :3, :].reshape(B, J, 12)
+    if weights.layout == torch.sparse_csr:
+        blend = (weights @ A.transpose(0, 1).reshape(J, B * 12)).reshape(-1, B, 3, 4).transpose(0, 1)
+    else:
+        blend = (weights @ A).reshape(B, -1, 3, 4)
+    return _apply_blend(blend, verts)
 
 
 def linear_blend_skinning_sparse(verts: torch.Tensor, indices: torch.Tensor, weights: torch.Tensor,
@@ -225,10 +243,9 @@ def linear_blend_skinning_sparse(verts: torch.Tensor, indices: torch.Tensor, wei
     -------
     (B, V, 3) float tensor
     """
-    B = transforms.shape[0]
     A = transforms[:, :, :3, :][:, indices]                  # (B, V, k, 3, 4)
     blend = (weights[None, :, :, None, None] * A).sum(2)     # (B, V, 3, 4)
-    return (blend[..., :3] @ verts[..., None])[..., 0] + blend[..., 3]
+    return _apply_blend(blend, verts)
 
 
 def dual_quaternion_skinning(verts: torch.Tensor, indices: torch.Tensor, weights: torch.Tensor,

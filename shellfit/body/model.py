@@ -222,6 +222,20 @@ class BodyModel(torch.nn.Module):
             self._cast_cache[key] = hit
         return hit
 
+    def _weights_csr(self, ref: torch.Tensor) -> torch.Tensor:
+        """The skinning weights as a sparse CSR matrix in ``ref``'s dtype/device (cached)."""
+        w = self.weights
+        key = ("weights_csr", ref.dtype, ref.device, w.data_ptr(), w._version)
+        hit = self._cast_cache.get(key)
+        if hit is None:
+            import warnings
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")   # "sparse CSR support is in beta"
+                hit = w.detach().to(device=ref.device, dtype=ref.dtype).to_sparse_csr()
+            self._cast_cache = {k: v for k, v in self._cast_cache.items() if k[0] != "weights_csr"}
+            self._cast_cache[key] = hit
+        return hit
+
     def _ref(self, *tensors) -> torch.Tensor:
         for t in tensors:
             if isinstance(t, torch.Tensor) and t.is_floating_point():
@@ -367,7 +381,7 @@ class BodyModel(torch.nn.Module):
             verts = lbs.dual_quaternion_skinning(v_posed, self.skin_indices.to(v_rest.device),
                                                  self._buf("skin_weights", v_rest), A)
         else:
-            verts = lbs.linear_blend_skinning(v_posed, self._buf("weights", v_rest), A)
+            verts = lbs.linear_blend_skinning(v_posed, self._weights_csr(v_rest), A)
         joints = world_t if transl is None else world_t + transl[:, None]
         return BodyOutput(vertices=verts, joints=joints, transforms=A, rest_vertices=v_rest,
                           rest_joints=j_rest, rotmats=R)

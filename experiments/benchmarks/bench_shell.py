@@ -55,6 +55,7 @@ def main(argv=None):
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--sizes", default="3,4,5", help="icosphere subdivisions (4 -> 2562, 5 -> 10242, 6 -> 40962)")
     ap.add_argument("--json", default=None)
+    ap.add_argument("--compile", action="store_true", help="use torch.compile for the element kernels")
     args = ap.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -68,7 +69,7 @@ def main(argv=None):
     for s in [int(x) + 1 for x in args.sizes.split(",")]:
         ref, de, f = make_problem(s, dev)
         nv = ref.shape[0]
-        shell = DiscreteShell(f, eta=1e-3).to(dev)
+        shell = DiscreteShell(f, eta=1e-3, compile=args.compile).to(dev)
         shell.pattern()  # topology set-up is done once, not timed
         shell.hessian_deformed(ref, de)
         anchors = GOAST.get(nv, (None, None, None))

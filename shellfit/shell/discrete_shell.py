@@ -47,6 +47,59 @@ def scatter_stencils(g: torch.Tensor, idx_t: torch.Tensor, num_verts: int, out: 
     return acc if out is None else out.add_(acc)
 
 
+def _energy_impl(ref, deformed, ft, ht, eta: float, mu: float, lam: float):
+    """(membrane, bending) energies ``(...)``; ``ht`` may be empty."""
+    mem = membrane_stencil(gather_stencils(ref, ft), gather_stencils(deformed, ft), mu, lam).sum(-1)
+    if ht.shape[1] == 0 or eta == 0:
+        return mem, torch.zeros_like(mem)
+    ben = bending_stencil(gather_stencils(ref, ht), gather_stencils(deformed, ht), eta).sum(-1)
+    return mem, ben
+
+
+def _grad_impl(ref, deformed, ft, ht, eta: float, mu: float, lam: float, nv: int, wrt: str):
+    """Energy and analytic gradient(s) scattered to the vertices."""
+    fr, fd = gather_stencils(ref, ft), gather_stencils(deformed, ft)
+    em, gm = kernels.membrane_grad(fr, fd, mu, lam, wrt)
+    energy = em.sum(-1)
+    has_b = ht.shape[1] > 0 and eta > 0
+    if has_b:
+        hr, hd = gather_stencils(ref, ht), gather_stencils(deformed, ht)
+        eb, gb = kernels.bending_grad(hr, hd, eta, wrt)
+        energy = energy + eb.sum(-1)
+    if wrt == "both":
+        outs = []
+        for i in range(2):
+            g = scatter_stencils(gm[i], ft, nv)
+            outs.append(scatter_stencils(gb[i], ht, nv, out=g) if has_b else g)
+        return energy, tuple(outs)
+    g = scatter_stencils(gm, ft, nv)
+    if has_b:
+        g = scatter_stencils(gb, ht, nv, out=g)
+    return energy, g
+
+
+def _hess_impl(ref, deformed, ft, ht, eta: float, mu: float, lam: float, block: str):
+    """Element Hessians ``[faces (3,3,3,3,F), hinges (3,3,4,4,H)]``."""
+    out = [kernels.membrane_hessian(gather_stencils(ref, ft), gather_stencils(deformed, ft), mu, lam, block)]
+    if ht.shape[1] and eta > 0:
+        out.append(kernels.bending_hessian(gather_stencils(ref, ht), gather_stencils(deformed, ht), eta, block))
+    return out
+
+
+_IMPLS = {"energy": _energy_impl, "grad": _grad_impl, "hess": _hess_impl}
+_COMPILED: dict = {}
+
+
+def _impl(name: str, compiled: bool):
+    """The pure implementation ``name``, optionally through ``torch.compile`` (one compiled
+    function per process, shared by all modules; fused loops on CPU, Triton kernels on CUDA)."""
+    if not compiled:
+        return _IMPLS[name]
+    if name not in _COMPILED:
+        _COMPILED[name] = torch.compile(_IMPLS[name], dynamic=True)
+    return _COMPILED[name]
+
+
 class _ShellEnergyFn(torch.autograd.Function):
     """Energy with analytic first derivatives in the backward pass (fast autograd)."""
 
@@ -84,6 +137,10 @@ class DiscreteShell(nn.Module):
         Vertex count (defaults to ``faces.max() + 1``).
     reference : (V, 3) float tensor, optional
         A default reference shape, used when ``ref=None`` is passed.
+    compile : bool
+        Run the element kernels through ``torch.compile`` (fused loops; several times faster on
+        large meshes, at the price of a one-off compilation of about a minute per process,
+        cached on disk by torch afterwards). Results are identical up to rounding.
 
     Notes
     -----
@@ -96,8 +153,9 @@ class DiscreteShell(nn.Module):
 
     def __init__(self, faces, eta: float = 1e-3, mu: float = 1.0, lam: float = 1.0,
                  num_verts: int | None = None, reference: torch.Tensor | None = None,
-                 topology: MeshTopology | None = None):
+                 topology: MeshTopology | None = None, compile: bool = False):
         super().__init__()
+        self.compiled = bool(compile)
         if eta < 0 or mu <= 0 or lam < 0:
             raise ValueError(f"DiscreteShell: expected eta >= 0, mu > 0, lam >= 0, got eta={eta}, mu={mu}, lam={lam}")
         if topology is None:
@@ -153,11 +211,7 @@ class DiscreteShell(nn.Module):
     # ------------------------------------------------------------------ energies
     def _energy_parts(self, ref, deformed):
         ft, ht = self._idx(deformed.device)
-        mem = membrane_stencil(gather_stencils(ref, ft), gather_stencils(deformed, ft), self.mu, self.lam).sum(-1)
-        if ht.shape[1] == 0 or self.eta == 0:
-            return mem, torch.zeros_like(mem)
-        ben = bending_stencil(gather_stencils(ref, ht), gather_stencils(deformed, ht), self.eta).sum(-1)
-        return mem, ben
+        return _impl("energy", self.compiled)(ref, deformed, ft, ht, self.eta, self.mu, self.lam)
 
     def _energy(self, ref, deformed):
         mem, ben = self._energy_parts(ref, deformed)
@@ -235,25 +289,8 @@ class DiscreteShell(nn.Module):
     # ------------------------------------------------------------------ gradients
     def _energy_grad(self, ref, deformed, wrt):
         ft, ht = self._idx(deformed.device)
-        nv = self.num_verts
-        fr, fd = gather_stencils(ref, ft), gather_stencils(deformed, ft)
-        em, gm = kernels.membrane_grad(fr, fd, self.mu, self.lam, wrt)
-        energy = em.sum(-1)
-        has_b = ht.shape[1] > 0 and self.eta > 0
-        if has_b:
-            hr, hd = gather_stencils(ref, ht), gather_stencils(deformed, ht)
-            eb, gb = kernels.bending_grad(hr, hd, self.eta, wrt)
-            energy = energy + eb.sum(-1)
-        if wrt == "both":
-            outs = []
-            for i in range(2):
-                g = scatter_stencils(gm[i], ft, nv)
-                outs.append(scatter_stencils(gb[i], ht, nv, out=g) if has_b else g)
-            return energy, tuple(outs)
-        g = scatter_stencils(gm, ft, nv)
-        if has_b:
-            g = scatter_stencils(gb, ht, nv, out=g)
-        return energy, g
+        return _impl("grad", self.compiled)(ref, deformed, ft, ht, self.eta, self.mu, self.lam,
+                                            self.num_verts, wrt)
 
     def energy_and_grad(self, ref, deformed, wrt: str = "deformed"):
         """Energy ``(...)`` and analytic gradient(s) ``(..., V, 3)``.
@@ -280,12 +317,8 @@ class DiscreteShell(nn.Module):
             raise ValueError(f"Hessians are assembled for single meshes (V, 3), got shape {tuple(ref.shape)}")
         ft, ht = self._idx(deformed.device)
         with torch.no_grad():
-            out = [(0, kernels.membrane_hessian(gather_stencils(ref, ft), gather_stencils(deformed, ft),
-                                                self.mu, self.lam, block))]
-            if ht.shape[1] and self.eta > 0:
-                out.append((1, kernels.bending_hessian(gather_stencils(ref, ht), gather_stencils(deformed, ht),
-                                                       self.eta, block)))
-        return out
+            hs = _impl("hess", self.compiled)(ref, deformed, ft, ht, self.eta, self.mu, self.lam, block)
+        return list(enumerate(hs))
 
     def hessian(self, ref, deformed, block: str = "dd", layout: str = "scipy"):
         """Assembled exact Hessian block of ``W[ref, deformed]``.

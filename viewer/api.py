@@ -6,6 +6,7 @@ use your own.
 """
 from __future__ import annotations
 
+import atexit
 import logging
 import os
 import tempfile
@@ -28,7 +29,17 @@ def default_renderer() -> OffscreenRenderer:
     """The process-wide renderer used when no ``renderer=`` is given (created on first call)."""
     if _DEFAULT["renderer"] is None:
         _DEFAULT["renderer"] = OffscreenRenderer(800)
+        atexit.register(_close_default)  # free GL before interpreter teardown (avoids noisy exits)
     return _DEFAULT["renderer"]
+
+
+def _close_default() -> None:
+    r, _DEFAULT["renderer"] = _DEFAULT["renderer"], None
+    if r is not None:
+        try:
+            r.close()
+        except Exception:  # pragma: no cover - best effort at exit
+            logger.debug("closing the default renderer at exit failed", exc_info=True)
 
 
 def render_mesh(verts=None, faces=None, *, scalars=None, cmap="viridis", colors=None, view="front",

@@ -57,10 +57,10 @@ class RenderSettings:
     yfov_deg: float = 30.0
     margin: float = 0.06
     roughness: float = 0.7
-    key_light: float = 2.6
-    fill_light: float = 1.1
+    key_light: float = 2.8
+    fill_light: float = 0.9
     rim_light: float = 0.8
-    ambient: float = 0.22
+    ambient: float = 0.2
     colorbar_fraction: float = 0.16
     msaa: int = 4
     shader: str = "lean"

@@ -404,3 +404,54 @@ def test_osmesa_fallback_renders(tmp_path):
     assert out.returncode == 0, out.stderr[-2000:]
     platform, red = out.stdout.split()
     assert platform == "osmesa" and int(red) > 500
+
+
+@pytest.mark.data
+def test_render_examples_on_real_data(datadir, tmp_path):
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
+    try:
+        import render_examples
+    finally:
+        sys.path.pop(0)
+    try:
+        viewer.default_renderer()
+    except RuntimeError as exc:
+        pytest.skip(f"no offscreen GL platform: {exc}")
+    assert render_examples.main(["--data", str(datadir), "--out", str(tmp_path)]) == 0
+    from PIL import Image
+    for name in ["faust_poses_strip", "cactus_poses_grid", "face_smile_displacement", "faust_markers",
+                 "faust_turntable"]:
+        img = np.asarray(Image.open(tmp_path / f"{name}.png"))
+        assert img.std() > 10 and np.any(img < 200)
+    assert (tmp_path / "report.html").read_text().count("<img") == 6
+
+
+def test_no_gl_platform_error_names_packages(monkeypatch):
+    from viewer import _backend
+    monkeypatch.setattr(_backend, "_state", {"platform": None, "pyrender": None})
+    monkeypatch.delenv("PYOPENGL_PLATFORM", raising=False)
+    monkeypatch.setattr(_backend, "_probe_egl", lambda: "libEGL.so.1 not loadable (test)")
+    monkeypatch.setattr(_backend, "_probe_osmesa", lambda: "libOSMesa not found")
+    with pytest.raises(RuntimeError, match="libegl-mesa0.*libosmesa6"):
+        _backend.gl_platform()
+    assert "PYOPENGL_PLATFORM" not in os.environ
+    monkeypatch.setattr(_backend, "_probe_osmesa", lambda: None)
+    assert _backend.gl_platform() == "osmesa" and os.environ["PYOPENGL_PLATFORM"] == "osmesa"
+
+
+def test_numpy2_shim_makes_pyrender_bounds_work(renderer):
+    from viewer._backend import import_pyrender
+    pyrender = import_pyrender()
+    assert np.infty == np.inf
+    import trimesh
+    m = pyrender.Mesh.from_trimesh(trimesh.creation.box(extents=(1.0, 2.0, 3.0)))
+    np.testing.assert_allclose(m.bounds, [[-0.5, -1, -1.5], [0.5, 1, 1.5]])
+
+
+def test_faceted_shading_differs_from_smooth(renderer):
+    v, f = _icosphere(1)
+    smooth = renderer.render(v, f, view="iso").astype(int)
+    faceted = renderer.render(v, f, view="iso", shading="faceted").astype(int)
+    assert np.abs(smooth - faceted).max() > 20
+    fg_s, fg_f = np.any(smooth < 250, -1), np.any(faceted < 250, -1)
+    assert (fg_s ^ fg_f).mean() < 0.01  # same silhouette

@@ -2,7 +2,7 @@
 from .geometry import dihedral_angles, edge_lengths, face_areas, face_normals, mesh_area, vertex_areas
 from .io import atomic_path, load_mesh, load_meshes, save_mesh
 from .primitives import bend_cylinder, cylinder, grid, hinge, icosphere, single_triangle
-from .rigid import apply_rigid, generalized_procrustes, procrustes, rigid_constraints, rigid_nullspace
+from .rigid import apply_rigid, generalized_procrustes, procrustes, rigid_constraints, rigid_nullspace, rigid_pivots
 from .topology import MeshTopology, build_topology
 from .validation import (
     validate_faces,
@@ -28,6 +28,7 @@ __all__ = [
     "vertex_areas",
     "rigid_constraints",
     "rigid_nullspace",
+    "rigid_pivots",
     "procrustes",
     "apply_rigid",
     "generalized_procrustes",

@@ -14,6 +14,7 @@ from .validation import as_numpy
 __all__ = [
     "rigid_constraints",
     "rigid_nullspace",
+    "rigid_pivots",
     "procrustes",
     "apply_rigid",
     "generalized_procrustes",
@@ -67,6 +68,34 @@ def rigid_nullspace(verts) -> np.ndarray:
         a[k] = 1.0
         n[:, :, 3 + k] = np.cross(a, y)
     return n.reshape(3 * nv, 6)
+
+
+def rigid_pivots(verts) -> np.ndarray:
+    """Six degrees of freedom that fix a rigid motion (a "3-2-1" choice), for
+    :class:`shellfit.linalg.KKTSolver`.
+
+    Vertex ``a`` farthest from the centroid gives 3 coordinates, vertex ``b`` farthest from ``a``
+    the 2 coordinates across its dominant direction, vertex ``c`` farthest from the line ``ab``
+    the coordinate along the normal of the plane ``abc``. Removing them leaves no infinitesimal
+    rigid motion, so the rigid constraints restricted to them are invertible.
+
+    Returns
+    -------
+    (6,) int64 array of flat dof indices ``3 * i + c``.
+    """
+    x = as_numpy(verts).astype(np.float64)
+    y = x - x.mean(0)
+    a = int(np.argmax((y * y).sum(1)))
+    b = int(np.argmax(((x - x[a]) ** 2).sum(1)))
+    u = x[b] - x[a]
+    u /= np.linalg.norm(u)
+    w = x - x[a]
+    perp = w - np.outer(w @ u, u)
+    c = int(np.argmax((perp * perp).sum(1)))
+    n = np.cross(u, x[c] - x[a])
+    ub = np.argsort(np.abs(u))[:2]  # the two coordinates least aligned with u
+    kc = int(np.argmax(np.abs(n)))
+    return np.array([3 * a, 3 * a + 1, 3 * a + 2, 3 * b + ub[0], 3 * b + ub[1], 3 * c + kc], dtype=np.int64)
 
 
 def procrustes(source: torch.Tensor, target: torch.Tensor, weights=None, scale: bool = False):

@@ -1,0 +1,33 @@
+"""Geodesic calculus in shell space: Newton solvers, discrete geodesics, exponential and
+logarithm maps, elastic average, geodesic (Fréchet) mean, implicit derivatives."""
+from .exp import exp_map, exp_step, exponential, reflect
+from .implicit import adjoint_solve, elastic_average_diff
+from .means import MeanResult, elastic_average, geodesic_mean, spider_network
+from .network import Edge, ShellNetwork
+from .newton import ConvergenceError, NewtonSettings, SolverResult, newton
+from .paths import GeodesicResult, geodesic, log_map, path_energy, path_network, resample_path
+
+__all__ = [
+    "NewtonSettings",
+    "SolverResult",
+    "ConvergenceError",
+    "newton",
+    "ShellNetwork",
+    "Edge",
+    "GeodesicResult",
+    "geodesic",
+    "path_energy",
+    "path_network",
+    "resample_path",
+    "log_map",
+    "exp_step",
+    "exp_map",
+    "exponential",
+    "reflect",
+    "elastic_average",
+    "geodesic_mean",
+    "MeanResult",
+    "spider_network",
+    "elastic_average_diff",
+    "adjoint_solve",
+]

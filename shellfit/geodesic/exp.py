@@ -1,0 +1,151 @@
+"""Discrete exponential map (geodesic shooting) and geodesic reflection.
+
+Given consecutive shapes ``s_{k-1}, s_k`` of a discrete geodesic, the next one ``s_{k+1}`` solves
+the Euler--Lagrange equation of the path energy at ``s_k``:
+
+.. math:: \\partial_2 W[s_{k-1}, s_k] + \\partial_1 W[s_k, s_{k+1}] = 0 .
+
+The backward step solves the same equation for ``s_{k-1}`` given ``s_k, s_{k+1}``. Both are
+nonlinear systems with a six-dimensional symmetry (rigid motion of the unknown); Newton's method
+solves them with the bordered Jacobian
+
+.. math:: \\begin{pmatrix} J & N_k \\\\ C & 0 \\end{pmatrix}
+
+where ``J`` is the mixed Hessian (``d2W/dS dS~`` or its transpose), ``N_k`` the infinitesimal rigid
+motions of ``s_k`` (the left null space of ``J``) and ``C`` the rigid constraints of the unknown,
+factorised by sparse LU. ``Exp^K_{s_0}(v)`` shoots ``K`` steps from ``s_1 = s_0 + v / K``.
+"""
+from __future__ import annotations
+
+import logging
+import time
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+import torch
+
+from ..mesh.geometry import vertex_areas
+from ..mesh.rigid import rigid_constraints, rigid_nullspace
+from ..shell import DiscreteShell
+from .newton import ConvergenceError, NewtonSettings, SolverResult
+
+__all__ = ["exp_step", "exp_map", "exponential", "reflect"]
+
+log = logging.getLogger(__name__)
+
+
+def _residual(shell, prev, cur, x, direction):
+    if direction == "forward":  # F(x) = d2 W[prev, cur] + d1 W[cur, x]
+        return shell.grad_deformed(prev, cur) + shell.grad_ref(cur, x)
+    # backward: F(x) = d2 W[x, cur] + d1 W[cur, nxt]  (here ``prev`` is s_{k+1})
+    return shell.grad_deformed(x, cur) + shell.grad_ref(cur, prev)
+
+
+def exp_step(shell: DiscreteShell, prev: torch.Tensor, cur: torch.Tensor, direction: str = "forward",
+             init: torch.Tensor | None = None, settings: NewtonSettings | None = None) -> SolverResult:
+    """One step of the discrete exponential map.
+
+    Parameters
+    ----------
+    shell : DiscreteShell
+    prev, cur : (V, 3) float tensors
+        ``forward``: ``s_{k-1}, s_k`` -> returns ``s_{k+1}``;
+        ``backward``: ``s_{k+1}, s_k`` -> returns ``s_{k-1}``.
+    direction : {"forward", "backward"}
+    init : (V, 3) tensor, optional
+        Initial guess (default the linear extrapolation ``2 s_k - prev``).
+    settings : NewtonSettings
+        ``tol`` applies to the norm of the Euler--Lagrange residual.
+
+    Returns
+    -------
+    SolverResult with ``x (V, 3)``; ``energy`` is ``|F|^2 / 2``.
+    """
+    if direction not in ("forward", "backward"):
+        raise ValueError(f"direction: expected 'forward' or 'backward', got {direction!r}")
+    s = settings or NewtonSettings()
+    t0 = time.perf_counter()
+    prev, cur = prev.to(torch.float64), cur.to(torch.float64)
+    x = (2 * cur - prev) if init is None else init.to(torch.float64).clone()
+    n = x.numel()
+    nk = rigid_nullspace(cur.cpu().numpy())  # (n, 6)
+    F = _residual(shell, prev, cur, x, direction).reshape(-1).cpu().numpy()
+    fn = float(np.linalg.norm(F))
+    hist = [(0.5 * fn * fn, fn)]
+    it = 0
+    while fn > s.tol and it < s.max_iter:
+        it += 1
+        if direction == "forward":
+            J = shell.hessian_mixed(cur, x)  # [i, j] = d2W/dcur_i dx_j = dF_i/dx_j
+        else:
+            J = shell.hessian_mixed(x, cur).T.tocsr()  # dF_i/dx_j = d2W/dx_j dcur_i
+        C = rigid_constraints(x.cpu().numpy(), vertex_areas(x, shell.faces.to(x.device)).cpu().numpy())
+        A = sp.bmat([[J, sp.csr_matrix(nk)], [C, None]], format="csc")
+        try:
+            lu = spla.splu(A, permc_spec="COLAMD")
+        except RuntimeError as exc:  # exactly singular
+            log.warning("exp_step: singular Jacobian (%s)", exc)
+            break
+        sol = lu.solve(np.concatenate([-F, np.zeros(6)]))
+        d = torch.as_tensor(sol[:n].reshape(x.shape), dtype=x.dtype, device=x.device)
+        # backtracking on the residual norm
+        step, ok = 1.0, False
+        for _ in range(s.max_backtracks):
+            xn = x + step * d
+            Fn = _residual(shell, prev, cur, xn, direction).reshape(-1).cpu().numpy()
+            fnn = float(np.linalg.norm(Fn))
+            if np.isfinite(fnn) and fnn < (1 - 1e-4 * step) * fn:
+                ok = True
+                break
+            step *= 0.5
+        if not ok:
+            log.warning("exp_step: line search failed at iteration %d (|F| = %.3e)", it, fn)
+            break
+        x, F, fn = xn, Fn, fnn
+        hist.append((0.5 * fn * fn, fn))
+    converged = fn <= s.tol
+    if not converged and s.raise_on_failure:
+        raise ConvergenceError(f"exp_step did not converge: |F| = {fn:.3e} after {it} iterations")
+    return SolverResult(x=x, energy=0.5 * fn * fn, grad_norm=fn, iterations=it, converged=converged,
+                        seconds=time.perf_counter() - t0, history=hist)
+
+
+def exp_map(shell: DiscreteShell, s0: torch.Tensor, s1: torch.Tensor, steps: int,
+            direction: str = "forward", settings: NewtonSettings | None = None) -> torch.Tensor:
+    """Shoot a discrete geodesic from its first two shapes.
+
+    Returns ``(steps + 1, V, 3)``: ``s0, s1, s2, ...`` (``steps >= 1``). With
+    ``direction="backward"`` the arguments are ``s_K, s_{K-1}`` and shapes are generated towards
+    the start.
+    """
+    if steps < 1:
+        raise ValueError(f"steps: expected >= 1, got {steps}")
+    out = [s0.to(torch.float64), s1.to(torch.float64)]
+    for _ in range(steps - 1):
+        r = exp_step(shell, out[-2], out[-1], direction=direction, settings=settings)
+        if not r.converged:
+            raise ConvergenceError(f"exponential map: step {len(out)} did not converge (|F| = {r.grad_norm:.3e})")
+        out.append(r.x)
+    return torch.stack(out)
+
+
+def exponential(shell: DiscreteShell, base: torch.Tensor, v: torch.Tensor, steps: int,
+                settings: NewtonSettings | None = None) -> torch.Tensor:
+    """``Exp^K_base(v)``: shoot ``K`` steps from ``s_1 = base + v / K``; returns the path
+    ``(K + 1, V, 3)`` (its last shape is the exponential). Inverse of
+    :func:`shellfit.geodesic.paths.log_map` with the same ``K``."""
+    return exp_map(shell, base, base + v / steps, steps, settings=settings)
+
+
+def reflect(shell: DiscreteShell, base: torch.Tensor, shape: torch.Tensor,
+            settings: NewtonSettings | None = None) -> torch.Tensor:
+    """Geodesic reflection of ``shape`` through ``base``: the ``r`` for which ``(r, base, shape)``
+    is a 2-step discrete geodesic (one backward exponential step). Used by Shell PGA for the
+    negative eigenvector entries. Since ``W`` is not symmetric, reflecting twice returns
+    ``shape`` up to third order in ``|shape - base|``; the forward step from ``(r, base)``
+    returns ``shape`` exactly."""
+    r = exp_step(shell, shape, base, direction="backward", settings=settings)
+    if not r.converged:
+        raise ConvergenceError(f"reflection did not converge (|F| = {r.grad_norm:.3e})")
+    return r.x

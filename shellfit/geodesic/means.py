@@ -1,0 +1,200 @@
+"""Elastic average and geodesic (Fréchet) mean in shell space.
+
+* Elastic average (Rumpf & Wirth 2009; Zhang et al. ICCV 2015):
+  ``argmin_s sum_i a_i W[s_i, s]`` -- the inputs are the references, the average is deformed.
+* Geodesic mean by the "geodesic spider" (Heeren et al. 2018):
+  ``argmin_{m, paths} sum_i a_i K sum_k W[p_{i,k-1}, p_{i,k}]`` with ``p_{i,0} = m`` and
+  ``p_{i,K} = s_i``: the mean and the inner shapes of all ``K``-step paths to the inputs are
+  optimised together, alternating between the paths (one geodesic per input, independent) and the
+  mean (``argmin_m sum_i a_i K W[m, p_{i,1}]``), optionally finished by a joint Newton solve.
+"""
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, replace
+
+import torch
+
+from ..shell import DiscreteShell
+from .network import ShellNetwork
+from .newton import NewtonSettings, SolverResult, newton
+from .paths import geodesic
+
+__all__ = ["elastic_average", "geodesic_mean", "MeanResult", "spider_network", "validate_weights"]
+
+log = logging.getLogger(__name__)
+
+
+def validate_weights(weights, n: int, dtype=torch.float64) -> torch.Tensor:
+    """Non-negative weights of length ``n`` with a positive sum (default all ones)."""
+    if weights is None:
+        return torch.ones(n, dtype=dtype)
+    w = torch.as_tensor(weights, dtype=dtype).detach().reshape(-1)
+    if w.shape[0] != n:
+        raise ValueError(f"weights: expected {n} values, got {w.shape[0]}")
+    if not torch.isfinite(w).all() or (w < 0).any() or float(w.sum()) <= 0:
+        raise ValueError(f"weights: expected finite non-negative values with a positive sum, got {w.tolist()}")
+    return w
+
+
+def _validate_shapes(shell: DiscreteShell, shapes: torch.Tensor, name: str = "shapes"):
+    if shapes.dim() != 3 or shapes.shape[1:] != (shell.num_verts, 3):
+        raise ValueError(f"{name}: expected shape (N, {shell.num_verts}, 3), got {tuple(shapes.shape)}")
+    if shapes.shape[0] < 1:
+        raise ValueError(f"{name}: expected at least one shape")
+    if not torch.isfinite(shapes).all():
+        raise ValueError(f"{name}: contains NaN or Inf")
+
+
+def elastic_average(shell: DiscreteShell, shapes: torch.Tensor, weights=None, init: torch.Tensor | None = None,
+                    settings: NewtonSettings | None = None) -> SolverResult:
+    """Elastic average ``argmin_s sum_i a_i W[s_i, s]``.
+
+    Parameters
+    ----------
+    shell : DiscreteShell
+    shapes : (N, V, 3) float tensor
+    weights : (N,) non-negative, optional (default equal weights; not normalised)
+    init : (V, 3) tensor, optional (default the weighted vertex average)
+    settings : NewtonSettings
+
+    Returns
+    -------
+    SolverResult with ``x (V, 3)`` and ``energy = sum_i a_i W[s_i, x]``.
+    """
+    _validate_shapes(shell, shapes)
+    shapes = shapes.to(torch.float64)
+    w = validate_weights(weights, shapes.shape[0])
+    if init is None:
+        init = (w[:, None, None].to(shapes) * shapes).sum(0) / w.sum()
+    edges = [(1 + i, 0, float(w[i])) for i in range(shapes.shape[0]) if w[i] > 0]
+    net = ShellNetwork(shell, shapes, 1, edges)
+    res = newton(net, init[None].to(torch.float64), settings)
+    res.x = res.x[0]
+    return res
+
+
+def _reverse_average(shell, targets, w, init, settings):
+    """``argmin_m sum_i w_i W[m, t_i]`` (the mean update of the spider)."""
+    edges = [(0, 1 + i, float(w[i])) for i in range(targets.shape[0]) if w[i] > 0]
+    net = ShellNetwork(shell, targets, 1, edges)
+    res = newton(net, init[None], settings)
+    res.x = res.x[0]
+    return res
+
+
+@dataclass
+class MeanResult:
+    """Geodesic mean ``mean (V, 3)`` and the paths ``(N, K + 1, V, 3)`` from it to the inputs."""
+
+    mean: torch.Tensor
+    paths: torch.Tensor
+    energy: float
+    iterations: int
+    grad_norm: float
+    converged: bool
+    seconds: float
+    history: list
+
+    def summary(self) -> dict:
+        return {"energy": self.energy, "iterations": self.iterations, "grad_norm": self.grad_norm,
+                "converged": self.converged, "seconds": self.seconds}
+
+
+def spider_network(shell: DiscreteShell, shapes: torch.Tensor, steps: int, weights=None) -> ShellNetwork:
+    """The joint spider energy over ``1 + N (K - 1)`` free shapes: the mean (index 0) and the inner
+    shapes of path ``i`` at indices ``1 + i (K - 1) + (k - 1)``, inputs fixed."""
+    N, K = shapes.shape[0], steps
+    w = validate_weights(weights, N)
+    nfree = 1 + N * (K - 1)
+    edges = []
+    for i in range(N):
+        chain = [0] + [1 + i * (K - 1) + k for k in range(K - 1)] + [nfree + i]
+        edges += [(chain[k], chain[k + 1], float(w[i]) * K) for k in range(K)]
+    return ShellNetwork(shell, shapes.to(torch.float64), nfree, edges)
+
+
+def _pack(mean, paths):
+    return torch.cat([mean[None], paths[:, 1:-1].reshape(-1, *mean.shape)])
+
+
+def geodesic_mean(shell: DiscreteShell, shapes: torch.Tensor, steps: int, weights=None,
+                  settings: NewtonSettings | None = None, max_outer: int = 50, joint: bool = True,
+                  init: torch.Tensor | None = None, executor=None) -> MeanResult:
+    """Geodesic (Fréchet) mean by the geodesic spider.
+
+    Parameters
+    ----------
+    shell : DiscreteShell
+    shapes : (N, V, 3) float tensor
+    steps : int
+        ``K``, steps of every path from the mean to an input.
+    weights : (N,), optional
+    settings : NewtonSettings
+        ``tol`` is applied to the gradient of the full spider energy.
+    max_outer : int
+        Cap on alternating sweeps (paths, then mean).
+    joint : bool
+        Finish with a joint Newton solve over the mean and all inner shapes (quadratic
+        convergence; vertex-pinning gauge) once the alternating sweeps have settled.
+    init : (V, 3), optional
+        Initial mean (default: the elastic average of the inputs).
+    executor : concurrent.futures.Executor, optional
+        Runs the independent path solves in parallel (results identical to serial).
+
+    Returns
+    -------
+    MeanResult
+    """
+    _validate_shapes(shell, shapes)
+    t0 = time.perf_counter()
+    s = settings or NewtonSettings()
+    shapes = shapes.to(torch.float64)
+    N, K = shapes.shape[0], steps
+    w = validate_weights(weights, N)
+    if K < 1:
+        raise ValueError(f"steps: expected K >= 1, got {K}")
+    mean = elastic_average(shell, shapes, w, settings=s).x if init is None else init.to(torch.float64)
+    net = spider_network(shell, shapes, K, w)
+    if K == 1:
+        r = _reverse_average(shell, shapes, w, mean, s)
+        paths = torch.stack([torch.stack([r.x, shapes[i]]) for i in range(N)])
+        return MeanResult(r.x, paths, r.energy, r.iterations, r.grad_norm, r.converged,
+                          time.perf_counter() - t0, r.history)
+    sub = replace(s, tol=s.tol * 0.1, raise_on_failure=False, progress=False)
+    paths = None
+    history = []
+    energy, gn = float("inf"), float("inf")
+    it = 0
+    for it in range(1, max_outer + 1):
+        inits = ["linear"] * N if paths is None else [torch.cat([mean[None], paths[i, 1:]]) for i in range(N)]
+        jobs = [(shell, mean, shapes[i], K, inits[i], sub) for i in range(N)]
+        if executor is None:
+            geos = [geodesic(*j) for j in jobs]
+        else:
+            geos = list(executor.map(_geodesic_job, jobs))
+        paths = torch.stack([g.path for g in geos])
+        mean = _reverse_average(shell, paths[:, 1], w * K, mean, sub).x
+        paths[:, 0] = mean
+        energy, g = net.energy_grad(_pack(mean, paths))
+        gn = float(g.norm())
+        history.append((energy, gn))
+        log.info("spider sweep %d: E=%.12g |grad|=%.3e", it, energy, gn)
+        if gn <= s.tol:
+            break
+        if joint and len(history) >= 2 and history[-2][0] - energy < 1e-3 * abs(energy):
+            break
+    if gn > s.tol and joint:
+        res = newton(net, _pack(mean, paths), replace(s, constraint="fixed"))
+        mean = res.x[0]
+        inner = res.x[1:].reshape(N, K - 1, *mean.shape)
+        paths = torch.cat([mean.expand(N, 1, *mean.shape), inner, shapes[:, None]], 1)
+        energy, gn = res.energy, res.grad_norm
+        history += res.history
+        it += res.iterations
+    return MeanResult(mean, paths, energy, it, gn, gn <= s.tol, time.perf_counter() - t0, history)
+
+
+def _geodesic_job(args):
+    return geodesic(*args)

@@ -1,0 +1,219 @@
+"""Newton's method for shell-space energies, with rigid-body constraints or fixed vertices.
+
+Each free shape is invariant to rigid motion, so the Hessian is singular along six directions
+per shape. Two ways to make the Newton system well posed:
+
+* ``constraint="rigid"`` (default): the step ``d`` of every free shape satisfies the six linear
+  constraints ``C d = 0`` (no mass-weighted translation, no linearised rotation about the current
+  shape, :func:`shellfit.mesh.rigid.rigid_constraints`), solved as a KKT system
+  (:class:`shellfit.linalg.KKTSolver`);
+* ``constraint="fixed"``: a vertex mask; the masked coordinates keep their values.
+
+Globalisation: if the Hessian is indefinite (Cholesky fails or the step is not a descent
+direction) it is regularised, ``H + tau M`` with the lumped mass ``M`` and ``tau`` raised by 10x
+until it is; Armijo backtracking line search; ``tau`` is relaxed again after full steps, so the
+iteration is quadratically convergent near a minimiser. Stops when the Euclidean norm of the
+gradient is below ``tol``.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+import torch
+
+from ..linalg import KKTSolver, NotPositiveDefiniteError, SparseSPDSolver
+from ..mesh.geometry import vertex_areas
+from ..mesh.rigid import rigid_constraints, rigid_pivots
+from .network import ShellNetwork
+
+__all__ = ["NewtonSettings", "SolverResult", "ConvergenceError", "newton"]
+
+log = logging.getLogger(__name__)
+
+
+class ConvergenceError(RuntimeError):
+    """A solver stopped without reaching its tolerance (raised only when asked to)."""
+
+
+@dataclass(frozen=True)
+class NewtonSettings:
+    """Settings of the Newton solvers.
+
+    Attributes
+    ----------
+    tol : float
+        Stop when the gradient norm is below this value.
+    max_iter : int
+        Iteration cap.
+    constraint : {"rigid", "fixed"}
+        Gauge fixing of every free shape (see module docstring).
+    backend : str
+        Sparse backend of :mod:`shellfit.linalg`.
+    armijo : float
+        Sufficient-decrease constant of the line search.
+    max_backtracks : int
+    reg_init : float
+        First regularisation weight (relative to the Hessian/mass scale) once one is needed.
+    raise_on_failure : bool
+        Raise :class:`ConvergenceError` instead of returning ``converged=False``.
+    progress : bool
+        Show a tqdm progress bar.
+    """
+
+    tol: float = 1e-8
+    max_iter: int = 100
+    constraint: str = "rigid"
+    backend: str = "auto"
+    armijo: float = 1e-4
+    max_backtracks: int = 40
+    reg_init: float = 1e-6
+    raise_on_failure: bool = False
+    progress: bool = False
+
+
+@dataclass
+class SolverResult:
+    """Outcome of a solve: the free shapes and convergence information."""
+
+    x: torch.Tensor
+    energy: float
+    grad_norm: float
+    iterations: int
+    converged: bool
+    seconds: float
+    history: list = field(default_factory=list)
+
+    def summary(self) -> dict:
+        return {"energy": self.energy, "grad_norm": self.grad_norm, "iterations": self.iterations,
+                "converged": self.converged, "seconds": self.seconds}
+
+
+def _mass(net: ShellNetwork, x: torch.Tensor) -> np.ndarray:
+    faces = net.shell.faces.to(x.device)
+    m = vertex_areas(x, faces)  # (nf, V)
+    return np.repeat(m.detach().cpu().numpy().reshape(-1), 3)
+
+
+def _constraints(x: torch.Tensor, m: np.ndarray):
+    """Block-diagonal rigid constraints and pivots of all free shapes."""
+    nf, nv = x.shape[0], x.shape[1]
+    xs = x.detach().cpu().numpy()
+    mm = m.reshape(nf, nv, 3)[:, :, 0]
+    C = sp.block_diag([rigid_constraints(xs[i], mm[i]) for i in range(nf)], format="csr")
+    piv = np.concatenate([rigid_pivots(xs[i]) + 3 * nv * i for i in range(nf)])
+    return C, piv
+
+
+def newton(net: ShellNetwork, x0: torch.Tensor, settings: NewtonSettings | None = None,
+           fixed_mask: torch.Tensor | None = None) -> SolverResult:
+    """Minimise ``net``'s energy over its free shapes.
+
+    Parameters
+    ----------
+    net : ShellNetwork
+    x0 : (num_free, V, 3) float tensor
+        Initial free shapes.
+    settings : NewtonSettings
+    fixed_mask : (num_free, V) or (V,) bool tensor, optional
+        Vertices kept fixed (``constraint="fixed"``); defaults to the rigid pivot vertices.
+
+    Returns
+    -------
+    SolverResult
+    """
+    s = settings or NewtonSettings()
+    t0 = time.perf_counter()
+    x = x0.detach().clone().to(torch.float64) if x0.dtype != torch.float64 else x0.detach().clone()
+    shape = x.shape
+    n = x.numel()
+    energy, g = net.energy_grad(x)
+    gflat = g.reshape(-1).cpu().numpy()
+    free = None
+    if s.constraint == "fixed":
+        if fixed_mask is None:
+            C, piv = _constraints(x, _mass(net, x))
+            free = np.ones(n, dtype=bool)
+            free[piv] = False
+        else:
+            fm = torch.as_tensor(fixed_mask, dtype=torch.bool).expand(shape[:2]).reshape(-1).cpu().numpy()
+            free = ~np.repeat(fm, 3)
+    elif s.constraint != "rigid":
+        raise ValueError(f"constraint: expected 'rigid' or 'fixed', got {s.constraint!r}")
+
+    def gnorm(gv):
+        return float(np.linalg.norm(gv if free is None else gv[free]))
+
+    gn = gnorm(gflat)
+    history = [(energy, gn)]
+    tau = 0.0
+    it = 0
+    bar = None
+    if s.progress:
+        from tqdm.auto import tqdm
+        bar = tqdm(total=s.max_iter, desc="newton", leave=False)
+    while gn > s.tol and it < s.max_iter:
+        it += 1
+        H = net.hessian(x)
+        m = _mass(net, x)
+        scale = float(np.abs(H.diagonal()).mean() / m.mean())
+        C = piv = None
+        if free is None:
+            C, piv = _constraints(x, m)
+        d = None
+        for _ in range(30):
+            Hr = H if tau == 0 else H + sp.diags(tau * scale * m)
+            try:
+                if free is None:
+                    d, _ = KKTSolver(Hr, C, piv, backend=s.backend).solve(-gflat)
+                else:
+                    d = np.zeros(n)
+                    idx = np.flatnonzero(free)
+                    d[idx] = SparseSPDSolver(Hr[idx][:, idx], backend=s.backend).solve(-gflat[idx])
+                slope = float(gflat @ d)
+                if np.all(np.isfinite(d)) and slope < -1e-14 * gn * np.linalg.norm(d):
+                    break
+            except NotPositiveDefiniteError:
+                pass
+            tau = s.reg_init if tau == 0 else 10 * tau
+            d = None
+        if d is None:
+            log.warning("newton: could not find a descent direction")
+            break
+        # Armijo backtracking; NaN/inf energies (inverted triangles) count as rejections
+        step = 1.0
+        dt = torch.as_tensor(d.reshape(shape), dtype=x.dtype, device=x.device)
+        accepted = False
+        for _ in range(s.max_backtracks):
+            xn = x + step * dt
+            en = net.energy(xn)
+            if math.isfinite(en) and en <= energy + s.armijo * step * slope:
+                accepted = True
+                break
+            step *= 0.5
+        if not accepted:
+            log.warning("newton: line search failed at iteration %d (energy %.6g, |g| %.3g)", it, energy, gn)
+            break
+        x = xn
+        energy, g = net.energy_grad(x)
+        gflat = g.reshape(-1).cpu().numpy()
+        gn = gnorm(gflat)
+        history.append((energy, gn))
+        if step == 1.0 and tau > 0:
+            tau = 0.0 if tau <= s.reg_init else tau / 100
+        log.debug("newton it %d: E=%.12g |g|=%.3e step=%.3g tau=%.1e", it, energy, gn, step, tau)
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix(E=f"{energy:.6g}", g=f"{gn:.2e}")
+    if bar is not None:
+        bar.close()
+    converged = gn <= s.tol
+    res = SolverResult(x=x, energy=energy, grad_norm=gn, iterations=it, converged=converged,
+                       seconds=time.perf_counter() - t0, history=history)
+    if not converged and s.raise_on_failure:
+        raise ConvergenceError(f"Newton did not converge: |grad| = {gn:.3e} > tol {s.tol:.1e} after {it} iterations")
+    return res

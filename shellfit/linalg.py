@@ -1,0 +1,195 @@
+"""One sparse solver interface: factorise once, solve many times.
+
+* :class:`SparseSPDSolver` -- sparse symmetric positive definite systems ``A x = b``;
+* :class:`KKTSolver` -- saddle-point systems with a few dense linear constraints,
+
+  .. math:: \\begin{pmatrix} H & C^T \\\\ C & 0 \\end{pmatrix}
+            \\begin{pmatrix} x \\\\ \\lambda \\end{pmatrix} = \\begin{pmatrix} g \\\\ r \\end{pmatrix},
+
+  as used for Newton steps under the six rigid-motion constraints of every free shape. ``H`` may
+  be singular (it is, along rigid motions) as long as it is positive definite on ``ker C``.
+
+Backends, chosen at run time (``backend="auto"`` takes the first available): ``"cholmod"``
+(scikit-sparse, supernodal CHOLMOD), ``"cholespy"`` (CPU/GPU sparse Cholesky wheel) and
+``"scipy"`` (SuperLU, always available; does not detect indefiniteness). All give the same
+results up to rounding.
+
+The KKT system is solved by null-space elimination: ``m`` pivot unknowns ``p`` with ``C_p``
+invertible are expressed through the others, ``x_p = C_p^{-1}(r - C_f x_f)``; the reduced matrix
+``Z^T H Z = H_ff + L S L^T`` is the sparse ``H_ff`` plus a rank-``2m`` term (``L = [H_fp, C_f^T]``),
+so one sparse Cholesky of ``H_ff`` and the Woodbury identity give an exact solve.
+"""
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+__all__ = ["SparseSPDSolver", "KKTSolver", "NotPositiveDefiniteError", "available_backends", "solve_spd"]
+
+log = logging.getLogger(__name__)
+
+
+class NotPositiveDefiniteError(RuntimeError):
+    """The matrix given to a Cholesky backend is not (numerically) positive definite."""
+
+
+def available_backends() -> list[str]:
+    """Names of the usable backends, fastest first."""
+    out = []
+    try:
+        import sksparse.cholmod  # noqa: F401
+        out.append("cholmod")
+    except ImportError:
+        pass
+    try:
+        import cholespy  # noqa: F401
+        out.append("cholespy")
+    except ImportError:
+        pass
+    out.append("scipy")
+    return out
+
+
+def _resolve(backend: str) -> str:
+    avail = available_backends()
+    if backend == "auto":
+        return avail[0]
+    if backend not in ("cholmod", "cholespy", "scipy"):
+        raise ValueError(f"backend: expected 'auto', 'cholmod', 'cholespy' or 'scipy', got {backend!r}")
+    if backend not in avail:
+        extra = "scikit-sparse (needs libsuitesparse-dev)" if backend == "cholmod" else "cholespy (pip extra [fast])"
+        raise ValueError(f"backend {backend!r} is not installed: install {extra}")
+    return backend
+
+
+class SparseSPDSolver:
+    """Factorise a sparse SPD matrix once and solve for many right-hand sides.
+
+    Parameters
+    ----------
+    A : (n, n) scipy sparse matrix, symmetric positive definite
+    backend : {"auto", "cholmod", "cholespy", "scipy"}
+
+    Raises
+    ------
+    NotPositiveDefiniteError
+        When the Cholesky backend finds a non-positive pivot (cholmod, cholespy).
+    """
+
+    def __init__(self, A, backend: str = "auto"):
+        if A.shape[0] != A.shape[1]:
+            raise ValueError(f"A: expected a square matrix, got shape {A.shape}")
+        self.n = A.shape[0]
+        self.backend = _resolve(backend)
+        A = sp.csc_matrix(A, dtype=np.float64)
+        if self.backend == "cholmod":
+            from sksparse.cholmod import CholmodNotPositiveDefiniteError, cholesky
+
+            try:
+                self._f = cholesky(A, mode="supernodal")
+            except CholmodNotPositiveDefiniteError as exc:
+                raise NotPositiveDefiniteError(str(exc)) from exc
+        elif self.backend == "cholespy":
+            import cholespy
+
+            coo = A.tocoo()
+            self._f = cholespy.CholeskySolverD(self.n, coo.row.astype(np.int32), coo.col.astype(np.int32),
+                                               coo.data, cholespy.MatrixType.COO)
+            probe = self.solve(np.ones(self.n))
+            if not np.all(np.isfinite(probe)):
+                raise NotPositiveDefiniteError("cholespy: factorisation produced non-finite values")
+        else:
+            self._f = spla.splu(A, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                                options={"SymmetricMode": True})
+
+    def solve(self, b: np.ndarray) -> np.ndarray:
+        """Solve ``A x = b`` for ``b`` of shape ``(n,)`` or ``(n, k)``."""
+        b = np.asarray(b, dtype=np.float64)
+        if b.shape[0] != self.n:
+            raise ValueError(f"b: expected {self.n} rows, got shape {b.shape}")
+        if self.backend == "cholmod":
+            return self._f(b)
+        if self.backend == "cholespy":
+            bb = np.ascontiguousarray(b if b.ndim == 2 else b[:, None])
+            x = np.zeros_like(bb)
+            self._f.solve(bb, x)
+            return x if b.ndim == 2 else x[:, 0]
+        return self._f.solve(b)
+
+
+def solve_spd(A, b, backend: str = "auto") -> np.ndarray:
+    """One-shot ``A^{-1} b`` for a sparse SPD ``A`` (see :class:`SparseSPDSolver`)."""
+    return SparseSPDSolver(A, backend).solve(b)
+
+
+class KKTSolver:
+    """Exact solver for ``[[H, C^T], [C, 0]] [x; lam] = [g; r]`` with few dense constraints.
+
+    Parameters
+    ----------
+    H : (n, n) scipy sparse, symmetric; positive definite on ``ker C`` and with ``H_ff`` (``H``
+        without the pivot rows/columns) positive definite.
+    C : (m, n) sparse or dense constraint matrix, ``m << n``.
+    pivots : (m,) int array
+        Unknowns eliminated through the constraints; ``C[:, pivots]`` must be invertible. For rigid
+        constraints use :func:`shellfit.mesh.rigid.rigid_pivots`.
+    backend : see :class:`SparseSPDSolver`.
+    """
+
+    def __init__(self, H, C, pivots, backend: str = "auto"):
+        n = H.shape[0]
+        C = C.toarray() if sp.issparse(C) else np.asarray(C, dtype=np.float64)
+        m = C.shape[0]
+        p = np.asarray(pivots, dtype=np.int64)
+        if C.shape[1] != n:
+            raise ValueError(f"C: expected {n} columns, got shape {C.shape}")
+        if p.shape != (m,) or len(np.unique(p)) != m:
+            raise ValueError(f"pivots: expected {m} distinct indices, got {p.shape}")
+        free = np.ones(n, dtype=bool)
+        free[p] = False
+        f = np.flatnonzero(free)
+        H = sp.csr_matrix(H)
+        self.n, self.m, self.p, self.f, self.H = n, m, p, f, H
+        Cp, self.Cf = C[:, p], C[:, f]
+        cond = np.linalg.cond(Cp)
+        if not np.isfinite(cond) or cond > 1e12:
+            raise ValueError(f"pivots: C[:, pivots] is singular or ill-conditioned (cond {cond:.3g})")
+        self.K = np.linalg.inv(Cp)  # (m, m)
+        Hf = H[f]
+        self.Hff = Hf[:, f]
+        Hfp = Hf[:, p].toarray()  # (n_f, m)
+        Hpp = H[p][:, p].toarray()
+        self.fact = SparseSPDSolver(self.Hff, backend)
+        self.L = np.hstack([Hfp, self.Cf.T])  # (n_f, 2m)
+        S = np.zeros((2 * m, 2 * m))
+        S[:m, m:] = -self.K
+        S[m:, :m] = -self.K.T
+        S[m:, m:] = self.K.T @ Hpp @ self.K
+        self.Y = self.fact.solve(self.L)  # (n_f, 2m)
+        self.M = np.linalg.solve(np.eye(2 * m) + S @ (self.L.T @ self.Y), S)
+
+    @property
+    def backend(self) -> str:
+        return self.fact.backend
+
+    def _reduced_solve(self, b):
+        y = self.fact.solve(b)
+        return y - self.Y @ (self.M @ (self.L.T @ y))
+
+    def solve(self, g: np.ndarray, r: np.ndarray | None = None):
+        """Return ``(x (n,), lam (m,))`` with ``H x + C^T lam = g`` and ``C x = r`` (default 0)."""
+        g = np.asarray(g, dtype=np.float64)
+        x = np.zeros(self.n)
+        rhs = g
+        if r is not None and np.any(r):
+            x[self.p] = self.K @ np.asarray(r, dtype=np.float64)
+            rhs = g - self.H @ x
+        zt = rhs[self.f] - self.Cf.T @ (self.K.T @ rhs[self.p])
+        xf = self._reduced_solve(zt)
+        x[self.f] = xf
+        x[self.p] = self.K @ ((0 if r is None else r) - self.Cf @ xf)
+        lam = self.K.T @ (g[self.p] - (self.H @ x)[self.p])
+        return x, lam

@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-__all__ = ["build_anny", "anny_model_arrays", "export_anny", "main"]
+__all__ = ["build_anny", "anny_model_arrays", "export_anny", "export_default_markers", "main"]
 
 log = logging.getLogger(__name__)
 
@@ -184,14 +184,54 @@ def export_anny(out, topology: str = "notoes_collapse10pc", dtype: str = "float3
     return save_body_model(out, arrays)
 
 
+def export_default_markers(data_dir, out, layout: str = "CMU", model_path=None, iters: int = 200) -> Path:
+    """Transfer a marker layout of the SMPL/FAUST topology onto the bundled Anny body.
+
+    Fits the body (pose + phenotypes) to ``faust/tr_reg_000.ply`` (Y-up, rotated to Z-up) and
+    projects the layout's markers (``mocap/markers_smpl_topology.json``) onto the fitted surface.
+    Only the CMU layout is freely usable and may be bundled.
+
+    Parameters
+    ----------
+    data_dir : str or Path
+        The project data folder (``../shared/data``).
+    out : str or Path
+        Output ``.npz`` (see :meth:`shellfit.body.markers.MarkerSet.save`).
+    layout : str
+    model_path : str or Path or None
+        Default: the bundled model.
+    iters : int
+
+    Returns
+    -------
+    Path
+    """
+    from shellfit.body import BodyModel
+    from shellfit.body.markers import MarkerSet, transfer_to_model
+    from shellfit.mesh import load_mesh
+    data_dir = Path(data_dir)
+    model = BodyModel.default(dtype=torch.float64) if model_path is None else \
+        BodyModel.from_file(model_path, dtype=torch.float64)
+    v, f = load_mesh(data_dir / "faust" / "tr_reg_000.ply")
+    ms = MarkerSet.from_layout(data_dir / "mocap" / "markers_smpl_topology.json", layout, f)
+    y_to_z = np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]])
+    return transfer_to_model(ms, v, f, model, rotation=y_to_z, iters=iters).save(out)
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m data_tools.export_anny", description=__doc__.split("\n\n")[0])
     p.add_argument("--topology", default="notoes_collapse10pc", help="Anny topology (anny = full resolution)")
     p.add_argument("--out", required=True, help="output .npz")
+    p.add_argument("--markers-from", default=None, metavar="DATA",
+                   help="instead: transfer the CMU markers of DATA/mocap onto the bundled body, write to --out")
     p.add_argument("--dtype", default="float32", choices=["float32", "float64"])
     p.add_argument("--cache-dir", default=None, help="Anny cache folder (default: ANNY_CACHE_DIR)")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO)
+    if args.markers_from:
+        path = export_default_markers(args.markers_from, args.out)
+        log.info("wrote %s", path)
+        return 0
     path = export_anny(args.out, args.topology, args.dtype, args.cache_dir)
     log.info("wrote %s (%.1f MB)", path, path.stat().st_size / 1e6)
     return 0

@@ -87,10 +87,32 @@ def test_real_layouts_transfer_to_faust_low_and_default_body(datadir):
         low = ms.transfer(src_v, src_f, low_v, low_f, align="none", icp_iters=0)
         err = (low.positions(low_v, low_f) - ms.positions(src_v, src_f)).norm(dim=-1)
         assert err.max() < 0.05 and err.median() < 0.015   # decimated surface
-    # onto the default (Anny, Z-up) body: FAUST is Y-up
+    # onto the default (Anny, Z-up) body, posed by a rough fit: FAUST is Y-up
+    from shellfit.body.markers import transfer_to_model
     body = BodyModel.default(dtype=torch.float64)
-    bv = body().vertices[0]
     yz = np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]])
     ms = MarkerSet.from_layout(layout, "CMU", src_f)
-    on_body = ms.transfer(src_v, src_f, bv, body.faces, rotation=yz, icp_iters=20)
+    on_body = transfer_to_model(ms, src_v, src_f, body, rotation=yz, iters=120)
     assert len(on_body) == 42 and int(on_body.faces.max()) < body.faces.shape[0]
+    # the bundled CMU set matches a fresh transfer: same markers, hands on hands (not on the thighs)
+    bundled = MarkerSet.default_cmu(offset=0.0)
+    assert bundled.names == on_body.names
+    rest = body().vertices
+    d = (bundled.positions(rest, body.faces) - on_body.positions(rest, body.faces)).norm(dim=-1)
+    assert torch.median(d) < 0.03
+
+
+def test_default_cmu_markers_and_save_load(tmp_path):
+    body = BodyModel.default()
+    ms = MarkerSet.default_cmu()
+    assert len(ms) == 42 and float(ms.offsets[0]) == 0.0095
+    p = ms.positions(body().vertices, body.faces)
+    assert p.shape == (1, 42, 3) and torch.isfinite(p).all()
+    # finger markers sit at the ends of the arms (far from the body axis, Anny is Z-up with X lateral)
+    fin = [ms.index("LFIN"), ms.index("RFIN")]
+    assert (p[0, fin, 0].abs() > 0.35).all()
+    ms.save(tmp_path / "m.npz")
+    back = MarkerSet.load(tmp_path / "m.npz")
+    assert back.names == ms.names and torch.equal(back.faces, ms.faces)
+    with pytest.raises(FileNotFoundError):
+        MarkerSet.load(tmp_path / "none.npz")

@@ -27,7 +27,8 @@ import torch
 
 from shellfit.mesh.geometry import face_normals
 
-__all__ = ["MarkerSet", "LabelMatch", "load_marker_layout", "match_labels", "strip_label", "vertex_normals"]
+__all__ = ["MarkerSet", "LabelMatch", "load_marker_layout", "match_labels", "strip_label", "vertex_normals",
+           "fit_model_to_mesh", "transfer_to_model"]
 
 log = logging.getLogger(__name__)
 
@@ -230,6 +231,39 @@ class MarkerSet:
         return {n: {"face": int(f), "bary": [float(v) for v in b], "offset": float(o)}
                 for n, f, b, o in zip(self.names, self.faces, self.bary, self.offsets)}
 
+    def save(self, path) -> Path:
+        """Write to ``.npz`` (``names, faces, bary, offsets``), atomically."""
+        from shellfit.mesh.io import atomic_path
+        path = Path(path)
+        with atomic_path(path) as tmp:
+            with open(tmp, "wb") as fh:
+                np.savez(fh, names=np.asarray(self.names), faces=self.faces.numpy(), bary=self.bary.numpy(),
+                         offsets=self.offsets.numpy())
+        return path
+
+    @classmethod
+    def load(cls, path) -> "MarkerSet":
+        """Read a marker set written by :meth:`save`."""
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"marker set file not found: {path}")
+        with np.load(path, allow_pickle=False) as z:
+            missing = [k for k in ("names", "faces", "bary", "offsets") if k not in z.files]
+            if missing:
+                raise ValueError(f"{path}: missing key(s) {missing}")
+            return cls(tuple(str(n) for n in z["names"]), torch.as_tensor(z["faces"], dtype=torch.long),
+                       torch.as_tensor(z["bary"], dtype=torch.float64), torch.as_tensor(z["offsets"], dtype=torch.float64))
+
+    @classmethod
+    def default_cmu(cls, offset: float = 0.0095) -> "MarkerSet":
+        """The CMU layout (42 markers) on the bundled low-resolution Anny body
+        (:meth:`shellfit.body.BodyModel.default`), transferred from the SMPL/FAUST topology by
+        :func:`transfer_to_model` (``python -m data_tools.export_anny --markers-from DATA``);
+        offsets set to ``offset`` (14 mm markers)."""
+        path = Path(__file__).resolve().parent / "assets" / "markers_cmu_anny_lowres.npz"
+        ms = cls.load(path)
+        return cls(ms.names, ms.faces, ms.bary, torch.full((len(ms),), float(offset), dtype=torch.float64))
+
     @classmethod
     def from_dict(cls, d: dict) -> "MarkerSet":
         """Inverse of :meth:`to_dict`."""
@@ -237,6 +271,104 @@ class MarkerSet:
         return cls(names, torch.tensor([d[n]["face"] for n in names], dtype=torch.long),
                    torch.tensor([d[n]["bary"] for n in names], dtype=torch.float64).reshape(-1, 3),
                    torch.tensor([d[n].get("offset", 0.0) for n in names], dtype=torch.float64))
+
+
+def fit_model_to_mesh(model, verts, rotation=None, betas=None, iters: int = 200, num_samples: int = 2000,
+                      pose_prior: float = 1e-4, fit_shape: bool = True, seed: int = 0):
+    """Roughly fit a body model's pose (and shape) to a mesh of a body, by symmetric chamfer.
+
+    Used to bring the model into the pose of a marker layout's source mesh before
+    :meth:`MarkerSet.transfer`. Adam on the global rotation, translation, local rotations (axis-angle,
+    with an L2 prior) and, if ``fit_shape``, the betas (L2 prior); nearest neighbours between the
+    model vertices and ``num_samples`` vertices of the target.
+
+    Parameters
+    ----------
+    model : BodyModel
+    verts : (N, 3) array/tensor
+        Target vertices, in the model's frame after ``rotation``.
+    rotation : (3, 3) array or None
+        Rotation applied to ``verts`` first (e.g. Y-up to Z-up).
+    betas : (1, K) tensor or None
+        Initial shape; None: zeros, or for Anny models the phenotypes are fitted instead.
+    iters, num_samples : int
+    pose_prior : float
+    fit_shape : bool
+    seed : int
+
+    Returns
+    -------
+    vertices : (V, 3) float64 tensor
+        The fitted model mesh.
+    params : dict
+        ``betas, pose, transl`` (float64 tensors) and ``chamfer`` (final mean distance).
+    """
+    from shellfit.body.anny import is_anny_model, phenotype_to_betas
+    y = torch.as_tensor(np.asarray(verts), dtype=torch.float64)
+    if rotation is not None:
+        y = y @ torch.as_tensor(np.asarray(rotation), dtype=torch.float64).T
+    g = torch.Generator().manual_seed(seed)
+    if y.shape[0] > num_samples:
+        y = y[torch.randperm(y.shape[0], generator=g)[:num_samples]]
+    anny = is_anny_model(model) and betas is None
+    if betas is None:
+        betas = torch.zeros(1, model.num_betas, dtype=torch.float64)
+    b0 = betas.detach().to(torch.float64).reshape(1, -1)
+    # Anny: fit the 6 phenotypes (through a sigmoid, staying in [0, 1]); otherwise the betas
+    logit = torch.zeros(1, len(model.extras.get("anny_phenotype_labels", [])), dtype=torch.float64,
+                        requires_grad=fit_shape and anny)
+    db = torch.zeros_like(b0, requires_grad=fit_shape and not anny)
+
+    def shape():
+        return phenotype_to_betas(model, torch.sigmoid(logit)) if anny else b0 + db
+
+    pose = torch.zeros(1, model.num_joints, 3, dtype=torch.float64, requires_grad=True)
+    with torch.no_grad():
+        v0 = model(shape()).vertices[0]
+    transl = (y.mean(0) - v0.mean(0)).reshape(1, 3).clone().requires_grad_()
+    params = [pose, transl] + ([logit if anny else db] if fit_shape else [])
+    opt = torch.optim.Adam(params, lr=0.02)
+    for _ in range(iters):
+        opt.zero_grad()
+        v = model(shape(), pose, transl).vertices[0]
+        d = torch.cdist(v, y)                                 # (V, N)
+        chamfer = d.min(1).values.mean() + d.min(0).values.mean()
+        loss = chamfer + pose_prior * pose[:, 1:].square().sum() + 1e-2 * db.square().sum()
+        loss.backward()
+        opt.step()
+    b0, db = shape().detach(), torch.zeros_like(b0)
+    with torch.no_grad():
+        v = model(b0 + db, pose, transl).vertices[0]
+    return v, {"betas": (b0 + db).detach(), "pose": pose.detach(), "transl": transl.detach(),
+               "chamfer": float(chamfer.detach()) / 2}
+
+
+def transfer_to_model(markers: "MarkerSet", src_verts, src_faces, model, rotation=None, iters: int = 200,
+                      seed: int = 0) -> "MarkerSet":
+    """Carry markers from a body mesh to a body model's topology: fit the model to the mesh
+    (:func:`fit_model_to_mesh`), then project the markers onto the fitted surface.
+
+    Parameters
+    ----------
+    markers : MarkerSet
+        Markers on ``src_faces``.
+    src_verts, src_faces : arrays
+        The source body mesh (e.g. ``faust/tr_reg_000.ply`` for the SMPL-topology layouts).
+    model : BodyModel
+    rotation : (3, 3) array or None
+        Source-to-model frame rotation (FAUST is Y-up, Anny Z-up).
+    iters : int
+    seed : int
+
+    Returns
+    -------
+    MarkerSet on ``model.faces``
+    """
+    v, _ = fit_model_to_mesh(model, src_verts, rotation=rotation, iters=iters, seed=seed)
+    sv = torch.as_tensor(np.asarray(src_verts), dtype=torch.float64)
+    if rotation is not None:
+        sv = sv @ torch.as_tensor(np.asarray(rotation), dtype=torch.float64).T
+    return markers.transfer(sv, src_faces, v.detach(), model.faces, align="none", icp_iters=0)
 
 
 def load_marker_layout(path, layout: str) -> dict:

@@ -258,3 +258,41 @@ def test_default_model_offline():
     lo = m(phenotype_to_betas(m, height=0.0).float()).vertices[0, :, 2]
     hi = m(phenotype_to_betas(m, height=1.0).float()).vertices[0, :, 2]
     assert (hi.max() - hi.min()) > (lo.max() - lo.min()) + 0.05
+
+
+def test_sparse_and_dense_weight_inputs_agree():
+    a = tiny_arrays(k_sparse=2)
+    dense = BodyModel(**a, dtype=torch.float64)
+    idx = np.argsort(-a["weights"], 1)[:, :2]
+    w = np.take_along_axis(a["weights"], idx, 1)
+    sparse = BodyModel(**dict(a, weights=w, skin_indices=idx), dtype=torch.float64)
+    pose = 0.5 * torch.randn(3, 4, 3, dtype=torch.float64)
+    torch.testing.assert_close(sparse(None, pose).vertices, dense(None, pose).vertices)
+    assert dense.skin_indices.shape[1] == 2
+
+
+def test_phenotype_map_properties():
+    from shellfit.body import phenotype_to_betas
+    m = BodyModel.default(dtype=torch.float64)
+    # clamped outside [0, 1]; defaults are 0.5; dict and tensor inputs agree
+    lo = phenotype_to_betas(m, {"weight": -0.5})
+    torch.testing.assert_close(lo, phenotype_to_betas(m, {"weight": 0.0}))
+    t = torch.full((1, 6), 0.5, dtype=torch.float64)
+    t[0, 4] = 0.8
+    torch.testing.assert_close(phenotype_to_betas(m, t), phenotype_to_betas(m, height=0.8))
+    # piecewise multilinear: linear in one phenotype between two anchors (age anchors at 1/3 steps)
+    a0, a1, am = (phenotype_to_betas(m, age=x) for x in (1 / 3, 2 / 3, 0.5))
+    torch.testing.assert_close(am, 0.5 * (a0 + a1))
+    p = torch.rand(2, 6, dtype=torch.float64).mul(0.8).add(0.1).requires_grad_()
+    assert torch.autograd.gradcheck(lambda x: phenotype_to_betas(m, x)[:, :8], (p,))
+    with pytest.raises(ValueError, match="phenotypes"):
+        phenotype_to_betas(m, {"shoe_size": 0.3})
+
+
+def test_default_model_dqs_and_float32_forward():
+    m = BodyModel.default(skinning="dqs")
+    pose = 0.3 * torch.randn(2, 103, 3)
+    v = m(None, pose).vertices
+    assert v.dtype == torch.float32 and torch.isfinite(v).all()
+    lbs = BodyModel.default()(None, pose).vertices
+    assert 0 < (v - lbs).abs().max() < 0.1   # different blending, same skeleton

@@ -5,8 +5,8 @@ pyrender 0.1.45 always renders into a 4x multisampled framebuffer and reads back
 (converting depth to metric units on the CPU). On a software rasteriser (Mesa llvmpipe) the
 multisampling is the largest cost of a frame, and the depth read-back is wasted work for images.
 :func:`install` replaces those two steps on one ``pyrender.Renderer`` instance (not the class):
-``samples`` MSAA samples (0 = none, render straight into the read-back buffer) and colour-only
-read-back. :func:`use_lean_shader` makes the lit pass use ``viewer/shaders/viewer_mesh.*``
+a chosen number of MSAA samples per frame (0 = none: render straight into the read-back buffer)
+and colour-only read-back. :func:`use_lean_shader` makes the lit pass use ``viewer/shaders/viewer_mesh.*``
 (Lambert + Blinn-Phong for directional lights; pyrender's metallic-roughness shader, with a 4x4
 inverse per vertex, is several times slower on llvmpipe). Everything else of pyrender is untouched.
 """
@@ -39,47 +39,58 @@ def use_lean_shader(renderer) -> bool:
 
 
 def install(renderer, samples: int) -> None:
-    """Patch ``renderer`` (a ``pyrender.Renderer``) to use ``samples`` MSAA samples, colour only."""
+    """Patch ``renderer`` (a ``pyrender.Renderer``): MSAA with ``renderer._viewer_samples`` samples
+    (set before each render; 0 = none), colour-only read-back.
+
+    One single-sample buffer is read back; a multisampled buffer per sample count is made on first
+    use and kept until the viewport size changes.
+    """
     from OpenGL import GL as gl
 
-    def _storage(width, height, fmt):
-        rb = gl.glGenRenderbuffers(1)
-        gl.glBindRenderbuffer(gl.GL_RENDERBUFFER, rb)
-        if samples > 0:
-            gl.glRenderbufferStorageMultisample(gl.GL_RENDERBUFFER, samples, fmt, width, height)
-        else:
-            gl.glRenderbufferStorage(gl.GL_RENDERBUFFER, fmt, width, height)
-        return rb
+    renderer._viewer_samples = int(samples)
+    state = {"dims": None, "resolve": None, "ms": {}}  # resolve / ms[n]: (framebuffer, colour rb, depth rb)
 
-    def _framebuffer(cb, db):
+    def _make(w, h, n):
+        rbs = gl.glGenRenderbuffers(2)
+        for rb, fmt in zip(rbs, (gl.GL_RGBA8, gl.GL_DEPTH_COMPONENT24)):
+            gl.glBindRenderbuffer(gl.GL_RENDERBUFFER, rb)
+            if n > 0:
+                gl.glRenderbufferStorageMultisample(gl.GL_RENDERBUFFER, n, fmt, w, h)
+            else:
+                gl.glRenderbufferStorage(gl.GL_RENDERBUFFER, fmt, w, h)
         fb = gl.glGenFramebuffers(1)
         gl.glBindFramebuffer(gl.GL_DRAW_FRAMEBUFFER, fb)
-        gl.glFramebufferRenderbuffer(gl.GL_DRAW_FRAMEBUFFER, gl.GL_COLOR_ATTACHMENT0, gl.GL_RENDERBUFFER, cb)
-        gl.glFramebufferRenderbuffer(gl.GL_DRAW_FRAMEBUFFER, gl.GL_DEPTH_ATTACHMENT, gl.GL_RENDERBUFFER, db)
-        return fb
+        gl.glFramebufferRenderbuffer(gl.GL_DRAW_FRAMEBUFFER, gl.GL_COLOR_ATTACHMENT0, gl.GL_RENDERBUFFER, rbs[0])
+        gl.glFramebufferRenderbuffer(gl.GL_DRAW_FRAMEBUFFER, gl.GL_DEPTH_ATTACHMENT, gl.GL_RENDERBUFFER, rbs[1])
+        return fb, rbs[0], rbs[1]
+
+    def _free(t):
+        fb, cb, db = t
+        gl.glDeleteFramebuffers(1, [fb])
+        gl.glDeleteRenderbuffers(2, [cb, db])
+
+    def delete_main_framebuffer():
+        if state["resolve"] is not None:
+            _free(state["resolve"])
+        for t in state["ms"].values():
+            _free(t)
+        state.update(dims=None, resolve=None, ms={})
+        r = renderer
+        r._main_fb = r._main_fb_ms = r._main_cb = r._main_cb_ms = r._main_db = r._main_db_ms = None
+        r._main_fb_dims = (None, None)
 
     def configure_main_framebuffer():
         r = renderer
         dims = (r.viewport_width, r.viewport_height)
-        if r._main_fb is not None and tuple(r._main_fb_dims) != dims:
-            r._delete_main_framebuffer()
-        if r._main_fb is not None:
-            return
-        w, h = dims
-        cb = gl.glGenRenderbuffers(1)
-        gl.glBindRenderbuffer(gl.GL_RENDERBUFFER, cb)
-        gl.glRenderbufferStorage(gl.GL_RENDERBUFFER, gl.GL_RGBA8, w, h)
-        db = gl.glGenRenderbuffers(1)
-        gl.glBindRenderbuffer(gl.GL_RENDERBUFFER, db)
-        gl.glRenderbufferStorage(gl.GL_RENDERBUFFER, gl.GL_DEPTH_COMPONENT24, w, h)
-        r._main_cb, r._main_db, r._main_fb = cb, db, _framebuffer(cb, db)
-        if samples > 0:
-            cb_ms = _storage(w, h, gl.GL_RGBA8)
-            db_ms = _storage(w, h, gl.GL_DEPTH_COMPONENT24)
-            r._main_cb_ms, r._main_db_ms = cb_ms, db_ms
-            r._main_fb_ms = _framebuffer(cb_ms, db_ms)
-        else:  # draw straight into the single-sample buffer (deleting a name twice is harmless)
-            r._main_cb_ms, r._main_db_ms, r._main_fb_ms = cb, db, r._main_fb
+        if state["dims"] != dims:
+            delete_main_framebuffer()
+            state["resolve"] = _make(*dims, 0)
+            state["dims"] = dims
+        n = int(r._viewer_samples)
+        if n > 0 and n not in state["ms"]:
+            state["ms"][n] = _make(*dims, n)
+        r._main_fb, r._main_cb, r._main_db = state["resolve"]
+        r._main_fb_ms = state["ms"][n][0] if n > 0 else r._main_fb
         r._main_fb_dims = dims
 
     def read_main_framebuffer(scene, flags):
@@ -96,4 +107,5 @@ def install(renderer, samples: int) -> None:
         return color, None
 
     renderer._configure_main_framebuffer = configure_main_framebuffer
+    renderer._delete_main_framebuffer = delete_main_framebuffer
     renderer._read_main_framebuffer = read_main_framebuffer

@@ -46,8 +46,11 @@ class RenderSettings:
     colorbar_fraction : float
         Width of the colour bar strip as a fraction of the image width.
     msaa : int
-        Multisample anti-aliasing samples (0 = off). pyrender's own choice is 4; on a software
-        rasteriser each sample costs, see the viewer benchmark.
+        Multisample anti-aliasing samples (0 = off; pyrender's own choice is 4).
+    msaa_max_faces : int or None
+        Frames with more drawn triangles than this skip MSAA: on a software rasteriser (llvmpipe)
+        4x MSAA costs about 2 microseconds per triangle at 800x800 (a 40k-vertex mesh: ~230 ms
+        instead of ~90 ms per frame on 2 loaded cores, see the benchmark). ``None``: always MSAA.
     shader : {'lean', 'pbr'}
         Lit shading: the viewer's Lambert + Blinn-Phong shader (fast on llvmpipe) or pyrender's
         metallic-roughness shader.
@@ -63,6 +66,7 @@ class RenderSettings:
     ambient: float = 0.2
     colorbar_fraction: float = 0.16
     msaa: int = 4
+    msaa_max_faces: int | None = 40000
     shader: str = "lean"
 
 
@@ -160,6 +164,7 @@ class OffscreenRenderer:
                                                    roughnessFactor=float(s.roughness), doubleSided=ds)
             for ds in (False, True)}
         self._nodes: list = []
+        self._n_faces = 0
         self._closed_cache: dict = {}
 
     def _patch(self) -> None:
@@ -337,6 +342,7 @@ class OffscreenRenderer:
             prims.append(self._primitive(sv, sf, sn, rgba, shading, double_sided=False))
         for prim in prims:
             self._nodes.append(self._scene.add(self._pr.Mesh([prim])))
+        self._n_faces = int(sum(len(p.indices) for p in prims))
         return {"fit_points": fit_points, "range": rng}
 
     def colorbar_width(self, width: int, height: int, label: str | None = None) -> int:
@@ -368,6 +374,9 @@ class OffscreenRenderer:
         self._camera.zfar = float(camera.zfar)
         self._scene.set_pose(self._cam_node, camera.pose)
         self._resize(w, h)
+        limit = self.settings.msaa_max_faces
+        self._gl._renderer._viewer_samples = (
+            self.settings.msaa if limit is None or self._n_faces <= limit else 0)
         flags = self._pr.RenderFlags.FLAT if shading == "none" else self._pr.RenderFlags.NONE
         color, _ = self._gl.render(self._scene, flags=flags)  # depth is not read back (_patches)
         return np.ascontiguousarray(color[..., :3])

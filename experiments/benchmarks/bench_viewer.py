@@ -8,7 +8,8 @@ For each size a fresh Python process measures
 - ``anim``: median ms per frame when the vertices change every frame (upload + normals + draw);
 - ``1 s anim``: rendering 30 frames of a deforming mesh plus writing them as GIF (and MP4 if
   imageio-ffmpeg is installed), seconds.
-The same steady-state figure is also measured with MSAA off and with pyrender's own PBR shader,
+The same steady-state figure is also measured with MSAA off, with 4x MSAA forced on (the default
+skips MSAA above 40k triangles) and with pyrender's own PBR shader (4x MSAA, as pyrender does),
 to show what the viewer's defaults buy.
 
 Anchor (issue 7): reference 45-110 ms steady per frame, 0.1-0.6 s first frame; target steady
@@ -96,7 +97,8 @@ def child(n_verts: int, repeats: int) -> dict:
         except ImportError:
             out["mp4_1s_s"] = None
     for name, settings in (("steady_msaa0_ms", viewer.RenderSettings(msaa=0)),
-                           ("steady_pbr_ms", viewer.RenderSettings(shader="pbr"))):
+                           ("steady_msaa4_ms", viewer.RenderSettings(msaa=4, msaa_max_faces=None)),
+                           ("steady_pbr_ms", viewer.RenderSettings(shader="pbr", msaa_max_faces=None))):
         with viewer.OffscreenRenderer(800, settings) as other:
             out[name] = steady(other)
     r.close()
@@ -125,7 +127,7 @@ def main() -> int:
     print(f"viewer benchmark, 800x800, platform {gl_platform()}, load average {load:.1f} at start "
           f"(shared machine: medians, noisy)")
     hdr = (f"{'verts':>6} {'faces':>6} {'import s':>8} {'first s':>8} {'steady ms':>9} {'anim ms':>8} "
-           f"{'cpu ms':>7} {'1s render s':>11} {'gif s':>6} {'mp4 s':>6} {'msaa0 ms':>8} {'pbr ms':>7} {'anchor':>12} {'ratio':>6}")
+           f"{'cpu ms':>7} {'1s render s':>11} {'gif s':>6} {'mp4 s':>6} {'msaa0 ms':>8} {'msaa4 ms':>8} {'pbr ms':>7} {'anchor':>12} {'ratio':>6}")
     print(hdr)
     for r in rows:
         anchor = f"<={TARGET_STEADY_MS_40K:.0f} ms" if r["verts"] == 40962 else f"{REF_STEADY_MS[0]:.0f}-{REF_STEADY_MS[1]:.0f} ms"
@@ -133,7 +135,7 @@ def main() -> int:
         mp4 = f"{r['mp4_1s_s']:6.2f}" if r["mp4_1s_s"] is not None else f"{'-':>6}"
         print(f"{r['verts']:>6} {r['faces']:>6} {r['import_s']:8.2f} {r['first_s']:8.2f} {r['steady_ms']:9.1f} "
               f"{r['anim_ms']:8.1f} {r['steady_cpu_ms']:7.1f} {r['render_1s_s']:11.2f} {r['gif_1s_s']:6.2f} {mp4} "
-              f"{r['steady_msaa0_ms']:8.1f} {r['steady_pbr_ms']:7.1f} {anchor:>12} {ratio:6.2f}")
+              f"{r['steady_msaa0_ms']:8.1f} {r['steady_msaa4_ms']:8.1f} {r['steady_pbr_ms']:7.1f} {anchor:>12} {ratio:6.2f}")
     print(f"first-frame anchor {REF_FIRST_S[0]}-{REF_FIRST_S[1]} s; ratio = steady / anchor upper bound "
           f"(target at 40k)")
     if args.json:

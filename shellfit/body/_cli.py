@@ -1,7 +1,6 @@
 """``shellfit body info|sample`` and ``shellfit c3d info``."""
 from __future__ import annotations
 
-import argparse
 from pathlib import Path
 
 __all__ = ["register"]

@@ -6,7 +6,7 @@
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -358,8 +358,9 @@ class BodyModel(torch.nn.Module):
         """
         ref = self._ref(betas, pose, global_orient, transl)
         if rest is None:
-            rest = self.rest_shape(betas if betas is not None else None) if betas is not None else \
-                self.rest_shape(torch.zeros(1, self.num_betas, dtype=ref.dtype, device=ref.device))
+            if betas is None:
+                betas = torch.zeros(1, self.num_betas, dtype=ref.dtype, device=ref.device)
+            rest = self.rest_shape(betas)
         R = self._parse_pose(pose, global_orient, pose_repr, rest.vertices)
         B = max(R.shape[0], rest.vertices.shape[0])
         if rest.vertices.shape[0] not in (1, B) or R.shape[0] not in (1, B):

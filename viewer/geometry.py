@@ -3,7 +3,8 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["validate_mesh_arrays", "validate_points", "vertex_normals", "spheres", "tubes"]
+__all__ = ["validate_mesh_arrays", "validate_points", "vertex_normals", "vertex_face_incidence",
+           "face_normals_unnormalised", "spheres", "tubes"]
 
 
 def _to_numpy(x, name: str) -> np.ndarray:
@@ -59,27 +60,48 @@ def validate_mesh_arrays(verts, faces) -> tuple[np.ndarray, np.ndarray]:
     return v, f
 
 
-def vertex_normals(verts: np.ndarray, faces: np.ndarray) -> np.ndarray:
+def face_normals_unnormalised(verts: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """``(v1 - v0) x (v2 - v0)`` per face, ``(F, 3)``: twice the area times the unit normal."""
+    v0, v1, v2 = verts[faces[:, 0]], verts[faces[:, 1]], verts[faces[:, 2]]
+    a, b = v1 - v0, v2 - v0
+    return np.stack([a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1],
+                     a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2],
+                     a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]], axis=1)
+
+
+def vertex_face_incidence(faces: np.ndarray, n_verts: int):
+    """Sparse ``(V, F)`` matrix with a 1 where vertex ``i`` is a corner of face ``j``."""
+    import scipy.sparse as sp
+    n_faces = len(faces)
+    rows = faces.reshape(-1)
+    cols = np.repeat(np.arange(n_faces), 3)
+    return sp.csr_matrix((np.ones(len(rows), dtype=np.float32), (rows, cols)), shape=(n_verts, n_faces))
+
+
+def vertex_normals(verts: np.ndarray, faces: np.ndarray, incidence=None) -> np.ndarray:
     """Area-weighted unit vertex normals (smooth shading).
 
     Parameters
     ----------
     verts : (V, 3) float ndarray
     faces : (F, 3) int ndarray
+    incidence : (V, F) sparse matrix, optional
+        :func:`vertex_face_incidence` of ``faces``, to reuse across frames of one topology.
 
     Returns
     -------
     (V, 3) float32 ndarray; isolated vertices get ``(0, 0, 1)``.
     """
-    v = verts.astype(np.float64)
-    tri = v[faces]  # (F, 3, 3)
-    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])  # (F, 3), |fn| = 2 area
-    idx = faces.reshape(-1)
-    n = np.stack([np.bincount(idx, weights=np.repeat(fn[:, k], 3), minlength=len(v))
-                  for k in range(3)], axis=1)  # (V, 3)
+    fn = face_normals_unnormalised(np.asarray(verts, dtype=np.float32), faces)  # (F, 3)
+    if incidence is None:
+        incidence = vertex_face_incidence(faces, len(verts))
+    n = np.asarray(incidence @ fn, dtype=np.float32)  # (V, 3) sum over incident faces
     norm = np.linalg.norm(n, axis=1, keepdims=True)
-    out = np.where(norm > 0, n / np.where(norm > 0, norm, 1.0), np.array([0.0, 0.0, 1.0]))
-    return out.astype(np.float32)
+    ok = norm[:, 0] > 0
+    out = np.zeros_like(n)
+    out[:, 2] = 1.0
+    out[ok] = n[ok] / norm[ok]
+    return out
 
 
 def _icosphere(subdivisions: int = 1) -> tuple[np.ndarray, np.ndarray]:

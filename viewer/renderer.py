@@ -15,7 +15,8 @@ import numpy as np
 from ._backend import GL_INSTALL_HINT, gl_platform, import_pyrender
 from .camera import Camera, fit_camera
 from .colors import DEFAULT_COLOR, colorbar_width, draw_colorbar, scalar_colors, to_float_rgba
-from .geometry import spheres, tubes, validate_mesh_arrays, validate_points, vertex_normals
+from .geometry import (spheres, tubes, validate_mesh_arrays, validate_points, vertex_face_incidence,
+                       vertex_normals)
 
 __all__ = ["OffscreenRenderer", "RenderSettings", "validate_size"]
 
@@ -165,7 +166,7 @@ class OffscreenRenderer:
             for ds in (False, True)}
         self._nodes: list = []
         self._n_faces = 0
-        self._closed_cache: dict = {}
+        self._topology_cache: dict = {}
 
     def _patch(self) -> None:
         from . import _patches
@@ -210,16 +211,24 @@ class OffscreenRenderer:
         self.close()
 
     # ------------------------------------------------------------------ geometry
-    def _is_closed(self, faces: np.ndarray, n_verts: int) -> bool:
-        """Whether every edge has exactly two faces (cached per face array), so back faces can be culled."""
+    def _topology(self, faces: np.ndarray, verts: np.ndarray) -> dict:
+        """Per-topology facts, cached on the face array's content: closedness (every edge in exactly
+        two faces, so back faces can be culled), outward winding (decided once, on the first
+        vertices seen) and the vertex-face incidence used for vertex normals."""
+        n_verts = len(verts)
         key = (n_verts, faces.shape, hash(faces.tobytes()))
-        if key not in self._closed_cache:
+        topo = self._topology_cache.get(key)
+        if topo is None:
             e = np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)  # (3F, 2)
             _, counts = np.unique(e[:, 0] * np.int64(n_verts) + e[:, 1], return_counts=True)
-            if len(self._closed_cache) > 32:
-                self._closed_cache.clear()
-            self._closed_cache[key] = bool(len(faces)) and bool(np.all(counts == 2))
-        return self._closed_cache[key]
+            closed = bool(len(faces)) and bool(np.all(counts == 2))
+            flip = closed and _signed_volume(verts, faces) < 0  # inward winding: flip to cull right
+            f = faces[:, ::-1].copy() if flip else faces
+            topo = {"closed": closed, "faces": f, "incidence": vertex_face_incidence(f, n_verts)}
+            if len(self._topology_cache) > 16:
+                self._topology_cache.clear()
+            self._topology_cache[key] = topo
+        return topo
 
     def _primitive(self, verts, faces, normals, rgba, shading: str, double_sided: bool = True):
         pr = self._pr
@@ -290,11 +299,10 @@ class OffscreenRenderer:
             else:
                 rgba = to_float_rgba(DEFAULT_COLOR if colors is None else colors, len(v), "colors")
             if len(f):
-                closed = self._is_closed(f, len(v))
-                if closed and _signed_volume(v, f) < 0:  # inward-facing closed surface: flip to cull right
-                    f = f[:, ::-1]
-                prims.append(self._primitive(v, f, vertex_normals(v, f), rgba, shading,
-                                             double_sided=not closed))
+                topo = self._topology(f, v)
+                f = topo["faces"]
+                prims.append(self._primitive(v, f, vertex_normals(v, f, topo["incidence"]), rgba, shading,
+                                             double_sided=not topo["closed"]))
             fit.append(v)
         elif verts is not None:  # a point cloud given as verts without faces
             points = verts if points is None else np.concatenate([validate_points(verts, "verts"),

@@ -96,8 +96,11 @@ class SparseSPDSolver:
             import cholespy
 
             coo = A.tocoo()
-            self._f = cholespy.CholeskySolverD(self.n, coo.row.astype(np.int32), coo.col.astype(np.int32),
-                                               coo.data, cholespy.MatrixType.COO)
+            try:
+                self._f = cholespy.CholeskySolverD(self.n, coo.row.astype(np.int32), coo.col.astype(np.int32),
+                                                   coo.data, cholespy.MatrixType.COO)
+            except ValueError as exc:  # cholespy reports "Matrix is not positive definite!"
+                raise NotPositiveDefiniteError(f"cholespy: {exc}") from exc
             probe = self.solve(np.ones(self.n))
             if not np.all(np.isfinite(probe)):
                 raise NotPositiveDefiniteError("cholespy: factorisation produced non-finite values")

@@ -106,7 +106,7 @@ class BlockPattern:
                 self._torch_index[key] = (torch.as_tensor(self.indptr.astype(np.int64), device=key),
                                           torch.as_tensor(self.indices.astype(np.int64), device=key))
             crow, col = self._torch_index[key]
-            return torch.sparse_csr_tensor(crow, col, vals, size=(n, n))
+            return torch.sparse_csr_tensor(crow, col, vals, size=(n, n), check_invariants=False)
         if layout != "scipy":
             raise ValueError(f"layout: expected 'scipy' or 'torch', got {layout!r}")
         m = sp.csr_matrix((n, n), dtype=np.float64)

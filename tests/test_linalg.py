@@ -1,0 +1,71 @@
+import numpy as np
+import pytest
+import scipy.sparse as sp
+import torch
+
+from shellfit.linalg import KKTSolver, NotPositiveDefiniteError, SparseSPDSolver, available_backends, solve_spd
+from shellfit.mesh import icosphere, rigid_constraints, rigid_pivots, vertex_areas
+from shellfit.shell import DiscreteShell
+
+BACKENDS = available_backends()
+
+
+def laplacian_spd(n=60, seed=0):
+    rng = np.random.default_rng(seed)
+    A = sp.random(n, n, density=0.08, random_state=seed)
+    A = A + A.T
+    return (sp.diags(np.abs(A).sum(1).A1 + 1.0) - A).tocsr(), rng.standard_normal(n)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_spd_solve_matches_dense(backend):
+    A, b = laplacian_spd()
+    x = SparseSPDSolver(A, backend).solve(b)
+    np.testing.assert_allclose(x, np.linalg.solve(A.toarray(), b), rtol=1e-10, atol=1e-12)
+    B = np.stack([b, 2 * b + 1], 1)
+    np.testing.assert_allclose(SparseSPDSolver(A, backend).solve(B), np.linalg.solve(A.toarray(), B), rtol=1e-10)
+    assert solve_spd(A, b, backend).shape == b.shape
+
+
+@pytest.mark.parametrize("backend", [b for b in BACKENDS if b != "scipy"])
+def test_indefinite_matrix_is_reported(backend):
+    A, _ = laplacian_spd()
+    A = A - sp.diags(np.full(A.shape[0], 100.0))
+    with pytest.raises(NotPositiveDefiniteError):
+        SparseSPDSolver(A, backend)
+
+
+def test_backend_validation():
+    A, _ = laplacian_spd()
+    with pytest.raises(ValueError, match="backend"):
+        SparseSPDSolver(A, "nonsense")
+    with pytest.raises(ValueError, match="square"):
+        SparseSPDSolver(sp.random(3, 4), "scipy")
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_kkt_rigid_system_matches_dense(backend):
+    v, f = icosphere(1)
+    ref = v * torch.tensor([1.0, 0.8, 0.6], dtype=torch.float64)
+    H = DiscreteShell(f, eta=0.05).hessian_deformed(ref, ref)  # PSD, six rigid null directions
+    C = rigid_constraints(ref, vertex_areas(ref, f))
+    piv = rigid_pivots(ref)
+    rng = np.random.default_rng(1)
+    g, r = rng.standard_normal(H.shape[0]), rng.standard_normal(6)
+    x, lam = KKTSolver(H, C, piv, backend).solve(g, r)
+    n = H.shape[0]
+    K = np.block([[H.toarray(), C.toarray().T], [C.toarray(), np.zeros((6, 6))]])
+    sol = np.linalg.solve(K, np.concatenate([g, r]))
+    np.testing.assert_allclose(x, sol[:n], rtol=1e-8, atol=1e-9)
+    np.testing.assert_allclose(lam, sol[n:], rtol=1e-7, atol=1e-8)
+    np.testing.assert_allclose(C @ x, r, atol=1e-10)
+
+
+def test_kkt_bad_pivots():
+    A, _ = laplacian_spd()
+    C = np.zeros((1, A.shape[0]))
+    C[0, 0] = 1.0
+    with pytest.raises(ValueError, match="singular"):
+        KKTSolver(A, C, [1])
+    with pytest.raises(ValueError, match="pivots"):
+        KKTSolver(A, C, [0, 1])

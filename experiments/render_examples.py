@@ -2,6 +2,8 @@
 
 Writes into ``--out`` (default ``experiments/figures``):
 - ``faust_poses_strip.png``: the 10 FAUST ``low_reg`` poses of one subject as a film strip (Y-up);
+- ``faust_pca_modes.png``: a Euclidean PCA of those poses (numpy SVD, for the layout only):
+  rows = modes, columns = -2 sigma .. +2 sigma;
 - ``cactus_poses_grid.png``: the 10 cactus poses in a 2 x 5 grid with one shared camera (Z-up);
 - ``face_smile_displacement.png``: the smile expression coloured by per-vertex displacement from
   the neutral face (millimetres, same vertex order), with a colour bar;
@@ -57,6 +59,19 @@ def main(argv=None) -> int:
                                 cell_size=(150, 260), up="y", view="front", elevation=5)
     viewer.save_image(out / "faust_poses_strip.png", strip)
     rep.add_image(out / "faust_poses_strip.png", "FAUST low_reg: 10 poses of one subject (502 vertices)")
+    # principal variations as a grid: rows = modes, columns = -2 sigma .. +2 sigma. A plain Euclidean
+    # PCA (numpy SVD of the 10 poses) only to show the layout; the shell-based models are in shellfit.stats
+    x = np.stack([v.reshape(-1) for v, _ in faust])  # (10, 3V)
+    mean = x.mean(axis=0)
+    _, sing, vt = np.linalg.svd(x - mean, full_matrices=False)
+    sigma = sing / np.sqrt(len(x) - 1)
+    steps = [-2, -1, 0, 1, 2]
+    modes = [((mean + k * sigma[m] * vt[m]).reshape(-1, 3), faces) for m in range(2) for k in steps]
+    grid = viewer.render_grid(modes, cols=5, labels=[f"{k:+d}σ" if k else "mean" for k in steps] * 2,
+                              row_labels=["mode 1", "mode 2"], cell_size=(150, 240), up="y")
+    viewer.save_image(out / "faust_pca_modes.png", grid)
+    rep.add_image(out / "faust_pca_modes.png", "Euclidean PCA of the 10 FAUST poses: rows = modes, "
+                                               "columns = -2σ .. +2σ")
     frames = viewer.render_sequence([v for v, _ in faust], faces, size=(200, 300), up="y", view="front")
     viewer.animate(frames, out / "faust_poses.gif", fps=3)
     metrics["faust low_reg vertices"] = int(len(faust[0][0]))

@@ -419,11 +419,11 @@ def test_render_examples_on_real_data(datadir, tmp_path):
         pytest.skip(f"no offscreen GL platform: {exc}")
     assert render_examples.main(["--data", str(datadir), "--out", str(tmp_path)]) == 0
     from PIL import Image
-    for name in ["faust_poses_strip", "cactus_poses_grid", "face_smile_displacement", "faust_markers",
+    for name in ["faust_poses_strip", "faust_pca_modes", "cactus_poses_grid", "face_smile_displacement", "faust_markers",
                  "faust_turntable"]:
         img = np.asarray(Image.open(tmp_path / f"{name}.png"))
         assert img.std() > 10 and np.any(img < 200)
-    assert (tmp_path / "report.html").read_text().count("<img") == 6
+    assert (tmp_path / "report.html").read_text().count("<img") == 7
 
 
 def test_no_gl_platform_error_names_packages(monkeypatch):

@@ -109,12 +109,25 @@ def scalar_colors(values, cmap="viridis", vmin=None, vmax=None, symmetric: bool 
     return rgba, (lo, hi)
 
 
+_FONTS: dict = {}
+
+
 def _font(size_px: int):
+    """DejaVu Sans from matplotlib's data (has Greek letters such as sigma), else Pillow's default."""
+    if size_px in _FONTS:
+        return _FONTS[size_px]
     from PIL import ImageFont
+    font = None
     try:
-        return ImageFont.load_default(size=size_px)
-    except TypeError:  # Pillow < 10.1: fixed bitmap font
-        return ImageFont.load_default()
+        from matplotlib import font_manager
+        font = ImageFont.truetype(font_manager.findfont("DejaVu Sans", fallback_to_default=True), size_px)
+    except (ImportError, OSError, ValueError):
+        try:
+            font = ImageFont.load_default(size=size_px)
+        except TypeError:  # Pillow < 10.1: fixed bitmap font
+            font = ImageFont.load_default()
+    _FONTS[size_px] = font
+    return font
 
 
 def draw_text(img: np.ndarray, text: str, xy, size_px: int = 16, color=(0, 0, 0),

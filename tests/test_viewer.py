@@ -17,6 +17,14 @@ from viewer.camera import fit_camera, view_direction
 from viewer.geometry import _icosphere, spheres, tubes, validate_mesh_arrays, vertex_normals
 
 RED = (1.0, 0.0, 0.0)
+NO_GL = ("no offscreen OpenGL platform", "could not create an offscreen GL context")
+
+
+def _skip_if_no_gl(exc: RuntimeError):
+    """Skip only when no GL platform can be created; any other RuntimeError is a failure."""
+    if any(s in str(exc) for s in NO_GL):
+        pytest.skip(f"no offscreen GL platform: {exc}")
+    raise exc
 
 
 @pytest.fixture(scope="module")
@@ -24,9 +32,7 @@ def renderer():
     try:
         r = viewer.OffscreenRenderer(200)
     except RuntimeError as exc:
-        if "offscreen" in str(exc) and ("apt-get" in str(exc) or "GL" in str(exc)):
-            pytest.skip(f"no offscreen GL platform: {exc}")
-        raise
+        _skip_if_no_gl(exc)
     yield r
     r.close()
 
@@ -376,7 +382,7 @@ def test_odd_sizes_and_settings(sphere):
     try:
         r = viewer.OffscreenRenderer((101, 67), viewer.RenderSettings(msaa=0, shader="pbr"))
     except RuntimeError as exc:
-        pytest.skip(f"no offscreen GL platform: {exc}")
+        _skip_if_no_gl(exc)
     try:
         img = r.render(v, f, colors=RED, shading="none")
         assert img.shape == (67, 101, 3)
@@ -416,7 +422,7 @@ def test_render_examples_on_real_data(datadir, tmp_path):
     try:
         viewer.default_renderer()
     except RuntimeError as exc:
-        pytest.skip(f"no offscreen GL platform: {exc}")
+        _skip_if_no_gl(exc)
     assert render_examples.main(["--data", str(datadir), "--out", str(tmp_path)]) == 0
     from PIL import Image
     for name in ["faust_poses_strip", "faust_pca_modes", "cactus_poses_grid", "face_smile_displacement", "faust_markers",

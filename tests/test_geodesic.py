@@ -1,0 +1,171 @@
+import numpy as np
+import pytest
+import torch
+
+from shellfit.geodesic import (
+    NewtonSettings,
+    elastic_average,
+    elastic_average_diff,
+    exp_step,
+    exponential,
+    geodesic,
+    geodesic_mean,
+    log_map,
+    path_network,
+    reflect,
+)
+from shellfit.mesh import apply_rigid, bend_cylinder, cylinder, edge_lengths, procrustes
+from shellfit.shell import DiscreteShell
+
+from .test_mesh import random_rotation
+
+
+@pytest.fixture(scope="module")
+def tube():
+    v, f = cylinder(8, 6, radius=0.3, length=1.5)
+    return v, f, DiscreteShell(f, eta=1e-2)
+
+
+def rigid_dist(x, y):
+    R, t, _ = procrustes(x, y)
+    return float((apply_rigid(x, R, t) - y).abs().max())
+
+
+def test_geodesic_to_itself_is_constant(tube):
+    v, f, sh = tube
+    g = geodesic(sh, v, v, 3)
+    assert g.converged and g.energy < 1e-13
+    assert (g.path - v).abs().max() < 1e-12
+
+
+def test_geodesic_converges_quadratically_and_monotonically(tube):
+    v, f, sh = tube
+    b = bend_cylinder(v, 1.2)
+    g = geodesic(sh, v, b, 4)
+    assert g.converged and g.grad_norm <= 1e-8
+    energies = [h[0] for h in g.history]
+    assert all(e1 <= e0 + 1e-15 for e0, e1 in zip(energies, energies[1:]))
+    gn = [h[1] for h in g.history if h[1] > 1e-12]
+    # quadratic convergence: the last reductions are much faster than linear
+    assert len(gn) >= 3 and gn[-1] < gn[-2] ** 1.5
+    # the inner shapes satisfy the Euler-Lagrange equations (zero gradient of the path energy)
+    _, grad = path_network(sh, v, b, 4).energy_grad(g.path[1:-1])
+    assert float(grad.norm()) < 1e-8
+    gh = geodesic(sh, v, b, 4, init="hierarchical")
+    assert gh.energy == pytest.approx(g.energy, rel=1e-9)
+
+
+def test_geodesic_of_rigidly_moved_copy_is_rigid(tube):
+    v, f, sh = tube
+    R, t = random_rotation(2), torch.tensor([0.4, 0.1, -0.3], dtype=torch.float64)
+    b = apply_rigid(v, R, t)
+    g = geodesic(sh, v, b, 3)
+    assert g.energy < 1e-13
+    for s in g.path:
+        assert rigid_dist(s, v) < 1e-8
+
+
+def test_exp_reproduces_geodesic_and_log_inverse(tube):
+    v, f, sh = tube
+    b = bend_cylinder(v, 1.0)
+    g = geodesic(sh, v, b, 4)
+    st = exp_step(sh, g.path[0], g.path[1])
+    assert st.converged and rigid_dist(st.x, g.path[2]) < 1e-8
+    bk = exp_step(sh, g.path[2], g.path[1], direction="backward")
+    assert bk.converged and rigid_dist(bk.x, g.path[0]) < 1e-8
+    vlog = log_map(sh, v, b, 4)
+    assert torch.allclose(vlog, 4 * (g.path[1] - v), atol=1e-10)
+    path = exponential(sh, v, vlog, 4)
+    for k in range(5):
+        assert rigid_dist(path[k], g.path[k]) < 1e-7
+
+
+def test_reflection(tube):
+    v, f, sh = tube
+    b = bend_cylinder(v, 0.6)
+    mid = geodesic(sh, v, b, 2).path[1]
+    r = reflect(sh, mid, b)
+    assert rigid_dist(r, v) < 1e-8  # reflecting the end through the midpoint gives the start
+    fw = exp_step(sh, r, mid)  # and shooting forward from (r, mid) returns the shape
+    assert rigid_dist(fw.x, b) < 1e-8
+    rr = reflect(sh, mid, r)  # twice: identity up to the asymmetry of W (third order)
+    assert rigid_dist(rr, b) < 1e-3
+
+
+def test_elastic_average_identical_shapes_and_weights(tube):
+    v, f, sh = tube
+    ea = elastic_average(sh, torch.stack([v, v, v]))
+    assert ea.converged and (ea.x - v).abs().max() < 1e-12
+    b = bend_cylinder(v, 0.8)
+    one = elastic_average(sh, torch.stack([v, b]), weights=[0.0, 1.0])
+    assert rigid_dist(one.x, b) < 1e-7
+    with pytest.raises(ValueError, match="weights"):
+        elastic_average(sh, torch.stack([v, b]), weights=[-1.0, 1.0])
+    with pytest.raises(ValueError, match="shapes"):
+        elastic_average(sh, v)
+
+
+def test_mean_invariant_to_rigid_motion_of_inputs(tube):
+    v, f, sh = tube
+    shapes = torch.stack([v, bend_cylinder(v, 0.8), bend_cylinder(v, -0.5)])
+    m1 = geodesic_mean(sh, shapes, 2)
+    moved = shapes.clone()
+    moved[1] = apply_rigid(moved[1], random_rotation(7), torch.tensor([1.0, 2.0, 3.0], dtype=torch.float64))
+    m2 = geodesic_mean(sh, moved, 2)
+    assert m1.converged and m2.converged
+    assert m2.energy == pytest.approx(m1.energy, rel=1e-8)
+    assert rigid_dist(m2.mean, m1.mean) < 1e-7
+    a1 = elastic_average(sh, shapes)
+    a2 = elastic_average(sh, moved, init=a1.x)
+    assert a2.energy == pytest.approx(a1.energy, rel=1e-9)
+
+
+def test_implicit_gradients_of_elastic_average(tube):
+    v, f, sh = tube
+    shapes = torch.stack([v, bend_cylinder(v, 0.8), bend_cylinder(v, -0.5)])
+    tight = NewtonSettings(tol=1e-12)
+    edges = sh.topology.edges
+
+    def loss(x):  # rigid-invariant: independent of the gauge of the average
+        return (edge_lengths(x, edges) ** 2).sum()
+
+    w = torch.tensor([1.0, 0.7, 0.4], dtype=torch.float64, requires_grad=True)
+    s = shapes.clone().requires_grad_(True)
+    L = loss(elastic_average_diff(sh, s, w, settings=tight))
+    gs, gw = torch.autograd.grad(L, (s, w))
+    x0 = elastic_average(sh, shapes, w.detach(), settings=tight).x  # warm start: same local branch
+    h = 1e-5
+    for i in range(3):
+        dw = torch.zeros(3, dtype=torch.float64)
+        dw[i] = h
+        lp = loss(elastic_average(sh, shapes, (w + dw).detach(), init=x0, settings=tight).x)
+        lm = loss(elastic_average(sh, shapes, (w - dw).detach(), init=x0, settings=tight).x)
+        assert float(gw[i]) == pytest.approx(float(lp - lm) / (2 * h), rel=1e-5, abs=1e-9)
+    d = torch.randn_like(shapes)
+    lp = loss(elastic_average(sh, shapes + h * d, w.detach(), init=x0, settings=tight).x)
+    lm = loss(elastic_average(sh, shapes - h * d, w.detach(), init=x0, settings=tight).x)
+    assert float((gs * d).sum()) == pytest.approx(float(lp - lm) / (2 * h), rel=1e-5, abs=1e-9)
+
+
+def test_convergence_in_K():
+    """The symmetrised path energy of the discrete geodesics converges at second order in K;
+    the plain path energy at first order (W is not symmetric: W[a, b] - W[b, a] = O(|b - a|^3))."""
+    v, f = cylinder(8, 9, radius=0.2, length=2.0)
+    sh = DiscreteShell(f, eta=1e-2)
+    b = bend_cylinder(v, 1.0)
+    E, S = {}, {}
+    for K in (2, 4, 8):
+        p = geodesic(sh, v, b, K, init="hierarchical").path
+        E[K] = float(K * sh(p[:-1], p[1:]).sum())
+        S[K] = float(K * 0.5 * (sh(p[:-1], p[1:]).sum() + sh(p[1:], p[:-1]).sum()))
+    assert 3.8 < (S[2] - S[4]) / (S[4] - S[8]) < 4.2
+    assert 1.3 < (E[2] - E[4]) / (E[4] - E[8]) < 2.2
+    assert E[2] < E[4] < E[8]
+
+
+def test_fixed_vertex_mode_gives_same_energy(tube):
+    v, f, sh = tube
+    b = bend_cylinder(v, 1.0)
+    g1 = geodesic(sh, v, b, 3)
+    g2 = geodesic(sh, v, b, 3, settings=NewtonSettings(constraint="fixed"))
+    assert g2.converged and g2.energy == pytest.approx(g1.energy, rel=1e-10)

@@ -65,13 +65,11 @@ def main(argv=None) -> int:
     mean = x.mean(axis=0)
     _, sing, vt = np.linalg.svd(x - mean, full_matrices=False)
     sigma = sing / np.sqrt(len(x) - 1)
-    steps = [-2, -1, 0, 1, 2]
-    modes = [((mean + k * sigma[m] * vt[m]).reshape(-1, 3), faces) for m in range(2) for k in steps]
-    grid = viewer.render_grid(modes, cols=5, labels=[f"{k:+d}σ" if k else "mean" for k in steps] * 2,
-                              row_labels=["mode 1", "mode 2"], cell_size=(150, 240), up="y")
+    grid = viewer.render_modes(mean.reshape(-1, 3), vt[:2].reshape(2, -1, 3), faces, stdevs=sigma[:2],
+                               cell_size=(150, 240), up="y")
     viewer.save_image(out / "faust_pca_modes.png", grid)
     rep.add_image(out / "faust_pca_modes.png", "Euclidean PCA of the 10 FAUST poses: rows = modes, "
-                                               "columns = -2σ .. +2σ")
+                                               "columns = -2\u03c3 .. +2\u03c3")
     frames = viewer.render_sequence([v for v, _ in faust], faces, size=(200, 300), up="y", view="front")
     viewer.animate(frames, out / "faust_poses.gif", fps=3)
     metrics["faust low_reg vertices"] = int(len(faust[0][0]))

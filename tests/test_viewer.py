@@ -461,3 +461,18 @@ def test_faceted_shading_differs_from_smooth(renderer):
     assert np.abs(smooth - faceted).max() > 20
     fg_s, fg_f = np.any(smooth < 250, -1), np.any(faceted < 250, -1)
     assert (fg_s ^ fg_f).mean() < 0.01  # same silhouette
+
+
+def test_render_modes_grid_layout(renderer, sphere):
+    v, f = sphere
+    modes = np.stack([np.tile([1.0, 0, 0], (len(v), 1)), v])  # shift in x, radial growth
+    img = viewer.render_modes(v, modes, f, stdevs=[0.5, 0.2], steps=(-1, 0, 1), cell_size=(60, 60),
+                              renderer=renderer)
+    plain = viewer.render_grid([(v, f)] * 6, cols=3, cell_size=(60, 60), renderer=renderer)
+    assert img.shape[0] > plain.shape[0] and img.shape[1] > plain.shape[1]  # captions and row labels
+    calls = []
+    img2 = viewer.render_modes(v, lambda m, t: calls.append((m, t)) or v * (1 + 0.1 * t), f, stdevs=[1.0, 1.0],
+                               steps=(-1, 1), cell_size=(40, 40), renderer=renderer)
+    assert calls == [(0, -1.0), (0, 1.0), (1, -1.0), (1, 1.0)] and img2.ndim == 3
+    with pytest.raises(ValueError, match="modes"):
+        viewer.render_modes(v, modes[:, :10], f, renderer=renderer)

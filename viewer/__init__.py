@@ -7,12 +7,13 @@ on nothing else in shellfit. Importing it is cheap and changes nothing: the GL p
 Main entry points
 -----------------
 - :func:`render_mesh` -- one mesh (scalar field + colour bar, markers, lines) to an image.
-- :func:`render_grid`, :func:`render_strip` -- meshes side by side with one shared camera.
+- :func:`render_grid`, :func:`render_modes`, :func:`render_strip` -- meshes side by side with one
+  shared camera (modes: rows = modes, columns = -2 sigma .. +2 sigma).
 - :func:`render_sequence`, :func:`turntable`, :func:`animate` -- frames and GIF/MP4 files.
 - :class:`OffscreenRenderer` -- set up once, reuse for fast frames.
 - :class:`Report`, :func:`build_report` -- HTML pages with images, tables and plots.
 """
-from .api import (animate, default_renderer, load_mesh_file, render_grid, render_mesh,
+from .api import (animate, default_renderer, load_mesh_file, render_grid, render_mesh, render_modes,
                   render_sequence, render_strip, save_image, tile_images, turntable)
 from .camera import VIEWS, Camera, fit_camera, view_direction
 from .colors import draw_colorbar, scalar_colors
@@ -23,6 +24,7 @@ from .report import Report, build_report
 __all__ = [
     "render_mesh",
     "render_grid",
+    "render_modes",
     "render_strip",
     "render_sequence",
     "turntable",

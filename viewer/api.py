@@ -18,7 +18,7 @@ from .colors import draw_colorbar, draw_text, scalar_range
 from .geometry import validate_mesh_arrays
 from .renderer import OffscreenRenderer, validate_size
 
-__all__ = ["render_mesh", "render_grid", "render_strip", "render_sequence", "turntable",
+__all__ = ["render_mesh", "render_grid", "render_modes", "render_strip", "render_sequence", "turntable",
            "tile_images", "save_image", "animate", "load_mesh_file", "default_renderer"]
 
 logger = logging.getLogger(__name__)
@@ -197,6 +197,51 @@ def render_grid(meshes, cols: int, labels=None, *, row_labels=None, scalars=None
         img = np.concatenate([img, draw_colorbar(img.shape[0], bar_w, cmap, rng[0], rng[1],
                                                  colorbar_label)], axis=1)
     return img
+
+
+def render_modes(mean, modes, faces, stdevs=None, steps=(-2, -1, 0, 1, 2), **kwargs) -> np.ndarray:
+    """Principal variations as a grid: rows = modes, columns = ``mean + k * stdev * mode``.
+
+    Parameters
+    ----------
+    mean : (V, 3) float array
+        Mean shape.
+    modes : (K, V, 3) float array or callable
+        Unit-free directions (e.g. PCA eigenvectors) scaled by ``stdevs``; or a callable
+        ``modes(m, t) -> (V, 3)`` giving the shape at ``t`` standard deviations along mode ``m``
+        (for nonlinear models such as Shell PGA, whose shapes are exp maps), with ``K`` taken
+        from ``stdevs``.
+    faces : (F, 3) int array
+    stdevs : (K,) float array, optional
+        Standard deviation per mode (default 1).
+    steps : sequence of float
+        Columns in units of standard deviations.
+    **kwargs
+        Passed to :func:`render_grid` (``cell_size``, ``up``, ``view``, ``scalars``...).
+
+    Returns
+    -------
+    (H, W, 3) uint8 ndarray
+    """
+    mean = np.asarray(mean, dtype=np.float64)
+    if callable(modes):
+        if stdevs is None:
+            raise ValueError("stdevs is needed (it gives the number of modes) when modes is a callable")
+        n_modes = len(stdevs)
+        shapes = [np.asarray(modes(m, float(t)), dtype=np.float64) for m in range(n_modes) for t in steps]
+    else:
+        d = np.asarray(modes, dtype=np.float64)
+        if d.ndim != 3 or d.shape[1:] != mean.shape:
+            raise ValueError(f"modes must have shape (K, {mean.shape[0]}, 3), got {d.shape}")
+        n_modes = d.shape[0]
+        sd = np.ones(n_modes) if stdevs is None else np.asarray(stdevs, dtype=np.float64).reshape(-1)
+        if sd.shape != (n_modes,):
+            raise ValueError(f"stdevs must have one entry per mode ({n_modes}), got {sd.shape}")
+        shapes = [mean + t * sd[m] * d[m] for m in range(n_modes) for t in steps]
+    labels = [("mean" if t == 0 else f"{t:+g}\u03c3") for t in steps] * n_modes
+    kwargs.setdefault("cell_size", (180, 240))
+    return render_grid([(v, faces) for v in shapes], cols=len(steps), labels=labels,
+                       row_labels=[f"mode {m + 1}" for m in range(n_modes)], **kwargs)
 
 
 def render_strip(verts_seq, faces, labels=None, *, cell_size=(240, 360), **kwargs) -> np.ndarray:

@@ -476,3 +476,12 @@ def test_render_modes_grid_layout(renderer, sphere):
     assert calls == [(0, -1.0), (0, 1.0), (1, -1.0), (1, 1.0)] and img2.ndim == 3
     with pytest.raises(ValueError, match="modes"):
         viewer.render_modes(v, modes[:, :10], f, renderer=renderer)
+
+
+def test_integer_colours_are_0_255_and_ambiguous_ones_warn(caplog):
+    from viewer.colors import to_float_rgba
+    np.testing.assert_allclose(to_float_rgba([255, 0, 51], 2), [[1, 0, 0.2, 1]] * 2, atol=1e-6)
+    np.testing.assert_allclose(to_float_rgba((1.0, 0.5, 0.0), 1), [[1, 0.5, 0, 1]])
+    with caplog.at_level("WARNING"):
+        to_float_rgba([1, 0, 0], 1)
+    assert "read as 0..255" in caplog.text

@@ -1,7 +1,11 @@
 """Colour maps for per-vertex scalar fields, colour bars and text labels drawn on images."""
 from __future__ import annotations
 
+import logging
+
 import numpy as np
+
+logger = logging.getLogger(__name__)
 
 __all__ = ["scalar_colors", "scalar_range", "draw_colorbar", "colorbar_width", "draw_text", "to_float_rgba",
            "DEFAULT_COLOR"]
@@ -40,6 +44,9 @@ def to_float_rgba(colors, n: int, name: str = "colors") -> np.ndarray:
     """
     c = np.asarray(colors)
     if c.dtype.kind in "iu":
+        if c.size and c.max() <= 1:
+            logger.warning("%s are integers <= 1 and are read as 0..255 (nearly black); "
+                           "pass floats such as (1.0, 0.0, 0.0) for colours in [0, 1]", name)
         c = c.astype(np.float64) / 255.0
     elif c.dtype.kind != "f":
         raise ValueError(f"{name} must be numeric, got dtype {c.dtype}")

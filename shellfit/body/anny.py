@@ -211,6 +211,10 @@ def anny_pose_to_local(model, betas: torch.Tensor, deltas: torch.Tensor):
     transl : (B, 3) float tensor
     """
     betas = model._validate_betas(betas)
+    if deltas.dim() != 4 or deltas.shape[1:] != (model.num_joints, 4, 4):
+        raise ValueError(f"deltas: expected shape (B, {model.num_joints}, 4, 4), got {tuple(deltas.shape)}")
+    if deltas.shape[1] > 1 and deltas[:, 1:, :3, 3].abs().max() > 1e-9:
+        raise ValueError("deltas: non-root bone translations are not representable by local rotations")
     U, A, Ap = _frames(model, betas)
     B = max(betas.shape[0], deltas.shape[0])
     D = deltas[..., :3, :3].expand(B, -1, -1, -1)

@@ -67,8 +67,8 @@ class BodyOutput:
 
 def _as_tensor(x, dtype):
     if isinstance(x, torch.Tensor):
-        return x.detach().to(dtype)
-    return torch.as_tensor(np.asarray(x), dtype=dtype)
+        return x.detach().to(dtype).contiguous()
+    return torch.as_tensor(np.ascontiguousarray(x), dtype=dtype).contiguous()
 
 
 class BodyModel(torch.nn.Module):

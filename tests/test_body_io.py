@@ -9,7 +9,10 @@ import scipy.sparse as sp
 import torch
 
 from shellfit.body import BodyModel, load_body_model, save_body_model
-from test_body import tiny_arrays
+try:  # tests/ may or may not be a package
+    from .test_body import tiny_arrays
+except ImportError:
+    from test_body import tiny_arrays
 
 
 def smpl_dict(a):

@@ -485,3 +485,13 @@ def test_integer_colours_are_0_255_and_ambiguous_ones_warn(caplog):
     with caplog.at_level("WARNING"):
         to_float_rgba([1, 0, 0], 1)
     assert "read as 0..255" in caplog.text
+
+
+def test_dropping_a_renderer_keeps_others_working(renderer, sphere):
+    v, f = sphere
+    tmp = viewer.OffscreenRenderer(64)
+    tmp.render(v, f)
+    del tmp  # garbage collected without close(): must not end the shared EGL display
+    import gc
+    gc.collect()
+    assert renderer.render(v, f, size=(64, 64)).std() > 5

@@ -204,6 +204,12 @@ class OffscreenRenderer:
         gl.delete()
         self._gl = None
 
+    def __del__(self):  # pyrender's own __del__ would terminate the EGL display shared by all renderers
+        try:
+            self.close()
+        except Exception:  # pragma: no cover - interpreter shutdown
+            pass
+
     def __enter__(self):
         return self
 

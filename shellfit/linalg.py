@@ -73,13 +73,17 @@ class SparseSPDSolver:
     A : (n, n) scipy sparse matrix, symmetric positive definite
     backend : {"auto", "cholmod", "cholespy", "scipy"}
 
+    symbolic_cache : dict, optional
+        Reuse the symbolic analysis (fill-reducing ordering) between matrices of the same
+        sparsity pattern, e.g. across Newton iterations (cholmod backend).
+
     Raises
     ------
     NotPositiveDefiniteError
         When the Cholesky backend finds a non-positive pivot (cholmod, cholespy).
     """
 
-    def __init__(self, A, backend: str = "auto"):
+    def __init__(self, A, backend: str = "auto", symbolic_cache: dict | None = None):
         if A.shape[0] != A.shape[1]:
             raise ValueError(f"A: expected a square matrix, got shape {A.shape}")
         self.n = A.shape[0]
@@ -88,8 +92,17 @@ class SparseSPDSolver:
         if self.backend == "cholmod":
             from sksparse.cholmod import CholmodNotPositiveDefiniteError, cholesky
 
+            from sksparse.cholmod import analyze
+
             try:
-                self._f = cholesky(A, mode="supernodal")
+                if symbolic_cache is not None:
+                    key = (A.shape[0], A.nnz, hash(A.indices[:: max(1, A.nnz // 4096)].tobytes()))
+                    if key not in symbolic_cache:
+                        symbolic_cache.clear()
+                        symbolic_cache[key] = analyze(A, mode="supernodal", ordering_method="amd")
+                    self._f = symbolic_cache[key].cholesky(A)
+                else:
+                    self._f = cholesky(A, mode="supernodal", ordering_method="amd")
             except CholmodNotPositiveDefiniteError as exc:
                 raise NotPositiveDefiniteError(str(exc)) from exc
         elif self.backend == "cholespy":
@@ -142,7 +155,7 @@ class KKTSolver:
     backend : see :class:`SparseSPDSolver`.
     """
 
-    def __init__(self, H, C, pivots, backend: str = "auto"):
+    def __init__(self, H, C, pivots, backend: str = "auto", symbolic_cache: dict | None = None):
         n = H.shape[0]
         C = C.toarray() if sp.issparse(C) else np.asarray(C, dtype=np.float64)
         m = C.shape[0]
@@ -151,27 +164,36 @@ class KKTSolver:
             raise ValueError(f"C: expected {n} columns, got shape {C.shape}")
         if p.shape != (m,) or len(np.unique(p)) != m:
             raise ValueError(f"pivots: expected {m} distinct indices, got {p.shape}")
-        free = np.ones(n, dtype=bool)
-        free[p] = False
-        f = np.flatnonzero(free)
-        H = sp.csr_matrix(H)
-        self.n, self.m, self.p, self.f, self.H = n, m, p, f, H
-        Cp, self.Cf = C[:, p], C[:, f]
+        H = sp.csr_matrix(H, dtype=np.float64)
+        H.sort_indices()
+        is_p = np.zeros(n, dtype=bool)
+        is_p[p] = True
+        self.n, self.m, self.p, self.is_p, self.H = n, m, p, is_p, H
+        Cp = C[:, p]
         cond = np.linalg.cond(Cp)
         if not np.isfinite(cond) or cond > 1e12:
             raise ValueError(f"pivots: C[:, pivots] is singular or ill-conditioned (cond {cond:.3g})")
         self.K = np.linalg.inv(Cp)  # (m, m)
-        Hf = H[f]
-        self.Hff = Hf[:, f]
-        Hfp = Hf[:, p].toarray()  # (n_f, m)
-        Hpp = H[p][:, p].toarray()
-        self.fact = SparseSPDSolver(self.Hff, backend)
-        self.L = np.hstack([Hfp, self.Cf.T])  # (n_f, 2m)
+        self.Cf = C.copy()
+        self.Cf[:, p] = 0.0  # C restricted to the free unknowns, embedded in R^n
+        # H0 = H_ff on the free unknowns and the identity on the pivots, same sparsity pattern as H
+        rows = np.repeat(np.arange(n), np.diff(H.indptr))
+        cols = H.indices
+        data = H.data.copy()
+        data[is_p[rows] | is_p[cols]] = 0.0
+        data[is_p[rows] & (rows == cols)] = 1.0
+        H0 = sp.csr_matrix((data, cols, H.indptr), shape=(n, n))
+        Hcols = H[:, p].toarray()  # (n, m)
+        Hfp = Hcols.copy()
+        Hfp[p] = 0.0
+        Hpp = Hcols[p]
+        self.fact = SparseSPDSolver(H0, backend, symbolic_cache)
+        self.L = np.hstack([Hfp, self.Cf.T])  # (n, 2m), zero rows at the pivots
         S = np.zeros((2 * m, 2 * m))
         S[:m, m:] = -self.K
         S[m:, :m] = -self.K.T
         S[m:, m:] = self.K.T @ Hpp @ self.K
-        self.Y = self.fact.solve(self.L)  # (n_f, 2m)
+        self.Y = self.fact.solve(self.L)  # (n, 2m)
         self.M = np.linalg.solve(np.eye(2 * m) + S @ (self.L.T @ self.Y), S)
 
     @property
@@ -190,9 +212,11 @@ class KKTSolver:
         if r is not None and np.any(r):
             x[self.p] = self.K @ np.asarray(r, dtype=np.float64)
             rhs = g - self.H @ x
-        zt = rhs[self.f] - self.Cf.T @ (self.K.T @ rhs[self.p])
+        zt = rhs - self.Cf.T @ (self.K.T @ rhs[self.p])
+        zt[self.p] = 0.0
         xf = self._reduced_solve(zt)
-        x[self.f] = xf
+        xf[self.p] = 0.0
+        x = xf
         x[self.p] = self.K @ ((0 if r is None else r) - self.Cf @ xf)
         lam = self.K.T @ (g[self.p] - (self.H @ x)[self.p])
         return x, lam

@@ -152,6 +152,7 @@ def newton(net: ShellNetwork, x0: torch.Tensor, settings: NewtonSettings | None 
     history = [(energy, gn)]
     tau = 0.0
     it = 0
+    symbolic: dict = {}
     bar = None
     if s.progress:
         from tqdm.auto import tqdm
@@ -166,10 +167,10 @@ def newton(net: ShellNetwork, x0: torch.Tensor, settings: NewtonSettings | None 
             C, piv = _constraints(x, m)
         d = None
         for _ in range(30):
-            Hr = H if tau == 0 else H + sp.diags(tau * scale * m)
+            Hr = H if tau == 0 else (H + sp.diags(tau * scale * m)).tocsr()
             try:
                 if free is None:
-                    d, _ = KKTSolver(Hr, C, piv, backend=s.backend).solve(-gflat)
+                    d, _ = KKTSolver(Hr, C, piv, backend=s.backend, symbolic_cache=symbolic).solve(-gflat)
                 else:
                     d = np.zeros(n)
                     idx = np.flatnonzero(free)

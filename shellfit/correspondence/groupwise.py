@@ -1,0 +1,197 @@
+"""Groupwise functional maps on a product of Stiefel manifolds (Zhang, Smith, Dessein, Pears &
+Dai 2016, "Functional Faces").
+
+The unknowns are the ``N - 1`` maps from a reference shape ``r``; we store them as orthogonal
+matrices ``Y_i (k, k)`` (``Y_r = I``) and define every map by composition,
+
+.. math::  C_{ij} = Y_j Y_i^\\top \\quad (\\text{functions on } i \\to \\text{functions on } j),
+
+so ``C_ji = C_ij^T = C_ij^{-1}`` and ``C_jk C_ij = C_ik``: every cycle is consistent by
+construction. Because the ``Y_i`` are orthogonal, each term of the pairwise energy summed over
+all ordered pairs becomes a comparison of "latent" quantities,
+
+.. math::
+    \\sum_{i \\ne j} \\|C_{ij} A_i - A_j\\|^2 = \\sum_{i \\ne j} \\|Y_i^\\top A_i - Y_j^\\top A_j\\|^2, \\qquad
+    \\sum_{i \\ne j} \\|C_{ij} X_i - X_j C_{ij}\\|^2 = \\sum_{i \\ne j} \\|Y_i^\\top X_i Y_i - Y_j^\\top X_j Y_j\\|^2
+
+for ``X`` the eigenvalue, descriptor-multiplication and orientation operators; the sums over
+pairs are evaluated in ``O(N)`` as ``2 N sum_i ||Z_i - mean(Z)||^2``. The energy is minimised by
+Riemannian conjugate gradients on ``O(k)^{N-1}`` (:mod:`.stiefel`), started from the pairwise maps
+``C_ri`` projected to the orthogonal group.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from .fmap import SpectralShape, _ops, term_scales
+from .p2p import nearest_neighbors
+from .stiefel import StiefelResult, minimize_stiefel, polar
+
+__all__ = ["GroupwiseConfig", "FunctionalMapNetwork", "groupwise_data", "groupwise_energy", "optimize_groupwise",
+           "choose_reference"]
+
+
+@dataclass(frozen=True)
+class GroupwiseConfig:
+    """Weights of the groupwise energy (per ordered pair, as in :class:`FMapConfig`) and solver settings."""
+
+    w_descr: float = 1.0
+    w_lap: float = 1e-2
+    w_dcomm: float = 1e-1
+    w_orient: float = 1e-1
+    max_iter: int = 300
+
+
+@dataclass(frozen=True)
+class FunctionalMapNetwork:
+    """Cycle-consistent maps of a collection: ``C_ij = Y_j Y_i^T``.
+
+    Attributes
+    ----------
+    bases : list of N LBBasis
+    Y : (N, K, K) float array, orthogonal, ``Y[reference] = I``
+    reference : int
+    """
+
+    bases: list
+    Y: np.ndarray
+    reference: int
+
+    @property
+    def n(self) -> int:
+        return len(self.bases)
+
+    @property
+    def k(self) -> int:
+        return int(self.Y.shape[-1])
+
+    def fmap(self, i: int, j: int) -> np.ndarray:
+        """Functional map ``C_ij (K, K)`` taking coefficients on shape ``i`` to shape ``j``."""
+        return self.Y[j] @ self.Y[i].T
+
+    def fmaps(self) -> dict:
+        """All ordered-pair maps ``{(i, j): C_ij}``."""
+        return {(i, j): self.fmap(i, j) for i in range(self.n) for j in range(self.n) if i != j}
+
+    def embedding(self, i: int, rows=None) -> np.ndarray:
+        """Aligned spectral embedding ``Phi_i Y_i (V_i, K)`` (optionally only the given rows)."""
+        phi = self.bases[i].evecs[:, : self.k]
+        return (phi if rows is None else phi[rows]) @ self.Y[i]
+
+    def p2p(self, i: int, j: int, method: str = "auto") -> np.ndarray:
+        """Point-to-point map ``(V_i,)``: each vertex of ``i`` to its nearest neighbour on ``j`` in the
+        aligned embedding (equivalent to nearest neighbours of ``Phi_i C_ji`` in ``Phi_j``)."""
+        return nearest_neighbors(self.embedding(i), self.embedding(j), method=method)
+
+    def all_p2p(self, method: str = "auto") -> dict:
+        """``{(i, j): p2p_ij}`` for every ordered pair (embeddings computed once)."""
+        E = [self.embedding(i) for i in range(self.n)]
+        return {(i, j): nearest_neighbors(E[i], E[j], method=method)
+                for i in range(self.n) for j in range(self.n) if i != j}
+
+    def orthonormality_error(self) -> float:
+        """``max_i ||Y_i^T Y_i - I||_max``."""
+        eye = np.eye(self.k)
+        return float(max(np.abs(y.T @ y - eye).max() for y in self.Y))
+
+
+def groupwise_data(shapes: list, dtype=torch.float64):
+    """Stacked operators of the shapes, each family scaled by ``1 / sqrt(tau)`` with ``tau`` the mean over
+    ordered pairs of the random-orthogonal-map expectation of its term (:func:`.fmap.term_scales`)."""
+    n = len(shapes)
+    ops = [_ops(s) for s in shapes]
+    fams = [np.stack([s.descr for s in shapes])] + [np.stack([o[c] for o in ops]) for c in range(3)]
+    taus = np.zeros(4)
+    pairs = [(i, j) for i in range(n) for j in range(n) if i != j] or [(0, 0)]
+    for i, j in pairs:
+        taus += np.asarray(term_scales(shapes[i], shapes[j]))
+    taus /= len(pairs)
+    return tuple(torch.as_tensor(f / np.sqrt(t), dtype=dtype) for f, t in zip(fams, taus))
+
+
+def _spread(Z: torch.Tensor) -> torch.Tensor:
+    """``sum_{i != j} ||Z_i - Z_j||^2 = 2 N sum_i ||Z_i - mean Z||^2`` for ``Z (N, ...)``."""
+    n = Z.shape[0]
+    return 2 * n * ((Z - Z.mean(0, keepdim=True)) ** 2).sum()
+
+
+def _conj(Y: torch.Tensor, X: torch.Tensor) -> torch.Tensor:
+    """``Y_i^T X_iq Y_i`` for ``Y (N, k, k)``, ``X (N, q, k, k)`` -> ``(N, q, k, k)`` (explicit expand:
+    broadcasting batched matmul is much slower on CPU)."""
+    n, q, k, _ = X.shape
+    Ye = Y[:, None].expand(n, q, k, k).reshape(n * q, k, k)
+    Xr = X.reshape(n * q, k, k)
+    return torch.bmm(torch.bmm(Ye.transpose(1, 2), Xr), Ye).reshape(n, q, k, k)
+
+
+def groupwise_energy(Y: torch.Tensor, data, cfg: GroupwiseConfig = GroupwiseConfig()) -> torch.Tensor:
+    """Groupwise energy summed over all ordered pairs (see module docstring).
+
+    Parameters
+    ----------
+    Y : (N, k, k) tensor of orthogonal matrices
+    data : tuple ``(descr (N, k, p), lap (N, 2, k, k), dcomm (N, q, k, k), orient (N, q, k, k))``,
+        each term already divided by its normaliser (see :func:`groupwise_data`)
+    """
+    A, L, D, O = data
+    Yt = Y.transpose(-1, -2)
+    w = cfg.w_descr, cfg.w_lap, cfg.w_dcomm, cfg.w_orient
+    e = w[0] * _spread(Yt @ A)
+    for wt, X in zip(w[1:], (L, D, O)):
+        if wt:
+            e = e + wt * _spread(_conj(Y, X))
+    return e
+
+
+def optimize_groupwise(shapes: list, Y0: np.ndarray, reference: int = 0,
+                       cfg: GroupwiseConfig = GroupwiseConfig()) -> tuple[np.ndarray, StiefelResult]:
+    """Minimise :func:`groupwise_energy` over the ``N - 1`` non-reference ``Y_i`` on ``O(k)^{N-1}``.
+
+    Parameters
+    ----------
+    shapes : list of N SpectralShape (same ``k`` and descriptor count)
+    Y0 : (N, k, k) float array, initial maps ``C_ri`` (projected to orthogonal matrices first)
+    reference : int
+
+    Returns
+    -------
+    Y : (N, k, k) float array with ``Y[reference] = I``
+    result : StiefelResult of the non-reference blocks
+    """
+    n = len(shapes)
+    if not 0 <= reference < n:
+        raise ValueError(f"reference: expected an index in [0, {n}), got {reference}")
+    ks = {s.k for s in shapes}
+    if len(ks) != 1:
+        raise ValueError(f"shapes: expected one map size k for all shapes, got {sorted(ks)}")
+    k = ks.pop()
+    if Y0.shape != (n, k, k):
+        raise ValueError(f"Y0: expected shape ({n}, {k}, {k}), got {Y0.shape}")
+    data = groupwise_data(shapes)
+    others = [i for i in range(n) if i != reference]
+    eye = torch.eye(k, dtype=torch.float64)
+
+    def full(X):
+        parts = list(X.unbind(0))
+        parts.insert(reference, eye)
+        return torch.stack(parts)
+
+    def fun(X):
+        return groupwise_energy(full(X), data, cfg) / max(n * (n - 1), 1)
+
+    X0 = torch.as_tensor(Y0[others], dtype=torch.float64)
+    if n == 1:
+        return np.eye(k)[None], StiefelResult(X0, 0.0, 0.0, 0, [])
+    res = minimize_stiefel(fun, X0, max_iter=cfg.max_iter)
+    return full(res.x).numpy(), res
+
+
+def choose_reference(bases: list, k: int) -> int:
+    """Spectral medoid: the shape whose first ``k`` eigenvalues are closest (sum of squared
+    relative differences) to those of all others."""
+    lam = np.stack([b.evals[1:k] for b in bases])  # (N, k-1), area-normalised spectra
+    rel = (lam[:, None] - lam[None]) / (0.5 * (lam[:, None] + lam[None]) + 1e-12)
+    return int(((rel**2).sum(-1)).sum(1).argmin())

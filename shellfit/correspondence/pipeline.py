@@ -1,0 +1,177 @@
+"""One-call groupwise matching of a collection: basis -> descriptors -> pairwise maps from the
+reference -> groupwise Stiefel optimisation -> consistent refinement -> point-to-point maps."""
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .descriptors import heat_kernel_signature, normalize_functions, wave_kernel_signature
+from .fmap import FMapConfig, fit_fmap, spectral_shape
+from .groupwise import FunctionalMapNetwork, GroupwiseConfig, choose_reference, optimize_groupwise
+from .laplacian import laplace_beltrami_basis
+from .refine import consistent_zoomout, groupwise_icp
+
+__all__ = ["MatchConfig", "MatchResult", "match_shapes", "collection_descriptors"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class MatchConfig:
+    """Settings of :func:`match_shapes`.
+
+    Attributes
+    ----------
+    k : int, size of the initial (pairwise and groupwise) maps
+    k_final : int, size after refinement (``zoomout`` only)
+    refine : {'zoomout', 'icp', 'none'}
+    n_eigs : int, eigenpairs computed per shape (at least ``k_final``); descriptors use all of them
+    n_wks, n_hks : int, numbers of WKS / HKS descriptors (common energy / time grids for all shapes)
+    n_ops : int, descriptors used for the commutativity and orientation operators
+    reference : int or 'auto' (spectral medoid, :func:`choose_reference`)
+    step : int, ZoomOut size increment
+    k_start : int or None, size the consistent ZoomOut starts from (leading block of the k x k maps)
+    subsample : int, farthest-point samples per shape during refinement
+    max_neighbors : int or None, limit of refinement pairs per shape (None: all pairs)
+    icp_iter : int, groupwise ICP iterations (``refine='icp'``)
+    fmap, group : weights of the pairwise and groupwise energies
+    """
+
+    k: int = 30
+    k_final: int = 80
+    refine: str = "zoomout"
+    n_eigs: int = 100
+    n_wks: int = 50
+    n_hks: int = 0
+    n_ops: int = 25
+    reference: object = "auto"
+    step: int = 5
+    k_start: int | None = 20
+    subsample: int = 1000
+    max_neighbors: int | None = 4
+    icp_iter: int = 10
+    fmap: FMapConfig = field(default_factory=FMapConfig)
+    group: GroupwiseConfig = field(default_factory=GroupwiseConfig)
+
+
+@dataclass(frozen=True)
+class MatchResult:
+    """Output of :func:`match_shapes`.
+
+    Attributes
+    ----------
+    network : FunctionalMapNetwork, the refined cycle-consistent maps
+    initial : FunctionalMapNetwork, the groupwise maps before refinement
+    pairwise : dict ``{i: C_ri}``, the pairwise maps from the reference used as initialisation
+    timings : dict stage -> seconds
+    """
+
+    network: FunctionalMapNetwork
+    initial: FunctionalMapNetwork
+    pairwise: dict
+    timings: dict
+
+
+def collection_descriptors(bases: list, n_wks: int = 50, n_hks: int = 0) -> list:
+    """WKS/HKS descriptors ``(V_i, p)`` on a common energy / time grid (from the median spectrum), so that
+    column ``c`` means the same on every shape; columns are L2-normalised per shape."""
+    lam = np.median(np.stack([b.evals for b in bases]), 0)
+    ev = lam[lam > 1e-8 * lam.max()]
+    out = []
+    for b in bases:
+        cols = []
+        if n_wks:
+            lo, hi = np.log(ev[0]), np.log(ev[-1])
+            sigma = 7.0 * (hi - lo) / n_wks
+            e = np.linspace(lo + 2 * sigma, hi - 2 * sigma, n_wks)
+            cols.append(wave_kernel_signature(b, energies=e, sigma=sigma))
+        if n_hks:
+            t = np.geomspace(4 * np.log(10) / ev[-1], 4 * np.log(10) / ev[0], n_hks)
+            cols.append(heat_kernel_signature(b, times=t))
+        if not cols:
+            raise ValueError("n_wks, n_hks: at least one descriptor family is needed")
+        out.append(normalize_functions(b, np.concatenate(cols, 1)))
+    return out
+
+
+def _validate_config(cfg: MatchConfig, n_verts: list) -> None:
+    if cfg.refine not in ("zoomout", "icp", "none"):
+        raise ValueError(f"refine: expected 'zoomout', 'icp' or 'none', got {cfg.refine!r}")
+    if cfg.k < 2:
+        raise ValueError(f"k: expected >= 2, got {cfg.k}")
+    if cfg.refine == "zoomout" and cfg.k_final < cfg.k:
+        raise ValueError(f"k_final: expected >= k = {cfg.k}, got {cfg.k_final}")
+    need = max(cfg.k, cfg.k_final if cfg.refine == "zoomout" else cfg.k)
+    if need >= min(n_verts):
+        raise ValueError(f"k: maps of size {need} need more vertices than the smallest mesh has ({min(n_verts)})")
+
+
+def match_shapes(verts: list, faces: list, cfg: MatchConfig = MatchConfig(), descriptors: list | None = None) -> MatchResult:
+    """Cycle-consistent correspondence of a collection of meshes (see :mod:`.groupwise`).
+
+    Parameters
+    ----------
+    verts : list of N (V_i, 3) float arrays or tensors
+    faces : list of N (F_i, 3) integer arrays or tensors
+    cfg : MatchConfig
+    descriptors : optional list of N (V_i, p) arrays, corresponding functions added to the WKS/HKS ones
+
+    Returns
+    -------
+    MatchResult
+    """
+    n = len(verts)
+    if n < 2 or len(faces) != n:
+        raise ValueError(f"verts, faces: expected two or more meshes with faces each, got {n} and {len(faces)}")
+    _validate_config(cfg, [len(v) for v in verts])
+    timings = {}
+    t0 = time.perf_counter()
+    n_eigs = min(max(cfg.n_eigs, cfg.k_final if cfg.refine == "zoomout" else cfg.k), min(len(v) for v in verts) - 1)
+    bases = [laplace_beltrami_basis(v, f, k=n_eigs) for v, f in zip(verts, faces)]
+    timings["basis"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    descr = collection_descriptors(bases, cfg.n_wks, cfg.n_hks)
+    if descriptors is not None:
+        if len(descriptors) != n:
+            raise ValueError(f"descriptors: expected {n} arrays, got {len(descriptors)}")
+        descr = [np.concatenate([d, normalize_functions(b, np.asarray(u).reshape(b.num_verts, -1))], 1)
+                 for d, b, u in zip(descr, bases, descriptors)]
+    scale = float(np.median([b.evals[cfg.k - 1] for b in bases]))
+    shapes = [spectral_shape(b, d, cfg.k, eval_scale=scale, n_ops=cfg.n_ops) for b, d in zip(bases, descr)]
+    timings["descriptors"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    ref = choose_reference(bases, cfg.k) if cfg.reference == "auto" else int(cfg.reference)
+    if not 0 <= ref < n:
+        raise ValueError(f"reference: expected 'auto' or an index in [0, {n}), got {cfg.reference!r}")
+    pairwise = {i: fit_fmap(shapes[ref], shapes[i], cfg.fmap) for i in range(n) if i != ref}
+    Y0 = np.stack([np.eye(cfg.k) if i == ref else polar_np(pairwise[i]) for i in range(n)])
+    timings["pairwise"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    Y, res = optimize_groupwise(shapes, Y0, ref, cfg.group)
+    initial = FunctionalMapNetwork(bases, Y, ref)
+    timings["groupwise"] = time.perf_counter() - t0
+    log.info("groupwise: %d iterations, energy %.4g -> %.4g", res.iterations, res.history[0] if res.history else 0,
+             res.value)
+
+    t0 = time.perf_counter()
+    if cfg.refine == "zoomout":
+        net = consistent_zoomout(initial, cfg.k_final, cfg.step, cfg.subsample, cfg.max_neighbors,
+                                 k_start=cfg.k_start)
+    elif cfg.refine == "icp":
+        net = groupwise_icp(initial, cfg.icp_iter, cfg.subsample, cfg.max_neighbors)
+    else:
+        net = initial
+    timings["refine"] = time.perf_counter() - t0
+    return MatchResult(net, initial, pairwise, timings)
+
+
+def polar_np(A: np.ndarray) -> np.ndarray:
+    """Closest orthogonal matrix ``U V^T`` of a square ``A``."""
+    U, _, Vt = np.linalg.svd(A)
+    return U @ Vt

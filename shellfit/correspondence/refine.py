@@ -1,0 +1,202 @@
+"""Refinement of functional maps: pairwise ZoomOut and spectral ICP, and their consistent
+groupwise variants on the reference-based parametrisation ``C_ij = Y_j Y_i^T``.
+
+*ZoomOut* (Melzi, Ren, Rodolà, Sharma, Wonka & Ovsjanikov 2019) alternates point-to-point maps
+from the current ``k x k`` map with the map they induce at size ``k + step``.
+*Spectral ICP* (Ovsjanikov et al. 2012) alternates nearest neighbours with the closest orthogonal map.
+
+The groupwise versions alternate
+
+1. point-to-point maps between all selected pairs by nearest neighbours in the aligned
+   embeddings ``E_i = Phi_i Y_i`` (on a farthest-point subsample), and
+2. the orthogonal synchronisation problem
+
+   .. math::  \\max_{Y_i \\in O(k')} \\sum_{(i, j)} \\operatorname{tr}(Y_i^\\top K_{ij} Y_j), \\qquad
+              K_{ij} = \\tfrac{1}{n} \\Phi_i[s_i]^\\top \\Phi_j[s_j[T_{ij}]],
+
+   i.e. :math:`\\min \\sum \\|\\Phi_i Y_i - \\Pi_{ij} \\Phi_j Y_j\\|^2`, solved by block-coordinate
+   Procrustes updates :math:`Y_i \\leftarrow \\operatorname{polar}(\\sum_j (K_{ij} + K_{ji}^\\top) Y_j)`
+   (each update cannot decrease the objective), then re-gauged so that ``Y_ref = I``,
+
+with ``k' = k`` (ICP) or ``k' = k + step`` (consistent ZoomOut, new columns initialised with the
+identity). All maps stay exactly cycle-consistent throughout. This plays the role of Consistent
+ZoomOut (Huang, Ren & Ovsjanikov 2020) without the latent-basis eigenproblem.
+"""
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+
+from .groupwise import FunctionalMapNetwork
+from .laplacian import LBBasis
+from .p2p import fmap_from_p2p, nearest_neighbors, p2p_from_fmap
+
+__all__ = ["farthest_point_sampling", "zoomout", "spectral_icp", "synchronize", "consistent_zoomout",
+           "groupwise_icp", "pair_graph"]
+
+log = logging.getLogger(__name__)
+
+
+def farthest_point_sampling(verts, n: int, seed: int = 0) -> np.ndarray:
+    """``n`` vertex indices spread over the shape (greedy Euclidean farthest-point sampling)."""
+    v = np.asarray(verts, dtype=np.float64)
+    if n >= len(v):
+        return np.arange(len(v))
+    idx = np.empty(n, dtype=np.int64)
+    idx[0] = np.random.default_rng(seed).integers(len(v))
+    d = np.linalg.norm(v - v[idx[0]], axis=1)
+    for t in range(1, n):
+        idx[t] = int(d.argmax())
+        d = np.minimum(d, np.linalg.norm(v - v[idx[t]], axis=1))
+    return idx
+
+
+def zoomout(C_ij, basis_i: LBBasis, basis_j: LBBasis, k_final: int, step: int = 1) -> np.ndarray:
+    """Pairwise ZoomOut: refine ``C_ij (k, k)`` (functions on ``i`` -> ``j``) to ``(k_final, k_final)``."""
+    C = np.asarray(C_ij, dtype=np.float64)
+    if C.shape[0] != C.shape[1]:
+        raise ValueError(f"C_ij: expected a square map, got shape {C.shape}")
+    if k_final > min(basis_i.k, basis_j.k):
+        raise ValueError(f"k_final: {k_final} exceeds the available eigenpairs ({basis_i.k}, {basis_j.k})")
+    k = C.shape[0]
+    while True:
+        p2p_ji = p2p_from_fmap(C, basis_j, basis_i)  # vertex of j -> vertex of i
+        if k >= k_final:
+            return C
+        k = min(k + step, k_final)
+        C = fmap_from_p2p(p2p_ji, basis_j, basis_i, k, k)
+
+
+def spectral_icp(C_ij, basis_i: LBBasis, basis_j: LBBasis, n_iter: int = 10) -> np.ndarray:
+    """Orthogonal spectral ICP on a square map ``C_ij``."""
+    C = np.asarray(C_ij, dtype=np.float64)
+    k = C.shape[0]
+    for _ in range(n_iter):
+        p2p_ji = p2p_from_fmap(C, basis_j, basis_i)
+        U, _, Vt = np.linalg.svd(fmap_from_p2p(p2p_ji, basis_j, basis_i, k, k))
+        C_new = U @ Vt
+        if np.allclose(C_new, C, atol=1e-12):
+            break
+        C = C_new
+    return C
+
+
+def pair_graph(n: int, max_neighbors: int | None = None, reference: int = 0, seed: int = 0) -> list:
+    """Unordered pairs used by the groupwise refinement: all pairs, or, with ``max_neighbors``, every
+    shape with the reference, its ring neighbours and random others up to about that degree."""
+    if max_neighbors is None or max_neighbors >= n - 1:
+        return [(i, j) for i in range(n) for j in range(i + 1, n)]
+    rng = np.random.default_rng(seed)
+    pairs = set()
+    for i in range(n):
+        if i != reference:
+            pairs.add(tuple(sorted((i, reference))))
+        pairs.add(tuple(sorted((i, (i + 1) % n))))
+    for i in range(n):
+        deg = sum(i in p for p in pairs)
+        cand = [j for j in rng.permutation(n) if j != i and tuple(sorted((i, j))) not in pairs]
+        for j in cand[: max(0, max_neighbors - deg)]:
+            pairs.add(tuple(sorted((i, int(j)))))
+    return sorted(p for p in pairs if p[0] != p[1])
+
+
+def synchronize(K: dict, Y0: np.ndarray, reference: int = 0, n_iter: int = 10, tol: float = 1e-10) -> np.ndarray:
+    """Block-coordinate ascent of ``sum_{(i,j) in K} tr(Y_i^T K_ij Y_j)`` over orthogonal ``Y_i``.
+
+    Parameters
+    ----------
+    K : dict ``{(i, j): (k, k) array}`` over unordered pairs ``i < j``
+    Y0 : (N, k, k) starting point
+    reference : int, gauge: the result has ``Y[reference] = I``
+
+    Returns
+    -------
+    Y : (N, k, k) orthogonal matrices
+    """
+    Y = np.array(Y0, dtype=np.float64)
+    n = Y.shape[0]
+    nbrs = {i: [] for i in range(n)}
+    for (i, j), Kij in K.items():
+        nbrs[i].append((j, Kij))
+        nbrs[j].append((i, Kij.T))
+    prev = -np.inf
+    for _ in range(n_iter):
+        for i in range(n):
+            if not nbrs[i]:
+                continue
+            G = sum(Kij @ Y[j] for j, Kij in nbrs[i])
+            U, _, Vt = np.linalg.svd(G)
+            Y[i] = U @ Vt
+        obj = sum(np.trace(Y[i].T @ Kij @ Y[j]) for (i, j), Kij in K.items())
+        if obj - prev <= tol * max(abs(obj), 1.0):
+            break
+        prev = obj
+    g = Y[reference].T.copy()
+    return Y @ g[None]
+
+
+def _groupwise(net: FunctionalMapNetwork, sizes: list, subsample: int, max_neighbors, n_sync: int,
+               seed: int) -> FunctionalMapNetwork:
+    bases = net.bases
+    n = net.n
+    kmax = min(b.k for b in bases)
+    if max(sizes) > kmax:
+        raise ValueError(f"k_final: {max(sizes)} exceeds the {kmax} eigenpairs available on every shape")
+    subs = [farthest_point_sampling(b.verts, subsample, seed=seed + i) for i, b in enumerate(bases)]
+    pairs = pair_graph(n, max_neighbors, net.reference, seed)
+    Y = net.Y.copy()
+    for k_new in sizes:
+        k = Y.shape[-1]
+        E = [bases[i].evecs[subs[i], :k] @ Y[i] for i in range(n)]
+        K = {}
+        for i, j in pairs:
+            Pi = bases[i].evecs[subs[i], :k_new]
+            Pj = bases[j].evecs[subs[j], :k_new]
+            t_ij = nearest_neighbors(E[i], E[j])  # sample of i -> sample of j
+            t_ji = nearest_neighbors(E[j], E[i])
+            K[(i, j)] = (Pi.T @ Pj[t_ij] + Pi[t_ji].T @ Pj) / (len(subs[i]) + len(subs[j]))
+        Yp = np.tile(np.eye(k_new), (n, 1, 1))
+        Yp[:, :k, :k] = Y
+        Y = synchronize(K, Yp, net.reference, n_iter=n_sync)
+        log.debug("groupwise refinement at k=%d", k_new)
+    return FunctionalMapNetwork(bases, Y, net.reference)
+
+
+def consistent_zoomout(net: FunctionalMapNetwork, k_final: int, step: int = 5, subsample: int = 1000,
+                       max_neighbors: int | None = None, n_sync: int = 5, seed: int = 0,
+                       k_start: int | None = None) -> FunctionalMapNetwork:
+    """Consistent groupwise ZoomOut from ``net.k`` to ``k_final`` in steps of ``step`` (see module docstring).
+
+    Parameters
+    ----------
+    net : FunctionalMapNetwork
+    k_final : int
+    step : int
+    subsample : int, farthest-point samples per shape used for the nearest-neighbour steps
+    max_neighbors : int, optional, limit the pairs (see :func:`pair_graph`) for large collections
+    n_sync : int, block-coordinate sweeps per size
+    k_start : int, optional, first truncate the maps to their leading ``k_start x k_start`` block
+        (projected back to orthogonal matrices): low frequencies are the most reliable part of the
+        initial maps, so zooming out from a smaller size repairs more of their errors
+    """
+    if k_start is not None and k_start < net.k:
+        Yt = np.stack([_polar(y[:k_start, :k_start]) for y in net.Y])
+        net = FunctionalMapNetwork(net.bases, Yt @ Yt[net.reference].T[None], net.reference)
+    if step < 1:
+        raise ValueError(f"step: expected >= 1, got {step}")
+    if k_final < net.k:
+        raise ValueError(f"k_final: expected >= the current size {net.k}, got {k_final}")
+    sizes = list(range(net.k + step, k_final, step)) + [k_final] if k_final > net.k else []
+    return _groupwise(net, sizes, subsample, max_neighbors, n_sync, seed)
+
+
+def _polar(A: np.ndarray) -> np.ndarray:
+    U, _, Vt = np.linalg.svd(A)
+    return U @ Vt
+
+
+def groupwise_icp(net: FunctionalMapNetwork, n_iter: int = 10, subsample: int = 1000,
+                  max_neighbors: int | None = None, n_sync: int = 5, seed: int = 0) -> FunctionalMapNetwork:
+    """Groupwise spectral ICP at fixed size ``net.k`` (``n_iter`` alternations)."""
+    return _groupwise(net, [net.k] * n_iter, subsample, max_neighbors, n_sync, seed)

@@ -1,0 +1,295 @@
+"""Tests of shellfit.correspondence on tiny procedural meshes (fast, CPU)."""
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from shellfit.correspondence import (
+    FMapConfig,
+    MatchConfig,
+    cumulative_curve,
+    fit_fmap,
+    fmap_cycle_residual,
+    fmap_energy,
+    geodesic_errors,
+    heat_kernel_signature,
+    landmark_heat_kernel,
+    landmark_wave_kernel,
+    laplace_beltrami_basis,
+    make_test_collection,
+    match_shapes,
+    minimize_stiefel,
+    p2p_cycle_residual,
+    polar,
+    project_functions,
+    qr_retraction,
+    reflection_symmetry,
+    segment_indicators,
+    spectral_shape,
+    texture_consistency,
+    transfer_colors,
+    wave_kernel_signature,
+)
+from shellfit.correspondence.pipeline import collection_descriptors
+from shellfit.mesh import grid, icosphere
+
+
+def bumpy_sphere(subdiv=3):
+    """An icosphere with three bumps of different sizes: no intrinsic symmetry."""
+    v, f = icosphere(subdiv)
+    v = v.numpy()
+    bumps = [(np.array([0.6, 0.5, 0.62]), 0.5, 0.15), (np.array([-0.7, 0.1, -0.7]), 0.35, 0.05),
+             (np.array([0.0, -0.9, 0.4]), 0.2, 0.08)]
+    r = np.ones(len(v))
+    for c, h, w in bumps:
+        c = c / np.linalg.norm(c)
+        r += h * np.exp(-((v - c) ** 2).sum(1) / w)
+    v = v * r[:, None] * np.array([1.0, 1.3, 0.8])
+    return v, f.numpy()
+
+
+def shuffled(v, f, seed=0):
+    perm = np.random.default_rng(seed).permutation(len(v))
+    inv = np.argsort(perm)
+    return v[perm], inv[f], perm  # new vertex a is old vertex perm[a]
+
+
+# --------------------------------------------------------------------- Laplace-Beltrami basis
+def test_sphere_eigenvalues_closed_form():
+    v, f = icosphere(3)
+    b = laplace_beltrami_basis(v, f, k=16, normalize_area=False)
+    expected = np.concatenate([[l * (l + 1)] * (2 * l + 1) for l in range(4)])  # 1 + 3 + 5 + 7 = 16
+    assert abs(b.evals[0]) < 1e-8
+    np.testing.assert_allclose(b.evals[1:], expected[1:], rtol=0.02)
+    # multiplicity 2l + 1: the gap inside a cluster is much smaller than between clusters
+    assert np.ptp(b.evals[9:16]) < 0.05 * (b.evals[9] - b.evals[8])
+
+
+def test_rectangle_neumann_eigenvalues():
+    a, c = 2.0, 1.0
+    v, f = grid(41, 21, size=(a, c))
+    b = laplace_beltrami_basis(v, f, k=8, normalize_area=False)
+    ex = sorted((math.pi * m / a) ** 2 + (math.pi * n / c) ** 2 for m in range(6) for n in range(4))[:8]
+    assert abs(b.evals[0]) < 1e-8
+    np.testing.assert_allclose(b.evals[1:], ex[1:], rtol=0.01)
+
+
+def test_basis_mass_orthonormal_and_cached():
+    v, f = bumpy_sphere(2)
+    b = laplace_beltrami_basis(v, f, k=20)
+    G = b.evecs.T @ (b.mass @ b.evecs)
+    assert np.abs(G - np.eye(20)).max() < 1e-10
+    assert laplace_beltrami_basis(v, f, k=20) is b
+    assert abs(b.area - 1.0) < 1e-10  # area-normalised
+
+
+def test_basis_validation():
+    v, f = icosphere(1)
+    with pytest.raises(ValueError, match="k"):
+        laplace_beltrami_basis(v, f, k=len(v))
+    bad = torch.cat([f, f[:1]])  # duplicated face -> non-manifold edge
+    with pytest.raises(ValueError, match="faces"):
+        laplace_beltrami_basis(v, bad, k=5)
+
+
+def test_two_components_have_two_zero_eigenvalues():
+    v, f = icosphere(2)
+    v2 = torch.cat([v, v + 3.0])
+    f2 = torch.cat([f, f + len(v)])
+    b = laplace_beltrami_basis(v2, f2, k=4, normalize_area=False)
+    assert np.abs(b.evals[:2]).max() < 1e-8 and b.evals[2] > 1.0
+
+
+# ------------------------------------------------------------------------------- descriptors
+def test_descriptors_invariant_to_vertex_order():
+    v, f = bumpy_sphere(2)
+    v2, f2, perm = shuffled(v, f)
+    b1 = laplace_beltrami_basis(v, f, k=30)
+    b2 = laplace_beltrami_basis(v2, f2, k=30)
+    t = np.geomspace(1e-3, 1e-1, 5)
+    np.testing.assert_allclose(heat_kernel_signature(b1, t)[perm], heat_kernel_signature(b2, t), atol=1e-8)
+    e, s = np.linspace(3, 6, 6), 0.5
+    np.testing.assert_allclose(wave_kernel_signature(b1, e, s)[perm], wave_kernel_signature(b2, e, s), atol=1e-8)
+    lm = np.array([3, 17])
+    lm2 = np.argsort(perm)[lm]
+    np.testing.assert_allclose(landmark_heat_kernel(b1, lm, t)[perm], landmark_heat_kernel(b2, lm2, t), atol=1e-7)
+    np.testing.assert_allclose(landmark_wave_kernel(b1, lm, e, s)[perm], landmark_wave_kernel(b2, lm2, e, s),
+                               atol=1e-7)
+
+
+def test_hks_closed_form_on_sphere():
+    # on the unit sphere sum_k phi_k(x)^2 over an eigenspace is (2l + 1) / (4 pi), independent of x
+    v, f = icosphere(3)
+    b = laplace_beltrami_basis(v, f, k=9, normalize_area=False)
+    t = np.array([0.3])
+    hks = heat_kernel_signature(b, t, scaled=False)[:, 0]
+    exact = sum((2 * l + 1) / (4 * math.pi) * math.exp(-l * (l + 1) * 0.3) for l in (1, 2))
+    np.testing.assert_allclose(hks, exact, rtol=0.05)
+
+
+def test_segment_indicators_and_projection():
+    lab = np.array([0, 2, 1, 2])
+    S = segment_indicators(lab)
+    assert S.shape == (4, 3) and np.array_equal(S.argmax(1), lab)
+    with pytest.raises(ValueError, match="labels"):
+        segment_indicators(np.array([0.5, 1.0]))
+    v, f = bumpy_sphere(2)
+    b = laplace_beltrami_basis(v, f, k=20)
+    c = project_functions(b, b.evecs[:, 3], normalize=False)  # an eigenfunction projects to e_3
+    np.testing.assert_allclose(c[:, 0], np.eye(20)[3], atol=1e-10)
+    with pytest.raises(ValueError, match="funcs"):
+        project_functions(b, np.ones(5))
+
+
+# ---------------------------------------------------------------------------- functional maps
+def test_fmap_energy_gradient_finite_difference():
+    v, f = bumpy_sphere(2)
+    b = laplace_beltrami_basis(v, f, k=20)
+    d = collection_descriptors([b], 8)[0]
+    s = spectral_shape(b, d, 10, n_ops=3)
+    rng = np.random.default_rng(1)
+    C, dC = rng.standard_normal((10, 10)), rng.standard_normal((10, 10))
+    _, g = fmap_energy(C, s, s)
+    h = 1e-6
+    fd = (fmap_energy(C + h * dC, s, s)[0] - fmap_energy(C - h * dC, s, s)[0]) / (2 * h)
+    assert abs(fd - (g * dC).sum()) < 1e-6 * max(1.0, abs(fd))
+    C_fit = fit_fmap(s, s, FMapConfig())
+    assert np.abs(C_fit - np.eye(10)).max() < 1e-2  # a shape with itself: identity (L-BFGS tolerance)
+
+
+def test_stiefel_optimiser_closed_form():
+    torch.manual_seed(0)
+    A = torch.randn(3, 6, 6, dtype=torch.float64)
+    X0 = torch.linalg.qr(torch.randn(3, 6, 6, dtype=torch.float64))[0]
+    # retractions stay in one connected component of O(n): start with the determinant of the answer
+    flip = torch.sign(torch.linalg.det(X0) * torch.linalg.det(polar(A)))
+    X0[:, :, 0] *= flip[:, None]
+    res = minimize_stiefel(lambda X: ((X - A) ** 2).sum(), X0, max_iter=500, gtol=1e-10, rtol=0)
+    # the closest orthogonal matrix to a non-singular A is its polar factor
+    assert torch.allclose(res.x, polar(A), atol=1e-6)
+    assert res.history[-1] <= res.history[0]
+    eye = torch.eye(6, dtype=torch.float64)
+    assert (res.x.transpose(1, 2) @ res.x - eye).abs().max() < 1e-10
+    X = qr_retraction(res.x, 0.3 * torch.randn(3, 6, 6, dtype=torch.float64))
+    assert (X.transpose(1, 2) @ X - eye).abs().max() < 1e-12
+    with pytest.raises(ValueError, match="x0"):
+        minimize_stiefel(lambda X: X.sum(), torch.zeros(2, 3, 5))
+
+
+# --------------------------------------------------------------------- groupwise and p2p maps
+SMALL = MatchConfig(k=12, k_final=24, n_eigs=30, n_wks=16, n_ops=8, k_start=10, step=4, subsample=2000)
+
+
+def test_identity_map_for_shape_with_itself():
+    v, f = bumpy_sphere(3)
+    res = match_shapes([v, v], [f, f], SMALL)
+    p = res.network.all_p2p()
+    assert (p[(0, 1)] == np.arange(len(v))).mean() > 0.99
+    assert (p[(1, 0)] == np.arange(len(v))).mean() > 0.99
+
+
+def test_known_permutation_recovered_and_cycle_consistency():
+    v, f = bumpy_sphere(3)
+    v2, f2, perm = shuffled(v, f, seed=3)
+    v3, f3, perm3 = shuffled(v, f, seed=4)
+    res = match_shapes([v, v2, v3], [f, f2, f3], SMALL)
+    net = res.network
+    p = net.all_p2p()
+    inv = np.argsort(perm)  # old vertex -> new vertex
+    assert (p[(0, 1)] == inv).mean() > 0.99
+    assert (p[(1, 0)] == perm).mean() > 0.99
+    err = geodesic_errors(p[(0, 1)], inv, v2, f2)
+    assert err.mean() < 1e-3
+    # cycle consistency holds exactly (round-off) by construction
+    assert fmap_cycle_residual(net.fmaps()) < 1e-12
+    assert fmap_cycle_residual(res.initial.fmaps()) < 1e-12
+    assert net.orthonormality_error() < 1e-10
+    C01, C12, C02 = net.fmap(0, 1), net.fmap(1, 2), net.fmap(0, 2)
+    assert np.abs(C12 @ C01 - C02).max() < 1e-12
+    assert np.abs(net.fmap(1, 0) - C01.T).max() < 1e-14
+    assert p2p_cycle_residual(p, [v, v2, v3]) < 1e-2
+
+
+def test_remeshed_collection_ground_truth_and_matching():
+    pytest.importorskip("fast_simplification")
+    v, f = bumpy_sphere(3)
+    V = np.stack([v, v * np.array([1.0, 1.05, 0.97])])
+    tc = make_test_collection(V, f, [500, 560], seed=2)
+    assert (tc.gt_p2p(0, 0) == np.arange(len(tc.verts[0]))).all()
+    assert len(tc.verts[0]) != len(tc.verts[1])
+    res = match_shapes(tc.verts, tc.faces, SMALL)
+    p = res.network.p2p(0, 1)
+    err = geodesic_errors(p, tc.gt_p2p(0, 1), tc.verts[1], tc.faces[1])
+    assert err.mean() < 0.03
+
+
+def test_match_validation():
+    v, f = bumpy_sphere(1)
+    with pytest.raises(ValueError, match="verts"):
+        match_shapes([v], [f])
+    with pytest.raises(ValueError, match="refine"):
+        match_shapes([v, v], [f, f], MatchConfig(refine="bogus"))
+    with pytest.raises(ValueError, match="k"):
+        match_shapes([v, v], [f, f], MatchConfig(k=30, k_final=80))  # 42 vertices only
+
+
+# ---------------------------------------------------------------------------------- evaluation
+def test_geodesic_error_hand_made():
+    v, f = grid(3, 3, size=(2.0, 2.0))  # unit spacing, area 4
+    v = v.numpy()
+    gt = np.arange(9)
+    pred = gt.copy()
+    pred[0] = 2  # (0,0) -> (0,2): two edges along the boundary, distance 2
+    pred[4] = 5  # centre -> neighbour at distance 1
+    err = geodesic_errors(pred, gt, v, f.numpy())
+    expected = np.zeros(9)
+    expected[0], expected[4] = 2 / 2.0, 1 / 2.0  # divided by sqrt(area) = 2
+    np.testing.assert_allclose(err, expected, atol=1e-12)
+    t, frac = cumulative_curve(err, [0.0, 0.5, 1.0])
+    np.testing.assert_allclose(frac, [7 / 9, 8 / 9, 1.0])
+
+
+def test_texture_consistency_and_colour_transfer():
+    rng = np.random.default_rng(0)
+    c = rng.integers(0, 255, (10, 3)).astype(np.uint8)
+    ident = np.arange(10)
+    assert texture_consistency([c, c, c], [ident] * 3) == 0.0
+    assert texture_consistency([c, c[::-1]], [ident, ident]) > 0.0
+    p = rng.integers(0, 10, 7)
+    assert np.array_equal(transfer_colors(c, p), c[p])
+
+
+def test_reflection_symmetry_of_mirror_symmetric_shape():
+    v, f = icosphere(2)  # the icosphere's vertex set is symmetric under x -> -x
+    v = v.numpy()
+    r = 1 + 0.4 * np.exp(-((np.abs(v) - np.array([0.6, 0.0, 0.0])) ** 2).sum(1) / 0.1) \
+        + 0.3 * np.exp(-((v - np.array([0.0, 0.6, 0.6])) ** 2).sum(1) / 0.1)
+    v = v * r[:, None] * np.array([1.0, 1.4, 0.8]) + np.array([0.3, -0.2, 0.1])
+    sym, (n, o) = reflection_symmetry(v)
+    assert abs(abs(n[0]) - 1) < 1e-8 and abs(o * np.sign(n[0]) - 0.3) < 1e-8
+    expected = v.copy()
+    expected[:, 0] = 0.6 - v[:, 0]
+    np.testing.assert_allclose(v[sym], expected, atol=1e-8)
+    assert np.array_equal(sym[sym], np.arange(len(v)))
+
+
+# ----------------------------------------------------------------------------------------- CLI
+def test_cli_match_writes_all_pairs(tmp_path):
+    from shellfit.cli import main
+    from shellfit.mesh import save_mesh
+
+    v, f = bumpy_sphere(2)
+    v2, f2, perm = shuffled(v, f, seed=1)
+    save_mesh(tmp_path / "a.ply", v, f)
+    save_mesh(tmp_path / "b.ply", v2, f2)
+    out = tmp_path / "maps"
+    rc = main(["match", str(tmp_path / "a.ply"), str(tmp_path / "b.ply"), "--out", str(out), "--k", "10",
+               "--k-final", "20", "--json"])
+    assert rc == 0
+    for name in ["p2p_0_1.npy", "p2p_1_0.npy", "fmap_0_1.npy", "fmap_1_0.npy", "summary.json", "latent.npz"]:
+        assert (out / name).is_file()
+    p = np.load(out / "p2p_1_0.npy")
+    assert p.shape == (len(v2),) and (p == perm).mean() > 0.95
+    assert main(["match", str(tmp_path / "a.ply"), str(tmp_path / "missing.ply"), "--out", str(tmp_path / "x")]) == 2
+    assert not (tmp_path / "x").exists()

@@ -12,8 +12,11 @@ solves them with the bordered Jacobian
 .. math:: \\begin{pmatrix} J & N_k \\\\ C & 0 \\end{pmatrix}
 
 where ``J`` is the mixed Hessian (``d2W/dS dS~`` or its transpose), ``N_k`` the infinitesimal rigid
-motions of ``s_k`` (the left null space of ``J``) and ``C`` the rigid constraints of the unknown,
-factorised by sparse LU. ``Exp^K_{s_0}(v)`` shoots ``K`` steps from ``s_1 = s_0 + v / K``.
+motions of ``s_k`` (the left null space of ``J``) and ``C`` the rigid constraints of the unknown.
+It is solved in the equivalent form ``(J + N_k C) d = -F`` by preconditioned GMRES: for nearby
+shapes ``J ~ -d2W/dS~2[s_k, s_k]``, so one sparse Cholesky factorisation of that (regularised)
+matrix per step preconditions all Newton iterations; a sparse LU of the bordered matrix is the
+fallback. ``Exp^K_{s_0}(v)`` shoots ``K`` steps from ``s_1 = s_0 + v / K``.
 """
 from __future__ import annotations
 
@@ -25,6 +28,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 import torch
 
+from ..linalg import NotPositiveDefiniteError, SparseSPDSolver
 from ..mesh.geometry import vertex_areas
 from ..mesh.rigid import rigid_constraints, rigid_nullspace
 from ..shell import DiscreteShell
@@ -70,6 +74,16 @@ def exp_step(shell: DiscreteShell, prev: torch.Tensor, cur: torch.Tensor, direct
     x = (2 * cur - prev) if init is None else init.to(torch.float64).clone()
     n = x.numel()
     nk = rigid_nullspace(cur.cpu().numpy())  # (n, 6)
+    faces = shell.faces.to(x.device)
+    prec = None
+    try:  # preconditioner: -(d2W/dS~2[s_k, s_k] + eps M)^{-1}, factorised once per step
+        h0 = shell.hessian_deformed(cur, cur)
+        mass = np.repeat(vertex_areas(cur, faces).cpu().numpy(), 3)
+        eps = 1e-6 * float(np.abs(h0.diagonal()).mean() / mass.mean())
+        chol = SparseSPDSolver(h0 + sp.diags(eps * mass), backend=s.backend)
+        prec = spla.LinearOperator((n, n), matvec=lambda v: -chol.solve(v), dtype=np.float64)
+    except NotPositiveDefiniteError:
+        log.debug("exp_step: no Cholesky preconditioner, using sparse LU")
     F = _residual(shell, prev, cur, x, direction).reshape(-1).cpu().numpy()
     fn = float(np.linalg.norm(F))
     hist = [(0.5 * fn * fn, fn)]
@@ -80,15 +94,23 @@ def exp_step(shell: DiscreteShell, prev: torch.Tensor, cur: torch.Tensor, direct
             J = shell.hessian_mixed(cur, x)  # [i, j] = d2W/dcur_i dx_j = dF_i/dx_j
         else:
             J = shell.hessian_mixed(x, cur).T.tocsr()  # dF_i/dx_j = d2W/dx_j dcur_i
-        C = rigid_constraints(x.cpu().numpy(), vertex_areas(x, shell.faces.to(x.device)).cpu().numpy())
-        A = sp.bmat([[J, sp.csr_matrix(nk)], [C, None]], format="csc")
-        try:
-            lu = spla.splu(A, permc_spec="COLAMD")
-        except RuntimeError as exc:  # exactly singular
-            log.warning("exp_step: singular Jacobian (%s)", exc)
-            break
-        sol = lu.solve(np.concatenate([-F, np.zeros(6)]))
-        d = torch.as_tensor(sol[:n].reshape(x.shape), dtype=x.dtype, device=x.device)
+        C = rigid_constraints(x.cpu().numpy(), vertex_areas(x, faces).cpu().numpy())
+        sol = None
+        if prec is not None:
+            Cd = C.toarray()
+            op = spla.LinearOperator((n, n), matvec=lambda v: J @ v + nk @ (Cd @ v), dtype=np.float64)
+            rtol = max(1e-10, min(1e-3, 0.1 * fn))  # inexact Newton forcing term, keeps quadratic convergence
+            dv, info = spla.gmres(op, -F, M=prec, rtol=rtol, atol=0.0, restart=80, maxiter=5)
+            if info == 0 and np.all(np.isfinite(dv)):
+                sol = dv
+        if sol is None:
+            A = sp.bmat([[J, sp.csr_matrix(nk)], [C, None]], format="csc")
+            try:
+                sol = spla.splu(A, permc_spec="COLAMD").solve(np.concatenate([-F, np.zeros(6)]))[:n]
+            except RuntimeError as exc:  # exactly singular
+                log.warning("exp_step: singular Jacobian (%s)", exc)
+                break
+        d = torch.as_tensor(sol.reshape(x.shape), dtype=x.dtype, device=x.device)
         # backtracking on the residual norm
         step, ok = 1.0, False
         for _ in range(s.max_backtracks):

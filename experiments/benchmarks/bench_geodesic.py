@@ -1,0 +1,77 @@
+"""Benchmark of the geodesic calculus on the real cactus meshes against GOAST (C++) figures.
+
+Reference (GOAST, single thread, Newton with Lagrange constraints), eta = 1e-3, 5261 vertices:
+geodesic cactus0 -> cactus1 with K = 4: 5 Newton steps, 61 s; one exponential step 3.3 s;
+elastic average of cactus0, 3, 6, 9: 12 Newton steps, 21 s. Targets: <= 10 s, <= 1 s, <= 5 s,
+each converged to gradient norm 1e-8. Also times the geodesic mean of cactus0..9 with K = 4.
+
+    python experiments/benchmarks/bench_geodesic.py [--data ../shared/data] [--threads 1] [--skip-mean] [--json out.json]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import torch
+
+from shellfit.geodesic import NewtonSettings, elastic_average, exp_step, geodesic, geodesic_mean
+from shellfit.mesh import load_meshes
+from shellfit.shell import DiscreteShell
+
+GOAST = {"geodesic K=4": (61.0, 5), "exp step": (3.3, None), "elastic average": (21.0, 12)}
+TARGET = {"geodesic K=4": 10.0, "exp step": 1.0, "elastic average": 5.0}
+
+
+def main(argv=None):
+    root = Path(__file__).resolve().parents[2]
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data", default=str(root.parent / "shared" / "data"))
+    ap.add_argument("--threads", type=int, default=0)
+    ap.add_argument("--compile", action="store_true")
+    ap.add_argument("--skip-mean", action="store_true")
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    d = Path(args.data) / "cactus"
+    verts, faces = load_meshes([d / f"cactus{i}.ply" for i in range(10)])
+    shell = DiscreteShell(faces, eta=1e-3, num_verts=verts.shape[1], compile=args.compile)
+    st = NewtonSettings(tol=1e-8)
+    shell.hessian_deformed(verts[0], verts[1])  # warm-up (pattern, lazy imports, compilation)
+    rows = []
+
+    t0 = time.perf_counter()
+    g = geodesic(shell, verts[0], verts[1], 4, settings=st)
+    rows.append(("geodesic K=4", time.perf_counter() - t0, g.iterations, g.energy, g.grad_norm, g.converged))
+    t0 = time.perf_counter()
+    e = exp_step(shell, g.path[0], g.path[1], settings=st)
+    rows.append(("exp step", time.perf_counter() - t0, e.iterations, None, e.grad_norm, e.converged))
+    t0 = time.perf_counter()
+    a = elastic_average(shell, verts[[0, 3, 6, 9]], settings=st)
+    rows.append(("elastic average", time.perf_counter() - t0, a.iterations, a.energy, a.grad_norm, a.converged))
+    if not args.skip_mean:
+        t0 = time.perf_counter()
+        m = geodesic_mean(shell, verts, 4, settings=st)
+        rows.append(("geodesic mean K=4 (10)", time.perf_counter() - t0, m.iterations, m.energy, m.grad_norm,
+                     m.converged))
+    print(f"threads={torch.get_num_threads()} compile={args.compile} vertices={verts.shape[1]}")
+    hdr = f"{'problem':<24} {'ours s':>8} {'iters':>6} {'GOAST s':>8} {'ratio':>6} {'target':>7} {'energy':>14} {'|grad|':>9} conv"
+    print(hdr)
+    print("-" * len(hdr))
+    out = []
+    for name, sec, it, en, gn, conv in rows:
+        ref = GOAST.get(name, (None, None))[0]
+        ratio = sec / ref if ref else None
+        tgt = TARGET.get(name)
+        print(f"{name:<24} {sec:8.2f} {it:6d} {ref if ref else '-':>8} {ratio if ratio else float('nan'):6.3f} "
+              f"{tgt if tgt else '-':>7} {en if en is not None else float('nan'):14.10g} {gn:9.2e} {conv}")
+        out.append({"problem": name, "seconds": sec, "iterations": it, "energy": en, "grad_norm": gn,
+                    "converged": conv, "goast_seconds": ref, "ratio": ratio, "target_seconds": tgt})
+    if args.json:
+        Path(args.json).write_text(json.dumps({"threads": torch.get_num_threads(), "rows": out}, indent=2))
+
+
+if __name__ == "__main__":
+    main()

@@ -22,11 +22,11 @@ def geodesic_task(spec, start, end, steps, settings):
     return torch.as_tensor(res.path).detach()
 
 
-def reflect_task(spec, base, shape):
+def reflect_task(spec, base, shape, settings=None):
     """Geodesic reflection ``(V, 3)`` of ``shape`` through ``base``."""
     from shellfit.geodesic import reflect
 
-    return torch.as_tensor(reflect(spec.build(), base, shape)).detach()
+    return torch.as_tensor(reflect(spec.build(), base, shape, settings=settings)).detach()
 
 
 def project_task(model, verts, n_modes):

@@ -20,13 +20,14 @@ from __future__ import annotations
 
 import logging
 from concurrent.futures import ProcessPoolExecutor
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 import multiprocessing as mp
 
 import numpy as np
 import torch
 
-__all__ = ["ShellSpec", "parallel_map", "EXECUTORS", "validate_executor"]
+__all__ = ["ShellSpec", "parallel_map", "executor_pool", "EXECUTORS", "validate_executor"]
 
 log = logging.getLogger(__name__)
 
@@ -93,7 +94,51 @@ def _call(packed):
     return fn(*args)
 
 
-def parallel_map(fn, tasks, executor: str | None = "serial", max_workers: int | None = None) -> list:
+class _RayMap:
+    """``map(fn, iterable)`` over Ray tasks (the ``concurrent.futures.Executor.map`` subset)."""
+
+    def __init__(self):
+        try:
+            import ray
+        except ImportError as exc:
+            raise RuntimeError("executor='ray' needs Ray: pip install 'shellfit[ray]'") from exc
+        if not ray.is_initialized():
+            ray.init(ignore_reinit_error=True, log_to_driver=False)
+        self._ray = ray
+        self._remote = ray.remote(num_cpus=1)(_ray_call)
+
+    def map(self, fn, iterable):
+        return self._ray.get([self._remote.remote(fn, (a,)) for a in iterable])
+
+    def shutdown(self, wait=True):
+        pass
+
+
+@contextmanager
+def executor_pool(executor: str | None = "serial", max_workers: int | None = None):
+    """A pool with ``map(fn, iterable)`` for ``executor`` (``None`` for ``"serial"``), shut down on exit.
+
+    Pass it to :func:`parallel_map` (``pool=``) and to :func:`shellfit.geodesic.geodesic_mean`
+    (``executor=``) so that one set of worker processes serves every stage of a model fit.
+    """
+    import os
+
+    executor = validate_executor(executor)
+    if executor == "serial":
+        yield None
+        return
+    if executor == "process":
+        pool = ProcessPoolExecutor(max_workers=max_workers or (os.cpu_count() or 1),
+                                   mp_context=mp.get_context("spawn"), initializer=_worker_init)
+    else:
+        pool = _RayMap()
+    try:
+        yield pool
+    finally:
+        pool.shutdown(wait=True)
+
+
+def parallel_map(fn, tasks, executor: str | None = "serial", max_workers: int | None = None, pool=None) -> list:
     """``[fn(*args) for args in tasks]``, possibly in parallel; results keep the order of ``tasks``.
 
     Parameters
@@ -105,11 +150,15 @@ def parallel_map(fn, tasks, executor: str | None = "serial", max_workers: int | 
     executor : {"serial", "process", "ray"}
     max_workers : int, optional
         Processes for ``"process"`` (default: ``min(len(tasks), os.cpu_count())``).
+    pool : optional
+        An open pool from :func:`executor_pool` to reuse (``executor`` is then ignored).
     """
     executor = validate_executor(executor)
     tasks = [tuple(t) for t in tasks]
     if not tasks:
         return []
+    if pool is not None:
+        return list(pool.map(_call, [(fn, t) for t in tasks]))
     if executor == "serial" or len(tasks) == 1 and executor == "process":
         return [fn(*t) for t in tasks]
     if executor == "process":

@@ -13,7 +13,7 @@ import torch
 
 from ._base import ShapeModel, validate_n_modes, validate_shapes
 from ._tasks import elastic_average_task, reflect_task
-from .parallel import ShellSpec, parallel_map, validate_executor
+from .parallel import ShellSpec, executor_pool, parallel_map, validate_executor
 
 __all__ = ["ShellPGA"]
 
@@ -49,9 +49,11 @@ class ShellPGA(ShapeModel):
        are reached by shooting the exponential map from the mean through a point of ``M_J``.
 
     Projection of a shape ``s`` (:meth:`project`): compute its log shell (first step of the
-    ``K``-step geodesic from the mean); scale it down linearly by an integer ``m`` so that its
+    ``K``-step geodesic from the mean); scale it down by an integer ``m`` so that its
     tangent coordinates lie in the local polyhedron ``sum_j |x_j| / rho_{+-j} < 1`` spanned by the
-    anchors; minimise ``W[q, x(w)]`` over the simplex weights ``w`` (softmax parametrisation, L-BFGS,
+    anchors (the scaled log shell ``q`` is the first step of the ``m K``-step geodesic, i.e. the
+    log shell scaled along the geodesic rather than linearly, which would add membrane strain);
+    minimise ``W[q, x(w)]`` over the simplex weights ``w`` (softmax parametrisation, L-BFGS,
     gradients through the implicit adjoint of the elastic average); shoot ``m K`` steps from the mean
     through ``x(w*)`` to rescale. The result is the weights, model coordinates and reconstruction.
 
@@ -64,8 +66,9 @@ class ShellPGA(ShapeModel):
     n_modes, variance : see :class:`~shellfit.stats.EuclideanPCA`.
     settings : shellfit.geodesic.NewtonSettings, optional
     executor : {"serial", "process", "ray"}
-        Where the independent computations (one reflection per shape, one elastic average per
-        principal variation) run; results are the same for every executor.
+        Where the independent computations run: the ``N`` path solves of every sweep of the
+        geodesic mean, one reflection per shape, one elastic average per principal variation.
+        Results are the same for every executor.
     max_workers : int, optional
     projection_iters : int
         L-BFGS iterations of the projection onto ``M_J``.
@@ -143,9 +146,13 @@ class ShellPGA(ShapeModel):
 
         t0 = time.perf_counter()
         verts, faces = validate_shapes(verts, faces)
-        n = verts.shape[0]
         self.faces, self._shell, self._anchor_coords = faces, None, None
-        res = geodesic_mean(self.shell, verts, steps=self.steps, settings=self.settings)
+        with executor_pool(self.executor, self.max_workers) as pool:
+            return self._fit(verts, geodesic_mean, pool, t0)
+
+    def _fit(self, verts, geodesic_mean, pool, t0):
+        n = verts.shape[0]
+        res = geodesic_mean(self.shell, verts, steps=self.steps, settings=self.settings, executor=pool)
         self.mean = torch.as_tensor(res.mean, dtype=torch.float64).detach()
         self.mean_energy = float(res.energy)
         self.log_shells = torch.as_tensor(res.paths, dtype=torch.float64)[:, 1].detach().clone()  # (n, V, 3)
@@ -153,10 +160,9 @@ class ShellPGA(ShapeModel):
         self._set_spectrum(self.gram, n, abs_tol=1e-12 * float(self._mean_area()))
         t1 = time.perf_counter()
         spec = self.spec
-        refl = parallel_map(reflect_task, [(spec, self.mean, s) for s in self.log_shells],
-                            self.executor, self.max_workers)
+        refl = parallel_map(reflect_task, [(spec, self.mean, s, self.settings) for s in self.log_shells], pool=pool)
         self.reflections = torch.stack(refl) if refl else torch.zeros_like(self.log_shells)
-        self.variations = self._principal_variations(self.n_modes)
+        self.variations = self._principal_variations(self.n_modes, pool)
         self.fit_seconds = time.perf_counter() - t0
         log.info("ShellPGA: %d shapes, %d modes: mean %.2fs, variations %.2fs", n, self.n_modes,
                  t1 - t0, self.fit_seconds - (t1 - t0))
@@ -198,7 +204,7 @@ class ShellPGA(ShapeModel):
         x = cqi @ self.eigenvectors[:, :j] / np.sqrt(n * self.eigenvalues[:j])
         return x.reshape(*batch, j)
 
-    def _principal_variations(self, n_modes: int) -> torch.Tensor:
+    def _principal_variations(self, n_modes: int, pool=None) -> torch.Tensor:
         nv = self.mean.shape[0]
         if n_modes == 0:
             return torch.zeros(0, 2, nv, 3, dtype=torch.float64)
@@ -210,7 +216,7 @@ class ShellPGA(ShapeModel):
                 w = a.abs() / a.abs().sum()
                 init = self.mean + torch.einsum("i,ivk->vk", a / a.abs().sum(), self.log_shells - self.mean)
                 tasks.append((self.spec, shapes, w, init, self.settings))
-        out = parallel_map(elastic_average_task, tasks, self.executor, self.max_workers)
+        out = parallel_map(elastic_average_task, tasks, pool=pool)
         return torch.stack(out).reshape(n_modes, 2, nv, 3)
 
     # ----------------------------------------------------------------- submanifold
@@ -304,7 +310,8 @@ class ShellPGA(ShapeModel):
         -------
         dict with ``weights (2J+1,)`` (simplex weights on :meth:`anchors`; linear prediction for
         ``method="tangent"``), ``coordinates (J,)`` (standard deviations), ``reconstruction (V, 3)``,
-        ``log_shell (V, 3)``, ``projected (V, 3)`` (the point of ``M_J``), ``scale`` (``m``) and
+        ``log_shell (V, 3)``, ``scaled_log_shell`` (``q``, the first step of the ``m K``-step
+        geodesic), ``projected (V, 3)`` (the point ``x(w*)`` of ``M_J``), ``scale`` (``m``) and
         ``energy`` (``W[q, x(w*)]`` at the optimum).
         """
         from shellfit.geodesic import geodesic
@@ -327,12 +334,19 @@ class ShellPGA(ShapeModel):
                     "energy": float("nan")}
         if method != "submanifold":
             raise ValueError(f"method: expected 'submanifold' or 'tangent', got {method!r}")
-        q = self.mean + (s1 - self.mean) / m
+        if m > 1:  # the log shell at scale 1/m: first step of the m K-step geodesic
+            from shellfit.geodesic import resample_path
+
+            fine = geodesic(self.shell, self.mean, verts, steps=m * self.steps,
+                            init=resample_path(torch.as_tensor(path.path), m * self.steps), settings=self.settings)
+            q = torch.as_tensor(fine.path)[1].detach()
+        else:
+            q = s1
         w, p, energy = self._optimise_weights(q, w0)
         rec = self._shoot(p, m * self.steps)
         xz = self.tangent_coordinates(p, j) * m / sd
         return {"weights": torch.as_tensor(w), "coordinates": torch.as_tensor(xz), "reconstruction": rec,
-                "log_shell": s1, "projected": p, "scale": m, "energy": energy}
+                "log_shell": s1, "scaled_log_shell": q, "projected": p, "scale": m, "energy": energy}
 
     def _optimise_weights(self, q, w0: np.ndarray):
         """``argmin_w W[q, x(w)]`` over the simplex (softmax-parametrised, L-BFGS, adjoint gradients).
@@ -347,10 +361,14 @@ class ShellPGA(ShapeModel):
                                 tolerance_change=1e-14, line_search_fn="strong_wolfe")
         scale = 1.0 / max(float(self._energy(self.mean, q)), 1e-30)  # O(1) objective for the tolerances
 
+        warm = {"x": None}  # warm start of every inner elastic average from the previous one
+
         def closure():
             opt.zero_grad()
             w = torch.softmax(theta, 0)
-            f = self.shell(q, elastic_average_diff(self.shell, anchors, w)) * scale
+            x = elastic_average_diff(self.shell, anchors, w, settings=self.settings, init=warm["x"])
+            warm["x"] = x.detach()
+            f = self.shell(q, x) * scale
             f.backward()
             return f
 

@@ -177,6 +177,9 @@ def test_sparse_dense_and_dqs_skinning():
     T[..., :3, 3] = torch.randn(2, J, 3, dtype=torch.float64)
     idx = torch.arange(J).expand(V, J)
     torch.testing.assert_close(linear_blend_skinning(verts, w, T), linear_blend_skinning_sparse(verts, idx, w, T))
+    from shellfit.body.lbs import csr_row_blocks
+    torch.testing.assert_close(linear_blend_skinning(verts, csr_row_blocks(w, 7), T), linear_blend_skinning(verts, w, T))
+    torch.testing.assert_close(linear_blend_skinning(verts, w.to_sparse_csr(), T), linear_blend_skinning(verts, w, T))
     # DQS with one influence is the rigid transform itself
     one = torch.ones(V, 1, dtype=torch.float64)
     sel = torch.randint(0, J, (V, 1))

@@ -32,6 +32,7 @@ __all__ = [
     "skinning_transforms",
     "linear_blend_skinning",
     "linear_blend_skinning_sparse",
+    "csr_row_blocks",
     "dual_quaternion_skinning",
     "pose_feature",
 ]
@@ -206,13 +207,15 @@ def _apply_blend(blend: torch.Tensor, verts: torch.Tensor) -> torch.Tensor:
         + blend[..., 2] * verts[..., 2:3]
 
 
-def linear_blend_skinning(verts: torch.Tensor, weights: torch.Tensor, transforms: torch.Tensor) -> torch.Tensor:
+def linear_blend_skinning(verts: torch.Tensor, weights, transforms: torch.Tensor) -> torch.Tensor:
     r"""LBS ``v' = (\sum_c w_c A_c) v``: one (sparse or dense) matrix product for the blend.
 
     Parameters
     ----------
     verts : (B, V, 3) float tensor
-    weights : (V, J) float tensor, strided or sparse CSR
+    weights : (V, J) float tensor (strided or sparse CSR), or a list of ``(start, stop, csr)``
+        row blocks covering ``0..V`` (see :func:`csr_row_blocks`); blocks keep the ``(rows, B, 12)``
+        blended transforms small enough to stay in cache for large batches.
     transforms : (B, J, 4, 4) float tensor
 
     Returns
@@ -221,11 +224,37 @@ def linear_blend_skinning(verts: torch.Tensor, weights: torch.Tensor, transforms
     """
     B, J = transforms.shape[:2]
     A = transforms[:, :, :3, :].reshape(B, J, 12)
+    if isinstance(weights, (list, tuple)):
+        A2 = A.transpose(0, 1).reshape(J, B * 12)
+        vt = verts.transpose(0, 1)                           # (V, B, 3)
+        outs = []
+        for start, stop, block in weights:
+            blend = (block @ A2).reshape(stop - start, B, 3, 4)
+            outs.append(_apply_blend(blend, vt[start:stop]))
+        return torch.cat(outs, 0).transpose(0, 1)
     if weights.layout == torch.sparse_csr:
         blend = (weights @ A.transpose(0, 1).reshape(J, B * 12)).reshape(-1, B, 3, 4).transpose(0, 1)
     else:
         blend = (weights @ A).reshape(B, -1, 3, 4)
     return _apply_blend(blend, verts)
+
+
+def csr_row_blocks(weights: torch.Tensor, rows: int) -> list:
+    """Split dense ``(V, J)`` weights into sparse CSR row blocks of ``rows`` rows.
+
+    Returns
+    -------
+    list of (start, stop, (stop - start, J) sparse CSR tensor)
+    """
+    import warnings
+    V = weights.shape[0]
+    out = []
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")   # "sparse CSR support is in beta"
+        for s in range(0, V, rows):
+            e = min(s + rows, V)
+            out.append((s, e, weights[s:e].to_sparse_csr()))
+    return out
 
 
 def linear_blend_skinning_sparse(verts: torch.Tensor, indices: torch.Tensor, weights: torch.Tensor,

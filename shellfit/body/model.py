@@ -222,17 +222,19 @@ class BodyModel(torch.nn.Module):
             self._cast_cache[key] = hit
         return hit
 
-    def _weights_csr(self, ref: torch.Tensor) -> torch.Tensor:
-        """The skinning weights as a sparse CSR matrix in ``ref``'s dtype/device (cached)."""
+    def _weights_blocks(self, ref: torch.Tensor, batch: int) -> list:
+        """Skinning weights as sparse CSR row blocks in ``ref``'s dtype/device (cached); the block
+        size keeps the ``(rows, batch, 12)`` blended transforms under about 1 MB."""
+        rows = max(256, int(1_000_000 // (batch * 12 * ref.element_size())))
+        rows = min(rows, self.num_vertices)
         w = self.weights
-        key = ("weights_csr", ref.dtype, ref.device, w.data_ptr(), w._version)
+        key = ("weights_csr", ref.dtype, ref.device, rows, w.data_ptr(), w._version)
         hit = self._cast_cache.get(key)
         if hit is None:
-            import warnings
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")   # "sparse CSR support is in beta"
-                hit = w.detach().to(device=ref.device, dtype=ref.dtype).to_sparse_csr()
-            self._cast_cache = {k: v for k, v in self._cast_cache.items() if k[0] != "weights_csr"}
+            hit = lbs.csr_row_blocks(w.detach().to(device=ref.device, dtype=ref.dtype), rows)
+            stale = [k for k in self._cast_cache if k[0] == "weights_csr"]
+            for k in stale[:-3]:                           # keep a few block sizes
+                del self._cast_cache[k]
             self._cast_cache[key] = hit
         return hit
 
@@ -382,7 +384,7 @@ class BodyModel(torch.nn.Module):
             verts = lbs.dual_quaternion_skinning(v_posed, self.skin_indices.to(v_rest.device),
                                                  self._buf("skin_weights", v_rest), A)
         else:
-            verts = lbs.linear_blend_skinning(v_posed, self._weights_csr(v_rest), A)
+            verts = lbs.linear_blend_skinning(v_posed, self._weights_blocks(v_rest, B), A)
         joints = world_t if transl is None else world_t + transl[:, None]
         return BodyOutput(vertices=verts, joints=joints, transforms=A, rest_vertices=v_rest,
                           rest_joints=j_rest, rotmats=R)

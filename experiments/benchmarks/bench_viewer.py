@@ -58,22 +58,33 @@ def child(n_verts: int, repeats: int) -> dict:
     t_first = time.perf_counter() - t0
     assert img.shape == (800, 800, 3) and img.std() > 5
 
-    def steady(renderer, cpu: bool = False):
-        renderer.set_geometry(v, f)
-        cams = [renderer.fit(v, "front", azimuth=360.0 * k / repeats, elevation=15.0) for k in range(repeats)]
-        renderer.draw(cams[0])
-        ts, cs = [], []
-        for cam in cams:
-            t, c = time.perf_counter(), time.process_time()
-            renderer.draw(cam)
-            ts.append(time.perf_counter() - t)
-            cs.append(time.process_time() - c)
-        wall = 1e3 * float(np.median(ts))
-        return (wall, 1e3 * float(np.median(cs))) if cpu else wall
-
-    wall, cpu = steady(r, cpu=True)
-    out = {"verts": n_verts, "faces": int(len(f)), "import_s": t_import, "first_s": t_first,
-           "steady_ms": wall, "steady_cpu_ms": cpu}
+    # steady state of four configurations, measured round-robin so that bursts of other load on
+    # the shared machine spread over all of them
+    configs = {"steady": r,
+               "steady_msaa0": viewer.OffscreenRenderer(800, viewer.RenderSettings(msaa=0)),
+               "steady_msaa4": viewer.OffscreenRenderer(800, viewer.RenderSettings(msaa=4, msaa_max_faces=None)),
+               "steady_pbr": viewer.OffscreenRenderer(800, viewer.RenderSettings(shader="pbr", msaa_max_faces=None))}
+    cams = [r.fit(v, "front", azimuth=360.0 * k / repeats, elevation=15.0) for k in range(repeats)]
+    wall = {k: [] for k in configs}
+    cpu = {k: [] for k in configs}
+    for rr in configs.values():
+        rr.set_geometry(v, f)
+        rr.draw(cams[0])
+    for start in range(0, repeats, 5):
+        for name, rr in configs.items():
+            for cam in cams[start:start + 5]:
+                t, c = time.perf_counter(), time.process_time()
+                rr.draw(cam)
+                wall[name].append(time.perf_counter() - t)
+                cpu[name].append(time.process_time() - c)
+    out = {"verts": n_verts, "faces": int(len(f)), "import_s": t_import, "first_s": t_first}
+    for name in configs:
+        out[f"{name}_ms"] = 1e3 * float(np.median(wall[name]))
+        out[f"{name}_cpu_ms"] = 1e3 * float(np.median(cpu[name]))
+    out["steady_min_ms"] = 1e3 * float(np.min(wall["steady"]))
+    for name, rr in configs.items():
+        if rr is not r:
+            rr.close()
     seq = [_bumpy_sphere(LEVELS[n_verts], 0.2 * k)[0] for k in range(30)]
     cam = r.fit(np.concatenate(seq[::5]), "iso")
     ts = []
@@ -96,11 +107,6 @@ def child(n_verts: int, repeats: int) -> dict:
             out["mp4_1s_s"] = time.perf_counter() - t
         except ImportError:
             out["mp4_1s_s"] = None
-    for name, settings in (("steady_msaa0_ms", viewer.RenderSettings(msaa=0)),
-                           ("steady_msaa4_ms", viewer.RenderSettings(msaa=4, msaa_max_faces=None)),
-                           ("steady_pbr_ms", viewer.RenderSettings(shader="pbr", msaa_max_faces=None))):
-        with viewer.OffscreenRenderer(800, settings) as other:
-            out[name] = steady(other)
     r.close()
     return out
 

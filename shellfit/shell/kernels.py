@@ -50,26 +50,58 @@ def _vec_to_corners(g: list[torch.Tensor], k: int) -> torch.Tensor:
     return torch.cat([-ge.sum(1, keepdim=True), ge], dim=1)
 
 
-def _sym_from_upper(u: list[torch.Tensor], n: int) -> torch.Tensor:
-    """Symmetric ``(n, n, ...)`` tensor from its row-major upper triangle."""
-    idx = {}
-    it = iter(range(len(u)))
+def _upper_index(n: int) -> dict:
+    idx, it = {}, 0
     for i in range(n):
         for j in range(i, n):
-            idx[(i, j)] = idx[(j, i)] = next(it)
-    return torch.stack([u[idx[(i, j)]] for i in range(n) for j in range(n)]).reshape(n, n, *u[0].shape)
+            idx[(i, j)] = idx[(j, i)] = it
+            it += 1
+    return idx
 
 
-def _mat_to_corners(h: torch.Tensor, k: int) -> torch.Tensor:
-    """Edge-variable Hessian ``(3(k-1), 3(k-1), ...)`` ordered ``(m, c)`` -> corner Hessian
-    ``(3, 3, k, k, ...)``."""
+_UP9, _UP6 = _upper_index(9), _upper_index(6)
+
+
+def _corners(get, k: int, symmetric: bool, like: torch.Tensor) -> torch.Tensor:
+    """Corner Hessian ``(3, 3, k, k, ...)`` from edge-variable entries.
+
+    ``get(m, c, n, d)`` returns d2E / d(edge m)[c] d(edge n)[d] (m, n = 0..k-2). Corner 0 enters
+    every edge with a minus sign, corner ``a >= 1`` is edge ``a - 1``; blocks are built from lists
+    of element vectors and stacked once.
+    """
     m = k - 1
-    rest = h.shape[2:]
-    h = h.reshape(m, 3, m, 3, *rest).permute(1, 3, 0, 2, *range(4, 4 + len(rest)))  # (3, 3, m, m, ...)
-    col = -h.sum(2, keepdim=True)  # (3, 3, 1, m, ...): row x_0
-    top = torch.cat([-col.sum(3, keepdim=True), col], dim=3)  # (3, 3, 1, k, ...)
-    body = torch.cat([-h.sum(3, keepdim=True), h], dim=3)  # (3, 3, m, k, ...)
-    return torch.cat([top, body], dim=2)
+    H = {}
+    for a in range(1, k):
+        for b in range(1, k):
+            for c in range(3):
+                for d in range(3):
+                    H[a, b, c, d] = get(a - 1, c, b - 1, d)
+    for b in range(1, k):
+        for c in range(3):
+            for d in range(3):
+                acc = H[1, b, c, d]
+                for a in range(2, k):
+                    acc = acc + H[a, b, c, d]
+                H[0, b, c, d] = -acc
+    for a in range(1, k):
+        for c in range(3):
+            for d in range(3):
+                if symmetric:
+                    H[a, 0, c, d] = H[0, a, d, c]
+                else:
+                    acc = H[a, 1, c, d]
+                    for b in range(2, k):
+                        acc = acc + H[a, b, c, d]
+                    H[a, 0, c, d] = -acc
+    for c in range(3):
+        for d in range(3):
+            acc = H[0, 1, c, d]
+            for b in range(2, k):
+                acc = acc + H[0, b, c, d]
+            H[0, 0, c, d] = -acc
+    del m
+    out = torch.stack([H[a, b, c, d] for c in range(3) for d in range(3) for a in range(k) for b in range(k)])
+    return out.reshape(3, 3, k, k, *like.shape)
 
 
 def _outer(u: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
@@ -130,10 +162,13 @@ def bending_hessian(xr: torch.Tensor, xd: torch.Tensor, eta: float, block: str =
         td = D.theta_hess(*vd)
         wr = D.weight_grad(*vr)[0]
         d = D.theta_grad(*vr)[0] - td[0]
-        g = torch.stack(td[1:10])  # (9, ...)
-        h = _sym_from_upper(td[10:], 9)
-        he = (2 * eta) * wr * (g[:, None] * g[None, :] - d * h)
-        return _mat_to_corners(he, 4)
+        c = (2 * eta) * wr
+        cd = c * d
+        g = td[1:10]
+        cg = [c * gi for gi in g]
+        h = td[10:]
+        up = [cg[i] * g[j] - cd * h[_UP9[i, j]] for i in range(9) for j in range(i, 9)]
+        return _corners(lambda m_, c_, n_, d_: up[_UP9[3 * m_ + c_, 3 * n_ + d_]], 4, True, td[0])
     if block == "rd":
         td = D.theta_grad(*vd)
         tr, wr = D.theta_grad(*vr), D.weight_grad(*vr)
@@ -145,12 +180,13 @@ def bending_hessian(xr: torch.Tensor, xd: torch.Tensor, eta: float, block: str =
         tr, wr = D.theta_hess(*vr), D.weight_hess(*vr)
         d = tr[0] - D.theta_grad(*vd)[0]
         w = wr[0]
-        gt, gw = torch.stack(tr[1:10]), torch.stack(wr[1:10])
-        ht, hw = _sym_from_upper(tr[10:], 9), _sym_from_upper(wr[10:], 9)
-        cross = gw[:, None] * gt[None, :]
-        he = eta * (d * d * hw + 2 * d * (cross + cross.transpose(0, 1))
-                    + 2 * w * (gt[:, None] * gt[None, :] + d * ht))
-        return _mat_to_corners(he, 4)
+        gt, gw = tr[1:10], wr[1:10]
+        ht, hw = tr[10:], wr[10:]
+        dd, ed = eta * d * d, 2 * eta * d
+        ew, ewd = 2 * eta * w, 2 * eta * w * d
+        up = [dd * hw[_UP9[i, j]] + ed * (gw[i] * gt[j] + gt[i] * gw[j]) + ew * gt[i] * gt[j] + ewd * ht[_UP9[i, j]]
+              for i in range(9) for j in range(i, 9)]
+        return _corners(lambda m_, c_, n_, d_: up[_UP9[3 * m_ + c_, 3 * n_ + d_]], 4, True, tr[0])
     raise ValueError(f"block: expected 'dd', 'rr' or 'rd', got {block!r}")
 
 
@@ -178,11 +214,10 @@ def membrane_hessian(xr: torch.Tensor, xd: torch.Tensor, mu: float = 1.0, lam: f
     """Exact element Hessian of the membrane energy of triangles; ``(3, 3, 3, 3, ...)``
     indexed ``[c, d, a, b]`` (see :func:`bending_hessian` for ``block``)."""
     args = _mem_args(xr, xd, mu, lam)
-    if block == "dd":
-        return _mat_to_corners(_sym_from_upper(D.membrane_hess_dd(*args), 6), 3)
-    if block == "rr":
-        return _mat_to_corners(_sym_from_upper(D.membrane_hess_rr(*args), 6), 3)
+    if block in ("dd", "rr"):
+        up = D.membrane_hess_dd(*args) if block == "dd" else D.membrane_hess_rr(*args)
+        return _corners(lambda m_, c_, n_, d_: up[_UP6[3 * m_ + c_, 3 * n_ + d_]], 3, True, up[0])
     if block == "rd":
         out = D.membrane_hess_rd(*args)
-        return _mat_to_corners(torch.stack(out).reshape(6, 6, *out[0].shape), 3)
+        return _corners(lambda m_, c_, n_, d_: out[6 * (3 * m_ + c_) + 3 * n_ + d_], 3, False, out[0])
     raise ValueError(f"block: expected 'dd', 'rr' or 'rd', got {block!r}")

@@ -495,3 +495,18 @@ def test_dropping_a_renderer_keeps_others_working(renderer, sphere):
     import gc
     gc.collect()
     assert renderer.render(v, f, size=(64, 64)).std() > 5
+
+
+def test_position_colors_and_transfer_grid(renderer, sphere):
+    v, f = sphere
+    c = viewer.position_colors(v)
+    assert c.min() == pytest.approx(0.1) and c.max() == pytest.approx(0.9)
+    np.testing.assert_allclose(c[np.argmax(v[:, 0]), 0], 0.9)
+    perm = np.random.default_rng(0).permutation(len(v))
+    inv = np.argsort(perm)  # vertex perm[j] of v is vertex j of v[perm]
+    img = viewer.render_grid([(v, f), (v[perm], inv[f])], cols=2, mesh_colors=[c, c[perm]], cell_size=(64, 64),
+                             renderer=renderer, shading="none")
+    # the same surface with permuted vertices but carried colours renders identically
+    assert np.abs(img[:, :64].astype(int) - img[:, 64:].astype(int)).max() <= 2
+    with pytest.raises(ValueError, match="mesh_colors"):
+        viewer.render_grid([(v, f)], cols=1, mesh_colors=[c, c], renderer=renderer)

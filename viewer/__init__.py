@@ -16,7 +16,7 @@ Main entry points
 from .api import (animate, default_renderer, load_mesh_file, render_grid, render_mesh, render_modes,
                   render_sequence, render_strip, save_image, tile_images, turntable)
 from .camera import VIEWS, Camera, fit_camera, view_direction
-from .colors import draw_colorbar, scalar_colors
+from .colors import draw_colorbar, position_colors, scalar_colors
 from .plots import figure_to_image, plot_cumulative_error, plot_curves
 from .renderer import OffscreenRenderer, RenderSettings
 from .report import Report, build_report
@@ -40,6 +40,7 @@ __all__ = [
     "view_direction",
     "VIEWS",
     "scalar_colors",
+    "position_colors",
     "draw_colorbar",
     "plot_curves",
     "plot_cumulative_error",

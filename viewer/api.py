@@ -140,7 +140,8 @@ def tile_images(images, cols: int, labels=None, row_labels=None, background=(255
     return out
 
 
-def render_grid(meshes, cols: int, labels=None, *, row_labels=None, scalars=None, cmap="viridis",
+def render_grid(meshes, cols: int, labels=None, *, row_labels=None, scalars=None, mesh_colors=None,
+                cmap="viridis",
                 vmin=None, vmax=None, symmetric: bool = False, colorbar: bool | None = None,
                 colorbar_label: str | None = None, cell_size=(320, 320), view="front", up="y",
                 shared_camera: bool = True, renderer: OffscreenRenderer | None = None,
@@ -158,6 +159,9 @@ def render_grid(meshes, cols: int, labels=None, *, row_labels=None, scalars=None
         Label per row (e.g. ``'mode 1'``).
     scalars : list of (V_i,) arrays, optional
         One field per mesh, drawn with one common range and one colour bar for the whole grid.
+    mesh_colors : list of colours or (V_i, 3|4) arrays, optional
+        One colouring per mesh (e.g. transferred colours between matched shapes, see
+        :func:`viewer.colors.position_colors`).
     cell_size : int or (width, height)
     shared_camera : bool
         One camera fitted to all meshes, so sizes and positions are comparable across cells
@@ -178,6 +182,8 @@ def render_grid(meshes, cols: int, labels=None, *, row_labels=None, scalars=None
             raise ValueError(f"scalars must have one field per mesh ({len(mesh_list)}), got {len(scalars)}")
         rng = scalar_range(np.concatenate([np.asarray(s, float).reshape(-1) for s in scalars]),
                            vmin, vmax, symmetric)
+    if mesh_colors is not None and len(mesh_colors) != len(mesh_list):
+        raise ValueError(f"mesh_colors must have one entry per mesh ({len(mesh_list)}), got {len(mesh_colors)}")
     camera = None
     if shared_camera:
         camera = r.fit(np.concatenate([v for v, _ in mesh_list]), view, up, (cw, ch),
@@ -185,6 +191,8 @@ def render_grid(meshes, cols: int, labels=None, *, row_labels=None, scalars=None
     cells = []
     for i, (v, f) in enumerate(mesh_list):
         extra = {} if rng is None else {"scalars": scalars[i], "vmin": rng[0], "vmax": rng[1]}
+        if mesh_colors is not None:
+            extra["colors"] = mesh_colors[i]
         cells.append(r.render(v, f, view=view, up=up, camera=camera, size=(cw, ch), cmap=cmap,
                               colorbar=False, **extra, **kwargs))
     img = tile_images(cells, cols, labels, row_labels,

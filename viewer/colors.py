@@ -7,7 +7,7 @@ import numpy as np
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["scalar_colors", "scalar_range", "draw_colorbar", "colorbar_width", "draw_text", "to_float_rgba",
+__all__ = ["scalar_colors", "scalar_range", "position_colors", "draw_colorbar", "colorbar_width", "draw_text", "to_float_rgba",
            "DEFAULT_COLOR"]
 
 DEFAULT_COLOR = (0.72, 0.76, 0.84)  # light blue-grey for plain meshes
@@ -62,6 +62,29 @@ def to_float_rgba(colors, n: int, name: str = "colors") -> np.ndarray:
     if c.shape[1] == 3:
         c = np.concatenate([c, np.ones((n, 1))], axis=1)
     return np.ascontiguousarray(c, dtype=np.float32)
+
+
+def position_colors(verts) -> np.ndarray:
+    """Colours from normalised positions, for showing a correspondence (colour transfer).
+
+    Each coordinate is rescaled to [0.1, 0.9] over the bounding box and used as R, G, B; give the
+    target of a point-to-point map ``p2p`` (target vertex -> source vertex) the colours
+    ``position_colors(source_verts)[p2p]``: matched regions then share colours.
+
+    Parameters
+    ----------
+    verts : (V, 3) float array
+
+    Returns
+    -------
+    (V, 3) float ndarray in [0.1, 0.9]
+    """
+    v = np.asarray(verts, dtype=np.float64)
+    if v.ndim != 2 or v.shape[1] != 3:
+        raise ValueError(f"verts must have shape (V, 3), got {v.shape}")
+    lo, hi = v.min(axis=0), v.max(axis=0)
+    span = np.where(hi > lo, hi - lo, 1.0)
+    return 0.1 + 0.8 * (v - lo) / span
 
 
 def scalar_range(values, vmin=None, vmax=None, symmetric: bool = False) -> tuple[float, float]:

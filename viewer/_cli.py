@@ -26,6 +26,19 @@ def _size(text: str) -> tuple[int, int]:
     raise argparse.ArgumentTypeError(f"size must be N or WxH, got {text!r}")
 
 
+def _view(text: str):
+    """A view name, or 'x,y,z' for a direction from the object to the camera."""
+    if "," in text:
+        try:
+            vec = tuple(float(p) for p in text.split(","))
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"view vector must be x,y,z numbers, got {text!r}") from None
+        if len(vec) != 3:
+            raise argparse.ArgumentTypeError(f"view vector must have 3 numbers, got {text!r}")
+        return vec
+    return text
+
+
 def _emit(args, payload: dict, line: str) -> None:
     print(json.dumps(payload, indent=2) if getattr(args, "json", False) else line)
 
@@ -42,7 +55,8 @@ def _load_array(path: str, name: str):
 
 
 def _add_camera_args(p) -> None:
-    p.add_argument("--view", default="front", help="front, back, left, right, top, bottom, iso (default front)")
+    p.add_argument("--view", type=_view, default="front",
+                   help="front, back, left, right, top, bottom, iso (default front), or x,y,z towards the camera")
     p.add_argument("--up", default="y", choices=["y", "z", "x", "-y", "-z", "-x"],
                    help="world up axis: y (FAUST, default) or z (anny); x, -x, -y, -z for other data")
     p.add_argument("--azimuth", type=float, default=0.0, help="extra turn about the up axis, degrees")

@@ -167,6 +167,7 @@ class OffscreenRenderer:
         self._nodes: list = []
         self._n_faces = 0
         self._topology_cache: dict = {}
+        self._last_topology = None
 
     def _patch(self) -> None:
         from . import _patches
@@ -222,6 +223,10 @@ class OffscreenRenderer:
         two faces, so back faces can be culled), outward winding (decided once, on the first
         vertices seen) and the vertex-face incidence used for vertex normals."""
         n_verts = len(verts)
+        last = self._last_topology
+        if last is not None and last[0] == n_verts and last[1].shape == faces.shape \
+                and np.array_equal(last[1], faces):  # the same topology as the previous frame
+            return last[2]
         key = (n_verts, faces.shape, hash(faces.tobytes()))
         topo = self._topology_cache.get(key)
         if topo is None:
@@ -234,6 +239,7 @@ class OffscreenRenderer:
             if len(self._topology_cache) > 16:
                 self._topology_cache.clear()
             self._topology_cache[key] = topo
+        self._last_topology = (n_verts, faces.copy(), topo)
         return topo
 
     def _primitive(self, verts, faces, normals, rgba, shading: str, double_sided: bool = True):

@@ -83,3 +83,13 @@ def test_clothed_meshes_with_holes_and_save(body, seq, tmp_path):
     assert (out / "scan_001.ply").is_file() and (out / "body_000.ply").is_file()
     gt = np.load(out / "ground_truth.npz")
     assert gt["pose"].shape == (2, 104, 3) and "labels_000" in gt.files
+
+
+def test_synthetic_mocap_to_c3d(body, seq, tmp_path):
+    from data_tools.c3d import read_c3d, write_c3d
+    ms = MarkerSet.default_cmu()
+    mc = synthetic_mocap(body, seq, ms, seed=3, label_prefix="Synth:")
+    back = read_c3d(write_c3d(tmp_path / "synth.c3d", mc.points, mc.labels, mc.rate))
+    assert back.labels == mc.labels and back.rate == mc.rate
+    assert np.array_equal(back.missing, mc.occluded)
+    np.testing.assert_allclose(back.points[~back.missing], mc.points[~mc.occluded], atol=1e-6)

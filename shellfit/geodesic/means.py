@@ -119,10 +119,48 @@ def _pack(mean, paths):
     return torch.cat([mean[None], paths[:, 1:-1].reshape(-1, *mean.shape)])
 
 
+def _mean_step(shell, firsts, w, mean, K, backend):
+    """Newton direction of the reduced spider energy ``F(m) = sum_i w_i E_K(m, s_i)`` at ``m``.
+
+    With the paths fixed, ``grad F = K sum_i w_i d1 W[m, p_i1]`` (envelope theorem); its Hessian
+    is approximated by that of ``sum_i w_i W[m, p_i1]``, which is exact in a flat space, where
+    ``E_K(m, s) = |s - m|^2`` -- so the step is ``K`` times the Newton step of the plain
+    alternating update and the sweeps converge fast instead of at the rate ``1 - 1/K``.
+    """
+    from ..linalg import KKTSolver, NotPositiveDefiniteError
+    from .newton import _constraints, _mass
+
+    net = ShellNetwork(shell, firsts, 1, [(0, 1 + i, float(w[i])) for i in range(firsts.shape[0]) if w[i] > 0])
+    _, g = net.energy_grad(mean[None])
+    H = net.hessian(mean[None])
+    m = _mass(net, mean[None])
+    C, piv = _constraints(mean[None], m)
+    gf = g.reshape(-1).cpu().numpy()
+    scale = float(abs(H.diagonal()).mean() / m.mean())
+    tau = 0.0
+    for _ in range(12):
+        import scipy.sparse as sp
+
+        try:
+            Hr = H if tau == 0 else (H + sp.diags(tau * scale * m)).tocsr()
+            d, _ = KKTSolver(Hr, C, piv, backend=backend).solve(-gf)
+            if float(gf @ d) < 0:
+                break
+        except NotPositiveDefiniteError:
+            pass
+        tau = 1e-6 if tau == 0 else 10 * tau
+    return torch.as_tensor(d.reshape(mean.shape), dtype=mean.dtype, device=mean.device)
+
+
 def geodesic_mean(shell: DiscreteShell, shapes: torch.Tensor, steps: int, weights=None,
-                  settings: NewtonSettings | None = None, max_outer: int = 50, joint: bool = True,
+                  settings: NewtonSettings | None = None, max_outer: int = 30, joint: bool | str = "auto",
                   init: torch.Tensor | None = None, executor=None) -> MeanResult:
     """Geodesic (Fréchet) mean by the geodesic spider.
+
+    Each sweep solves the ``N`` paths from the current mean (independent geodesics, warm started,
+    optionally in parallel) and then moves the mean by a Newton step of the reduced energy
+    ``F(m) = sum_i a_i E_K(m, s_i)`` (see :func:`_mean_step`), halved while the spider energy does
+    not decrease.
 
     Parameters
     ----------
@@ -134,10 +172,11 @@ def geodesic_mean(shell: DiscreteShell, shapes: torch.Tensor, steps: int, weight
     settings : NewtonSettings
         ``tol`` is applied to the gradient of the full spider energy.
     max_outer : int
-        Cap on alternating sweeps (paths, then mean).
-    joint : bool
+        Cap on sweeps.
+    joint : bool or "auto"
         Finish with a joint Newton solve over the mean and all inner shapes (quadratic
-        convergence; vertex-pinning gauge) once the alternating sweeps have settled.
+        convergence; vertex-pinning gauge). "auto": only when the joint system has at most
+        60 000 unknowns.
     init : (V, 3), optional
         Initial mean (default: the elastic average of the inputs).
     executor : concurrent.futures.Executor, optional
@@ -156,34 +195,42 @@ def geodesic_mean(shell: DiscreteShell, shapes: torch.Tensor, steps: int, weight
     if K < 1:
         raise ValueError(f"steps: expected K >= 1, got {K}")
     mean = elastic_average(shell, shapes, w, settings=s).x if init is None else init.to(torch.float64)
-    net = spider_network(shell, shapes, K, w)
     if K == 1:
         r = _reverse_average(shell, shapes, w, mean, s)
         paths = torch.stack([torch.stack([r.x, shapes[i]]) for i in range(N)])
         return MeanResult(r.x, paths, r.energy, r.iterations, r.grad_norm, r.converged,
                           time.perf_counter() - t0, r.history)
+    net = spider_network(shell, shapes, K, w)
+    if joint == "auto":
+        joint = net.num_dofs <= 60000
     sub = replace(s, tol=s.tol * 0.1, raise_on_failure=False, progress=False)
-    paths = None
-    history = []
-    energy, gn = float("inf"), float("inf")
+
+    def solve_paths(m, previous):
+        inits = ["linear"] * N if previous is None else [torch.cat([m[None], previous[i, 1:]]) for i in range(N)]
+        jobs = [(shell, m, shapes[i], K, inits[i], sub) for i in range(N)]
+        geos = [geodesic(*j) for j in jobs] if executor is None else list(executor.map(_geodesic_job, jobs))
+        return torch.stack([g.path for g in geos])
+
+    paths = solve_paths(mean, None)
+    energy, g = net.energy_grad(_pack(mean, paths))
+    gn = float(g.norm())
+    history = [(energy, gn)]
     it = 0
-    for it in range(1, max_outer + 1):
-        inits = ["linear"] * N if paths is None else [torch.cat([mean[None], paths[i, 1:]]) for i in range(N)]
-        jobs = [(shell, mean, shapes[i], K, inits[i], sub) for i in range(N)]
-        if executor is None:
-            geos = [geodesic(*j) for j in jobs]
-        else:
-            geos = list(executor.map(_geodesic_job, jobs))
-        paths = torch.stack([g.path for g in geos])
-        mean = _reverse_average(shell, paths[:, 1], w * K, mean, sub).x
-        paths[:, 0] = mean
-        energy, g = net.energy_grad(_pack(mean, paths))
-        gn = float(g.norm())
+    while gn > s.tol and it < max_outer:
+        it += 1
+        d = _mean_step(shell, paths[:, 1], w, mean, K, s.backend)
+        step = float(K)
+        for _ in range(12):
+            cand = mean + step * d
+            cpaths = solve_paths(cand, paths)
+            ce, cg = net.energy_grad(_pack(cand, cpaths))
+            if ce <= energy:
+                break
+            step *= 0.5
+        mean, paths, energy, gn = cand, cpaths, ce, float(cg.norm())
         history.append((energy, gn))
-        log.info("spider sweep %d: E=%.12g |grad|=%.3e", it, energy, gn)
-        if gn <= s.tol:
-            break
-        if joint and len(history) >= 2 and history[-2][0] - energy < 1e-3 * abs(energy):
+        log.info("spider sweep %d: E=%.12g |grad|=%.3e step=%.3g", it, energy, gn, step)
+        if joint and len(history) >= 3 and history[-2][0] - energy < 1e-6 * abs(energy):
             break
     if gn > s.tol and joint:
         res = newton(net, _pack(mean, paths), replace(s, constraint="fixed"))

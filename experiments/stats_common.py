@@ -33,13 +33,19 @@ def parser(description: str, out_name: str) -> argparse.ArgumentParser:
                    help="where independent geodesic computations run")
     p.add_argument("--workers", type=int, default=None)
     p.add_argument("--no-pictures", action="store_true", help="skip rendering")
+    p.add_argument("--threads", type=int, default=1,
+                   help="torch intra-op threads (default 1: the sparse per-element work is too small to "
+                        "gain from threads, and threads oversubscribe a shared machine)")
     p.add_argument("-v", "--verbose", action="store_true")
     return p
 
 
-def setup_logging(verbose: bool):
+def setup_logging(verbose: bool, threads: int | None = None):
     logging.basicConfig(level=logging.INFO if verbose else logging.WARNING,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    logging.getLogger("shellfit.geodesic.newton").setLevel(logging.ERROR)  # line-search notes at convergence
+    if threads:
+        torch.set_num_threads(threads)
 
 
 def load_dataset(data: str, name: str):

@@ -108,7 +108,7 @@ def main(argv=None):
     p.add_argument("--samples", type=int, default=10, help="random samples per mode count (specificity)")
     p.add_argument("--max-modes", type=int, default=None, help="largest number of modes evaluated")
     args = p.parse_args(argv)
-    setup_logging(args.verbose)
+    setup_logging(args.verbose, args.threads)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     results = []

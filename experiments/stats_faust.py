@@ -81,7 +81,7 @@ def main(argv=None, name="faust", description=__doc__):
     p.add_argument("--eta", type=float, default=None, help="bending weight (default: the data set's)")
     p.add_argument("--variance", type=float, default=0.99)
     args = p.parse_args(argv)
-    setup_logging(args.verbose)
+    setup_logging(args.verbose, args.threads)
     run(args, name)
 
 

@@ -11,6 +11,8 @@ import time
 import numpy as np
 import torch
 
+from shellfit.mesh import apply_rigid, generalized_procrustes, procrustes
+
 from ._base import ShapeModel, validate_n_modes, validate_shapes
 from ._tasks import elastic_average_task, reflect_task
 from .parallel import ShellSpec, executor_pool, parallel_map, validate_executor
@@ -72,6 +74,11 @@ class ShellPGA(ShapeModel):
     max_workers : int, optional
     projection_iters : int
         L-BFGS iterations of the projection onto ``M_J``.
+    prealign : bool
+        Rigidly align the inputs (generalised Procrustes) and every projected shape (onto the
+        mean) first. The model is unchanged by this, since ``W`` is invariant to rigid motions of
+        either argument; it only gives the Newton solvers good linear initial guesses (rotated
+        inputs otherwise cost many more iterations). Default True.
 
     Attributes (after :meth:`fit`)
     ------------------------------
@@ -85,7 +92,8 @@ class ShellPGA(ShapeModel):
 
     def __init__(self, eta: float = 1e-3, mu: float = 1.0, lam: float = 1.0, steps: int = 4,
                  n_modes: int | None = None, variance: float | None = None, settings=None,
-                 executor: str = "serial", max_workers: int | None = None, projection_iters: int = 25):
+                 executor: str = "serial", max_workers: int | None = None, projection_iters: int = 25,
+                 prealign: bool = True):
         super().__init__(n_modes, variance)
         if not eta >= 0:
             raise ValueError(f"eta: expected a non-negative bending weight, got {eta}")
@@ -96,6 +104,7 @@ class ShellPGA(ShapeModel):
         self.executor = validate_executor(executor)
         self.max_workers = max_workers
         self.projection_iters = int(projection_iters)
+        self.prealign = bool(prealign)
         self.log_shells = self.reflections = self.variations = self.gram = None
         self.mean_energy = float("nan")
         self._shell = None
@@ -104,7 +113,8 @@ class ShellPGA(ShapeModel):
     # ----------------------------------------------------------------- persistence
     def _params(self):
         return {"eta": self.eta, "mu": self.mu, "lam": self.lam, "steps": self.steps,
-                "projection_iters": self.projection_iters, "mean_energy": float(self.mean_energy)}
+                "projection_iters": self.projection_iters, "prealign": self.prealign,
+                "mean_energy": float(self.mean_energy)}
 
     def _extra_arrays(self):
         return {"log_shells": self.log_shells, "reflections": self.reflections,
@@ -116,6 +126,7 @@ class ShellPGA(ShapeModel):
         self.projection_iters = int(meta.get("projection_iters", 25))
         self.mean_energy = float(meta.get("mean_energy", float("nan")))
         self.settings, self.executor, self.max_workers = None, "serial", None
+        self.prealign = bool(meta.get("prealign", True))
         for k in ("log_shells", "reflections", "variations"):
             setattr(self, k, torch.as_tensor(arrays[k], dtype=torch.float64))
         self.gram = np.asarray(arrays["gram"], dtype=np.float64)
@@ -146,6 +157,8 @@ class ShellPGA(ShapeModel):
 
         t0 = time.perf_counter()
         verts, faces = validate_shapes(verts, faces)
+        if self.prealign:  # W is rigid-invariant: this only gives the solvers good linear initial guesses
+            verts = generalized_procrustes(verts)[0]
         self.faces, self._shell, self._anchor_coords = faces, None, None
         with executor_pool(self.executor, self.max_workers) as pool:
             return self._fit(verts, geodesic_mean, pool, t0)
@@ -317,6 +330,9 @@ class ShellPGA(ShapeModel):
         from shellfit.geodesic import geodesic
 
         verts = self._check_mesh(verts)
+        if self.prealign:
+            R, t, _ = procrustes(verts, self.mean)
+            verts = apply_rigid(verts, R, t)
         j = validate_n_modes(n_modes if n_modes is not None else self.n_modes, self.num_modes_available)
         path = geodesic(self.shell, self.mean, verts, steps=self.steps, settings=self.settings)
         s1 = torch.as_tensor(path.path)[1].detach()

@@ -10,7 +10,7 @@ import time
 import numpy as np
 import torch
 
-from shellfit.mesh import apply_rigid, procrustes
+from shellfit.mesh import apply_rigid, generalized_procrustes, procrustes
 
 from ._base import ShapeModel, validate_n_modes, validate_shapes
 from .parallel import ShellSpec
@@ -46,7 +46,9 @@ class ShellPCA(ShapeModel):
         Lamé constants of the membrane energy.
     n_modes, variance : see :class:`~shellfit.stats.EuclideanPCA`.
     align : bool
-        Rigidly align shapes to the mean before taking displacements (default True).
+        Rigidly align shapes to the mean before taking displacements (default True); the inputs
+        are also pre-aligned by generalised Procrustes, which leaves the elastic average unchanged
+        (``W`` is rigid-invariant) but gives its Newton solver a good initial guess.
     settings : shellfit.geodesic.NewtonSettings, optional
         Solver settings for the elastic average and the exponential map.
 
@@ -118,6 +120,8 @@ class ShellPCA(ShapeModel):
 
         t0 = time.perf_counter()
         verts, faces = validate_shapes(verts, faces)
+        if self.align:  # W is rigid-invariant: pre-aligning only improves the solver's initial guess
+            verts = generalized_procrustes(verts)[0]
         n, nv = verts.shape[:2]
         self.faces = faces
         self._shell, self._hess = None, None

@@ -31,15 +31,17 @@ def evaluate(args, name: str) -> dict:
     out = {"dataset": name, "eta": eta, "steps": args.steps, "units": units, "num_shapes": n,
            "num_vertices": int(verts.shape[1]), "machine": machine(), "methods": {}}
     for method in args.methods:
-        factory = functools.partial(make_model, method, eta=eta, steps=args.steps)
+        factory = functools.partial(make_model, method, eta=eta, steps=args.steps, n_modes=args.max_modes)
         rec = {}
         with Timer() as t:
             model = factory().fit(verts, faces)
         rec["fit_seconds"] = t.seconds
         rec["compactness"] = compactness(model)
         with Timer() as t:
+            folds = None if args.folds is None else list(range(min(args.folds, n)))
             rec["generalisation"] = generalisation(factory, verts, faces, n_modes_list=modes, errors=errors,
-                                                   executor=args.executor, max_workers=args.workers)
+                                                   executor=args.executor, max_workers=args.workers,
+                                                   left_out=folds)
         rec["generalisation_seconds"] = t.seconds
         with Timer() as t:
             spec_modes = [j for j in modes if 1 <= j <= model.num_modes_available]
@@ -107,6 +109,8 @@ def main(argv=None):
     p.add_argument("--steps", type=int, default=4)
     p.add_argument("--samples", type=int, default=10, help="random samples per mode count (specificity)")
     p.add_argument("--max-modes", type=int, default=None, help="largest number of modes evaluated")
+    p.add_argument("--folds", type=int, default=None,
+                   help="leave out only the first F shapes in the generalisation test (default all)")
     args = p.parse_args(argv)
     setup_logging(args.verbose, args.threads)
     out = Path(args.out)

@@ -270,3 +270,12 @@ def test_project_many_serial_and_process_agree():
     for x, y, v in zip(a, b, verts[3:]):
         torch.testing.assert_close(x["reconstruction"], y["reconstruction"], atol=0, rtol=0)
         torch.testing.assert_close(x["reconstruction"], m.reconstruct(v), atol=0, rtol=0)
+
+
+def test_demo_linear_model_writes_files(tmp_path, capsys):
+    assert main(["demo", "--method", "pca", "--out", str(tmp_path / "d"), "--shapes", "4", "--json"]) == 0
+    s = json.loads(capsys.readouterr().out)
+    assert s["kind"] == "pca" and s["n_modes"] == 3 and s["data"]["num_shapes"] == 4
+    for name in ("model.npz", "mean.ply", "mode_1_+2sd.ply", "mode_3_-2sd.ply", "summary.json", "inputs/shape_03.ply"):
+        assert (tmp_path / "d" / name).is_file(), name
+    assert isinstance(load_model(tmp_path / "d" / "model.npz"), EuclideanPCA)

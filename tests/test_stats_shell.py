@@ -216,6 +216,7 @@ def test_pga_sampling_and_validation(pga3):
         pga3.project(pga3.mean[:-1])
 
 
+@pytest.mark.slow
 def test_demo_writes_model_and_meshes(tmp_path, capsys):
     import json
 

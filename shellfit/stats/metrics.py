@@ -118,7 +118,7 @@ def _validate_modes_list(n_modes_list, max_modes: int) -> list[int]:
 
 
 def generalisation(factory, verts, faces, n_modes_list=None, errors: dict | None = None,
-                   executor: str = "serial", max_workers: int | None = None) -> dict:
+                   executor: str = "serial", max_workers: int | None = None, left_out=None) -> dict:
     """Leave-one-out generalisation error as a function of the number of modes.
 
     Parameters
@@ -134,6 +134,8 @@ def generalisation(factory, verts, faces, n_modes_list=None, errors: dict | None
         Default :func:`default_errors` (vertex distance only).
     executor : {"serial", "process", "ray"}
         The ``N`` folds are independent and run through :func:`~shellfit.stats.parallel.parallel_map`.
+    left_out : list of int, optional
+        Evaluate only these folds (default all ``N``; a subset estimates the error at lower cost).
 
     Returns
     -------
@@ -144,9 +146,12 @@ def generalisation(factory, verts, faces, n_modes_list=None, errors: dict | None
     n = verts.shape[0]
     modes = _validate_modes_list(n_modes_list, n - 2)
     errors = errors if errors is not None else default_errors(faces)
-    tasks = [(factory, verts, faces, i, modes, errors) for i in range(n)]
+    idx = list(range(n)) if left_out is None else [int(i) for i in left_out]
+    if not idx or any(i < 0 or i >= n for i in idx):
+        raise ValueError(f"left_out: expected indices in [0, {n}), got {left_out}")
+    tasks = [(factory, verts, faces, i, modes, errors) for i in idx]
     folds = parallel_map(loo_task, tasks, executor, max_workers)
-    out = {"n_modes": modes}
+    out = {"n_modes": modes, "left_out": idx}
     for name in errors:
         e = np.asarray([f[name] for f in folds])  # (N, len(modes))
         out[name] = {"mean": e.mean(0).tolist(), "std": e.std(0).tolist(), "per_shape": e.tolist()}

@@ -9,6 +9,7 @@ from shellfit.geodesic import (
     exp_step,
     exponential,
     geodesic,
+    geodesic_diff,
     geodesic_mean,
     log_map,
     path_network,
@@ -169,3 +170,29 @@ def test_fixed_vertex_mode_gives_same_energy(tube):
     g1 = geodesic(sh, v, b, 3)
     g2 = geodesic(sh, v, b, 3, settings=NewtonSettings(constraint="fixed"))
     assert g2.converged and g2.energy == pytest.approx(g1.energy, rel=1e-10)
+
+
+def test_implicit_gradients_of_geodesic(tube):
+    v, f, sh = tube
+    b = bend_cylinder(v, 0.9)
+    tight = NewtonSettings(tol=1e-12)
+    edges = sh.topology.edges
+
+    def loss(path):  # rigid-invariant function of the inner shapes
+        return (edge_lengths(path[1:-1], edges) ** 3).sum()
+
+    a_ = v.clone().requires_grad_(True)
+    b_ = b.clone().requires_grad_(True)
+    ga, gb = torch.autograd.grad(loss(geodesic_diff(sh, a_, b_, 3, settings=tight)), (a_, b_))
+    p0 = geodesic(sh, v, b, 3, settings=tight).path
+    h = 1e-5
+    g = torch.Generator().manual_seed(4)
+    for which, grad in (("a", ga), ("b", gb)):
+        d = torch.randn(v.shape, generator=g, dtype=torch.float64)
+        if which == "a":
+            lp = loss(geodesic(sh, v + h * d, b, 3, init=p0, settings=tight).path)
+            lm = loss(geodesic(sh, v - h * d, b, 3, init=p0, settings=tight).path)
+        else:
+            lp = loss(geodesic(sh, v, b + h * d, 3, init=p0, settings=tight).path)
+            lm = loss(geodesic(sh, v, b - h * d, 3, init=p0, settings=tight).path)
+        assert float((grad * d).sum()) == pytest.approx(float(lp - lm) / (2 * h), rel=1e-5, abs=1e-9)

@@ -1,7 +1,7 @@
 """Geodesic calculus in shell space: Newton solvers, discrete geodesics, exponential and
 logarithm maps, elastic average, geodesic (Fréchet) mean, implicit derivatives."""
 from .exp import exp_map, exp_step, exponential, reflect
-from .implicit import adjoint_solve, elastic_average_diff
+from .implicit import adjoint_solve, elastic_average_diff, geodesic_diff
 from .means import MeanResult, elastic_average, geodesic_mean, spider_network
 from .network import Edge, ShellNetwork
 from .newton import ConvergenceError, NewtonSettings, SolverResult, newton
@@ -29,5 +29,6 @@ __all__ = [
     "MeanResult",
     "spider_network",
     "elastic_average_diff",
+    "geodesic_diff",
     "adjoint_solve",
 ]

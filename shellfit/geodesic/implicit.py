@@ -24,8 +24,9 @@ from ..shell import DiscreteShell
 from .means import elastic_average, validate_weights
 from .network import ShellNetwork
 from .newton import NewtonSettings
+from .paths import geodesic, path_network
 
-__all__ = ["elastic_average_diff", "adjoint_solve"]
+__all__ = ["elastic_average_diff", "geodesic_diff", "adjoint_solve"]
 
 
 def adjoint_solve(net: ShellNetwork, x: torch.Tensor, rhs: torch.Tensor, backend: str = "auto") -> torch.Tensor:
@@ -93,3 +94,37 @@ def elastic_average_diff(shell: DiscreteShell, shapes: torch.Tensor, weights: to
         weights = torch.ones(shapes.shape[0], dtype=shapes.dtype, device=shapes.device)
     validate_weights(weights, shapes.shape[0])
     return _ElasticAverageFn.apply(shapes, weights, shell, settings, init)
+
+
+class _GeodesicFn(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, start, end, shell, steps, settings, init):
+        res = geodesic(shell, start.detach(), end.detach(), steps, init=init, settings=settings)
+        ctx.shell, ctx.steps = shell, steps
+        ctx.save_for_backward(res.path)
+        return res.path.to(start.dtype)
+
+    @staticmethod
+    def backward(ctx, grad_out):
+        (path,) = ctx.saved_tensors
+        shell, K = ctx.shell, ctx.steps
+        go = grad_out.to(torch.float64)
+        ga, gb = go[0].clone(), go[K].clone()
+        if K > 1:
+            net = path_network(shell, path[0], path[K], K)
+            p = adjoint_solve(net, path[1:-1], go[1:-1])  # (K-1, V, 3)
+            # G_1 depends on the start through K d2W[start, s_1]; G_{K-1} on the end through K d1W[s_{K-1}, end]
+            ga = ga - K * shell.hvp(path[0], path[1], p[0], block="rd")
+            gb = gb - K * shell.hvp(path[K - 1], path[K], p[-1], block="dr")
+        return ga.to(grad_out.dtype), gb.to(grad_out.dtype), None, None, None, None
+
+
+def geodesic_diff(shell: DiscreteShell, start: torch.Tensor, end: torch.Tensor, steps: int,
+                  settings: NewtonSettings | None = None, init="linear") -> torch.Tensor:
+    """Discrete geodesic path ``(K + 1, V, 3)`` as a differentiable function of its end points.
+
+    The inner shapes satisfy ``grad E_K = 0``; ``backward`` solves one adjoint KKT system with the
+    block-tridiagonal path Hessian and maps it to the end points through the mixed Hessians
+    ``d1 d2 W[start, s_1]`` and ``d1 d2 W[s_{K-1}, end]`` (gauge: no rigid motion of the inner shapes).
+    """
+    return _GeodesicFn.apply(start, end, shell, steps, settings, init)

@@ -26,9 +26,9 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from .fmap import SpectralShape, _ops, term_scales
+from .fmap import _ops, term_scales
 from .p2p import nearest_neighbors
-from .stiefel import StiefelResult, minimize_stiefel, polar
+from .stiefel import StiefelResult, minimize_stiefel
 
 __all__ = ["GroupwiseConfig", "FunctionalMapNetwork", "groupwise_data", "groupwise_energy", "optimize_groupwise",
            "choose_reference"]

@@ -12,7 +12,7 @@ from .descriptors import heat_kernel_signature, normalize_functions, wave_kernel
 from .fmap import FMapConfig, fit_fmap, spectral_shape
 from .groupwise import FunctionalMapNetwork, GroupwiseConfig, choose_reference, optimize_groupwise
 from .laplacian import laplace_beltrami_basis
-from .refine import consistent_zoomout, groupwise_icp
+from .refine import consistent_zoomout, groupwise_icp, synchronize
 
 __all__ = ["MatchConfig", "MatchResult", "match_shapes", "collection_descriptors"]
 
@@ -37,6 +37,11 @@ class MatchConfig:
     subsample : int, farthest-point samples per shape during refinement
     max_neighbors : int or None, limit of refinement pairs per shape (None: all pairs)
     icp_iter : int, groupwise ICP iterations (``refine='icp'``)
+    init : {'sync', 'reference'}, initialisation of the groupwise solve: ``'reference'`` uses the
+        ``N - 1`` pairwise maps from the reference; ``'sync'`` fits a pairwise map for every unordered
+        pair and synchronises them on ``O(k)^N`` (so one bad pairwise map is outvoted), then keeps
+        whichever of the two starts reaches the lower groupwise energy
+    sync_max_shapes : int, above this collection size ``'sync'`` falls back to ``'reference'``
     fmap, group : weights of the pairwise and groupwise energies
     """
 
@@ -53,6 +58,8 @@ class MatchConfig:
     subsample: int = 1000
     max_neighbors: int | None = 4
     icp_iter: int = 10
+    init: str = "sync"
+    sync_max_shapes: int = 8
     fmap: FMapConfig = field(default_factory=FMapConfig)
     group: GroupwiseConfig = field(default_factory=GroupwiseConfig)
 
@@ -98,6 +105,8 @@ def collection_descriptors(bases: list, n_wks: int = 50, n_hks: int = 0) -> list
 
 
 def _validate_config(cfg: MatchConfig, n_verts: list) -> None:
+    if cfg.init not in ("sync", "reference"):
+        raise ValueError(f"init: expected 'sync' or 'reference', got {cfg.init!r}")
     if cfg.refine not in ("zoomout", "icp", "none"):
         raise ValueError(f"refine: expected 'zoomout', 'icp' or 'none', got {cfg.refine!r}")
     if cfg.k < 2:
@@ -150,10 +159,23 @@ def match_shapes(verts: list, faces: list, cfg: MatchConfig = MatchConfig(), des
         raise ValueError(f"reference: expected 'auto' or an index in [0, {n}), got {cfg.reference!r}")
     pairwise = {i: fit_fmap(shapes[ref], shapes[i], cfg.fmap) for i in range(n) if i != ref}
     Y0 = np.stack([np.eye(cfg.k) if i == ref else polar_np(pairwise[i]) for i in range(n)])
+    starts = [Y0]
+    if cfg.init == "sync" and 2 < n <= cfg.sync_max_shapes:
+        K = {}
+        for i in range(n):
+            for j in range(i + 1, n):
+                P = pairwise[j] if i == ref else (pairwise[i].T if j == ref else fit_fmap(shapes[i], shapes[j], cfg.fmap))
+                K[(i, j)] = polar_np(P).T  # tr(Y_i^T K_ij Y_j) is largest when Y_j Y_i^T = P_ij
+        starts.append(synchronize(K, Y0, ref, n_iter=50))
     timings["pairwise"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    Y, res = optimize_groupwise(shapes, Y0, ref, cfg.group)
+    best = None
+    for Ys in starts:
+        Y, res = optimize_groupwise(shapes, Ys, ref, cfg.group)
+        if best is None or res.value < best[1].value:
+            best = (Y, res)
+    Y, res = best
     initial = FunctionalMapNetwork(bases, Y, ref)
     timings["groupwise"] = time.perf_counter() - t0
     log.info("groupwise: %d iterations, energy %.4g -> %.4g", res.iterations, res.history[0] if res.history else 0,

@@ -121,4 +121,5 @@ def model_record(model, seconds: float) -> dict:
         rec["gram"] = np.asarray(model.gram).tolist()
         rec["gram_eigenvalues"] = (np.asarray(model.eigenvalues) * model.gram.shape[0]).tolist()
         rec["mean_energy"] = float(model.mean_energy)
+        rec["timings"] = getattr(model, "timings", {})
     return rec

@@ -32,9 +32,19 @@ def run(args, name: str = "faust", eta: float | None = None):
            "machine": machine(), "models": {}}
     err = ElasticError(faces, eta)
 
-    with Timer() as t:
-        pga = ShellPGA(eta=eta, steps=args.steps, variance=args.variance, executor=args.executor,
-                       max_workers=args.workers).fit(verts, faces)
+    saved = out / "model_pga.npz"
+    if args.reuse and saved.is_file():
+        from shellfit.stats import load_model
+
+        pga = load_model(saved)
+        t = Timer()
+        t.seconds = pga.fit_seconds
+        print(f"[{name}] reusing {saved} (fitted in {pga.fit_seconds:.1f}s)")
+    else:
+        with Timer() as t:
+            pga = ShellPGA(eta=eta, steps=args.steps, variance=args.variance, executor=args.executor,
+                           max_workers=args.workers).fit(verts, faces)
+    pga.projection_iters = args.projection_iters
     res["models"]["pga"] = model_record(pga, t.seconds)
     print(f"[{name}] Shell PGA: {t.seconds:.1f}s, {pga.n_modes} modes for {args.variance:.0%} variance")
     print("  Gram eigenvalues (C, K^2-scaled): " + " ".join(f"{x:.4g}" for x in res["models"]["pga"]["gram_eigenvalues"]))
@@ -51,22 +61,29 @@ def run(args, name: str = "faust", eta: float | None = None):
 
     if test is not None:
         res["projection"] = {}
-        for key, m in (("pga", pga), ("shell-pca", res["models"]["shell-pca"]["_model"]),
-                       ("pca", res["models"]["pca"]["_model"])):
+        for key, m, kw in (("pga", pga, {}), ("pga-tangent", pga, {"method": "tangent"}),
+                           ("shell-pca", res["models"]["shell-pca"]["_model"], {}),
+                           ("pca", res["models"]["pca"]["_model"], {})):
             with Timer() as t:
-                p = m.project(test)
+                p = m.project(test, **kw)
             rec = p["reconstruction"]
             res["projection"][key] = {
                 "seconds": t.seconds, "n_modes": int(p["coordinates"].shape[0]),
                 "coordinates": np.asarray(p["coordinates"]).tolist(), "weights": np.asarray(p["weights"]).tolist(),
                 "vertex_error": mean_vertex_distance(test, rec), "elastic_error": err(test, rec),
+                "vertex_distance_to_mean": mean_vertex_distance(test, m.mean),
+                "elastic_distance_to_mean": err(test, m.mean),
             }
+            if "scale" in p:
+                res["projection"][key]["scale"] = int(p["scale"])
+                res["projection"][key]["energy"] = float(p["energy"])
             print(f"[{name}] project held-out shape with {key}: {t.seconds:.1f}s, "
                   f"vertex error {res['projection'][key]['vertex_error']:.4g} {units}, "
                   f"W {res['projection'][key]['elastic_error']:.4g}")
     for key in ("shell-pca", "pca"):
         res["models"][key].pop("_model")
     res["meshes"] = save_model_meshes(out, pga, faces)
+    write_json(out / f"stats_{name}.json", res)  # numbers first; pictures may fail or be skipped
     if not args.no_pictures:
         res["pictures"] = render_model_report(out, pga, faces, f"Shell PGA of {name}", up="y",
                                               inputs=verts, table={"wall time (s)": res["models"]["pga"]["seconds"]})
@@ -80,6 +97,8 @@ def main(argv=None, name="faust", description=__doc__):
     p.add_argument("--steps", type=int, default=4)
     p.add_argument("--eta", type=float, default=None, help="bending weight (default: the data set's)")
     p.add_argument("--variance", type=float, default=0.99)
+    p.add_argument("--reuse", action="store_true", help="load OUT/model_pga.npz instead of refitting Shell PGA")
+    p.add_argument("--projection-iters", type=int, default=10, help="L-BFGS iterations of the PGA projection")
     args = p.parse_args(argv)
     setup_logging(args.verbose, args.threads)
     run(args, name)

@@ -112,7 +112,7 @@ def render_model_report(out, model, faces, title: str, rows=None, up: str = "y",
         return []
     out = Path(out)
     f = faces.cpu().numpy() if isinstance(faces, torch.Tensor) else np.asarray(faces)
-    rows = rows if rows is not None else _mode_rows(model)
+    rows = rows if rows is not None else _mode_rows(model, max_modes=4)
     written = []
     try:
         cols = max(len(r) for r in rows.values())
@@ -144,17 +144,24 @@ def render_model_report(out, model, faces, title: str, rows=None, up: str = "y",
     return written
 
 
-def _mode_rows(model, sd: float = 2.0) -> dict:
+def _mode_rows(model, sd: float = 2.0, max_modes: int | None = None) -> dict:
+    """Per mode: ``-sd``, (``p_-j``), mean, (``p_+j``), ``+sd`` shapes; a shape whose shooting
+    fails to converge is left out (logged), the rest of the row is kept."""
     rows = {}
-    for j in range(model.n_modes):
-        cells = [(f"-{sd:g} sd", model.mode_shape(j, -sd))]
+    for j in range(model.n_modes if max_modes is None else min(max_modes, model.n_modes)):
+        def at(t):
+            try:
+                return [(f"{t:+g} sd", model.mode_shape(j, t))]
+            except RuntimeError as exc:  # e.g. the exponential map diverging far out
+                log.warning("mode %d at %+g sd skipped: %s", j + 1, t, exc)
+                return []
+        cells = at(-sd)
         if model.kind == "pga":
             cells.append((f"p-{j + 1}", model.variations[j, 1]))
         cells.append(("mean", model.mean))
         if model.kind == "pga":
             cells.append((f"p+{j + 1}", model.variations[j, 0]))
-        cells.append((f"+{sd:g} sd", model.mode_shape(j, sd)))
-        rows[f"mode {j + 1}"] = cells
+        rows[f"mode {j + 1}"] = cells + at(sd)
     return rows
 
 

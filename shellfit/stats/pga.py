@@ -177,6 +177,8 @@ class ShellPGA(ShapeModel):
         self.reflections = torch.stack(refl) if refl else torch.zeros_like(self.log_shells)
         self.variations = self._principal_variations(self.n_modes, pool)
         self.fit_seconds = time.perf_counter() - t0
+        self.timings = {"geodesic_mean_and_gram": t1 - t0, "reflections_and_variations": self.fit_seconds - (t1 - t0),
+                        "spider_iterations": int(res.iterations), "spider_converged": bool(res.converged)}
         log.info("ShellPGA: %d shapes, %d modes: mean %.2fs, variations %.2fs", n, self.n_modes,
                  t1 - t0, self.fit_seconds - (t1 - t0))
         return self

@@ -64,8 +64,16 @@ def main(argv=None):
     p.add_argument("--steps", type=int, default=4)
     p.add_argument("--executor", choices=["serial", "process", "ray"], default="serial")
     p.add_argument("--workers", type=int, default=None)
+    p.add_argument("--threads", type=int, default=1, help="torch threads (default 1, see stats_common)")
     p.add_argument("--json", default=None, help="also write the rows to this JSON file")
     args = p.parse_args(argv)
+    import logging
+
+    import torch
+
+    torch.set_num_threads(args.threads)
+    logging.basicConfig(level=logging.WARNING)
+    logging.getLogger("shellfit.geodesic.newton").setLevel(logging.ERROR)
     rows = []
     for name in args.datasets:
         rows += bench(name, args.data, args.repeats if name == "faust" else 1, args.steps, args.executor, args.workers)
@@ -77,7 +85,11 @@ def main(argv=None):
     print(f"(executor={args.executor}; medians of noisy runs on a shared 2-core machine)")
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(rows, indent=2))
+        import os
+
+        meta = {"executor": args.executor, "workers": args.workers, "threads": args.threads,
+                "load_average_at_end": os.getloadavg(), "note": "shared 2-core machine, other jobs running"}
+        Path(args.json).write_text(json.dumps({"rows": rows, "meta": meta}, indent=2))
 
 
 if __name__ == "__main__":

@@ -27,7 +27,8 @@ import multiprocessing as mp
 import numpy as np
 import torch
 
-__all__ = ["ShellSpec", "parallel_map", "executor_pool", "EXECUTORS", "validate_executor"]
+__all__ = ["ShellSpec", "parallel_map", "executor_pool", "default_settings", "DEFAULT_TOL", "EXECUTORS",
+           "validate_executor"]
 
 log = logging.getLogger(__name__)
 
@@ -83,6 +84,21 @@ class ShellSpec:
 
 
 _SHELL_CACHE: dict = {}
+
+
+DEFAULT_TOL = 1e-6
+
+
+def default_settings(settings=None):
+    """The Newton settings of the statistical models: ``settings`` if given, else
+    ``NewtonSettings(tol=DEFAULT_TOL)``. The gradient tolerance ``1e-6`` (the spider's inner path
+    solves use a tenth of it) is reachable in float64 for shapes of unit size; tighter values make
+    the solvers spend many line-search-limited iterations at round-off level."""
+    if settings is not None:
+        return settings
+    from shellfit.geodesic import NewtonSettings
+
+    return NewtonSettings(tol=DEFAULT_TOL)
 
 
 def _worker_init():

@@ -15,7 +15,7 @@ from shellfit.mesh import apply_rigid, generalized_procrustes, procrustes
 
 from ._base import ShapeModel, validate_n_modes, validate_shapes
 from ._tasks import elastic_average_task, reflect_task
-from .parallel import ShellSpec, executor_pool, parallel_map, validate_executor
+from .parallel import ShellSpec, default_settings, executor_pool, parallel_map, validate_executor
 
 __all__ = ["ShellPGA"]
 
@@ -67,6 +67,7 @@ class ShellPGA(ShapeModel):
         ``K``, time steps of each geodesic from the mean.
     n_modes, variance : see :class:`~shellfit.stats.EuclideanPCA`.
     settings : shellfit.geodesic.NewtonSettings, optional
+        Default ``NewtonSettings(tol=1e-6)`` (:func:`~shellfit.stats.parallel.default_settings`).
     executor : {"serial", "process", "ray"}
         Where the independent computations run: the ``N`` path solves of every sweep of the
         geodesic mean, one reflection per shape, one elastic average per principal variation.
@@ -137,6 +138,11 @@ class ShellPGA(ShapeModel):
         return ShellSpec.of(self.faces, self.eta, self.mu, self.lam)
 
     @property
+    def newton_settings(self):
+        """The solver settings in use: ``settings`` or :func:`~shellfit.stats.parallel.default_settings`."""
+        return default_settings(self.settings)
+
+    @property
     def shell(self):
         """The :class:`~shellfit.shell.DiscreteShell` of the model's topology (built on first use)."""
         if self.faces is None:
@@ -165,7 +171,7 @@ class ShellPGA(ShapeModel):
 
     def _fit(self, verts, geodesic_mean, pool, t0):
         n = verts.shape[0]
-        res = geodesic_mean(self.shell, verts, steps=self.steps, settings=self.settings, executor=pool)
+        res = geodesic_mean(self.shell, verts, steps=self.steps, settings=self.newton_settings, executor=pool)
         self.mean = torch.as_tensor(res.mean, dtype=torch.float64).detach()
         self.mean_energy = float(res.energy)
         self.log_shells = torch.as_tensor(res.paths, dtype=torch.float64)[:, 1].detach().clone()  # (n, V, 3)
@@ -173,7 +179,7 @@ class ShellPGA(ShapeModel):
         self._set_spectrum(self.gram, n, abs_tol=1e-12 * float(self._mean_area()))
         t1 = time.perf_counter()
         spec = self.spec
-        refl = parallel_map(reflect_task, [(spec, self.mean, s, self.settings) for s in self.log_shells], pool=pool)
+        refl = parallel_map(reflect_task, [(spec, self.mean, s, self.newton_settings) for s in self.log_shells], pool=pool)
         self.reflections = torch.stack(refl) if refl else torch.zeros_like(self.log_shells)
         self.variations = self._principal_variations(self.n_modes, pool)
         self.fit_seconds = time.perf_counter() - t0
@@ -230,7 +236,7 @@ class ShellPGA(ShapeModel):
                 shapes = torch.where((a >= 0)[:, None, None], self.log_shells, self.reflections)
                 w = a.abs() / a.abs().sum()
                 init = self.mean + torch.einsum("i,ivk->vk", a / a.abs().sum(), self.log_shells - self.mean)
-                tasks.append((self.spec, shapes, w, init, self.settings))
+                tasks.append((self.spec, shapes, w, init, self.newton_settings))
         out = parallel_map(elastic_average_task, tasks, pool=pool)
         return torch.stack(out).reshape(n_modes, 2, nv, 3)
 
@@ -268,7 +274,7 @@ class ShellPGA(ShapeModel):
             raise ValueError("weights: expected non-negative weights on the simplex")
         init = anchors[0] + torch.einsum("a,avk->vk", w.detach(), anchors - anchors[0])
         res = elastic_average(self.shell, anchors, weights=w.detach() / w.detach().sum(), init=init,
-                              settings=self.settings)
+                              settings=self.newton_settings)
         return torch.as_tensor(res.x).detach()
 
     def _linear_weights(self, x: np.ndarray):
@@ -288,7 +294,7 @@ class ShellPGA(ShapeModel):
 
         if total_steps == 1:
             return first
-        return torch.as_tensor(exp_map(self.shell, self.mean, first, total_steps)[-1]).detach()
+        return torch.as_tensor(exp_map(self.shell, self.mean, first, total_steps, settings=self.newton_settings)[-1]).detach()
 
     def shape(self, z, method: str = "submanifold") -> torch.Tensor:
         """Shape ``(V, 3)`` at model coordinates ``z (J,)`` (standard deviations along the modes).
@@ -336,7 +342,7 @@ class ShellPGA(ShapeModel):
             R, t, _ = procrustes(verts, self.mean)
             verts = apply_rigid(verts, R, t)
         j = validate_n_modes(n_modes if n_modes is not None else self.n_modes, self.num_modes_available)
-        path = geodesic(self.shell, self.mean, verts, steps=self.steps, settings=self.settings)
+        path = geodesic(self.shell, self.mean, verts, steps=self.steps, settings=self.newton_settings)
         s1 = torch.as_tensor(path.path)[1].detach()
         x = self.tangent_coordinates(s1, j) if j else np.zeros(0)
         sd = np.sqrt(self.eigenvalues[:j])
@@ -356,7 +362,7 @@ class ShellPGA(ShapeModel):
             from shellfit.geodesic import resample_path
 
             fine = geodesic(self.shell, self.mean, verts, steps=m * self.steps,
-                            init=resample_path(torch.as_tensor(path.path), m * self.steps), settings=self.settings)
+                            init=resample_path(torch.as_tensor(path.path), m * self.steps), settings=self.newton_settings)
             q = torch.as_tensor(fine.path)[1].detach()
         else:
             q = s1
@@ -384,7 +390,7 @@ class ShellPGA(ShapeModel):
         def closure():
             opt.zero_grad()
             w = torch.softmax(theta, 0)
-            x = elastic_average_diff(self.shell, anchors, w, settings=self.settings, init=warm["x"])
+            x = elastic_average_diff(self.shell, anchors, w, settings=self.newton_settings, init=warm["x"])
             warm["x"] = x.detach()
             f = self.shell(q, x) * scale
             f.backward()

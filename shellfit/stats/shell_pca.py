@@ -13,7 +13,7 @@ import torch
 from shellfit.mesh import apply_rigid, generalized_procrustes, procrustes
 
 from ._base import ShapeModel, validate_n_modes, validate_shapes
-from .parallel import ShellSpec
+from .parallel import ShellSpec, default_settings
 
 __all__ = ["ShellPCA"]
 
@@ -50,6 +50,7 @@ class ShellPCA(ShapeModel):
         are also pre-aligned by generalised Procrustes, which leaves the elastic average unchanged
         (``W`` is rigid-invariant) but gives its Newton solver a good initial guess.
     settings : shellfit.geodesic.NewtonSettings, optional
+        Default ``NewtonSettings(tol=1e-6)`` (:func:`~shellfit.stats.parallel.default_settings`).
         Solver settings for the elastic average and the exponential map.
 
     Attributes (after :meth:`fit`)
@@ -93,6 +94,11 @@ class ShellPCA(ShapeModel):
         self._hess = None
 
     @property
+    def newton_settings(self):
+        """The solver settings in use: ``settings`` or :func:`~shellfit.stats.parallel.default_settings`."""
+        return default_settings(self.settings)
+
+    @property
     def shell(self):
         """The :class:`~shellfit.shell.DiscreteShell` of the model's topology (built on first use)."""
         self._check_fitted()
@@ -126,7 +132,7 @@ class ShellPCA(ShapeModel):
         self.faces = faces
         self._shell, self._hess = None, None
         self.mean = verts[0]  # provisional, so that .shell can be built
-        res = elastic_average(self.shell, verts, settings=self.settings)
+        res = elastic_average(self.shell, verts, settings=self.newton_settings)
         if not res.converged:
             log.warning("ShellPCA: elastic average did not converge (|grad| = %.3g)", res.grad_norm)
         self.mean = torch.as_tensor(res.x, dtype=torch.float64).detach()
@@ -174,7 +180,7 @@ class ShellPCA(ShapeModel):
         if steps < 1:
             raise ValueError(f"steps: expected a positive integer, got {steps}")
         first = self.mean + (self.shape(z) - self.mean) / steps
-        return torch.as_tensor(exp_map(self.shell, self.mean, first, steps)[-1]).detach()
+        return torch.as_tensor(exp_map(self.shell, self.mean, first, steps, settings=self.newton_settings)[-1]).detach()
 
     def reconstruct(self, verts, n_modes: int | None = None) -> torch.Tensor:
         """``g``-orthogonal projection onto the first ``n_modes`` modes (linear), ``(V, 3)``."""

@@ -279,3 +279,16 @@ def test_demo_linear_model_writes_files(tmp_path, capsys):
     for name in ("model.npz", "mean.ply", "mode_1_+2sd.ply", "mode_3_-2sd.ply", "summary.json", "inputs/shape_03.ply"):
         assert (tmp_path / "d" / name).is_file(), name
     assert isinstance(load_model(tmp_path / "d" / "model.npz"), EuclideanPCA)
+
+
+@pytest.mark.data
+def test_faust_euclidean_pca_and_cli(datadir, tmp_path, capsys):
+    paths = [str(datadir / "faust" / f"low_reg_{i:03d}.ply") for i in range(9)]
+    out = tmp_path / "faust_pca.npz"
+    assert main(["build-model", *paths, "--method", "pca", "--variance", "0.99", "--out", str(out), "--json"]) == 0
+    payload = json.loads(capsys.readouterr().out)
+    assert payload["num_vertices"] == 502 and len(payload["eigenvalues"]) == 8
+    assert payload["explained_variance"][payload["n_modes"] - 1] >= 0.99
+    assert main(["project", str(out), str(datadir / "faust" / "low_reg_009.ply"), "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert 0 < res["vertex_error"] < 0.2  # metres

@@ -31,7 +31,8 @@ def evaluate(args, name: str) -> dict:
     out = {"dataset": name, "eta": eta, "steps": args.steps, "units": units, "num_shapes": n,
            "num_vertices": int(verts.shape[1]), "machine": machine(), "methods": {}}
     for method in args.methods:
-        factory = functools.partial(make_model, method, eta=eta, steps=args.steps, n_modes=args.max_modes)
+        kw = {"method": args.pga_method} if method == "pga" else {}
+        factory = functools.partial(make_model, method, eta=eta, steps=args.steps, n_modes=args.max_modes, **kw)
         rec = {}
         with Timer() as t:
             model = factory().fit(verts, faces)
@@ -109,6 +110,8 @@ def main(argv=None):
     p.add_argument("--steps", type=int, default=4)
     p.add_argument("--samples", type=int, default=10, help="random samples per mode count (specificity)")
     p.add_argument("--max-modes", type=int, default=None, help="largest number of modes evaluated")
+    p.add_argument("--pga-method", choices=["submanifold", "tangent"], default="submanifold",
+                   help="Shell PGA reconstruction/sampling: the submanifold M_J or tangent shooting")
     p.add_argument("--folds", type=int, default=None,
                    help="leave out only the first F shapes in the generalisation test (default all)")
     args = p.parse_args(argv)

@@ -154,14 +154,14 @@ def _mode_rows(model, sd: float = 2.0, max_modes: int | None = None) -> dict:
                 return [(f"{t:+g} sd", model.mode_shape(j, t))]
             except RuntimeError as exc:  # e.g. the exponential map diverging far out
                 log.warning("mode %d at %+g sd skipped: %s", j + 1, t, exc)
-                return []
+                return [(f"{t:+g} sd: diverged (mean shown)", None)]
         cells = at(-sd)
         if model.kind == "pga":
             cells.append((f"p-{j + 1}", model.variations[j, 1]))
         cells.append(("mean", model.mean))
         if model.kind == "pga":
             cells.append((f"p+{j + 1}", model.variations[j, 0]))
-        rows[f"mode {j + 1}"] = cells + at(sd)
+        rows[f"mode {j + 1}"] = [(k, model.mean if v is None else v) for k, v in cells + at(sd)]
     return rows
 
 
@@ -201,7 +201,7 @@ def run_demo(out_dir, method: str = "pga", num: int = 8, steps: int = 4, eta: fl
     rows = _mode_rows(model)
     for j, cells in enumerate(rows.values()):
         for name, v in cells:
-            if name == "mean":
+            if name == "mean" or "diverged" in name:
                 continue
             fname = name.replace(" ", "").replace("p+", "pv_+").replace("p-", "pv_-")
             fname = fname if fname.startswith("pv_") else f"mode_{j + 1}_{fname}"

@@ -75,6 +75,10 @@ class ShellPGA(ShapeModel):
     max_workers : int, optional
     projection_iters : int
         L-BFGS iterations of the projection onto ``M_J``.
+    method : {"submanifold", "tangent"}
+        Default of :meth:`project`, :meth:`reconstruct`, :meth:`shape` and :meth:`sample`: the
+        nonlinear submanifold ``M_J`` (weights optimised, then shooting), or the cheaper tangent
+        version (shoot ``K`` steps along the linear combination of the principal directions).
     prealign : bool
         Rigidly align the inputs (generalised Procrustes) and every projected shape (onto the
         mean) first. The model is unchanged by this, since ``W`` is invariant to rigid motions of
@@ -94,7 +98,7 @@ class ShellPGA(ShapeModel):
     def __init__(self, eta: float = 1e-3, mu: float = 1.0, lam: float = 1.0, steps: int = 4,
                  n_modes: int | None = None, variance: float | None = None, settings=None,
                  executor: str = "serial", max_workers: int | None = None, projection_iters: int = 25,
-                 prealign: bool = True):
+                 prealign: bool = True, method: str = "submanifold"):
         super().__init__(n_modes, variance)
         if not eta >= 0:
             raise ValueError(f"eta: expected a non-negative bending weight, got {eta}")
@@ -106,6 +110,9 @@ class ShellPGA(ShapeModel):
         self.max_workers = max_workers
         self.projection_iters = int(projection_iters)
         self.prealign = bool(prealign)
+        if method not in ("submanifold", "tangent"):
+            raise ValueError(f"method: expected 'submanifold' or 'tangent', got {method!r}")
+        self.method = method
         self.log_shells = self.reflections = self.variations = self.gram = None
         self.mean_energy = float("nan")
         self._shell = None
@@ -114,7 +121,7 @@ class ShellPGA(ShapeModel):
     # ----------------------------------------------------------------- persistence
     def _params(self):
         return {"eta": self.eta, "mu": self.mu, "lam": self.lam, "steps": self.steps,
-                "projection_iters": self.projection_iters, "prealign": self.prealign,
+                "projection_iters": self.projection_iters, "prealign": self.prealign, "method": self.method,
                 "mean_energy": float(self.mean_energy)}
 
     def _extra_arrays(self):
@@ -128,6 +135,7 @@ class ShellPGA(ShapeModel):
         self.mean_energy = float(meta.get("mean_energy", float("nan")))
         self.settings, self.executor, self.max_workers = None, "serial", None
         self.prealign = bool(meta.get("prealign", True))
+        self.method = meta.get("method", "submanifold")
         for k in ("log_shells", "reflections", "variations"):
             setattr(self, k, torch.as_tensor(arrays[k], dtype=torch.float64))
         self.gram = np.asarray(arrays["gram"], dtype=np.float64)
@@ -296,13 +304,14 @@ class ShellPGA(ShapeModel):
             return first
         return torch.as_tensor(exp_map(self.shell, self.mean, first, total_steps, settings=self.newton_settings)[-1]).detach()
 
-    def shape(self, z, method: str = "submanifold") -> torch.Tensor:
+    def shape(self, z, method: str | None = None) -> torch.Tensor:
         """Shape ``(V, 3)`` at model coordinates ``z (J,)`` (standard deviations along the modes).
 
         ``method="submanifold"``: the point of ``M_J`` with the linearly predicted weights, shot
         ``m K`` steps; ``"tangent"``: shoot ``K`` steps along ``sum_j z_j sqrt(lambda_j) e_j``.
         """
         self._check_fitted()
+        method = self.method if method is None else method
         z = np.asarray(torch.as_tensor(z, dtype=torch.float64).detach().numpy(), dtype=np.float64).reshape(-1)
         j = validate_n_modes(z.shape[0], self.num_modes_available, name="z.shape[0]")
         x = z * np.sqrt(self.eigenvalues[:j])
@@ -324,7 +333,7 @@ class ShellPGA(ShapeModel):
         logs = self.steps * (self.log_shells - self.mean)  # (n, V, 3)
         return torch.einsum("ij,j,ivk->vk", a, x, logs) / self.steps
 
-    def project(self, verts, n_modes: int | None = None, method: str = "submanifold") -> dict:
+    def project(self, verts, n_modes: int | None = None, method: str | None = None) -> dict:
         """Project a shape onto the model.
 
         Returns
@@ -338,6 +347,7 @@ class ShellPGA(ShapeModel):
         from shellfit.geodesic import geodesic
 
         verts = self._check_mesh(verts)
+        method = self.method if method is None else method
         if self.prealign:
             R, t, _ = procrustes(verts, self.mean)
             verts = apply_rigid(verts, R, t)
@@ -404,19 +414,19 @@ class ShellPGA(ShapeModel):
         p = self.submanifold_point(w)
         return w, p, float(self._energy(q, p))
 
-    def reconstruct(self, verts, n_modes: int | None = None, method: str = "submanifold") -> torch.Tensor:
+    def reconstruct(self, verts, n_modes: int | None = None, method: str | None = None) -> torch.Tensor:
         """Reconstruction ``(V, 3)`` of a shape with ``n_modes`` modes (see :meth:`project`)."""
         return self.project(verts, n_modes, method)["reconstruction"]
 
     def sample(self, num: int, n_modes: int | None = None, generator: torch.Generator | None = None,
-               method: str = "submanifold") -> torch.Tensor:
+               method: str | None = None) -> torch.Tensor:
         """``num`` random shapes ``(num, V, 3)``: ``z ~ N(0, I_J)`` mapped by :meth:`shape`."""
         self._check_fitted()
         j = validate_n_modes(n_modes if n_modes is not None else self.n_modes, self.num_modes_available)
         z = torch.randn(num, j, generator=generator, dtype=torch.float64)
         return torch.stack([self.shape(zi, method) for zi in z])
 
-    def mode_shape(self, j: int, t: float, method: str = "submanifold") -> torch.Tensor:
+    def mode_shape(self, j: int, t: float, method: str | None = None) -> torch.Tensor:
         """``t`` standard deviations along mode ``j`` (0-based), ``(V, 3)``."""
         z = torch.zeros(j + 1, dtype=torch.float64)
         z[j] = t

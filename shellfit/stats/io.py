@@ -28,17 +28,18 @@ def load_model(path):
     return MODEL_CLASSES[kind]._from_file(meta, arrays)
 
 
-def make_model(method: str, eta: float = 1e-3, steps: int = 4, n_modes: int | None = None,
+def make_model(kind: str, eta: float = 1e-3, steps: int = 4, n_modes: int | None = None,
                variance: float | None = None, **kwargs):
-    """An unfitted model by name: ``"pca"``, ``"shell-pca"`` or ``"pga"``.
+    """An unfitted model by name: ``kind`` is ``"pca"``, ``"shell-pca"`` or ``"pga"`` (the CLI's
+    ``--method``).
 
     ``eta`` applies to the shell models, ``steps`` to Shell PGA; other keyword arguments go to the
     model's constructor.
     """
-    if method not in MODEL_CLASSES:
-        raise ValueError(f"method: expected one of {sorted(MODEL_CLASSES)}, got {method!r}")
-    if method == "pca":
+    if kind not in MODEL_CLASSES:
+        raise ValueError(f"method: expected one of {sorted(MODEL_CLASSES)}, got {kind!r}")
+    if kind == "pca":
         return EuclideanPCA(n_modes=n_modes, variance=variance, **kwargs)
-    if method == "shell-pca":
+    if kind == "shell-pca":
         return ShellPCA(eta=eta, n_modes=n_modes, variance=variance, **kwargs)
     return ShellPGA(eta=eta, steps=steps, n_modes=n_modes, variance=variance, **kwargs)

@@ -37,7 +37,8 @@ from shellfit.body.rotations import axis_angle_to_matrix, matrix_to_axis_angle
 from shellfit.fitting.losses import l2_prior, marker_loss, marker_residuals, temporal_smoothness
 from shellfit.fitting.trainer import Stage, Trainer
 
-__all__ = ["MocapConfig", "MarkerBody", "MocapFit", "MocapFitter", "fit_mocap", "rigid_init", "DEFAULT_FROZEN"]
+__all__ = ["MocapConfig", "MarkerBody", "MocapFit", "MocapFitter", "fit_mocap", "rigid_init", "gauss_newton_poses",
+           "DEFAULT_FROZEN"]
 
 log = logging.getLogger(__name__)
 
@@ -53,9 +54,9 @@ class MocapConfig:
     Attributes
     ----------
     offset, offset_std : float
-        Nominal marker distance from the skin and the std of its prior.
+        Nominal marker distance from the skin and the std of its prior (0: fixed at ``offset``).
     slide_std : float
-        Std of the tangential marker slide prior.
+        Std of the tangential marker slide prior (0: no slide).
     shape_frames : int
         Frames used by stage I (spread evenly over the selected frames).
     sigma : float
@@ -65,8 +66,19 @@ class MocapConfig:
     pose_prior, shape_prior, smooth : float
         Weights of the pose L2 prior (non-root joints), the shape prior and the first-order temporal
         smoothness (stage II, pose and translation to the previous frames).
+    beta_std : float
+        Anny models: std (in units of the phenotype-induced spread of each beta) of the free beta
+        correction added to the phenotype shape (0 would forbid it; not used for other models).
     stage1_iters, stage2_iters : int
-        L-BFGS iterations of each stage I step / of each stage II window.
+        L-BFGS iterations of each stage I step / of each stage II window (robust term).
+    stage2_l2_iters : int
+        Stage II iterations with a squared marker term before the robust one (0: none).
+    history : int
+        L-BFGS history of stage II.
+    solver : {"gn", "lbfgs"}
+        Stage II solver: Levenberg–Marquardt (:func:`gauss_newton_poses`) or L-BFGS on the terms.
+    gn_iters, gn_l2_iters : int
+        Levenberg–Marquardt iterations per window, the first ``gn_l2_iters`` with a squared marker term.
     window : int
         Frames optimised jointly in stage II.
     frozen : tuple of str
@@ -78,13 +90,19 @@ class MocapConfig:
     offset_std: float = 0.003
     slide_std: float = 0.02
     shape_frames: int = 12
-    sigma: float = 0.03
+    sigma: float = 0.05
     noise: float = 0.005
     pose_prior: float = 0.05
     shape_prior: float = 0.1
+    beta_std: float = 0.0
     smooth: float = 2.0
     stage1_iters: int = 60
     stage2_iters: int = 30
+    stage2_l2_iters: int = 30
+    solver: str = "gn"
+    gn_iters: int = 12
+    gn_l2_iters: int = 3
+    history: int = 20
     window: int = 8
     frozen: tuple = DEFAULT_FROZEN
     seed: int = 0
@@ -143,6 +161,15 @@ class MarkerBody:
         fold = torch.zeros(J, len(kept), dtype=dtype)
         fold[torch.arange(J), torch.as_tensor([pos[int(t)] for t in target])] = 1.0
         self.weights = model.weights.to(dtype)[sub] @ fold   # (S, Jr)
+        self.marker_weights = (self.weights[self.tri] * self.bary[:, :, None]).sum(1)   # (M, Jr)
+        rp = self.tree.parents
+        desc = torch.eye(len(kept), dtype=dtype)            # desc[c, d] = 1 if d is in the subtree of c
+        for d in range(1, len(kept)):
+            a = rp[d]
+            while a >= 0:
+                desc[a, d] = 1.0
+                a = rp[a]
+        self.descendants = desc
         self.anny = is_anny_model(model)
 
     @property
@@ -154,11 +181,22 @@ class MarkerBody:
     def num_markers(self) -> int:
         return len(self.markers)
 
-    def betas(self, shape: torch.Tensor) -> torch.Tensor:
-        """Betas of shape parameters (Anny: phenotype logits; otherwise the betas themselves)."""
+    def betas(self, shape: torch.Tensor, delta: torch.Tensor | None = None) -> torch.Tensor:
+        """Betas ``(B, K)`` of shape parameters ``(B, P)`` (Anny: phenotype logits, plus an optional
+        free correction ``delta (B, K)`` of the betas; otherwise the betas themselves)."""
         if self.anny:
-            return phenotype_to_betas(self.model, torch.sigmoid(shape)).to(shape.dtype)
+            b = phenotype_to_betas(self.model, torch.sigmoid(shape)).to(shape.dtype)
+            return b if delta is None else b + delta
         return shape
+
+    def beta_std(self) -> torch.Tensor:
+        """Per-coefficient spread of the betas (Anny: std over 256 seeded random phenotypes; else 1)."""
+        if not self.anny:
+            return torch.ones(self.model.num_betas, dtype=self.dtype)
+        g = torch.Generator().manual_seed(0)
+        P = len(self.model.extras["anny_phenotype_labels"])
+        b = phenotype_to_betas(self.model, torch.rand(256, P, generator=g, dtype=self.dtype))
+        return b.std(0).clamp_min(1e-4)
 
     def rest(self, betas: torch.Tensor):
         """Rest-pose subset vertices and reduced rest joints.
@@ -288,15 +326,151 @@ def rigid_init(body: MarkerBody, rest_markers: torch.Tensor, rest_joints: torch.
     return orient, transl
 
 
+def _skew(v: torch.Tensor) -> torch.Tensor:
+    x, y, z = v.unbind(-1)
+    o = torch.zeros_like(x)
+    return torch.stack([o, -z, y, z, o, -x, -y, x, o], -1).reshape(v.shape + (3,))
+
+
+def gauss_newton_poses(body: MarkerBody, rest_v, rest_j, normal, slide, orient, pose, transl, obs, *,
+                       scale: float, sigma: float, pose_prior: float, smooth: float, prev=None,
+                       iterations: int = 8, l2_iterations: int = 2, lam: float = 1e-3):
+    r"""Levenberg–Marquardt on the marker residuals of a window of frames (in place).
+
+    The update of each joint is a world-frame rotation increment ``omega_c`` of its subtree about
+    the joint; the Jacobian of a marker is ``dm/d omega_c = -[y_c]_x`` with
+    ``y_c = sum_k b_k sum_{d in subtree(c)} w_{kd} (A_d v_k - j_c) + W_c o_m`` (triangle corners
+    ``v_k``, ``W_c`` the marker's weight in the subtree, ``o_m`` its current offset from the surface,
+    assumed to rotate with the skin), an approximation (the normal is not differentiated) used only
+    for the step direction: the robust cost (Geman–McClure ``sigma2`` via IRLS weights
+    ``sigma^4 / (r^2 + sigma^2)^2``, after ``l2_iterations`` plain least-squares ones), pose prior and
+    first-order smoothness (to ``prev`` and the neighbouring frames, block-Jacobi) are evaluated exactly
+    and a step is kept only if it lowers the cost.
+
+    Parameters
+    ----------
+    orient : (n, 3), pose : (n, Jr - 1, 3), transl : (n, 3) float tensors
+        Initial values, updated in place.
+    obs : (n, M, 3) float tensor with NaN
+    prev : (1, 3 Jr + 3) float tensor or None
+        The frame before the window as ``[orient, pose, 10 transl]``.
+
+    Returns
+    -------
+    int
+        Cost evaluations.
+    """
+    n, Jr, M = orient.shape[0], body.num_joints, body.num_markers
+    vis = ~torch.isnan(obs).any(-1)                          # (n, M)
+    obs0 = torch.nan_to_num(obs)
+    wm = body.marker_weights.to(obs)                         # (M, Jr)
+    desc = body.descendants.to(obs)                          # (Jr, Jr)
+    Wc = wm @ desc.T                                         # (M, Jr) subtree weight of each joint
+    v_tri = rest_v[body.tri]                                 # (M, 3, 3) rest triangle corners
+    wk = body.weights.to(obs)[body.tri] * body.bary.to(obs)[:, :, None]   # (M, 3, Jr) b_k w_kd
+    Wkc = torch.einsum("mkd,cd->mc", wk, desc)               # (M, Jr)
+    tscale = torch.ones(3 * Jr + 3, dtype=obs.dtype)
+    tscale[-3:] = 10.0
+
+    def vec(o, p, t):
+        return torch.cat([o, p.reshape(o.shape[0], -1), 10.0 * t], 1)
+
+    def cost(o, p, t, robust):
+        pred = body.markers_at(rest_v, rest_j, o, p, t, normal, slide)
+        r2 = (((pred - obs0) ** 2).sum(-1)) * vis
+        data = (sigma ** 2 * r2 / (r2 + sigma ** 2)).sum() if robust else r2.sum()
+        v = vec(o, p, t)
+        sm = temporal_smoothness(v, 1, prev)
+        return scale * data + pose_prior * (p ** 2).sum() + smooth * sm, pred
+
+    evals = 0
+    with torch.no_grad():
+        c0, pred = cost(orient, pose, transl, l2_iterations <= 0)
+        evals += 1
+        for it in range(iterations):
+            robust = it >= l2_iterations
+            if it == l2_iterations:
+                c0, pred = cost(orient, pose, transl, True)
+                evals += 1
+            R = axis_angle_to_matrix(torch.cat([orient[:, None], pose], 1))      # (n, Jr, 3, 3)
+            jr = rest_j.expand(n, -1, -1)
+            wr, wp = lbs.forward_kinematics(R, jr, body.tree)
+            A = lbs.skinning_transforms(wr, wp, jr, transl)[:, :, :3]           # (n, Jr, 3, 4)
+            jw = wp + transl[:, None]                                            # world joints
+            # posed triangle corners per bone, then the subtree sums of each joint
+            Pv = torch.einsum("bdxy,mky->bdmkx", A[..., :3], v_tri) + A[:, :, None, None, :, 3]  # (n, Jr, M, 3, 3)
+            y = torch.einsum("mkd,bdmkx,cd->bmcx", wk, Pv, desc) - Wkc[None, :, :, None] * jw[:, None]
+            p_surf = torch.einsum("mkd,bdmkx->bmx", wk, Pv)                    # interpolated surface point
+            y = y + Wc[None, :, :, None] * (pred - p_surf)[:, :, None]         # offset follows the rotation
+            Jrot = -_skew(y)                                                     # (n, M, Jr, 3, 3) d m / d omega
+            Jt = wm.sum(1)[None, :, None, None] * torch.eye(3, dtype=obs.dtype)  # (1, M, 3, 3)
+            Jfull = torch.cat([Jrot.permute(0, 1, 3, 2, 4).reshape(n, M, 3, 3 * Jr),
+                               Jt.expand(n, M, 3, 3)], -1).reshape(n, 3 * M, 3 * Jr + 3)
+            e = (pred - obs0) * vis[..., None]                                   # (n, M, 3)
+            r2 = (e * e).sum(-1)
+            w = (sigma ** 4 / (r2 + sigma ** 2) ** 2 if robust else torch.ones_like(r2)) * vis
+            w3 = w.repeat_interleave(3, 1)                                       # (n, 3M)
+            H = scale * torch.einsum("bri,br,brj->bij", Jfull, w3, Jfull)
+            g = scale * torch.einsum("bri,br->bi", Jfull, w3 * e.reshape(n, -1))
+            # priors in omega coordinates: delta theta_c ~ Rw_parent^T omega_c
+            Rp = torch.cat([torch.eye(3, dtype=obs.dtype).expand(n, 1, 3, 3),
+                            wr[:, list(body.tree.parent_index[1:].tolist())]], 1)   # (n, Jr, 3, 3)
+            th = torch.cat([torch.zeros_like(orient)[:, None], pose], 1)          # (n, Jr, 3) (root: no prior)
+            gp = torch.einsum("bcij,bcj->bci", Rp, th)                             # Rp theta
+            pmask = torch.ones(Jr, dtype=obs.dtype)
+            pmask[0] = 0.0
+            diag = torch.cat([(pose_prior * pmask)[:, None].expand(Jr, 3).reshape(-1),
+                              torch.zeros(3, dtype=obs.dtype)])
+            g = g + 2 * 0.5 * torch.cat([(pose_prior * gp).reshape(n, -1), torch.zeros(n, 3, dtype=obs.dtype)], 1)
+            if smooth > 0:
+                v = vec(orient, pose, transl)                                    # (n, D)
+                left = torch.cat([prev.to(v) if prev is not None else v[:1], v[:-1]], 0)
+                right = torch.cat([v[1:], v[-1:]], 0)
+                dv = (v - left) + (v - right)                                    # (n, D)
+                cnt = torch.ones(n, 1, dtype=v.dtype) * 2
+                cnt[-1] = 1.0
+                if prev is None:
+                    cnt[0] -= 1.0
+                dvr = dv[:, :3 * Jr].reshape(n, Jr, 3)
+                gs = torch.cat([torch.einsum("bcij,bcj->bci", Rp, dvr).reshape(n, -1), dv[:, 3 * Jr:] * 10.0], 1)
+                g = g + smooth * gs
+                H = H + smooth * torch.diag_embed(cnt * tscale ** 2)
+            H = H + torch.diag_embed(diag.expand(n, -1))
+            # LM step, accepted only when the cost drops
+            for _ in range(4):
+                Hd = H + lam * torch.diag_embed(torch.diagonal(H, dim1=1, dim2=2) + 1e-9)
+                step = -torch.linalg.solve(Hd, g[..., None])[..., 0]             # (n, D)
+                om = step[:, :3 * Jr].reshape(n, Jr, 3)
+                E = axis_angle_to_matrix(om)
+                Rn = Rp.transpose(-1, -2) @ E @ Rp @ R                            # new local rotations
+                aa = matrix_to_axis_angle(Rn)
+                o1, p1, t1 = aa[:, 0], aa[:, 1:], transl + step[:, 3 * Jr:]
+                c1, pred1 = cost(o1, p1, t1, robust)
+                evals += 1
+                if c1 <= c0:
+                    orient.copy_(o1)
+                    pose.copy_(p1)
+                    transl.copy_(t1)
+                    c0, pred = c1, pred1
+                    lam = max(lam / 3.0, 1e-7)
+                    break
+                lam *= 5.0
+            else:
+                break
+    return evals
+
+
 class _ShapeParams(torch.nn.Module):
-    def __init__(self, shape, M, orient, transl, nj, offset):
+    def __init__(self, shape, M, orient, transl, nj, offset, nb):
         super().__init__()
         self.shape = torch.nn.Parameter(shape.clone())
-        self.normal = torch.nn.Parameter(torch.full((M,), float(offset), dtype=shape.dtype))
-        self.slide = torch.nn.Parameter(torch.zeros(M, 2, dtype=shape.dtype))
+        # marker placement, whitened by its prior: normal = offset + offset_std * u, slide = slide_std * w
+        self.u = torch.nn.Parameter(torch.zeros(M, dtype=shape.dtype))
+        self.w = torch.nn.Parameter(torch.zeros(M, 2, dtype=shape.dtype))
         self.orient = torch.nn.Parameter(orient.clone())
         self.transl = torch.nn.Parameter(transl.clone())
         self.pose = torch.nn.Parameter(torch.zeros(orient.shape[0], nj - 1, 3, dtype=shape.dtype))
+        self.dbeta = torch.nn.Parameter(torch.zeros(nb, dtype=shape.dtype))
 
 
 class _PoseParams(torch.nn.Module):
@@ -413,10 +587,10 @@ class MocapFitter:
         obs = torch.as_tensor(pts[idx][:, match.label_index.numpy()], dtype=self.dtype)   # (T, M, 3)
         torch.manual_seed(cfg.seed)
         t0 = time.perf_counter()
-        shape, normal, slide, first = self._stage1(body, obs, names)
+        shape, dbeta, normal, slide, first = self._stage1(body, obs, names)
         t1 = time.perf_counter()
         with torch.no_grad():
-            betas = body.betas(shape[None])
+            betas = body.betas(shape[None], None if dbeta is None else dbeta[None])
             rest_v, rest_j = body.rest(betas)
         orient, pose, transl = self._stage2(body, obs, rest_v, rest_j, normal, slide, first, checkpoint)
         t2 = time.perf_counter()
@@ -450,42 +624,51 @@ class MocapFitter:
             v0, j0 = body.rest(body.betas(shape0[None]))
             m0 = body.marker_positions(v0[None], torch.full((body.num_markers,), cfg.offset, dtype=self.dtype))[0]
         o0, t0 = rigid_init(body, m0, j0, sub, names)
-        prm = _ShapeParams(shape0, body.num_markers, o0, t0, body.num_joints, cfg.offset)
+        prm = _ShapeParams(shape0, body.num_markers, o0, t0, body.num_joints, cfg.offset,
+                           self.model.num_betas if body.anny and cfg.beta_std > 0 else 0)
+        bstd = body.beta_std() * cfg.beta_std if prm.dbeta.numel() else None
         scale = 1.0 / (cfg.noise ** 2)
         n_frames = float(len(sel))
 
+        def placement(p):
+            return cfg.offset + cfg.offset_std * p.u, cfg.slide_std * p.w
+
         def data(p):
-            rv, rj = body.rest(body.betas(p.shape[None]))
-            pred = body.markers_at(rv, rj, p.orient, p.pose, p.transl, p.normal, p.slide)
+            rv, rj = body.rest(body.betas(p.shape[None], p.dbeta[None] if p.dbeta.numel() else None))
+            pred = body.markers_at(rv, rj, p.orient, p.pose, p.transl, *placement(p))
             return scale * marker_loss(pred, sub, "gm", cfg.sigma)
 
         def data_l2(p):
-            rv, rj = body.rest(body.betas(p.shape[None]))
-            pred = body.markers_at(rv, rj, p.orient, p.pose, p.transl, p.normal, p.slide)
+            rv, rj = body.rest(body.betas(p.shape[None], p.dbeta[None] if p.dbeta.numel() else None))
+            pred = body.markers_at(rv, rj, p.orient, p.pose, p.transl, *placement(p))
             return scale * marker_loss(pred, sub, "squared")
 
         terms = {
             "data": data,
             "data_l2": data_l2,
             "pose": lambda p: l2_prior(p.pose),
-            "shape": lambda p: l2_prior(p.shape),
-            "offset": lambda p: l2_prior(p.normal, cfg.offset, cfg.offset_std) + l2_prior(p.slide, 0.0, cfg.slide_std),
+            "shape": lambda p: l2_prior(p.shape) + (l2_prior(p.dbeta, 0.0, bstd) if p.dbeta.numel() else 0.0),
+            "offset": lambda p: l2_prior(p.u) + l2_prior(p.w),
         }
         pw = cfg.pose_prior * 10
         it = cfg.stage1_iters
         pp = cfg.pose_prior * n_frames
+        free_all = ("orient", "transl", "pose", "shape", "dbeta") + (("u",) if cfg.offset_std > 0 else ()) + \
+            (("w",) if cfg.slide_std > 0 else ())
         reg = {"pose": pp, "shape": cfg.shape_prior, "offset": 1.0}
         stages = [
             Stage("rigid", it, {"data_l2": 1.0}, free=("orient", "transl")),
-            Stage("pose", it, {"data_l2": 1.0, "pose": 100 * pp}, {"data_l2": 1.0, "pose": pp},
-                  anneal_steps=3, free=("orient", "transl", "pose")),
-            Stage("all", 2 * it, {"data_l2": 1.0, **reg}),
-            Stage("all-robust", 2 * it, {"data": 1.0, **reg}),
+            Stage("pose", it, {"data_l2": 1.0, "pose": 100 * pp, "shape": cfg.shape_prior},
+                  {"data_l2": 1.0, "pose": pp, "shape": cfg.shape_prior},
+                  anneal_steps=3, free=("orient", "transl", "pose", "shape")),
+            Stage("all", 2 * it, {"data_l2": 1.0, **reg}, free=free_all),
+            Stage("all-robust", 2 * it, {"data": 1.0, **reg}, free=free_all),
         ]
         Trainer(prm, terms, stages, seed=cfg.seed).fit()
         log.info("stage I: %d frames, shape %s", len(sel), prm.shape.detach().numpy().round(3))
         first = {k: getattr(prm, k)[:1].detach().clone() for k in ("orient", "pose", "transl")}   # frame 0
-        return prm.shape.detach(), prm.normal.detach(), prm.slide.detach(), first
+        normal, slide = (t.detach() for t in placement(prm))
+        return prm.shape.detach(), prm.dbeta.detach() if prm.dbeta.numel() else None, normal, slide, first
 
     # ------------------------------------------------------------------ stage II
     def _stage2(self, body: MarkerBody, obs: torch.Tensor, rest_v, rest_j, normal, slide, first, checkpoint):
@@ -517,8 +700,20 @@ class MocapFitter:
 
         terms = {"data": data, "data_l2": data_l2, "pose": lambda p: l2_prior(p.pose[:state["n"]]), "smooth": smooth}
         reg = {"pose": cfg.pose_prior, "smooth": cfg.smooth}
-        it = max(1, cfg.stage2_iters // 2)
-        stages = [Stage("pose-l2", it, {"data_l2": 1.0, **reg}), Stage("pose-robust", it, {"data": 1.0, **reg})]
+        it, l2 = int(cfg.stage2_iters), int(cfg.stage2_l2_iters)
+        if cfg.solver == "gn":
+            def solve(trainer, stage, weights):
+                n = state["n"]
+                return gauss_newton_poses(body, rest_v, rest_j, normal, slide, prm.orient.data[:n], prm.pose.data[:n],
+                                          prm.transl.data[:n], state["obs"], scale=scale, sigma=cfg.sigma,
+                                          pose_prior=cfg.pose_prior, smooth=cfg.smooth, prev=state["prev"],
+                                          iterations=cfg.gn_iters, l2_iterations=cfg.gn_l2_iters)
+            stages = [Stage("pose-gn", cfg.gn_iters, {"data": 1.0, **reg}, solver=solve)]
+        elif cfg.solver == "lbfgs":
+            stages = ([Stage("pose-l2", l2, {"data_l2": 1.0, **reg}, history=cfg.history)] if l2 else []) + \
+                [Stage("pose-robust", it, {"data": 1.0, **reg}, history=cfg.history)]
+        else:
+            raise ValueError(f"config.solver: expected 'gn' or 'lbfgs', got {cfg.solver!r}")
 
         def prepare(i, p):
             s = starts[i]
@@ -528,11 +723,8 @@ class MocapFitter:
                 with torch.no_grad():
                     last = min(W, T - starts[i - 1]) - 1     # last frame of the previous window
                     state["prev"] = vec(p, last + 1)[last:last + 1].detach().clone()
-                    k = torch.arange(1, W + 1, dtype=self.dtype)
-                    for t in (p.orient, p.pose, p.transl):  # constant-velocity extrapolation
-                        x1 = t[last:last + 1].clone()
-                        v = (x1 - t[last - 1:last]) if last > 0 else torch.zeros_like(x1)
-                        t[:] = x1 + k.reshape((-1,) + (1,) * (t.dim() - 1)) * v
+                    for t in (p.orient, p.pose, p.transl):  # warm start: the last fitted frame
+                        t[:] = t[last:last + 1].clone()
 
         trainer = Trainer(prm, terms, stages, callbacks=self.callbacks, seed=cfg.seed)
 

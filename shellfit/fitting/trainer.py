@@ -43,7 +43,7 @@ class Stage:
     anneal_steps : int
         Rounds of the stage (>= 1); with ``final_weights`` None all rounds use ``weights``.
     free : tuple of str or None
-        Names (or name prefixes, as in ``named_parameters``) of the free parameters; None: all.
+        Names of the free parameters (or of submodules, as in ``named_parameters``); None: all.
     optimizer : {"lbfgs", "adam"}
     lr : float
         L-BFGS step scale (1 is standard) or Adam learning rate.
@@ -51,6 +51,10 @@ class Stage:
         L-BFGS ``tolerance_grad`` and ``tolerance_change``.
     history : int
         L-BFGS history size.
+    solver : callable(trainer, stage, weights) -> int or None
+        A custom solver for this stage (e.g. Gauss–Newton on residuals) that updates
+        ``trainer.params`` in place and returns its number of objective evaluations; replaces
+        ``optimizer``.
     """
 
     name: str = "stage"
@@ -63,6 +67,7 @@ class Stage:
     lr: float = 1.0
     tolerance: float = 1e-10
     history: int = 20
+    solver: Callable | None = None
 
     def __post_init__(self):
         if self.optimizer not in ("lbfgs", "adam"):
@@ -182,7 +187,7 @@ def freeze_except(module: torch.nn.Module, free: Sequence[str] | None) -> list:
     """
     out = []
     for name, p in module.named_parameters():
-        on = free is None or any(name == f or name.startswith(f + ".") or name.startswith(f) for f in free)
+        on = free is None or any(name == f or name.startswith(f + ".") for f in free)
         p.requires_grad_(on)
         if on:
             out.append(p)
@@ -257,6 +262,11 @@ class Trainer:
                 cb.on_evaluation(self, stage, parts)
             return total
 
+        if stage.solver is not None and free and stage.iterations:
+            n = stage.solver(self, stage, weights)
+            with torch.no_grad():
+                total, parts = self.evaluate(weights)
+            return {**parts, "total": float(total), "evaluations": int(n or 0)}
         if not free or stage.iterations == 0:
             with torch.no_grad():
                 total, parts = self.evaluate(weights)

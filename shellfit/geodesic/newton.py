@@ -196,6 +196,16 @@ def newton(net: ShellNetwork, x0: torch.Tensor, settings: NewtonSettings | None 
                 accepted = True
                 break
             step *= 0.5
+        if not accepted and abs(slope) <= 1e-12 * max(abs(energy), 1e-300):
+            # round-off regime: energy differences are below machine precision, so Armijo cannot
+            # decide; take the full Newton step if it reduces the gradient norm
+            xn = x + dt
+            en, gnew = net.energy_grad(xn)
+            gnew_flat = gnew.reshape(-1).cpu().numpy()
+            if math.isfinite(en) and gnorm(gnew_flat) < gn:
+                x, energy, gflat, gn = xn, en, gnew_flat, gnorm(gnew_flat)
+                history.append((energy, gn))
+                continue
         if not accepted:
             log.warning("newton: line search failed at iteration %d (energy %.6g, |g| %.3g)", it, energy, gn)
             break

@@ -44,12 +44,18 @@ def evaluate(args, name: str) -> dict:
                                                    executor=args.executor, max_workers=args.workers,
                                                    left_out=folds)
         rec["generalisation_seconds"] = t.seconds
+        out["methods"][method] = rec
+        write_json(Path(args.out) / f"stats_compare_{name}.json", out)  # partial results first
         with Timer() as t:
             spec_modes = [j for j in modes if 1 <= j <= model.num_modes_available]
-            rec["specificity"] = specificity(model, verts, n_modes_list=spec_modes, num_samples=args.samples,
-                                             errors=errors, seed=0)
+            try:
+                rec["specificity"] = specificity(model, verts, n_modes_list=spec_modes, num_samples=args.samples,
+                                                 errors=errors, seed=0)
+            except RuntimeError as exc:
+                print(f"[{name}] {method}: specificity failed: {exc}")
+                rec["specificity"] = {"n_modes": [], "error": str(exc),
+                                      **{k: {"mean": [], "std": []} for k in errors}}
         rec["specificity_seconds"] = t.seconds
-        out["methods"][method] = rec
         g = rec["generalisation"]["vertex_distance"]["mean"]
         print(f"[{name}] {method}: fit {rec['fit_seconds']:.1f}s, LOO {rec['generalisation_seconds']:.1f}s, "
               f"spec {rec['specificity_seconds']:.1f}s; generalisation (vertex, {units}) "

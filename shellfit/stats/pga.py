@@ -420,11 +420,22 @@ class ShellPGA(ShapeModel):
 
     def sample(self, num: int, n_modes: int | None = None, generator: torch.Generator | None = None,
                method: str | None = None) -> torch.Tensor:
-        """``num`` random shapes ``(num, V, 3)``: ``z ~ N(0, I_J)`` mapped by :meth:`shape`."""
+        """``num`` random shapes ``(num, V, 3)``: ``z ~ N(0, I_J)`` mapped by :meth:`shape` (a draw
+        whose shooting diverges is redrawn, with a logged warning)."""
         self._check_fitted()
         j = validate_n_modes(n_modes if n_modes is not None else self.n_modes, self.num_modes_available)
-        z = torch.randn(num, j, generator=generator, dtype=torch.float64)
-        return torch.stack([self.shape(zi, method) for zi in z])
+        out = []
+        for _ in range(num):
+            for attempt in range(10):  # the exponential map may diverge far out in a tail draw: redraw
+                z = torch.randn(j, generator=generator, dtype=torch.float64)
+                try:
+                    out.append(self.shape(z, method))
+                    break
+                except RuntimeError as exc:
+                    log.warning("ShellPGA.sample: shooting diverged at |z| = %.2f, redrawing (%s)", float(z.norm()), exc)
+            else:
+                raise RuntimeError("ShellPGA.sample: shooting diverged for 10 draws in a row")
+        return torch.stack(out)
 
     def mode_shape(self, j: int, t: float, method: str | None = None) -> torch.Tensor:
         """``t`` standard deviations along mode ``j`` (0-based), ``(V, 3)``."""

@@ -1,4 +1,4 @@
-"""``shellfit fit-mocap`` and ``shellfit estimate-shape``."""
+"""``shellfit fit-mocap``."""
 from __future__ import annotations
 
 import json
@@ -29,19 +29,11 @@ def register(sub) -> None:
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--meshes-every", type=int, default=1, help="write every n-th frame's mesh (0: none)")
     p.add_argument("--window", type=int, default=None, help="stage II frames per window")
+    p.add_argument("--shape-frames", type=int, default=None, help="stage I frames (default 12)")
+    p.add_argument("--stage1-rounds", type=int, default=None, help="stage I pose/shape alternations (default 5)")
     p.add_argument("--checkpoint", action="store_true", help="checkpoint stage II in --out (resumable)")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.set_defaults(func=_fit_mocap)
-
-    q = sub.add_parser("estimate-shape", help="body shape under clothing from a clothed scan sequence",
-                       description="Estimate the naked body shape and per-frame pose from clothed scans "
-                                   "(a folder written by data_tools.synthetic.save_clothed_scans).")
-    q.add_argument("scans", help="folder with scan_*.ply (and ground_truth.npz for the evaluation)")
-    q.add_argument("--model", default=None, help="body model .npz (default: the bundled low-res Anny body)")
-    q.add_argument("--frames", default=None, metavar="a:b:step", help="frames to use")
-    q.add_argument("--out", required=True, help="output folder")
-    q.add_argument("--json", action="store_true", help="print the summary as JSON")
-    q.set_defaults(func=_estimate_shape)
 
 
 def parse_frames(text):
@@ -163,7 +155,9 @@ def _fit_mocap(args) -> int:
     source = args.source_mesh or path.parent.parent / "faust" / "tr_reg_000.ply"
     markers, layout = resolve_markers(model, seq.labels, args.layout, layout_file, source,
                                       default_model=args.model is None)
-    cfg = MocapConfig() if args.window is None else MocapConfig(window=args.window)
+    over = {k: v for k, v in (("window", args.window), ("shape_frames", args.shape_frames),
+                              ("stage1_rounds", args.stage1_rounds)) if v is not None}
+    cfg = MocapConfig(**over)
     ckpt = Path(args.out) / "stage2_checkpoint.pt" if args.checkpoint else None
     fit = MocapFitter(model, markers, cfg).fit(seq.points, seq.labels, frames=parse_frames(args.frames),
                                                 checkpoint=ckpt)
@@ -175,15 +169,4 @@ def _fit_mocap(args) -> int:
                          f"max {summary['max_mm']:.1f} mm",
                          f"stage II {summary['fps']:.1f} frames/s, total {summary['seconds']:.1f} s",
                          f"wrote {args.out}"])
-    return 0
-
-
-def _estimate_shape(args) -> int:
-    from shellfit.cli import emit
-    from shellfit.fitting.clothing import estimate_shape_from_folder
-    t0 = time.perf_counter()
-    model = _load_model(args.model)
-    summary = estimate_shape_from_folder(args.scans, args.out, model=model, frames=parse_frames(args.frames))
-    summary["seconds"] = time.perf_counter() - t0
-    emit(args, summary, [f"{k}: {v}" for k, v in summary.items() if not isinstance(v, list)])
     return 0

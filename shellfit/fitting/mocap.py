@@ -69,6 +69,8 @@ class MocapConfig:
     beta_std : float
         Anny models: std (in units of the phenotype-induced spread of each beta) of the free beta
         correction added to the phenotype shape (0 would forbid it; not used for other models).
+    stage1_rounds : int
+        Stage I alternations of per-frame poses (Levenberg–Marquardt) and shape + marker placement (L-BFGS).
     stage1_iters, stage2_iters : int
         L-BFGS iterations of each stage I step / of each stage II window (robust term).
     stage2_l2_iters : int
@@ -97,6 +99,7 @@ class MocapConfig:
     beta_std: float = 0.0
     smooth: float = 2.0
     stage1_iters: int = 60
+    stage1_rounds: int = 5
     stage2_iters: int = 30
     stage2_l2_iters: int = 30
     solver: str = "gn"
@@ -540,6 +543,10 @@ class MocapFitter:
     """
 
     def __init__(self, model, markers: MarkerSet, config: MocapConfig = MocapConfig(), callbacks=()):
+        if config.solver not in ("gn", "lbfgs"):
+            raise ValueError(f"config.solver: expected 'gn' or 'lbfgs', got {config.solver!r}")
+        if config.window < 1 or config.shape_frames < 1:
+            raise ValueError(f"config: window and shape_frames must be >= 1, got {config.window}, {config.shape_frames}")
         self.model, self.config, self.callbacks = model, config, list(callbacks)
         self.layout = markers
         self.dtype = torch.float64
@@ -548,7 +555,7 @@ class MocapFitter:
         ms = self.layout.subset(names)
         return MarkerBody(self.model, ms, self.config.frozen, self.dtype)
 
-    def fit(self, points, labels, frames=None, checkpoint=None) -> MocapFit:
+    def fit(self, points, labels, frames=None, checkpoint=None, shape=None) -> MocapFit:
         """Fit a sequence.
 
         Parameters
@@ -562,6 +569,9 @@ class MocapFitter:
             Frames to fit (default all).
         checkpoint : path or None
             Stage II checkpoint (resume an interrupted fit).
+        shape : (P,) float tensor or None
+            Known shape parameters (Anny: phenotype logits; otherwise betas), kept fixed; stage I
+            then estimates only the marker placement and the poses.
 
         Returns
         -------
@@ -587,7 +597,7 @@ class MocapFitter:
         obs = torch.as_tensor(pts[idx][:, match.label_index.numpy()], dtype=self.dtype)   # (T, M, 3)
         torch.manual_seed(cfg.seed)
         t0 = time.perf_counter()
-        shape, dbeta, normal, slide, first = self._stage1(body, obs, names)
+        shape, dbeta, normal, slide, first = self._stage1(body, obs, names, shape)
         t1 = time.perf_counter()
         with torch.no_grad():
             betas = body.betas(shape[None], None if dbeta is None else dbeta[None])
@@ -611,7 +621,7 @@ class MocapFitter:
             return torch.zeros(len(self.model.extras["anny_phenotype_labels"]), dtype=self.dtype)
         return torch.zeros(self.model.num_betas, dtype=self.dtype)
 
-    def _stage1(self, body: MarkerBody, obs: torch.Tensor, names):
+    def _stage1(self, body: MarkerBody, obs: torch.Tensor, names, known=None):
         cfg = self.config
         T = obs.shape[0]
         nvis = (~torch.isnan(obs).any(-1)).sum(1)
@@ -619,7 +629,7 @@ class MocapFitter:
         cand = np.linspace(0, T - 1, K).round().astype(int)
         sel = torch.as_tensor(np.unique(cand))
         sub = obs[sel]
-        shape0 = self._initial_shape()
+        shape0 = self._initial_shape() if known is None else torch.as_tensor(known, dtype=self.dtype).reshape(-1)
         with torch.no_grad():
             v0, j0 = body.rest(body.betas(shape0[None]))
             m0 = body.marker_positions(v0[None], torch.full((body.num_markers,), cfg.offset, dtype=self.dtype))[0]
@@ -656,14 +666,30 @@ class MocapFitter:
         free_all = ("orient", "transl", "pose", "shape", "dbeta") + (("u",) if cfg.offset_std > 0 else ()) + \
             (("w",) if cfg.slide_std > 0 else ())
         reg = {"pose": pp, "shape": cfg.shape_prior, "offset": 1.0}
-        stages = [
-            Stage("rigid", it, {"data_l2": 1.0}, free=("orient", "transl")),
-            Stage("pose", it, {"data_l2": 1.0, "pose": 100 * pp, "shape": cfg.shape_prior},
-                  {"data_l2": 1.0, "pose": pp, "shape": cfg.shape_prior},
-                  anneal_steps=3, free=("orient", "transl", "pose", "shape")),
-            Stage("all", 2 * it, {"data_l2": 1.0, **reg}, free=free_all),
-            Stage("all-robust", 2 * it, {"data": 1.0, **reg}, free=free_all),
-        ]
+        if known is not None:
+            free_all = tuple(k for k in free_all if k not in ("shape", "dbeta"))
+        free_shape = tuple(k for k in free_all if k not in ("orient", "transl", "pose"))
+
+        def gn_poses(robust):
+            def solve(trainer, stage, weights):
+                p = trainer.params
+                with torch.no_grad():
+                    rv, rj = body.rest(body.betas(p.shape[None], p.dbeta[None] if p.dbeta.numel() else None))
+                    nrm, sld = placement(p)
+                return gauss_newton_poses(body, rv, rj, nrm, sld, p.orient.data, p.pose.data, p.transl.data, sub,
+                                          scale=scale, sigma=cfg.sigma, pose_prior=cfg.pose_prior, smooth=0.0,
+                                          iterations=cfg.gn_iters, l2_iterations=0 if robust else cfg.gn_iters)
+            return solve
+
+        stages = [Stage("rigid", it, {"data_l2": 1.0}, free=("orient", "transl"))]
+        for r in range(cfg.stage1_rounds):                   # block coordinate descent: poses (LM), shape + markers
+            robust = r == cfg.stage1_rounds - 1
+            key = "data" if robust else "data_l2"
+            stages.append(Stage(f"poses-{r}", cfg.gn_iters, {key: 1.0, "pose": pp},
+                                free=("orient", "transl", "pose"), solver=gn_poses(robust)))
+            if free_shape:
+                stages.append(Stage(f"shape-{r}", it, {key: 1.0, **reg}, free=free_shape))
+        stages.append(Stage("all-robust", 2 * it, {"data": 1.0, **reg}, free=free_all))
         Trainer(prm, terms, stages, seed=cfg.seed).fit()
         log.info("stage I: %d frames, shape %s", len(sel), prm.shape.detach().numpy().round(3))
         first = {k: getattr(prm, k)[:1].detach().clone() for k in ("orient", "pose", "transl")}   # frame 0

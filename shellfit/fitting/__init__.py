@@ -1,4 +1,4 @@
-"""Fitting: robust losses, the Trainer, motion-capture fitting, body shape under clothing."""
+"""Fitting: robust losses, the Trainer, motion-capture fitting (MoSh-style), body shape under clothing."""
 from shellfit.fitting.losses import (
     squared,
     geman_mcclure,
@@ -24,7 +24,23 @@ from shellfit.fitting.trainer import (
     RenderCallback,
     freeze_except,
 )
-from shellfit.fitting.mocap import MocapConfig, MarkerBody, MocapFit, MocapFitter, fit_mocap, rigid_init
+from shellfit.fitting.mocap import (
+    MocapConfig,
+    MarkerBody,
+    MocapFit,
+    MocapFitter,
+    fit_mocap,
+    rigid_init,
+    gauss_newton_poses,
+)
+from shellfit.fitting.clothing import (
+    ClothingConfig,
+    ShapeUnderClothing,
+    estimate_shape,
+    estimate_shape_from_folder,
+    point_to_surface_rms,
+    load_scan_folder,
+)
 
 __all__ = [
     "squared",
@@ -54,4 +70,11 @@ __all__ = [
     "MocapFitter",
     "fit_mocap",
     "rigid_init",
+    "gauss_newton_poses",
+    "ClothingConfig",
+    "ShapeUnderClothing",
+    "estimate_shape",
+    "estimate_shape_from_folder",
+    "point_to_surface_rms",
+    "load_scan_folder",
 ]

@@ -1,4 +1,4 @@
-"""``shellfit fit-mocap``."""
+"""``shellfit fit-mocap`` and ``shellfit estimate-shape``."""
 from __future__ import annotations
 
 import json
@@ -34,6 +34,20 @@ def register(sub) -> None:
     p.add_argument("--checkpoint", action="store_true", help="checkpoint stage II in --out (resumable)")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.set_defaults(func=_fit_mocap)
+
+    q = sub.add_parser("estimate-shape", help="body shape under clothing from a clothed scan sequence",
+                       description="Estimate the naked body shape and per-frame pose from clothed scans "
+                                   "(a folder written by data_tools.synthetic.save_clothed_scans: scan_XXX.ply, "
+                                   "ground_truth.npz with labels_XXX; body_XXX.ply, if present, is used to "
+                                   "report the error). Writes params.npz, meshes/body_XXX.ply, summary.json.")
+    q.add_argument("scans", help="scan folder")
+    q.add_argument("--model", default=None, help="body model .npz (default: the bundled low-res Anny body)")
+    q.add_argument("--frames", default=None, metavar="a:b:step", help="frames to use")
+    q.add_argument("--points", type=int, default=None, help="scan points sampled per frame (default 1500)")
+    q.add_argument("--shape-frames", type=int, default=None, help="frames used for the shape (default 4)")
+    q.add_argument("--out", required=True, help="output folder")
+    q.add_argument("--json", action="store_true", help="print the summary as JSON")
+    q.set_defaults(func=_estimate_shape)
 
 
 def parse_frames(text):
@@ -169,4 +183,21 @@ def _fit_mocap(args) -> int:
                          f"max {summary['max_mm']:.1f} mm",
                          f"stage II {summary['fps']:.1f} frames/s, total {summary['seconds']:.1f} s",
                          f"wrote {args.out}"])
+    return 0
+
+
+def _estimate_shape(args) -> int:
+    from shellfit.cli import emit
+    from shellfit.fitting.clothing import ClothingConfig, estimate_shape_from_folder
+    t0 = time.perf_counter()
+    model = _load_model(args.model)
+    over = {k: v for k, v in (("points", args.points), ("shape_frames", args.shape_frames)) if v is not None}
+    summary = estimate_shape_from_folder(args.scans, args.out, model=model, frames=parse_frames(args.frames),
+                                         config=ClothingConfig(**over))
+    summary["seconds"] = time.perf_counter() - t0
+    lines = [f"{summary['frames']} frames, {summary['seconds_per_frame']:.1f} s per frame"]
+    if "rms_mm" in summary:
+        lines.append(f"RMS point-to-surface error to the true body: {summary['rms_mm']:.2f} mm")
+    lines.append(f"wrote {args.out}")
+    emit(args, summary, lines)
     return 0

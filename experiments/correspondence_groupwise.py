@@ -183,6 +183,10 @@ def main(argv=None) -> int:
         entry["methods"]["shellfit groupwise"] = evaluate(tc, sym, p2p, ev)
         entry["timings"]["shellfit groupwise"] = tm
         entry["cycle_residual"]["shellfit groupwise"] = cyc
+        r = entry["methods"]["shellfit groupwise"]
+        print(f"{name:7s} {'shellfit groupwise':26s} mean {r['mean']:.4f} worst {r['worst']:.4f} flipped "
+              f"{r['flipped']:2d}/{len(r['pairs'])} time {tm['total']:6.1f} s  stages "
+              + ", ".join(f"{k} {v:.1f}" for k, v in tm.items()), flush=True)
         if not args.no_pyfm:
             zo, czo, tp, cyc_p = run_pyfm(tc)
             entry["methods"]["pyFM pairwise+ZoomOut"] = evaluate(tc, sym, zo, ev)
@@ -195,7 +199,7 @@ def main(argv=None) -> int:
                                                            "total": tp["basis"] + tp["pairwise_fit"] + tp["consistent_zoomout"]}
             entry["cycle_residual"]["pyFM Consistent ZoomOut"] = cyc_p
         results[name] = entry
-        for meth, r in entry["methods"].items():
+        for meth, r in list(entry["methods"].items())[1:]:
             tt = entry["timings"].get(meth, {}).get("total", float("nan"))
             print(f"{name:7s} {meth:26s} mean {r['mean']:.4f} worst {r['worst']:.4f} flipped {r['flipped']:2d}/"
                   f"{len(r['pairs'])} time {tt:6.1f} s", flush=True)

@@ -205,13 +205,16 @@ def geodesic_mean(shell: DiscreteShell, shapes: torch.Tensor, steps: int, weight
         joint = net.num_dofs <= 60000
     sub = replace(s, tol=s.tol * 0.1, raise_on_failure=False, progress=False)
 
-    def solve_paths(m, previous):
-        inits = ["linear"] * N if previous is None else [torch.cat([m[None], previous[i, 1:]]) for i in range(N)]
-        jobs = [(shell, m, shapes[i], K, inits[i], sub) for i in range(N)]
+    def solve_paths(m, previous, tol):
+        # first sweep: coarse-to-fine initialisation; later sweeps: warm start from the last paths.
+        # Inexact inner solves: paths are solved to a tolerance tied to the current spider gradient.
+        inits = ["hierarchical"] * N if previous is None else [torch.cat([m[None], previous[i, 1:]]) for i in range(N)]
+        st = replace(sub, tol=tol)
+        jobs = [(shell, m, shapes[i], K, inits[i], st) for i in range(N)]
         geos = [geodesic(*j) for j in jobs] if executor is None else list(executor.map(_geodesic_job, jobs))
         return torch.stack([g.path for g in geos])
 
-    paths = solve_paths(mean, None)
+    paths = solve_paths(mean, None, max(sub.tol, 1e-4))
     energy, g = net.energy_grad(_pack(mean, paths))
     gn = float(g.norm())
     history = [(energy, gn)]
@@ -222,7 +225,7 @@ def geodesic_mean(shell: DiscreteShell, shapes: torch.Tensor, steps: int, weight
         step = float(K)
         for _ in range(12):
             cand = mean + step * d
-            cpaths = solve_paths(cand, paths)
+            cpaths = solve_paths(cand, paths, max(sub.tol, min(1e-4, 1e-2 * gn)))
             ce, cg = net.energy_grad(_pack(cand, cpaths))
             if ce <= energy:
                 break

@@ -64,7 +64,7 @@ class ClothingConfig:
     sigma: float = 0.01
     skin: float = 1.0
     cloth: float = 1.0
-    pose_prior: float = 1e-6
+    pose_prior: float = 1e-5
     shape_prior: float = 1e-6
     iterations: int = 40
     rounds: int = 3
@@ -193,7 +193,7 @@ class ShapeUnderClothing:
         terms = {"data": lambda p: self._energy(p, cur["idx"], pts, labs),
                  "pose": lambda p: l2_prior(p.pose[cur["idx"]]),
                  "shape": lambda p: l2_prior(p.shape)}
-        w = {"data": 1.0, "pose": cfg.pose_prior * 1e4, "shape": cfg.shape_prior}
+        w = {"data": 1.0, "pose": cfg.pose_prior, "shape": cfg.shape_prior}
         stages = [Stage("rigid", cfg.iterations, w, free=("orient", "transl"))]
         for r in range(cfg.rounds):
             stages.append(Stage(f"pose-{r}", cfg.iterations, w, free=("orient", "transl", "pose")))

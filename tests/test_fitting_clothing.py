@@ -54,7 +54,7 @@ def test_cli_estimate_shape(tmp_path, case):
     folder = save_clothed_scans(tmp_path / "scans", scans)
     out = tmp_path / "out"
     rc = main(["estimate-shape", str(folder), "--out", str(out), "--points", "400", "--shape-frames", "1",
-               "--frames", "0:1", "--json"])
+               "--frames", "0:1", "--iterations", "8", "--json"])
     assert rc == 0
     summary = json.loads((out / "summary.json").read_text())
     assert summary["frames"] == 1 and len(summary["per_frame_rms_mm"]) == 1 and summary["rms_mm"] > 0

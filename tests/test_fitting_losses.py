@@ -97,7 +97,7 @@ def test_point_to_point_and_markers_mask_nan():
     x.requires_grad_()
     loss = marker_loss(x, y, "squared")
     loss.backward()
-    assert float(loss) == pytest.approx(15.0)
+    assert float(loss.detach()) == pytest.approx(15.0)
     assert torch.isfinite(x.grad).all() and float(x.grad[0, 1].abs().sum()) == 0.0
     dist, vis = marker_residuals(x, y)
     assert vis.sum() == 5 and float(dist[0, 1]) == 0.0

@@ -45,6 +45,7 @@ def register(sub) -> None:
     q.add_argument("--frames", default=None, metavar="a:b:step", help="frames to use")
     q.add_argument("--points", type=int, default=None, help="scan points sampled per frame (default 1500)")
     q.add_argument("--shape-frames", type=int, default=None, help="frames used for the shape (default 4)")
+    q.add_argument("--iterations", type=int, default=None, help="L-BFGS iterations per stage (default 40)")
     q.add_argument("--out", required=True, help="output folder")
     q.add_argument("--json", action="store_true", help="print the summary as JSON")
     q.set_defaults(func=_estimate_shape)
@@ -191,7 +192,9 @@ def _estimate_shape(args) -> int:
     from shellfit.fitting.clothing import ClothingConfig, estimate_shape_from_folder
     t0 = time.perf_counter()
     model = _load_model(args.model)
-    over = {k: v for k, v in (("points", args.points), ("shape_frames", args.shape_frames)) if v is not None}
+    over = {k: v for k, v in (("points", args.points), ("shape_frames", args.shape_frames),
+                              ("iterations", args.iterations), ("track_iterations", args.iterations))
+            if v is not None}
     summary = estimate_shape_from_folder(args.scans, args.out, model=model, frames=parse_frames(args.frames),
                                          config=ClothingConfig(**over))
     summary["seconds"] = time.perf_counter() - t0

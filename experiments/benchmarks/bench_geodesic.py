@@ -39,7 +39,14 @@ def main(argv=None):
     verts, faces = load_meshes([d / f"cactus{i}.ply" for i in range(10)])
     shell = DiscreteShell(faces, eta=1e-3, num_verts=verts.shape[1], compile=args.compile)
     st = NewtonSettings(tol=1e-8)
-    shell.hessian_deformed(verts[0], verts[1])  # warm-up (pattern, lazy imports, compilation)
+    # warm-up outside the timings: sparsity pattern, lazy imports and (with --compile) the
+    # compilation of every kernel variant the solvers use (single and batched shapes, all blocks)
+    for blk in ("dd", "rr", "rd"):
+        shell.hessian(verts[0], verts[1], blk)
+    for a, b in ((verts[0], verts[1]), (verts[:4], verts[1:5]), (verts[:3], verts[1:4])):
+        shell.energy_parts(a, b)
+        for wrt in ("both", "ref", "deformed"):
+            shell.energy_and_grad(a, b, wrt)
     rows = []
 
     t0 = time.perf_counter()

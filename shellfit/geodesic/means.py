@@ -127,28 +127,16 @@ def _mean_step(shell, firsts, w, mean, K, backend):
     ``E_K(m, s) = |s - m|^2`` -- so the step is ``K`` times the Newton step of the plain
     alternating update and the sweeps converge fast instead of at the rate ``1 - 1/K``.
     """
-    from ..linalg import KKTSolver, NotPositiveDefiniteError
-    from .newton import _constraints, _mass
+    from .newton import _constraints, _mass, descent_direction
 
     net = ShellNetwork(shell, firsts, 1, [(0, 1 + i, float(w[i])) for i in range(firsts.shape[0]) if w[i] > 0])
     _, g = net.energy_grad(mean[None])
-    H = net.hessian(mean[None])
     m = _mass(net, mean[None])
     C, piv = _constraints(mean[None], m)
-    gf = g.reshape(-1).cpu().numpy()
-    scale = float(abs(H.diagonal()).mean() / m.mean())
-    tau = 0.0
-    for _ in range(12):
-        import scipy.sparse as sp
-
-        try:
-            Hr = H if tau == 0 else (H + sp.diags(tau * scale * m)).tocsr()
-            d, _ = KKTSolver(Hr, C, piv, backend=backend).solve(-gf)
-            if float(gf @ d) < 0:
-                break
-        except NotPositiveDefiniteError:
-            pass
-        tau = 1e-6 if tau == 0 else 10 * tau
+    d, _ = descent_direction(net.hessian(mean[None]), g.reshape(-1).cpu().numpy(), m, 0.0,
+                             NewtonSettings(backend=backend), C=C, pivots=piv)
+    if d is None:
+        return torch.zeros_like(mean)
     return torch.as_tensor(d.reshape(mean.shape), dtype=mean.dtype, device=mean.device)
 
 

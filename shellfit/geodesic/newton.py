@@ -109,6 +109,31 @@ def _constraints(x: torch.Tensor, m: np.ndarray):
     return C, piv
 
 
+def descent_direction(H, g: np.ndarray, mass: np.ndarray, tau: float, settings: NewtonSettings,
+                      C=None, pivots=None, free=None, symbolic_cache=None):
+    """Newton direction ``-(H + tau M)^{-1} g`` under rigid constraints (``C``, ``pivots``) or on
+    the ``free`` unknowns, raising ``tau`` (10x from ``settings.reg_init``) until the
+    factorisation succeeds and the direction descends. Returns ``(d or None, tau)``."""
+    n = g.shape[0]
+    gn = float(np.linalg.norm(g if free is None else g[free]))
+    scale = float(np.abs(H.diagonal()).mean() / mass.mean())
+    for _ in range(30):
+        Hr = H if tau == 0 else (H + sp.diags(tau * scale * mass)).tocsr()
+        try:
+            if free is None:
+                d, _ = KKTSolver(Hr, C, pivots, backend=settings.backend, symbolic_cache=symbolic_cache).solve(-g)
+            else:
+                d = np.zeros(n)
+                idx = np.flatnonzero(free)
+                d[idx] = SparseSPDSolver(Hr[idx][:, idx], backend=settings.backend).solve(-g[idx])
+            if np.all(np.isfinite(d)) and float(g @ d) < -1e-14 * gn * np.linalg.norm(d):
+                return d, tau
+        except NotPositiveDefiniteError:
+            pass
+        tau = settings.reg_init if tau == 0 else 10 * tau
+    return None, tau
+
+
 def newton(net: ShellNetwork, x0: torch.Tensor, settings: NewtonSettings | None = None,
            fixed_mask: torch.Tensor | None = None) -> SolverResult:
     """Minimise ``net``'s energy over its free shapes.
@@ -161,27 +186,11 @@ def newton(net: ShellNetwork, x0: torch.Tensor, settings: NewtonSettings | None 
         it += 1
         H = net.hessian(x)
         m = _mass(net, x)
-        scale = float(np.abs(H.diagonal()).mean() / m.mean())
         C = piv = None
         if free is None:
             C, piv = _constraints(x, m)
-        d = None
-        for _ in range(30):
-            Hr = H if tau == 0 else (H + sp.diags(tau * scale * m)).tocsr()
-            try:
-                if free is None:
-                    d, _ = KKTSolver(Hr, C, piv, backend=s.backend, symbolic_cache=symbolic).solve(-gflat)
-                else:
-                    d = np.zeros(n)
-                    idx = np.flatnonzero(free)
-                    d[idx] = SparseSPDSolver(Hr[idx][:, idx], backend=s.backend).solve(-gflat[idx])
-                slope = float(gflat @ d)
-                if np.all(np.isfinite(d)) and slope < -1e-14 * gn * np.linalg.norm(d):
-                    break
-            except NotPositiveDefiniteError:
-                pass
-            tau = s.reg_init if tau == 0 else 10 * tau
-            d = None
+        d, tau = descent_direction(H, gflat, m, tau, s, C=C, pivots=piv, free=free, symbolic_cache=symbolic)
+        slope = float(gflat @ d) if d is not None else 0.0
         if d is None:
             log.warning("newton: could not find a descent direction")
             break

@@ -41,6 +41,19 @@ from shellfit.fitting.clothing import (
     point_to_surface_rms,
     load_scan_folder,
 )
+from shellfit.fitting.pga_mocap import (
+    PGAMocapConfig,
+    PGAMocapFit,
+    PGAMocapFitter,
+    fit_mocap_pga,
+    carry_marker_vertices,
+)
+from shellfit.fitting.edit import (
+    EditResult,
+    ModelEditor,
+    edit,
+    load_handles,
+)
 
 __all__ = [
     "squared",
@@ -77,4 +90,13 @@ __all__ = [
     "estimate_shape_from_folder",
     "point_to_surface_rms",
     "load_scan_folder",
+    "PGAMocapConfig",
+    "PGAMocapFit",
+    "PGAMocapFitter",
+    "fit_mocap_pga",
+    "carry_marker_vertices",
+    "EditResult",
+    "ModelEditor",
+    "edit",
+    "load_handles",
 ]

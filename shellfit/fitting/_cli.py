@@ -19,7 +19,15 @@ def register(sub) -> None:
                                    "Writes params.npz, residuals.csv (mm), meshes/frame_*.ply, markers.npz "
                                    "and summary.json to --out.")
     p.add_argument("file", help="C3D file")
-    p.add_argument("--model", default=None, help="body model .npz (default: the bundled low-res Anny body)")
+    p.add_argument("--model", default=None,
+                   help="body model .npz (default: the bundled low-res Anny body) or a Shell PGA model .npz "
+                        "(shellfit stats build --method pga; detected from the file)")
+    p.add_argument("--gamma", type=float, default=None, help="Shell PGA fit: marker weight (default 100)")
+    p.add_argument("--project-every", type=int, default=None,
+                   help="Shell PGA fit: project onto the model every n-th frame (default 1)")
+    p.add_argument("--model-mesh", default=None,
+                   help="Shell PGA fit: the model-resolution mesh of --source-mesh's pose the markers are "
+                        "carried to (default: ../faust/low_reg_000.ply from FILE)")
     p.add_argument("--layout", default="auto", choices=["CMU", "MPI", "auto"], help="marker layout")
     p.add_argument("--layout-file", default=None,
                    help="layout JSON on the SMPL topology (default: markers_smpl_topology.json next to FILE)")
@@ -49,6 +57,9 @@ def register(sub) -> None:
     q.add_argument("--out", required=True, help="output folder")
     q.add_argument("--json", action="store_true", help="print the summary as JSON")
     q.set_defaults(func=_estimate_shape)
+
+    from ._cli_pga import register_edit
+    register_edit(sub)
 
 
 def parse_frames(text):
@@ -160,6 +171,11 @@ def write_mocap_fit(out, fit, model, meshes_every: int = 1) -> dict:
 
 
 def _fit_mocap(args) -> int:
+    if args.model is not None:
+        from .pga_mocap import is_stats_model_file
+        if is_stats_model_file(args.model):
+            from ._cli_pga import fit_mocap_pga
+            return fit_mocap_pga(args)
     from data_tools.c3d import read_c3d
     from shellfit.fitting.mocap import MocapConfig, MocapFitter
     t0 = time.perf_counter()

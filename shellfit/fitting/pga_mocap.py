@@ -1,0 +1,327 @@
+r"""Motion-capture fitting with a Shell PGA model (Zhang's thesis, chapter 6; Heeren, Zhang, Rumpf,
+Smith, "Principal geodesic analysis in the space of discrete shells", SGP 2018).
+
+Markers are vertices of the model's topology (:func:`carry_marker_vertices` carries a layout from
+another topology by nearest vertex on a shared pose). On the first frame the model mean is
+aligned to the visible markers by a similarity transform ``x ~ c R m + t`` (Umeyama); the fit runs
+in the model's frame, where the markers are ``x' = R^T (x - t) / c``, and the meshes and residuals
+are mapped back to the capture frame (metres; residuals reported in mm). Then, frame by frame,
+
+.. math:: s_f = \operatorname{argmin}_s \; W[s, P(s_{f-1})]
+          + \gamma \sum_l m_{fl} \, \| s_{v_l} - x'_{fl} \|^2
+
+(``m_fl = 0`` for a missing marker) by Newton's method with the exact shell Hessian plus the
+marker term (:func:`~shellfit.fitting.pga_space.shell_anchor_solve`), warm started from
+``s_{f-1}``. ``W`` is invariant to rigid motions of ``s``, so the body moves freely; the markers
+fix its placement. ``P(s) = x(w*)``, ``w* = argmin_w W[s, x(w)]``, is the point of the model's
+submanifold ``M_J`` (weighted elastic averages of the mean and the principal variations) nearest
+to ``s`` in elastic energy, computed by projected Levenberg--Marquardt on the weights
+(:class:`~shellfit.fitting.pga_space.SubmanifoldSpace`), warm started from the previous frame's
+weights; on the first frame ``P`` is the mean, then ``first_rounds`` projection/fit alternations.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from shellfit.mesh import procrustes
+
+from .pga_space import SubmanifoldSpace, shell_anchor_solve
+
+__all__ = ["PGAMocapConfig", "PGAMocapFit", "PGAMocapFitter", "fit_mocap_pga", "carry_marker_vertices",
+           "is_stats_model_file", "write_pga_mocap_fit"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class PGAMocapConfig:
+    """Settings of :class:`PGAMocapFitter`.
+
+    Attributes
+    ----------
+    gamma : float
+        Marker weight ``gamma`` (model frame, i.e. per squared model unit).
+    order : {"frame", "model"}
+        ``W[s_f, P]`` (the thesis's order, default) or ``W[P, s_f]``.
+    n_modes : int, optional
+        Modes ``J`` of the submanifold (default: the model's).
+    projection_iters : int
+        Levenberg--Marquardt iterations of each projection onto ``M_J`` (warm started).
+    project_every : int
+        Recompute ``P`` every n-th fitted frame (1: every frame; the thesis's scheme).
+    first_rounds : int
+        Projection/fit alternations on the first frame.
+    newton_tol, newton_iters, first_newton_iters : float, int, int
+        Tolerance (gradient norm) and iteration caps of the per-frame Newton solves.
+    """
+
+    gamma: float = 100.0
+    order: str = "frame"
+    n_modes: int | None = None
+    projection_iters: int = 2
+    project_every: int = 1
+    first_rounds: int = 3
+    newton_tol: float = 1e-7
+    newton_iters: int = 15
+    first_newton_iters: int = 60
+
+    def __post_init__(self):
+        if not (np.isfinite(self.gamma) and self.gamma > 0):
+            raise ValueError(f"gamma: expected a positive marker weight, got {self.gamma}")
+        if self.order not in ("frame", "model"):
+            raise ValueError(f"order: expected 'frame' or 'model', got {self.order!r}")
+        for name in ("projection_iters", "first_rounds", "newton_iters", "first_newton_iters"):
+            if int(getattr(self, name)) < 0:
+                raise ValueError(f"{name}: expected a non-negative integer, got {getattr(self, name)}")
+        if int(self.project_every) < 1:
+            raise ValueError(f"project_every: expected a positive integer, got {self.project_every}")
+
+
+@dataclass
+class PGAMocapFit:
+    """Result of a Shell PGA mocap fit.
+
+    Attributes
+    ----------
+    frames : (T,) int array, the fitted C3D frame indices
+    verts : (T, V, 3) float64 tensor, fitted meshes in the capture frame (metres)
+    residuals : (T, M) float64 array, marker distances in metres (NaN where missing)
+    names : tuple of str, the M marker names; vertices (M,) their model vertices
+    weights : (T, 2J + 1) float64 array, submanifold weights of ``P`` at each frame
+    similarity : dict ``scale`` (float), ``R`` (3, 3), ``t`` (3,): capture = scale R model + t
+    seconds : float, fitting time (first frame included); first_seconds : time of the first frame
+    newton_iterations : (T,) int array
+    """
+
+    frames: np.ndarray
+    verts: torch.Tensor
+    residuals: np.ndarray
+    names: tuple
+    vertices: np.ndarray
+    weights: np.ndarray
+    similarity: dict
+    seconds: float
+    first_seconds: float
+    newton_iterations: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
+    faces: torch.Tensor | None = None
+
+    def summary(self) -> dict:
+        """``rms_mm``, ``mean_mm``, ``max_mm`` over all visible markers of all frames, per-frame RMS,
+        ``frames``, ``seconds`` and ``fps`` (frames per second after the first frame)."""
+        r = self.residuals[np.isfinite(self.residuals)] * 1000.0
+        per = [float(np.sqrt(np.nanmean(row ** 2))) * 1000.0 if np.isfinite(row).any() else float("nan")
+               for row in self.residuals]
+        n = len(self.frames)
+        rest = self.seconds - self.first_seconds
+        return {"rms_mm": float(np.sqrt(np.mean(r ** 2))) if r.size else float("nan"),
+                "mean_mm": float(r.mean()) if r.size else float("nan"),
+                "max_mm": float(r.max()) if r.size else float("nan"),
+                "frames": n, "seconds": float(self.seconds),
+                "fps": float((n - 1) / rest) if n > 1 and rest > 0 else float("nan"),
+                "first_frame_rms_mm": per[0] if per else float("nan"),
+                "first_frame_seconds": float(self.first_seconds),
+                "per_frame_rms_mm": per, "scale": float(self.similarity["scale"]),
+                "markers": len(self.names)}
+
+
+def is_stats_model_file(path) -> bool:
+    """True if ``path`` is a shellfit statistical model archive (``metadata`` with
+    ``"format": "shellfit-model"``), False for anything else (e.g. a body model ``.npz``)."""
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            if "metadata" not in z.files:
+                return False
+            meta = json.loads(str(z["metadata"]))
+    except Exception:  # not an npz / no readable metadata: not a stats model
+        return False
+    return isinstance(meta, dict) and meta.get("format") == "shellfit-model"
+
+
+def carry_marker_vertices(layout: dict, src_verts, dst_verts):
+    """Carry ``name -> vertex`` markers from one topology to another by nearest vertex.
+
+    The two meshes must show the same body in the same pose and frame (e.g. FAUST
+    ``tr_reg_000`` with 6890 vertices and ``low_reg_000`` with 502).
+
+    Parameters
+    ----------
+    layout : dict name -> int, vertices of ``src_verts``
+    src_verts : (Vs, 3) array or tensor
+    dst_verts : (Vd, 3) array or tensor
+
+    Returns
+    -------
+    names : tuple of str; vertices : (M,) int64 array on ``dst``; distance : (M,) float64 array
+        (the carried distance, in the meshes' units)
+    """
+    from scipy.spatial import cKDTree
+
+    src = np.asarray(src_verts, dtype=np.float64)
+    dst = np.asarray(dst_verts, dtype=np.float64)
+    names = tuple(layout)
+    ids = np.asarray([layout[n] for n in names], dtype=np.int64)
+    if ids.size and (ids.min() < 0 or ids.max() >= src.shape[0]):
+        raise ValueError(f"layout: vertex indices must lie in [0, {src.shape[0]}), got [{ids.min()}, {ids.max()}]")
+    dist, idx = cKDTree(dst).query(src[ids])
+    return names, idx.astype(np.int64), dist.astype(np.float64)
+
+
+class PGAMocapFitter:
+    """Fit a :class:`~shellfit.stats.ShellPGA` model to marker trajectories (see module docstring).
+
+    Parameters
+    ----------
+    model : ShellPGA (fitted)
+    names : sequence of str, marker names (without ``Subject:`` prefixes)
+    vertices : (M,) int array, the model vertex of each marker
+    config : PGAMocapConfig
+    """
+
+    def __init__(self, model, names, vertices, config: PGAMocapConfig = PGAMocapConfig()):
+        if getattr(model, "kind", None) != "pga":
+            raise ValueError(f"model: expected a Shell PGA model (kind 'pga'), got {getattr(model, 'kind', type(model))!r}")
+        self.model = model
+        self.config = config
+        self.names = tuple(str(n) for n in names)
+        v = np.asarray(vertices, dtype=np.int64).reshape(-1)
+        nv = int(model.mean.shape[0])
+        if v.shape[0] != len(self.names):
+            raise ValueError(f"vertices: expected {len(self.names)} indices (one per name), got {v.shape[0]}")
+        if v.size and (v.min() < 0 or v.max() >= nv):
+            raise ValueError(f"vertices: must lie in [0, {nv}), got [{v.min()}, {v.max()}]")
+        self.vertices = v
+        self.space = SubmanifoldSpace(model, config.n_modes)
+
+    def _solve(self, prior, s0, idx, obs, vis, iters):
+        c = self.config
+        coef = torch.as_tensor(vis, dtype=torch.float64) * c.gamma
+        return shell_anchor_solve(self.space.shell, prior, s0, idx, obs, coef, order=c.order,
+                                  tol=c.newton_tol, max_iter=iters)
+
+    def fit(self, points, labels, frames=None, progress: bool = False) -> PGAMocapFit:
+        """Fit the frames ``frames`` (slice or index array; default all) of ``points (T, L, 3)``
+        (metres, NaN missing) with C3D ``labels`` (length L).
+
+        Raises
+        ------
+        ValueError
+            Bad shapes, fewer than 3 labels matching the markers, or fewer than 3 visible
+            markers on the first frame (no similarity alignment possible).
+        """
+        from shellfit.body.markers import match_labels
+
+        pts = np.asarray(points, dtype=np.float64)
+        if pts.ndim != 3 or pts.shape[-1] != 3:
+            raise ValueError(f"points: expected (frames, markers, 3), got shape {pts.shape}")
+        if len(labels) != pts.shape[1]:
+            raise ValueError(f"labels: expected {pts.shape[1]} labels, got {len(labels)}")
+        m = match_labels(labels, self.names)
+        if m.marker_index.numel() < 3:
+            raise ValueError(f"labels: only {m.marker_index.numel()} labels match the {len(self.names)} markers")
+        li, mi = m.label_index.numpy(), m.marker_index.numpy()
+        idx_all = np.arange(pts.shape[0])
+        fr = idx_all[frames] if frames is not None else idx_all
+        fr = np.atleast_1d(fr)
+        if fr.size == 0:
+            raise ValueError("frames: selects no frame")
+        obs_all = pts[fr][:, li]  # (T, M', 3)
+        idx = torch.as_tensor(self.vertices[mi])
+        names = tuple(self.names[i] for i in mi)
+        c = self.config
+        t0 = time.perf_counter()
+        # first frame: similarity alignment of the mean's marker vertices to the visible markers
+        vis0 = np.isfinite(obs_all[0]).all(-1)
+        if vis0.sum() < 3:
+            raise ValueError(f"points: the first frame {int(fr[0])} has only {int(vis0.sum())} visible markers")
+        mean = self.model.mean
+        R, t, sc = procrustes(mean[idx[vis0]], torch.as_tensor(obs_all[0][vis0]), scale=True)
+        R, t, sc = R.double(), t.double(), float(sc)
+        to_model = lambda x: torch.as_tensor((x - t.numpy()) @ R.numpy() / sc)  # noqa: E731  x' = R^T (x - t) / c
+        space = self.space
+        w, prior = space.mean_weights(), mean.clone()
+        s = mean.clone()
+        out_v, out_r, out_w, its = [], [], [], []
+        first_seconds = 0.0
+        bar = None
+        if progress:
+            from tqdm.auto import tqdm
+            bar = tqdm(total=len(fr), desc="pga mocap", leave=False)
+        for i, f in enumerate(fr):
+            obs = to_model(obs_all[i])
+            vis = np.isfinite(obs_all[i]).all(-1)
+            if i == 0:
+                res = self._solve(prior, s, idx, obs, vis, c.first_newton_iters)
+                nit = res.iterations
+                for _ in range(c.first_rounds):
+                    w, prior, _ = space.project(res.x, w, prior, iters=max(c.projection_iters, 3))
+                    res = self._solve(prior, res.x, idx, obs, vis, c.first_newton_iters)
+                    nit += res.iterations
+                first_seconds = time.perf_counter() - t0
+            else:
+                if c.projection_iters > 0 and i % c.project_every == 0:
+                    w, prior, _ = space.project(s, w, prior, iters=c.projection_iters)
+                res = self._solve(prior, s, idx, obs, vis, c.newton_iters)
+                nit = res.iterations
+            s = res.x
+            its.append(nit)
+            r = (s[idx] - torch.nan_to_num(obs)).norm(dim=-1).numpy() * sc  # capture units
+            r[~vis] = np.nan
+            out_r.append(r)
+            out_v.append(sc * s @ R.T + t)
+            out_w.append(w.copy())
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(rms_mm=f"{np.sqrt(np.nanmean(r ** 2)) * 1000:.1f}")
+            log.debug("frame %d: rms %.2f mm, %d Newton iterations", int(f), np.sqrt(np.nanmean(r ** 2)) * 1e3, nit)
+        if bar is not None:
+            bar.close()
+        return PGAMocapFit(frames=fr.astype(np.int64), verts=torch.stack(out_v), residuals=np.stack(out_r),
+                           names=names, vertices=idx.numpy(), weights=np.stack(out_w),
+                           similarity={"scale": sc, "R": R.numpy(), "t": t.numpy()},
+                           seconds=time.perf_counter() - t0, first_seconds=first_seconds,
+                           newton_iterations=np.asarray(its), faces=self.model.faces)
+
+
+def fit_mocap_pga(model, points, labels, names, vertices, frames=None, config: PGAMocapConfig = PGAMocapConfig(),
+                  progress: bool = False) -> PGAMocapFit:
+    """One-shot :class:`PGAMocapFitter` ``(model, names, vertices, config).fit(points, labels, frames)``."""
+    return PGAMocapFitter(model, names, vertices, config).fit(points, labels, frames, progress=progress)
+
+
+def write_pga_mocap_fit(out, fit: PGAMocapFit, meshes_every: int = 1, extra: dict | None = None) -> dict:
+    """Write ``residuals.csv`` (mm, empty where missing), ``params.npz`` (frames, weights,
+    similarity, marker vertices), ``meshes/frame_XXXXX.ply`` and ``summary.json`` (all atomic).
+
+    Returns
+    -------
+    dict, the summary (plus ``extra``).
+    """
+    from shellfit.mesh.io import atomic_path, save_mesh
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    with atomic_path(out / "residuals.csv") as tmp:
+        with open(tmp, "w") as fh:
+            fh.write("frame," + ",".join(fit.names) + "\n")
+            for f, row in zip(fit.frames, fit.residuals * 1000.0):
+                fh.write(f"{int(f)}," + ",".join("" if np.isnan(x) else f"{x:.3f}" for x in row) + "\n")
+    with atomic_path(out / "params.npz") as tmp:
+        with open(tmp, "wb") as fh:
+            np.savez(fh, frames=fit.frames, weights=fit.weights, scale=fit.similarity["scale"],
+                     R=fit.similarity["R"], t=fit.similarity["t"], marker_vertices=fit.vertices,
+                     marker_names=np.asarray(fit.names), newton_iterations=fit.newton_iterations)
+    if meshes_every > 0:
+        for i in range(0, len(fit.frames), meshes_every):
+            save_mesh(out / "meshes" / f"frame_{int(fit.frames[i]):05d}.ply", fit.verts[i], fit.faces)
+    summary = {**fit.summary(), **(extra or {})}
+    with atomic_path(out / "summary.json") as tmp:
+        Path(tmp).write_text(json.dumps(summary, indent=2))
+    return summary

@@ -1,0 +1,390 @@
+r"""Shape-space solvers shared by Shell PGA motion-capture fitting and model-constrained editing.
+
+Two building blocks:
+
+* :func:`shell_anchor_solve` -- Newton's method with the exact shell Hessian for
+
+  .. math:: E(s) = W_\text{order}(s, P) + \sum_l c_l \, \| s_{v_l} - y_l \|^2
+
+  over a full shape ``s (V, 3)``, with ``W_order(s, P) = W[s, P]`` (``order="frame"``: the
+  unknown is the stress-free reference, as in the thesis's per-frame mocap energy) or
+  ``W[P, s]`` (``order="model"``: the model shape is the reference, the natural choice for
+  editing), quadratic point anchors on vertices ``v_l`` and optionally fixed (eliminated) vertices.
+  ``W`` is invariant to rigid motions of ``s``; the anchors or the fixed vertices fix them.
+* :class:`SubmanifoldSpace` -- the Shell PGA submanifold ``M_J`` of weighted elastic averages
+  ``x(w) = argmin_x sum_a w_a W[A_a, x]`` of the anchors ``A = {mean, p_{+-1..J}}``
+  (Heeren, Zhang, Rumpf, Smith 2018) with its weight Jacobian by implicit differentiation,
+
+  .. math:: H \, \frac{\partial x}{\partial w_a} = -\partial_2 W[A_a, x], \qquad
+            H = \sum_a w_a \partial_2^2 W[A_a, x],
+
+  solved under the six rigid-motion constraints of ``x`` (gauge without rigid motion), and a
+  projected Levenberg--Marquardt method on the simplex for objectives of ``x(w)``: the projection
+  ``argmin_w W[s, x(w)]`` (Gauss--Newton model ``J^T d_2^2 W J``) and least-squares fits of vertex
+  positions ``R x(w)_h + t ~ y`` with rigid motion (Procrustes alternation). Every solve is warm
+  started from the previous weights and average.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+import torch
+
+from shellfit.linalg import KKTSolver, NotPositiveDefiniteError, SparseSPDSolver
+from shellfit.mesh import procrustes, rigid_constraints, rigid_pivots, vertex_areas
+
+__all__ = ["AnchorSolveResult", "shell_anchor_solve", "anchor_energy", "SubmanifoldSpace", "project_simplex"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class AnchorSolveResult:
+    """Outcome of :func:`shell_anchor_solve`: ``x (V, 3)``, final energy, gradient norm (free
+    dofs), iterations and whether the gradient tolerance was met."""
+
+    x: torch.Tensor
+    energy: float
+    grad_norm: float
+    iterations: int
+    converged: bool
+
+
+def _validate_order(order: str) -> str:
+    if order not in ("frame", "model"):
+        raise ValueError(f"order: expected 'frame' (W[s, P]) or 'model' (W[P, s]), got {order!r}")
+    return order
+
+
+def anchor_energy(shell, prior, x, idx, targets, coef, order: str = "frame", hessian: bool = False):
+    """Energy, gradient ``(V, 3)`` and optionally the exact Hessian ``(3V, 3V)`` of
+    ``W_order(x, prior) + sum_l coef_l |x[idx_l] - targets_l|^2``.
+
+    Parameters
+    ----------
+    shell : DiscreteShell
+    prior : (V, 3) float64 tensor, the model shape ``P``
+    x : (V, 3) float64 tensor
+    idx : (L,) long tensor, anchored vertices (repeats allowed)
+    targets : (L, 3) float64 tensor (rows with ``coef == 0`` are ignored, may be NaN)
+    coef : (L,) float64 tensor, non-negative weights (0 masks a missing marker)
+    order : {"frame", "model"}
+    """
+    order = _validate_order(order)
+    if order == "frame":
+        e, g = shell.energy_and_grad(x, prior, "ref")
+    else:
+        e, g = shell.energy_and_grad(prior, x, "deformed")
+    r = x[idx] - torch.nan_to_num(targets)  # (L, 3)
+    cr = coef[:, None] * r
+    e = float(e) + float((cr * r).sum())
+    g = g.clone().index_add_(0, idx, 2.0 * cr)
+    if not hessian:
+        return e, g
+    H = shell.hessian(x, prior, "rr") if order == "frame" else shell.hessian(prior, x, "dd")
+    nv = x.shape[0]
+    d = np.zeros(3 * nv)
+    np.add.at(d, (3 * idx.numpy()[:, None] + np.arange(3)[None]).reshape(-1), np.repeat(2.0 * coef.numpy(), 3))
+    return e, g, (H + sp.diags(d)).tocsr()
+
+
+def shell_anchor_solve(shell, prior, x0, idx=None, targets=None, coef=None, order: str = "frame",
+                       fixed=None, tol: float = 1e-8, max_iter: int = 30, reg_init: float = 1e-8,
+                       backend: str = "auto") -> AnchorSolveResult:
+    """Minimise ``W_order(x, prior) + sum_l coef_l |x[idx_l] - targets_l|^2`` by Newton's method.
+
+    The exact shell Hessian plus the (diagonal) anchor Hessian is factorised with a sparse
+    Cholesky; when it is not positive definite on the free unknowns (away from the minimiser, or
+    rigid motions not fixed by the anchors) it is regularised with ``tau`` times the lumped mass,
+    ``tau`` raised tenfold until the factorisation succeeds and relaxed after full steps; Armijo
+    backtracking (non-finite energies, i.e. inverted triangles, are rejected).
+
+    Parameters
+    ----------
+    shell : DiscreteShell
+    prior : (V, 3) float64 tensor
+    x0 : (V, 3) float64 tensor, initial guess; the ``fixed`` vertices keep their ``x0`` values
+    idx, targets, coef : see :func:`anchor_energy` (optional: no anchors)
+    order : {"frame", "model"}
+    fixed : (V,) bool tensor, optional, vertices held at ``x0`` (hard constraints)
+    tol : float, stop when the gradient norm over the free unknowns is below ``tol``
+    max_iter : int
+
+    Returns
+    -------
+    AnchorSolveResult
+    """
+    nv = x0.shape[0]
+    x = x0.detach().to(torch.float64).clone()
+    if idx is None:
+        idx = torch.zeros(0, dtype=torch.long)
+        targets = torch.zeros(0, 3, dtype=torch.float64)
+        coef = torch.zeros(0, dtype=torch.float64)
+    free = np.ones(3 * nv, dtype=bool)
+    if fixed is not None:
+        free = ~np.repeat(torch.as_tensor(fixed, dtype=torch.bool).numpy(), 3)
+    fi = np.flatnonzero(free)
+    energy, g = anchor_energy(shell, prior, x, idx, targets, coef, order)
+    gn = float(np.linalg.norm(g.reshape(-1).numpy()[fi]))
+    tau, it = 0.0, 0
+    symbolic: dict = {}
+    while gn > tol and it < max_iter and fi.size:
+        it += 1
+        _, _, H = anchor_energy(shell, prior, x, idx, targets, coef, order, hessian=True)
+        gf = g.reshape(-1).numpy()[fi]
+        Hf = H[fi][:, fi]
+        mass = np.repeat(vertex_areas(x, shell.faces).numpy(), 3)[fi]
+        scale = float(np.abs(Hf.diagonal()).mean() / mass.mean())
+        d = None
+        for _ in range(40):
+            A = Hf if tau == 0 else (Hf + sp.diags(tau * scale * mass)).tocsr()
+            try:
+                dd = SparseSPDSolver(A, backend=backend, symbolic_cache=symbolic).solve(-gf)
+                if np.all(np.isfinite(dd)) and float(gf @ dd) < 0:
+                    d = dd
+                    break
+            except NotPositiveDefiniteError:
+                pass
+            tau = reg_init if tau == 0 else 10 * tau
+        if d is None:
+            log.warning("shell_anchor_solve: no descent direction at iteration %d", it)
+            break
+        slope = float(gf @ d)
+        full = np.zeros(3 * nv)
+        full[fi] = d
+        dt = torch.as_tensor(full.reshape(nv, 3))
+        step, accepted = 1.0, False
+        for _ in range(40):
+            xn = x + step * dt
+            en, gnew = anchor_energy(shell, prior, xn, idx, targets, coef, order)
+            if math.isfinite(en) and en <= energy + 1e-4 * step * slope:
+                accepted = True
+                break
+            step *= 0.5
+        if not accepted:
+            xn = x + dt  # round-off regime: accept a full step that reduces the gradient
+            en, gnew = anchor_energy(shell, prior, xn, idx, targets, coef, order)
+            gnn = float(np.linalg.norm(gnew.reshape(-1).numpy()[fi]))
+            if not (math.isfinite(en) and gnn < gn):
+                log.debug("shell_anchor_solve: line search failed at iteration %d (|g| %.3g)", it, gn)
+                break
+        x, energy, g = xn, en, gnew
+        gn = float(np.linalg.norm(g.reshape(-1).numpy()[fi]))
+        if step == 1.0 and tau > 0:
+            tau = 0.0 if tau <= reg_init else tau / 100
+    return AnchorSolveResult(x=x, energy=energy, grad_norm=gn, iterations=it, converged=gn <= tol)
+
+
+def project_simplex(v: np.ndarray) -> np.ndarray:
+    """Euclidean projection of ``v (N,)`` onto the probability simplex (sort-based, exact)."""
+    u = np.sort(v)[::-1]
+    css = np.cumsum(u) - 1.0
+    k = np.arange(1, v.shape[0] + 1)
+    rho = np.nonzero(u - css / k > 0)[0][-1]
+    return np.maximum(v - css[rho] / (rho + 1.0), 0.0)
+
+
+class SubmanifoldSpace:
+    """The submanifold ``M_J`` of a fitted :class:`~shellfit.stats.ShellPGA`, for optimisation.
+
+    Parameters
+    ----------
+    model : ShellPGA
+    n_modes : int, optional (default ``model.n_modes``): ``J``, giving ``2J + 1`` anchors
+    tol : float, Newton tolerance of the elastic averages
+    """
+
+    def __init__(self, model, n_modes: int | None = None, tol: float = 1e-7):
+        from shellfit.geodesic import NewtonSettings
+
+        self.model = model
+        self.shell = model.shell
+        self.anchors = model.anchors(n_modes)  # (N, V, 3)
+        self.num_weights = int(self.anchors.shape[0])
+        self.settings = NewtonSettings(tol=tol, max_iter=30)
+        self.evaluations = 0
+
+    def mean_weights(self) -> np.ndarray:
+        """Weights of the mean, ``(1, 0, ..., 0)``."""
+        w = np.zeros(self.num_weights)
+        w[0] = 1.0
+        return w
+
+    def validate_weights(self, w, name: str = "weights") -> np.ndarray:
+        w = np.asarray(w, dtype=np.float64).reshape(-1)
+        if w.shape[0] != self.num_weights or not np.all(np.isfinite(w)) or (w < -1e-12).any() or w.sum() <= 0:
+            raise ValueError(f"{name}: expected {self.num_weights} non-negative finite weights, got {w.tolist()}")
+        return np.maximum(w, 0.0) / w.sum()
+
+    def point(self, w: np.ndarray, init: torch.Tensor | None = None) -> torch.Tensor:
+        """``x(w) (V, 3)``, the elastic average of the anchors (warm started from ``init``)."""
+        from shellfit.geodesic import elastic_average
+
+        w = torch.as_tensor(w, dtype=torch.float64)
+        if init is None:
+            init = self.anchors[0] + torch.einsum("a,avk->vk", w, self.anchors - self.anchors[0])
+        self.evaluations += 1
+        return elastic_average(self.shell, self.anchors, w, init=init, settings=self.settings).x.detach()
+
+    def jacobian(self, w: np.ndarray, x: torch.Tensor) -> np.ndarray:
+        """``dx/dw (3V, N)`` at ``x = x(w)`` (rigid-free gauge), by one sparse factorisation."""
+        active = np.flatnonzero(w > 0)
+        contrib = []
+        for a in active:
+            contrib += [(s, float(w[a]) * h) for s, h in self.shell.element_hessians(self.anchors[a], x, "dd")]
+        H = self.shell.pattern().assemble(contrib)
+        xs = x.numpy()
+        C = rigid_constraints(xs, vertex_areas(x, self.shell.faces).numpy())
+        kkt = KKTSolver(H, C, rigid_pivots(xs))
+        B = self.shell.grad_deformed(self.anchors, x.expand_as(self.anchors)).reshape(self.num_weights, -1)
+        return np.stack([kkt.solve(-B[a].numpy())[0] for a in range(self.num_weights)], 1)
+
+    def _lm(self, cost_fn, model_fn, w0, x0, iters: int, rel_tol: float = 1e-9):
+        """Projected Levenberg--Marquardt on the simplex.
+
+        cost_fn(x) -> float; model_fn(w, x) -> (gradient (N,), Gauss--Newton matrix (N, N)).
+        """
+        w = self.validate_weights(w0, "w0")
+        x = self.point(w, x0)
+        f = cost_fn(x)
+        lam = 1e-6
+        n = self.num_weights
+        proj = np.eye(n) - 1.0 / n  # tangent space of the simplex's affine hull
+        history = [f]
+        for _ in range(iters):
+            gw, Hw = model_fn(w, x)
+            gp, Hp = proj @ gw, proj @ Hw @ proj
+            scale = max(float(np.trace(Hp)) / n, 1e-300)
+            improved = False
+            for _ in range(8):
+                delta = np.linalg.solve(Hp + lam * scale * np.eye(n), -gp)
+                wn = project_simplex(w + proj @ delta)
+                if np.allclose(wn, w, atol=1e-14):
+                    break
+                try:
+                    xn = self.point(wn, x)
+                    fn = cost_fn(xn)
+                except RuntimeError:
+                    fn = float("inf")
+                if math.isfinite(fn) and fn < f:
+                    improved = True
+                    break
+                lam *= 10.0
+            if not improved:
+                break
+            rel = (f - fn) / max(abs(f), 1e-300)
+            w, x, f = wn, xn, fn
+            history.append(f)
+            lam = max(lam / 10.0, 1e-9)
+            if rel < rel_tol:
+                break
+        return w, x, f, history
+
+    def project(self, shape: torch.Tensor, w0=None, x0=None, iters: int = 3):
+        """``argmin_w W[shape, x(w)]`` (the point of ``M_J`` nearest in elastic energy), warm
+        started from weights ``w0`` and average ``x0``.
+
+        Returns
+        -------
+        (weights (N,), x(w*) (V, 3), W[shape, x(w*)])
+        """
+        shape = shape.detach().to(torch.float64)
+
+        def cost(x):
+            return float(self.shell.energy_parts(shape, x)["total"])
+
+        def model(w, x):
+            J = self.jacobian(w, x)
+            g = self.shell.grad_deformed(shape, x).reshape(-1).numpy()
+            H = self.shell.hessian(shape, x, "dd")
+            return J.T @ g, J.T @ (H @ J)
+
+        w0 = self.mean_weights() if w0 is None else w0
+        w, x, f, _ = self._lm(cost, model, w0, x0, iters)
+        return w, x, f
+
+    def fit_points(self, handles: torch.Tensor, targets: torch.Tensor, w0=None, x0=None, iters: int = 3,
+                   rigid: bool = True, inner: int = 30):
+        """``argmin_{w, R, t} sum_h |R x(w)_h + t - y_h|^2`` (rotation only with 3+ handles).
+
+        Each outer iteration linearises ``x(w + d) ~ x(w) + J d`` (one elastic average and one
+        Jacobian), minimises the linearised problem over ``d`` (simplex) and ``(R, t)`` by an
+        alternation of Procrustes and projected damped least squares, and accepts the new weights
+        if the exact residual decreases (otherwise the damping is raised).
+
+        Returns
+        -------
+        (weights (N,), x(w*) (V, 3) in the model frame, R (3, 3), t (3,), residual sum of squares)
+        """
+        y = targets.detach().to(torch.float64)
+        hi = handles.numpy()
+        yn = y.numpy()
+        n = self.num_weights
+        use_rot = rigid and handles.numel() >= 3
+
+        def align(p):  # p (h, 3) numpy -> R, t
+            if use_rot:
+                R, t, _ = procrustes(torch.as_tensor(p), y)
+                return R.numpy(), t.numpy()
+            return np.eye(3), ((yn - p).mean(0) if rigid else np.zeros(3))
+
+        def cost(p):
+            R, t = align(p)
+            return float(((p @ R.T + t - yn) ** 2).sum()), R, t
+
+        w = self.validate_weights(self.mean_weights() if w0 is None else w0, "w0")
+        x = self.point(w, x0)
+        p = x.numpy()[hi]
+        f, R, t = cost(p)
+        lam = 1e-6
+        for _ in range(iters):
+            if f <= 1e-28:
+                break
+            J = self.jacobian(w, x).reshape(-1, 3, n)[hi]  # (h, 3, N)
+            scale = max(float((J ** 2).sum()) / n, 1e-300)
+            improved = False
+            for _ in range(6):
+                wl = w.copy()
+                for _ in range(inner):  # linearised problem: alternate rigid fit and weights
+                    pl = p + np.einsum("hcn,n->hc", J, wl - w)
+                    Rl, tl = align(pl)
+                    JR = np.einsum("ij,hjn->hin", Rl, J).reshape(-1, n)  # (3h, N)
+                    r = (pl @ Rl.T + tl - yn).reshape(-1)
+                    A = JR.T @ JR + lam * scale * np.eye(n)
+                    wn = project_simplex(wl + np.linalg.solve(A, -JR.T @ r))
+                    if np.abs(wn - wl).max() < 1e-12:
+                        wl = wn
+                        break
+                    wl = wn
+                if np.abs(wl - w).max() < 1e-12:
+                    break
+                try:
+                    xn = self.point(wl, x)
+                    fn, Rn, tn = cost(xn.numpy()[hi])
+                except RuntimeError:
+                    fn = float("inf")
+                if math.isfinite(fn) and fn < f:
+                    improved = True
+                    break
+                lam = max(lam, 1e-6) * 100.0
+            if not improved:
+                break
+            rel = (f - fn) / max(f, 1e-300)
+            w, x, f, R, t = wl, xn, fn, Rn, tn
+            p = x.numpy()[hi]
+            lam = max(lam / 100.0, 1e-9)
+            if rel < 1e-6:
+                break
+        return w, x, torch.as_tensor(R), torch.as_tensor(t), f
+
+
+def timed(fn, *args, **kwargs):
+    """``(result, seconds)`` of one call (perf_counter)."""
+    t0 = time.perf_counter()
+    out = fn(*args, **kwargs)
+    return out, time.perf_counter() - t0

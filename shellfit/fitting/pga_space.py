@@ -38,7 +38,8 @@ import torch
 from shellfit.linalg import KKTSolver, NotPositiveDefiniteError, SparseSPDSolver
 from shellfit.mesh import procrustes, rigid_constraints, rigid_pivots, vertex_areas
 
-__all__ = ["AnchorSolveResult", "shell_anchor_solve", "anchor_energy", "SubmanifoldSpace", "project_simplex"]
+__all__ = ["AnchorSolveResult", "shell_anchor_solve", "anchor_energy", "SubmanifoldSpace", "project_simplex",
+           "simplex_qp"]
 
 log = logging.getLogger(__name__)
 
@@ -189,6 +190,23 @@ def project_simplex(v: np.ndarray) -> np.ndarray:
     return np.maximum(v - css[rho] / (rho + 1.0), 0.0)
 
 
+def simplex_qp(w: np.ndarray, g: np.ndarray, H: np.ndarray, iters: int = 500) -> np.ndarray:
+    """``argmin_v g.(v - w) + 1/2 (v - w)^T H (v - w)`` over the simplex (``H (N, N)`` symmetric
+    positive semi-definite), by accelerated projected gradient (FISTA); returns ``v (N,)``."""
+    L = max(float(np.linalg.eigvalsh(H)[-1]), 1e-300)
+    v = y = w.copy()
+    tk = 1.0
+    for _ in range(iters):
+        vn = project_simplex(y - (g + H @ (y - w)) / L)
+        tn = 0.5 * (1.0 + math.sqrt(1.0 + 4.0 * tk * tk))
+        y = vn + ((tk - 1.0) / tn) * (vn - v)
+        if np.abs(vn - v).max() < 1e-15:
+            v = vn
+            break
+        v, tk = vn, tn
+    return v
+
+
 class SubmanifoldSpace:
     """The submanifold ``M_J`` of a fitted :class:`~shellfit.stats.ShellPGA`, for optimisation.
 
@@ -254,16 +272,14 @@ class SubmanifoldSpace:
         f = cost_fn(x)
         lam = 1e-6
         n = self.num_weights
-        proj = np.eye(n) - 1.0 / n  # tangent space of the simplex's affine hull
         history = [f]
         for _ in range(iters):
             gw, Hw = model_fn(w, x)
-            gp, Hp = proj @ gw, proj @ Hw @ proj
-            scale = max(float(np.trace(Hp)) / n, 1e-300)
+            Hw = 0.5 * (Hw + Hw.T)
+            scale = max(float(np.trace(Hw)) / n, 1e-300)
             improved = False
             for _ in range(8):
-                delta = np.linalg.solve(Hp + lam * scale * np.eye(n), -gp)
-                wn = project_simplex(w + proj @ delta)
+                wn = simplex_qp(w, gw, Hw + lam * scale * np.eye(n))
                 if np.allclose(wn, w, atol=1e-14):
                     break
                 try:
@@ -356,7 +372,7 @@ class SubmanifoldSpace:
                     JR = np.einsum("ij,hjn->hin", Rl, J).reshape(-1, n)  # (3h, N)
                     r = (pl @ Rl.T + tl - yn).reshape(-1)
                     A = JR.T @ JR + lam * scale * np.eye(n)
-                    wn = project_simplex(wl + np.linalg.solve(A, -JR.T @ r))
+                    wn = simplex_qp(wl, JR.T @ r, A)
                     if np.abs(wn - wl).max() < 1e-12:
                         wl = wn
                         break

@@ -1,7 +1,11 @@
-"""Shell PGA of the cactus data set (10 poses, 5261 vertices, eta = 1e-3), with Shell PCA and
-Euclidean PCA alongside: eigenvalues, explained variance, wall times, mean and principal variations.
+"""Shell PGA of the cactus data set (10 poses, 5261 vertices, eta = 1e-3, K = 4), with Shell PCA and
+Euclidean PCA alongside: Gram eigenvalues, explained variance, wall times, mean and principal variations.
 
     python experiments/stats_cactus.py [--data ../shared/data] [--out experiments/results/stats_cactus]
+        [--model /tmp/shellfit_stats_cache/cactus/pga_all.npz]
+
+The mesh files and the model file go to ``--meshes`` (default ``/tmp/shellfit_stats_cache/cactus/meshes``,
+they are several MB); numbers and pictures go to ``--out``.
 """
 from __future__ import annotations
 

@@ -19,8 +19,36 @@ DATASETS = {
     # name: (folder, file names of the training set, held-out file or None, default eta, units)
     "faust": ("faust", [f"low_reg_{i:03d}.ply" for i in range(9)], "low_reg_009.ply", 1e-4, "m"),
     "cactus": ("cactus", [f"cactus{i}.ply" for i in range(10)], None, 1e-3, "unitless"),
-    "faces": ("faces", ["neutral.ply", "smile.ply", "surprise.ply", "disgust.ply"], None, 1.0, "mm"),
+    "faces": ("faces", ["neutral.ply", "smile.ply", "surprise.ply", "disgust.ply"], None, 3.0, "mm"),
 }
+
+# Units and the bending weight. The membrane part of W scales with area (length^2) and the bending
+# part is scale-free, so eta must scale with length^2 for the same membrane/bending balance. FAUST
+# (m, area 1.70 m^2) uses the paper's eta = 1e-4; the face (mm, area 52766 mm^2) uses
+# eta = 1e-4 * 52766 / 1.70 ~= 3 mm^2, i.e. the same balance relative to the surface size (the
+# cactus keeps the paper's 1e-3 on its own unit-less scale, area 0.45). Energies W and vertex
+# errors are reported in the data's own units (faces: W in mm^2, errors in mm).
+#
+# Newton tolerance: the models' default gradient tolerance (1e-6) is meant for shapes of unit size;
+# the gradient of W scales with length, so for the face in mm it is multiplied by
+# sqrt(area ratio) ~ 176 (rounded to 1e-4).
+NEWTON_TOL = {"faces": 1e-4}
+
+
+def newton_tol(name: str) -> float:
+    """Gradient tolerance of the Newton solvers for data set ``name``."""
+    from shellfit.stats.parallel import DEFAULT_TOL
+
+    return NEWTON_TOL.get(name, DEFAULT_TOL)
+
+
+def newton_settings_for(name: str):
+    """``NewtonSettings`` for data set ``name`` (``None``: the models' default)."""
+    if name not in NEWTON_TOL:
+        return None
+    from shellfit.geodesic import NewtonSettings
+
+    return NewtonSettings(tol=NEWTON_TOL[name])
 
 log = logging.getLogger("experiments.stats")
 
@@ -117,9 +145,28 @@ def model_record(model, seconds: float) -> dict:
         "explained_variance": model.explained_variance().tolist(),
         "seconds": float(seconds),
     }
+    n = int(np.asarray(model.eigenvectors).shape[0])
+    rec["num_shapes"] = n
+    rec["gram_eigenvalues"] = (np.asarray(model.eigenvalues) * n).tolist()
+    rec["normalisation"] = NORMALISATION[model.kind]
     if model.kind == "pga":
         rec["gram"] = np.asarray(model.gram).tolist()
-        rec["gram_eigenvalues"] = (np.asarray(model.eigenvalues) * model.gram.shape[0]).tolist()
         rec["mean_energy"] = float(model.mean_energy)
         rec["timings"] = getattr(model, "timings", {})
+    if model.kind == "shell-pca":
+        rec["mean_energy"] = float(model.mean_energy)
     return rec
+
+
+NORMALISATION = {
+    "pga": ("gram_eigenvalues: eigenvalues of the polarised Gram matrix C_ij = (D_ii + D_jj - D_ij) / 2, "
+            "D_ii = K^2 W[mean, s_i1], D_ij = K^2 (W[s_i1, s_j1] + W[s_j1, s_i1]) / 2, NOT divided by n; "
+            "eigenvalues (the variances): gram_eigenvalues / n (population covariance C / n); n = num_shapes. "
+            "No centring is applied to C (the geodesic mean makes the log shells average to ~0)."),
+    "shell-pca": ("gram_eigenvalues: eigenvalues of C_ij = g(u_i, u_j) with g(u, v) = 1/2 u^T Hess_2 W[mean, mean] v "
+                  "and u_i = aligned s_i - elastic average, NOT divided by n; eigenvalues: gram_eigenvalues / n."),
+    "pca": ("gram_eigenvalues: eigenvalues of G_ij = <d_i, d_j> (flattened vertex displacements from the "
+            "Procrustes mean, units^2), NOT divided by n; eigenvalues: gram_eigenvalues / n."),
+}
+
+UP = {"faust": "y", "cactus": "z", "faces": "y"}

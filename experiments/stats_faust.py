@@ -1,10 +1,16 @@
 """Shell PGA of the 9 FAUST training bodies (502 vertices; K = 4, eta = 1e-4), with Shell PCA and
 Euclidean PCA alongside; projection of the held-out pose 009.
 
-Reports the Gram matrix and its eigenvalues, explained variance and wall times, and writes the
-mean and principal variations as meshes (and pictures when the viewer is installed).
+Reports the Gram matrix and its eigenvalues (both normalisations: ``gram_eigenvalues`` of ``C``
+itself and ``eigenvalues`` = variances = those of ``C / n``), explained variance and wall times,
+and writes the mean and principal variations as meshes, pictures and an HTML report.
 
     python experiments/stats_faust.py [--data ../shared/data] [--out experiments/results/stats_faust]
+        [--model CACHED_PGA.npz]
+
+``--model`` reuses a fitted Shell PGA model (e.g. the one ``stats_compare.py`` caches) instead of
+fitting again; its number of modes is re-selected by ``--variance`` and its recorded fit time is
+reported. ``--meshes`` puts the mesh files and the model file elsewhere (large data sets).
 """
 from __future__ import annotations
 
@@ -12,61 +18,76 @@ import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(1, str(Path(__file__).resolve().parents[1]))  # the repository (shellfit, viewer)
 
 import numpy as np  # noqa: E402
+import torch  # noqa: E402
 
-from stats_common import (Timer, load_dataset, machine, model_record, parser, save_model_meshes,  # noqa: E402
-                          setup_logging, write_json)
+from stats_common import (UP, Timer, load_dataset, machine, model_record, newton_settings_for,  # noqa: E402
+                          newton_tol, parser, save_model_meshes, setup_logging, write_json)
 
 
 def run(args, name: str = "faust", eta: float | None = None):
-    from shellfit.stats import ElasticError, EuclideanPCA, ShellPCA, ShellPGA, mean_vertex_distance
+    from shellfit.stats import (ElasticError, EuclideanPCA, ShellPCA, ShellPGA, load_model, mean_vertex_distance,
+                                select_modes)
     from shellfit.stats.demo import render_model_report
 
     verts, faces, test, eta_default, units = load_dataset(args.data, name)
     eta = eta if eta is not None else (args.eta if args.eta is not None else eta_default)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    big = Path(args.meshes) if args.meshes else out
+    big.mkdir(parents=True, exist_ok=True)
+    settings = newton_settings_for(name)
     res = {"dataset": name, "num_shapes": int(verts.shape[0]), "num_vertices": int(verts.shape[1]),
            "units": units, "eta": eta, "steps": args.steps, "variance_threshold": args.variance,
+           "newton_tol": newton_tol(name), "projection_iters": args.projection_iters,
            "machine": machine(), "models": {}}
     err = ElasticError(faces, eta)
 
-    saved = out / "model_pga.npz"
-    if args.reuse and saved.is_file():
-        from shellfit.stats import load_model
-
-        pga = load_model(saved)
+    if args.model:
+        pga = load_model(args.model)
+        if pga.kind != "pga" or abs(pga.eta - eta) > 1e-15 or pga.steps != args.steps:
+            raise SystemExit(f"--model {args.model}: not a Shell PGA model with eta={eta}, K={args.steps}")
+        pga.settings = settings
+        pga.n_modes = select_modes(pga.eigenvalues, variance=args.variance)
         t = Timer()
         t.seconds = pga.fit_seconds
-        print(f"[{name}] reusing {saved} (fitted in {pga.fit_seconds:.1f}s)")
+        res["model_source"] = f"fitted earlier ({args.model}); seconds = its recorded fit time"
+        print(f"[{name}] reusing {args.model} (fitted in {pga.fit_seconds:.1f}s)")
     else:
         with Timer() as t:
             pga = ShellPGA(eta=eta, steps=args.steps, variance=args.variance, executor=args.executor,
-                           max_workers=args.workers).fit(verts, faces)
+                           max_workers=args.workers, settings=settings).fit(verts, faces)
+        res["model_source"] = f"fitted in this run (executor {args.executor})"
     pga.projection_iters = args.projection_iters
     res["models"]["pga"] = model_record(pga, t.seconds)
     print(f"[{name}] Shell PGA: {t.seconds:.1f}s, {pga.n_modes} modes for {args.variance:.0%} variance")
-    print("  Gram eigenvalues (C, K^2-scaled): " + " ".join(f"{x:.4g}" for x in res["models"]["pga"]["gram_eigenvalues"]))
+    print("  Gram eigenvalues (C, K^2-scaled, not / n): "
+          + " ".join(f"{x:.4g}" for x in res["models"]["pga"]["gram_eigenvalues"]))
+    print("  variances (C / n): " + " ".join(f"{x:.4g}" for x in res["models"]["pga"]["eigenvalues"]))
     print("  explained variance: " + " ".join(f"{x:.3f}" for x in pga.explained_variance()))
-    pga.save(out / "model_pga.npz")
+    pga.save(big / "model_pga.npz")
 
+    others = {}
     for cls, key in ((ShellPCA, "shell-pca"), (EuclideanPCA, "pca")):
         with Timer() as t:
-            m = (cls(eta=eta, variance=args.variance) if cls is ShellPCA else cls(variance=args.variance)).fit(verts, faces)
+            m = (cls(eta=eta, variance=args.variance, settings=settings) if cls is ShellPCA
+                 else cls(variance=args.variance)).fit(verts, faces)
         res["models"][key] = model_record(m, t.seconds)
         print(f"[{name}] {key}: {t.seconds:.2f}s, explained variance: "
               + " ".join(f"{x:.3f}" for x in m.explained_variance()))
-        res["models"][key]["_model"] = m
+        others[key] = m
 
+    recs = {}
     if test is not None:
         res["projection"] = {}
         for key, m, kw in (("pga", pga, {}), ("pga-tangent", pga, {"method": "tangent"}),
-                           ("shell-pca", res["models"]["shell-pca"]["_model"], {}),
-                           ("pca", res["models"]["pca"]["_model"], {})):
+                           ("shell-pca", others["shell-pca"], {}), ("pca", others["pca"], {})):
             with Timer() as t:
                 p = m.project(test, **kw)
             rec = p["reconstruction"]
+            recs[key] = rec
             res["projection"][key] = {
                 "seconds": t.seconds, "n_modes": int(p["coordinates"].shape[0]),
                 "coordinates": np.asarray(p["coordinates"]).tolist(), "weights": np.asarray(p["weights"]).tolist(),
@@ -80,16 +101,47 @@ def run(args, name: str = "faust", eta: float | None = None):
             print(f"[{name}] project held-out shape with {key}: {t.seconds:.1f}s, "
                   f"vertex error {res['projection'][key]['vertex_error']:.4g} {units}, "
                   f"W {res['projection'][key]['elastic_error']:.4g}")
-    for key in ("shell-pca", "pca"):
-        res["models"][key].pop("_model")
-    res["meshes"] = save_model_meshes(out, pga, faces)
+    res["meshes"] = save_model_meshes(big, pga, faces)
     write_json(out / f"stats_{name}.json", res)  # numbers first; pictures may fail or be skipped
     if not args.no_pictures:
-        res["pictures"] = render_model_report(out, pga, faces, f"Shell PGA of {name}", up="y",
-                                              inputs=verts, table={"wall time (s)": res["models"]["pga"]["seconds"]})
+        table = {"wall time (s)": res["models"]["pga"]["seconds"]}
+        if test is not None:
+            table.update({f"held-out {k}: vertex error ({units})": v["vertex_error"] for k, v in res["projection"].items()})
+        res["pictures"] = render_model_report(out, pga, faces, f"Shell PGA of {name}", up=UP.get(name, "y"),
+                                              inputs=verts, table=table)
+        res["pictures"] += pictures(out, name, verts, test, recs, faces)
     write_json(out / f"stats_{name}.json", res)
     print(f"wrote {out / f'stats_{name}.json'}")
     return res
+
+
+def pictures(out: Path, name: str, verts, test, recs: dict, faces) -> list[str]:
+    """``inputs.png`` (training shapes) and ``heldout.png`` (held-out shape and its reconstructions)."""
+    try:
+        import viewer
+    except Exception as exc:
+        print(f"pictures skipped: viewer not usable ({exc})")
+        return []
+    from shellfit.mesh import apply_rigid, procrustes
+
+    f = faces.numpy()
+    written = []
+    try:
+        img = viewer.render_grid([(v.numpy(), f) for v in verts], min(len(verts), 5),
+                                 labels=[f"input {i}" for i in range(len(verts))], up=UP.get(name, "y"),
+                                 cell_size=(200, 200))
+        written.append(str(viewer.save_image(out / "inputs.png", img)))
+        if recs:
+            cells = [(test.numpy(), f)]
+            for k, r in recs.items():
+                R, t, _ = procrustes(r, test)
+                cells.append((apply_rigid(r, R, t).numpy(), f))
+            img = viewer.render_grid(cells, len(cells), labels=["held-out"] + list(recs), up=UP.get(name, "y"),
+                                     cell_size=(200, 200))
+            written.append(str(viewer.save_image(out / "heldout.png", img)))
+    except Exception as exc:
+        print(f"pictures skipped: rendering failed ({exc!r})")
+    return written
 
 
 def main(argv=None, name="faust", description=__doc__):
@@ -97,10 +149,14 @@ def main(argv=None, name="faust", description=__doc__):
     p.add_argument("--steps", type=int, default=4)
     p.add_argument("--eta", type=float, default=None, help="bending weight (default: the data set's)")
     p.add_argument("--variance", type=float, default=0.99)
-    p.add_argument("--reuse", action="store_true", help="load OUT/model_pga.npz instead of refitting Shell PGA")
+    p.add_argument("--model", default=None, help="a fitted Shell PGA model file to reuse instead of fitting")
+    p.add_argument("--meshes", default=None, help="folder for the mesh files and the model file (default --out)")
     p.add_argument("--projection-iters", type=int, default=10, help="L-BFGS iterations of the PGA projection")
+    if name != "faust":  # 5k-7k vertex meshes: keep the large files out of the results folder
+        p.set_defaults(meshes=f"/tmp/shellfit_stats_cache/{name}/meshes")
     args = p.parse_args(argv)
     setup_logging(args.verbose, args.threads)
+    torch.set_num_threads(args.threads)
     run(args, name)
 
 

@@ -1,0 +1,71 @@
+"""The statistical-model experiment scripts (experiments/stats_*.py) on the real data: a fast
+Euclidean-PCA-only run of the comparison (resumable units, summary, normalisations) and the
+consistency of the committed result files."""
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+RESULTS = REPO / "experiments" / "results"
+
+pytestmark = pytest.mark.data
+
+
+def _run_compare(datadir, out, cache, *extra):
+    cmd = [sys.executable, str(REPO / "experiments" / "stats_compare.py"), "--data", str(datadir),
+           "--datasets", "faust", "--methods", "pca", "--folds", "3", "--workers", "1", "--samples", "4",
+           "--spec-modes", "1", "2", "--out", str(out), "--cache", str(cache), "--no-pictures", *extra]
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=120, cwd=REPO)
+
+
+def test_compare_pca_units_resume_and_summary(datadir, tmp_path):
+    out, cache = tmp_path / "out", tmp_path / "cache"
+    r = _run_compare(datadir, out, cache)
+    assert r.returncode == 0, r.stderr[-2000:]
+    units = sorted(p.name for p in (out / "units").glob("*.json"))
+    assert units == ["faust_pca_all.json", "faust_pca_fold0.json", "faust_pca_fold1.json",
+                     "faust_pca_fold2.json", "faust_pca_spec1.json", "faust_pca_spec2.json"]
+    mtimes = {p: p.stat().st_mtime_ns for p in (out / "units").glob("*.json")}
+    res = json.loads((out / "stats_compare_faust.json").read_text())
+    pca = res["methods"]["pca"]
+    lam = np.asarray(pca["model"]["eigenvalues"])
+    # both normalisations are written: Gram eigenvalues are n times the variances
+    np.testing.assert_allclose(pca["model"]["gram_eigenvalues"], 9 * lam, rtol=1e-12)
+    g = pca["generalisation"]["pca"]
+    assert g["left_out"] == [0, 1, 2] and g["n_modes"] == list(range(1, 8))
+    v = np.asarray(g["vertex_distance"]["mean"])
+    assert np.all(np.isfinite(v)) and np.all(v > 0) and v[-1] < v[0]  # more modes, smaller error
+    # the fold means are the means of the per-fold values
+    per = g["vertex_distance"]["per_fold"]
+    assert v[0] == pytest.approx(np.mean([per[str(i)]["1"] for i in range(3)]), rel=1e-12)
+    assert pca["compactness"]["explained_variance"][-1] == pytest.approx(1.0)
+    # a rerun recomputes nothing: every unit file is left as it was
+    r = _run_compare(datadir, out, cache)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert {p: p.stat().st_mtime_ns for p in (out / "units").glob("*.json")} == mtimes
+    rows = (out / "stats_compare.csv").read_text().splitlines()
+    assert rows[0].startswith("dataset,model,metric,error,n_modes")
+    assert any(",generalisation,elastic_energy,7," in r for r in rows)
+
+
+@pytest.mark.parametrize("name", ["faust", "cactus", "faces"])
+def test_committed_model_records_are_consistent(name):
+    path = RESULTS / f"stats_{name}" / f"stats_{name}.json"
+    if not path.is_file():
+        pytest.fail(f"{path} missing: run experiments/stats_{name}.py")
+    res = json.loads(path.read_text())
+    n = res["num_shapes"]
+    for kind, rec in res["models"].items():
+        lam = np.asarray(rec["eigenvalues"])
+        assert np.all(np.diff(lam) <= 0) and np.all(lam > 0), kind
+        np.testing.assert_allclose(rec["gram_eigenvalues"], n * lam, rtol=1e-12)
+        np.testing.assert_allclose(rec["explained_variance"], np.cumsum(lam) / lam.sum(), rtol=1e-12)
+        assert "NOT divided by n" in rec["normalisation"]
+    pga = res["models"]["pga"]
+    gram = np.asarray(pga["gram"])
+    np.testing.assert_allclose(np.sort(np.linalg.eigvalsh(gram))[::-1][:len(pga["gram_eigenvalues"])], pga["gram_eigenvalues"],
+                               rtol=1e-8, atol=1e-12)

@@ -31,6 +31,8 @@ __all__ = ["SparseSPDSolver", "KKTSolver", "NotPositiveDefiniteError", "availabl
 
 log = logging.getLogger(__name__)
 
+_SYMBOLIC_CACHE_SIZE = 6
+
 
 class NotPositiveDefiniteError(RuntimeError):
     """The matrix given to a Cholesky backend is not (numerically) positive definite."""
@@ -75,7 +77,8 @@ class SparseSPDSolver:
 
     symbolic_cache : dict, optional
         Reuse the symbolic analysis (fill-reducing ordering) between matrices of the same
-        sparsity pattern, e.g. across Newton iterations (cholmod backend).
+        sparsity pattern, e.g. across Newton iterations and solves (cholmod backend). Keyed by
+        the exact pattern; the few most recently used analyses are kept.
 
     Raises
     ------
@@ -96,11 +99,14 @@ class SparseSPDSolver:
 
             try:
                 if symbolic_cache is not None:
-                    key = (A.shape[0], A.nnz, hash(A.indices[:: max(1, A.nnz // 4096)].tobytes()))
-                    if key not in symbolic_cache:
-                        symbolic_cache.clear()
-                        symbolic_cache[key] = analyze(A, mode="supernodal", ordering_method="amd")
-                    self._f = symbolic_cache[key].cholesky(A)
+                    key = (A.shape[0], A.nnz, hash(A.indptr.tobytes()), hash(A.indices.tobytes()))
+                    sym = symbolic_cache.pop(key, None)
+                    if sym is None:
+                        sym = analyze(A, mode="supernodal", ordering_method="amd")
+                        while len(symbolic_cache) >= _SYMBOLIC_CACHE_SIZE:  # least recently used out
+                            symbolic_cache.pop(next(iter(symbolic_cache)))
+                    symbolic_cache[key] = sym  # (re)inserted last: most recently used
+                    self._f = sym.cholesky(A)
                 else:
                     self._f = cholesky(A, mode="supernodal", ordering_method="amd")
             except CholmodNotPositiveDefiniteError as exc:

@@ -142,10 +142,16 @@ def _mean_step(shell, firsts, w, mean, K, backend):
 
 def geodesic_mean(shell: DiscreteShell, shapes: torch.Tensor, steps: int, weights=None,
                   settings: NewtonSettings | None = None, max_outer: int = 30, joint: bool | str = "auto",
-                  init: torch.Tensor | None = None, executor=None) -> MeanResult:
+                  init: torch.Tensor | None = None, executor=None, method: str = "newton") -> MeanResult:
     """Geodesic (Fréchet) mean by the geodesic spider.
 
-    Each sweep solves the ``N`` paths from the current mean (independent geodesics, warm started,
+    ``method="newton"`` (default): coarse to fine in ``K`` (``K -> K/2 -> ...`` while even), the
+    coarsest level started from individually solved paths (independent geodesics from the
+    elastic average, optionally in parallel), every level solved by the joint Newton method of
+    :func:`shellfit.geodesic.spider.spider_newton` (quadratic convergence, one path factorisation
+    per path and iteration), the finer level started from the resampled coarse paths.
+
+    ``method="alternating"``: each sweep solves the ``N`` paths from the current mean (independent geodesics, warm started,
     optionally in parallel) and then moves the mean by a Newton step of the reduced energy
     ``F(m) = sum_i a_i E_K(m, s_i)`` (see :func:`_mean_step`), halved while the spider energy does
     not decrease.
@@ -169,6 +175,9 @@ def geodesic_mean(shell: DiscreteShell, shapes: torch.Tensor, steps: int, weight
         Initial mean (default: the elastic average of the inputs).
     executor : concurrent.futures.Executor, optional
         Runs the independent path solves in parallel (results identical to serial).
+    method : {"newton", "alternating"}
+        Joint Newton by block elimination (default), or the alternating sweeps (``max_outer``,
+        ``joint`` apply to these).
 
     Returns
     -------
@@ -188,6 +197,10 @@ def geodesic_mean(shell: DiscreteShell, shapes: torch.Tensor, steps: int, weight
         paths = torch.stack([torch.stack([r.x, shapes[i]]) for i in range(N)])
         return MeanResult(r.x, paths, r.energy, r.iterations, r.grad_norm, r.converged,
                           time.perf_counter() - t0, r.history)
+    if method == "newton":
+        return _newton_mean(shell, shapes, K, w, s, mean, executor, t0, max_outer)
+    if method != "alternating":
+        raise ValueError(f"method: expected 'newton' or 'alternating', got {method!r}")
     net = spider_network(shell, shapes, K, w)
     if joint == "auto":
         joint = net.num_dofs <= 60000
@@ -232,6 +245,45 @@ def geodesic_mean(shell: DiscreteShell, shapes: torch.Tensor, steps: int, weight
         history += res.history
         it += res.iterations
     return MeanResult(mean, paths, energy, it, gn, gn <= s.tol, time.perf_counter() - t0, history)
+
+
+def _initial_paths(shell, mean, shapes, K, settings, executor):
+    """Independent geodesics ``(N, K + 1, V, 3)`` from ``mean`` (coarse-to-fine initialised)."""
+    jobs = [(shell, mean, shapes[i], K, "hierarchical", settings) for i in range(shapes.shape[0])]
+    geos = [geodesic(*j) for j in jobs] if executor is None else list(executor.map(_geodesic_job, jobs))
+    return torch.stack([g.path for g in geos])
+
+
+def _newton_mean(shell, shapes, K, w, s, mean, executor, t0, max_iter):
+    from .paths import refine_path, resample_path
+    from .spider import spider_newton
+
+    levels = [K]
+    while levels[-1] % 2 == 0 and levels[-1] > 2:
+        levels.append(levels[-1] // 2)
+    levels = levels[::-1]  # coarse to fine
+    coarse_tol = max(s.tol, 1e-4)
+    sub = replace(s, raise_on_failure=False, progress=False)
+    paths = _initial_paths(shell, mean, shapes, levels[0], replace(sub, tol=coarse_tol), executor)
+    history, iters = [], 0
+    for lev, k in enumerate(levels):
+        if lev > 0:  # insert 2-step geodesic midpoints (a few small independent solves per path)
+            mid = replace(sub, tol=coarse_tol)
+            paths = torch.stack([refine_path(shell, p, mid, executor) if k == 2 * (p.shape[0] - 1)
+                                 else resample_path(p, k) for p in paths])
+        st = replace(sub, tol=s.tol if k == K else coarse_tol)
+        r = spider_newton(shell, shapes, w, k, paths[0, 0], paths[:, 1:-1], st,
+                          max_iter=max_iter)
+        mean = r.mean
+        paths = torch.cat([mean.expand(shapes.shape[0], 1, *mean.shape), r.inner, shapes[:, None]], 1)
+        history += r.history
+        iters += r.iterations
+        log.info("spider level K=%d: %d Newton iterations, E=%.12g |grad|=%.3e", k, r.iterations, r.energy, r.grad_norm)
+    zero = [i for i in range(shapes.shape[0]) if w[i] == 0]
+    if zero:  # paths that do not enter the energy: geodesics from the final mean
+        paths[zero] = _initial_paths(shell, mean, shapes[zero], K, replace(sub, tol=s.tol * 0.1), executor)
+    return MeanResult(mean, paths, r.energy, iters, r.grad_norm, r.grad_norm <= s.tol,
+                      time.perf_counter() - t0, history)
 
 
 def _geodesic_job(args):

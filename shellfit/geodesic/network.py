@@ -87,34 +87,65 @@ class ShellNetwork:
         g.index_add_(0, self._ib.to(g.device), gd * w[:, None, None])
         return float((e * w).sum()), g[: self.num_free]
 
-    def hessian(self, x: torch.Tensor) -> sp.csr_matrix:
-        """Exact Hessian ``(3 V num_free)^2`` (dof order: shape, vertex, coordinate)."""
-        y = self.shapes(x)
+    def _block_plan(self):
+        """Which element-Hessian blocks go where (built once per network): for each block type
+        the edges needing it and the instance (diagonal block or coupling) they add to."""
+        if getattr(self, "_plan", None) is not None:
+            return self._plan
         nf = self.num_free
-        pattern = self.shell.pattern()
-        diag = [[] for _ in range(nf)]
-        off = {}
-        for e in self.edges:
-            a, b, w = e.ref, e.deformed, e.weight
-            ya, yb = y[a], y[b]
+        pairs, plan = {}, {"rr": ([], []), "dd": ([], []), "rd": ([], [])}
+        for k, e in enumerate(self.edges):
+            a, b = e.ref, e.deformed
             if a < nf:
-                diag[a] += [(s, w * h) for s, h in self.shell.element_hessians(ya, yb, "rr")]
+                plan["rr"][0].append(k), plan["rr"][1].append(a)
             if b < nf:
-                diag[b] += [(s, w * h) for s, h in self.shell.element_hessians(ya, yb, "dd")]
+                plan["dd"][0].append(k), plan["dd"][1].append(b)
             if a < nf and b < nf:
-                hm = pattern.assemble([(s, w * h) for s, h in self.shell.element_hessians(ya, yb, "rd")])
-                off[(a, b)] = off[(a, b)] + hm if (a, b) in off else hm
-        if nf == 1:
-            return pattern.assemble(diag[0]) if diag[0] else sp.csr_matrix((3 * self.nv, 3 * self.nv))
-        blocks = [[None] * nf for _ in range(nf)]
-        for i in range(nf):
-            blocks[i][i] = pattern.assemble(diag[i]) if diag[i] else None
-        for (a, b), hm in off.items():
-            blocks[a][b] = hm if blocks[a][b] is None else blocks[a][b] + hm
-            ht = hm.T.tocsr()
-            blocks[b][a] = ht if blocks[b][a] is None else blocks[b][a] + ht
-        n = 3 * self.nv
-        for i in range(nf):
-            if blocks[i][i] is None:
-                blocks[i][i] = sp.csr_matrix((n, n))
-        return sp.bmat(blocks, format="csr")
+                if (b, a) in pairs:  # stored as the transpose of the (b, a) coupling
+                    plan.setdefault("dr", ([], []))
+                    plan["dr"][0].append(k), plan["dr"][1].append(nf + pairs[(b, a)])
+                    continue
+                pairs.setdefault((a, b), len(pairs))
+                plan["rd"][0].append(k), plan["rd"][1].append(nf + pairs[(a, b)])
+        couplings = sorted(pairs, key=pairs.get)
+        self._plan = ({blk: (torch.tensor(ks, dtype=torch.long), torch.tensor(ins, dtype=torch.long))
+                       for blk, (ks, ins) in plan.items() if ks}, _multi_pattern(self.shell, nf, couplings))
+        return self._plan
+
+    def hessian(self, x: torch.Tensor) -> sp.csr_matrix:
+        """Exact Hessian ``(3 V num_free)^2`` (dof order: shape, vertex, coordinate).
+
+        All element Hessians of one block type (``d2/dS2``, ``d2/dS~2``, mixed) are evaluated in
+        one batched kernel call over the edges and summed into a cached block pattern.
+        """
+        from ..shell.discrete_shell import batched_element_hessians
+
+        y = self.shapes(x)
+        plan, mp = self._block_plan()
+        w = self._w.to(device=y.device, dtype=y.dtype)
+        contrib = []
+        for blk, (ks, inst) in plan.items():
+            ks_d = ks.to(y.device)
+            ya, yb = y[self._ia.to(y.device)[ks_d]], y[self._ib.to(y.device)[ks_d]]  # (E, V, 3)
+            kb = "rd" if blk == "dr" else blk
+            for s, h in batched_element_hessians(self.shell, ya, yb, kb):
+                h = h * w[ks_d].reshape(1, 1, 1, 1, -1, 1)
+                if blk == "dr":  # d2W/dS~ dS of the reversed pair: transpose corners and coordinates
+                    h = h.permute(1, 0, 3, 2, 4, 5)
+                contrib.append((s, inst, h))
+        return mp.assemble(contrib, dtype=y.dtype, device=y.device)
+
+
+def _multi_pattern(shell: DiscreteShell, nf: int, couplings):
+    """The :class:`~shellfit.shell.assembly.MultiBlockPattern` of ``nf`` shapes with the given
+    couplings, cached on the shell (a few structures recur: paths, averages, spiders)."""
+    from ..shell.assembly import MultiBlockPattern
+
+    cache = shell.__dict__.setdefault("_multi_patterns", {})
+    key = (nf, tuple(couplings))
+    mp = cache.get(key)
+    if mp is None:
+        if len(cache) >= 8:
+            cache.pop(next(iter(cache)))
+        mp = cache[key] = MultiBlockPattern(shell.pattern(), nf, couplings)
+    return mp

@@ -36,6 +36,9 @@ __all__ = ["NewtonSettings", "SolverResult", "ConvergenceError", "newton"]
 log = logging.getLogger(__name__)
 
 
+_SYMBOLIC: dict = {}
+
+
 class ConvergenceError(RuntimeError):
     """A solver stopped without reaching its tolerance (raised only when asked to)."""
 
@@ -109,11 +112,13 @@ def _constraints(x: torch.Tensor, m: np.ndarray):
     return C, piv
 
 
-def descent_direction(H, g: np.ndarray, mass: np.ndarray, tau: float, settings: NewtonSettings,
-                      C=None, pivots=None, free=None, symbolic_cache=None):
-    """Newton direction ``-(H + tau M)^{-1} g`` under rigid constraints (``C``, ``pivots``) or on
-    the ``free`` unknowns, raising ``tau`` (10x from ``settings.reg_init``) until the
-    factorisation succeeds and the direction descends. Returns ``(d or None, tau)``."""
+def regularised_solver(H, g: np.ndarray, mass: np.ndarray, tau: float, settings: NewtonSettings,
+                       C=None, pivots=None, free=None, symbolic_cache=None):
+    """Factorise ``H + tau M`` (``M`` the lumped mass, scaled to the Hessian) under rigid
+    constraints (``C``, ``pivots``: a :class:`~shellfit.linalg.KKTSolver`) or on the ``free``
+    unknowns, raising ``tau`` (10x from ``settings.reg_init``) until the factorisation succeeds and
+    ``-(H + tau M)^{-1} g`` descends. Returns ``(solver or None, direction or None, tau)``; the
+    solver's ``solve(rhs)`` returns ``(x, multipliers)`` (multipliers ``None`` with ``free``)."""
     n = g.shape[0]
     gn = float(np.linalg.norm(g if free is None else g[free]))
     scale = float(np.abs(H.diagonal()).mean() / mass.mean())
@@ -121,17 +126,40 @@ def descent_direction(H, g: np.ndarray, mass: np.ndarray, tau: float, settings: 
         Hr = H if tau == 0 else (H + sp.diags(tau * scale * mass)).tocsr()
         try:
             if free is None:
-                d, _ = KKTSolver(Hr, C, pivots, backend=settings.backend, symbolic_cache=symbolic_cache).solve(-g)
+                solver = KKTSolver(Hr, C, pivots, backend=settings.backend, symbolic_cache=symbolic_cache)
             else:
-                d = np.zeros(n)
-                idx = np.flatnonzero(free)
-                d[idx] = SparseSPDSolver(Hr[idx][:, idx], backend=settings.backend).solve(-g[idx])
+                solver = _FreeSolver(Hr, free, settings.backend)
+            d = -solver.solve(g)[0]
             if np.all(np.isfinite(d)) and float(g @ d) < -1e-14 * gn * np.linalg.norm(d):
-                return d, tau
+                return solver, d, tau
         except NotPositiveDefiniteError:
             pass
         tau = settings.reg_init if tau == 0 else 10 * tau
-    return None, tau
+    return None, None, tau
+
+
+class _FreeSolver:
+    """``H`` restricted to the ``free`` unknowns (the others fixed at zero)."""
+
+    def __init__(self, H, free, backend):
+        self.n = H.shape[0]
+        self.idx = np.flatnonzero(free)
+        self.fact = SparseSPDSolver(H[self.idx][:, self.idx], backend=backend)
+
+    def solve(self, rhs):
+        x = np.zeros(self.n)
+        x[self.idx] = self.fact.solve(np.asarray(rhs)[self.idx])
+        return x, None
+
+
+def descent_direction(H, g: np.ndarray, mass: np.ndarray, tau: float, settings: NewtonSettings,
+                      C=None, pivots=None, free=None, symbolic_cache=None):
+    """Newton direction ``-(H + tau M)^{-1} g`` under rigid constraints (``C``, ``pivots``) or on
+    the ``free`` unknowns, raising ``tau`` (10x from ``settings.reg_init``) until the
+    factorisation succeeds and the direction descends. Returns ``(d or None, tau)``."""
+    _, d, tau = regularised_solver(H, g, mass, tau, settings, C=C, pivots=pivots, free=free,
+                                   symbolic_cache=symbolic_cache)
+    return d, tau
 
 
 def newton(net: ShellNetwork, x0: torch.Tensor, settings: NewtonSettings | None = None,
@@ -177,7 +205,7 @@ def newton(net: ShellNetwork, x0: torch.Tensor, settings: NewtonSettings | None 
     history = [(energy, gn)]
     tau = 0.0
     it = 0
-    symbolic: dict = {}
+    symbolic = _SYMBOLIC  # symbolic analyses shared by all solves (keyed by the exact pattern)
     bar = None
     if s.progress:
         from tqdm.auto import tqdm

@@ -18,7 +18,7 @@ from ..shell import DiscreteShell
 from .network import ShellNetwork
 from .newton import NewtonSettings, SolverResult, newton
 
-__all__ = ["GeodesicResult", "geodesic", "path_energy", "path_network", "log_map", "resample_path"]
+__all__ = ["GeodesicResult", "geodesic", "path_energy", "path_network", "log_map", "resample_path", "refine_path"]
 
 
 @dataclass
@@ -74,6 +74,26 @@ def resample_path(path: torch.Tensor, steps: int) -> torch.Tensor:
     i0 = t.floor().long().clamp(max=K - 1)
     w = (t - i0).to(path.dtype)[:, None, None]
     return (1 - w) * path[i0] + w * path[i0 + 1]
+
+
+def refine_path(shell: DiscreteShell, path: torch.Tensor, settings: NewtonSettings | None = None,
+                executor=None) -> torch.Tensor:
+    """Double the steps of a discrete path ``(K + 1, V, 3)``: between every two consecutive
+    shapes insert their 2-step geodesic midpoint ``argmin_x W[s_k, x] + W[x, s_{k+1}]`` (from the
+    linear midpoint). Returns ``(2K + 1, V, 3)``; a far better initial guess for the ``2K``-step
+    geodesic than linear resampling, which shortens articulated limbs. The ``K`` midpoint
+    problems are independent (``executor.map`` when given)."""
+    K = path.shape[0] - 1
+    jobs = [(shell, path[k], path[k + 1], 2, "linear", settings) for k in range(K)]
+    mids = [geodesic(*j) for j in jobs] if executor is None else list(executor.map(_geodesic_job, jobs))
+    out = [path[0]]
+    for k in range(K):
+        out += [mids[k].path[1], path[k + 1]]
+    return torch.stack(out)
+
+
+def _geodesic_job(args):
+    return geodesic(*args)
 
 
 def geodesic(shell: DiscreteShell, start: torch.Tensor, end: torch.Tensor, steps: int,

@@ -11,7 +11,7 @@ import numpy as np
 import scipy.sparse as sp
 import torch
 
-__all__ = ["BlockPattern"]
+__all__ = ["BlockPattern", "MultiBlockPattern"]
 
 
 class BlockPattern:
@@ -111,6 +111,96 @@ class BlockPattern:
             raise ValueError(f"layout: expected 'scipy' or 'torch', got {layout!r}")
         m = sp.csr_matrix((n, n), dtype=np.float64)
         m.data = vals.detach().cpu().numpy()
+        m.indices = self.indices
+        m.indptr = self.indptr
+        return m
+
+
+class MultiBlockPattern:
+    """Pattern of a symmetric block matrix whose ``(i, j)`` blocks all share one
+    :class:`BlockPattern` (the Hessian of a sum of shell energies over several shapes).
+
+    Block ``(i, i)`` is present for every ``i < num_blocks``; each coupling ``(a, b)`` (``a != b``)
+    adds block ``(a, b)`` and its transpose ``(b, a)``. Values are given per *instance*: the
+    diagonal blocks first (``num_blocks``), then one per coupling, in the order given; the
+    transposed blocks are filled from them. The CSR structure and the gather permutation are
+    computed once, so every assembly is one ``index_add_`` per stencil type and one gather.
+
+    Parameters
+    ----------
+    pattern : BlockPattern
+        Pattern of one block (symmetric, rows with sorted column indices).
+    num_blocks : int
+    couplings : list of (a, b) int pairs, ``a != b``, no pair repeated in either order.
+    """
+
+    def __init__(self, pattern: BlockPattern, num_blocks: int, couplings):
+        self.pattern = pattern
+        nb_ = int(num_blocks)
+        self.num_blocks = nb_
+        self.couplings = [(int(a), int(b)) for a, b in couplings]
+        n = 3 * pattern.num_verts
+        ptr = pattern.indptr.astype(np.int64)
+        nnz = int(ptr[-1])
+        rowlen = np.diff(ptr)
+        row_of = np.repeat(np.arange(n), rowlen)  # (nnz,) scalar row of every entry
+        k_of = np.arange(nnz) - ptr[row_of]  # rank of the entry within its row
+        # transpose permutation of the (symmetric) pattern: CSR position of (c, r) for each (r, c)
+        t = sp.csr_matrix((np.arange(nnz, dtype=np.float64), pattern.indices, ptr), shape=(n, n)).T.tocsr()
+        t.sort_indices()
+        self.transpose_perm = torch.as_tensor(t.data.astype(np.int64))
+        npair = len(self.couplings)
+        cols = [{i: i} for i in range(nb_)]  # block row -> {block col: instance}
+        for p, (a, b) in enumerate(self.couplings):
+            if a == b or b in cols[a]:
+                raise ValueError(f"couplings: invalid or repeated pair {(a, b)}")
+            cols[a][b] = nb_ + p
+            cols[b][a] = nb_ + npair + p
+        lens = np.array([len(c) for c in cols], dtype=np.int64)
+        base = np.concatenate([[0], np.cumsum(lens * nnz)])
+        total = int(base[-1])
+        gperm = np.empty(total, dtype=np.int64)
+        gind = np.empty(total, dtype=np.int64)
+        for i in range(nb_):
+            for jpos, j in enumerate(sorted(cols[i])):
+                pos = base[i] + lens[i] * ptr[row_of] + jpos * rowlen[row_of] + k_of
+                gperm[pos] = cols[i][j] * nnz + np.arange(nnz)
+                gind[pos] = pattern.indices + n * j
+        indptr = (base[:-1, None] + lens[:, None] * ptr[None, :-1]).reshape(-1)
+        idt = np.int32 if max(total, n * nb_) < 2**31 else np.int64
+        self.indptr = np.append(indptr, total).astype(idt)
+        self.indices = gind.astype(idt)
+        self.gperm = torch.as_tensor(gperm)
+        self.num_instances = nb_ + npair
+        self.shape = (n * nb_, n * nb_)
+
+    def assemble(self, contributions, dtype=torch.float64, device=None) -> sp.csr_matrix:
+        """Assemble the global matrix.
+
+        contributions : list of ``(stencil_index, instance (E,) long tensor, H (3, 3, k, k, E, N))``
+            Element blocks of ``E`` terms, each summed into the given instance (block).
+        """
+        P = self.pattern
+        nb = P.num_blocks
+        T = self.num_instances
+        data = torch.zeros(9, T * nb, dtype=dtype, device=device)
+        for s, inst, h in contributions:
+            slot = P.slots[s]
+            if slot.device != h.device:
+                slot = P.slots[s] = slot.to(h.device)
+            E = h.shape[4]
+            hh = h.reshape(9, h.shape[2] * h.shape[3], E, -1).transpose(1, 2).reshape(9, -1)  # (9, E*k*k*N)
+            idx = (inst.to(slot.device)[:, None] * nb + slot[None, :]).reshape(-1)
+            data.index_add_(1, idx, hh)
+        if P.perm.device != data.device:
+            P.perm = P.perm.to(data.device)
+        vals = data.reshape(9, T, nb).transpose(0, 1).reshape(T, 9 * nb)[:, P.perm]  # (T, nnz) CSR order
+        nd = self.num_blocks
+        if len(self.couplings):
+            vals = torch.cat([vals, vals[nd:][:, self.transpose_perm.to(vals.device)]])
+        out = vals.reshape(-1)[self.gperm.to(vals.device)]
+        m = sp.csr_matrix(self.shape, dtype=np.float64)
+        m.data = out.detach().cpu().numpy()
         m.indices = self.indices
         m.indptr = self.indptr
         return m

@@ -20,7 +20,7 @@ from . import kernels
 from .assembly import BlockPattern
 from .elements import bending_stencil, membrane_stencil
 
-__all__ = ["DiscreteShell", "shell_energy", "gather_stencils", "scatter_stencils"]
+__all__ = ["DiscreteShell", "shell_energy", "gather_stencils", "scatter_stencils", "batched_element_hessians"]
 
 
 def gather_stencils(verts: torch.Tensor, idx_t: torch.Tensor) -> torch.Tensor:
@@ -370,6 +370,29 @@ class DiscreteShell(nn.Module):
                 hv = torch.einsum("cdabn,dbn->can", h, ve)
             scatter_stencils(hv, idx, self.num_verts, out=out)
         return out
+
+
+def batched_element_hessians(shell: DiscreteShell, ref: torch.Tensor, deformed: torch.Tensor, block: str = "dd"):
+    """Element Hessians of ``E`` energies ``W[ref_e, deformed_e]`` in one kernel call.
+
+    Parameters
+    ----------
+    shell : DiscreteShell
+    ref, deformed : (E, V, 3) float tensors
+    block : {"dd", "rr", "rd"} (see :meth:`DiscreteShell.hessian`)
+
+    Returns
+    -------
+    list of ``(stencil_index, H)``: ``H (3, 3, 3, 3, E, F)`` for the faces (index 0) and
+    ``(3, 3, 4, 4, E, H)`` for the hinges (index 1, absent without bending).
+    """
+    ref, deformed = shell._prep(ref, deformed)
+    if ref.dim() != 3:
+        raise ValueError(f"ref: expected a batch of meshes (E, V, 3), got shape {tuple(ref.shape)}")
+    ft, ht = shell._idx(deformed.device)
+    with torch.no_grad():
+        hs = _impl("hess", shell.compiled)(ref, deformed, ft, ht, shell.eta, shell.mu, shell.lam, block)
+    return list(enumerate(hs))
 
 
 def shell_energy(ref: torch.Tensor, deformed: torch.Tensor, faces, eta: float = 1e-3,

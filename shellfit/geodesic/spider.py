@@ -1,0 +1,209 @@
+"""Joint Newton solver of the geodesic spider (the discrete Fréchet mean), by block elimination.
+
+The spider energy over the mean ``m`` and the inner shapes ``P_i = (p_i1, ..., p_i,K-1)`` of the
+``N`` paths to the inputs ``s_i``,
+
+.. math:: E(m, P) = \\sum_i a_i K \\sum_{k=1}^{K} W[p_{i,k-1}, p_{ik}], \\qquad p_{i0} = m,\\ p_{iK} = s_i,
+
+has a Hessian made of one block-tridiagonal block ``A_i`` per path, the mean block ``H_mm`` and
+couplings ``B_i`` between ``m`` and ``p_i1`` only. A Newton step (every shape under its own six
+rigid constraints) is computed without forming the joint matrix:
+
+.. math:: S\\, \\delta m = -g_m + \\sum_i B_i^T A_i^{+} g_i, \\qquad S = H_{mm} - \\sum_i B_i^T A_i^{+} B_i,
+          \\qquad \\delta P_i = -A_i^{+} (g_i + B_i \\delta m),
+
+with one sparse (rigid-KKT) Cholesky factorisation per path and the reduced system for the mean
+solved by projected preconditioned conjugate gradients (each iteration one solve per path). The
+preconditioner is ``H_mm / K``, the exact reduced Hessian in a flat space (where
+``E = sum_i a_i |s_i - m|^2``). Indefinite path blocks are regularised (``+ tau M``) as in
+:func:`~shellfit.geodesic.newton.newton`; negative curvature of ``S`` stops CG and falls back to
+the block-diagonal (always descending) direction. Armijo backtracking on the spider energy.
+
+Every Newton iteration thus costs about one Newton iteration of each path, instead of a full
+re-solve of all paths after every move of the mean (the alternating "sweeps").
+"""
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from .network import ShellNetwork
+from .newton import _SYMBOLIC, NewtonSettings, _constraints, _mass, regularised_solver
+
+__all__ = ["spider_newton", "SpiderState"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class SpiderState:
+    """Result of :func:`spider_newton`: ``mean (V, 3)``, ``inner (N, K - 1, V, 3)``."""
+
+    mean: torch.Tensor
+    inner: torch.Tensor
+    energy: float
+    grad_norm: float
+    iterations: int
+    converged: bool
+    history: list
+
+
+def _path_net(shell, mean, target, K, weight):
+    fixed = torch.stack([mean, target])
+    ia, ib = K - 1, K
+    chain = [ia] + list(range(K - 1)) + [ib]
+    return ShellNetwork(shell, fixed, K - 1, [(chain[k], chain[k + 1], weight * K) for k in range(K)])
+
+
+def _pcg(apply_S, prec, b, rtol, max_iter=60):
+    """Projected PCG for ``S x = b``; ``prec`` maps into the constraint space. Returns
+    ``(x, iterations, negative_curvature)``."""
+    x = np.zeros_like(b)
+    r = b.copy()
+    z = prec(r)
+    p = z.copy()
+    rz = float(r @ z)
+    if rz <= 0:
+        return x, 0, rz < 0
+    rz0 = rz
+    for it in range(1, max_iter + 1):
+        q = apply_S(p)
+        pq = float(p @ q)
+        if pq <= 0:
+            return (p if it == 1 else x), it, True
+        alpha = rz / pq
+        x += alpha * p
+        r -= alpha * q
+        z = prec(r)
+        rz_new = float(r @ z)
+        if rz_new <= rtol * rtol * rz0:
+            return x, it, False
+        p = z + (rz_new / rz) * p
+        rz = rz_new
+    return x, max_iter, False
+
+
+def spider_newton(shell, shapes: torch.Tensor, weights: torch.Tensor, steps: int, mean: torch.Tensor,
+                  inner: torch.Tensor, settings: NewtonSettings, max_iter: int = 50) -> SpiderState:
+    """Minimise the spider energy jointly over ``mean (V, 3)`` and ``inner (N, K - 1, V, 3)``.
+
+    Parameters
+    ----------
+    shell : DiscreteShell
+    shapes : (N, V, 3) float64 tensor, the inputs (fixed path ends)
+    weights : (N,) non-negative float64 tensor
+    steps : int, ``K >= 2``
+    mean, inner : initial mean and inner path shapes
+    settings : NewtonSettings (``tol`` on the Euclidean norm of the full spider gradient)
+    max_iter : int, Newton iterations
+
+    Returns
+    -------
+    SpiderState
+    """
+    K = int(steps)
+    N, nv = shapes.shape[0], shapes.shape[1]
+    n = 3 * nv
+    w = [float(a) for a in weights]
+    act = [i for i in range(N) if w[i] > 0]
+    mean, inner = mean.clone(), inner.clone()
+    from .means import spider_network
+
+    net = spider_network(shell, shapes, K, weights)  # for energies and the full gradient
+    sym_m = sym_p = _SYMBOLIC  # symbolic analyses shared with every other solve (exact-pattern keys)
+    taus = {i: 0.0 for i in act}
+    tau_m = 0.0
+
+    def pack(m, P):
+        return torch.cat([m[None], P.reshape(-1, nv, 3)])
+
+    energy, g = net.energy_grad(pack(mean, inner))
+    gn = float(g.norm())
+    history = [(energy, gn)]
+    it = 0
+    while gn > settings.tol and it < max_iter:
+        it += 1
+        gm = g[0].reshape(-1).cpu().numpy()
+        gp = g[1:].reshape(N, K - 1, n).cpu().numpy()
+        # ---- path blocks: factorise A_i (rigid KKT, regularised when indefinite)
+        solvers, u = {}, {}
+        for i in act:
+            pn = _path_net(shell, mean, shapes[i], K, w[i])
+            x = inner[i]
+            H = pn.hessian(x)
+            mass = _mass(pn, x)
+            C, piv = _constraints(x, mass)
+            gi = gp[i].reshape(-1)
+            solv, d, taus[i] = regularised_solver(H, gi, mass, taus[i], settings, C=C, pivots=piv,
+                                                  symbolic_cache=sym_p)
+            if solv is None:
+                raise RuntimeError(f"spider: no descent direction for path {i}")
+            solvers[i], u[i] = solv, -d  # u_i = A_i^+ g_i
+        # ---- mean block and couplings
+        firsts = inner[:, 0]
+        mnet = ShellNetwork(shell, firsts[act], 1, [(0, 1 + j, w[i] * K) for j, i in enumerate(act)])
+        Hmm = mnet.hessian(mean[None])
+        mass_m = _mass(mnet, mean[None])
+        Cm, pivm = _constraints(mean[None], mass_m)
+        Bt = {i: shell.hessian(mean, firsts[i], "rd") * (w[i] * K) for i in act}  # (n, n): rows m, cols p_i1
+        msolv, dprec, tau_m = regularised_solver(Hmm / K, gm, mass_m, tau_m, settings, C=Cm, pivots=pivm,
+                                                 symbolic_cache=sym_m)
+        if msolv is None:
+            raise RuntimeError("spider: mean block not positive definite on any regularisation")
+
+        def embed(v):
+            out = np.zeros((K - 1) * n)
+            out[:n] = v
+            return out
+
+        def apply_S(v):
+            out = Hmm @ v
+            for i in act:
+                out -= Bt[i] @ solvers[i].solve(embed(Bt[i].T @ v))[0][:n]
+            return out
+
+        def prec(r):
+            return msolv.solve(r)[0]
+
+        b = -gm + sum(Bt[i] @ u[i][:n] for i in act)
+        rtol = max(1e-12, min(0.1, math.sqrt(gn)))
+        dm, cg_it, negc = _pcg(apply_S, prec, b, rtol)
+        dP = np.zeros((N, (K - 1) * n))
+        for i in act:
+            dP[i] = -u[i] - solvers[i].solve(embed(Bt[i].T @ dm))[0]
+        slope = float(gm @ dm + (gp.reshape(N, -1) * dP).sum())
+        if negc or not slope < 0:
+            # block-diagonal direction: always a descent direction
+            dm = dprec
+            dP = np.zeros((N, (K - 1) * n))
+            for i in act:
+                dP[i] = -u[i]
+            slope = float(gm @ dm + (gp.reshape(N, -1) * dP).sum())
+            log.debug("spider it %d: negative curvature / no descent, block-diagonal step", it)
+        dmt = torch.as_tensor(dm.reshape(nv, 3), dtype=mean.dtype)
+        dPt = torch.as_tensor(dP.reshape(N, K - 1, nv, 3), dtype=mean.dtype)
+        step, accepted = 1.0, False
+        for _ in range(settings.max_backtracks):
+            cm, cP = mean + step * dmt, inner + step * dPt
+            ce = net.energy(pack(cm, cP))
+            if math.isfinite(ce) and ce <= energy + settings.armijo * step * slope:
+                accepted = True
+                break
+            step *= 0.5
+        if not accepted:
+            log.warning("spider: line search failed at iteration %d (E=%.6g, |g|=%.3g)", it, energy, gn)
+            break
+        mean, inner = cm, cP
+        energy, g = net.energy_grad(pack(mean, inner))
+        gn = float(g.norm())
+        history.append((energy, gn))
+        if step == 1.0:
+            for i in act:
+                taus[i] = 0.0 if taus[i] <= settings.reg_init else taus[i] / 100
+            tau_m = 0.0 if tau_m <= settings.reg_init else tau_m / 100
+        log.info("spider newton %d: E=%.12g |grad|=%.3e step=%.3g cg=%d", it, energy, gn, step, cg_it)
+    return SpiderState(mean, inner, energy, gn, it, gn <= settings.tol, history)

@@ -213,7 +213,7 @@ class ModelEditor:
         for a in alphas:
             ya = s_model[idx] + a * (y - s_model[idx])
             if mode == "hard":
-                x0 = self._initial(s_model, idx, ya) if len(alphas) == 1 else s.clone()
+                x0 = init.clone() if len(alphas) == 1 else s.clone()
                 x0[idx] = ya
                 fixed = torch.zeros(self.num_verts, dtype=torch.bool)
                 fixed[idx] = True

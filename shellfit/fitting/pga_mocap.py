@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from shellfit.mesh import procrustes
+from shellfit.mesh import edge_lengths, procrustes
 
 from .pga_space import SubmanifoldSpace, shell_anchor_solve
 
@@ -65,7 +65,7 @@ class PGAMocapConfig:
     gamma: float = 100.0
     order: str = "frame"
     n_modes: int | None = None
-    projection_iters: int = 2
+    projection_iters: int = 1
     project_every: int = 1
     first_rounds: int = 3
     newton_tol: float = 1e-7
@@ -98,6 +98,8 @@ class PGAMocapFit:
     similarity : dict ``scale`` (float), ``R`` (3, 3), ``t`` (3,): capture = scale R model + t
     seconds : float, fitting time (first frame included); first_seconds : time of the first frame
     newton_iterations : (T,) int array
+    stretch : (T,) float64 array, max edge-length ratio ``|e(s_f)| / |e(mean)|`` (a check for
+        spikes at vertices far from every marker; about 1-2 for a plausible body)
     """
 
     frames: np.ndarray
@@ -111,6 +113,7 @@ class PGAMocapFit:
     first_seconds: float
     newton_iterations: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
     faces: torch.Tensor | None = None
+    stretch: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
     def summary(self) -> dict:
         """``rms_mm``, ``mean_mm``, ``max_mm`` over all visible markers of all frames, per-frame RMS,
@@ -128,6 +131,7 @@ class PGAMocapFit:
                 "first_frame_rms_mm": per[0] if per else float("nan"),
                 "first_frame_seconds": float(self.first_seconds),
                 "per_frame_rms_mm": per, "scale": float(self.similarity["scale"]),
+                "max_edge_stretch": float(self.stretch.max()) if self.stretch.size else float("nan"),
                 "markers": len(self.names)}
 
 
@@ -244,11 +248,16 @@ class PGAMocapFitter:
         mean = self.model.mean
         R, t, sc = procrustes(mean[idx[vis0]], torch.as_tensor(obs_all[0][vis0]), scale=True)
         R, t, sc = R.double(), t.double(), float(sc)
-        to_model = lambda x: torch.as_tensor((x - t.numpy()) @ R.numpy() / sc)  # noqa: E731  x' = R^T (x - t) / c
+
+        def to_model(x):  # capture -> model frame, x' = R^T (x - t) / c
+            return torch.as_tensor((x - t.numpy()) @ R.numpy() / sc)
+
         space = self.space
         w, prior = space.mean_weights(), mean.clone()
         s = mean.clone()
-        out_v, out_r, out_w, its = [], [], [], []
+        out_v, out_r, out_w, its, stretch = [], [], [], [], []
+        edges = self.space.shell.topology.edges
+        len0 = edge_lengths(mean, edges)
         first_seconds = 0.0
         bar = None
         if progress:
@@ -277,6 +286,7 @@ class PGAMocapFitter:
             out_r.append(r)
             out_v.append(sc * s @ R.T + t)
             out_w.append(w.copy())
+            stretch.append(float((edge_lengths(s, edges) / len0).max()))
             if bar is not None:
                 bar.update(1)
                 bar.set_postfix(rms_mm=f"{np.sqrt(np.nanmean(r ** 2)) * 1000:.1f}")
@@ -287,7 +297,7 @@ class PGAMocapFitter:
                            names=names, vertices=idx.numpy(), weights=np.stack(out_w),
                            similarity={"scale": sc, "R": R.numpy(), "t": t.numpy()},
                            seconds=time.perf_counter() - t0, first_seconds=first_seconds,
-                           newton_iterations=np.asarray(its), faces=self.model.faces)
+                           newton_iterations=np.asarray(its), faces=self.model.faces, stretch=np.asarray(stretch))
 
 
 def fit_mocap_pga(model, points, labels, names, vertices, frames=None, config: PGAMocapConfig = PGAMocapConfig(),

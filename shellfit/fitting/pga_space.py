@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import logging
 import math
-import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -397,10 +396,3 @@ class SubmanifoldSpace:
             if rel < 1e-6:
                 break
         return w, x, torch.as_tensor(R), torch.as_tensor(t), f
-
-
-def timed(fn, *args, **kwargs):
-    """``(result, seconds)`` of one call (perf_counter)."""
-    t0 = time.perf_counter()
-    out = fn(*args, **kwargs)
-    return out, time.perf_counter() - t0

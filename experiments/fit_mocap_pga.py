@@ -1,0 +1,160 @@
+"""Shell PGA motion-capture fitting on the real C3D files (thesis chapter 6).
+
+The FAUST 502-vertex Shell PGA model (``experiments/results/stats_faust/model_pga.npz``) is fitted
+to CMU (05_03, 55_01) and MPI (50002_hips) marker sequences; markers are carried from the
+6890-vertex SMPL/FAUST topology to the 502-vertex one by nearest vertex on pose 0. Reports per
+file: marker RMS/mean/max (mm, all visible markers of all fitted frames), the first frame's RMS,
+frames per second, and -- because the per-frame shape is free, so fitted markers say little about
+the shape -- a held-out check: every 5th marker is left out of the fit and its distance to its
+vertex on the fitted mesh is reported. Also a gamma sweep on the first MPI frame, and renders.
+
+    python experiments/fit_mocap_pga.py [--data ../shared/data] [--out experiments/results]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+FILES = (("05_03", "CMU"), ("55_01", "CMU"), ("50002_hips", "MPI"))
+
+
+def _render(fit, seq, label_index, frames_to_show, path):
+    import viewer
+
+    imgs = []
+    for i in frames_to_show:
+        v = fit.verts[i].numpy()
+        pred = v[fit.vertices]
+        obs = seq.points[fit.frames[i]][label_index]
+        vis = np.isfinite(obs).all(-1)
+        imgs.append(viewer.render_mesh(v, fit.faces.numpy(), up="z", size=(260, 320), points=pred[vis],
+                                       observed=obs[vis]))
+    img = viewer.tile_images(imgs, len(imgs), labels=[f"frame {int(fit.frames[i])}" for i in frames_to_show])
+    viewer.save_image(path, img)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data", default=str(ROOT.parent / "shared" / "data"))
+    ap.add_argument("--out", default=str(ROOT / "experiments" / "results"))
+    ap.add_argument("--model", default=str(ROOT / "experiments" / "results" / "stats_faust" / "model_pga.npz"))
+    ap.add_argument("--frames", default="0:400:4", help="a:b:step per file (default 100 frames)")
+    ap.add_argument("--gamma", type=float, default=100.0)
+    ap.add_argument("--sweep", default="3,10,30,100,1000", help="gammas for the first-frame sweep")
+    ap.add_argument("--no-holdout", action="store_true")
+    ap.add_argument("--order", default="frame", choices=["frame", "model"], help="W[s_f, P] or W[P, s_f]")
+    ap.add_argument("--compare-order", default="05_03",
+                    help="files also fitted with the other energy order (comma list, '' for none)")
+    args = ap.parse_args(argv)
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    torch.set_num_threads(1)
+    logging.basicConfig(level=logging.WARNING)
+
+    from data_tools.c3d import read_c3d
+    from shellfit.body.markers import load_marker_layout, match_labels
+    from shellfit.fitting._cli import parse_frames
+    from shellfit.fitting.pga_mocap import PGAMocapConfig, PGAMocapFitter, carry_marker_vertices, write_pga_mocap_fit
+    from shellfit.mesh import load_mesh
+    from shellfit.stats import load_model
+
+    data, out = Path(args.data), Path(args.out)
+    figdir = out / "fitting_pga"
+    figdir.mkdir(parents=True, exist_ok=True)
+    model = load_model(args.model)
+    src, _ = load_mesh(data / "faust" / "tr_reg_000.ply")
+    dst, _ = load_mesh(data / "faust" / "low_reg_000.ply")
+    layout_file = data / "mocap" / "markers_smpl_topology.json"
+    frames = parse_frames(args.frames)
+    cfg = PGAMocapConfig(gamma=args.gamma, order=args.order)
+    results = {"model": str(Path(args.model).relative_to(ROOT)) if Path(args.model).is_relative_to(ROOT) else args.model,
+               "frames": args.frames, "gamma": args.gamma, "config": {k: getattr(cfg, k) for k in cfg.__dataclass_fields__},
+               "load_average_start": os.getloadavg()[0], "threads": 1, "files": {}}
+    for name, layout in FILES:
+        seq = read_c3d(data / "mocap" / f"{name}.c3d")
+        lay = load_marker_layout(layout_file, layout)
+        names, verts, dist = carry_marker_vertices(lay, src, dst)
+        fitter = PGAMocapFitter(model, names, verts, cfg)
+        t0 = time.perf_counter()
+        fit = fitter.fit(seq.points, seq.labels, frames=frames)
+        s = write_pga_mocap_fit(figdir / f"mocap_{name}", fit, meshes_every=25)
+        m = match_labels(seq.labels, names)
+        entry = {k: s[k] for k in ("rms_mm", "mean_mm", "max_mm", "frames", "seconds", "fps",
+                                   "first_frame_rms_mm", "first_frame_seconds", "scale", "markers",
+                                   "max_edge_stretch")}
+        entry.update(layout=layout, carried_mean_mm=float(dist.mean() * 1e3), carried_max_mm=float(dist.max() * 1e3),
+                     per_frame_rms_mm_median=float(np.nanmedian(s["per_frame_rms_mm"])),
+                     per_frame_rms_mm_max=float(np.nanmax(s["per_frame_rms_mm"])),
+                     newton_iterations_mean=float(np.mean(fit.newton_iterations[1:])) if len(fit.frames) > 1 else None)
+        show = [0, len(fit.frames) // 2, len(fit.frames) - 1]
+        _render(fit, seq, m.label_index.numpy(), show, figdir / f"mocap_{name}.png")
+        if not args.no_holdout:
+            held = set(range(0, len(m.marker_index), 5))
+            lab = list(seq.labels)
+            held_labels = {int(m.label_index[i]) for i in held}
+            masked = [f"held_out_{j}" if j in held_labels else lab[j] for j in range(len(lab))]
+            fit_h = fitter.fit(seq.points, masked, frames=frames)
+            hv = np.asarray([verts[int(m.marker_index[i])] for i in sorted(held)])
+            hl = np.asarray([int(m.label_index[i]) for i in sorted(held)])
+            obs = seq.points[fit_h.frames][:, hl]  # (T, H, 3)
+            r = np.linalg.norm(fit_h.verts[:, hv].numpy() - obs, axis=-1) * 1e3
+            r = r[np.isfinite(r)]
+            entry["holdout"] = {"markers": len(held), "rms_mm": float(np.sqrt(np.mean(r ** 2))),
+                                "mean_mm": float(r.mean()), "max_mm": float(r.max()),
+                                "fitted_rms_mm": fit_h.summary()["rms_mm"]}
+        if name in args.compare_order.split(","):
+            other = "model" if args.order == "frame" else "frame"
+            cfg_o = PGAMocapConfig(gamma=args.gamma, order=other)
+            fo = PGAMocapFitter(model, names, verts, cfg_o).fit(seq.points, seq.labels, frames=frames)
+            so = fo.summary()
+            entry["other_order"] = {"order": other, **{k: so[k] for k in ("rms_mm", "mean_mm", "max_mm", "fps",
+                                                                          "max_edge_stretch")}}
+            _render(fo, seq, m.label_index.numpy(), show, figdir / f"mocap_{name}_order_{other}.png")
+        entry["wall_seconds"] = time.perf_counter() - t0
+        results["files"][name] = entry
+        print(f"{name} ({layout}, {entry['markers']} markers): RMS {entry['rms_mm']:.2f} mm, mean {entry['mean_mm']:.2f}, "
+              f"max {entry['max_mm']:.1f}, first frame {entry['first_frame_rms_mm']:.2f} mm, {entry['fps']:.2f} frames/s"
+              + (f"; held-out RMS {entry['holdout']['rms_mm']:.1f} mm" if "holdout" in entry else ""), flush=True)
+    # gamma sweep on the first MPI frame (the original authors: 47 mm mean, 54 mm RMS there)
+    seq = read_c3d(data / "mocap" / "50002_hips.c3d")
+    names, verts, _ = carry_marker_vertices(load_marker_layout(layout_file, "MPI"), src, dst)
+    sweep = {}
+    for g in [float(x) for x in args.sweep.split(",") if x]:
+        fs = PGAMocapFitter(model, names, verts, PGAMocapConfig(gamma=g)).fit(seq.points, seq.labels, frames=slice(0, 1))
+        ss = fs.summary()
+        sweep[str(g)] = {"rms_mm": ss["rms_mm"], "mean_mm": ss["mean_mm"], "max_mm": ss["max_mm"],
+                         "seconds": ss["seconds"]}
+        print(f"first MPI frame, gamma {g:g}: RMS {ss['rms_mm']:.2f} mm, mean {ss['mean_mm']:.2f} mm", flush=True)
+    results["first_mpi_frame_gamma_sweep"] = sweep
+    results["reference"] = {"authors_first_mpi_frame_rms_mm": 54.0, "authors_first_mpi_frame_mean_mm": 47.0,
+                            "target_rms_mm": 25.0}
+    results["load_average_end"] = os.getloadavg()[0]
+    from viewer.report import Report
+    rep = Report("Shell PGA motion-capture fitting (FAUST 502-vertex model)")
+    rep.add_table([{"file": k, **{c: v[c] for c in ("layout", "markers", "frames", "rms_mm", "mean_mm", "max_mm",
+                                                     "first_frame_rms_mm", "fps")},
+                    "held-out RMS mm": v.get("holdout", {}).get("rms_mm")} for k, v in results["files"].items()],
+                  "marker residuals (fitted markers) and held-out markers")
+    for k in results["files"]:
+        rep.add_image(figdir / f"mocap_{k}.png", f"{k}: fitted mesh, model markers and observed markers")
+    rep.write(figdir, "report_mocap.html")
+    path = out / "fitting_mocap_pga.json"
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(results, indent=2))
+    tmp.replace(path)
+    print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -40,6 +40,8 @@ def register(sub) -> None:
     p.add_argument("--shape-frames", type=int, default=None, help="stage I frames (default 12)")
     p.add_argument("--stage1-rounds", type=int, default=None, help="stage I pose/shape alternations (default 5)")
     p.add_argument("--checkpoint", action="store_true", help="checkpoint stage II in --out (resumable)")
+    p.add_argument("--report", action="store_true",
+                   help="also write an HTML report (viewer, offscreen) with rendered frames to OUT/report/")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.set_defaults(func=_fit_mocap)
 
@@ -193,6 +195,9 @@ def _fit_mocap(args) -> int:
     fit = MocapFitter(model, markers, cfg).fit(seq.points, seq.labels, frames=parse_frames(args.frames),
                                                 checkpoint=ckpt)
     summary = write_mocap_fit(args.out, fit, model, args.meshes_every)
+    if args.report:
+        from shellfit.fitting.mocap import render_mocap_report
+        render_mocap_report(fit, model, Path(args.out) / "report", title=f"{path.name}: body model fit ({layout})")
     summary = {**summary, "layout": layout, "markers": len(fit.markers), "seconds": time.perf_counter() - t0}
     from shellfit.cli import emit
     emit(args, summary, [f"{path.name}: {summary['frames']} frames, layout {layout} ({len(fit.markers)} markers)",

@@ -5,8 +5,11 @@ For each of ``mocap/05_03.c3d`` (CMU, 41 matched markers), ``mocap/55_01.c3d`` (
 stage I (shape + marker placement on 12 frames) and stage II (per-frame pose, windows of 8,
 Levenberg–Marquardt with a Geman–McClure marker term). Writes ``fitting_mocap.json`` (summary per
 file: RMS/mean/max marker residual over all visible markers in mm, median per-frame RMS, stage
-timings, stage II frames per second) to ``--out``; ``--fits DIR`` also writes the full outputs
-(params, residuals, meshes every 50th frame) per file.
+timings, stage II frames per second) to ``--out``, and an HTML report per file through the viewer
+(offscreen pyrender: a few frames with the fitted body, the model and observed markers and the
+residual lines, per-frame and per-marker RMS) to ``--out/fitting_mocap/NAME/`` plus an index
+``--out/fitting_mocap/report.html`` (``--no-report`` to skip); ``--fits DIR`` also writes the full
+outputs (params, residuals, meshes every 50th frame) per file.
 
 Usage::
 
@@ -19,6 +22,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 from pathlib import Path
 
 import torch
@@ -34,17 +38,21 @@ def main(argv=None) -> int:
     p.add_argument("--files", nargs="*", default=["05_03", "55_01", "50002_hips"])
     p.add_argument("--frames", default=None, help="a:b:step for every file")
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--report-frames", type=int, default=4, help="frames rendered per file")
+    p.add_argument("--no-report", action="store_true", help="skip the viewer reports")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
     torch.set_num_threads(args.threads)
     from data_tools.c3d import read_c3d
     from shellfit.body import BodyModel
     from shellfit.fitting._cli import parse_frames, resolve_markers, write_mocap_fit
-    from shellfit.fitting.mocap import MocapFitter
+    from shellfit.fitting.mocap import MocapFitter, render_mocap_report
     from shellfit.mesh.io import atomic_path
     data = Path(args.data)
     model = BodyModel.default(dtype=torch.float64)
     results = {}
+    out = Path(args.out)
+    reports = out / "fitting_mocap"
     for name in args.files:
         path = data / "mocap" / f"{name}.c3d"
         seq = read_c3d(path)
@@ -54,13 +62,25 @@ def main(argv=None) -> int:
         s = fit.summary()
         if args.fits:
             write_mocap_fit(Path(args.fits) / name, fit, model, meshes_every=50)
-        results[name] = {**s, "layout": layout, "markers": len(fit.markers), "threads": args.threads}
+        results[name] = {**s, "layout": layout, "markers": len(fit.markers), "threads": args.threads,
+                         "load_average": list(os.getloadavg())}
+        if not args.no_report:
+            render_mocap_report(fit, model, reports / name, num_frames=args.report_frames,
+                                title=f"{name}: body model fit ({layout}, {len(fit.markers)} markers)")
         print(f"{name:12s} {layout:4s} {len(fit.markers):3d} markers {s['frames']:5d} frames  "
               f"RMS {s['rms_mm']:6.2f} mm  mean {s['mean_mm']:6.2f}  max {s['max_mm']:6.1f}  "
               f"median frame RMS {s['median_frame_rms_mm']:5.2f}  stage II {s['fps']:6.1f} frames/s")
-    out = Path(args.out)
     with atomic_path(out / "fitting_mocap.json") as tmp:
         Path(tmp).write_text(json.dumps(results, indent=2))
+    if not args.no_report:
+        import viewer
+        rep = viewer.Report("Body-model mocap fits (MoSh-style) on the real C3D files")
+        rep.add_text("Marker residuals over all visible markers (mm) and stage II throughput (1 thread, "
+                     "shared machine). Per-file reports: " + ", ".join(f"{n}/report.html" for n in results))
+        rep.add_table([{"file": n, **{k: r[k] for k in ("layout", "markers", "frames", "rms_mm", "mean_mm", "max_mm",
+                                                         "median_frame_rms_mm", "stage1_s", "fps")}}
+                       for n, r in results.items()], "summary")
+        rep.write(reports)
     return 0
 
 

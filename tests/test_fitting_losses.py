@@ -211,3 +211,75 @@ def test_trainer_resume_from_checkpoint_gives_same_result(tmp_path):
     assert not np.allclose(full.outputs[1], full.outputs[0])
     with pytest.raises(ValueError, match="checkpoint"):
         Trainer(_Line(), _line_terms(), stages).fit_sequence(3, lambda i, p: None, checkpoint=ck)
+
+
+def test_trainer_is_deterministic_given_a_seed():
+    """A stochastic term (random minibatches) and Adam: same seed, same result; another seed differs."""
+    def terms():
+        def data(p):
+            idx = torch.randint(0, 20, (5,))                    # a random minibatch per evaluation
+            return ((p.a * _X[idx] + p.b - p.y[idx]) ** 2).sum()
+        return {"data": data}
+
+    def run(seed):
+        p = _Line()
+        p.y.copy_(0.7 * _X - 0.2)
+        Trainer(p, terms(), [Stage("adam", 25, {"data": 1.0}, optimizer="adam", lr=0.05)], seed=seed).fit()
+        return float(p.a), float(p.b)
+
+    torch.manual_seed(123)
+    a = run(5)
+    torch.manual_seed(456)                                       # the caller's RNG state does not matter
+    assert run(5) == a
+    assert run(6) != a
+
+
+def test_pure_losses_are_device_agnostic():
+    """No CPU tensor is created inside: everything runs on the 'meta' device (shape-only tensors)."""
+    m = torch.device("meta")
+    x = torch.zeros(4, 5, 3, dtype=D, device=m)
+    y = torch.zeros(4, 5, 3, dtype=D, device=m)
+    r = torch.zeros(7, dtype=D, device=m)
+    for kind in ("squared", "gm", "huber"):
+        assert robust(r, kind, 0.5).device == m
+    assert geman_mcclure(r, 0.3, "barron").device == m
+    assert point_to_point(x, y).device == m
+    dist, vis = marker_residuals(x, y)
+    assert dist.device == m and vis.device == m
+    assert marker_loss(x, y, "gm", 0.05, weights=torch.ones(5, dtype=D)).device == m
+    assert marker_loss(x, y, "huber", 0.05, reduction="mean").device == m
+    assert l2_prior(r, torch.zeros(7, dtype=D, device=m), 2.0).device == m
+    assert angle_limit_prior(x, torch.zeros(5, 3, dtype=D), torch.ones(5, 3, dtype=D)).device == m
+    assert temporal_smoothness(x, 2, previous=torch.zeros(1, 5, 3, dtype=D, device=m)).device == m
+
+
+def test_signed_distance_hand_values_inside_outside():
+    """Unit sphere (icosphere, normalised): d = |p| - 1 up to the polygon error; sign from the winding number."""
+    v, f = icosphere(4)
+    v = v.to(D)
+    v = v / v.norm(dim=1, keepdim=True)
+    g = torch.Generator().manual_seed(0)
+    dirs = torch.randn(50, 3, generator=g, dtype=D)
+    dirs = dirs / dirs.norm(dim=1, keepdim=True)
+    radii = torch.linspace(0.3, 1.7, 50, dtype=D)
+    sd = signed_distance(dirs * radii[:, None], v, f)
+    assert torch.allclose(sd, radii - 1.0, atol=5e-3)
+    assert ((sd < 0) == (radii < 1.0)).all()
+
+
+def test_render_callback_writes_periodic_images(tmp_path):
+    pytest.importorskip("pyrender")
+    from shellfit.fitting.trainer import RenderCallback
+    v, f = icosphere(1)
+
+    def mesh(trainer):
+        return (v.to(D) * (1.0 + float(trainer.params.a.detach()))).numpy(), f.numpy()
+
+    cb = RenderCallback(tmp_path / "renders", mesh, every=2, size=64)
+    stages = [Stage("lbfgs", 5, {"data": 1.0})]
+    _sequence(Trainer(_Line(), _line_terms(), stages, callbacks=[cb]), None)
+    names = sorted(p.name for p in (tmp_path / "renders").iterdir())
+    assert names == ["item_00000.png", "item_00002.png", "item_00004.png"]
+    import imageio.v2 as imageio
+    img = imageio.imread(tmp_path / "renders" / "item_00002.png")
+    assert img.shape[:2] == (64, 64) and img.std() > 1.0        # something was drawn

@@ -83,7 +83,10 @@ def test_gauss_newton_recovers_perturbed_poses(model, markers, truth):
 
 
 _FAST = dict(shape_frames=4, window=5, stage1_rounds=3, stage1_iters=30)
-_TIGHT = dict(_FAST, pose_prior=1e-6, smooth=1e-6, slide_std=0.0, offset_std=0.0, gn_iters=20)
+# nearly no priors: the exact-model regime; there the default 10 cm robust scale lets a swapped knee pair pull
+# a leg over, 5 cm does not (with the default priors, 10 cm is robust: the unknown-shape test)
+_TIGHT = dict(_FAST, pose_prior=1e-6, stage1_pose_prior=None, sigma=0.05, smooth=1e-6, slide_std=0.0,
+              offset_std=0.0, gn_iters=20)
 
 
 def test_known_shape_recovers_pose_submillimetre(model, markers, truth):
@@ -110,19 +113,79 @@ def test_missing_markers_do_not_crash_or_bias(model, markers, truth):
     assert np.nanmax(fit.residuals[good]) < 3e-3
 
 
-@pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="known limitation: stage I (joint shape + placement + poses) lands in a "
-                   "poor minimum on this fast synthetic motion (marker RMS ~29 mm); real 120 Hz data fit to 5-7 mm")
+def _rest_shape_error(model, fit, betas):
+    """Rest-pose vertex distances (m) after a rigid alignment: the shape error alone."""
+    from shellfit.mesh import procrustes
+    with torch.no_grad():
+        got, want = model(fit.betas).vertices[0], model(betas).vertices[0]
+    R, t, _ = procrustes(got, want)
+    return (got @ R.T + t - want).norm(dim=-1)
+
+
+_UNKNOWN = dict(shape_frames=4, window=5, pose_prior_start=(1000.0,))   # the strong-start restart only (time)
+
+
 def test_unknown_shape_fits_markers_and_label_swaps_are_robust(model, markers, truth):
+    """Shape, marker placement and poses from noise-free markers with a label swap (stage I anneals
+    the pose prior and the robust scale; without it the body came out 26 cm too tall with contorted
+    limbs at 1.4 mm marker RMS)."""
     obs = truth["obs"].copy()
     i, j = markers.index("LKNE"), markers.index("RKNE")
     obs[3:6, [i, j]] = obs[3:6, [j, i]]                           # label swap over 3 frames
-    fit = MocapFitter(model, markers, MocapConfig(shape_frames=4, window=5)).fit(obs, markers.names)
+    fit = MocapFitter(model, markers, MocapConfig(**_UNKNOWN)).fit(obs, markers.names)
     res = fit.residuals * 1000
     others = np.ones(res.shape, dtype=bool)
     others[3:6, [i, j]] = False
-    assert np.sqrt(np.nanmean(res[others] ** 2)) < 8.0 and float(np.nanmedian(res[others])) < 5.0           # mm, shape and pose estimated
+    assert np.sqrt(np.nanmean(res[others] ** 2)) < 1.5 and np.nanmax(res[others]) < 5.0   # mm
     assert np.nanmin(res[3:6, [i, j]]) > 50.0                    # the swapped labels are not followed
+    shape_err = _rest_shape_error(model, fit, truth["seq"].betas[:1])
+    assert float(shape_err.mean()) < 8e-3 and float(shape_err.max()) < 2.5e-2
+    err = _vertex_error(model, fit, truth["verts"])
+    assert float(err.median()) < 6e-3                            # posed body, hands and skull included in the tail
+    # the truth is a far better optimum than the mean body: the fitted height is the true one
+    with torch.no_grad():
+        h = lambda b: float(model(b).vertices[0, :, 2].max() - model(b).vertices[0, :, 2].min())
+    assert abs(h(fit.betas) - h(truth["seq"].betas[:1])) < 0.01
+
+
+@pytest.mark.slow
+def test_unknown_shape_is_not_biased_by_missing_markers(model, markers, truth):
+    obs = truth["obs"].copy()
+    rng = np.random.default_rng(1)
+    obs[rng.random(obs.shape[:2]) < 0.2] = np.nan                # 20 % random gaps
+    obs[:, markers.index("RKNE")] = np.nan                       # a marker never seen
+    fit = MocapFitter(model, markers, MocapConfig(**_UNKNOWN)).fit(obs, markers.names)
+    assert np.isnan(fit.residuals[:, markers.index("RKNE")]).all()
+    assert np.nanmax(fit.residuals) * 1000 < 5.0
+    shape_err = _rest_shape_error(model, fit, truth["seq"].betas[:1])
+    assert float(shape_err.mean()) < 1e-2
+
+
+@pytest.mark.slow
+def test_restarts_keep_the_lowest_objective_and_escape_the_contorted_minimum(model, markers, truth):
+    """A weak pose prior from the start (the former schedule) lands in the contorted minimum; with
+    both starts (in either order) the strong start's solution is kept."""
+    base = dict(shape_frames=4, window=5)
+    weak = MocapFitter(model, markers, MocapConfig(**base, pose_prior_start=(0.05,))).fit(truth["obs"], markers.names)
+    both = MocapFitter(model, markers, MocapConfig(**base, pose_prior_start=(0.05, 1000.0))).fit(truth["obs"],
+                                                                                                markers.names)
+    e_weak = float(_rest_shape_error(model, weak, truth["seq"].betas[:1]).mean())
+    e_both = float(_rest_shape_error(model, both, truth["seq"].betas[:1]).mean())
+    assert e_both < 8e-3 < 3 * 8e-3 < e_weak, (e_both, e_weak)
+
+
+def test_select_frames_prefers_complete_frames():
+    from shellfit.fitting.mocap import select_frames
+    obs = np.zeros((21, 10, 3))
+    obs[0, :3] = np.nan                                          # frame 0 misses 3 of 10 markers
+    obs[10, 0] = np.nan                                          # 9 of 10: still complete enough
+    assert select_frames(obs, 3).tolist() == [1, 10, 20]
+    assert select_frames(obs, 50).tolist() == list(range(1, 21))
+    assert select_frames(torch.as_tensor(obs), 1).tolist() == [1]
+    with pytest.raises(ValueError, match="count"):
+        select_frames(obs, 0)
+    with pytest.raises(ValueError, match="obs"):
+        select_frames(obs[0], 2)
 
 
 def test_label_swap_is_not_followed(model, markers, truth):
@@ -147,6 +210,12 @@ def test_validation(model, markers):
         f.fit(np.zeros((3, 4, 3)), ["a", "b", "c", "d"])
     with pytest.raises(ValueError, match="solver"):
         MocapFitter(model, markers, MocapConfig(solver="x"))
+    with pytest.raises(ValueError, match="sigma_start"):
+        MocapFitter(model, markers, MocapConfig(sigma_start=0.0))
+    with pytest.raises(ValueError, match="pose_prior_start"):
+        MocapFitter(model, markers, MocapConfig(pose_prior_start=(1.0, -1.0)))
+    with pytest.raises(ValueError, match="pose_prior"):
+        MocapFitter(model, markers, MocapConfig(pose_prior=-1.0))
 
 
 def test_cli_fit_mocap(tmp_path, model, markers, truth):
@@ -158,8 +227,13 @@ def test_cli_fit_mocap(tmp_path, model, markers, truth):
     path = write_c3d(tmp_path / "syn.c3d", obs, ["Subj:" + n for n in markers.names], rate=120.0)
     out = tmp_path / "out"
     rc = main(["fit-mocap", str(path), "--frames", "0:8:2", "--out", str(out), "--json", "--shape-frames", "2",
-               "--stage1-rounds", "1"])
+               "--stage1-rounds", "1", "--report"])
     assert rc == 0
+    html = (out / "report" / "report.html").read_text()
+    assert "frames.png" in html and "per-marker residuals" in html
+    import imageio.v2 as imageio
+    img = imageio.imread(out / "report" / "frames.png")
+    assert img.ndim == 3 and img.std() > 1.0                     # rendered, not blank
     summary = json.loads((out / "summary.json").read_text())
     assert summary["frames"] == 4 and summary["rms_mm"] < 30.0
     assert sorted(p.name for p in (out / "meshes").iterdir()) == [f"frame_{i:05d}.ply" for i in (0, 2, 4, 6)]

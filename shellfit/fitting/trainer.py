@@ -170,7 +170,7 @@ class RenderCallback(Callback):
 
             import viewer
         except ImportError as exc:  # pragma: no cover - optional
-            raise ImportError("periodic renders need the viewer extra: pip install 'shellfit[viewer]'") from exc
+            raise ImportError("periodic renders need the render extra: pip install 'shellfit[render]'") from exc
         from shellfit.mesh.io import atomic_path
         v, f = self.mesh_fn(trainer)
         img = viewer.render_mesh(v, f, **self.kw)

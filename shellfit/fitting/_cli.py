@@ -53,9 +53,10 @@ def register(sub) -> None:
     q.add_argument("scans", help="scan folder")
     q.add_argument("--model", default=None, help="body model .npz (default: the bundled low-res Anny body)")
     q.add_argument("--frames", default=None, metavar="a:b:step", help="frames to use")
-    q.add_argument("--points", type=int, default=None, help="scan points sampled per frame (default 1500)")
-    q.add_argument("--shape-frames", type=int, default=None, help="frames used for the shape (default 4)")
-    q.add_argument("--iterations", type=int, default=None, help="L-BFGS iterations per stage (default 40)")
+    q.add_argument("--points", type=int, default=None, help="scan points sampled per frame (default 2500)")
+    q.add_argument("--shape-frames", type=int, default=None, help="frames in the fusion scan (default 0: all)")
+    q.add_argument("--iterations", type=int, default=None,
+                   help="LM iterations per alignment level and per tracking pass (default 6 and 15)")
     q.add_argument("--out", required=True, help="output folder")
     q.add_argument("--json", action="store_true", help="print the summary as JSON")
     q.set_defaults(func=_estimate_shape)

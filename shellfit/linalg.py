@@ -67,6 +67,15 @@ def _resolve(backend: str) -> str:
     return backend
 
 
+def _ordering(n: int) -> str:
+    """CHOLMOD fill-reducing ordering: AMD for small systems, nested dissection (METIS) for large
+    ones, where it roughly halves the factor of multi-shape (path, spider) Hessians."""
+    return "amd" if n < _NESDIS_MIN else "nesdis"
+
+
+_NESDIS_MIN = 20000
+
+
 class SparseSPDSolver:
     """Factorise a sparse SPD matrix once and solve for many right-hand sides.
 
@@ -102,13 +111,13 @@ class SparseSPDSolver:
                     key = (A.shape[0], A.nnz, hash(A.indptr.tobytes()), hash(A.indices.tobytes()))
                     sym = symbolic_cache.pop(key, None)
                     if sym is None:
-                        sym = analyze(A, mode="supernodal", ordering_method="amd")
+                        sym = analyze(A, mode="supernodal", ordering_method=_ordering(A.shape[0]))
                         while len(symbolic_cache) >= _SYMBOLIC_CACHE_SIZE:  # least recently used out
                             symbolic_cache.pop(next(iter(symbolic_cache)))
                     symbolic_cache[key] = sym  # (re)inserted last: most recently used
                     self._f = sym.cholesky(A)
                 else:
-                    self._f = cholesky(A, mode="supernodal", ordering_method="amd")
+                    self._f = cholesky(A, mode="supernodal", ordering_method=_ordering(A.shape[0]))
             except CholmodNotPositiveDefiniteError as exc:
                 raise NotPositiveDefiniteError(str(exc)) from exc
         elif self.backend == "cholespy":

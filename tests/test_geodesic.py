@@ -196,3 +196,98 @@ def test_implicit_gradients_of_geodesic(tube):
             lp = loss(geodesic(sh, v, b + h * d, 3, init=p0, settings=tight).path)
             lm = loss(geodesic(sh, v, b - h * d, 3, init=p0, settings=tight).path)
         assert float((grad * d).sum()) == pytest.approx(float(lp - lm) / (2 * h), rel=1e-5, abs=1e-9)
+
+
+def _old_network_hessian(net, x):
+    """Reference assembly: one element-Hessian call and one scipy block per edge and block type."""
+    import scipy.sparse as sp
+
+    y = net.shapes(x)
+    nf, n = net.num_free, 3 * net.nv
+    blocks = [[None] * nf for _ in range(nf)]
+
+    def add(i, j, m):
+        blocks[i][j] = m if blocks[i][j] is None else blocks[i][j] + m
+
+    for e in net.edges:
+        a, b, w = e.ref, e.deformed, e.weight
+        if a < nf:
+            add(a, a, w * net.shell.hessian(y[a], y[b], "rr"))
+        if b < nf:
+            add(b, b, w * net.shell.hessian(y[a], y[b], "dd"))
+        if a < nf and b < nf:
+            hm = w * net.shell.hessian(y[a], y[b], "rd")
+            add(a, b, hm)
+            add(b, a, hm.T.tocsr())
+    for i in range(nf):
+        if blocks[i][i] is None:
+            blocks[i][i] = sp.csr_matrix((n, n))
+    return sp.bmat(blocks, format="csr")
+
+
+def test_batched_network_hessian_matches_per_edge_assembly(tube):
+    from shellfit.geodesic import ShellNetwork, spider_network
+
+    v, f, sh = tube
+    g = torch.Generator().manual_seed(3)
+    shapes = torch.stack([v, bend_cylinder(v, 0.8), bend_cylinder(v, -0.5)])
+    nets = [path_network(sh, shapes[0], shapes[1], 4), spider_network(sh, shapes, 3, [1.0, 0.5, 2.0]),
+            ShellNetwork(sh, shapes, 1, [(1, 0, 0.3), (2, 0, 0.7), (0, 3, 1.1)]),
+            # both orders of a free pair and a repeated edge
+            ShellNetwork(sh, shapes[:1], 3, [(0, 1, 1.0), (1, 0, 2.0), (1, 2, 0.5), (1, 2, 0.25), (3, 2, 1.5)])]
+    for net in nets:
+        x = shapes[torch.arange(net.num_free) % 3] + 0.01 * torch.randn(net.num_free, *v.shape, generator=g,
+                                                                        dtype=torch.float64)
+        A, B = net.hessian(x), _old_network_hessian(net, x)
+        assert A.shape == B.shape
+        assert abs(A - B).max() <= 1e-12 * abs(B).max()
+        assert abs(A - A.T).max() <= 1e-12 * abs(A).max()
+
+
+def test_newton_spider_matches_alternating_sweeps(tube):
+    v, f, sh = tube
+    shapes = torch.stack([v, bend_cylinder(v, 0.8), bend_cylinder(v, -0.5), bend_cylinder(v, 0.3)])
+    st = NewtonSettings(tol=1e-9)
+    a = geodesic_mean(sh, shapes, 4, settings=st, method="newton")
+    b = geodesic_mean(sh, shapes, 4, settings=st, method="alternating")
+    assert a.converged and b.converged and a.grad_norm <= 1e-9
+    assert a.energy == pytest.approx(b.energy, rel=1e-10)
+    assert rigid_dist(a.mean, b.mean) < 1e-7
+    # every path of the spider is itself a converged geodesic from the mean
+    for i in range(shapes.shape[0]):
+        _, grad = path_network(sh, a.mean, shapes[i], 4).energy_grad(a.paths[i, 1:-1])
+        assert float(grad.norm()) < 1e-8
+    with pytest.raises(ValueError, match="method"):
+        geodesic_mean(sh, shapes, 2, method="sweeps")
+
+
+def test_spider_zero_weight_path_is_a_geodesic_from_the_mean(tube):
+    v, f, sh = tube
+    shapes = torch.stack([v, bend_cylinder(v, 0.8), bend_cylinder(v, -0.5)])
+    m = geodesic_mean(sh, shapes, 2, weights=[1.0, 1.0, 0.0], settings=NewtonSettings(tol=1e-9))
+    m2 = geodesic_mean(sh, shapes[:2], 2, settings=NewtonSettings(tol=1e-9))
+    assert m.energy == pytest.approx(m2.energy, rel=1e-9)
+    _, grad = path_network(sh, m.mean, shapes[2], 2).energy_grad(m.paths[2, 1:-1])
+    assert float(grad.norm()) < 1e-8
+
+
+def test_refine_path_inserts_geodesic_midpoints(tube):
+    from shellfit.geodesic import refine_path
+
+    v, f, sh = tube
+    b = bend_cylinder(v, 1.0)
+    coarse = geodesic(sh, v, b, 2, settings=NewtonSettings(tol=1e-10))
+    fine = refine_path(sh, coarse.path, NewtonSettings(tol=1e-10))
+    assert fine.shape == (5, *v.shape)
+    assert torch.equal(fine[::2], coarse.path)
+    for k in range(2):  # each inserted shape is the 2-step geodesic midpoint of its neighbours
+        _, grad = path_network(sh, fine[2 * k], fine[2 * k + 2], 2).energy_grad(fine[2 * k + 1][None])
+        assert float(grad.norm()) < 1e-9
+    from shellfit.geodesic import resample_path
+
+    st = NewtonSettings(tol=1e-10)
+    g4 = geodesic(sh, v, b, 4, init=fine, settings=st)
+    g4r = geodesic(sh, v, b, 4, init=resample_path(coarse.path, 4), settings=st)
+    assert g4.converged and g4.energy == pytest.approx(g4r.energy, rel=1e-10)
+    # a much closer initial guess than linear resampling (initial energy gap)
+    assert g4.history[0][0] - g4.energy < 1e-3 * (g4r.history[0][0] - g4.energy)

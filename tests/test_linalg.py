@@ -69,3 +69,24 @@ def test_kkt_bad_pivots():
         KKTSolver(A, C, [1])
     with pytest.raises(ValueError, match="pivots"):
         KKTSolver(A, C, [0, 1])
+
+
+def test_symbolic_cache_reuses_analysis_and_keys_on_the_exact_pattern():
+    pytest.importorskip("sksparse.cholmod")
+    rng = np.random.default_rng(5)
+    n = 60
+    B = sp.random(n, n, density=0.08, random_state=7)
+    A1 = (B @ B.T + 5 * sp.eye(n)).tocsc()
+    D = sp.diags(1.0 + rng.random(n))
+    A2 = (D @ A1 @ D).tocsc()  # same pattern, other values
+    A3 = (A1 + 0.01 * sp.csc_matrix(np.ones((n, n)))).tocsc()  # dense: another pattern
+    assert A3.nnz > A1.nnz
+    cache: dict = {}
+    b = rng.standard_normal(n)
+    for k, A in enumerate((A1, A2, A3)):
+        x = SparseSPDSolver(A, "cholmod", symbolic_cache=cache).solve(b)
+        np.testing.assert_allclose(A @ x, b, atol=1e-10)
+        assert len(cache) == (1 if k < 2 else 2)
+    x = SparseSPDSolver(A2, "cholmod", symbolic_cache=cache).solve(b)  # reused from the cache
+    np.testing.assert_allclose(A2 @ x, b, atol=1e-10)
+    assert len(cache) == 2

@@ -3,14 +3,19 @@
 Reference (GOAST, single thread, Newton with Lagrange constraints), eta = 1e-3, 5261 vertices:
 geodesic cactus0 -> cactus1 with K = 4: 5 Newton steps, 61 s; one exponential step 3.3 s;
 elastic average of cactus0, 3, 6, 9: 12 Newton steps, 21 s. Targets: <= 10 s, <= 1 s, <= 5 s,
-each converged to gradient norm 1e-8. Also times the geodesic mean of cactus0..9 with K = 4.
+each converged to gradient norm 1e-8. Also times the geodesic (spider) mean of cactus0..9 with
+K = 4 (joint Newton, gradient norm 1e-8; no GOAST figure). Every row gives the wall time and the
+process CPU time (``time.process_time``; one torch/BLAS thread) and the 1-minute load average of
+the shared machine when it finished.
 
-    python experiments/benchmarks/bench_geodesic.py [--data ../shared/data] [--threads 1] [--skip-mean] [--json out.json]
+    OPENBLAS_NUM_THREADS=1 python experiments/benchmarks/bench_geodesic.py [--data ../shared/data] \
+        [--threads 1] [--skip-mean] [--json experiments/results/bench_geodesic.json]
 """
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 from pathlib import Path
 
@@ -28,7 +33,7 @@ def main(argv=None):
     root = Path(__file__).resolve().parents[2]
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", default=str(root.parent / "shared" / "data"))
-    ap.add_argument("--threads", type=int, default=0)
+    ap.add_argument("--threads", type=int, default=1, help="torch threads (default 1; 0: torch's default)")
     ap.add_argument("--compile", action="store_true")
     ap.add_argument("--skip-mean", action="store_true")
     ap.add_argument("--json", default=None)
@@ -49,35 +54,40 @@ def main(argv=None):
             shell.energy_and_grad(a, b, wrt)
     rows = []
 
-    t0 = time.perf_counter()
-    g = geodesic(shell, verts[0], verts[1], 4, settings=st)
-    rows.append(("geodesic K=4", time.perf_counter() - t0, g.iterations, g.energy, g.grad_norm, g.converged))
-    t0 = time.perf_counter()
-    e = exp_step(shell, g.path[0], g.path[1], settings=st)
-    rows.append(("exp step", time.perf_counter() - t0, e.iterations, None, e.grad_norm, e.converged))
-    t0 = time.perf_counter()
-    a = elastic_average(shell, verts[[0, 3, 6, 9]], settings=st)
-    rows.append(("elastic average", time.perf_counter() - t0, a.iterations, a.energy, a.grad_norm, a.converged))
+    def timed(name, fn, energy=True):
+        c0, t0 = time.process_time(), time.perf_counter()
+        r = fn()
+        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+        rows.append((name, wall, cpu, r.iterations, r.energy if energy else None, r.grad_norm, r.converged,
+                     os.getloadavg()[0]))
+        return r
+
+    g = timed("geodesic K=4", lambda: geodesic(shell, verts[0], verts[1], 4, settings=st))
+    timed("exp step", lambda: exp_step(shell, g.path[0], g.path[1], settings=st), energy=False)
+    timed("elastic average", lambda: elastic_average(shell, verts[[0, 3, 6, 9]], settings=st))
     if not args.skip_mean:
-        t0 = time.perf_counter()
-        m = geodesic_mean(shell, verts, 4, settings=st)
-        rows.append(("geodesic mean K=4 (10)", time.perf_counter() - t0, m.iterations, m.energy, m.grad_norm,
-                     m.converged))
+        timed("geodesic mean K=4 (10)", lambda: geodesic_mean(shell, verts, 4, settings=st))
     print(f"threads={torch.get_num_threads()} compile={args.compile} vertices={verts.shape[1]}")
-    hdr = f"{'problem':<24} {'ours s':>8} {'iters':>6} {'GOAST s':>8} {'ratio':>6} {'target':>7} {'energy':>14} {'|grad|':>9} conv"
+    hdr = (f"{'problem':<24} {'wall s':>8} {'cpu s':>8} {'load':>5} {'iters':>6} {'GOAST s':>8} {'ratio':>6} "
+           f"{'target':>7} {'energy':>14} {'|grad|':>9} conv")
     print(hdr)
     print("-" * len(hdr))
     out = []
-    for name, sec, it, en, gn, conv in rows:
+    for name, sec, cpu, it, en, gn, conv, load in rows:
         ref = GOAST.get(name, (None, None))[0]
         ratio = sec / ref if ref else None
         tgt = TARGET.get(name)
-        print(f"{name:<24} {sec:8.2f} {it:6d} {ref if ref else '-':>8} {ratio if ratio else float('nan'):6.3f} "
-              f"{tgt if tgt else '-':>7} {en if en is not None else float('nan'):14.10g} {gn:9.2e} {conv}")
-        out.append({"problem": name, "seconds": sec, "iterations": it, "energy": en, "grad_norm": gn,
-                    "converged": conv, "goast_seconds": ref, "ratio": ratio, "target_seconds": tgt})
+        print(f"{name:<24} {sec:8.2f} {cpu:8.2f} {load:5.1f} {it:6d} {ref if ref else '-':>8} "
+              f"{ratio if ratio else float('nan'):6.3f} {tgt if tgt else '-':>7} "
+              f"{en if en is not None else float('nan'):14.10g} {gn:9.2e} {conv}")
+        out.append({"problem": name, "seconds": sec, "cpu_seconds": cpu, "load_avg_1min": load, "iterations": it,
+                    "energy": en, "grad_norm": gn, "converged": conv, "goast_seconds": ref, "ratio": ratio,
+                    "target_seconds": tgt})
     if args.json:
-        Path(args.json).write_text(json.dumps({"threads": torch.get_num_threads(), "rows": out}, indent=2))
+        meta = {"threads": torch.get_num_threads(), "compile": args.compile, "load_average_at_end": os.getloadavg(),
+                "note": "shared 2-core machine, other jobs running: wall includes waiting for the CPU"}
+        Path(args.json).write_text(json.dumps({"threads": torch.get_num_threads(), "meta": meta, "rows": out},
+                                              indent=2))
 
 
 if __name__ == "__main__":

@@ -2,15 +2,21 @@
 
 Targets from the issue (2 cores): FAUST model (9 shapes, 502 vertices, K = 4, eta = 1e-4) under
 30 s, cactus model (10 shapes, 5261 vertices, K = 4, eta = 1e-3) under 5 minutes. The table gives
-our median time over ``--repeats`` runs, the target (the anchor figure), and their ratio
-(< 1 meets the target). The machine is shared with other jobs: timings are noisy medians.
+our median wall time over ``--repeats`` runs and the process CPU time (``time.process_time`` plus
+the CPU of finished worker processes, one torch/BLAS thread each), the target (the anchor figure)
+and the ratio wall / target (< 1 meets the target). Projection: FAUST ``low_reg_009`` onto the
+9-shape model; cactus leave-one-out (model of cactus0..8, projection of cactus9). The machine is
+shared with other jobs: the load average is recorded with every row.
 
-    python experiments/benchmarks/bench_stats.py [--datasets faust cactus] [--repeats 3] [--json]
+    OPENBLAS_NUM_THREADS=1 python experiments/benchmarks/bench_stats.py [--datasets faust cactus] \
+        [--repeats 3] [--executor process --workers 2] [--json experiments/results/bench_stats.json]
 """
 from __future__ import annotations
 
 import argparse
 import json
+import os
+import resource
 import statistics
 import sys
 import time
@@ -22,37 +28,57 @@ sys.path.insert(0, str(REPO / "experiments"))
 TARGETS = {"faust": 30.0, "cactus": 300.0}  # seconds, Shell PGA model building
 
 
+def _cpu() -> float:
+    ch = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return time.process_time() + ch.ru_utime + ch.ru_stime
+
+
 def _time(fn, repeats: int):
-    ts, out = [], None
+    walls, cpus, loads, out = [], [], [], None
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        c0, t0 = _cpu(), time.perf_counter()
         out = fn()
-        ts.append(time.perf_counter() - t0)
-    return statistics.median(ts), ts, out
+        walls.append(time.perf_counter() - t0)
+        cpus.append(_cpu() - c0)
+        loads.append(os.getloadavg()[0])
+    return {"median_s": statistics.median(walls), "runs_s": walls, "cpu_s": statistics.median(cpus),
+            "cpu_runs_s": cpus, "load_avg_1min": loads}, out
 
 
-def bench(name: str, data: str, repeats: int, steps: int, executor: str, workers):
+def _row(name, task, shapes, verts, t, target=None):
+    return {"dataset": name, "task": task, "shapes": shapes, "vertices": verts, **t, "target_s": target,
+            "ratio": t["median_s"] / target if target else None}
+
+
+def bench(name: str, data: str, repeats: int, steps: int, executor: str, workers, pcas: bool):
     from stats_common import load_dataset
 
     from shellfit.stats import EuclideanPCA, ShellPCA, ShellPGA
 
     verts, faces, test, eta, _ = load_dataset(data, name)
+    V, N = int(verts.shape[1]), int(verts.shape[0])
     rows = []
-    med, ts, pga = _time(lambda: ShellPGA(eta=eta, steps=steps, variance=0.99, executor=executor,
-                                          max_workers=workers).fit(verts, faces), repeats)
-    rows.append({"dataset": name, "task": f"Shell PGA model (K={steps}, {pga.n_modes} modes)",
-                 "shapes": int(verts.shape[0]), "vertices": int(verts.shape[1]),
-                 "median_s": med, "runs_s": ts, "target_s": TARGETS[name], "ratio": med / TARGETS[name]})
-    probe = test if test is not None else verts[-1]
-    med, ts, _ = _time(lambda: pga.project(probe), max(1, repeats - 1))
-    rows.append({"dataset": name, "task": "Shell PGA projection of one shape", "shapes": 1,
-                 "vertices": int(verts.shape[1]), "median_s": med, "runs_s": ts, "target_s": None, "ratio": None})
-    med, ts, _ = _time(lambda: ShellPCA(eta=eta).fit(verts, faces), repeats)
-    rows.append({"dataset": name, "task": "Shell PCA model", "shapes": int(verts.shape[0]),
-                 "vertices": int(verts.shape[1]), "median_s": med, "runs_s": ts, "target_s": None, "ratio": None})
-    med, ts, _ = _time(lambda: EuclideanPCA().fit(verts, faces), repeats)
-    rows.append({"dataset": name, "task": "Euclidean PCA model", "shapes": int(verts.shape[0]),
-                 "vertices": int(verts.shape[1]), "median_s": med, "runs_s": ts, "target_s": None, "ratio": None})
+    t, pga = _time(lambda: ShellPGA(eta=eta, steps=steps, variance=0.99, executor=executor,
+                                    max_workers=workers).fit(verts, faces), repeats)
+    rows.append(_row(name, f"Shell PGA model (K={steps}, {pga.n_modes} modes)", N, V, t, TARGETS[name]))
+    rows[-1].update({"eigenvalues": [float(x) for x in pga.eigenvalues], "timings": pga.timings,
+                     "mean_energy": pga.mean_energy})
+    if test is not None:
+        probe, model, what = test, pga, "projection of the test shape"
+    else:  # leave one out: model of the first N - 1 shapes, projection of the last
+        model = ShellPGA(eta=eta, steps=steps, variance=0.99, executor=executor, max_workers=workers)
+        model.fit(verts[:-1], faces)
+        probe, what = verts[-1], f"projection, leave-one-out ({N - 1}-shape model)"
+    for method in ("submanifold", "tangent"):
+        t, res = _time(lambda: model.project(probe, method=method), max(1, repeats - 1))
+        rows.append(_row(name, f"Shell PGA {what}, {method}", 1, V, t))
+        rows[-1]["energy"] = float(res["energy"])
+        rows[-1]["scale"] = int(res["scale"])
+    if pcas:
+        t, _ = _time(lambda: ShellPCA(eta=eta).fit(verts, faces), repeats)
+        rows.append(_row(name, "Shell PCA model", N, V, t))
+        t, _ = _time(lambda: EuclideanPCA().fit(verts, faces), repeats)
+        rows.append(_row(name, "Euclidean PCA model", N, V, t))
     return rows
 
 
@@ -60,11 +86,12 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--data", default=str(REPO.parent / "shared" / "data"))
     p.add_argument("--datasets", nargs="+", default=["faust"], choices=sorted(TARGETS))
-    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--repeats", type=int, default=3, help="repeats for FAUST (cactus: 1)")
     p.add_argument("--steps", type=int, default=4)
     p.add_argument("--executor", choices=["serial", "process", "ray"], default="serial")
     p.add_argument("--workers", type=int, default=None)
     p.add_argument("--threads", type=int, default=1, help="torch threads (default 1, see stats_common)")
+    p.add_argument("--no-pca", action="store_true", help="skip the Shell PCA / Euclidean PCA rows")
     p.add_argument("--json", default=None, help="also write the rows to this JSON file")
     args = p.parse_args(argv)
     import logging
@@ -76,20 +103,24 @@ def main(argv=None):
     logging.getLogger("shellfit.geodesic.newton").setLevel(logging.ERROR)
     rows = []
     for name in args.datasets:
-        rows += bench(name, args.data, args.repeats if name == "faust" else 1, args.steps, args.executor, args.workers)
-    print(f"{'dataset':8s} {'task':42s} {'V':>6s} {'median s':>9s} {'target s':>9s} {'ratio':>6s}")
+        rows += bench(name, args.data, args.repeats if name == "faust" else 1, args.steps, args.executor,
+                      args.workers, not args.no_pca)
+    print(f"{'dataset':8s} {'task':62s} {'V':>6s} {'wall s':>8s} {'cpu s':>8s} {'load':>5s} {'target':>7s} {'ratio':>6s}")
     for r in rows:
         tgt = f"{r['target_s']:.0f}" if r["target_s"] else "-"
         ratio = f"{r['ratio']:.2f}" if r["ratio"] is not None else "-"
-        print(f"{r['dataset']:8s} {r['task']:42s} {r['vertices']:6d} {r['median_s']:9.2f} {tgt:>9s} {ratio:>6s}")
-    print(f"(executor={args.executor}; medians of noisy runs on a shared 2-core machine)")
+        print(f"{r['dataset']:8s} {r['task']:62s} {r['vertices']:6d} {r['median_s']:8.2f} {r['cpu_s']:8.2f} "
+              f"{statistics.median(r['load_avg_1min']):5.1f} {tgt:>7s} {ratio:>6s}")
+    print(f"(executor={args.executor}, workers={args.workers}, threads={args.threads}; medians of noisy runs on a "
+          f"shared 2-core machine, load average {os.getloadavg()[0]:.1f})")
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        import os
-
         meta = {"executor": args.executor, "workers": args.workers, "threads": args.threads,
-                "load_average_at_end": os.getloadavg(), "note": "shared 2-core machine, other jobs running"}
-        Path(args.json).write_text(json.dumps({"rows": rows, "meta": meta}, indent=2))
+                "load_average_at_end": os.getloadavg(), "cpu_count": os.cpu_count(),
+                "env": {k: os.environ.get(k) for k in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")},
+                "note": "shared 2-core machine, other jobs running: wall times include waiting for the CPU; "
+                        "cpu_s is this process plus finished worker processes"}
+        Path(args.json).write_text(json.dumps({"rows": rows, "meta": meta}, indent=2, default=str))
 
 
 if __name__ == "__main__":

@@ -191,7 +191,11 @@ def geodesic_mean(shell: DiscreteShell, shapes: torch.Tensor, steps: int, weight
     w = validate_weights(weights, N)
     if K < 1:
         raise ValueError(f"steps: expected K >= 1, got {K}")
-    mean = elastic_average(shell, shapes, w, settings=s).x if init is None else init.to(torch.float64)
+    if init is None:  # a starting point only: the Newton spider needs no tight elastic average
+        st0 = replace(s, tol=max(s.tol, 1e-4)) if method == "newton" and K > 1 else s
+        mean = elastic_average(shell, shapes, w, settings=st0).x
+    else:
+        mean = init.to(torch.float64)
     if K == 1:
         r = _reverse_average(shell, shapes, w, mean, s)
         paths = torch.stack([torch.stack([r.x, shapes[i]]) for i in range(N)])

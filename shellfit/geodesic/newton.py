@@ -37,6 +37,7 @@ log = logging.getLogger(__name__)
 
 
 _SYMBOLIC: dict = {}
+_REG_DECREASE = 10.0  # tau /= this after a full step (fewer failed factorisations than /100)
 
 
 class ConvergenceError(RuntimeError):
@@ -252,7 +253,7 @@ def newton(net: ShellNetwork, x0: torch.Tensor, settings: NewtonSettings | None 
         gn = gnorm(gflat)
         history.append((energy, gn))
         if step == 1.0 and tau > 0:
-            tau = 0.0 if tau <= s.reg_init else tau / 100
+            tau = 0.0 if tau <= s.reg_init else tau / _REG_DECREASE
         log.debug("newton it %d: E=%.12g |g|=%.3e step=%.3g tau=%.1e", it, energy, gn, step, tau)
         if bar is not None:
             bar.update(1)

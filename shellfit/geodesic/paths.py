@@ -10,7 +10,7 @@ over the ``K - 1`` inner shapes; its Hessian is block tridiagonal. The discrete 
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import torch
 
@@ -108,7 +108,8 @@ def geodesic(shell: DiscreteShell, start: torch.Tensor, end: torch.Tensor, steps
         ``K >= 1``; ``K - 1`` inner shapes are optimised.
     init : {"linear", "hierarchical"} or (K + 1, V, 3) tensor
         Linear interpolation of the end points; "hierarchical" solves the ``K // 2`` geodesic
-        first (recursively) and resamples it; or a given initial path.
+        first (recursively) and refines it by geodesic midpoints (:func:`refine_path`; linear
+        resampling for odd ``K``); or a given initial path.
     settings : NewtonSettings
 
     Returns
@@ -132,7 +133,11 @@ def geodesic(shell: DiscreteShell, start: torch.Tensor, end: torch.Tensor, steps
         p0 = (1 - t) * start + t * end
     elif init == "hierarchical":
         coarse = geodesic(shell, start, end, max(K // 2, 1), init="hierarchical", settings=settings)
-        p0 = resample_path(coarse.path, K)
+        if K == 2 * coarse.steps:  # insert 2-step geodesic midpoints (small independent solves)
+            st = settings or NewtonSettings()
+            p0 = refine_path(shell, coarse.path, replace(st, tol=max(st.tol, 1e-4), raise_on_failure=False))
+        else:
+            p0 = resample_path(coarse.path, K)
     else:
         raise ValueError(f"init: expected 'linear', 'hierarchical' or a tensor, got {init!r}")
     net = path_network(shell, start, end, K)

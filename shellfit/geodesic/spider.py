@@ -16,8 +16,10 @@ with one sparse (rigid-KKT) Cholesky factorisation per path and the reduced syst
 solved by projected preconditioned conjugate gradients (each iteration one solve per path). The
 preconditioner is ``H_mm / K``, the exact reduced Hessian in a flat space (where
 ``E = sum_i a_i |s_i - m|^2``). Indefinite path blocks are regularised (``+ tau M``) as in
-:func:`~shellfit.geodesic.newton.newton`; negative curvature of ``S`` stops CG and falls back to
-the block-diagonal (always descending) direction. Armijo backtracking on the spider energy.
+:func:`~shellfit.geodesic.newton.newton`; negative curvature of ``S`` stops CG at the last iterate
+(the preconditioned reduced gradient at the first). Every CG iterate ``dm`` has ``b . dm > 0``, so
+``(dm, dP(dm))`` descends: ``g . d = -b . dm - sum_i g_i A_i^+ g_i``. Armijo backtracking on the
+spider energy.
 
 Every Newton iteration thus costs about one Newton iteration of each path, instead of a full
 re-solve of all paths after every move of the mean (the alternating "sweeps").
@@ -150,7 +152,7 @@ def spider_newton(shell, shapes: torch.Tensor, weights: torch.Tensor, steps: int
         mass_m = _mass(mnet, mean[None])
         Cm, pivm = _constraints(mean[None], mass_m)
         Bt = {i: shell.hessian(mean, firsts[i], "rd") * (w[i] * K) for i in act}  # (n, n): rows m, cols p_i1
-        msolv, dprec, tau_m = regularised_solver(Hmm / K, gm, mass_m, tau_m, settings, C=Cm, pivots=pivm,
+        msolv, _, tau_m = regularised_solver(Hmm / K, gm, mass_m, tau_m, settings, C=Cm, pivots=pivm,
                                                  symbolic_cache=sym_m)
         if msolv is None:
             raise RuntimeError("spider: mean block not positive definite on any regularisation")
@@ -176,14 +178,13 @@ def spider_newton(shell, shapes: torch.Tensor, weights: torch.Tensor, steps: int
         for i in act:
             dP[i] = -u[i] - solvers[i].solve(embed(Bt[i].T @ dm))[0]
         slope = float(gm @ dm + (gp.reshape(N, -1) * dP).sum())
-        if negc or not slope < 0:
-            # block-diagonal direction: always a descent direction
-            dm = dprec
+        if not slope < 0:  # only by round-off: b . dm > 0 for every CG iterate, which makes d descend
+            dm = prec(b)
             dP = np.zeros((N, (K - 1) * n))
             for i in act:
-                dP[i] = -u[i]
+                dP[i] = -u[i] - solvers[i].solve(embed(Bt[i].T @ dm))[0]
             slope = float(gm @ dm + (gp.reshape(N, -1) * dP).sum())
-            log.debug("spider it %d: negative curvature / no descent, block-diagonal step", it)
+            log.debug("spider it %d: no descent, preconditioned reduced gradient step", it)
         dmt = torch.as_tensor(dm.reshape(nv, 3), dtype=mean.dtype)
         dPt = torch.as_tensor(dP.reshape(N, K - 1, nv, 3), dtype=mean.dtype)
         step, accepted = 1.0, False

@@ -352,7 +352,8 @@ class ShellPGA(ShapeModel):
             R, t, _ = procrustes(verts, self.mean)
             verts = apply_rigid(verts, R, t)
         j = validate_n_modes(n_modes if n_modes is not None else self.n_modes, self.num_modes_available)
-        path = geodesic(self.shell, self.mean, verts, steps=self.steps, settings=self.newton_settings)
+        path = geodesic(self.shell, self.mean, verts, steps=self.steps, init="hierarchical",
+                        settings=self.newton_settings)
         s1 = torch.as_tensor(path.path)[1].detach()
         x = self.tangent_coordinates(s1, j) if j else np.zeros(0)
         sd = np.sqrt(self.eigenvalues[:j])

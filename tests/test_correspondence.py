@@ -20,6 +20,10 @@ from shellfit.correspondence import (
     make_test_collection,
     match_shapes,
     minimize_stiefel,
+    multiplication_operator,
+    nearest_neighbors,
+    nearest_neighbors_both,
+    orientation_operator,
     p2p_cycle_residual,
     polar,
     project_functions,
@@ -31,6 +35,8 @@ from shellfit.correspondence import (
     transfer_colors,
     wave_kernel_signature,
 )
+from shellfit.correspondence.groupwise import GroupwiseConfig, _stack_ops, groupwise_energy, groupwise_energy_grad
+from shellfit.correspondence.laplacian import _available_backend
 from shellfit.correspondence.pipeline import collection_descriptors
 from shellfit.mesh import grid, icosphere
 
@@ -84,6 +90,22 @@ def test_basis_mass_orthonormal_and_cached():
     assert abs(b.area - 1.0) < 1e-10  # area-normalised
 
 
+@pytest.mark.parametrize("backend", ["splu", "cholespy", "cholmod"])
+def test_basis_backends_agree(backend):
+    pytest.importorskip({"splu": "scipy", "cholespy": "cholespy", "cholmod": "sksparse.cholmod"}[backend])
+    v, f = bumpy_sphere(2)
+    ref = laplace_beltrami_basis(v, f, k=12, backend="splu", cache=False)
+    b = laplace_beltrami_basis(v, f, k=12, backend=backend, cache=False)
+    np.testing.assert_allclose(b.evals, ref.evals, rtol=1e-8, atol=1e-10)
+    # eigenvectors agree up to sign (fixed deterministically) where eigenvalues are simple
+    gap = np.diff(ref.evals)
+    simple = np.flatnonzero((np.r_[np.inf, gap] > 1e-3 * ref.evals[-1]) & (np.r_[gap, np.inf] > 1e-3 * ref.evals[-1]))
+    np.testing.assert_allclose(b.evecs[:, simple], ref.evecs[:, simple], atol=1e-6)
+    with pytest.raises(ValueError, match="backend"):
+        laplace_beltrami_basis(v, f, k=5, backend="bogus", cache=False)
+    assert _available_backend() in ("cholmod", "cholespy", "splu")
+
+
 def test_basis_validation():
     v, f = icosphere(1)
     with pytest.raises(ValueError, match="k"):
@@ -126,6 +148,37 @@ def test_hks_closed_form_on_sphere():
     hks = heat_kernel_signature(b, t, scaled=False)[:, 0]
     exact = sum((2 * l + 1) / (4 * math.pi) * math.exp(-l * (l + 1) * 0.3) for l in (1, 2))
     np.testing.assert_allclose(hks, exact, rtol=0.05)
+
+
+def test_spectral_operators_match_naive_loops():
+    v, f = bumpy_sphere(1)
+    b = laplace_beltrami_basis(v, f, k=8)
+    rng = np.random.default_rng(0)
+    fn = rng.standard_normal((b.num_verts, 3))
+    D = multiplication_operator(b, fn, 6)
+    phi, m = b.evecs[:, :6], b.mass.diagonal()
+    for q in range(3):  # Phi^T M diag(f_q) Phi
+        np.testing.assert_allclose(D[q], phi.T @ (m[:, None] * fn[:, q:q + 1] * phi), atol=1e-12)
+    O = orientation_operator(b, fn, 6)
+    # naive loop over faces: area * mean_face(phi_k) * <n x grad f_q / rms_q, grad phi_l>
+    import igl
+
+    G = igl.grad(b.verts, b.faces).toarray()
+    F = len(b.faces)
+    tri = b.verts[b.faces]
+    nrm = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    areas = 0.5 * np.linalg.norm(nrm, axis=1)
+    grads_f = np.stack([G[[t, F + t, 2 * F + t]] @ fn for t in range(F)])  # (F, 3, q)
+    rms = np.sqrt((areas[:, None] * (grads_f**2).sum(1)).sum(0) / areas.sum())  # (q,)
+    naive = np.zeros((3, 6, 6))
+    for t in range(F):
+        gphi = G[[t, F + t, 2 * F + t]] @ phi  # (3, k)
+        n_t = nrm[t] / np.linalg.norm(nrm[t])
+        for q in range(3):
+            s_l = np.cross(n_t, grads_f[t, :, q] / rms[q]) @ gphi  # (k,)
+            naive[q] += areas[t] * np.outer(phi[b.faces[t]].mean(0), s_l)
+    np.testing.assert_allclose(O, naive, atol=1e-10)
+    np.testing.assert_allclose(orientation_operator(b, fn, 6, reversing=True), -O, atol=1e-14)
 
 
 def test_segment_indicators_and_projection():
@@ -175,6 +228,38 @@ def test_stiefel_optimiser_closed_form():
     assert (X.transpose(1, 2) @ X - eye).abs().max() < 1e-12
     with pytest.raises(ValueError, match="x0"):
         minimize_stiefel(lambda X: X.sum(), torch.zeros(2, 3, 5))
+
+
+def test_groupwise_closed_form_gradient_matches_autograd():
+    torch.manual_seed(0)
+    N, k, p, q = 4, 6, 5, 3
+    data = (torch.randn(N, k, p, dtype=torch.float64), torch.randn(N, 2, k, k, dtype=torch.float64),
+            torch.randn(N, q, k, k, dtype=torch.float64), torch.randn(N, q, k, k, dtype=torch.float64))
+    cfg = GroupwiseConfig(w_descr=0.7, w_lap=0.3, w_dcomm=0.2, w_orient=0.1)
+    Y = torch.linalg.qr(torch.randn(N, k, k, dtype=torch.float64))[0].requires_grad_(True)
+    e = groupwise_energy(Y, data, cfg)
+    (g,) = torch.autograd.grad(e, Y)
+    e2, g2 = groupwise_energy_grad(Y.detach(), _stack_ops(data, cfg))
+    assert abs(float(e.detach()) - float(e2)) < 1e-10 * float(e.detach())
+    assert (g - g2).abs().max() < 1e-10 * g.abs().max()
+    assert groupwise_energy_grad(Y.detach(), _stack_ops(data, cfg), need_grad=False)[1] is None
+    # identical latent quantities for all shapes: zero energy
+    Yi = torch.eye(k, dtype=torch.float64).expand(N, k, k)
+    same = tuple(t[:1].expand_as(t) for t in data)
+    assert float(groupwise_energy_grad(Yi, _stack_ops(same, cfg))[0]) < 1e-20
+
+
+def test_nearest_neighbors_both_directions():
+    rng = np.random.default_rng(0)
+    a, b = rng.standard_normal((300, 12)), rng.standard_normal((250, 12))
+    ab, ba = nearest_neighbors_both(a, b, chunk=64)
+    d = ((a[:, None] - b[None]) ** 2).sum(-1)
+    assert (ab == d.argmin(1)).mean() > 0.99 and (ba == d.argmin(0)).mean() > 0.99  # float32 ties aside
+    assert np.array_equal(ab, nearest_neighbors(a, b, method="brute"))
+    d3 = ((a[:, None, :3] - b[None, :, :3]) ** 2).sum(-1)
+    assert np.array_equal(nearest_neighbors(a[:, :3], b[:, :3], method="kdtree"), d3.argmin(1))
+    with pytest.raises(ValueError, match="a, b"):
+        nearest_neighbors_both(a, b[:, :5])
 
 
 # --------------------------------------------------------------------- groupwise and p2p maps

@@ -43,10 +43,18 @@ from .groupwise import (
     choose_reference,
     groupwise_data,
     groupwise_energy,
+    groupwise_energy_grad,
     optimize_groupwise,
 )
 from .laplacian import LBBasis, clear_basis_cache, cotangent_laplacian, laplace_beltrami_basis
-from .p2p import fmap_from_p2p, nearest_neighbors, p2p_from_fmap, transfer_colors, transfer_functions
+from .p2p import (
+    fmap_from_p2p,
+    nearest_neighbors,
+    nearest_neighbors_both,
+    p2p_from_fmap,
+    transfer_colors,
+    transfer_functions,
+)
 from .pipeline import MatchConfig, MatchResult, collection_descriptors, match_shapes
 from .refine import (
     consistent_zoomout,
@@ -68,11 +76,12 @@ __all__ = [
     "FMapConfig", "SpectralShape", "spectral_shape", "orientation_operator", "multiplication_operator",
     "fmap_energy", "fit_fmap", "term_scales", "resolvent",
     "StiefelResult", "minimize_stiefel", "project_tangent", "qr_retraction", "polar",
-    "GroupwiseConfig", "FunctionalMapNetwork", "groupwise_data", "groupwise_energy", "optimize_groupwise",
+    "GroupwiseConfig", "FunctionalMapNetwork", "groupwise_data", "groupwise_energy", "groupwise_energy_grad",
+    "optimize_groupwise",
     "choose_reference",
     "farthest_point_sampling", "zoomout", "spectral_icp", "synchronize", "consistent_zoomout", "groupwise_icp",
     "pair_graph",
-    "nearest_neighbors", "p2p_from_fmap", "fmap_from_p2p", "transfer_functions", "transfer_colors",
+    "nearest_neighbors", "nearest_neighbors_both", "p2p_from_fmap", "fmap_from_p2p", "transfer_functions", "transfer_colors",
     "edge_graph", "geodesic_distances", "GeodesicErrors", "geodesic_errors", "cumulative_curve",
     "fmap_cycle_residual", "p2p_cycle_residual", "texture_consistency", "reflection_symmetry", "is_flipped",
     "TestCollection", "remesh", "locate_on_mesh", "make_test_collection",

@@ -86,7 +86,10 @@ def multiplication_operator(basis: LBBasis, funcs: np.ndarray, k: int) -> np.nda
     phi = basis.evecs[:, :k]
     mphi = basis.mass @ phi  # (V, k)
     f = np.asarray(funcs, dtype=np.float64).reshape(basis.num_verts, -1)
-    return np.einsum("vk,vq,vl->qkl", mphi, f, phi, optimize=True)
+    V, k = phi.shape
+    q = f.shape[1]
+    fphi = (f[:, :, None] * phi[:, None, :]).reshape(V, q * k)  # (V, q*k): f_q(v) phi_l(v)
+    return (mphi.T @ fphi).reshape(k, q, k).transpose(1, 0, 2)  # one BLAS product
 
 
 def _face_gradients(basis: LBBasis):
@@ -115,9 +118,10 @@ def orientation_operator(basis: LBBasis, funcs: np.ndarray, k: int, reversing: b
     rms = np.sqrt((area[:, None] * (gf**2).sum(1)).sum(0) / area.sum())  # (q,)
     gf = gf / np.where(rms > 0, rms, 1.0)
     w = np.cross(n[:, :, None], gf, axis=1)  # (F, 3, q): n x grad f
-    s = np.einsum("fcq,cfk->qfk", w, gphi)  # (q, F, k): <n x grad f, grad phi_l> per face
+    q = w.shape[2]
+    s = sum(w[:, c, :, None] * gphi[c][:, None, :] for c in range(3))  # (F, q, k): <n x grad f, grad phi_l>
     avg = phi[basis.faces].mean(1) * area[:, None]  # (F, k): area-weighted face value of phi_k
-    op = np.einsum("fk,qfl->qkl", avg, s)
+    op = (avg.T @ s.reshape(F, q * k)).reshape(k, q, k).transpose(1, 0, 2)  # (q, k, k), one BLAS product
     return -op if reversing else op
 
 

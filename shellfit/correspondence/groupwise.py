@@ -27,22 +27,25 @@ import numpy as np
 import torch
 
 from .fmap import _ops, term_scales
-from .p2p import nearest_neighbors
+from .p2p import nearest_neighbors, nearest_neighbors_both
 from .stiefel import StiefelResult, minimize_stiefel
 
-__all__ = ["GroupwiseConfig", "FunctionalMapNetwork", "groupwise_data", "groupwise_energy", "optimize_groupwise",
-           "choose_reference"]
+__all__ = ["GroupwiseConfig", "FunctionalMapNetwork", "groupwise_data", "groupwise_energy", "groupwise_energy_grad",
+           "optimize_groupwise", "choose_reference"]
 
 
 @dataclass(frozen=True)
 class GroupwiseConfig:
-    """Weights of the groupwise energy (per ordered pair, as in :class:`FMapConfig`) and solver settings."""
+    """Weights of the groupwise energy (per ordered pair, as in :class:`FMapConfig`) and solver settings
+    (Riemannian CG iterations, relative gradient tolerance ``gtol`` and relative decrease tolerance ``rtol``)."""
 
     w_descr: float = 1.0
     w_lap: float = 1e-2
     w_dcomm: float = 1e-1
     w_orient: float = 1e-1
     max_iter: int = 300
+    gtol: float = 1e-3
+    rtol: float = 1e-7
 
 
 @dataclass(frozen=True)
@@ -89,8 +92,14 @@ class FunctionalMapNetwork:
     def all_p2p(self, method: str = "auto") -> dict:
         """``{(i, j): p2p_ij}`` for every ordered pair (embeddings computed once)."""
         E = [self.embedding(i) for i in range(self.n)]
-        return {(i, j): nearest_neighbors(E[i], E[j], method=method)
-                for i in range(self.n) for j in range(self.n) if i != j}
+        if method not in ("auto", "brute") or self.k <= 8:
+            return {(i, j): nearest_neighbors(E[i], E[j], method=method)
+                    for i in range(self.n) for j in range(self.n) if i != j}
+        out = {}
+        for i in range(self.n):
+            for j in range(i + 1, self.n):
+                out[(i, j)], out[(j, i)] = nearest_neighbors_both(E[i], E[j])
+        return dict(sorted(out.items()))
 
     def orthonormality_error(self) -> float:
         """``max_i ||Y_i^T Y_i - I||_max``."""
@@ -146,6 +155,50 @@ def groupwise_energy(Y: torch.Tensor, data, cfg: GroupwiseConfig = GroupwiseConf
     return e
 
 
+def _stack_ops(data, cfg: GroupwiseConfig):
+    """Weighted descriptor coefficients ``(N, k, p)`` and all commutativity operators stacked ``(N, Q, k, k)``."""
+    A, L, D, O = data
+    w = cfg.w_lap, cfg.w_dcomm, cfg.w_orient
+    X = torch.cat([float(wt) ** 0.5 * T for wt, T in zip(w, (L, D, O)) if wt], 1) if any(w) else L[:, :0]
+    return float(cfg.w_descr) ** 0.5 * A, X
+
+
+def groupwise_energy_grad(Y: torch.Tensor, stacked, need_grad: bool = True) -> tuple:
+    """Energy of :func:`groupwise_energy` and its closed-form Euclidean gradient ``(N, k, k)``.
+
+    With :math:`Z_i = Y_i^\\top X_i Y_i` and :math:`S(Z) = 2N \\sum_i \\|Z_i - \\bar Z\\|^2`,
+    :math:`\\partial S / \\partial Z_i = G_i = 4N (Z_i - \\bar Z)` and
+    :math:`\\partial / \\partial Y_i = \\sum_q X_{iq} Y_i G_{iq}^\\top + X_{iq}^\\top Y_i G_{iq}`
+    (and :math:`A_i G_i^\\top` for the descriptor term :math:`Z_i = Y_i^\\top A_i`).
+
+    Parameters
+    ----------
+    Y : (N, k, k) tensor
+    stacked : ``(A (N, k, p), X (N, Q, k, k))`` from :func:`_stack_ops`
+    need_grad : bool
+        When False only the energy is computed (the gradient returned is None).
+    """
+    A, X = stacked
+    n, q, k, _ = X.shape
+    Za = Y.transpose(-1, -2) @ A  # (N, k, p)
+    Ra = Za - Za.mean(0, keepdim=True)
+    e = 2 * n * (Ra**2).sum()
+    g = 4 * n * (A @ Ra.transpose(-1, -2)) if need_grad else None  # (N, k, k)
+    if q:
+        Ye = Y[:, None].expand(n, q, k, k).reshape(n * q, k, k)
+        Xr = X.reshape(n * q, k, k)
+        XY = torch.bmm(Xr, Ye)  # (nq, k, k)
+        Z = torch.bmm(Ye.transpose(1, 2), XY).reshape(n, q, k, k)
+        R = Z - Z.mean(0, keepdim=True)
+        e = e + 2 * n * (R**2).sum()
+        if not need_grad:
+            return e, None
+        Rr = (4 * n) * R.reshape(n * q, k, k)
+        XtY = torch.bmm(Xr.transpose(1, 2), Ye)
+        g = g + (torch.bmm(XY, Rr.transpose(1, 2)) + torch.bmm(XtY, Rr)).reshape(n, q, k, k).sum(1)
+    return e, g
+
+
 def optimize_groupwise(shapes: list, Y0: np.ndarray, reference: int = 0,
                        cfg: GroupwiseConfig = GroupwiseConfig()) -> tuple[np.ndarray, StiefelResult]:
     """Minimise :func:`groupwise_energy` over the ``N - 1`` non-reference ``Y_i`` on ``O(k)^{N-1}``.
@@ -179,13 +232,21 @@ def optimize_groupwise(shapes: list, Y0: np.ndarray, reference: int = 0,
         parts.insert(reference, eye)
         return torch.stack(parts)
 
+    stacked = _stack_ops(data, cfg)
+    norm = 1.0 / max(n * (n - 1), 1)
+    keep = torch.as_tensor(others, dtype=torch.long)
+
     def fun(X):
-        return groupwise_energy(full(X), data, cfg) / max(n * (n - 1), 1)
+        return groupwise_energy_grad(full(X), stacked, need_grad=False)[0] * norm
+
+    def fun_grad(X):
+        e, g = groupwise_energy_grad(full(X), stacked)
+        return e * norm, g[keep] * norm
 
     X0 = torch.as_tensor(Y0[others], dtype=torch.float64)
     if n == 1:
         return np.eye(k)[None], StiefelResult(X0, 0.0, 0.0, 0, [])
-    res = minimize_stiefel(fun, X0, max_iter=cfg.max_iter)
+    res = minimize_stiefel(fun, X0, max_iter=cfg.max_iter, gtol=cfg.gtol, rtol=cfg.rtol, fun_grad=fun_grad)
     return full(res.x).numpy(), res
 
 

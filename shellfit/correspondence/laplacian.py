@@ -7,7 +7,7 @@ The generalized eigenproblem
 with ``W`` the (positive semi-definite) cotangent stiffness matrix and ``M`` the lumped
 (Voronoi) mass matrix, both from libigl, is solved for the ``k`` smallest eigenpairs with
 ARPACK in shift-invert mode; the inverse operator ``(W - \\sigma M)^{-1}`` is a sparse
-factorisation (SuperLU, or cholespy's sparse Cholesky when installed and requested).
+Cholesky factorisation (CHOLMOD from scikit-sparse when installed, else cholespy, else SuperLU).
 Eigenvectors are re-orthonormalised in the mass inner product (Cholesky of the Gram matrix)
 so that ``Phi^T M Phi = I`` holds to round-off.
 
@@ -129,10 +129,30 @@ def _cache_key(v: np.ndarray, f: np.ndarray, k: int, normalize_area: bool, backe
     return h.hexdigest()
 
 
+def _available_backend() -> str:
+    """The fastest installed factorisation: ``'cholmod'`` > ``'cholespy'`` > ``'splu'``."""
+    for name, mod in (("cholmod", "sksparse.cholmod"), ("cholespy", "cholespy")):
+        try:
+            __import__(mod)
+            return name
+        except ImportError:
+            continue
+    return "splu"
+
+
 def _inverse_operator(A: sp.spmatrix, backend: str):
-    """A LinearOperator applying ``A^{-1}`` through a sparse factorisation."""
+    """A LinearOperator applying ``A^{-1}`` (``A`` symmetric positive definite) through a sparse factorisation."""
     n = A.shape[0]
-    if backend == "cholespy":
+    if backend == "auto":
+        backend = _available_backend()
+    if backend == "cholmod":
+        try:
+            from sksparse.cholmod import cholesky
+        except ImportError as exc:  # pragma: no cover - optional
+            raise ImportError("backend='cholmod' needs scikit-sparse: pip install scikit-sparse "
+                              "(with libsuitesparse-dev)") from exc
+        mv = cholesky(sp.csc_matrix(A))
+    elif backend == "cholespy":
         try:
             import torch
             from cholespy import CholeskySolverD, MatrixType
@@ -151,11 +171,11 @@ def _inverse_operator(A: sp.spmatrix, backend: str):
         lu = sla.splu(sp.csc_matrix(A), permc_spec="MMD_AT_PLUS_A")
         mv = lu.solve
     else:
-        raise ValueError(f"backend: expected 'splu' or 'cholespy', got {backend!r}")
+        raise ValueError(f"backend: expected 'auto', 'cholmod', 'cholespy' or 'splu', got {backend!r}")
     return sla.LinearOperator((n, n), matvec=mv, dtype=np.float64)
 
 
-def laplace_beltrami_basis(verts, faces, k: int = 100, normalize_area: bool = True, backend: str = "splu",
+def laplace_beltrami_basis(verts, faces, k: int = 100, normalize_area: bool = True, backend: str = "auto",
                            cache: bool = True) -> LBBasis:
     """The ``k`` smallest Laplace–Beltrami eigenpairs of a mesh (cached per mesh).
 
@@ -170,8 +190,9 @@ def laplace_beltrami_basis(verts, faces, k: int = 100, normalize_area: bool = Tr
     normalize_area : bool
         Scale the mesh to unit total area first (eigenvalues then are scale-free; this is the
         usual choice for matching shapes of different sizes). The factor is stored in ``scale``.
-    backend : {'splu', 'cholespy'}
-        Sparse factorisation used as the shift-invert operator.
+    backend : {'auto', 'cholmod', 'cholespy', 'splu'}
+        Sparse factorisation used as the shift-invert operator (``'auto'``: the fastest installed;
+        all give the same eigenpairs to round-off).
     cache : bool
         Reuse a basis computed for the same vertices, faces and options.
 
@@ -194,6 +215,7 @@ def laplace_beltrami_basis(verts, faces, k: int = 100, normalize_area: bool = Tr
     n = v.shape[0]
     if not isinstance(k, (int, np.integer)) or not 1 <= k < n:
         raise ValueError(f"k: expected an integer in [1, {n - 1}] for a mesh with {n} vertices, got {k}")
+    backend = _available_backend() if backend == "auto" else backend
     key = _cache_key(v, f, int(k), normalize_area, backend)
     if cache and key in _CACHE:
         _CACHE.move_to_end(key)
@@ -212,8 +234,8 @@ def laplace_beltrami_basis(verts, faces, k: int = 100, normalize_area: bool = Tr
     v0 = rng.standard_normal(n)
     # a few extra pairs: single-vector Lanczos can miss a copy of a multiple eigenvalue at the end
     # of the requested range (seen on icospheres); the extra ones are dropped
-    k_solve = int(min(n - 2, k + max(8, k // 5))) if n > k + 2 else int(k)
-    ncv = min(n - 1, max(2 * k_solve + 1, int(2.5 * k_solve)))
+    k_solve = int(min(n - 2, k + max(4, k // 20))) if n > k + 2 else int(k)
+    ncv = min(n - 1, 2 * k_solve + 1)  # ARPACK's default; larger subspaces cost more than they save here
     evals, evecs = sla.eigsh(W, k=k_solve, M=M, sigma=sigma, which="LM", OPinv=opinv, v0=v0, tol=1e-10, ncv=ncv)
     order = np.argsort(evals)[: int(k)]
     evals, evecs = evals[order], evecs[:, order]

@@ -14,7 +14,7 @@ import numpy as np
 
 from .laplacian import LBBasis
 
-__all__ = ["nearest_neighbors", "p2p_from_fmap", "fmap_from_p2p", "transfer_functions", "transfer_colors"]
+__all__ = ["nearest_neighbors", "nearest_neighbors_both", "p2p_from_fmap", "fmap_from_p2p", "transfer_functions", "transfer_colors"]
 
 
 def nearest_neighbors(query, ref, method: str = "auto", chunk: int = 4096) -> np.ndarray:
@@ -43,6 +43,35 @@ def nearest_neighbors(query, ref, method: str = "auto", chunk: int = 4096) -> np
     for s in range(0, q.shape[0], chunk):
         out[s:s + chunk] = (rn[None, :] - 2.0 * (q32[s:s + chunk] @ r32.T)).argmin(1)
     return out
+
+
+def nearest_neighbors_both(a, b, chunk: int = 2048) -> tuple:
+    """Nearest neighbours in both directions, ``(a -> b (m,), b -> a (n,))`` for ``a (m, d)``, ``b (n, d)``.
+
+    Brute force in float32 sharing one product ``a b^T`` between the two directions (half the work of
+    two :func:`nearest_neighbors` calls): row ``i`` of ``|b|^2 - 2 a b^T`` is minimised over ``b``,
+    column ``j`` of ``|a|^2 - 2 a b^T`` over ``a``.
+    """
+    a = np.ascontiguousarray(a, dtype=np.float32)
+    b = np.ascontiguousarray(b, dtype=np.float32)
+    if a.ndim != 2 or b.ndim != 2 or a.shape[1] != b.shape[1]:
+        raise ValueError(f"a, b: expected (m, d) and (n, d) with the same d, got {a.shape} and {b.shape}")
+    an = np.einsum("md,md->m", a, a)
+    bn = np.einsum("nd,nd->n", b, b)
+    ab = np.empty(a.shape[0], dtype=np.int64)
+    best = np.full(b.shape[0], np.inf, dtype=np.float32)
+    ba = np.zeros(b.shape[0], dtype=np.int64)
+    for s in range(0, a.shape[0], chunk):
+        G = a[s:s + chunk] @ b.T  # (c, n)
+        G *= -2.0
+        ab[s:s + chunk] = (G + bn[None, :]).argmin(1)
+        G += an[s:s + chunk, None]
+        arg = G.argmin(0)
+        val = G[arg, np.arange(G.shape[1])]
+        better = val < best
+        best[better] = val[better]
+        ba[better] = arg[better] + s
+    return ab, ba
 
 
 def p2p_from_fmap(C_ji, basis_i: LBBasis, basis_j: LBBasis, method: str = "auto") -> np.ndarray:

@@ -34,6 +34,8 @@ class MatchConfig:
     reference : int or 'auto' (spectral medoid, :func:`choose_reference`)
     step : int, ZoomOut size increment
     k_start : int or None, size the consistent ZoomOut starts from (leading block of the k x k maps)
+    latent_ratio : float, fraction of the latent functions used for the point maps inside the
+        consistent ZoomOut (see :func:`.refine.consistent_zoomout`)
     subsample : int, farthest-point samples per shape during refinement
     max_neighbors : int or None, limit of refinement pairs per shape (None: all pairs)
     icp_iter : int, groupwise ICP iterations (``refine='icp'``)
@@ -55,6 +57,7 @@ class MatchConfig:
     reference: object = "auto"
     step: int = 5
     k_start: int | None = 20
+    latent_ratio: float = 0.8
     subsample: int = 1000
     max_neighbors: int | None = 4
     icp_iter: int = 10
@@ -184,7 +187,7 @@ def match_shapes(verts: list, faces: list, cfg: MatchConfig = MatchConfig(), des
     t0 = time.perf_counter()
     if cfg.refine == "zoomout":
         net = consistent_zoomout(initial, cfg.k_final, cfg.step, cfg.subsample, cfg.max_neighbors,
-                                 k_start=cfg.k_start)
+                                 k_start=cfg.k_start, latent_ratio=cfg.latent_ratio)
     elif cfg.refine == "icp":
         net = groupwise_icp(initial, cfg.icp_iter, cfg.subsample, cfg.max_neighbors)
     else:

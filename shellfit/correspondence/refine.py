@@ -12,7 +12,8 @@ The groupwise versions alternate
 2. the orthogonal synchronisation problem
 
    .. math::  \\max_{Y_i \\in O(k')} \\sum_{(i, j)} \\operatorname{tr}(Y_i^\\top K_{ij} Y_j), \\qquad
-              K_{ij} = \\tfrac{1}{n} \\Phi_i[s_i]^\\top \\Phi_j[s_j[T_{ij}]],
+              K_{ij} = \\tfrac{1}{|s_i| + |s_j|} \\big(\\Phi_i[s_i]^\\top \\Phi_j[s_j[T_{ij}]]
+                       + \\Phi_i[s_i[T_{ji}]]^\\top \\Phi_j[s_j]\\big)
 
    i.e. :math:`\\min \\sum \\|\\Phi_i Y_i - \\Pi_{ij} \\Phi_j Y_j\\|^2`, solved by block-coordinate
    Procrustes updates :math:`Y_i \\leftarrow \\operatorname{polar}(\\sum_j (K_{ij} + K_{ji}^\\top) Y_j)`
@@ -30,7 +31,7 @@ import numpy as np
 
 from .groupwise import FunctionalMapNetwork
 from .laplacian import LBBasis
-from .p2p import fmap_from_p2p, nearest_neighbors, p2p_from_fmap
+from .p2p import fmap_from_p2p, nearest_neighbors, nearest_neighbors_both, p2p_from_fmap
 
 __all__ = ["farthest_point_sampling", "zoomout", "spectral_icp", "synchronize", "consistent_zoomout",
            "groupwise_icp", "pair_graph"]
@@ -137,7 +138,9 @@ def synchronize(K: dict, Y0: np.ndarray, reference: int = 0, n_iter: int = 10, t
 
 
 def _groupwise(net: FunctionalMapNetwork, sizes: list, subsample: int, max_neighbors, n_sync: int,
-               seed: int) -> FunctionalMapNetwork:
+               seed: int, latent_ratio: float = 1.0) -> FunctionalMapNetwork:
+    if not 0.0 < latent_ratio <= 1.0:
+        raise ValueError(f"latent_ratio: expected a value in (0, 1], got {latent_ratio}")
     bases = net.bases
     n = net.n
     kmax = min(b.k for b in bases)
@@ -148,13 +151,16 @@ def _groupwise(net: FunctionalMapNetwork, sizes: list, subsample: int, max_neigh
     Y = net.Y.copy()
     for k_new in sizes:
         k = Y.shape[-1]
-        E = [bases[i].evecs[subs[i], :k] @ Y[i] for i in range(n)]
+        m = max(1, int(np.ceil(latent_ratio * k)))  # leading latent functions used for the point maps
+        E = [bases[i].evecs[subs[i], :k] @ Y[i][:, :m] for i in range(n)]
         K = {}
         for i, j in pairs:
             Pi = bases[i].evecs[subs[i], :k_new]
             Pj = bases[j].evecs[subs[j], :k_new]
-            t_ij = nearest_neighbors(E[i], E[j])  # sample of i -> sample of j
-            t_ji = nearest_neighbors(E[j], E[i])
+            if m > 8:
+                t_ij, t_ji = nearest_neighbors_both(E[i], E[j])  # sample of i -> sample of j, and back
+            else:
+                t_ij, t_ji = nearest_neighbors(E[i], E[j]), nearest_neighbors(E[j], E[i])
             K[(i, j)] = (Pi.T @ Pj[t_ij] + Pi[t_ji].T @ Pj) / (len(subs[i]) + len(subs[j]))
         Yp = np.tile(np.eye(k_new), (n, 1, 1))
         Yp[:, :k, :k] = Y
@@ -165,7 +171,7 @@ def _groupwise(net: FunctionalMapNetwork, sizes: list, subsample: int, max_neigh
 
 def consistent_zoomout(net: FunctionalMapNetwork, k_final: int, step: int = 5, subsample: int = 1000,
                        max_neighbors: int | None = None, n_sync: int = 5, seed: int = 0,
-                       k_start: int | None = None) -> FunctionalMapNetwork:
+                       k_start: int | None = None, latent_ratio: float = 1.0) -> FunctionalMapNetwork:
     """Consistent groupwise ZoomOut from ``net.k`` to ``k_final`` in steps of ``step`` (see module docstring).
 
     Parameters
@@ -179,6 +185,9 @@ def consistent_zoomout(net: FunctionalMapNetwork, k_final: int, step: int = 5, s
     k_start : int, optional, first truncate the maps to their leading ``k_start x k_start`` block
         (projected back to orthogonal matrices): low frequencies are the most reliable part of the
         initial maps, so zooming out from a smaller size repairs more of their errors
+    latent_ratio : float, the point maps of each step use only the leading ``ceil(latent_ratio * k)``
+        latent functions (columns of ``Y_i``, i.e. the reference's lowest frequencies), which are
+        more reliable than the newest ones (as the truncated canonical latent basis of Huang et al. 2020)
     """
     if k_start is not None and k_start < net.k:
         Yt = np.stack([_polar(y[:k_start, :k_start]) for y in net.Y])
@@ -188,7 +197,7 @@ def consistent_zoomout(net: FunctionalMapNetwork, k_final: int, step: int = 5, s
     if k_final < net.k:
         raise ValueError(f"k_final: expected >= the current size {net.k}, got {k_final}")
     sizes = list(range(net.k + step, k_final, step)) + [k_final] if k_final > net.k else []
-    return _groupwise(net, sizes, subsample, max_neighbors, n_sync, seed)
+    return _groupwise(net, sizes, subsample, max_neighbors, n_sync, seed, latent_ratio)
 
 
 def _polar(A: np.ndarray) -> np.ndarray:

@@ -65,13 +65,17 @@ def polar(A: torch.Tensor) -> torch.Tensor:
 
 
 def minimize_stiefel(fun, x0: torch.Tensor, max_iter: int = 200, gtol: float = 1e-6, rtol: float = 1e-10,
-                     step0: float = 1.0, num_threads: int | None = 1) -> StiefelResult:
+                     step0: float = 1.0, num_threads: int | None = 1, fun_grad=None) -> StiefelResult:
     """Minimise ``fun(X) -> scalar tensor`` over ``X (B, n, p)`` on ``St(n, p)^B``.
 
     Parameters
     ----------
     fun : callable
-        Differentiable torch function of the point (gradients by autograd).
+        Torch function of the point returning a scalar (differentiable when ``fun_grad`` is None:
+        gradients then come from autograd).
+    fun_grad : callable, optional
+        ``fun_grad(X) -> (value, euclidean_gradient (B, n, p))``, a closed-form gradient used
+        instead of autograd (``fun`` is still used for the line-search trial values).
     x0 : (B, n, p) float tensor
         Starting point; re-orthonormalised with :func:`polar` first.
     max_iter : int
@@ -96,15 +100,18 @@ def minimize_stiefel(fun, x0: torch.Tensor, max_iter: int = 200, gtol: float = 1
     if num_threads is not None:
         torch.set_num_threads(num_threads)
     try:
-        return _minimize(fun, x0, max_iter, gtol, rtol, step0)
+        return _minimize(fun, x0, max_iter, gtol, rtol, step0, fun_grad)
     finally:
         torch.set_num_threads(old)
 
 
-def _minimize(fun, x0, max_iter, gtol, rtol, step0) -> StiefelResult:
+def _minimize(fun, x0, max_iter, gtol, rtol, step0, fun_grad=None) -> StiefelResult:
     X = polar(x0.detach())
 
     def value_grad(Y):
+        if fun_grad is not None:
+            f, g = fun_grad(Y.detach())
+            return float(f), project_tangent(Y.detach(), g)
         Y = Y.detach().requires_grad_(True)
         f = fun(Y)
         (g,) = torch.autograd.grad(f, Y)
@@ -124,7 +131,8 @@ def _minimize(fun, x0, max_iter, gtol, rtol, step0) -> StiefelResult:
         accepted = False
         for _ in range(30):
             Xn = qr_retraction(X, t * d)
-            fn = float(fun(Xn))
+            with torch.no_grad():
+                fn = float(fun(Xn))
             if fn <= f + 1e-4 * t * slope:
                 accepted = True
                 break

@@ -243,6 +243,8 @@ class SubmanifoldSpace:
         from shellfit.geodesic import elastic_average
 
         w = torch.as_tensor(w, dtype=torch.float64)
+        if int((w > 0).sum()) == 1:  # a vertex of the simplex: the average is that anchor itself
+            return self.anchors[int(w.argmax())].clone()
         if init is None:
             init = self.anchors[0] + torch.einsum("a,avk->vk", w, self.anchors - self.anchors[0])
         self.evaluations += 1

@@ -80,18 +80,19 @@ def main(argv=None) -> int:
            "load_average_start": os.getloadavg()[0], "threads": 1, "soft_weight": args.soft,
            "model_space": "Shell PGA submanifold weights (2J+1 = %d) + rigid motion" % (2 * model.n_modes + 1),
            "edits": {}}
-    times = []
+    times, cpu = [], []
     for name, spec in edits.items():
         idx, tgt = spec[0], spec[1]
         entry = {"handles": len(idx)}
         shapes = {}
         for mode in ("hard", "soft"):
             ed = ModelEditor(model, warm_start=False)
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             r = ed.edit(idx, tgt, mode=mode, weight=args.soft)
-            dt = time.perf_counter() - t0
+            dt, dc = time.perf_counter() - t0, time.process_time() - c0
             times.append(dt)
-            entry[mode] = {"seconds": dt, "model_fit_seconds": r.timings["model_fit"],
+            cpu.append(dc)
+            entry[mode] = {"seconds": dt, "cpu_seconds": dc, "model_fit_seconds": r.timings["model_fit"],
                            "correction_seconds": r.timings["correction"], "handle_error_max": r.handle_error,
                            "model_handle_error_max": r.model_handle_error, "energy": r.energy}
             shapes[mode] = r
@@ -119,12 +120,17 @@ def main(argv=None) -> int:
     for k in range(1, 6):
         tg = model.mean[idx].clone()
         tg[0, 1] += 0.05 * k
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         r = ed.edit(idx, tg)
-        drag.append({"step": k, "seconds": time.perf_counter() - t0, "handle_error_max": r.handle_error})
+        drag.append({"step": k, "seconds": time.perf_counter() - t0, "cpu_seconds": time.process_time() - c0,
+                     "handle_error_max": r.handle_error})
     res["interactive_drag_warm"] = drag
     res["seconds_per_edit_cold_median"] = float(np.median(times))
     res["seconds_per_edit_warm_median"] = float(np.median([d["seconds"] for d in drag[1:]]))
+    res["cpu_seconds_per_edit_cold_median"] = float(np.median(cpu))
+    res["cpu_seconds_per_edit_warm_median"] = float(np.median([d["cpu_seconds"] for d in drag[1:]]))
+    res["timing_note"] = ("seconds: wall clock on a 2-core machine shared with other jobs (see load averages); "
+                          "cpu_seconds: this process's CPU time (1 thread), closer to an unloaded core")
     res["target_seconds"] = 1.0
     res["load_average_end"] = os.getloadavg()[0]
     from viewer.report import Report
@@ -139,7 +145,8 @@ def main(argv=None) -> int:
     tmp = path.with_suffix(".json.tmp")
     tmp.write_text(json.dumps(res, indent=2))
     tmp.replace(path)
-    print(f"median cold edit {res['seconds_per_edit_cold_median']:.2f} s, warm {res['seconds_per_edit_warm_median']:.2f} s;"
+    print(f"median cold edit {res['seconds_per_edit_cold_median']:.2f} s (CPU {res['cpu_seconds_per_edit_cold_median']:.2f} s), "
+          f"warm {res['seconds_per_edit_warm_median']:.2f} s (CPU {res['cpu_seconds_per_edit_warm_median']:.2f} s);"
           f" wrote {path}")
     return 0
 

@@ -44,6 +44,34 @@ def _render(fit, seq, label_index, frames_to_show, path):
     viewer.save_image(path, img)
 
 
+def _timing(model, src, dst, layout_file, cfg, figdir) -> int:
+    """Wall-clock and CPU time per frame (after the first) on 20 frames of each file."""
+    from data_tools.c3d import read_c3d
+    from shellfit.body.markers import load_marker_layout
+    from shellfit.fitting.pga_mocap import PGAMocapFitter, carry_marker_vertices
+
+    data = Path(layout_file).parents[1]
+    res = {"load_average_start": os.getloadavg()[0], "threads": 1, "frames": "0:80:4", "files": {}}
+    for name, layout in FILES:
+        seq = read_c3d(data / "mocap" / f"{name}.c3d")
+        names, verts, _ = carry_marker_vertices(load_marker_layout(layout_file, layout), src, dst)
+        fitter = PGAMocapFitter(model, names, verts, cfg)
+        fitter.fit(seq.points, seq.labels, frames=slice(0, 1))  # warm-up
+        t0, c0 = time.perf_counter(), time.process_time()
+        fit = fitter.fit(seq.points, seq.labels, frames=slice(0, 80, 4))
+        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+        n = len(fit.frames) - 1
+        res["files"][name] = {"fps_wall": n / (wall - fit.first_seconds),
+                              "fps_cpu": n / max(cpu - fit.first_seconds * cpu / wall, 1e-9),
+                              "wall_seconds": wall, "cpu_seconds": cpu, "rms_mm": fit.summary()["rms_mm"]}
+        print(name, {k: round(v, 3) for k, v in res["files"][name].items()}, flush=True)
+    res["load_average_end"] = os.getloadavg()[0]
+    res["note"] = ("fps_cpu scales the first frame's wall time by the run's CPU/wall ratio; CPU time is this "
+                   "process's (1 thread), closer to an unloaded core than the wall clock on the shared machine")
+    (figdir / "mocap_timing.json").write_text(json.dumps(res, indent=2))
+    return 0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", default=str(ROOT.parent / "shared" / "data"))
@@ -53,6 +81,8 @@ def main(argv=None) -> int:
     ap.add_argument("--gamma", type=float, default=100.0)
     ap.add_argument("--sweep", default="3,10,30,100,1000", help="gammas for the first-frame sweep")
     ap.add_argument("--no-holdout", action="store_true")
+    ap.add_argument("--timing", action="store_true",
+                    help="only time 20 frames per file (wall and CPU seconds) into fitting_pga/mocap_timing.json")
     ap.add_argument("--order", default="frame", choices=["frame", "model"], help="W[s_f, P] or W[P, s_f]")
     ap.add_argument("--compare-order", default="05_03",
                     help="files also fitted with the other energy order (comma list, '' for none)")
@@ -77,6 +107,8 @@ def main(argv=None) -> int:
     layout_file = data / "mocap" / "markers_smpl_topology.json"
     frames = parse_frames(args.frames)
     cfg = PGAMocapConfig(gamma=args.gamma, order=args.order)
+    if args.timing:
+        return _timing(model, src, dst, layout_file, cfg, figdir)
     results = {"model": str(Path(args.model).relative_to(ROOT)) if Path(args.model).is_relative_to(ROOT) else args.model,
                "frames": args.frames, "gamma": args.gamma, "config": {k: getattr(cfg, k) for k in cfg.__dataclass_fields__},
                "load_average_start": os.getloadavg()[0], "threads": 1, "files": {}}

@@ -334,3 +334,25 @@ def test_simplex_qp_matches_kkt_conditions():
     # KKT on the simplex: equal gradient on the support, not smaller off it
     assert np.ptp(grad[act]) < 1e-6
     assert (grad[~act] >= grad[act].mean() - 1e-6).all()
+
+
+@pytest.mark.data
+def test_real_mocap_first_frames_with_the_faust_model(datadir):
+    from pathlib import Path
+
+    from data_tools.c3d import read_c3d
+    from shellfit.body.markers import load_marker_layout
+    from shellfit.mesh import load_mesh
+    from shellfit.stats import load_model
+
+    path = Path(__file__).resolve().parents[1] / "experiments" / "results" / "stats_faust" / "model_pga.npz"
+    model = load_model(path)
+    src, _ = load_mesh(datadir / "faust" / "tr_reg_000.ply")
+    dst, _ = load_mesh(datadir / "faust" / "low_reg_000.ply")
+    names, verts, dist = carry_marker_vertices(
+        load_marker_layout(datadir / "mocap" / "markers_smpl_topology.json", "MPI"), src, dst)
+    assert dist.max() < 0.07  # metres, nearest vertex on the 502-vertex mesh
+    seq = read_c3d(datadir / "mocap" / "50002_hips.c3d")
+    fit = fit_mocap_pga(model, seq.points, seq.labels, names, verts, frames=slice(0, 9, 4))
+    s = fit.summary()
+    assert s["frames"] == 3 and s["rms_mm"] < 25.0 and s["max_edge_stretch"] < 10

@@ -18,6 +18,17 @@ submanifold ``M_J`` (weighted elastic averages of the mean and the principal var
 to ``s`` in elastic energy, computed by projected Levenberg--Marquardt on the weights
 (:class:`~shellfit.fitting.pga_space.SubmanifoldSpace`), warm started from the previous frame's
 weights; on the first frame ``P`` is the mean, then ``first_rounds`` projection/fit alternations.
+
+Notes
+-----
+``P`` is the direct projection onto ``M_J``. :meth:`ShellPGA.project` instead goes through the log
+map, a rescaling and shooting (``M_J`` itself only holds shapes near the mean: its anchors are
+first steps of ``K``-step geodesics); that costs tens of seconds per shape on the 502-vertex FAUST
+model, too slow per frame, so the prior here is the nearest point of ``M_J``. The per-frame shape
+is free (1506 unknowns for 502 vertices), so the fitted markers are matched closely for a large
+``gamma``; held-out markers (see ``experiments/fit_mocap_pga.py``) measure the shape between them.
+Markers carried to a shared vertex (CMU ``RBAC``/``RBAC-1``, MPI ``LMT1``/``LTOE`` on the
+502-vertex FAUST mesh) cannot both be met.
 """
 from __future__ import annotations
 

@@ -14,8 +14,8 @@ rigid constraints) is computed without forming the joint matrix:
 
 with one sparse (rigid-KKT) Cholesky factorisation per path and the reduced system for the mean
 solved by projected preconditioned conjugate gradients (each iteration one solve per path). The
-preconditioner is ``H_mm / K``, the exact reduced Hessian in a flat space (where
-``E = sum_i a_i |s_i - m|^2``). Indefinite path blocks are regularised (``+ tau M``) as in
+preconditioner is the metric ``sum_i a_i d2W/dS~2[m, m]`` (positive semi-definite), the exact
+reduced Hessian in a flat space (where ``E = sum_i a_i |s_i - m|^2``). Indefinite path blocks are regularised (``+ tau M``) as in
 :func:`~shellfit.geodesic.newton.newton`; negative curvature of ``S`` stops CG at the last iterate
 (the preconditioned reduced gradient at the first). Every CG iterate ``dm`` has ``b . dm > 0``, so
 ``(dm, dP(dm))`` descends: ``g . d = -b . dm - sum_i g_i A_i^+ g_i``. Armijo backtracking on the
@@ -152,8 +152,12 @@ def spider_newton(shell, shapes: torch.Tensor, weights: torch.Tensor, steps: int
         mass_m = _mass(mnet, mean[None])
         Cm, pivm = _constraints(mean[None], mass_m)
         Bt = {i: shell.hessian(mean, firsts[i], "rd") * (w[i] * K) for i in act}  # (n, n): rows m, cols p_i1
-        msolv, _, tau_m = regularised_solver(Hmm / K, gm, mass_m, tau_m, settings, C=Cm, pivots=pivm,
-                                                 symbolic_cache=sym_m)
+        # preconditioner: the metric Hessian sum_i a_i d2W/dS~2[m, m] (positive semi-definite, rigid
+        # null space only), the exact reduced Hessian in a flat space; H_mm itself (d2W/dS2 at the
+        # far end of the first segment) is often indefinite far from the mean
+        Mg = shell.hessian(mean, mean, "dd") * sum(w[i] for i in act)
+        msolv, _, tau_m = regularised_solver(Mg, gm, mass_m, tau_m, settings, C=Cm, pivots=pivm,
+                                             symbolic_cache=sym_m)
         if msolv is None:
             raise RuntimeError("spider: mean block not positive definite on any regularisation")
 
@@ -207,4 +211,6 @@ def spider_newton(shell, shapes: torch.Tensor, weights: torch.Tensor, steps: int
                 taus[i] = 0.0 if taus[i] <= settings.reg_init else taus[i] / 100
             tau_m = 0.0 if tau_m <= settings.reg_init else tau_m / 100
         log.info("spider newton %d: E=%.12g |grad|=%.3e step=%.3g cg=%d", it, energy, gn, step, cg_it)
+        log.debug("spider newton %d: path taus %s, mean tau %.1e, |dm|=%.3e max|dP|=%.3e, negative curvature %s",
+                  it, [f"{taus[i]:.0e}" for i in act], tau_m, float(np.abs(dm).max()), float(np.abs(dP).max()), negc)
     return SpiderState(mean, inner, energy, gn, it, gn <= settings.tol, history)

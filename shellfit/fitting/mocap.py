@@ -399,7 +399,7 @@ class MocapFitter:
 
         def schedule(pp_start):
             ppw = [pp_start ** (1 - a) * pp1 ** a for a in np.linspace(0, 1, R)] if R > 1 else [pp1]
-            stages = [Stage("rigid", min(it, 20), {"data-rigid": 1.0}, free=("orient", "transl"))]
+            stages = [Stage("rigid", it, {"data-rigid": 1.0}, free=("orient", "transl"))]
             # 1) joint shape + poses (L-BFGS), annealed: the coupled problem, where alternating blocks
             #    stall (poses bent to make up for a wrong body height)
             for r in range(R):

@@ -1,5 +1,6 @@
 """Tests of shellfit.correspondence on tiny procedural meshes (fast, CPU)."""
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -7,6 +8,7 @@ import torch
 
 from shellfit.correspondence import (
     FMapConfig,
+    consistent_zoomout,
     MatchConfig,
     cumulative_curve,
     fit_fmap,
@@ -307,6 +309,19 @@ def test_remeshed_collection_ground_truth_and_matching():
     p = res.network.p2p(0, 1)
     err = geodesic_errors(p, tc.gt_p2p(0, 1), tc.verts[1], tc.faces[1])
     assert err.mean() < 0.03
+
+
+def test_consistent_zoomout_latent_ratio():
+    v, f = bumpy_sphere(3)
+    v2, f2, perm = shuffled(v, f, seed=5)
+    res = match_shapes([v, v2], [f, f2], replace(SMALL, refine="none"))
+    inv = np.argsort(perm)
+    for ratio in (1.0, 0.7):
+        net = consistent_zoomout(res.network, 24, step=4, latent_ratio=ratio)
+        assert net.k == 24 and net.orthonormality_error() < 1e-10
+        assert (net.p2p(0, 1) == inv).mean() > 0.99
+    with pytest.raises(ValueError, match="latent_ratio"):
+        consistent_zoomout(res.network, 24, latent_ratio=0.0)
 
 
 def test_match_validation():

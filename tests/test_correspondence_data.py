@@ -32,3 +32,26 @@ def test_remeshed_faust_body_three_ways(datadir):
         assert e < e_sym  # not left/right flipped
         errs.append(e)
     assert np.mean(errs) < 0.03 and np.max(errs) < 0.05
+
+
+def test_posed_body_model_collection():
+    """Bodies of the bundled body model in three poses, each remeshed: consistent, unflipped, accurate."""
+    pytest.importorskip("fast_simplification")
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
+    from correspondence_groupwise import body_model_poses
+
+    V, F = body_model_poses()
+    V, F = V.numpy()[:3], F.numpy()
+    tc = make_test_collection(V, F, [1100, 1250, 1400], seed=4)
+    sym, _ = reflection_symmetry(V[0])
+    net = match_shapes(tc.verts, tc.faces, MatchConfig()).network
+    ev = [GeodesicErrors(v, f) for v, f in zip(tc.verts, tc.faces)]
+    errs = []
+    for (i, j), p in net.all_p2p().items():
+        e = ev[j](p, tc.gt_p2p(i, j)).mean()
+        assert e < ev[j](p, tc.gt_p2p_sym(i, j, sym)).mean()  # not left/right flipped
+        errs.append(e)
+    assert np.mean(errs) < 0.025 and np.max(errs) < 0.035

@@ -56,7 +56,7 @@ def register(sub) -> None:
     q.add_argument("--points", type=int, default=None, help="scan points sampled per frame (default 2500)")
     q.add_argument("--shape-frames", type=int, default=None, help="frames in the fusion scan (default 0: all)")
     q.add_argument("--iterations", type=int, default=None,
-                   help="LM iterations per alignment level and per tracking pass (default 6 and 15)")
+                   help="LM iterations per alignment level and per tracking pass (default 8 and 15)")
     q.add_argument("--out", required=True, help="output folder")
     q.add_argument("--json", action="store_true", help="print the summary as JSON")
     q.set_defaults(func=_estimate_shape)

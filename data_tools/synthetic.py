@@ -17,7 +17,9 @@ and a seed; the same seed gives the same data (``numpy.random.default_rng(seed)`
    tight layer (t-shirt/leggings, ~5 mm) or a loose one (shirt/trousers, ~2-4 cm) with wrinkles
    (sums of sinusoids in rest-pose coordinates, slowly changing over time); face, neck, hands,
    forearms and feet stay uncovered. Each frame is "scanned" as a noisy point cloud with holes
-   (random spherical patches removed), with per-point labels (0 skin, 1 cloth) and the naked
+   (random spherical patches removed; skin points sampled on the naked body, cloth points on the
+   garment, garment points pushed inside another body part by the offsets dropped), with per-point
+   labels (0 skin, 1 cloth) and the naked
    ground-truth body saved alongside; ``as_mesh=True`` returns the clothed mesh with holes instead.
 """
 from __future__ import annotations
@@ -455,13 +457,18 @@ def clothed_scans(model=None, sequences: BodySequences | None = None, subject: i
         s = np.sqrt(r1)
         bary = np.stack([1 - s, s * (1 - r2), s * r2], 1)
         tri = F[fi]
-        pts = (vc[tri] * bary[:, :, None]).sum(1)
+        lab = face_cov[fi].astype(np.int8)
+        # skin points lie on the naked body, cloth points on the garment layer
+        src = np.where(lab[:, None, None] == 1, vc[tri], v.numpy()[tri])
+        pts = (src * bary[:, :, None]).sum(1)
         nrm = (nc[tri] * bary[:, :, None]).sum(1)
         nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
-        lab = face_cov[fi].astype(np.int8)
         keep = np.ones(num_points, dtype=bool)
         for c in centres:
             keep &= np.linalg.norm(pts - c, axis=1) > hole_radius
+        # garment points that the normal offsets pushed into another body part (armpits, crotch,
+        # touching limbs) would be hidden inside the body: drop them
+        keep &= (lab == 0) | (_signed_distance(pts, v.numpy(), F) > 0.001)
         pts = pts[keep] + noise * rng.standard_normal((int(keep.sum()), 3))
         out_p.append(pts)
         out_l.append(lab[keep])
@@ -469,6 +476,14 @@ def clothed_scans(model=None, sequences: BodySequences | None = None, subject: i
     return ClothedScans(points=out_p, labels=out_l, normals=out_n, faces=out_f if as_mesh else None,
                         body_vertices=verts_all, body_faces=faces, betas=sequences.betas[subject],
                         pose=sequences.pose[subject], transl=sequences.transl[subject], regions=reg)
+
+
+def _signed_distance(points, verts, faces):
+    import igl
+    return np.asarray(igl.signed_distance(np.ascontiguousarray(points, dtype=np.float64),
+                                          np.ascontiguousarray(verts, dtype=np.float64),
+                                          np.ascontiguousarray(faces, dtype=np.int64),
+                                          sign_type=igl.SIGNED_DISTANCE_TYPE_PSEUDONORMAL)[0])
 
 
 def save_clothed_scans(folder, scans: ClothedScans) -> Path:

@@ -1,10 +1,16 @@
-"""Body shape under clothing on synthetic clothed sequences (tight and loose garments, several subjects).
+"""Body shape under clothing on synthetic clothed sequences (tight and loose garments, several
+subjects and motions), after Zhang, Pujades, Black, Pons-Moll (CVPR 2017).
 
-For each subject and style: ``data_tools.synthetic.posed_sequences`` (seeded) dressed by
-``clothed_scans`` (point clouds with holes, noise 2 mm, skin/cloth labels), then
-:func:`shellfit.fitting.clothing.estimate_shape`; the error is the RMS point-to-surface distance
-of the true naked body's vertices to the estimated body, per frame (mm). Writes
-``fitting_clothing.json`` to ``--out``.
+Data: ``data_tools.synthetic.posed_sequences`` (seeded; each motion setting draws its own subjects
+and key poses) dressed by ``clothed_scans`` (point clouds with holes, 2 mm noise, skin/cloth
+labels). Method: :class:`shellfit.fitting.clothing.ShapeUnderClothing` (per-frame alignment with
+free-form offsets, unposing, fusion, canonical shape, pose tracking). Error: RMS point-to-surface
+distance (mm) of the true naked body's vertices to the estimated posed body, per frame and per
+sequence (RMS over its frames); per-frame time = wall time of the whole fit / frames (1 thread).
+
+Writes ``fitting_clothing.json`` (rows written after every sequence) and a viewer report
+``fitting_clothing/report.html`` (scan with labels, estimated body coloured by its error, true
+body) to ``--out``.
 
 Usage::
 
@@ -14,47 +20,127 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import sys
+import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
 ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+MOTIONS = {"A": dict(seed=7, pose_scale=0.2, num_keyposes=2), "B": dict(seed=11, pose_scale=0.3, num_keyposes=3)}
+
+
+def _render_row(model, scans, res, f, style, title):
+    """Scan (skin orange / cloth blue), estimated body coloured by error (mm), true body."""
+    import igl
+
+    from viewer.api import render_mesh, tile_images
+    faces = model.faces.numpy()
+    est = res["vertices"][f].numpy()
+    gt = scans.body_vertices[f].numpy()
+    d = np.sqrt(igl.point_mesh_squared_distance(est, gt, faces.astype(np.int64))[0]) * 1000
+    pts = scans.points[f][:: max(1, len(scans.points[f]) // 1500)]
+    lab = scans.labels[f][:: max(1, len(scans.labels[f]) // 1500)]
+    col = np.where(lab[:, None] == 0, [0.95, 0.55, 0.2], [0.2, 0.45, 0.9])
+    size = (260, 360)
+    a = render_mesh(None, None, points=pts, point_colors=col, point_radius=0.006, up="z", size=size)
+    b = render_mesh(est, faces, scalars=d, cmap="magma", vmin=0, vmax=10, colorbar_label="error mm", up="z",
+                    size=size)
+    c = render_mesh(gt, faces, colors=(0.75, 0.75, 0.75), up="z", size=size)
+    return tile_images([a, b, c], cols=3, labels=[f"{title} scan ({style})", "estimate (error, mm)", "true body"])
 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--data", default=str(ROOT.parent / "shared" / "data"), help="unused (synthetic data)")
     p.add_argument("--out", default=str(ROOT / "experiments" / "results"))
-    p.add_argument("--subjects", type=int, default=2)
-    p.add_argument("--frames", type=int, default=4)
-    p.add_argument("--pose-scale", type=float, default=0.15)
+    p.add_argument("--subjects", type=int, default=3)
+    p.add_argument("--frames", type=int, default=6)
+    p.add_argument("--motions", default="AB", help="motion settings to run (A: 0.2 rad, 2 keys; B: 0.3 rad, 3 keys)")
+    p.add_argument("--styles", default="tight,loose")
+    p.add_argument("--points", type=int, default=2500, help="scan points used per frame")
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--no-report", action="store_true")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     from data_tools.synthetic import clothed_scans, posed_sequences
     from shellfit.body import BodyModel
-    from shellfit.fitting.clothing import estimate_shape, point_to_surface_rms
+    from shellfit.fitting.clothing import ClothingConfig, ShapeUnderClothing, point_to_surface_rms
     from shellfit.mesh.io import atomic_path
     model = BodyModel.default(dtype=torch.float64)
-    seqs = posed_sequences(model, args.subjects, args.frames, num_keyposes=2, pose_scale=args.pose_scale, seed=7)
-    rows = []
-    for s in range(args.subjects):
-        for style in ("tight", "loose"):
-            scans = clothed_scans(model, seqs, subject=s, style=style, num_points=6000, seed=s)
-            res = estimate_shape(scans.points, scans.labels, model)
-            per = [point_to_surface_rms(b.numpy(), v, model.faces) * 1000
-                   for b, v in zip(scans.body_vertices, res["vertices"])]
-            row = {"subject": s, "style": style, "frames": args.frames, "rms_mm": float(np.sqrt(np.mean(np.square(per)))),
-                   "per_frame_rms_mm": per, "seconds_per_frame": res["seconds"] / args.frames}
-            rows.append(row)
-            print(f"subject {s} {style:5s}: RMS {row['rms_mm']:6.2f} mm  per frame {np.round(per, 2)}  "
-                  f"{row['seconds_per_frame']:.1f} s/frame")
-    summary = {s: float(np.mean([r["rms_mm"] for r in rows if r["style"] == s])) for s in ("tight", "loose")}
-    print("mean RMS", summary)
-    with atomic_path(Path(args.out) / "fitting_clothing.json") as tmp:
-        Path(tmp).write_text(json.dumps({"rows": rows, "mean_rms_mm": summary, "threads": args.threads}, indent=2))
+    cfg = ClothingConfig(points=args.points)
+    fitter = ShapeUnderClothing(model, cfg)
+    out = Path(args.out)
+    rows, images = [], []
+    load = os.getloadavg()[0]
+    for mname in args.motions:
+        seqs = posed_sequences(model, args.subjects, args.frames, **MOTIONS[mname])
+        for s in range(args.subjects):
+            for style in args.styles.split(","):
+                scans = clothed_scans(model, seqs, subject=s, style=style, num_points=6000, seed=100 + s)
+                t0 = time.perf_counter()
+                res = fitter.fit(scans.points, scans.labels)
+                sec = time.perf_counter() - t0
+                per = [point_to_surface_rms(b.numpy(), v, model.faces) * 1000
+                       for b, v in zip(scans.body_vertices, res["vertices"])]
+                rest_true = model.rest_shape(scans.betas[None]).vertices[0]
+                rest_est = model.rest_shape(res["betas"]).vertices[0]
+                row = {"motion": mname, "subject": s, "style": style, "frames": args.frames,
+                       "rms_mm": float(np.sqrt(np.mean(np.square(per)))), "per_frame_rms_mm": per,
+                       "max_frame_rms_mm": float(max(per)),
+                       "rest_shape_rms_mm": point_to_surface_rms(rest_true.numpy(), rest_est, model.faces) * 1000,
+                       "seconds_per_frame": sec / args.frames,
+                       "stage_seconds": {k: round(v, 2) for k, v in res["stage_seconds"].items()}}
+                rows.append(row)
+                print(f"motion {mname} subject {s} {style:5s}: RMS {row['rms_mm']:5.2f} mm  per frame "
+                      f"{np.round(per, 2)}  rest shape {row['rest_shape_rms_mm']:.2f} mm  "
+                      f"{row['seconds_per_frame']:.1f} s/frame", flush=True)
+                if not args.no_report and s == 0:
+                    try:
+                        images.append((f"motion {mname}, subject {s}, {style}, last frame",
+                                       _render_row(model, scans, res, args.frames - 1, style, f"{mname}{s}")))
+                    except Exception as exc:   # rendering must not lose the measurements
+                        print(f"render failed: {exc!r}", flush=True)
+                summary = _summary(rows)
+                with atomic_path(out / "fitting_clothing.json") as tmp:
+                    Path(tmp).write_text(json.dumps(
+                        {"rows": rows, "summary": summary, "threads": args.threads, "points_per_frame": args.points,
+                         "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in cfg.__dict__.items()},
+                         "motions": MOTIONS, "load_average_at_start": load,
+                         "targets_mm": {"tight": 3.0, "loose": 5.0}}, indent=2))
+    summary = _summary(rows)
+    print("summary", json.dumps(summary, indent=1))
+    if not args.no_report and images:
+        from viewer.report import Report
+        rep = Report("Body shape under clothing (synthetic sequences)")
+        rep.add_text("Scan points (skin orange, cloth blue), the estimated naked body coloured by its distance "
+                     "to the true body (mm, 0-10), and the true body. Method: shellfit.fitting.clothing "
+                     "(Zhang et al. CVPR 2017).")
+        rep.add_table([{k: (round(v, 2) if isinstance(v, float) else v) for k, v in r.items()
+                        if k not in ("per_frame_rms_mm", "stage_seconds")} for r in rows], caption="per sequence")
+        rep.add_table([{"style": k, **{kk: round(vv, 2) for kk, vv in v.items()}} for k, v in summary.items()],
+                      caption="summary (mm, s)")
+        for cap, img in images:
+            rep.add_image(img, caption=cap)
+        rep.write(out / "fitting_clothing")
     return 0
+
+
+def _summary(rows):
+    out = {}
+    for style in sorted({r["style"] for r in rows}):
+        rs = [r for r in rows if r["style"] == style]
+        frames = np.concatenate([r["per_frame_rms_mm"] for r in rs])
+        out[style] = {"sequences": len(rs), "mean_sequence_rms_mm": float(np.mean([r["rms_mm"] for r in rs])),
+                      "max_sequence_rms_mm": float(np.max([r["rms_mm"] for r in rs])),
+                      "median_frame_rms_mm": float(np.median(frames)), "max_frame_rms_mm": float(frames.max()),
+                      "mean_rest_shape_rms_mm": float(np.mean([r["rest_shape_rms_mm"] for r in rs])),
+                      "median_seconds_per_frame": float(np.median([r["seconds_per_frame"] for r in rs]))}
+    return out
 
 
 if __name__ == "__main__":

@@ -1,4 +1,4 @@
-"""Body shape under clothing (shellfit.fitting.clothing) on a tiny synthetic clothed sequence."""
+"""Body shape under clothing (shellfit.fitting.clothing*, Zhang et al. CVPR 2017) on tiny synthetic cases."""
 import json
 
 import numpy as np
@@ -6,57 +6,194 @@ import pytest
 import torch
 
 from shellfit.body import BodyModel
-from shellfit.fitting import signed_distance
+from shellfit.body.rotations import axis_angle_to_matrix
 from shellfit.fitting.clothing import ClothingConfig, ShapeUnderClothing, point_to_surface_rms
+from shellfit.fitting.clothing_body import (SkinnedBody, TrackTerms, cloth_penalty, lm_track, pose_points,
+                                            unpose_points)
+from shellfit.fitting.clothing_fusion import fit_canonical_shape, freeform_offsets, uniform_laplacian
 
 D = torch.float64
-_CFG = ClothingConfig(shape_frames=2, points=800, iterations=30, rounds=2, track_iterations=20)
+_CFG = ClothingConfig(points=800, iterations=5, track_iterations=6, rounds=1, yaw_candidates=4)
 
 
 @pytest.fixture(scope="module")
-def case():
+def model():
+    return BodyModel.default(dtype=D)
+
+
+@pytest.fixture(scope="module")
+def body(model):
+    return SkinnedBody(model, frozen=("eye", "toe", "finger", "thumb", "metacarpal"))
+
+
+@pytest.fixture(scope="module")
+def case(model):
     from data_tools.synthetic import clothed_scans, posed_sequences
-    model = BodyModel.default(dtype=D)
-    seq = posed_sequences(model, 1, 2, num_keyposes=2, pose_scale=0.05, seed=1)
-    scans = clothed_scans(model, seq, style="tight", num_points=4000, seed=1)
-    return model, seq, scans
+    seq = posed_sequences(model, 1, 2, num_keyposes=2, pose_scale=0.1, seed=1)
+    scans = clothed_scans(model, seq, style="tight", num_points=3000, seed=1)
+    return seq, scans
 
 
-def test_tiny_tight_sequence_recovers_body(case):
-    model, seq, scans = case
+# ------------------------------------------------------------------ the cloth term
+def test_cloth_penalty_hand_values_and_gradient():
+    sigma = 0.01
+    s = torch.tensor([-0.02, -0.005, 0.0, 0.005, 0.01, 0.05], dtype=D)
+    expect = [4e-4, 2.5e-5, 0.0, 1e-4 * 2.5e-5 / (2.5e-5 + 1e-4), 1e-4 * 1e-4 / 2e-4, 1e-4 * 2.5e-3 / (2.5e-3 + 1e-4)]
+    np.testing.assert_allclose(cloth_penalty(s, sigma).numpy(), expect, rtol=1e-12, atol=1e-18)
+    # inside: quadratic without bound; outside: bounded by sigma^2
+    assert float(cloth_penalty(torch.tensor(-1.0, dtype=D), sigma)) == 1.0
+    assert float(cloth_penalty(torch.tensor(10.0, dtype=D), sigma)) < sigma ** 2
+    # gradient: 2 s inside, 2 s sigma^4 / (s^2 + sigma^2)^2 outside (C1 at 0)
+    x = s.clone().requires_grad_(True)
+    cloth_penalty(x, sigma).sum().backward()
+    sv = s.numpy()
+    g = np.where(sv < 0, 2 * sv, 2 * sv * sigma ** 4 / (sv ** 2 + sigma ** 2) ** 2)
+    np.testing.assert_allclose(x.grad.numpy(), g, rtol=1e-10, atol=1e-15)
+    y = torch.tensor([-0.013, 0.004, 0.03], dtype=D, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda t: cloth_penalty(t, 0.02), (y,))
+    with pytest.raises(ValueError, match="sigma"):
+        cloth_penalty(s, 0.0)
+
+
+# ------------------------------------------------------------------ posing / unposing
+def test_unposing_inverts_posing_exactly(model, body):
+    g = torch.Generator().manual_seed(0)
+    z = 0.5 * torch.randn(body.num_shape, generator=g, dtype=D)
+    pose = 0.3 * torch.randn(model.num_joints, 3, generator=g, dtype=D)
+    t = torch.tensor([0.1, -0.2, 0.3], dtype=D)
+    rv, rj = body.rest(z)
+    posed = body.pose(rv, rj, axis_angle_to_matrix(pose), t)
+    ref = model(body.betas(z), pose[None], t).vertices[0]
+    torch.testing.assert_close(posed["verts"], ref, rtol=0, atol=1e-12)
+    torch.testing.assert_close(pose_points(rv, posed["M"], posed["b"]), posed["verts"], rtol=0, atol=1e-12)
+    # unposing the posed body and posed offsets recovers the canonical points exactly
+    off = 0.02 * torch.randn(rv.shape, generator=g, dtype=D)
+    y = pose_points(rv + off, posed["M"], posed["b"])
+    torch.testing.assert_close(unpose_points(y, posed["M"], posed["b"]), rv + off, rtol=0, atol=1e-12)
+    with pytest.raises(ValueError, match="y/M/b"):
+        unpose_points(y[:, :2], posed["M"], posed["b"])
+
+
+def test_pose_jacobian_matches_finite_differences(model, body):
+    g = torch.Generator().manual_seed(1)
+    rv, rj = body.rest(torch.zeros(body.num_shape, dtype=D))
+    R = axis_angle_to_matrix(0.2 * torch.randn(model.num_joints, 3, generator=g, dtype=D))
+    t = torch.zeros(3, dtype=D)
+    posed = body.pose(rv, rj, R, t)
+    y = body.moment_arms(rv, posed)
+    for c in (0, 3, 20):
+        om = torch.zeros(body.num_active, 3, dtype=D)
+        om[c] = 1e-6 * torch.tensor([1.0, -2.0, 0.5], dtype=D)
+        dv = body.pose(rv, rj, body.update(R, posed, om), t)["verts"] - posed["verts"]
+        pred = torch.linalg.cross(om[c].expand_as(dv), y[:, c])
+        assert float((dv - pred).abs().max()) <= 1e-5 * float(pred.abs().max()) + 1e-14
+
+
+def test_lm_track_recovers_a_perturbed_pose(model, body):
+    g = torch.Generator().manual_seed(2)
+    z = torch.zeros(body.num_shape, dtype=D)
+    rv, rj = body.rest(z)
+    pose = 0.06 * torch.randn(model.num_joints, 3, generator=g, dtype=D)
+    names = [n.lower() for n in model.joint_names]
+    frozen = [j for j, n in enumerate(names) if any(k in n for k in ("finger", "metacarpal", "toe", "eye", "thumb"))]
+    pose[frozen] = 0
+    R_true = axis_angle_to_matrix(pose)
+    v = body.pose(rv, rj, R_true, torch.zeros(3, dtype=D))["verts"].numpy()
+    rng = np.random.default_rng(0)
+    F = body.faces_np
+    fi = rng.integers(0, len(F), 1500)
+    b = rng.dirichlet(np.ones(3), 1500)
+    pts = (v[F[fi]] * b[:, :, None]).sum(1)
+    R0 = torch.eye(3, dtype=D).repeat(model.num_joints, 1, 1)
+    R0[0] = R_true[0]
+    err0 = point_to_surface_rms(v, body.pose(rv, rj, R0, torch.zeros(3, dtype=D))["verts"], model.faces)
+    terms = TrackTerms("align", sigma_skin=0.05, reverse=0.3)
+    _, R, t, _ = lm_track(body, z, R0, torch.zeros(3, dtype=D), pts, np.zeros(len(pts), int), terms, iterations=25)
+    err = point_to_surface_rms(v, body.pose(rv, rj, R, t)["verts"], model.faces)
+    assert err < 1e-3 and err < 0.1 * err0, (err, err0)
+
+
+# ------------------------------------------------------------------ offsets and canonical shape
+def test_freeform_offsets_align_to_a_displaced_surface(body):
+    rv = body.rest(torch.zeros(body.num_shape, dtype=D))[0].numpy()
+    from shellfit.body.markers import vertex_normals
+    n = vertex_normals(torch.from_numpy(rv), body.faces).numpy()
+    target = rv + 0.01 * n                                    # a 1 cm "garment"
+    rng = np.random.default_rng(0)
+    F = body.faces_np
+    fi = rng.integers(0, len(F), 3000)
+    b = rng.dirichlet(np.ones(3), 3000)
+    pts = (target[F[fi]] * b[:, :, None]).sum(1)
+    E = freeform_offsets(rv, F, pts, lap=uniform_laplacian(F, len(rv)), laplacian=0.5)
+    before = point_to_surface_rms(target, rv, body.faces)
+    after = point_to_surface_rms(target, rv + E, body.faces)
+    assert after < 0.3 * before, (before, after)
+    L = uniform_laplacian(F, len(rv))
+    np.testing.assert_allclose(L @ np.ones(len(rv)), 0, atol=1e-12)
+
+
+def test_canonical_shape_from_skin_and_cloth_points(model, body):
+    """Cloth points outside the true body do not inflate the estimate (inside-quadratic, outside-robust)."""
+    z_true = torch.logit(torch.tensor([0.3, 0.7, 0.6, 0.35, 0.55, 0.45], dtype=D))
+    rv = body.rest(z_true)[0].numpy()
+    from data_tools.synthetic import garment_regions
+    from shellfit.body.markers import vertex_normals
+    reg = garment_regions(model)
+    n = vertex_normals(torch.from_numpy(rv), body.faces).numpy()
+    cloth_v = rv + np.where(reg > 0, 0.02, 0.0)[:, None] * n
+    rng = np.random.default_rng(3)
+    F = body.faces_np
+    fi = rng.integers(0, len(F), 4000)
+    b = rng.dirichlet(np.ones(3), 4000)
+    lab = (reg[F[fi]] > 0).sum(1) >= 2
+    pts = np.where(lab[:, None], (cloth_v[F[fi]] * b[:, :, None]).sum(1), (rv[F[fi]] * b[:, :, None]).sum(1))
+    z = fit_canonical_shape(body, torch.zeros(6, dtype=D), pts, lab.astype(int), sigma_cloth=0.0015, starts=12)
+    err = point_to_surface_rms(rv, body.rest(z)[0], model.faces)
+    base = point_to_surface_rms(rv, body.rest(torch.zeros(6, dtype=D))[0], model.faces)
+    assert err < 2e-3 and err < 0.25 * base, (err, base)
+
+
+# ------------------------------------------------------------------ the pipeline
+def test_tiny_tight_sequence_recovers_body(model, case):
+    seq, scans = case
     res = ShapeUnderClothing(model, _CFG).fit(scans.points, scans.labels)
     err = [point_to_surface_rms(b.numpy(), v, model.faces) for b, v in zip(scans.body_vertices, res["vertices"])]
-    # the mean-shape body placed by the rigid initialisation is much further off
     with torch.no_grad():
         mean_body = model(torch.zeros(1, model.num_betas, dtype=D), seq.pose[0], seq.transl[0]).vertices
     base = [point_to_surface_rms(b.numpy(), v, model.faces) for b, v in zip(scans.body_vertices, mean_body)]
-    assert max(err) < 0.02 and np.mean(err) < 0.5 * np.mean(base), (err, base)
-    # the body stays (mostly) inside the clothing
-    cloth = torch.as_tensor(scans.points[0][scans.labels[0] == 1])
-    s = signed_distance(cloth, res["vertices"][0], model.faces)
-    assert float((s > -0.005).double().mean()) > 0.9
-    assert res["pose"].shape == (2, model.num_joints, 3)
+    assert np.mean(err) < 0.008 and max(err) < 0.012 and np.mean(err) < 0.4 * np.mean(base), (err, base)
+    assert res["pose"].shape == (2, model.num_joints, 3) and res["vertices"].shape == (2, model.num_vertices, 3)
+    assert len(res["fusion_points"]) == len(res["fusion_labels"]) > 0
 
 
-def test_validation(case):
-    model, _, _ = case
+def test_validation(model):
     f = ShapeUnderClothing(model, _CFG)
     with pytest.raises(ValueError, match="points"):
         f.fit([np.zeros((10, 3))], [])
     with pytest.raises(ValueError, match="points"):
         f.fit([np.zeros((10, 2))], [np.zeros(10)])
+    with pytest.raises(ValueError, match="fusion"):
+        ShapeUnderClothing(model, ClothingConfig(fusion="mesh"))
+    with pytest.raises(ValueError, match="mode"):
+        TrackTerms("fit")
 
 
 def test_cli_estimate_shape(tmp_path, case):
     from data_tools.synthetic import save_clothed_scans
     from shellfit.cli import main
-    model, seq, scans = case
+    _, scans = case
     folder = save_clothed_scans(tmp_path / "scans", scans)
     out = tmp_path / "out"
-    rc = main(["estimate-shape", str(folder), "--out", str(out), "--points", "400", "--shape-frames", "1",
-               "--frames", "0:1", "--iterations", "8", "--json"])
+    rc = main(["estimate-shape", str(folder), "--out", str(out), "--points", "300", "--frames", "0:1",
+               "--iterations", "2", "--json"])
     assert rc == 0
     summary = json.loads((out / "summary.json").read_text())
     assert summary["frames"] == 1 and len(summary["per_frame_rms_mm"]) == 1 and summary["rms_mm"] > 0
+    assert summary["seconds_per_frame"] > 0
     assert (out / "meshes" / "body_000.ply").is_file() and (out / "params.npz").is_file()
     assert main(["estimate-shape", str(tmp_path / "nope"), "--out", str(out)]) == 2
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert main(["estimate-shape", str(empty), "--out", str(out)]) == 2
+    np.savez(folder / "ground_truth.npz", betas=np.zeros(3))           # labels missing
+    assert main(["estimate-shape", str(folder), "--out", str(out)]) == 2

@@ -1,21 +1,30 @@
-r"""Body shape under clothing from a clothed scan sequence (after Zhang, Pujades, Black, Pons-Moll, CVPR 2017).
+r"""Body shape under clothing from a clothed scan sequence (Zhang, Pujades, Black, Pons-Moll,
+"Detailed, accurate, human shape estimation from clothed 3D scan sequences", CVPR 2017).
 
-A simplified version of the method: one body shape is shared by all frames and every frame has its
-own pose and translation; they minimise, over a subset of frames,
+The pipeline (:class:`ShapeUnderClothing`):
 
-.. math::
-    E = \sum_f \Big[ \lambda_s \sum_{p \in \mathrm{skin}_f} d(p, B_f)^2
-        + \lambda_c \sum_{p \in \mathrm{cloth}_f} \big( [s_p < 0]\, s_p^2 + [s_p \ge 0]\, \rho_\sigma(s_p) \big) \Big]
-        + \lambda_\theta \sum_f |\theta_f|^2 + \lambda_\beta |\beta|^2 ,
+1. **Per-frame alignment.** The pose of each frame is unknown: frame 0 starts from the best of
+   ``yaw_candidates`` rotations about the up axis (centroids matched), later frames from the
+   previous frame (warm start). Levenberg–Marquardt ICP (:func:`~shellfit.fitting.clothing_body.lm_track`)
+   estimates pose, translation and a per-frame shape coarse-to-fine over the kinematic tree
+   (root; torso and proximal limbs; distal limbs; fingers and toes), every scan point a target of the
+   body surface (Geman–McClure on cloth points) plus a body-to-scan term; free-form per-vertex
+   offsets on top of the posed body (Laplacian-regularised, :func:`~shellfit.fitting.clothing_fusion.freeform_offsets`)
+   then align it to the scan.
+2. **Unposing and fusion.** The offsets are unposed exactly through each vertex's blended skinning
+   map; the fusion scan is the union of the unposed alignments (vertices with scan data nearby),
+   labelled skin or cloth.
+3. **Shape in the canonical pose** (:func:`~shellfit.fitting.clothing_fusion.fit_canonical_shape`):
+   skin fusion points on the body, cloth fusion points by their signed distance ``s`` to the body,
+   quadratic inside (``s < 0``) and Geman–McClure outside, so the body stays inside the clothing
+   without being pulled out to it; shape prior.
+4. **Alternation and tracking.** With the shape fixed, every frame's pose is re-tracked with the
+   skin and cloth terms (skin on the surface, cloth inside-quadratic / outside-robust, pose
+   prior), the alignments are redone and unposed, and the shape re-fitted (``rounds`` times); the
+   final per-frame poses come from a last tracking pass.
 
-with ``d`` the distance to the body surface ``B_f``, ``s_p`` the signed distance of a cloth point to
-the body (negative inside), and ``rho_sigma(s) = sigma^2 s^2 / (s^2 + sigma^2)`` (Geman–McClure):
-clothing points inside the body are penalised quadratically, points outside only robustly, so the
-body stays inside the garments without being pulled out to them, while skin points (face, hands,
-feet, forearms) pin it. After the shape, the pose of every frame is tracked with the shape fixed
-(warm starts). The paper's per-frame free-form alignments, their unposing and the fusion scan that
-couples the shape estimate are *not* implemented here (the skin/cloth energy is applied to the
-scans directly); see the module tests and ``experiments/fit_clothing.py`` for the accuracy reached.
+Units are metres (the bundled Anny body). The error reported by :func:`estimate_shape_from_folder`
+is the RMS point-to-surface distance of the true naked body's vertices to the estimated posed body.
 """
 from __future__ import annotations
 
@@ -27,8 +36,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from shellfit.fitting.losses import l2_prior, point_to_surface, signed_distance
-from shellfit.fitting.trainer import Stage, Trainer
+from shellfit.fitting.losses import point_to_surface
 
 __all__ = ["ClothingConfig", "ShapeUnderClothing", "estimate_shape", "estimate_shape_from_folder",
            "point_to_surface_rms", "load_scan_folder"]
@@ -43,43 +51,63 @@ class ClothingConfig:
     Attributes
     ----------
     shape_frames : int
-        Frames used for the shape (spread evenly).
+        Frames whose alignments enter the fusion scan (spread evenly; 0: all).
     points : int
         Scan points sampled per frame (seeded).
-    sigma : float
-        Geman–McClure scale of the cloth term outside the body.
-    skin, cloth, pose_prior, shape_prior : float
-        Term weights (data terms per point, mean over points).
-    iterations, rounds : int
-        L-BFGS iterations per stage, shape/pose alternations.
+    iterations : int
+        LM iterations per coarse-to-fine level of the initial alignment.
+    first_frame_factor : int
+        Frame 0 (no warm start) gets ``first_frame_factor * iterations`` per level.
     track_iterations : int
-        L-BFGS iterations per frame of the pose tracking.
+        LM iterations per frame of each tracking pass.
+    rounds : int
+        Shape / pose alternations.
     yaw_candidates : int
-        Rotations about the up axis tried for the rigid initialisation of each frame.
+        Rotations about the up axis tried for frame 0.
+    sigma_align : float
+        Geman–McClure scale of cloth points in the alignment.
+    sigma_skin : float
+        Geman–McClure scale of skin points.
+    sigma_track, sigma_shape : float
+        Scale of the outside branch of the cloth term in tracking and in the shape fit.
+    reverse : float
+        Weight of the body-to-scan term of the initial alignment.
+    pose_prior, fine_prior, shape_prior : float
+    offset_laplacian : float
+        Laplacian weight of the free-form offsets.
+    robust_levels : int
+        Coarse-to-fine levels of the initial alignment that treat every scan point as a surface
+        target (Geman–McClure); the finer levels already use the skin/cloth terms of the tracking,
+        so the per-frame shape is not inflated to loose clothing.
+    fusion : {"alignments", "points"}
+        Fusion scan from the unposed alignment vertices or the unposed scan points (default: the
+        scan points, unposed through the blended maps at their closest points on the alignment).
+    frozen : tuple of str
+        Keywords of joint names not estimated (kept at zero rotation): the fingers are not
+        resolved by low-resolution scans and fitting them (with the wrists) overfits.
     seed : int
     """
 
-    shape_frames: int = 4
-    points: int = 1500
-    sigma: float = 0.01
-    skin: float = 1.0
-    cloth: float = 1.0
-    pose_prior: float = 1e-5
-    shape_prior: float = 1e-6
-    iterations: int = 40
-    rounds: int = 3
-    track_iterations: int = 40
+    shape_frames: int = 0
+    points: int = 2500
+    iterations: int = 8
+    first_frame_factor: int = 3
+    track_iterations: int = 15
+    rounds: int = 2
     yaw_candidates: int = 12
+    sigma_align: float = 0.02
+    sigma_skin: float = 0.01
+    sigma_track: float = 0.03
+    sigma_shape: float = 0.0015
+    reverse: float = 0.3
+    pose_prior: float = 4e-6
+    fine_prior: float = 1e-5
+    shape_prior: float = 1e-7
+    offset_laplacian: float = 2.0
+    robust_levels: int = 4
+    fusion: str = "points"
+    frozen: tuple = ("eye", "toe", "finger", "thumb", "metacarpal")
     seed: int = 0
-
-
-class _Params(torch.nn.Module):
-    def __init__(self, P, T, J, dtype):
-        super().__init__()
-        self.shape = torch.nn.Parameter(torch.zeros(P, dtype=dtype))
-        self.orient = torch.nn.Parameter(torch.zeros(T, 3, dtype=dtype))
-        self.pose = torch.nn.Parameter(torch.zeros(T, J - 1, 3, dtype=dtype))
-        self.transl = torch.nn.Parameter(torch.zeros(T, 3, dtype=dtype))
 
 
 class ShapeUnderClothing:
@@ -88,71 +116,73 @@ class ShapeUnderClothing:
     Parameters
     ----------
     model : BodyModel
-        An exported Anny model (shape = phenotype logits) or any model (shape = betas).
+        Without pose correctives; an exported Anny model (shape = phenotype logits) or any
+        model (shape = betas).
     config : ClothingConfig
     """
 
     def __init__(self, model, config: ClothingConfig = ClothingConfig()):
         from shellfit.body.anny import is_anny_model
-        from shellfit.body.markers import MarkerSet
-        from shellfit.fitting.mocap import MarkerBody
+        from shellfit.fitting.clothing_body import SkinnedBody
+        from shellfit.fitting.clothing_fusion import uniform_laplacian
+        if config.fusion not in ("alignments", "points"):
+            raise ValueError(f"config.fusion: expected 'alignments' or 'points', got {config.fusion!r}")
         self.model, self.config = model, config
         self.anny = is_anny_model(model)
-        dummy = MarkerSet.from_vertices(["v0"], [int(model.faces[0, 0])], model.faces)
-        self.kept = MarkerBody(model, dummy).kept                # joints that rotate (fingers etc. frozen)
+        self.body = SkinnedBody(model, frozen=tuple(config.frozen))
+        self.lap = uniform_laplacian(self.body.faces_np, model.num_vertices)
         self.up = {"x": 0, "y": 1, "z": 2}[str(model.meta.get("up_axis", "y")).lower()]
 
-    def _betas(self, shape):
-        if self.anny:
-            from shellfit.body.anny import phenotype_to_betas
-            return phenotype_to_betas(self.model, torch.sigmoid(shape[None]))
-        return shape[None]
-
-    def _pose_full(self, p, idx):
-        T = p.orient[idx].shape[0]
-        full = torch.zeros(T, self.model.num_joints, 3, dtype=p.orient.dtype)
-        full[:, self.kept] = torch.cat([p.orient[idx][:, None], p.pose[idx]], 1)
-        return full
-
-    def _verts(self, p, idx):
-        return self.model(self._betas(p.shape), self._pose_full(p, idx), p.transl[idx]).vertices
-
-    def _energy(self, p, idx, pts, labs):
+    def _terms(self, mode):
+        from shellfit.fitting.clothing_body import TrackTerms
         cfg = self.config
-        V = self._verts(p, idx)
-        e = 0.0
-        for k, f in enumerate(idx):
-            x, lab = pts[f], labs[f]
-            skin, cloth = x[lab == 0], x[lab != 0]
-            if len(skin):
-                e = e + cfg.skin * point_to_surface(skin, V[k], self.model.faces).mean() / cfg.sigma ** 2
-            if len(cloth):
-                s = signed_distance(cloth, V[k], self.model.faces)
-                inside = s < 0
-                rho = torch.where(inside, s * s, cfg.sigma ** 2 * s * s / (s * s + cfg.sigma ** 2))
-                e = e + cfg.cloth * rho.mean() / cfg.sigma ** 2
-        return e
+        if mode == "align":
+            return TrackTerms("align", sigma_skin=cfg.sigma_skin, sigma_cloth=cfg.sigma_align, reverse=cfg.reverse,
+                              pose_prior=cfg.pose_prior, fine_prior=cfg.fine_prior, shape_prior=cfg.shape_prior)
+        return TrackTerms("track", sigma_skin=cfg.sigma_skin, reverse=cfg.reverse,
+                          sigma_cloth=cfg.sigma_shape if mode == "shape" else cfg.sigma_track,
+                          pose_prior=cfg.pose_prior, fine_prior=cfg.fine_prior, shape_prior=cfg.shape_prior)
 
-    def _init_rigid(self, p, pts, labs):
-        """Translation by centroids and the best of ``yaw_candidates`` rotations about the up axis."""
-        from shellfit.body.rotations import matrix_to_axis_angle
-        with torch.no_grad():
-            v0 = self.model(self._betas(p.shape)).vertices[0]
-            j0 = self.model.rest_shape(self._betas(p.shape)).joints[0, 0]
-            c0 = v0.mean(0)
-            for f, x in enumerate(pts):
-                best = None
-                for a in np.linspace(0, 2 * np.pi, self.config.yaw_candidates, endpoint=False):
-                    aa = torch.zeros(3, dtype=v0.dtype)
-                    aa[self.up] = float(a)
-                    from shellfit.body.rotations import axis_angle_to_matrix
-                    R = axis_angle_to_matrix(aa)
-                    t = x.mean(0) - (R @ (c0 - j0) + j0)
-                    v = (v0 - j0) @ R.T + j0 + t
-                    d = point_to_surface(x, v, self.model.faces).mean()
-                    if best is None or d < best[0]:
-                        best = (d, matrix_to_axis_angle(R), t)
-                p.orient[f], p.transl[f] = best[1], best[2]
+    def _init_rigid(self, z, pts, labs):
+        """Orientation (best yaw) and translation of the first frame."""
+        from shellfit.body.rotations import axis_angle_to_matrix
+        from shellfit.fitting.clothing_body import lm_track
+        J = self.model.num_joints
+        rv, rj = self.body.rest(z)
+        c0 = rv.mean(0)
+        cands = []
+        for a in np.linspace(0, 2 * np.pi, self.config.yaw_candidates, endpoint=False):
+            aa = torch.zeros(3, dtype=torch.float64)
+            aa[self.up] = float(a)
+            R = torch.eye(3, dtype=torch.float64).repeat(J, 1, 1)
+            R[0] = axis_angle_to_matrix(aa)
+            t = torch.as_tensor(pts.mean(0)) - (R[0] @ (c0 - rj[0]) + rj[0])
+            _, R1, t1, c = lm_track(self.body, z, R, t, pts, labs, self._terms("align"), groups=(0,), iterations=3)
+            cands.append((c, R1, t1))
+        c, R, t = min(cands, key=lambda x: x[0])
+        return R, t
+
+    def _align(self, z, R, t, pts, labs, first=False):
+        from shellfit.fitting.clothing_body import lm_track
+        it = self.config.iterations * (self.config.first_frame_factor if first else 1)
+        for k, groups in enumerate(((0,), (0, 1), (0, 1, 2), (0, 1, 2, 3))):
+            terms = self._terms("align" if k < self.config.robust_levels else "shape")
+            z, R, t, _ = lm_track(self.body, z, R, t, pts, labs, terms, groups=groups,
+                                  free_shape=True, iterations=it)
+        return z, R, t
+
+    def _fusion(self, zs, Rs, ts, pts, labs, frames):
+        from shellfit.fitting.clothing_fusion import freeform_offsets, fusion_points
+        xs, ls = [], []
+        for f in frames:
+            rv, rj = self.body.rest(zs[f])
+            posed = self.body.pose(rv, rj, Rs[f], ts[f])
+            E = freeform_offsets(posed["verts"].numpy(), self.body.faces_np, pts[f], lap=self.lap,
+                                 laplacian=self.config.offset_laplacian)
+            x, lab = fusion_points(self.body, rv, posed, E, pts[f], labs[f], source=self.config.fusion)
+            xs.append(x)
+            ls.append(lab)
+        return np.concatenate(xs), np.concatenate(ls)
 
     def fit(self, points, labels, callbacks=()) -> dict:
         """Estimate the shape and the per-frame poses.
@@ -163,13 +193,19 @@ class ShapeUnderClothing:
             Scan points per frame (metres).
         labels : list of (N_f,) int arrays
             0 skin, 1 cloth.
+        callbacks : sequence of callables
+            Called as ``cb(stage_name, frame)`` after each frame of each stage (progress).
 
         Returns
         -------
         dict
-            ``betas (1, K)``, ``shape (P,)``, ``pose (T, J, 3)``, ``transl (T, 3)``, ``vertices (T, V, 3)``
-            (float64 tensors) and ``seconds``.
+            ``betas (1, K)``, ``shape (P,)``, ``pose (T, J, 3)``, ``transl (T, 3)``,
+            ``vertices (T, V, 3)`` (float64 tensors), ``fusion_points (K, 3)`` and
+            ``fusion_labels (K,)`` arrays, ``seconds`` and ``stage_seconds`` (dict).
         """
+        from shellfit.body.rotations import matrix_to_axis_angle
+        from shellfit.fitting.clothing_body import lm_track
+        from shellfit.fitting.clothing_fusion import fit_canonical_shape
         cfg = self.config
         if len(points) == 0 or len(points) != len(labels):
             raise ValueError(f"points/labels: expected the same non-zero number of frames, got "
@@ -179,47 +215,59 @@ class ShapeUnderClothing:
         pts, labs = [], []
         for x, lab in zip(points, labels):
             x, lab = np.asarray(x, dtype=np.float64), np.asarray(lab).reshape(-1)
-            if x.ndim != 2 or x.shape[1] != 3 or len(lab) != len(x):
-                raise ValueError(f"points: expected (N, 3) arrays with N labels, got {x.shape} and {lab.shape}")
-            keep = rng.choice(len(x), min(cfg.points, len(x)), replace=False)
-            pts.append(torch.as_tensor(x[keep]))
-            labs.append(torch.as_tensor(lab[keep]))
+            if x.ndim != 2 or x.shape[1] != 3 or len(lab) != len(x) or len(x) < 10:
+                raise ValueError(f"points: expected (N >= 10, 3) arrays with N labels, got {x.shape} and {lab.shape}")
+            keep = np.sort(rng.choice(len(x), min(cfg.points, len(x)), replace=False))
+            pts.append(np.ascontiguousarray(x[keep]))
+            labs.append(lab[keep])
         T = len(pts)
-        P = len(self.model.extras["anny_phenotype_labels"]) if self.anny else self.model.num_betas
-        prm = _Params(P, T, len(self.kept), torch.float64)
-        self._init_rigid(prm, pts, labs)
-        sel = sorted(set(np.linspace(0, T - 1, min(cfg.shape_frames, T)).round().astype(int).tolist()))
-        cur = {"idx": sel}
-        terms = {"data": lambda p: self._energy(p, cur["idx"], pts, labs),
-                 "pose": lambda p: l2_prior(p.pose[cur["idx"]]),
-                 "shape": lambda p: l2_prior(p.shape)}
-        w = {"data": 1.0, "pose": cfg.pose_prior, "shape": cfg.shape_prior}
-        stages = [Stage("rigid", cfg.iterations, w, free=("orient", "transl"))]
-        for r in range(cfg.rounds):
-            stages.append(Stage(f"pose-{r}", cfg.iterations, w, free=("orient", "transl", "pose")))
-            stages.append(Stage(f"shape-{r}", cfg.iterations, w, free=("shape",)))
-        stages.append(Stage("all", cfg.iterations, w))
-        Trainer(prm, terms, stages, callbacks=callbacks, seed=cfg.seed).fit()
-        # per-frame pose tracking with the shape fixed, warm-started from the previous frame
-        rest = [f for f in range(T) if f not in sel]
-        track = Trainer(prm, terms, [Stage("track", cfg.track_iterations, w, free=("orient", "transl", "pose"))],
-                        callbacks=callbacks, seed=cfg.seed)
-        done = set(sel)
-        for f in rest:
-            with torch.no_grad():
-                near = min(done, key=lambda g: abs(g - f))
-                prm.pose[f] = prm.pose[near]
-                prm.orient[f] = prm.orient[near]
-                prm.transl[f] = prm.transl[near] + (pts[f].mean(0) - pts[near].mean(0))
-            cur["idx"] = [f]
-            track.fit()
-            done.add(f)
+        times = {}
+        # 1. per-frame alignment, warm-started
+        z = torch.zeros(self.body.num_shape, dtype=torch.float64)
+        zs, Rs, ts = [], [], []
+        for f in range(T):
+            if f == 0:
+                R, t = self._init_rigid(z, pts[0], labs[0])
+            else:
+                R, t = Rs[-1], ts[-1] + torch.as_tensor(pts[f].mean(0) - pts[f - 1].mean(0))
+            z, R, t = self._align(z, R, t, pts[f], labs[f], first=f == 0)
+            zs.append(z)
+            Rs.append(R)
+            ts.append(t)
+            for cb in callbacks:
+                cb("align", f)
+        times["align"] = time.perf_counter() - t0
+        sel = list(range(T)) if cfg.shape_frames <= 0 else \
+            sorted(set(np.linspace(0, T - 1, min(cfg.shape_frames, T)).round().astype(int).tolist()))
+        # 2.-4. fusion, canonical shape, tracking; alternated
+        zshape = torch.stack(zs).mean(0)
+        log.info("alignment shapes (mean) %s", np.round(zshape.numpy(), 3).tolist())
+        track = self._terms("track")
+        for r in range(cfg.rounds + 1):
+            ta = time.perf_counter()
+            if r > 0:                                         # poses with the current shape
+                for f in range(T):
+                    _, Rs[f], ts[f], _ = lm_track(self.body, zshape, Rs[f], ts[f], pts[f], labs[f], track,
+                                                  iterations=cfg.track_iterations)
+                    for cb in callbacks:
+                        cb(f"track-{r}", f)
+                zs = [zshape] * T
+            times[f"track-{r}"] = time.perf_counter() - ta
+            if r == cfg.rounds:
+                break
+            ta = time.perf_counter()
+            fx, fl = self._fusion(zs, Rs, ts, pts, labs, sel)
+            zshape = fit_canonical_shape(self.body, zshape, fx, fl, sigma_skin=cfg.sigma_skin,
+                                         sigma_cloth=cfg.sigma_shape, shape_prior=cfg.shape_prior)
+            times[f"shape-{r}"] = time.perf_counter() - ta
+            log.info("round %d: %d fusion points, shape %s", r, len(fx), np.round(zshape.numpy(), 3).tolist())
         with torch.no_grad():
-            idx = list(range(T))
-            verts = self._verts(prm, idx)
-            full = self._pose_full(prm, idx)
-        return {"betas": self._betas(prm.shape).detach(), "shape": prm.shape.detach().clone(), "pose": full.detach(),
-                "transl": prm.transl.detach().clone(), "vertices": verts.detach(), "seconds": time.perf_counter() - t0}
+            rv, rj = self.body.rest(zshape)
+            verts = torch.stack([self.body.pose(rv, rj, Rs[f], ts[f])["verts"] for f in range(T)])
+            full = torch.stack([matrix_to_axis_angle(R) for R in Rs])
+        return {"betas": self.body.betas(zshape).detach(), "shape": zshape.clone(), "pose": full,
+                "transl": torch.stack(ts), "vertices": verts, "fusion_points": fx, "fusion_labels": fl,
+                "seconds": time.perf_counter() - t0, "stage_seconds": times}
 
 
 def estimate_shape(points, labels, model=None, config: ClothingConfig = ClothingConfig()) -> dict:

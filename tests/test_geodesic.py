@@ -291,3 +291,10 @@ def test_refine_path_inserts_geodesic_midpoints(tube):
     assert g4.converged and g4.energy == pytest.approx(g4r.energy, rel=1e-10)
     # a much closer initial guess than linear resampling (initial energy gap)
     assert g4.history[0][0] - g4.energy < 1e-3 * (g4r.history[0][0] - g4.energy)
+    f3 = refine_path(sh, coarse.path, NewtonSettings(tol=1e-10), factor=3)  # 3-step segment geodesics
+    assert f3.shape == (7, *v.shape) and torch.equal(f3[::3], coarse.path)
+    g6 = geodesic(sh, v, b, 6, init=f3, settings=st)
+    assert g6.converged and g6.history[0][0] - g6.energy < 1e-2 * (g6.history[0][0] + g6.energy)
+    assert torch.equal(refine_path(sh, coarse.path, factor=1), coarse.path)
+    with pytest.raises(ValueError, match="factor"):
+        refine_path(sh, coarse.path, factor=0)

@@ -11,9 +11,10 @@ per shape. Two ways to make the Newton system well posed:
 
 Globalisation: if the Hessian is indefinite (Cholesky fails or the step is not a descent
 direction) it is regularised, ``H + tau M`` with the lumped mass ``M`` and ``tau`` raised by 10x
-until it is; Armijo backtracking line search; ``tau`` is relaxed again after full steps, so the
-iteration is quadratically convergent near a minimiser. Stops when the Euclidean norm of the
-gradient is below ``tol``.
+until it is; Armijo backtracking line search; ``tau`` is relaxed again (divided by 10) after full
+steps, so the iteration is quadratically convergent near a minimiser. Stops when the Euclidean
+norm of the gradient is below ``tol``. The symbolic Cholesky analysis (fill-reducing ordering) is
+computed once per sparsity pattern and shared by all solves of the process.
 """
 from __future__ import annotations
 

@@ -77,18 +77,23 @@ def resample_path(path: torch.Tensor, steps: int) -> torch.Tensor:
 
 
 def refine_path(shell: DiscreteShell, path: torch.Tensor, settings: NewtonSettings | None = None,
-                executor=None) -> torch.Tensor:
-    """Double the steps of a discrete path ``(K + 1, V, 3)``: between every two consecutive
-    shapes insert their 2-step geodesic midpoint ``argmin_x W[s_k, x] + W[x, s_{k+1}]`` (from the
-    linear midpoint). Returns ``(2K + 1, V, 3)``; a far better initial guess for the ``2K``-step
-    geodesic than linear resampling, which shortens articulated limbs. The ``K`` midpoint
-    problems are independent (``executor.map`` when given)."""
-    K = path.shape[0] - 1
-    jobs = [(shell, path[k], path[k + 1], 2, "linear", settings) for k in range(K)]
-    mids = [geodesic(*j) for j in jobs] if executor is None else list(executor.map(_geodesic_job, jobs))
+                executor=None, factor: int = 2) -> torch.Tensor:
+    """Multiply the steps of a discrete path ``(K + 1, V, 3)`` by ``factor``: between every two
+    consecutive shapes insert the inner shapes of their ``factor``-step geodesic (from the linear
+    interpolation; for ``factor=2`` the 2-step geodesic midpoint ``argmin_x W[s_k, x] + W[x,
+    s_{k+1}]``). Returns ``(factor K + 1, V, 3)``; a far better initial guess for the
+    ``factor K``-step geodesic than linear resampling, which shortens articulated limbs. The
+    ``K`` segment problems are small and independent (``executor.map`` when given)."""
+    K, r = path.shape[0] - 1, int(factor)
+    if r < 1:
+        raise ValueError(f"factor: expected a positive integer, got {factor!r}")
+    if r == 1:
+        return path.clone()
+    jobs = [(shell, path[k], path[k + 1], r, "linear", settings) for k in range(K)]
+    segs = [geodesic(*j) for j in jobs] if executor is None else list(executor.map(_geodesic_job, jobs))
     out = [path[0]]
     for k in range(K):
-        out += [mids[k].path[1], path[k + 1]]
+        out += list(segs[k].path[1:-1]) + [path[k + 1]]
     return torch.stack(out)
 
 

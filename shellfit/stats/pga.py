@@ -7,6 +7,7 @@ from __future__ import annotations
 import logging
 import math
 import time
+from dataclasses import replace
 
 import numpy as np
 import torch
@@ -370,10 +371,13 @@ class ShellPGA(ShapeModel):
         if method != "submanifold":
             raise ValueError(f"method: expected 'submanifold' or 'tangent', got {method!r}")
         if m > 1:  # the log shell at scale 1/m: first step of the m K-step geodesic
-            from shellfit.geodesic import resample_path
+            from shellfit.geodesic import refine_path
 
+            # initial guess: the m-step geodesic of every segment of the K-step path (small solves)
+            st = self.newton_settings
+            seg = replace(st, tol=max(st.tol, 1e-4), raise_on_failure=False)
             fine = geodesic(self.shell, self.mean, verts, steps=m * self.steps,
-                            init=resample_path(torch.as_tensor(path.path), m * self.steps), settings=self.newton_settings)
+                            init=refine_path(self.shell, torch.as_tensor(path.path), seg, factor=m), settings=st)
             q = torch.as_tensor(fine.path)[1].detach()
         else:
             q = s1

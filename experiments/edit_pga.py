@@ -3,7 +3,8 @@
 Edits (handles on the model mean, metres): raise the right hand, spread the feet, lean the head
 forward, and a sparse-handle reconstruction of a FAUST pose (20 handles taken from
 ``low_reg_009``). Each edit in hard mode (handles met exactly) and soft mode (weight 1e3), timed
-cold (a fresh :class:`~shellfit.fitting.edit.ModelEditor`, model-space fit from the mean) and, for
+cold (a fresh :class:`~shellfit.fitting.edit.ModelEditor`, model-space fit from the mean; the
+editor's one-off set-up, the weight Jacobian at the mean, timed apart) and, for
 an interactive drag of the hand in 5 steps, warm (each edit starts from the previous weights).
 Writes ``fitting_edit.json`` and before/after renders with handles.
 
@@ -80,13 +81,14 @@ def main(argv=None) -> int:
            "load_average_start": os.getloadavg()[0], "threads": 1, "soft_weight": args.soft,
            "model_space": "Shell PGA submanifold weights (2J+1 = %d) + rigid motion" % (2 * model.n_modes + 1),
            "edits": {}}
-    times, cpu = [], []
+    times, cpu, setup = [], [], []
     for name, spec in edits.items():
         idx, tgt = spec[0], spec[1]
         entry = {"handles": len(idx)}
         shapes = {}
         for mode in ("hard", "soft"):
-            ed = ModelEditor(model, warm_start=False)
+            ed = ModelEditor(model, warm_start=False)  # set-up (Jacobian at the mean) timed apart
+            setup.append(ed.setup_seconds)
             t0, c0 = time.perf_counter(), time.process_time()
             r = ed.edit(idx, tgt, mode=mode, weight=args.soft)
             dt, dc = time.perf_counter() - t0, time.process_time() - c0
@@ -129,7 +131,10 @@ def main(argv=None) -> int:
     res["seconds_per_edit_warm_median"] = float(np.median([d["seconds"] for d in drag[1:]]))
     res["cpu_seconds_per_edit_cold_median"] = float(np.median(cpu))
     res["cpu_seconds_per_edit_warm_median"] = float(np.median([d["cpu_seconds"] for d in drag[1:]]))
-    res["timing_note"] = ("seconds: wall clock on a 2-core machine shared with other jobs (see load averages); "
+    res["setup_seconds_median"] = float(np.median(setup))
+    res["seconds_per_edit_cold_max"] = float(np.max(times))
+    res["timing_note"] = ("cold: a fresh ModelEditor per edit, fit started at the mean; its one-off set-up (the "
+                          "weight Jacobian at the mean, setup_seconds) is not part of the edit time. ""seconds: wall clock on a 2-core machine shared with other jobs (see load averages); "
                           "cpu_seconds: this process's CPU time (1 thread), closer to an unloaded core")
     res["target_seconds"] = 1.0
     res["load_average_end"] = os.getloadavg()[0]

@@ -6,8 +6,15 @@ to CMU (05_03, 55_01) and MPI (50002_hips) marker sequences; markers are carried
 file: marker RMS/mean/max (mm, all visible markers of all fitted frames), the first frame's RMS,
 frames per second, and -- because the per-frame shape is free, so fitted markers say little about
 the shape -- a held-out check: every 5th marker is left out of the fit and its distance to its
-vertex on the fitted mesh is reported. Also a gamma sweep on the first MPI frame, and renders.
+vertex on the fitted mesh is reported, with the max/mean edge stretch; and renders.
 
+``--validate`` chooses ``gamma`` and the bending factor by 5-fold held-out marker validation on a
+few frames per file (each fitted as a first frame) and estimates the floor of the held-out error:
+markers synthesised on the 6890-vertex FAUST mesh (9.5 mm skin offset) against the true
+502-vertex shape (carry error + offset), with the fit's held-out error on them. The main run
+takes the chosen setting from ``fitting_pga/gamma_validation.json`` unless ``--gamma``/``--bending``.
+
+    python experiments/fit_mocap_pga.py --validate   # -> fitting_pga/gamma_validation.json
     python experiments/fit_mocap_pga.py [--data ../shared/data] [--out experiments/results]
 """
 from __future__ import annotations
@@ -72,24 +79,122 @@ def _timing(model, src, dst, layout_file, cfg, figdir) -> int:
     return 0
 
 
+def _synthetic_faust_markers(data, layout_file, layout, offset):
+    """Markers synthesised on the 6890-vertex FAUST mesh ``tr_reg_000`` (layout vertices moved
+    ``offset`` metres along the vertex normal, like markers on the skin) and the true 502-vertex
+    shape ``low_reg_000`` of the same body and pose."""
+    import trimesh
+    from shellfit.body.markers import load_marker_layout
+    from shellfit.mesh import load_mesh
+
+    src, f = load_mesh(data / "faust" / "tr_reg_000.ply")
+    dst, _ = load_mesh(data / "faust" / "low_reg_000.ply")
+    lay = load_marker_layout(layout_file, layout)
+    names = tuple(lay)
+    n = trimesh.Trimesh(src.numpy(), f.numpy(), process=False).vertex_normals
+    ids = np.asarray([lay[k] for k in names])
+    pts = src.numpy()[ids] + offset * n[ids]
+    return names, pts[None], dst
+
+
+def _validate(args, model, src, dst, layout_file, figdir) -> int:
+    """k-fold held-out marker validation of gamma (and the bending weight) on a few frames per
+    file, plus the floor: the held-out error of the true FAUST shape on markers synthesised from
+    the FAUST mesh itself (carry error + skin offset) and the fit's held-out error on them."""
+    from data_tools.c3d import read_c3d
+    from shellfit.body.markers import load_marker_layout
+    from shellfit.fitting.pga_mocap import PGAMocapConfig, carry_marker_vertices, holdout_validation
+
+    data = Path(args.data)
+    gammas = [float(x) for x in args.val_gammas.split(",")]
+    bends = [float(x) for x in args.val_bending.split(",")]
+    configs = {}
+    for b in bends:
+        for g in (gammas if b == bends[0] else [float(x) for x in args.val_gammas_bent.split(",")]):
+            configs[f"gamma={g:g},bending={b:g}"] = PGAMocapConfig(gamma=g, bending_scale=b, order=args.order,
+                                                                   first_rounds=1, first_newton_iters=30)
+    frames = [int(x) for x in args.val_frames.split(",")]
+    res = {"load_average_start": os.getloadavg()[0], "threads": 1, "folds": args.folds, "frames": frames,
+           "first_rounds": 1, "first_newton_iters": 30, "files": {}, "synthetic_faust": {}}
+    t0 = time.perf_counter()
+    path = figdir / args.val_out
+
+    def write():
+        tmp = path.with_suffix(".json.tmp")
+        tmp.write_text(json.dumps(res, indent=2))
+        tmp.replace(path)
+
+    for layout in (() if args.no_synthetic else ("CMU", "MPI")):
+        names, pts, truth = _synthetic_faust_markers(data, layout_file, layout, 0.0095)
+        _, verts, dist = carry_marker_vertices(load_marker_layout(layout_file, layout), src, dst)
+        floor = np.linalg.norm(truth.numpy()[verts] - pts[0], axis=-1) * 1e3
+        v = holdout_validation(model, names, verts, pts, list(names), [0], configs, folds=args.folds)
+        v["true_shape_rms_mm"] = float(np.sqrt(np.mean(floor ** 2)))
+        v["true_shape_mean_mm"] = float(floor.mean())
+        v["carry_mean_mm"] = float(dist.mean() * 1e3)
+        res["synthetic_faust"][layout] = v
+        write()
+        print("synthetic", layout, "floor", round(v["true_shape_rms_mm"], 1),
+              json.dumps({k: [round(c["fitted_rms_mm"], 1), round(c["holdout_rms_mm"], 1)]
+                          for k, c in v["candidates"].items()}), flush=True)
+    for name, layout in FILES:
+        seq = read_c3d(data / "mocap" / f"{name}.c3d")
+        names, verts, _ = carry_marker_vertices(load_marker_layout(layout_file, layout), src, dst)
+        res["files"][name] = holdout_validation(model, names, verts, seq.points, seq.labels, frames, configs,
+                                                folds=args.folds)
+        write()
+        print(name, json.dumps({k: [round(v["fitted_rms_mm"], 1), round(v["holdout_rms_mm"], 1),
+                                    round(v["max_edge_stretch"], 2)]
+                                for k, v in res["files"][name]["candidates"].items()}), flush=True)
+    # overall choice: mean held-out RMS over the real files, every file's fitted RMS <= 25 mm
+    agg = {}
+    for k in configs:
+        per = [res["files"][f]["candidates"][k] for f in res["files"]]
+        agg[k] = {"holdout_rms_mm_mean": float(np.mean([p["holdout_rms_mm"] for p in per])),
+                  "fitted_rms_mm_max": float(max(p["fitted_rms_mm"] for p in per)),
+                  "max_edge_stretch": float(max(p["max_edge_stretch"] for p in per))}
+    ok = [k for k in agg if agg[k]["fitted_rms_mm_max"] <= 25.0]
+    best = min(ok or agg, key=lambda k: agg[k]["holdout_rms_mm_mean"])
+    res.update(aggregate=agg, best=best, best_config={"gamma": configs[best].gamma,
+                                                      "bending_scale": configs[best].bending_scale},
+               rule="minimise the mean held-out RMS over the three files subject to fitted RMS <= 25 mm on each",
+               seconds=time.perf_counter() - t0, load_average_end=os.getloadavg()[0])
+    write()
+    print(f"best {best}; wrote {path}")
+    return 0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", default=str(ROOT.parent / "shared" / "data"))
     ap.add_argument("--out", default=str(ROOT / "experiments" / "results"))
     ap.add_argument("--model", default=str(ROOT / "experiments" / "results" / "stats_faust" / "model_pga.npz"))
     ap.add_argument("--frames", default="0:400:4", help="a:b:step per file (default 100 frames)")
-    ap.add_argument("--gamma", type=float, default=100.0)
-    ap.add_argument("--sweep", default="3,10,30,100,1000", help="gammas for the first-frame sweep")
+    ap.add_argument("--gamma", type=float, default=None,
+                    help="marker weight (default: the held-out choice in fitting_pga/gamma_validation.json)")
+    ap.add_argument("--bending", type=float, default=None, help="bending_scale (default: the held-out choice)")
+    ap.add_argument("--validate", action="store_true",
+                    help="only run the k-fold held-out marker validation into fitting_pga/gamma_validation.json")
+    ap.add_argument("--folds", type=int, default=5)
+    ap.add_argument("--no-synthetic", action="store_true", help="--validate without the synthetic-FAUST floor")
+    ap.add_argument("--val-out", default="gamma_validation.json", help="--validate output name in fitting_pga/")
+    ap.add_argument("--val-frames", default="0,200")
+    ap.add_argument("--val-gammas", default="1,3,10,30,100")
+    ap.add_argument("--val-bending", default="1,10")
+    ap.add_argument("--val-gammas-bent", default="10")
+    ap.add_argument("--sweep", default="", help="gammas for a first-MPI-frame sweep (comma list; default none, "
+                                                "see --validate for the held-out choice)")
     ap.add_argument("--no-holdout", action="store_true")
     ap.add_argument("--timing", action="store_true",
                     help="only time 20 frames per file (wall and CPU seconds) into fitting_pga/mocap_timing.json")
     ap.add_argument("--order", default="frame", choices=["frame", "model"], help="W[s_f, P] or W[P, s_f]")
-    ap.add_argument("--compare-order", default="05_03",
+    ap.add_argument("--compare-order", default="",
                     help="files also fitted with the other energy order (comma list, '' for none)")
     args = ap.parse_args(argv)
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     torch.set_num_threads(1)
     logging.basicConfig(level=logging.WARNING)
+    logging.getLogger("shellfit.fitting.pga_mocap").setLevel(logging.INFO)
 
     from data_tools.c3d import read_c3d
     from shellfit.body.markers import load_marker_layout, match_labels
@@ -106,7 +211,13 @@ def main(argv=None) -> int:
     dst, _ = load_mesh(data / "faust" / "low_reg_000.ply")
     layout_file = data / "mocap" / "markers_smpl_topology.json"
     frames = parse_frames(args.frames)
-    cfg = PGAMocapConfig(gamma=args.gamma, order=args.order)
+    if args.validate:
+        return _validate(args, model, src, dst, layout_file, figdir)
+    vpath = figdir / "gamma_validation.json"
+    chosen = json.loads(vpath.read_text())["best_config"] if vpath.is_file() else {"gamma": 100.0, "bending_scale": 1.0}
+    args.gamma = chosen["gamma"] if args.gamma is None else args.gamma
+    args.bending = chosen["bending_scale"] if args.bending is None else args.bending
+    cfg = PGAMocapConfig(gamma=args.gamma, order=args.order, bending_scale=args.bending)
     if args.timing:
         return _timing(model, src, dst, layout_file, cfg, figdir)
     results = {"model": str(Path(args.model).relative_to(ROOT)) if Path(args.model).is_relative_to(ROOT) else args.model,
@@ -117,13 +228,16 @@ def main(argv=None) -> int:
         lay = load_marker_layout(layout_file, layout)
         names, verts, dist = carry_marker_vertices(lay, src, dst)
         fitter = PGAMocapFitter(model, names, verts, cfg)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         fit = fitter.fit(seq.points, seq.labels, frames=frames)
+        cpu_fit = time.process_time() - c0
         s = write_pga_mocap_fit(figdir / f"mocap_{name}", fit, meshes_every=25)
         m = match_labels(seq.labels, names)
         entry = {k: s[k] for k in ("rms_mm", "mean_mm", "max_mm", "frames", "seconds", "fps",
                                    "first_frame_rms_mm", "first_frame_seconds", "scale", "markers",
-                                   "max_edge_stretch")}
+                                   "max_edge_stretch", "mean_edge_stretch")}
+        entry["cpu_seconds"] = cpu_fit
+        entry["fps_cpu"] = (len(fit.frames) - 1) / max(cpu_fit - fit.first_seconds * cpu_fit / fit.seconds, 1e-9)
         entry.update(layout=layout, carried_mean_mm=float(dist.mean() * 1e3), carried_max_mm=float(dist.max() * 1e3),
                      per_frame_rms_mm_median=float(np.nanmedian(s["per_frame_rms_mm"])),
                      per_frame_rms_mm_max=float(np.nanmax(s["per_frame_rms_mm"])),
@@ -143,14 +257,16 @@ def main(argv=None) -> int:
             r = r[np.isfinite(r)]
             entry["holdout"] = {"markers": len(held), "rms_mm": float(np.sqrt(np.mean(r ** 2))),
                                 "mean_mm": float(r.mean()), "max_mm": float(r.max()),
-                                "fitted_rms_mm": fit_h.summary()["rms_mm"]}
+                                "fitted_rms_mm": fit_h.summary()["rms_mm"],
+                                "max_edge_stretch": fit_h.summary()["max_edge_stretch"],
+                                "mean_edge_stretch": fit_h.summary()["mean_edge_stretch"]}
         if name in args.compare_order.split(","):
             other = "model" if args.order == "frame" else "frame"
             cfg_o = PGAMocapConfig(gamma=args.gamma, order=other)
             fo = PGAMocapFitter(model, names, verts, cfg_o).fit(seq.points, seq.labels, frames=frames)
             so = fo.summary()
             entry["other_order"] = {"order": other, **{k: so[k] for k in ("rms_mm", "mean_mm", "max_mm", "fps",
-                                                                          "max_edge_stretch")}}
+                                                                          "max_edge_stretch", "mean_edge_stretch")}}
             _render(fo, seq, m.label_index.numpy(), show, figdir / f"mocap_{name}_order_{other}.png")
         entry["wall_seconds"] = time.perf_counter() - t0
         results["files"][name] = entry
@@ -167,14 +283,22 @@ def main(argv=None) -> int:
         sweep[str(g)] = {"rms_mm": ss["rms_mm"], "mean_mm": ss["mean_mm"], "max_mm": ss["max_mm"],
                          "seconds": ss["seconds"]}
         print(f"first MPI frame, gamma {g:g}: RMS {ss['rms_mm']:.2f} mm, mean {ss['mean_mm']:.2f} mm", flush=True)
-    results["first_mpi_frame_gamma_sweep"] = sweep
+    if sweep:
+        results["first_mpi_frame_gamma_sweep"] = sweep
+    if vpath.is_file():
+        v = json.loads(vpath.read_text())
+        results["validation"] = {"file": "experiments/results/fitting_pga/gamma_validation.json", "best": v["best"],
+                                 "rule": v["rule"], "aggregate": v["aggregate"],
+                                 "floor_true_faust_shape_rms_mm": {k: s["true_shape_rms_mm"]
+                                                                   for k, s in v["synthetic_faust"].items()}}
     results["reference"] = {"authors_first_mpi_frame_rms_mm": 54.0, "authors_first_mpi_frame_mean_mm": 47.0,
                             "target_rms_mm": 25.0}
     results["load_average_end"] = os.getloadavg()[0]
     from viewer.report import Report
     rep = Report("Shell PGA motion-capture fitting (FAUST 502-vertex model)")
     rep.add_table([{"file": k, **{c: v[c] for c in ("layout", "markers", "frames", "rms_mm", "mean_mm", "max_mm",
-                                                     "first_frame_rms_mm", "fps")},
+                                                     "first_frame_rms_mm", "fps", "fps_cpu", "max_edge_stretch",
+                                                     "mean_edge_stretch")},
                     "held-out RMS mm": v.get("holdout", {}).get("rms_mm")} for k, v in results["files"].items()],
                   "marker residuals (fitted markers) and held-out markers")
     for k in results["files"]:

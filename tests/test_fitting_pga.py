@@ -332,8 +332,29 @@ def test_simplex_qp_matches_kkt_conditions():
     grad = g + H @ (v - w)
     act = v > 1e-9
     # KKT on the simplex: equal gradient on the support, not smaller off it
-    assert np.ptp(grad[act]) < 1e-6
-    assert (grad[~act] >= grad[act].mean() - 1e-6).all()
+    assert np.ptp(grad[act]) < 1e-10
+    assert (grad[~act] >= grad[act].mean() - 1e-10).all()
+    assert abs(v.sum() - 1) < 1e-14 and (v >= 0).all()
+
+    # against brute force over every support (singular H included)
+    def f(x):
+        return g @ (x - w) + 0.5 * (x - w) @ H2 @ (x - w)
+
+    for H2 in (H, A[:, :2] @ A[:, :2].T):
+        best = np.inf
+        for mask in range(1, 2 ** 6):
+            sup = np.array([(mask >> i) & 1 for i in range(6)], dtype=bool)
+            k = int(sup.sum())
+            K = np.zeros((k + 1, k + 1))
+            K[:k, :k] = H2[np.ix_(sup, sup)]
+            K[:k, k] = K[k, :k] = 1
+            rhs = np.concatenate([-(g - H2 @ w)[sup], [1.0]])
+            x = np.zeros(6)
+            x[sup] = np.linalg.lstsq(K, rhs, rcond=None)[0][:k]
+            if (x >= -1e-12).all():
+                best = min(best, f(np.maximum(x, 0)))
+        v2 = simplex_qp(w, g, H2)
+        assert f(v2) <= best + 1e-10
 
 
 @pytest.mark.data
@@ -356,3 +377,46 @@ def test_real_mocap_first_frames_with_the_faust_model(datadir):
     fit = fit_mocap_pga(model, seq.points, seq.labels, names, verts, frames=slice(0, 9, 4))
     s = fit.summary()
     assert s["frames"] == 3 and s["rms_mm"] < 25.0 and s["max_edge_stretch"] < 10
+
+
+def test_holdout_validation_ranks_gammas_by_held_out_markers(pga):
+    """Noise-free markers of a tube bent beyond the model: a tiny gamma stays near the prior
+    (large held-out error), more weight moves the whole shape towards the markers, so held-out
+    markers (never fitted) get closer too; the rule picks the admissible minimiser."""
+    from shellfit.fitting.pga_mocap import holdout_validation
+
+    v, _ = cylinder(n_around=8, n_along=6, radius=0.25, length=1.5)
+    vid = np.arange(0, v.shape[0], 3)
+    names = [f"M{i}" for i in range(len(vid))]
+    pts = _bent(v, 1.2, 0.5)[vid].numpy()[None]
+    gammas = (1e-3, 1.0, 1e5)
+    configs = {g: PGAMocapConfig(gamma=g, first_rounds=1, first_newton_iters=30) for g in gammas}
+    res = holdout_validation(pga, names, vid, pts, list(names), [0], configs, folds=2, max_fitted_rms=0.05)
+    c = res["candidates"]
+    assert set(c) == set(gammas) and res["folds"] == 2 and res["frames"] == [0]
+    fitted = [c[g]["fitted_rms_mm"] for g in gammas]
+    held = [c[g]["holdout_rms_mm"] for g in gammas]
+    assert fitted[0] > fitted[1] > fitted[2]  # more weight, closer fitted markers
+    assert held[0] > 1.5 * held[2]  # ... and closer held-out markers
+    assert fitted[0] > 50.0  # tiny gamma is not admissible (> 50 mm), so the rule picks among the others
+    admissible = [g for g in gammas if c[g]["fitted_rms_mm"] <= 50.0]
+    assert res["best"] == min(admissible, key=lambda g: c[g]["holdout_rms_mm"])
+    assert all(np.isfinite(c[g]["max_edge_stretch"]) and c[g]["max_edge_stretch"] >= 1.0 for g in gammas)
+    # nothing admissible: the smallest fitted RMS wins
+    res2 = holdout_validation(pga, names, vid, pts, list(names), [0], {1e-3: configs[1e-3]}, folds=2,
+                              max_fitted_rms=1e-9)
+    assert res2["best"] == 1e-3
+    with pytest.raises(ValueError, match="folds"):
+        holdout_validation(pga, names, vid, pts, list(names), [0], configs, folds=1)
+    with pytest.raises(ValueError, match="configs"):
+        holdout_validation(pga, names, vid, pts, list(names), [0], {}, folds=2)
+    with pytest.raises(ValueError, match="bending_scale"):
+        PGAMocapConfig(bending_scale=0.0)
+
+
+def test_bending_dominated_frame_energy_still_fits_model_markers(pga):
+    names, vid, pts, _ = _synthetic_markers(pga, frames=1)
+    fb = PGAMocapFitter(pga, names, vid, PGAMocapConfig(gamma=1e4, bending_scale=10.0, first_rounds=2))
+    assert fb.frame_shell.eta == pytest.approx(10.0 * pga.shell.eta)
+    assert fb.space.shell.eta == pytest.approx(pga.shell.eta)  # the model's averages keep eta
+    assert fb.fit(pts, list(names)).summary()["rms_mm"] < 0.1

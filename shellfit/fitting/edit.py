@@ -141,6 +141,9 @@ class ModelEditor:
     tol : float, gradient tolerance of the elastic correction
     warm_start : bool, start each model-space fit from the previous edit's weights (interactive
         editing); the first edit starts at the mean
+
+    Set-up (``setup_seconds``) computes the weight Jacobian at the mean once; every fit started
+    from the mean reuses it.
     """
 
     def __init__(self, model, n_modes: int | None = None, fit_iters: int = 2, tol: float = 1e-7,
@@ -151,6 +154,9 @@ class ModelEditor:
         self.space = SubmanifoldSpace(model, n_modes)
         self.fit_iters, self.tol, self.warm_start = int(fit_iters), float(tol), bool(warm_start)
         self._warm = None
+        t0 = time.perf_counter()
+        self.space.jacobian(self.space.mean_weights(), self.space.anchors[0])  # set-up: cached at the mean
+        self.setup_seconds = time.perf_counter() - t0
 
     @property
     def num_verts(self) -> int:

@@ -24,7 +24,10 @@ Notes
 ``P`` is the direct projection onto ``M_J``. :meth:`ShellPGA.project` instead goes through the log
 map, a rescaling and shooting (``M_J`` itself only holds shapes near the mean: its anchors are
 first steps of ``K``-step geodesics); that costs tens of seconds per shape on the 502-vertex FAUST
-model, too slow per frame, so the prior here is the nearest point of ``M_J``. The per-frame shape
+model (re-measured after the geodesic speed-ups: 64 s wall / 21 s CPU for ``low_reg_005``, against
+0.13 s / 0.05 s for one warm-startable iteration of the direct projection), too slow per frame, so
+the prior here is the nearest point of ``M_J``. ``bending_scale`` weights the bending term of the
+per-frame energy only (a bending-dominated frame energy spreads marker pulls). The per-frame shape
 is free (1506 unknowns for 502 vertices), so the fitted markers are matched closely for a large
 ``gamma``; held-out markers (see ``experiments/fit_mocap_pga.py``) measure the shape between them.
 Markers carried to a shared vertex (CMU ``RBAC``/``RBAC-1``, MPI ``LMT1``/``LTOE`` on the
@@ -46,7 +49,7 @@ from shellfit.mesh import edge_lengths, procrustes
 from .pga_space import SubmanifoldSpace, shell_anchor_solve
 
 __all__ = ["PGAMocapConfig", "PGAMocapFit", "PGAMocapFitter", "fit_mocap_pga", "carry_marker_vertices",
-           "is_stats_model_file", "write_pga_mocap_fit"]
+           "is_stats_model_file", "write_pga_mocap_fit", "holdout_validation"]
 
 log = logging.getLogger(__name__)
 
@@ -58,7 +61,11 @@ class PGAMocapConfig:
     Attributes
     ----------
     gamma : float
-        Marker weight ``gamma`` (model frame, i.e. per squared model unit).
+        Marker weight ``gamma`` (model frame, i.e. per squared model unit). The defaults
+        (``gamma = 10``, ``bending_scale = 10``) were chosen by 5-fold held-out marker validation
+        (:func:`holdout_validation`, ``experiments/fit_mocap_pga.py --validate``) with the FAUST
+        502-vertex model: the least held-out error among settings fitting the markers to
+        <= 25 mm RMS.
     order : {"frame", "model"}
         ``W[s_f, P]`` (the thesis's order, default) or ``W[P, s_f]``.
     n_modes : int, optional
@@ -71,9 +78,13 @@ class PGAMocapConfig:
         Projection/fit alternations on the first frame.
     newton_tol, newton_iters, first_newton_iters : float, int, int
         Tolerance (gradient norm) and iteration caps of the per-frame Newton solves.
+    bending_scale : float
+        Factor on the model's bending weight ``eta`` in the per-frame energy only (the model's
+        averages and projection keep ``eta``); ``> 1`` makes the frame energy bending-dominated,
+        which spreads marker pulls over the surface instead of pulling spikes.
     """
 
-    gamma: float = 100.0
+    gamma: float = 10.0
     order: str = "frame"
     n_modes: int | None = None
     projection_iters: int = 1
@@ -82,10 +93,13 @@ class PGAMocapConfig:
     newton_tol: float = 1e-7
     newton_iters: int = 15
     first_newton_iters: int = 60
+    bending_scale: float = 10.0
 
     def __post_init__(self):
         if not (np.isfinite(self.gamma) and self.gamma > 0):
             raise ValueError(f"gamma: expected a positive marker weight, got {self.gamma}")
+        if not (np.isfinite(self.bending_scale) and self.bending_scale > 0):
+            raise ValueError(f"bending_scale: expected a positive factor, got {self.bending_scale}")
         if self.order not in ("frame", "model"):
             raise ValueError(f"order: expected 'frame' or 'model', got {self.order!r}")
         for name in ("projection_iters", "first_rounds", "newton_iters", "first_newton_iters"):
@@ -143,6 +157,7 @@ class PGAMocapFit:
                 "first_frame_seconds": float(self.first_seconds),
                 "per_frame_rms_mm": per, "scale": float(self.similarity["scale"]),
                 "max_edge_stretch": float(self.stretch.max()) if self.stretch.size else float("nan"),
+                "mean_edge_stretch": float(self.stretch.mean()) if self.stretch.size else float("nan"),
                 "markers": len(self.names)}
 
 
@@ -214,11 +229,18 @@ class PGAMocapFitter:
             raise ValueError(f"vertices: must lie in [0, {nv}), got [{v.min()}, {v.max()}]")
         self.vertices = v
         self.space = SubmanifoldSpace(model, config.n_modes)
+        self.frame_shell = self.space.shell
+        if config.bending_scale != 1.0:
+            from shellfit.shell import DiscreteShell
+
+            sh = self.space.shell
+            self.frame_shell = DiscreteShell(model.faces, eta=sh.eta * config.bending_scale, mu=sh.mu, lam=sh.lam,
+                                             topology=sh.topology)
 
     def _solve(self, prior, s0, idx, obs, vis, iters):
         c = self.config
         coef = torch.as_tensor(vis, dtype=torch.float64) * c.gamma
-        return shell_anchor_solve(self.space.shell, prior, s0, idx, obs, coef, order=c.order,
+        return shell_anchor_solve(self.frame_shell, prior, s0, idx, obs, coef, order=c.order,
                                   tol=c.newton_tol, max_iter=iters)
 
     def fit(self, points, labels, frames=None, progress: bool = False) -> PGAMocapFit:
@@ -315,6 +337,76 @@ def fit_mocap_pga(model, points, labels, names, vertices, frames=None, config: P
                   progress: bool = False) -> PGAMocapFit:
     """One-shot :class:`PGAMocapFitter` ``(model, names, vertices, config).fit(points, labels, frames)``."""
     return PGAMocapFitter(model, names, vertices, config).fit(points, labels, frames, progress=progress)
+
+
+def _mask_labels(labels, label_ids):
+    hide = set(int(j) for j in label_ids)
+    return [f"__held_out_{j}" if j in hide else str(lab) for j, lab in enumerate(labels)]
+
+
+def holdout_validation(model, names, vertices, points, labels, frames, configs, folds: int = 5,
+                       max_fitted_rms: float = 0.025, seed: int = 0) -> dict:
+    """Choose the fitting settings (e.g. ``gamma``) by k-fold cross-validation over the markers.
+
+    For every frame in ``frames`` (each fitted on its own, as a first frame: similarity alignment,
+    projection/fit rounds) and every fold ``k``, the markers of fold ``k`` are hidden, the others
+    fitted, and the hidden markers' distances to their vertices on the fitted mesh recorded.
+
+    Parameters
+    ----------
+    model : ShellPGA; names, vertices : markers as for :class:`PGAMocapFitter`
+    points : (T, L, 3) float array (metres, NaN missing); labels : length-L sequence of str
+    frames : sequence of int, frames of ``points`` to validate on
+    configs : dict key -> PGAMocapConfig, the candidates
+    folds : int, number of marker folds (markers assigned at random, seeded)
+    max_fitted_rms : float, metres: admissible candidates fit the visible markers to at most this
+        RMS (the issue's 25 mm); the chosen one minimises the held-out RMS among them (the
+        smallest fitted RMS if none is admissible)
+
+    Returns
+    -------
+    dict: ``candidates`` key -> ``fitted_rms_mm``, ``holdout_rms_mm``, ``holdout_mean_mm``,
+    ``max_edge_stretch``, ``mean_edge_stretch`` (mean over fits of the per-fit max), ``seconds``;
+    ``best`` (key), ``folds``, ``frames``.
+    """
+    from shellfit.body.markers import match_labels
+
+    if int(folds) < 2:
+        raise ValueError(f"folds: expected at least 2, got {folds}")
+    if not configs:
+        raise ValueError("configs: expected at least one candidate")
+    pts = np.asarray(points, dtype=np.float64)
+    m = match_labels(labels, tuple(names))
+    li, mi = m.label_index.numpy(), m.marker_index.numpy()
+    if li.size < int(folds) + 3:
+        raise ValueError(f"labels: {li.size} matched markers are too few for {folds} folds")
+    rng = np.random.default_rng(seed)
+    fold_of = rng.permutation(li.size) % int(folds)  # (M',)
+    vid = np.asarray(vertices, dtype=np.int64)[mi]
+    out = {}
+    for key, cfg in configs.items():
+        fitter = PGAMocapFitter(model, names, vertices, cfg)
+        fit_r, held_r, stretch, t0 = [], [], [], time.perf_counter()
+        for f in frames:
+            for k in range(int(folds)):
+                hid = fold_of == k
+                fit = fitter.fit(pts, _mask_labels(labels, li[hid]), frames=[int(f)])
+                fit_r.append(fit.residuals[np.isfinite(fit.residuals)])
+                obs = pts[int(f)][li[hid]]  # (h, 3)
+                r = np.linalg.norm(fit.verts[0, vid[hid]].numpy() - obs, axis=-1)
+                held_r.append(r[np.isfinite(r)])
+                stretch.append(float(fit.stretch[0]))
+        fr, hr = np.concatenate(fit_r), np.concatenate(held_r)
+        out[key] = {"fitted_rms_mm": float(np.sqrt(np.mean(fr ** 2)) * 1e3),
+                    "holdout_rms_mm": float(np.sqrt(np.mean(hr ** 2)) * 1e3),
+                    "holdout_mean_mm": float(hr.mean() * 1e3), "max_edge_stretch": float(max(stretch)),
+                    "mean_edge_stretch": float(np.mean(stretch)), "seconds": time.perf_counter() - t0}
+        log.info("holdout %s: %s", key, out[key])
+    ok = [k for k, v in out.items() if v["fitted_rms_mm"] <= max_fitted_rms * 1e3]
+    best = (min(ok, key=lambda k: out[k]["holdout_rms_mm"]) if ok
+            else min(out, key=lambda k: out[k]["fitted_rms_mm"]))
+    return {"candidates": out, "best": best, "folds": int(folds), "frames": [int(f) for f in frames],
+            "max_fitted_rms_mm": max_fitted_rms * 1e3}
 
 
 def write_pga_mocap_fit(out, fit: PGAMocapFit, meshes_every: int = 1, extra: dict | None = None) -> dict:

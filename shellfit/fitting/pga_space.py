@@ -191,19 +191,58 @@ def project_simplex(v: np.ndarray) -> np.ndarray:
 
 def simplex_qp(w: np.ndarray, g: np.ndarray, H: np.ndarray, iters: int = 500) -> np.ndarray:
     """``argmin_v g.(v - w) + 1/2 (v - w)^T H (v - w)`` over the simplex (``H (N, N)`` symmetric
-    positive semi-definite), by accelerated projected gradient (FISTA); returns ``v (N,)``."""
-    L = max(float(np.linalg.eigvalsh(H)[-1]), 1e-300)
-    v = y = w.copy()
-    tk = 1.0
-    for _ in range(iters):
-        vn = project_simplex(y - (g + H @ (y - w)) / L)
-        tn = 0.5 * (1.0 + math.sqrt(1.0 + 4.0 * tk * tk))
-        y = vn + ((tk - 1.0) / tn) * (vn - v)
-        if np.abs(vn - v).max() < 1e-15:
-            v = vn
-            break
-        v, tk = vn, tn
-    return v
+    positive semi-definite, ``w`` on the simplex); returns ``v (N,)``.
+
+    Primal active-set method (Nocedal & Wright, Algorithm 16.3) started at the feasible ``w``: each
+    step solves the equality-constrained problem on the free weights (a ``(|F|+1)``-square KKT
+    system, least squares if singular), moves to the nearest blocking bound, and frees the bound
+    with the most negative multiplier once the step vanishes. Exact up to round-off in at most a
+    few ``N`` steps (``iters`` caps them); the small dense solves make it far faster than a
+    first-order method.
+    """
+    n = w.shape[0]
+    v = np.maximum(np.asarray(w, dtype=np.float64), 0.0)
+    v /= v.sum()
+    H = 0.5 * (H + H.T)
+    bound = v <= 0.0  # working set: v_i = 0
+    tol = 1e-13 * max(1.0, float(np.abs(H).max()), float(np.abs(g).max()))
+    for _ in range(max(int(iters), 4 * n)):
+        grad = g + H @ (v - w)  # (N,)
+        fr = np.flatnonzero(~bound)
+        k = fr.size
+        K = np.zeros((k + 1, k + 1))
+        K[:k, :k] = H[np.ix_(fr, fr)]
+        K[:k, k] = K[k, :k] = 1.0
+        rhs = np.concatenate([-grad[fr], [0.0]])
+        try:
+            sol = np.linalg.solve(K, rhs)
+        except np.linalg.LinAlgError:
+            sol = np.linalg.lstsq(K, rhs, rcond=None)[0]
+        p = sol[:k]
+        if np.abs(p).max(initial=0.0) <= 1e-15:
+            nu = -sol[k]  # free weights: grad_i = nu; bound weights: multiplier grad_i - nu >= 0
+            bi = np.flatnonzero(bound)
+            if bi.size == 0:
+                break
+            lam = grad[bi] - nu
+            j = int(np.argmin(lam))
+            if lam[j] >= -tol:
+                break
+            bound[bi[j]] = False
+            continue
+        neg = p < 0
+        alpha, block = 1.0, -1
+        if neg.any():
+            ratios = -v[fr][neg] / p[neg]
+            j = int(np.argmin(ratios))
+            if ratios[j] < 1.0:
+                alpha, block = float(ratios[j]), int(fr[neg][j])
+        v[fr] += alpha * p
+        if block >= 0:
+            v[block] = 0.0
+            bound[block] = True
+        v = np.maximum(v, 0.0)
+    return v / v.sum()
 
 
 class SubmanifoldSpace:
@@ -225,6 +264,7 @@ class SubmanifoldSpace:
         self.num_weights = int(self.anchors.shape[0])
         self.settings = NewtonSettings(tol=tol, max_iter=30)
         self.evaluations = 0
+        self._vertex_jacobians: dict = {}  # simplex vertex a -> dx/dw (3V, N) at x = anchor a
 
     def mean_weights(self) -> np.ndarray:
         """Weights of the mean, ``(1, 0, ..., 0)``."""
@@ -251,7 +291,19 @@ class SubmanifoldSpace:
         return elastic_average(self.shell, self.anchors, w, init=init, settings=self.settings).x.detach()
 
     def jacobian(self, w: np.ndarray, x: torch.Tensor) -> np.ndarray:
-        """``dx/dw (3V, N)`` at ``x = x(w)`` (rigid-free gauge), by one sparse factorisation."""
+        """``dx/dw (3V, N)`` at ``x = x(w)`` (rigid-free gauge), by one sparse factorisation.
+
+        At a vertex of the simplex (``x`` is that anchor, e.g. the mean) the result depends on the
+        model only and is cached: repeated fits started from the mean reuse it."""
+        active = np.flatnonzero(w > 0)
+        if active.size == 1:
+            a = int(active[0])
+            if a not in self._vertex_jacobians:
+                self._vertex_jacobians[a] = self._jacobian(w, self.anchors[a])
+            return self._vertex_jacobians[a]
+        return self._jacobian(w, x)
+
+    def _jacobian(self, w: np.ndarray, x: torch.Tensor) -> np.ndarray:
         active = np.flatnonzero(w > 0)
         contrib = []
         for a in active:
@@ -325,6 +377,14 @@ class SubmanifoldSpace:
         w, x, f, _ = self._lm(cost, model, w0, x0, iters)
         return w, x, f
 
+    def _predict(self, x: torch.Tensor, J: np.ndarray, dw: np.ndarray) -> torch.Tensor:
+        """First-order prediction ``x + J dw`` of ``x(w + dw)`` as a Newton start (``x`` itself if the
+        prediction inverts a triangle)."""
+        xp = x + torch.as_tensor((J @ dw).reshape(x.shape))
+        if math.isfinite(float(self.shell.energy_parts(self.anchors[0], xp)["total"])):
+            return xp
+        return x
+
     def fit_points(self, handles: torch.Tensor, targets: torch.Tensor, w0=None, x0=None, iters: int = 3,
                    rigid: bool = True, inner: int = 30):
         """``argmin_{w, R, t} sum_h |R x(w)_h + t - y_h|^2`` (rotation only with 3+ handles).
@@ -362,7 +422,8 @@ class SubmanifoldSpace:
         for _ in range(iters):
             if f <= 1e-28:
                 break
-            J = self.jacobian(w, x).reshape(-1, 3, n)[hi]  # (h, 3, N)
+            Jfull = self.jacobian(w, x)  # (3V, N)
+            J = Jfull.reshape(-1, 3, n)[hi]  # (h, 3, N)
             scale = max(float((J ** 2).sum()) / n, 1e-300)
             improved = False
             for _ in range(6):
@@ -381,7 +442,7 @@ class SubmanifoldSpace:
                 if np.abs(wl - w).max() < 1e-12:
                     break
                 try:
-                    xn = self.point(wl, x)
+                    xn = self.point(wl, self._predict(x, Jfull, wl - w))
                     fn, Rn, tn = cost(xn.numpy()[hi])
                 except RuntimeError:
                     fn = float("inf")

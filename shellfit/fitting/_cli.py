@@ -21,8 +21,10 @@ def register(sub) -> None:
     p.add_argument("file", help="C3D file")
     p.add_argument("--model", default=None,
                    help="body model .npz (default: the bundled low-res Anny body) or a Shell PGA model .npz "
-                        "(shellfit stats build --method pga; detected from the file)")
-    p.add_argument("--gamma", type=float, default=None, help="Shell PGA fit: marker weight (default 100)")
+                        "(shellfit build-model --method pga; detected from the file)")
+    p.add_argument("--gamma", type=float, default=None, help="Shell PGA fit: marker weight gamma (default 10)")
+    p.add_argument("--bending", type=float, default=None,
+                   help="Shell PGA fit: factor on the bending weight of the per-frame energy (default 10)")
     p.add_argument("--project-every", type=int, default=None,
                    help="Shell PGA fit: project onto the model every n-th frame (default 1)")
     p.add_argument("--model-mesh", default=None,

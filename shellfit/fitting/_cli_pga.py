@@ -122,7 +122,8 @@ def fit_mocap_pga(args) -> int:
     source = args.source_mesh or path.parent.parent / "faust" / "tr_reg_000.ply"
     target = getattr(args, "model_mesh", None) or path.parent.parent / "faust" / "low_reg_000.ply"
     names, verts, dist, layout = resolve_pga_markers(seq.labels, args.layout, layout_file, source, target)
-    over = {k: v for k, v in (("gamma", args.gamma), ("project_every", getattr(args, "project_every", None)))
+    over = {k: v for k, v in (("gamma", args.gamma), ("bending_scale", getattr(args, "bending", None)),
+                                    ("project_every", getattr(args, "project_every", None)))
             if v is not None}
     fitter = PGAMocapFitter(model, names, verts, PGAMocapConfig(**over))
     fit = fitter.fit(seq.points, seq.labels, frames=parse_frames(args.frames))

@@ -146,6 +146,7 @@ def run_ours(tc, cfg: MatchConfig):
     timings["p2p"] = c_p2p.wall
     timings["total"] = total.wall
     timings["total_cpu"] = total.cpu
+    timings["choice"] = list(res.choice)  # initial size each shape's final map comes from
     return p2p, timings, fmap_cycle_residual(res.network.fmaps())
 
 
@@ -276,7 +277,8 @@ def run_collection(name: str, data: Path, cfg: MatchConfig, pyfm: bool = True) -
         r = entry["methods"][meth]
         print(f"{name:9s} {meth:26s} mean {r['mean']:.4f} worst {r['worst']:.4f} flipped {r['flipped']:2d}/"
               f"{len(r['pairs'])} compute {tm['total']:6.1f} s (cpu {tm['total_cpu']:6.1f} s)  "
-              + ", ".join(f"{k} {v:.1f}" for k, v in tm.items() if not k.startswith("total")), flush=True)
+              + ", ".join(f"{k} {v:.1f}" if not isinstance(v, list) else f"{k} {v}" for k, v in tm.items()
+                           if not k.startswith("total")), flush=True)
     for rep in entry.get("pyfm_czo_repeats", []):
         print(f"{name:9s}   pyFM Consistent ZoomOut run: mean {rep['mean']:.4f} worst {rep['worst']:.4f} "
               f"flipped {rep['flipped']} compute {rep['total']:.1f} s (cpu {rep['total_cpu']:.1f} s)", flush=True)

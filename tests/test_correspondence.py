@@ -9,6 +9,7 @@ import torch
 from shellfit.correspondence import (
     FMapConfig,
     consistent_zoomout,
+    dirichlet_ratio,
     MatchConfig,
     cumulative_curve,
     fit_fmap,
@@ -32,6 +33,7 @@ from shellfit.correspondence import (
     qr_retraction,
     reflection_symmetry,
     segment_indicators,
+    select_per_shape,
     spectral_shape,
     texture_consistency,
     transfer_colors,
@@ -265,7 +267,8 @@ def test_nearest_neighbors_both_directions():
 
 
 # --------------------------------------------------------------------- groupwise and p2p maps
-SMALL = MatchConfig(k=12, k_final=24, n_eigs=30, n_wks=16, n_ops=8, k_start=10, step=4, subsample=2000)
+SMALL = MatchConfig(k=12, k_final=24, n_eigs=30, n_wks=16, n_ops=8, k_start=10, step=4, subsample=2000,
+                    k_alternatives=())
 
 
 def test_identity_map_for_shape_with_itself():
@@ -322,6 +325,55 @@ def test_consistent_zoomout_latent_ratio():
         assert (net.p2p(0, 1) == inv).mean() > 0.99
     with pytest.raises(ValueError, match="latent_ratio"):
         consistent_zoomout(res.network, 24, latent_ratio=0.0)
+
+
+def test_dirichlet_ratio_identity_invariance_and_tears():
+    v, f = bumpy_sphere(2)
+    b = laplace_beltrami_basis(v, f, k=10)
+    assert abs(dirichlet_ratio(b, b, np.arange(len(v))) - 1.0) < 1e-12
+    # a rotated, scaled, vertex-shuffled copy: the true map still scores 1
+    Q = np.linalg.qr(np.random.default_rng(0).normal(size=(3, 3)))[0]
+    v2, f2, perm = shuffled(2.5 * v @ Q.T, f, seed=1)
+    b2 = laplace_beltrami_basis(v2, f2, k=10)
+    assert abs(dirichlet_ratio(b, b2, np.argsort(perm)) - 1.0) < 1e-9
+    assert abs(dirichlet_ratio(b2, b, perm) - 1.0) < 1e-9
+    # a map that tears the surface scores far above 1
+    assert dirichlet_ratio(b, b2, np.random.default_rng(2).permutation(len(v))) > 5.0
+    with pytest.raises(ValueError, match="p2p_ij"):
+        dirichlet_ratio(b, b2, np.arange(3))
+
+
+def test_select_per_shape_repairs_shapes_and_k_alternatives():
+    v, f = bumpy_sphere(2)
+    meshes = [(v, f)] + [shuffled(v, f, seed=s)[:2] for s in (3, 4)]
+    perms = [None] + [shuffled(v, f, seed=s)[2] for s in (3, 4)]
+    res = match_shapes([m[0] for m in meshes], [m[1] for m in meshes], SMALL)
+    good, ref = res.network, res.network.reference
+    bad = [i for i in range(3) if i != ref]
+
+    def corrupt(i):  # mix the non-constant latent functions of shape i: a wrong but orthogonal map
+        Y = good.Y.copy()
+        R = np.eye(good.k)
+        R[1:, 1:] = np.linalg.qr(np.random.default_rng(i).normal(size=(good.k - 1, good.k - 1)))[0]
+        Y[i] = Y[i] @ R
+        return type(good)(good.bases, Y, ref)
+
+    nets = [corrupt(bad[0]), corrupt(bad[1])]
+    mixed, choice = select_per_shape(nets)
+    assert choice[bad[0]] == 1 and choice[bad[1]] == 0
+    assert np.abs(mixed.Y - good.Y).max() < 1e-14
+    assert fmap_cycle_residual(mixed.fmaps()) < 1e-12
+    with pytest.raises(ValueError, match="nets"):
+        select_per_shape([good, consistent_zoomout(good, good.k + 4, step=4)])
+    # the pipeline with an alternative initial size: a choice per shape, exact consistency, right maps
+    res2 = match_shapes([m[0] for m in meshes], [m[1] for m in meshes], replace(SMALL, k_alternatives=(8,)))
+    assert len(res2.choice) == 3 and set(res2.choice) <= {8, 12} and "select" in res2.timings
+    assert fmap_cycle_residual(res2.network.fmaps()) < 1e-12
+    p = res2.network.all_p2p()
+    for i in (1, 2):
+        assert (p[(0, i)] == np.argsort(perms[i])).mean() > 0.99
+    with pytest.raises(ValueError, match="k_alternatives"):
+        match_shapes([v, v], [f, f], replace(SMALL, k_alternatives=(1,)))
 
 
 def test_match_validation():
@@ -385,7 +437,7 @@ def test_cli_match_writes_all_pairs(tmp_path):
     save_mesh(tmp_path / "b.ply", v2, f2)
     out = tmp_path / "maps"
     rc = main(["match", str(tmp_path / "a.ply"), str(tmp_path / "b.ply"), "--out", str(out), "--k", "10",
-               "--k-final", "20", "--json"])
+               "--k-final", "20", "--k-alternatives", "none", "--json"])
     assert rc == 0
     for name in ["p2p_0_1.npy", "p2p_1_0.npy", "fmap_0_1.npy", "fmap_1_0.npy", "summary.json", "latent.npz"]:
         assert (out / name).is_file()
@@ -393,3 +445,5 @@ def test_cli_match_writes_all_pairs(tmp_path):
     assert p.shape == (len(v2),) and (p == perm).mean() > 0.95
     assert main(["match", str(tmp_path / "a.ply"), str(tmp_path / "missing.ply"), "--out", str(tmp_path / "x")]) == 2
     assert not (tmp_path / "x").exists()
+    assert main(["match", str(tmp_path / "a.ply"), str(tmp_path / "b.ply"), "--out", str(tmp_path / "y"),
+                 "--k-alternatives", "8,x"]) == 2

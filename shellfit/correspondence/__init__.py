@@ -66,6 +66,7 @@ from .refine import (
     zoomout,
 )
 from .remesh import TestCollection, locate_on_mesh, make_test_collection, remesh
+from .selection import dirichlet_ratio, select_per_shape
 from .stiefel import StiefelResult, minimize_stiefel, polar, project_tangent, qr_retraction
 
 __all__ = [
@@ -80,7 +81,7 @@ __all__ = [
     "optimize_groupwise",
     "choose_reference",
     "farthest_point_sampling", "zoomout", "spectral_icp", "synchronize", "consistent_zoomout", "groupwise_icp",
-    "pair_graph",
+    "pair_graph", "dirichlet_ratio", "select_per_shape",
     "nearest_neighbors", "nearest_neighbors_both", "p2p_from_fmap", "fmap_from_p2p", "transfer_functions", "transfer_colors",
     "edge_graph", "geodesic_distances", "GeodesicErrors", "geodesic_errors", "cumulative_curve",
     "fmap_cycle_residual", "p2p_cycle_residual", "texture_consistency", "reflection_symmetry", "is_flipped",

@@ -20,6 +20,9 @@ def register(sub) -> None:
     p.add_argument("--k-final", type=int, default=80, help="map size after ZoomOut refinement (default 80)")
     p.add_argument("--refine", choices=["zoomout", "icp", "none"], default="zoomout",
                    help="refinement: consistent ZoomOut (default), groupwise spectral ICP, or none")
+    p.add_argument("--k-alternatives", default="20",
+                   help="comma-separated further initial map sizes, each run through the whole pipeline, the final "
+                        "maps chosen per shape by the Dirichlet energy of the point maps (default 20; 'none' off)")
     p.add_argument("--reference", default="auto", help="reference shape index or 'auto' (spectral medoid)")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.set_defaults(func=_match)
@@ -49,6 +52,11 @@ def _match(args) -> int:
             ref = int(ref)
         except ValueError:
             raise CLIError(f"--reference: expected 'auto' or an integer, got {args.reference!r}") from None
+    alt = args.k_alternatives.strip().lower()
+    try:
+        alts = () if alt in ("", "none") else tuple(int(a) for a in alt.split(","))
+    except ValueError:
+        raise CLIError(f"--k-alternatives: expected comma-separated integers or 'none', got {args.k_alternatives!r}") from None
     t0 = time.perf_counter()
     verts, faces = [], []
     for path in args.meshes:
@@ -58,7 +66,7 @@ def _match(args) -> int:
         faces.append(f.numpy())
     t_load = time.perf_counter() - t0
     cfg = MatchConfig(k=args.k, k_final=args.k_final, refine=args.refine, reference=ref,
-                      k_start=min(20, args.k))
+                      k_start=min(20, args.k), k_alternatives=alts)
     res = match_shapes(verts, faces, cfg)
     net = res.network
     t0 = time.perf_counter()

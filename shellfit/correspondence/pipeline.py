@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -13,6 +13,7 @@ from .fmap import FMapConfig, fit_fmap, spectral_shape
 from .groupwise import FunctionalMapNetwork, GroupwiseConfig, choose_reference, optimize_groupwise
 from .laplacian import laplace_beltrami_basis
 from .refine import consistent_zoomout, groupwise_icp, synchronize
+from .selection import select_per_shape
 
 __all__ = ["MatchConfig", "MatchResult", "match_shapes", "collection_descriptors"]
 
@@ -44,6 +45,12 @@ class MatchConfig:
         pair and synchronises them on ``O(k)^N`` (so one bad pairwise map is outvoted), then keeps
         whichever of the two starts reaches the lower groupwise energy
     sync_max_shapes : int, above this collection size ``'sync'`` falls back to ``'reference'``
+    k_alternatives : tuple of int, further initial sizes: the whole pipeline (pairwise, groupwise,
+        refinement) is also run from maps of each of these sizes, and the final maps are chosen shape by
+        shape among the runs by the Dirichlet ratio of their point maps (:func:`.selection.select_per_shape`,
+        no ground truth); initialisations of different sizes fall into different basins (e.g. a
+        swapped pair of hands on one shape), rarely the same wrong one. Used with ``refine='zoomout'`` only;
+        sizes above ``k_final`` are skipped; ``()`` turns it off
     fmap, group : weights of the pairwise and groupwise energies
     """
 
@@ -63,6 +70,7 @@ class MatchConfig:
     icp_iter: int = 10
     init: str = "sync"
     sync_max_shapes: int = 8
+    k_alternatives: tuple = (20,)
     fmap: FMapConfig = field(default_factory=FMapConfig)
     group: GroupwiseConfig = field(default_factory=GroupwiseConfig)
 
@@ -77,12 +85,15 @@ class MatchResult:
     initial : FunctionalMapNetwork, the groupwise maps before refinement
     pairwise : dict ``{i: C_ri}``, the pairwise maps from the reference used as initialisation
     timings : dict stage -> seconds
+    choice : tuple, for each shape the initial size (``k`` or one of ``k_alternatives``) of the run its
+        final map comes from
     """
 
     network: FunctionalMapNetwork
     initial: FunctionalMapNetwork
     pairwise: dict
     timings: dict
+    choice: tuple = ()
 
 
 def collection_descriptors(bases: list, n_wks: int = 50, n_hks: int = 0) -> list:
@@ -114,6 +125,12 @@ def _validate_config(cfg: MatchConfig, n_verts: list) -> None:
         raise ValueError(f"refine: expected 'zoomout', 'icp' or 'none', got {cfg.refine!r}")
     if cfg.k < 2:
         raise ValueError(f"k: expected >= 2, got {cfg.k}")
+    try:
+        alts = [int(a) for a in (cfg.k_alternatives or ())]
+    except (TypeError, ValueError):
+        raise ValueError(f"k_alternatives: expected a tuple of integers, got {cfg.k_alternatives!r}") from None
+    if any(a < 2 for a in alts):
+        raise ValueError(f"k_alternatives: expected sizes >= 2, got {tuple(alts)}")
     if cfg.refine == "zoomout" and cfg.k_final < cfg.k:
         raise ValueError(f"k_final: expected >= k = {cfg.k}, got {cfg.k_final}")
     need = max(cfg.k, cfg.k_final if cfg.refine == "zoomout" else cfg.k)
@@ -152,14 +169,34 @@ def match_shapes(verts: list, faces: list, cfg: MatchConfig = MatchConfig(), des
             raise ValueError(f"descriptors: expected {n} arrays, got {len(descriptors)}")
         descr = [np.concatenate([d, normalize_functions(b, np.asarray(u).reshape(b.num_verts, -1))], 1)
                  for d, b, u in zip(descr, bases, descriptors)]
-    scale = float(np.median([b.evals[cfg.k - 1] for b in bases]))
-    shapes = [spectral_shape(b, d, cfg.k, eval_scale=scale, n_ops=cfg.n_ops) for b, d in zip(bases, descr)]
-    timings["descriptors"] = time.perf_counter() - t0
-
-    t0 = time.perf_counter()
     ref = choose_reference(bases, cfg.k) if cfg.reference == "auto" else int(cfg.reference)
     if not 0 <= ref < n:
         raise ValueError(f"reference: expected 'auto' or an index in [0, {n}), got {cfg.reference!r}")
+    timings["descriptors"] = time.perf_counter() - t0
+    sizes = [cfg.k]
+    if cfg.refine == "zoomout":  # the runs must end at one size to be mixed
+        sizes += sorted({int(a) for a in (cfg.k_alternatives or ()) if int(a) <= cfg.k_final} - {cfg.k})
+    runs = [_run_from_size(bases, descr, ref, k, cfg, timings) for k in sizes]
+    net, initial, pairwise = runs[0]
+    choice = (cfg.k,) * n
+    if len(runs) > 1:
+        t0 = time.perf_counter()
+        net, pick = select_per_shape([r[0] for r in runs], n_dims=cfg.k)
+        choice = tuple(sizes[c] for c in pick)
+        timings["select"] = time.perf_counter() - t0
+    return MatchResult(net, initial, pairwise, timings, choice)
+
+
+def _run_from_size(bases, descr, ref, k, cfg, timings):
+    """Pairwise maps of size ``k``, groupwise solve and refinement; stage times added to ``timings``."""
+    n = len(bases)
+    t0 = time.perf_counter()
+    cfg = replace(cfg, k=k)
+    scale = float(np.median([b.evals[cfg.k - 1] for b in bases]))
+    shapes = [spectral_shape(b, d, cfg.k, eval_scale=scale, n_ops=cfg.n_ops) for b, d in zip(bases, descr)]
+    _add(timings, "descriptors", time.perf_counter() - t0)
+
+    t0 = time.perf_counter()
     pairwise = {i: fit_fmap(shapes[ref], shapes[i], cfg.fmap) for i in range(n) if i != ref}
     Y0 = np.stack([np.eye(cfg.k) if i == ref else polar_np(pairwise[i]) for i in range(n)])
     starts = [Y0]
@@ -170,7 +207,7 @@ def match_shapes(verts: list, faces: list, cfg: MatchConfig = MatchConfig(), des
                 P = pairwise[j] if i == ref else (pairwise[i].T if j == ref else fit_fmap(shapes[i], shapes[j], cfg.fmap))
                 K[(i, j)] = polar_np(P).T  # tr(Y_i^T K_ij Y_j) is largest when Y_j Y_i^T = P_ij
         starts.append(synchronize(K, Y0, ref, n_iter=50))
-    timings["pairwise"] = time.perf_counter() - t0
+    _add(timings, "pairwise", time.perf_counter() - t0)
 
     t0 = time.perf_counter()
     best = None
@@ -180,7 +217,7 @@ def match_shapes(verts: list, faces: list, cfg: MatchConfig = MatchConfig(), des
             best = (Y, res)
     Y, res = best
     initial = FunctionalMapNetwork(bases, Y, ref)
-    timings["groupwise"] = time.perf_counter() - t0
+    _add(timings, "groupwise", time.perf_counter() - t0)
     log.info("groupwise: %d iterations, energy %.4g -> %.4g", res.iterations, res.history[0] if res.history else 0,
              res.value)
 
@@ -192,8 +229,12 @@ def match_shapes(verts: list, faces: list, cfg: MatchConfig = MatchConfig(), des
         net = groupwise_icp(initial, cfg.icp_iter, cfg.subsample, cfg.max_neighbors)
     else:
         net = initial
-    timings["refine"] = time.perf_counter() - t0
-    return MatchResult(net, initial, pairwise, timings)
+    _add(timings, "refine", time.perf_counter() - t0)
+    return net, initial, pairwise
+
+
+def _add(timings: dict, key: str, dt: float) -> None:
+    timings[key] = timings.get(key, 0.0) + dt
 
 
 def polar_np(A: np.ndarray) -> np.ndarray:

@@ -298,3 +298,6 @@ def test_refine_path_inserts_geodesic_midpoints(tube):
     assert torch.equal(refine_path(sh, coarse.path, factor=1), coarse.path)
     with pytest.raises(ValueError, match="factor"):
         refine_path(sh, coarse.path, factor=0)
+    # segments whose solve fails fall back to linear interpolation
+    lin = refine_path(sh, coarse.path, NewtonSettings(max_iter=0))
+    assert torch.allclose(lin, resample_path(coarse.path, 4), atol=1e-14)

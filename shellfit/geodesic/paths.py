@@ -10,6 +10,7 @@ over the ``K - 1`` inner shapes; its Hessian is block tridiagonal. The discrete 
 """
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, replace
 
 import torch
@@ -17,6 +18,8 @@ import torch
 from ..shell import DiscreteShell
 from .network import ShellNetwork
 from .newton import NewtonSettings, SolverResult, newton
+
+log = logging.getLogger(__name__)
 
 __all__ = ["GeodesicResult", "geodesic", "path_energy", "path_network", "log_map", "resample_path", "refine_path"]
 
@@ -93,7 +96,14 @@ def refine_path(shell: DiscreteShell, path: torch.Tensor, settings: NewtonSettin
     segs = [geodesic(*j) for j in jobs] if executor is None else list(executor.map(_geodesic_job, jobs))
     out = [path[0]]
     for k in range(K):
-        out += list(segs[k].path[1:-1]) + [path[k + 1]]
+        if segs[k].converged:
+            out += list(segs[k].path[1:-1])
+        else:  # a failed segment solve may end in a bad (buckled) state: linear interpolation instead
+            log.warning("refine_path: segment %d did not converge (|g| = %.3g), using linear interpolation",
+                        k, segs[k].grad_norm)
+            t = torch.arange(1, r, dtype=path.dtype)[:, None, None] / r
+            out += list((1 - t) * path[k] + t * path[k + 1])
+        out.append(path[k + 1])
     return torch.stack(out)
 
 

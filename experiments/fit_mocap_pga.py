@@ -42,7 +42,7 @@ def _render(fit, seq, label_index, frames_to_show, path):
     imgs = []
     for i in frames_to_show:
         v = fit.verts[i].numpy()
-        pred = v[fit.vertices]
+        pred = fit.marker_points(i)
         obs = seq.points[fit.frames[i]][label_index]
         vis = np.isfinite(obs).all(-1)
         imgs.append(viewer.render_mesh(v, fit.faces.numpy(), up="z", size=(260, 320), points=pred[vis],
@@ -51,18 +51,35 @@ def _render(fit, seq, label_index, frames_to_show, path):
     viewer.save_image(path, img)
 
 
-def _timing(model, src, dst, layout_file, cfg, figdir) -> int:
+def _carry(lay, src, dst, faces, attach):
+    """Markers on the 502-vertex mesh: ``attach`` 'vertex' (nearest vertex), 'surface' (closest
+    point: triangle + barycentric weights) or 'spread=S' (Gaussian over the closest triangle's
+    1-rings, sigma = S mean edge lengths). Returns names, vertices (M, K), weights (M, K), distance."""
+    from shellfit.fitting.pga_mocap import carry_marker_points, carry_marker_vertices
+
+    if attach == "vertex":
+        names, verts, dist = carry_marker_vertices(lay, src, dst)
+        return names, verts[:, None], np.ones((len(names), 1)), dist
+    if attach == "surface":
+        return carry_marker_points(lay, src, dst, faces)
+    if attach.startswith("spread="):
+        return carry_marker_points(lay, src, dst, faces, spread=float(attach.split("=", 1)[1]))
+    raise ValueError(f"--attach: expected vertex, surface or spread=S, got {attach!r}")
+
+
+def _timing(model, src, dst, faces, layout_file, cfg, figdir, attach) -> int:
     """Wall-clock and CPU time per frame (after the first) on 20 frames of each file."""
     from data_tools.c3d import read_c3d
     from shellfit.body.markers import load_marker_layout
-    from shellfit.fitting.pga_mocap import PGAMocapFitter, carry_marker_vertices
+    from shellfit.fitting.pga_mocap import PGAMocapFitter
 
     data = Path(layout_file).parents[1]
-    res = {"load_average_start": os.getloadavg()[0], "threads": 1, "frames": "0:80:4", "files": {}}
+    res = {"load_average_start": os.getloadavg()[0], "threads": 1, "frames": "0:80:4", "attach": attach,
+           "files": {}}
     for name, layout in FILES:
         seq = read_c3d(data / "mocap" / f"{name}.c3d")
-        names, verts, _ = carry_marker_vertices(load_marker_layout(layout_file, layout), src, dst)
-        fitter = PGAMocapFitter(model, names, verts, cfg)
+        names, verts, wts, _ = _carry(load_marker_layout(layout_file, layout), src, dst, faces, attach)
+        fitter = PGAMocapFitter(model, names, verts, cfg, wts)
         fitter.fit(seq.points, seq.labels, frames=slice(0, 1))  # warm-up
         t0, c0 = time.perf_counter(), time.process_time()
         fit = fitter.fit(seq.points, seq.labels, frames=slice(0, 80, 4))
@@ -97,13 +114,13 @@ def _synthetic_faust_markers(data, layout_file, layout, offset):
     return names, pts[None], dst
 
 
-def _validate(args, model, src, dst, layout_file, figdir) -> int:
+def _validate(args, model, src, dst, faces, layout_file, figdir) -> int:
     """k-fold held-out marker validation of gamma (and the bending weight) on a few frames per
     file, plus the floor: the held-out error of the true FAUST shape on markers synthesised from
     the FAUST mesh itself (carry error + skin offset) and the fit's held-out error on them."""
     from data_tools.c3d import read_c3d
     from shellfit.body.markers import load_marker_layout
-    from shellfit.fitting.pga_mocap import PGAMocapConfig, carry_marker_vertices, holdout_validation
+    from shellfit.fitting.pga_mocap import PGAMocapConfig, holdout_validation, marker_positions
 
     data = Path(args.data)
     gammas = [float(x) for x in args.val_gammas.split(",")]
@@ -113,9 +130,25 @@ def _validate(args, model, src, dst, layout_file, figdir) -> int:
         for g in (gammas if b == bends[0] else [float(x) for x in args.val_gammas_bent.split(",")]):
             configs[f"gamma={g:g},bending={b:g}"] = PGAMocapConfig(gamma=g, bending_scale=b, order=args.order,
                                                                    first_rounds=1, first_newton_iters=30)
+    attaches = args.val_attach.split(",")
+    keyed = {f"{a}:{k}": (a, k) for a in attaches for k in configs}
     frames = [int(x) for x in args.val_frames.split(",")]
     res = {"load_average_start": os.getloadavg()[0], "threads": 1, "folds": args.folds, "frames": frames,
-           "first_rounds": 1, "first_newton_iters": 30, "files": {}, "synthetic_faust": {}}
+           "first_rounds": 1, "first_newton_iters": 30, "attach": attaches,
+           "files": {}, "synthetic_faust": {}}
+
+    def run_all(names, verts_of, pts, labels, frames_):
+        """holdout_validation for every attachment; candidates keyed 'attach:config'."""
+        merged = {"candidates": {}}
+        for a in attaches:
+            _, verts, wts, _ = verts_of[a]
+            v = holdout_validation(model, names, verts, pts, labels, frames_, configs, folds=args.folds,
+                                   weights=wts)
+            merged["candidates"].update({f"{a}:{k}": c for k, c in v["candidates"].items()})
+            merged.update(folds=v["folds"], frames=v["frames"], max_fitted_rms_mm=v["max_fitted_rms_mm"])
+        ok = [k for k, c in merged["candidates"].items() if c["fitted_rms_mm"] <= merged["max_fitted_rms_mm"]]
+        merged["best"] = min(ok or merged["candidates"], key=lambda k: merged["candidates"][k]["holdout_rms_mm"])
+        return merged
     t0 = time.perf_counter()
     path = figdir / args.val_out
 
@@ -126,38 +159,44 @@ def _validate(args, model, src, dst, layout_file, figdir) -> int:
 
     for layout in (() if args.no_synthetic else ("CMU", "MPI")):
         names, pts, truth = _synthetic_faust_markers(data, layout_file, layout, 0.0095)
-        _, verts, dist = carry_marker_vertices(load_marker_layout(layout_file, layout), src, dst)
-        floor = np.linalg.norm(truth.numpy()[verts] - pts[0], axis=-1) * 1e3
-        v = holdout_validation(model, names, verts, pts, list(names), [0], configs, folds=args.folds)
-        v["true_shape_rms_mm"] = float(np.sqrt(np.mean(floor ** 2)))
-        v["true_shape_mean_mm"] = float(floor.mean())
-        v["carry_mean_mm"] = float(dist.mean() * 1e3)
+        lay = load_marker_layout(layout_file, layout)
+        carried = {a: _carry(lay, src, dst, faces, a) for a in attaches}
+        v = run_all(names, carried, pts, list(names), [0])
+        for a, (_, verts, wts, dist) in carried.items():
+            floor = np.linalg.norm(marker_positions(truth, verts, wts).numpy() - pts[0], axis=-1) * 1e3
+            v.setdefault("true_shape_rms_mm_by_attach", {})[a] = float(np.sqrt(np.mean(floor ** 2)))
+            v.setdefault("true_shape_mean_mm_by_attach", {})[a] = float(floor.mean())
+            v.setdefault("carry_mean_mm_by_attach", {})[a] = float(dist.mean() * 1e3)
+        v["true_shape_rms_mm"] = v["true_shape_rms_mm_by_attach"][attaches[0]]
         res["synthetic_faust"][layout] = v
         write()
         print("synthetic", layout, "floor", round(v["true_shape_rms_mm"], 1),
               json.dumps({k: [round(c["fitted_rms_mm"], 1), round(c["holdout_rms_mm"], 1)]
                           for k, c in v["candidates"].items()}), flush=True)
-    for name, layout in FILES:
+    val_files = [fl for fl in FILES if fl[0] in args.val_files.split(",")]
+    for name, layout in val_files:
         seq = read_c3d(data / "mocap" / f"{name}.c3d")
-        names, verts, _ = carry_marker_vertices(load_marker_layout(layout_file, layout), src, dst)
-        res["files"][name] = holdout_validation(model, names, verts, seq.points, seq.labels, frames, configs,
-                                                folds=args.folds)
+        lay = load_marker_layout(layout_file, layout)
+        carried = {a: _carry(lay, src, dst, faces, a) for a in attaches}
+        res["files"][name] = run_all(tuple(lay), carried, seq.points, seq.labels, frames)
         write()
         print(name, json.dumps({k: [round(v["fitted_rms_mm"], 1), round(v["holdout_rms_mm"], 1),
                                     round(v["max_edge_stretch"], 2)]
                                 for k, v in res["files"][name]["candidates"].items()}), flush=True)
     # overall choice: mean held-out RMS over the real files, every file's fitted RMS <= 25 mm
     agg = {}
-    for k in configs:
+    for k in keyed:
         per = [res["files"][f]["candidates"][k] for f in res["files"]]
         agg[k] = {"holdout_rms_mm_mean": float(np.mean([p["holdout_rms_mm"] for p in per])),
                   "fitted_rms_mm_max": float(max(p["fitted_rms_mm"] for p in per)),
                   "max_edge_stretch": float(max(p["max_edge_stretch"] for p in per))}
     ok = [k for k in agg if agg[k]["fitted_rms_mm_max"] <= 25.0]
     best = min(ok or agg, key=lambda k: agg[k]["holdout_rms_mm_mean"])
-    res.update(aggregate=agg, best=best, best_config={"gamma": configs[best].gamma,
-                                                      "bending_scale": configs[best].bending_scale},
-               rule="minimise the mean held-out RMS over the three files subject to fitted RMS <= 25 mm on each",
+    a_best, k_best = keyed[best]
+    res.update(aggregate=agg, best=best, best_config={"gamma": configs[k_best].gamma,
+                                                      "bending_scale": configs[k_best].bending_scale,
+                                                      "attach": a_best},
+               rule="minimise the mean held-out RMS over the validated files subject to fitted RMS <= 25 mm on each",
                seconds=time.perf_counter() - t0, load_average_end=os.getloadavg()[0])
     write()
     print(f"best {best}; wrote {path}")
@@ -182,6 +221,11 @@ def main(argv=None) -> int:
     ap.add_argument("--val-gammas", default="1,3,10,30,100")
     ap.add_argument("--val-bending", default="1,10")
     ap.add_argument("--val-gammas-bent", default="10")
+    ap.add_argument("--val-attach", default="vertex,surface",
+                    help="marker attachments compared by --validate (vertex, surface, spread=S; comma list)")
+    ap.add_argument("--val-files", default=",".join(f for f, _ in FILES), help="files validated (comma list)")
+    ap.add_argument("--attach", default=None,
+                    help="marker attachment: vertex, surface or spread=S (default: the held-out choice)")
     ap.add_argument("--sweep", default="", help="gammas for a first-MPI-frame sweep (comma list; default none, "
                                                 "see --validate for the held-out choice)")
     ap.add_argument("--no-holdout", action="store_true")
@@ -199,7 +243,7 @@ def main(argv=None) -> int:
     from data_tools.c3d import read_c3d
     from shellfit.body.markers import load_marker_layout, match_labels
     from shellfit.fitting._cli import parse_frames
-    from shellfit.fitting.pga_mocap import PGAMocapConfig, PGAMocapFitter, carry_marker_vertices, write_pga_mocap_fit
+    from shellfit.fitting.pga_mocap import PGAMocapConfig, PGAMocapFitter, marker_positions, write_pga_mocap_fit
     from shellfit.mesh import load_mesh
     from shellfit.stats import load_model
 
@@ -208,26 +252,27 @@ def main(argv=None) -> int:
     figdir.mkdir(parents=True, exist_ok=True)
     model = load_model(args.model)
     src, _ = load_mesh(data / "faust" / "tr_reg_000.ply")
-    dst, _ = load_mesh(data / "faust" / "low_reg_000.ply")
+    dst, dst_faces = load_mesh(data / "faust" / "low_reg_000.ply")
     layout_file = data / "mocap" / "markers_smpl_topology.json"
     frames = parse_frames(args.frames)
     if args.validate:
-        return _validate(args, model, src, dst, layout_file, figdir)
+        return _validate(args, model, src, dst, dst_faces, layout_file, figdir)
     vpath = figdir / "gamma_validation.json"
     chosen = json.loads(vpath.read_text())["best_config"] if vpath.is_file() else {"gamma": 100.0, "bending_scale": 1.0}
     args.gamma = chosen["gamma"] if args.gamma is None else args.gamma
     args.bending = chosen["bending_scale"] if args.bending is None else args.bending
+    args.attach = chosen.get("attach", "vertex") if args.attach is None else args.attach
     cfg = PGAMocapConfig(gamma=args.gamma, order=args.order, bending_scale=args.bending)
     if args.timing:
-        return _timing(model, src, dst, layout_file, cfg, figdir)
+        return _timing(model, src, dst, dst_faces, layout_file, cfg, figdir, args.attach)
     results = {"model": str(Path(args.model).relative_to(ROOT)) if Path(args.model).is_relative_to(ROOT) else args.model,
-               "frames": args.frames, "gamma": args.gamma, "config": {k: getattr(cfg, k) for k in cfg.__dataclass_fields__},
+               "frames": args.frames, "gamma": args.gamma, "attach": args.attach, "config": {k: getattr(cfg, k) for k in cfg.__dataclass_fields__},
                "load_average_start": os.getloadavg()[0], "threads": 1, "files": {}}
     for name, layout in FILES:
         seq = read_c3d(data / "mocap" / f"{name}.c3d")
         lay = load_marker_layout(layout_file, layout)
-        names, verts, dist = carry_marker_vertices(lay, src, dst)
-        fitter = PGAMocapFitter(model, names, verts, cfg)
+        names, verts, wts, dist = _carry(lay, src, dst, dst_faces, args.attach)
+        fitter = PGAMocapFitter(model, names, verts, cfg, wts)
         t0, c0 = time.perf_counter(), time.process_time()
         fit = fitter.fit(seq.points, seq.labels, frames=frames)
         cpu_fit = time.process_time() - c0
@@ -250,10 +295,11 @@ def main(argv=None) -> int:
             held_labels = {int(m.label_index[i]) for i in held}
             masked = [f"held_out_{j}" if j in held_labels else lab[j] for j in range(len(lab))]
             fit_h = fitter.fit(seq.points, masked, frames=frames)
-            hv = np.asarray([verts[int(m.marker_index[i])] for i in sorted(held)])
+            hm = np.asarray([int(m.marker_index[i]) for i in sorted(held)])
             hl = np.asarray([int(m.label_index[i]) for i in sorted(held)])
             obs = seq.points[fit_h.frames][:, hl]  # (T, H, 3)
-            r = np.linalg.norm(fit_h.verts[:, hv].numpy() - obs, axis=-1) * 1e3
+            pred = np.stack([marker_positions(v, verts[hm], wts[hm]).numpy() for v in fit_h.verts])
+            r = np.linalg.norm(pred - obs, axis=-1) * 1e3
             r = r[np.isfinite(r)]
             entry["holdout"] = {"markers": len(held), "rms_mm": float(np.sqrt(np.mean(r ** 2))),
                                 "mean_mm": float(r.mean()), "max_mm": float(r.max()),
@@ -263,7 +309,7 @@ def main(argv=None) -> int:
         if name in args.compare_order.split(","):
             other = "model" if args.order == "frame" else "frame"
             cfg_o = PGAMocapConfig(gamma=args.gamma, order=other)
-            fo = PGAMocapFitter(model, names, verts, cfg_o).fit(seq.points, seq.labels, frames=frames)
+            fo = PGAMocapFitter(model, names, verts, cfg_o, wts).fit(seq.points, seq.labels, frames=frames)
             so = fo.summary()
             entry["other_order"] = {"order": other, **{k: so[k] for k in ("rms_mm", "mean_mm", "max_mm", "fps",
                                                                           "max_edge_stretch", "mean_edge_stretch")}}
@@ -275,10 +321,10 @@ def main(argv=None) -> int:
               + (f"; held-out RMS {entry['holdout']['rms_mm']:.1f} mm" if "holdout" in entry else ""), flush=True)
     # gamma sweep on the first MPI frame (the original authors: 47 mm mean, 54 mm RMS there)
     seq = read_c3d(data / "mocap" / "50002_hips.c3d")
-    names, verts, _ = carry_marker_vertices(load_marker_layout(layout_file, "MPI"), src, dst)
+    names, verts, wts, _ = _carry(load_marker_layout(layout_file, "MPI"), src, dst, dst_faces, args.attach)
     sweep = {}
     for g in [float(x) for x in args.sweep.split(",") if x]:
-        fs = PGAMocapFitter(model, names, verts, PGAMocapConfig(gamma=g)).fit(seq.points, seq.labels, frames=slice(0, 1))
+        fs = PGAMocapFitter(model, names, verts, PGAMocapConfig(gamma=g), wts).fit(seq.points, seq.labels, frames=slice(0, 1))
         ss = fs.summary()
         sweep[str(g)] = {"rms_mm": ss["rms_mm"], "mean_mm": ss["mean_mm"], "max_mm": ss["max_mm"],
                          "seconds": ss["seconds"]}

@@ -8,9 +8,10 @@ import torch
 
 from shellfit.cli import main
 from shellfit.fitting.edit import ModelEditor, edit, load_handles, validate_handles
-from shellfit.fitting.pga_mocap import (PGAMocapConfig, PGAMocapFitter, carry_marker_vertices, fit_mocap_pga,
-                                        is_stats_model_file)
-from shellfit.fitting.pga_space import SubmanifoldSpace, anchor_energy, project_simplex, shell_anchor_solve
+from shellfit.fitting.pga_mocap import (PGAMocapConfig, PGAMocapFitter, carry_marker_points, carry_marker_vertices,
+                                        fit_mocap_pga, is_stats_model_file, marker_positions)
+from shellfit.fitting.pga_space import (SubmanifoldSpace, anchor_energy, anchor_weights, project_simplex,
+                                        shell_anchor_solve)
 from shellfit.mesh import apply_rigid, bend_cylinder, cylinder, rigid_nullspace, save_mesh
 from shellfit.stats import EuclideanPCA, ShellPGA
 
@@ -78,6 +79,64 @@ def test_per_frame_objective_gradient_and_hessian_match_finite_differences(pga, 
     assert abs(H - H.T).max() < 1e-10
 
 
+@pytest.mark.parametrize("order", ["frame", "model"])
+def test_barycentric_anchor_gradient_and_hessian_match_finite_differences(pga, order):
+    """Surface-point markers X_l = sum_k w_lk x[f_lk] (a shared vertex, a repeated triangle)."""
+    gen = torch.Generator().manual_seed(2)
+    prior = pga.mean
+    x = pga.log_shells[1] + 0.01 * torch.randn(prior.shape, generator=gen, dtype=torch.float64)
+    f = pga.faces
+    idx = torch.stack([f[0], f[3], f[3], f[10], torch.tensor([4, 4, 9])])
+    w = torch.rand(5, 3, generator=gen, dtype=torch.float64)
+    w = w / w.sum(1, keepdim=True)
+    targets = marker_positions(x, idx, w) + 0.05 * torch.randn(5, 3, generator=gen, dtype=torch.float64)
+    targets[1] = float("nan")
+    coef = torch.tensor([3.0, 0.0, 1.0, 2.0, 5.0], dtype=torch.float64)
+    e, g, H = anchor_energy(pga.shell, prior, x, idx, targets, coef, order, hessian=True, weights=w)
+    d = torch.randn(prior.shape, generator=gen, dtype=torch.float64)
+    h = 1e-6
+    ep, gp = anchor_energy(pga.shell, prior, x + h * d, idx, targets, coef, order, weights=w)
+    em, gm = anchor_energy(pga.shell, prior, x - h * d, idx, targets, coef, order, weights=w)
+    fd_e = (ep - em) / (2 * h)
+    assert abs(fd_e - float((g * d).sum())) < 1e-6 * max(1.0, abs(fd_e))
+    fd_g = ((gp - gm) / (2 * h)).reshape(-1).numpy()
+    hd = H @ d.reshape(-1).numpy()
+    assert np.linalg.norm(fd_g - hd) < 1e-5 * np.linalg.norm(hd)
+    assert abs(H - H.T).max() < 1e-10
+    # the marker term alone: its Hessian is exactly 2 B^T C B (x) I3 (quadratic, so FD is exact)
+    _, _, H0 = anchor_energy(pga.shell, prior, x, idx[:0], targets[:0], coef[:0], order, hessian=True,
+                             weights=w[:0])
+    B = np.zeros((5, x.shape[0]))
+    np.add.at(B, (np.repeat(np.arange(5), 3), idx.reshape(-1).numpy()), w.reshape(-1).numpy())
+    ref = np.kron(B.T @ np.diag(2 * coef.numpy()) @ B, np.eye(3))
+    assert np.abs((H - H0).toarray() - ref).max() < 1e-12
+    with pytest.raises(ValueError, match="weights"):
+        anchor_energy(pga.shell, prior, x, idx, targets, coef, order, weights=w[:, :2])
+
+
+def test_vertex_marker_as_one_hot_weights_is_the_old_behaviour(pga):
+    x = pga.log_shells[0]
+    idx = torch.tensor([0, 5, 17, 17, 30])
+    targets = x[idx] + 0.1
+    coef = torch.tensor([3.0, 1.0, 0.5, 2.0, 5.0], dtype=torch.float64)
+    e1, g1, H1 = anchor_energy(pga.shell, pga.mean, x, idx, targets, coef, hessian=True)
+    idx3 = torch.stack([idx, (idx + 1) % x.shape[0], (idx + 2) % x.shape[0]], 1)
+    w3 = torch.zeros(5, 3, dtype=torch.float64)
+    w3[:, 0] = 1.0
+    e3, g3, H3 = anchor_energy(pga.shell, pga.mean, x, idx3, targets, coef, hessian=True, weights=w3)
+    assert e1 == pytest.approx(e3, rel=1e-14) and torch.allclose(g1, g3, atol=1e-14)
+    assert abs(H1 - H3).max() < 1e-12
+    i0, w0 = anchor_weights(idx)
+    assert i0.shape == (5, 1) and bool((w0 == 1).all())
+    names, vid, pts, _ = _synthetic_markers(pga, frames=2)
+    cfg = PGAMocapConfig(gamma=1e3)
+    fa = PGAMocapFitter(pga, names, vid, cfg).fit(pts, list(names))
+    vid3 = np.stack([vid, (vid + 1) % x.shape[0], (vid + 7) % x.shape[0]], 1)
+    fb = PGAMocapFitter(pga, names, vid3, cfg, weights=np.eye(3)[np.zeros(len(vid), dtype=int)]).fit(pts, list(names))
+    assert torch.allclose(fa.verts, fb.verts, atol=1e-12)
+    assert np.allclose(fa.residuals, fb.residuals, atol=1e-12)
+
+
 def test_anchor_solve_recovers_a_rigid_copy_of_the_prior(pga):
     prior = pga.log_shells[1]
     R = _rot(0.4, -0.3)
@@ -138,6 +197,54 @@ def test_carry_marker_vertices_identity_and_subsample():
     assert float(dist2[0]) == pytest.approx(float((sub - v[3]).norm(dim=-1).min()))
     with pytest.raises(ValueError, match="layout"):
         carry_marker_vertices({"a": 999}, v, v)
+
+
+def test_carry_marker_points_closest_surface_point():
+    v, f = cylinder(n_around=8, n_along=6)
+    # same mesh: the marker is its vertex (weight 1 there), at distance 0
+    names, idx, w, dist = carry_marker_points({"a": 3, "b": 17}, v, v, f)
+    assert names == ("a", "b") and idx.shape == (2, 3) and dist.max() < 1e-12
+    assert np.allclose(marker_positions(v, idx, w).numpy(), v[[3, 17]].numpy(), atol=1e-12)
+    assert np.allclose(w.sum(1), 1) and (w >= 0).all()
+    # a source vertex at a face centroid pushed outward: the closest point is the centroid
+    c = v[f[5]].mean(0)
+    n = torch.linalg.cross(v[f[5, 1]] - v[f[5, 0]], v[f[5, 2]] - v[f[5, 0]])
+    n = n / n.norm()
+    out = c + 0.01 * n
+    src = torch.cat([v, out[None], c[None] - 0.01 * n])
+    _, idx, w, dist = carry_marker_points({"o": v.shape[0], "i": v.shape[0] + 1}, src, v, f)
+    X = marker_positions(v, idx, w)
+    assert float((X[0] - c).norm()) < 1e-9 and abs(float(dist[0]) - 0.01) < 1e-9
+    assert sorted(idx[0].tolist()) == sorted(f[5].tolist()) and np.allclose(w[0], 1 / 3)
+    # spread: a normalised Gaussian over the triangle's 1-rings, X within the neighbourhood
+    _, idx_s, w_s, _ = carry_marker_points({"o": v.shape[0]}, src, v, f, spread=0.5)
+    assert idx_s.shape[1] > 3 and np.allclose(w_s.sum(1), 1) and (w_s >= 0).all()
+    assert set(f[5].tolist()) <= set(idx_s[0].tolist())
+    with pytest.raises(ValueError, match="spread"):
+        carry_marker_points({"a": 3}, v, v, f, spread=-1.0)
+    with pytest.raises(ValueError, match="layout"):
+        carry_marker_points({"a": 999}, v, v, f)
+
+
+def test_mocap_fit_recovers_a_model_shape_from_surface_markers(pga):
+    """Markers at points inside faces (barycentric), under a similarity: sub-mm fit, shape recovered."""
+    space, w, x = _model_shape(pga)
+    fid = np.arange(0, pga.faces.shape[0], 4)
+    idx = pga.faces[fid].numpy()
+    rng = np.random.default_rng(3)
+    bw = rng.dirichlet(np.ones(3), size=len(fid))
+    names = [f"S{i}" for i in range(len(fid))]
+    X = marker_positions(x, idx, bw)
+    R = _rot(0.3, 0.2)
+    pts = apply_rigid(X, R, torch.tensor([1.0, 2.0, 0.5], dtype=torch.float64), 1.3).numpy()[None]
+    cfg = PGAMocapConfig(gamma=1e4, projection_iters=4, first_rounds=4, newton_tol=1e-10)
+    fit = fit_mocap_pga(pga, pts, list(names), names, idx, config=cfg, weights=bw)
+    s = fit.summary()
+    assert s["rms_mm"] < 0.01 and abs(s["scale"] - 1.3) < 1e-2
+    assert np.allclose(fit.marker_points(0), pts[0], atol=1e-4)
+    from shellfit.mesh import procrustes
+    R2, t2, c2 = procrustes(x, fit.verts[0], scale=True)
+    assert float((apply_rigid(x, R2, t2, c2) - fit.verts[0]).norm(dim=-1).max()) < 5e-3
 
 
 def _synthetic_markers(pga, frames=3, scale=1.3):
@@ -377,6 +484,14 @@ def test_real_mocap_first_frames_with_the_faust_model(datadir):
     fit = fit_mocap_pga(model, seq.points, seq.labels, names, verts, frames=slice(0, 9, 4))
     s = fit.summary()
     assert s["frames"] == 3 and s["rms_mm"] < 25.0 and s["max_edge_stretch"] < 10
+    # surface markers (closest point, barycentric): carried much closer than the nearest vertex
+    faces = load_mesh(datadir / "faust" / "low_reg_000.ply")[1]
+    names2, idx, w, dist2 = carry_marker_points(
+        load_marker_layout(datadir / "mocap" / "markers_smpl_topology.json", "MPI"), src, dst, faces)
+    assert names2 == names and dist2.mean() < 0.5 * dist.mean()
+    fit2 = fit_mocap_pga(model, seq.points, seq.labels, names, idx, frames=slice(0, 9, 4), weights=w)
+    s2 = fit2.summary()
+    assert s2["frames"] == 3 and s2["rms_mm"] < 25.0 and s2["max_edge_stretch"] < s["max_edge_stretch"]
 
 
 def test_holdout_validation_ranks_gammas_by_held_out_markers(pga):

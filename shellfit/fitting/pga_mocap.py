@@ -1,14 +1,17 @@
 r"""Motion-capture fitting with a Shell PGA model (Zhang's thesis, chapter 6; Heeren, Zhang, Rumpf,
 Smith, "Principal geodesic analysis in the space of discrete shells", SGP 2018).
 
-Markers are vertices of the model's topology (:func:`carry_marker_vertices` carries a layout from
-another topology by nearest vertex on a shared pose). On the first frame the model mean is
+Markers are points of the model's surface, ``X_l(s) = sum_k w_lk s_{v_lk}``: a triangle and barycentric
+coordinates (:func:`carry_marker_points` carries a layout from another topology to the closest
+surface point on a shared pose, optionally spread over a Gaussian neighbourhood) or a single vertex
+(:func:`carry_marker_vertices`, nearest vertex; ``K = 1``). ``X_l`` is linear in ``s``, so the
+marker term's Hessian stays exact. On the first frame the model mean is
 aligned to the visible markers by a similarity transform ``x ~ c R m + t`` (Umeyama); the fit runs
 in the model's frame, where the markers are ``x' = R^T (x - t) / c``, and the meshes and residuals
 are mapped back to the capture frame (metres; residuals reported in mm). Then, frame by frame,
 
 .. math:: s_f = \operatorname{argmin}_s \; W[s, P(s_{f-1})]
-          + \gamma \sum_l m_{fl} \, \| s_{v_l} - x'_{fl} \|^2
+          + \gamma \sum_l m_{fl} \, \| X_l(s) - x'_{fl} \|^2
 
 (``m_fl = 0`` for a missing marker) by Newton's method with the exact shell Hessian plus the
 marker term (:func:`~shellfit.fitting.pga_space.shell_anchor_solve`), warm started from
@@ -30,8 +33,10 @@ the prior here is the nearest point of ``M_J``. ``bending_scale`` weights the be
 per-frame energy only (a bending-dominated frame energy spreads marker pulls). The per-frame shape
 is free (1506 unknowns for 502 vertices), so the fitted markers are matched closely for a large
 ``gamma``; held-out markers (see ``experiments/fit_mocap_pga.py``) measure the shape between them.
-Markers carried to a shared vertex (CMU ``RBAC``/``RBAC-1``, MPI ``LMT1``/``LTOE`` on the
-502-vertex FAUST mesh) cannot both be met.
+With vertex markers, each marker pulls one vertex of the 502-vertex FAUST mesh out into a tent
+(the most stretched edges touch marker vertices), and markers carried to a shared vertex (CMU
+``RBAC``/``RBAC-1``, MPI ``LMT1``/``LTOE``) cannot both be met; surface markers spread the pull over
+a triangle (or a neighbourhood).
 """
 from __future__ import annotations
 
@@ -46,10 +51,11 @@ import torch
 
 from shellfit.mesh import edge_lengths, procrustes
 
-from .pga_space import SubmanifoldSpace, shell_anchor_solve
+from .pga_space import SubmanifoldSpace, anchor_weights, shell_anchor_solve
 
 __all__ = ["PGAMocapConfig", "PGAMocapFit", "PGAMocapFitter", "fit_mocap_pga", "carry_marker_vertices",
-           "is_stats_model_file", "write_pga_mocap_fit", "holdout_validation"]
+           "carry_marker_points", "marker_positions", "is_stats_model_file", "write_pga_mocap_fit",
+           "holdout_validation"]
 
 log = logging.getLogger(__name__)
 
@@ -118,7 +124,8 @@ class PGAMocapFit:
     frames : (T,) int array, the fitted C3D frame indices
     verts : (T, V, 3) float64 tensor, fitted meshes in the capture frame (metres)
     residuals : (T, M) float64 array, marker distances in metres (NaN where missing)
-    names : tuple of str, the M marker names; vertices (M,) their model vertices
+    names : tuple of str, the M marker names; vertices (M, K) int array, their model vertices, and
+        marker_weights (M, K) float64 array: marker ``l`` is ``sum_k w_lk s[v_lk]`` (``K = 1``: a vertex)
     weights : (T, 2J + 1) float64 array, submanifold weights of ``P`` at each frame
     similarity : dict ``scale`` (float), ``R`` (3, 3), ``t`` (3,): capture = scale R model + t
     seconds : float, fitting time (first frame included); first_seconds : time of the first frame
@@ -139,6 +146,12 @@ class PGAMocapFit:
     newton_iterations: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
     faces: torch.Tensor | None = None
     stretch: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    marker_weights: np.ndarray | None = None
+
+    def marker_points(self, i: int) -> np.ndarray:
+        """``(M, 3)`` model marker positions on fitted frame ``i`` (capture frame, metres)."""
+        w = np.ones(self.vertices.shape) if self.marker_weights is None else self.marker_weights
+        return marker_positions(self.verts[i], self.vertices, w).numpy()
 
     def summary(self) -> dict:
         """``rms_mm``, ``mean_mm``, ``max_mm`` over all visible markers of all frames, per-frame RMS,
@@ -204,6 +217,104 @@ def carry_marker_vertices(layout: dict, src_verts, dst_verts):
     return names, idx.astype(np.int64), dist.astype(np.float64)
 
 
+def marker_positions(verts, vertices, weights=None) -> torch.Tensor:
+    """Marker positions ``X_l = sum_k w_lk verts[v_lk]``.
+
+    Parameters
+    ----------
+    verts : (V, 3) tensor or array
+    vertices : (M,) or (M, K) int array or tensor
+    weights : (M, K) float array or tensor, optional (default ones: vertex markers)
+
+    Returns
+    -------
+    (M, 3) float64 tensor
+    """
+    idx, w = anchor_weights(vertices, weights)
+    v = torch.as_tensor(verts, dtype=torch.float64)
+    return torch.einsum("mk,mkd->md", w, v[idx])
+
+
+def _barycentric(p, tri):
+    """Barycentric coordinates ``(M, 3)`` of points ``p (M, 3)`` in triangles ``tri (M, 3, 3)``
+    (clipped to the triangle and normalised: the points are closest points on it)."""
+    a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
+    v0, v1, v2 = b - a, c - a, p - a
+    d00, d01, d11 = (v0 * v0).sum(1), (v0 * v1).sum(1), (v1 * v1).sum(1)
+    d20, d21 = (v2 * v0).sum(1), (v2 * v1).sum(1)
+    den = d00 * d11 - d01 ** 2
+    v = (d11 * d20 - d01 * d21) / den
+    w = (d00 * d21 - d01 * d20) / den
+    out = np.clip(np.stack([1 - v - w, v, w], 1), 0.0, None)
+    return out / out.sum(1, keepdims=True)
+
+
+def carry_marker_points(layout: dict, src_verts, dst_verts, dst_faces, spread: float = 0.0):
+    """Carry ``name -> vertex`` markers from one topology to the closest surface point of another.
+
+    Each marker (a vertex of ``src_verts``) becomes the closest point of the ``dst`` triangle mesh:
+    a triangle and its barycentric coordinates, ``X = sum_k w_k dst[f_k]``. With ``spread > 0`` the
+    weights are instead Gaussian, ``w_j ~ exp(-|dst_j - p|^2 / (2 sigma^2))`` with ``sigma = spread``
+    times the mean edge length, over the triangle's vertices and their 1-rings (normalised to sum
+    1): the pull of a marker spread over a neighbourhood (``X`` then lies off the closest point by
+    the neighbourhood's curvature).
+
+    Parameters
+    ----------
+    layout : dict name -> int, vertices of ``src_verts``
+    src_verts : (Vs, 3) array or tensor
+    dst_verts : (Vd, 3) array or tensor; dst_faces : (F, 3) int array or tensor
+    spread : float, non-negative (0: barycentric coordinates of the closest point)
+
+    Returns
+    -------
+    names : tuple of str; vertices : (M, K) int64 array on ``dst`` (K = 3 for ``spread = 0``,
+    padded with weight 0 otherwise); weights : (M, K) float64 array (rows sum to 1); distance : (M,)
+    float64 array, distance from the marker's source vertex to the closest point (mesh units)
+    """
+    if not (np.isfinite(spread) and spread >= 0):
+        raise ValueError(f"spread: expected a non-negative number, got {spread}")
+    try:
+        import igl
+    except ImportError as exc:  # pragma: no cover - libigl is a core dependency here
+        raise ImportError("carry_marker_points needs libigl: pip install libigl") from exc
+    src = np.asarray(src_verts, dtype=np.float64)
+    dst = np.asarray(dst_verts, dtype=np.float64)
+    faces = np.asarray(dst_faces, dtype=np.int64)
+    names = tuple(layout)
+    ids = np.asarray([layout[n] for n in names], dtype=np.int64)
+    if ids.size and (ids.min() < 0 or ids.max() >= src.shape[0]):
+        raise ValueError(f"layout: vertex indices must lie in [0, {src.shape[0]}), got [{ids.min()}, {ids.max()}]")
+    q = src[ids]
+    d2, tri, p = igl.point_mesh_squared_distance(q, dst, faces)[:3]
+    tri = np.asarray(tri, dtype=np.int64).reshape(-1)
+    p = np.asarray(p, dtype=np.float64).reshape(-1, 3)
+    bary = _barycentric(p, dst[faces[tri]])
+    dist = np.sqrt(np.maximum(np.asarray(d2, dtype=np.float64).reshape(-1), 0.0))
+    if spread == 0:
+        return names, faces[tri], bary, dist
+    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    sigma = spread * float(np.linalg.norm(dst[e[:, 0]] - dst[e[:, 1]], axis=1).mean())
+    nbr = [set() for _ in range(dst.shape[0])]
+    for a, b in e:
+        nbr[a].add(int(b))
+        nbr[b].add(int(a))
+    rows = []
+    for j in range(len(names)):
+        hood = set(int(v) for v in faces[tri[j]])
+        for v in list(hood):
+            hood.update(nbr[v])
+        hood = np.asarray(sorted(hood))
+        w = np.exp(-((dst[hood] - p[j]) ** 2).sum(1) / (2 * sigma ** 2))
+        rows.append((hood, w / w.sum()))
+    K = max(len(h) for h, _ in rows)
+    idx = np.zeros((len(rows), K), dtype=np.int64)
+    wts = np.zeros((len(rows), K))
+    for j, (h, w) in enumerate(rows):
+        idx[j, :len(h)], idx[j, len(h):], wts[j, :len(h)] = h, h[0], w
+    return names, idx, wts, np.asarray(dist, dtype=np.float64)
+
+
 class PGAMocapFitter:
     """Fit a :class:`~shellfit.stats.ShellPGA` model to marker trajectories (see module docstring).
 
@@ -211,23 +322,26 @@ class PGAMocapFitter:
     ----------
     model : ShellPGA (fitted)
     names : sequence of str, marker names (without ``Subject:`` prefixes)
-    vertices : (M,) int array, the model vertex of each marker
+    vertices : (M,) int array, the model vertex of each marker, or (M, K) with ``weights``
     config : PGAMocapConfig
+    weights : (M, K) float array, optional: marker ``l`` is ``sum_k w_lk s[v_lk]`` (e.g. barycentric
+        coordinates from :func:`carry_marker_points`)
     """
 
-    def __init__(self, model, names, vertices, config: PGAMocapConfig = PGAMocapConfig()):
+    def __init__(self, model, names, vertices, config: PGAMocapConfig = PGAMocapConfig(), weights=None):
         if getattr(model, "kind", None) != "pga":
             raise ValueError(f"model: expected a Shell PGA model (kind 'pga'), got {getattr(model, 'kind', type(model))!r}")
         self.model = model
         self.config = config
         self.names = tuple(str(n) for n in names)
-        v = np.asarray(vertices, dtype=np.int64).reshape(-1)
+        vt, wt = anchor_weights(np.asarray(vertices, dtype=np.int64), weights)
+        v = vt.numpy()
         nv = int(model.mean.shape[0])
         if v.shape[0] != len(self.names):
-            raise ValueError(f"vertices: expected {len(self.names)} indices (one per name), got {v.shape[0]}")
+            raise ValueError(f"vertices: expected {len(self.names)} rows (one per name), got {v.shape[0]}")
         if v.size and (v.min() < 0 or v.max() >= nv):
             raise ValueError(f"vertices: must lie in [0, {nv}), got [{v.min()}, {v.max()}]")
-        self.vertices = v
+        self.vertices, self.weights = v, wt.numpy()
         self.space = SubmanifoldSpace(model, config.n_modes)
         self.frame_shell = self.space.shell
         if config.bending_scale != 1.0:
@@ -237,11 +351,11 @@ class PGAMocapFitter:
             self.frame_shell = DiscreteShell(model.faces, eta=sh.eta * config.bending_scale, mu=sh.mu, lam=sh.lam,
                                              topology=sh.topology)
 
-    def _solve(self, prior, s0, idx, obs, vis, iters):
+    def _solve(self, prior, s0, idx, wts, obs, vis, iters):
         c = self.config
         coef = torch.as_tensor(vis, dtype=torch.float64) * c.gamma
         return shell_anchor_solve(self.frame_shell, prior, s0, idx, obs, coef, order=c.order,
-                                  tol=c.newton_tol, max_iter=iters)
+                                  tol=c.newton_tol, max_iter=iters, weights=wts)
 
     def fit(self, points, labels, frames=None, progress: bool = False) -> PGAMocapFit:
         """Fit the frames ``frames`` (slice or index array; default all) of ``points (T, L, 3)``
@@ -271,6 +385,7 @@ class PGAMocapFitter:
             raise ValueError("frames: selects no frame")
         obs_all = pts[fr][:, li]  # (T, M', 3)
         idx = torch.as_tensor(self.vertices[mi])
+        wts = torch.as_tensor(self.weights[mi])
         names = tuple(self.names[i] for i in mi)
         c = self.config
         t0 = time.perf_counter()
@@ -279,7 +394,7 @@ class PGAMocapFitter:
         if vis0.sum() < 3:
             raise ValueError(f"points: the first frame {int(fr[0])} has only {int(vis0.sum())} visible markers")
         mean = self.model.mean
-        R, t, sc = procrustes(mean[idx[vis0]], torch.as_tensor(obs_all[0][vis0]), scale=True)
+        R, t, sc = procrustes(marker_positions(mean, idx, wts)[vis0], torch.as_tensor(obs_all[0][vis0]), scale=True)
         R, t, sc = R.double(), t.double(), float(sc)
 
         def to_model(x):  # capture -> model frame, x' = R^T (x - t) / c
@@ -300,21 +415,21 @@ class PGAMocapFitter:
             obs = to_model(obs_all[i])
             vis = np.isfinite(obs_all[i]).all(-1)
             if i == 0:
-                res = self._solve(prior, s, idx, obs, vis, c.first_newton_iters)
+                res = self._solve(prior, s, idx, wts, obs, vis, c.first_newton_iters)
                 nit = res.iterations
                 for _ in range(c.first_rounds):
                     w, prior, _ = space.project(res.x, w, prior, iters=max(c.projection_iters, 3))
-                    res = self._solve(prior, res.x, idx, obs, vis, c.first_newton_iters)
+                    res = self._solve(prior, res.x, idx, wts, obs, vis, c.first_newton_iters)
                     nit += res.iterations
                 first_seconds = time.perf_counter() - t0
             else:
                 if c.projection_iters > 0 and i % c.project_every == 0:
                     w, prior, _ = space.project(s, w, prior, iters=c.projection_iters)
-                res = self._solve(prior, s, idx, obs, vis, c.newton_iters)
+                res = self._solve(prior, s, idx, wts, obs, vis, c.newton_iters)
                 nit = res.iterations
             s = res.x
             its.append(nit)
-            r = (s[idx] - torch.nan_to_num(obs)).norm(dim=-1).numpy() * sc  # capture units
+            r = (marker_positions(s, idx, wts) - torch.nan_to_num(obs)).norm(dim=-1).numpy() * sc  # capture units
             r[~vis] = np.nan
             out_r.append(r)
             out_v.append(sc * s @ R.T + t)
@@ -327,16 +442,16 @@ class PGAMocapFitter:
         if bar is not None:
             bar.close()
         return PGAMocapFit(frames=fr.astype(np.int64), verts=torch.stack(out_v), residuals=np.stack(out_r),
-                           names=names, vertices=idx.numpy(), weights=np.stack(out_w),
+                           names=names, vertices=idx.numpy(), marker_weights=wts.numpy(), weights=np.stack(out_w),
                            similarity={"scale": sc, "R": R.numpy(), "t": t.numpy()},
                            seconds=time.perf_counter() - t0, first_seconds=first_seconds,
                            newton_iterations=np.asarray(its), faces=self.model.faces, stretch=np.asarray(stretch))
 
 
 def fit_mocap_pga(model, points, labels, names, vertices, frames=None, config: PGAMocapConfig = PGAMocapConfig(),
-                  progress: bool = False) -> PGAMocapFit:
-    """One-shot :class:`PGAMocapFitter` ``(model, names, vertices, config).fit(points, labels, frames)``."""
-    return PGAMocapFitter(model, names, vertices, config).fit(points, labels, frames, progress=progress)
+                  progress: bool = False, weights=None) -> PGAMocapFit:
+    """One-shot :class:`PGAMocapFitter` ``(model, names, vertices, config, weights).fit(points, labels, frames)``."""
+    return PGAMocapFitter(model, names, vertices, config, weights).fit(points, labels, frames, progress=progress)
 
 
 def _mask_labels(labels, label_ids):
@@ -345,7 +460,7 @@ def _mask_labels(labels, label_ids):
 
 
 def holdout_validation(model, names, vertices, points, labels, frames, configs, folds: int = 5,
-                       max_fitted_rms: float = 0.025, seed: int = 0) -> dict:
+                       max_fitted_rms: float = 0.025, seed: int = 0, weights=None) -> dict:
     """Choose the fitting settings (e.g. ``gamma``) by k-fold cross-validation over the markers.
 
     For every frame in ``frames`` (each fitted on its own, as a first frame: similarity alignment,
@@ -354,7 +469,7 @@ def holdout_validation(model, names, vertices, points, labels, frames, configs, 
 
     Parameters
     ----------
-    model : ShellPGA; names, vertices : markers as for :class:`PGAMocapFitter`
+    model : ShellPGA; names, vertices, weights : markers as for :class:`PGAMocapFitter`
     points : (T, L, 3) float array (metres, NaN missing); labels : length-L sequence of str
     frames : sequence of int, frames of ``points`` to validate on
     configs : dict key -> PGAMocapConfig, the candidates
@@ -382,10 +497,11 @@ def holdout_validation(model, names, vertices, points, labels, frames, configs, 
         raise ValueError(f"labels: {li.size} matched markers are too few for {folds} folds")
     rng = np.random.default_rng(seed)
     fold_of = rng.permutation(li.size) % int(folds)  # (M',)
-    vid = np.asarray(vertices, dtype=np.int64)[mi]
+    vt, wt = anchor_weights(np.asarray(vertices, dtype=np.int64), weights)
+    vid, wid = vt.numpy()[mi], wt.numpy()[mi]
     out = {}
     for key, cfg in configs.items():
-        fitter = PGAMocapFitter(model, names, vertices, cfg)
+        fitter = PGAMocapFitter(model, names, vertices, cfg, weights)
         fit_r, held_r, stretch, t0 = [], [], [], time.perf_counter()
         for f in frames:
             for k in range(int(folds)):
@@ -393,7 +509,7 @@ def holdout_validation(model, names, vertices, points, labels, frames, configs, 
                 fit = fitter.fit(pts, _mask_labels(labels, li[hid]), frames=[int(f)])
                 fit_r.append(fit.residuals[np.isfinite(fit.residuals)])
                 obs = pts[int(f)][li[hid]]  # (h, 3)
-                r = np.linalg.norm(fit.verts[0, vid[hid]].numpy() - obs, axis=-1)
+                r = np.linalg.norm(marker_positions(fit.verts[0], vid[hid], wid[hid]).numpy() - obs, axis=-1)
                 held_r.append(r[np.isfinite(r)])
                 stretch.append(float(fit.stretch[0]))
         fr, hr = np.concatenate(fit_r), np.concatenate(held_r)
@@ -430,6 +546,8 @@ def write_pga_mocap_fit(out, fit: PGAMocapFit, meshes_every: int = 1, extra: dic
         with open(tmp, "wb") as fh:
             np.savez(fh, frames=fit.frames, weights=fit.weights, scale=fit.similarity["scale"],
                      R=fit.similarity["R"], t=fit.similarity["t"], marker_vertices=fit.vertices,
+                     marker_weights=(np.ones(fit.vertices.shape) if fit.marker_weights is None
+                                     else fit.marker_weights),
                      marker_names=np.asarray(fit.names), newton_iterations=fit.newton_iterations)
     if meshes_every > 0:
         for i in range(0, len(fit.frames), meshes_every):

@@ -4,12 +4,14 @@ Two building blocks:
 
 * :func:`shell_anchor_solve` -- Newton's method with the exact shell Hessian for
 
-  .. math:: E(s) = W_\text{order}(s, P) + \sum_l c_l \, \| s_{v_l} - y_l \|^2
+  .. math:: E(s) = W_\text{order}(s, P) + \sum_l c_l \, \| X_l(s) - y_l \|^2, \qquad
+            X_l(s) = \sum_k w_{lk} s_{v_{lk}}
 
   over a full shape ``s (V, 3)``, with ``W_order(s, P) = W[s, P]`` (``order="frame"``: the
   unknown is the stress-free reference, as in the thesis's per-frame mocap energy) or
   ``W[P, s]`` (``order="model"``: the model shape is the reference, the natural choice for
-  editing), quadratic point anchors on vertices ``v_l`` and optionally fixed (eliminated) vertices.
+  editing), quadratic point anchors on vertices or linear combinations of vertices (surface points:
+  a triangle and barycentric weights) and optionally fixed (eliminated) vertices.
   ``W`` is invariant to rigid motions of ``s``; the anchors or the fixed vertices fix them.
 * :class:`SubmanifoldSpace` -- the Shell PGA submanifold ``M_J`` of weighted elastic averages
   ``x(w) = argmin_x sum_a w_a W[A_a, x]`` of the anchors ``A = {mean, p_{+-1..J}}``
@@ -37,7 +39,7 @@ import torch
 from shellfit.linalg import KKTSolver, NotPositiveDefiniteError, SparseSPDSolver
 from shellfit.mesh import procrustes, rigid_constraints, rigid_pivots, vertex_areas
 
-__all__ = ["AnchorSolveResult", "shell_anchor_solve", "anchor_energy", "SubmanifoldSpace", "project_simplex",
+__all__ = ["AnchorSolveResult", "shell_anchor_solve", "anchor_energy", "anchor_weights", "SubmanifoldSpace", "project_simplex",
            "simplex_qp"]
 
 log = logging.getLogger(__name__)
@@ -61,44 +63,89 @@ def _validate_order(order: str) -> str:
     return order
 
 
-def anchor_energy(shell, prior, x, idx, targets, coef, order: str = "frame", hessian: bool = False):
+def anchor_energy(shell, prior, x, idx, targets, coef, order: str = "frame", hessian: bool = False,
+                  weights=None):
     """Energy, gradient ``(V, 3)`` and optionally the exact Hessian ``(3V, 3V)`` of
-    ``W_order(x, prior) + sum_l coef_l |x[idx_l] - targets_l|^2``.
+    ``W_order(x, prior) + sum_l coef_l |X_l(x) - targets_l|^2``, ``X_l(x) = sum_k w_lk x[idx_lk]``.
+
+    An anchor is a vertex (``idx (L,)``, ``X_l = x[idx_l]``) or a linear combination of vertices
+    (``idx (L, K)`` with ``weights (L, K)``, e.g. a surface point: a triangle and its barycentric
+    coordinates). ``X_l`` is linear in ``x``, so the anchor term's Hessian ``2 B^T C B`` (``B (L, V)``
+    the weights, ``C = diag(coef)``, times the 3x3 identity) is exact and constant.
 
     Parameters
     ----------
     shell : DiscreteShell
     prior : (V, 3) float64 tensor, the model shape ``P``
     x : (V, 3) float64 tensor
-    idx : (L,) long tensor, anchored vertices (repeats allowed)
+    idx : (L,) or (L, K) long tensor, anchored vertices (repeats allowed)
     targets : (L, 3) float64 tensor (rows with ``coef == 0`` are ignored, may be NaN)
     coef : (L,) float64 tensor, non-negative weights (0 masks a missing marker)
     order : {"frame", "model"}
+    weights : (L, K) float64 tensor, optional, with ``idx (L, K)``: ``X_l = sum_k w_lk x[idx_lk]``
+        (default: all ones, i.e. ``K = 1`` is the vertex anchor)
     """
     order = _validate_order(order)
+    idx, weights = anchor_weights(idx, weights)
     if order == "frame":
         e, g = shell.energy_and_grad(x, prior, "ref")
     else:
         e, g = shell.energy_and_grad(prior, x, "deformed")
-    r = x[idx] - torch.nan_to_num(targets)  # (L, 3)
+    r = torch.einsum("lk,lkd->ld", weights, x[idx]) - torch.nan_to_num(targets)  # (L, 3)
     cr = coef[:, None] * r
     e = float(e) + float((cr * r).sum())
-    g = g.clone().index_add_(0, idx, 2.0 * cr)
+    g = g.clone().index_add_(0, idx.reshape(-1), (2.0 * weights[:, :, None] * cr[:, None, :]).reshape(-1, 3))
     if not hessian:
         return e, g
     H = shell.hessian(x, prior, "rr") if order == "frame" else shell.hessian(prior, x, "dd")
     nv = x.shape[0]
-    d = np.zeros(3 * nv)
-    np.add.at(d, (3 * idx.numpy()[:, None] + np.arange(3)[None]).reshape(-1), np.repeat(2.0 * coef.numpy(), 3))
-    return e, g, (H + sp.diags(d)).tocsr()
+    L, K = idx.shape
+    B = sp.csr_matrix((weights.numpy().reshape(-1), (np.repeat(np.arange(L), K), idx.numpy().reshape(-1))),
+                      shape=(L, nv))
+    M = (B.T @ sp.diags(2.0 * coef.numpy()) @ B).tocoo()  # (V, V); duplicates are summed
+    rows = (3 * M.row[:, None] + np.arange(3)[None]).reshape(-1)
+    cols = (3 * M.col[:, None] + np.arange(3)[None]).reshape(-1)
+    Hm = sp.csr_matrix((np.repeat(M.data, 3), (rows, cols)), shape=(3 * nv, 3 * nv))
+    return e, g, (H + Hm).tocsr()
+
+
+def anchor_weights(idx, weights=None):
+    """Normalise anchors to ``idx (L, K)`` long and ``weights (L, K)`` float64 tensors.
+
+    Parameters
+    ----------
+    idx : (L,) or (L, K) int array or tensor
+    weights : (L, K) float array or tensor, optional (required shape ``idx``'s; default ones)
+
+    Raises
+    ------
+    ValueError
+        ``weights`` given with a different shape from ``idx``, or not finite.
+    """
+    idx = torch.as_tensor(idx, dtype=torch.long)
+    if idx.ndim == 1:
+        idx = idx[:, None]
+    if idx.ndim != 2:
+        raise ValueError(f"idx: expected (L,) or (L, K) vertex indices, got shape {tuple(idx.shape)}")
+    if weights is None:
+        return idx, torch.ones(idx.shape, dtype=torch.float64)
+    weights = torch.as_tensor(weights, dtype=torch.float64)
+    if weights.ndim == 1 and idx.shape[1] == 1:
+        weights = weights[:, None]
+    if tuple(weights.shape) != tuple(idx.shape):
+        raise ValueError(f"weights: expected shape {tuple(idx.shape)} (that of idx), got {tuple(weights.shape)}")
+    if not bool(torch.isfinite(weights).all()):
+        raise ValueError("weights: must be finite")
+    return idx, weights
 
 
 def shell_anchor_solve(shell, prior, x0, idx=None, targets=None, coef=None, order: str = "frame",
                        fixed=None, tol: float = 1e-8, max_iter: int = 30, reg_init: float = 1e-8,
-                       backend: str = "auto") -> AnchorSolveResult:
-    """Minimise ``W_order(x, prior) + sum_l coef_l |x[idx_l] - targets_l|^2`` by Newton's method.
+                       backend: str = "auto", weights=None) -> AnchorSolveResult:
+    """Minimise ``W_order(x, prior) + sum_l coef_l |X_l(x) - targets_l|^2`` by Newton's method
+    (``X_l = x[idx_l]``, or ``sum_k w_lk x[idx_lk]`` with ``weights``, see :func:`anchor_energy`).
 
-    The exact shell Hessian plus the (diagonal) anchor Hessian is factorised with a sparse
+    The exact shell Hessian plus the (constant) anchor Hessian is factorised with a sparse
     Cholesky; when it is not positive definite on the free unknowns (away from the minimiser, or
     rigid motions not fixed by the anchors) it is regularised with ``tau`` times the lumped mass,
     ``tau`` raised tenfold until the factorisation succeeds and relaxed after full steps; Armijo
@@ -109,7 +156,7 @@ def shell_anchor_solve(shell, prior, x0, idx=None, targets=None, coef=None, orde
     shell : DiscreteShell
     prior : (V, 3) float64 tensor
     x0 : (V, 3) float64 tensor, initial guess; the ``fixed`` vertices keep their ``x0`` values
-    idx, targets, coef : see :func:`anchor_energy` (optional: no anchors)
+    idx, targets, coef, weights : see :func:`anchor_energy` (optional: no anchors)
     order : {"frame", "model"}
     fixed : (V,) bool tensor, optional, vertices held at ``x0`` (hard constraints)
     tol : float, stop when the gradient norm over the free unknowns is below ``tol``
@@ -125,17 +172,18 @@ def shell_anchor_solve(shell, prior, x0, idx=None, targets=None, coef=None, orde
         idx = torch.zeros(0, dtype=torch.long)
         targets = torch.zeros(0, 3, dtype=torch.float64)
         coef = torch.zeros(0, dtype=torch.float64)
+    idx, weights = anchor_weights(idx, weights)
     free = np.ones(3 * nv, dtype=bool)
     if fixed is not None:
         free = ~np.repeat(torch.as_tensor(fixed, dtype=torch.bool).numpy(), 3)
     fi = np.flatnonzero(free)
-    energy, g = anchor_energy(shell, prior, x, idx, targets, coef, order)
+    energy, g = anchor_energy(shell, prior, x, idx, targets, coef, order, weights=weights)
     gn = float(np.linalg.norm(g.reshape(-1).numpy()[fi]))
     tau, it = 0.0, 0
     symbolic: dict = {}
     while gn > tol and it < max_iter and fi.size:
         it += 1
-        _, _, H = anchor_energy(shell, prior, x, idx, targets, coef, order, hessian=True)
+        _, _, H = anchor_energy(shell, prior, x, idx, targets, coef, order, hessian=True, weights=weights)
         gf = g.reshape(-1).numpy()[fi]
         Hf = H[fi][:, fi]
         mass = np.repeat(vertex_areas(x, shell.faces).numpy(), 3)[fi]
@@ -161,14 +209,14 @@ def shell_anchor_solve(shell, prior, x0, idx=None, targets=None, coef=None, orde
         step, accepted = 1.0, False
         for _ in range(40):
             xn = x + step * dt
-            en, gnew = anchor_energy(shell, prior, xn, idx, targets, coef, order)
+            en, gnew = anchor_energy(shell, prior, xn, idx, targets, coef, order, weights=weights)
             if math.isfinite(en) and en <= energy + 1e-4 * step * slope:
                 accepted = True
                 break
             step *= 0.5
         if not accepted:
             xn = x + dt  # round-off regime: accept a full step that reduces the gradient
-            en, gnew = anchor_energy(shell, prior, xn, idx, targets, coef, order)
+            en, gnew = anchor_energy(shell, prior, xn, idx, targets, coef, order, weights=weights)
             gnn = float(np.linalg.norm(gnew.reshape(-1).numpy()[fi]))
             if not (math.isfinite(en) and gnn < gn):
                 log.debug("shell_anchor_solve: line search failed at iteration %d (|g| %.3g)", it, gn)

@@ -169,4 +169,4 @@ NORMALISATION = {
             "Procrustes mean, units^2), NOT divided by n; eigenvalues: gram_eigenvalues / n."),
 }
 
-UP = {"faust": "y", "cactus": "z", "faces": "y"}
+UP = {"faust": "y", "cactus": "z", "faces": "-x"}  # faces: forehead towards -x

@@ -33,7 +33,7 @@ sys.path.insert(1, str(Path(__file__).resolve().parents[1]))  # the repository (
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from stats_common import (DATASETS, DEFAULT_DATA, load_dataset, machine, model_record,  # noqa: E402
+from stats_common import (DATASETS, DEFAULT_DATA, UP, load_dataset, machine, model_record,  # noqa: E402
                           newton_settings_for, newton_tol, parser, setup_logging, write_json)
 
 METHODS = ("pga", "shell-pca", "pca")
@@ -93,6 +93,12 @@ def _read(path: Path):
     return json.loads(path.read_text()) if path.is_file() else None
 
 
+def _read_result(path: Path):
+    """A finished (or partial) unit's record; ``None`` for a missing file or a skip marker."""
+    rec = _read(path)
+    return None if rec is None or rec.get("placeholder") else rec
+
+
 def full_unit(cfg) -> dict:
     """The model on all shapes: eigenvalues, explained variance, Gram matrix, fit time."""
     _setup_worker()
@@ -147,7 +153,7 @@ def fold_unit(cfg) -> dict:
             r["n_modes"].append(j)
             for e, v in vals.items():
                 r[e].append(v)
-            if recon is not None and jj == avail:  # the full-model reconstruction, for pictures
+            if recon is not None and j == max(cfg["modes"]):  # the most modes evaluated, for pictures
                 old = dict(np.load(recs_file)) if recs_file.is_file() else {}
                 old[name] = recon.detach().numpy()
                 with atomic_path(recs_file) as tmp, open(tmp, "wb") as fh:
@@ -298,6 +304,8 @@ def priority(unit) -> tuple:
     kind, cfg = unit
     small = cfg["dataset"] == "faust"
     lab = cfg.get("label", cfg["method"])
+    if kind == "fold" and small and lab == "pga" and cfg["index"] < 4:
+        return (1.8, 0, cfg["index"], kind)  # a first estimate of the submanifold error before the large sets
     if kind == "full":
         p = 1.0 if small else (0.0 if (cfg["method"] == "pga" and cfg["dataset_rank"] == 1) else 2.0)
     elif kind == "fold":
@@ -339,7 +347,7 @@ def summarise(args, name: str, units_by_kind) -> dict:
                       "elastic_energy": "W[true, reconstruction] with the data set's eta (mu = lambda = 1)"},
            "methods": {}}
     for kind, cfg in full:
-        rec = _read(Path(cfg["unit_file"]))
+        rec = _read_result(Path(cfg["unit_file"]))
         if rec is None:
             continue
         m = res["methods"].setdefault(cfg["method"], {})
@@ -351,7 +359,7 @@ def summarise(args, name: str, units_by_kind) -> dict:
                             "modes_for_99": int(np.searchsorted(np.asarray(rec["explained_variance"]), 0.99 - 1e-12) + 1)}
     gen: dict = {}
     for kind, cfg in fold:
-        rec = _read(Path(cfg["unit_file"]))
+        rec = _read_result(Path(cfg["unit_file"]))
         if rec is None:
             continue
         for lab, r in rec["results"].items():
@@ -384,7 +392,7 @@ def summarise(args, name: str, units_by_kind) -> dict:
         res["methods"].setdefault(method, {}).setdefault("generalisation", {})[lab] = out
     spe: dict = {}
     for kind, cfg in spec:
-        rec = _read(Path(cfg["unit_file"]))
+        rec = _read_result(Path(cfg["unit_file"]))
         if rec is None:
             continue
         s = spe.setdefault(cfg["label"], {"n_modes": [], "samples": [], "failed_samples": [], "seconds": [],
@@ -471,7 +479,7 @@ def pictures(args, res: dict, fold_units) -> list[str]:
     labels_order = ["pga", "pga-tangent", "shell-pca", "pca"]
     folds = sorted({c["index"] for k, c in fold_units})
     meshes, labels = [], []
-    up = {"faust": "y", "cactus": "z", "faces": "y"}.get(name, "y")
+    up = UP.get(name, "y")
     shown = 0
     for i in folds:
         recs = {}
@@ -604,8 +612,28 @@ def markdown(res: dict) -> str:
                 else:
                     ns = g["samples"][k] - g["failed_samples"][k]
                     extra = f" ({ns})"
-                cells.append(f"{v * scale:.2f} / {w:.3g}{extra}")
+                cells.append(f"{v * scale:.3g} / {w:.3g}{extra}")
             lines.append(f"| {j} | " + " | ".join(cells) + " |")
+    sub = get("pga", "generalisation")
+    if sub and min(sub["vertex_distance"]["num_folds"], default=0) < res["num_shapes"]:
+        lines += ["", "leave-one-out on the folds where Shell PGA (M_J) was evaluated (same folds for every "
+                  f"model), vertex {unit} / W:", "",
+                  "| modes | folds | " + " | ".join(n for _, n in LABELS) + " |", "|---" * (len(LABELS) + 2) + "|"]
+        for j in sub["n_modes"]:
+            folds = [f for f, r in sub["vertex_distance"]["per_fold"].items() if str(j) in r or j in r]
+            cells = []
+            for lab, _ in LABELS:
+                g = get(lab, "generalisation")
+                vals = []
+                for f in folds:
+                    pv = g["vertex_distance"]["per_fold"].get(f, {}) if g else {}
+                    pw = g["elastic_energy"]["per_fold"].get(f, {}) if g else {}
+                    key = str(j) if str(j) in pv else j
+                    if key in pv:
+                        vals.append((pv[key], pw[key]))
+                cells.append(f"{np.mean([a for a, _ in vals]) * scale:.3g} / {np.mean([b for _, b in vals]):.3g}"
+                             if len(vals) == len(folds) else "-")
+            lines.append(f"| {j} | {', '.join(sorted(folds, key=int))} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 

@@ -45,6 +45,14 @@ def run(args, name: str = "faust", eta: float | None = None):
            "machine": machine(), "models": {}}
     err = ElasticError(faces, eta)
 
+    cached = {}
+    if args.models:  # models fitted on all shapes by stats_compare.py (its --cache folder)
+        for key in ("pga", "shell-pca", "pca"):
+            f = Path(args.models) / f"{key}_all.npz"
+            if f.is_file():
+                cached[key] = f
+        if "pga" in cached and not args.model:
+            args.model = str(cached["pga"])
     if args.model:
         pga = load_model(args.model)
         if pga.kind != "pga" or abs(pga.eta - eta) > 1e-15 or pga.steps != args.steps:
@@ -71,10 +79,20 @@ def run(args, name: str = "faust", eta: float | None = None):
 
     others = {}
     for cls, key in ((ShellPCA, "shell-pca"), (EuclideanPCA, "pca")):
-        with Timer() as t:
-            m = (cls(eta=eta, variance=args.variance, settings=settings) if cls is ShellPCA
-                 else cls(variance=args.variance)).fit(verts, faces)
-        res["models"][key] = model_record(m, t.seconds)
+        if key in cached:
+            m = load_model(cached[key])
+            m.n_modes = select_modes(m.eigenvalues, variance=args.variance)
+            if key == "shell-pca":
+                m.settings = settings
+            t = Timer()
+            t.seconds = m.fit_seconds
+            res["models"][key] = model_record(m, t.seconds)
+            res["models"][key]["source"] = f"fitted earlier ({cached[key]}); seconds = its recorded fit time"
+        else:
+            with Timer() as t:
+                m = (cls(eta=eta, variance=args.variance, settings=settings) if cls is ShellPCA
+                     else cls(variance=args.variance)).fit(verts, faces)
+            res["models"][key] = model_record(m, t.seconds)
         print(f"[{name}] {key}: {t.seconds:.2f}s, explained variance: "
               + " ".join(f"{x:.3f}" for x in m.explained_variance()))
         others[key] = m
@@ -107,8 +125,12 @@ def run(args, name: str = "faust", eta: float | None = None):
         table = {"wall time (s)": res["models"]["pga"]["seconds"]}
         if test is not None:
             table.update({f"held-out {k}: vertex error ({units})": v["vertex_error"] for k, v in res["projection"].items()})
+        rows = None
+        if args.pv_only:  # principal variations and mean only (no shooting to +-2 sd)
+            rows = {f"mode {j + 1}": [(f"p-{j + 1}", pga.variations[j, 1]), ("mean", pga.mean),
+                                      (f"p+{j + 1}", pga.variations[j, 0])] for j in range(min(4, pga.n_modes))}
         res["pictures"] = render_model_report(out, pga, faces, f"Shell PGA of {name}", up=UP.get(name, "y"),
-                                              inputs=verts, table=table)
+                                              inputs=verts, table=table, rows=rows)
         res["pictures"] += pictures(out, name, verts, test, recs, faces)
     write_json(out / f"stats_{name}.json", res)
     print(f"wrote {out / f'stats_{name}.json'}")
@@ -150,7 +172,12 @@ def main(argv=None, name="faust", description=__doc__):
     p.add_argument("--eta", type=float, default=None, help="bending weight (default: the data set's)")
     p.add_argument("--variance", type=float, default=0.99)
     p.add_argument("--model", default=None, help="a fitted Shell PGA model file to reuse instead of fitting")
+    p.add_argument("--models", default=None,
+                   help="folder with {pga,shell-pca,pca}_all.npz fitted on all shapes (stats_compare.py's "
+                        "--cache/<dataset>) to reuse instead of fitting")
     p.add_argument("--meshes", default=None, help="folder for the mesh files and the model file (default --out)")
+    p.add_argument("--pv-only", action="store_true",
+                   help="picture rows of principal variations and mean only (skip shooting to +-2 sd)")
     p.add_argument("--projection-iters", type=int, default=10, help="L-BFGS iterations of the PGA projection")
     if name != "faust":  # 5k-7k vertex meshes: keep the large files out of the results folder
         p.set_defaults(meshes=f"/tmp/shellfit_stats_cache/{name}/meshes")

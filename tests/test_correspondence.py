@@ -363,6 +363,8 @@ def test_select_per_shape_repairs_shapes_and_k_alternatives():
     assert choice[bad[0]] == 1 and choice[bad[1]] == 0
     assert np.abs(mixed.Y - good.Y).max() < 1e-14
     assert fmap_cycle_residual(mixed.fmaps()) < 1e-12
+    same, choice = select_per_shape([good, good])
+    assert (choice == 0).all() and np.abs(same.Y - good.Y).max() == 0
     with pytest.raises(ValueError, match="nets"):
         select_per_shape([good, consistent_zoomout(good, good.k + 4, step=4)])
     # the pipeline with an alternative initial size: a choice per shape, exact consistency, right maps

@@ -47,8 +47,8 @@ def _pair_score(bases, i, j, Ei, Ej) -> float:
 def select_per_shape(nets: list, n_dims: int | None = None, n_sweeps: int = 2, same_tol: float = 0.1) -> tuple:
     """Mix several networks shape by shape, minimising the Dirichlet ratio of the maps.
 
-    Starts from ``nets[0]``; then, in up to ``n_sweeps`` sweeps over the non-reference shapes, replaces
-    ``Y_i`` by the candidate (from any network) with the lowest mean two-way ratio (maps to and from
+    Starts from ``nets[0]`` (the primary run); then, in up to ``n_sweeps`` sweeps over the non-reference
+    shapes, replaces ``Y_i`` by the candidate (from any network) with the lowest mean two-way ratio (maps to and from
     every other shape, as currently chosen). Candidates whose leading ``n_dims x n_dims`` block differs
     from the current one by less than ``same_tol`` in relative Frobenius norm (the block of an orthogonal
     matrix has norm ~``sqrt(n_dims)``) are the same solution and skipped.
@@ -77,6 +77,10 @@ def select_per_shape(nets: list, n_dims: int | None = None, n_sweeps: int = 2, s
     if len(nets) == 1:
         return nets[0], choice
     d = K if n_dims is None else max(1, min(int(n_dims), K))
+
+    def same(r, c, i):
+        return np.linalg.norm(nets[r].Y[i][:d, :d] - nets[c].Y[i][:d, :d]) < same_tol * np.sqrt(d)
+
     emb = {}
 
     def E(i, r):
@@ -97,10 +101,9 @@ def select_per_shape(nets: list, n_dims: int | None = None, n_sweeps: int = 2, s
         for i in range(n):
             if i == ref:
                 continue
-            cur = nets[choice[i]].Y[i][:d, :d]
             scores = []
             for r in range(len(nets)):
-                if r != choice[i] and np.linalg.norm(nets[r].Y[i][:d, :d] - cur) < same_tol * np.sqrt(d):
+                if r != choice[i] and same(r, choice[i], i):
                     scores.append(np.inf)
                     continue
                 scores.append(np.mean([score(i, r, j, choice[j]) for j in range(n) if j != i]))

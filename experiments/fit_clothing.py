@@ -65,6 +65,8 @@ def main(argv=None) -> int:
     p.add_argument("--points", type=int, default=2500, help="scan points used per frame")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--no-report", action="store_true")
+    p.add_argument("--config", default="{}", help="JSON of ClothingConfig overrides, e.g. "
+                   "'{\"robust_levels\": [1], \"sigma_track\": 0.005, \"skin_weight\": 3}'")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     from data_tools.synthetic import clothed_scans, posed_sequences
@@ -72,7 +74,9 @@ def main(argv=None) -> int:
     from shellfit.fitting.clothing import ClothingConfig, ShapeUnderClothing, point_to_surface_rms
     from shellfit.mesh.io import atomic_path
     model = BodyModel.default(dtype=torch.float64)
-    cfg = ClothingConfig(points=args.points)
+    over = json.loads(args.config)
+    over = {k: (tuple(v) if isinstance(v, list) else v) for k, v in over.items()}
+    cfg = ClothingConfig(points=args.points, **over)
     fitter = ShapeUnderClothing(model, cfg)
     out = Path(args.out)
     rows, images = [], []

@@ -166,6 +166,44 @@ def test_tiny_tight_sequence_recovers_body(model, case):
     assert len(res["fusion_points"]) == len(res["fusion_labels"]) > 0
 
 
+def test_constant_velocity_start(model):
+    """Frame f >= 2 is also started from R(f-1) R(f-2)^T R(f-1): a rotation by a then 2a predicts 3a."""
+    f = ShapeUnderClothing(model, ClothingConfig(predict=True))
+    J = model.num_joints
+    axis = torch.tensor([0.1, 0.4, -0.2], dtype=D)
+    Rs = [axis_angle_to_matrix((k * axis).expand(J, 3)) for k in (1, 2)]
+    ts = [torch.zeros(3, dtype=D), torch.tensor([0.0, 0.1, 0.0], dtype=D)]
+    pts = [np.zeros((10, 3)), np.ones((10, 3)), 3 * np.ones((10, 3))]
+    starts = f._starts(Rs, ts, pts, 2)
+    assert len(starts) == 2
+    assert torch.allclose(starts[0][0], Rs[1]) and torch.allclose(starts[0][1], torch.tensor([2.0, 2.1, 2.0], dtype=D))
+    assert torch.allclose(starts[1][0], axis_angle_to_matrix((3 * axis).expand(J, 3)), atol=1e-12)
+    assert len(ShapeUnderClothing(model, ClothingConfig(predict=False))._starts(Rs, ts, pts, 2)) == 1
+    assert len(f._starts(Rs[:1], ts[:1], pts, 1)) == 1
+
+
+def test_alignment_keeps_the_setting_with_the_lowest_clothing_objective(model, case):
+    """robust_levels=(4, 1): the kept alignment is the better one of the two single settings under
+    the clothing-aware objective (the per-frame shape fit's terms)."""
+    from dataclasses import replace
+    _, scans = case
+    pts, lab = scans.points[0][::6], scans.labels[0][::6]
+    cfg = ClothingConfig(points=800, iterations=2, robust_levels=(4, 1))
+    both = ShapeUnderClothing(model, cfg)
+    z0 = torch.zeros(both.body.num_shape, dtype=D)
+    R = torch.eye(3, dtype=D).repeat(model.num_joints, 1, 1)
+    t = torch.as_tensor(pts.mean(0)) - both.body.rest(z0)[0].mean(0)
+    zb, Rb, tb, cb = both._align(z0, R, t, pts, lab)
+    singles = []
+    for k in (4, 1):
+        z, Rk, tk, _ = ShapeUnderClothing(model, replace(cfg, robust_levels=(k,)))._align(z0, R, t, pts, lab)
+        singles.append((lm_track(both.body, z, Rk, tk, pts, lab, both._terms("shape"), free_shape=True,
+                                 iterations=0)[3], Rk))
+    c, Rk = min(singles, key=lambda x: x[0])
+    assert cb == pytest.approx(c, rel=1e-12) and torch.allclose(Rb, Rk)
+    assert singles[0][0] != pytest.approx(singles[1][0], rel=1e-6)       # the two settings differ
+
+
 def test_validation(model):
     f = ShapeUnderClothing(model, _CFG)
     with pytest.raises(ValueError, match="points"):
@@ -174,6 +212,9 @@ def test_validation(model):
         f.fit([np.zeros((10, 2))], [np.zeros(10)])
     with pytest.raises(ValueError, match="fusion"):
         ShapeUnderClothing(model, ClothingConfig(fusion="mesh"))
+    for bad in (4, (), (1, 5)):
+        with pytest.raises(ValueError, match="robust_levels"):
+            ShapeUnderClothing(model, ClothingConfig(robust_levels=bad))
     with pytest.raises(ValueError, match="mode"):
         TrackTerms("fit")
 

@@ -5,11 +5,14 @@ The pipeline (:class:`ShapeUnderClothing`):
 
 1. **Per-frame alignment.** The pose of each frame is unknown: frame 0 starts from the best of
    ``yaw_candidates`` rotations about the up axis (centroids matched), later frames from the
-   previous frame (warm start). Levenberg–Marquardt ICP (:func:`~shellfit.fitting.clothing_body.lm_track`)
+   previous frame and (``predict``) also from its constant-velocity prediction, keeping the
+   lower final objective. Levenberg–Marquardt ICP (:func:`~shellfit.fitting.clothing_body.lm_track`)
    estimates pose, translation and a per-frame shape coarse-to-fine over the kinematic tree
-   (root; torso and proximal limbs; distal limbs; fingers and toes), every scan point a target of the
-   body surface (Geman–McClure on cloth points) plus a body-to-scan term; free-form per-vertex
-   offsets on top of the posed body (Laplacian-regularised, :func:`~shellfit.fitting.clothing_fusion.freeform_offsets`)
+   (root; torso and proximal limbs; distal limbs; fingers and toes), every scan point a target of
+   the body surface (Geman–McClure on cloth points) plus a body-to-scan term. ``robust_levels``
+   can instead use the clothing-aware objective below on the finer levels, or try several settings
+   per frame and keep the lowest clothing-aware objective (experimental, see the config).
+   Free-form per-vertex offsets on top of the posed body (Laplacian-regularised, :func:`~shellfit.fitting.clothing_fusion.freeform_offsets`)
    then align it to the scan.
 2. **Unposing and fusion.** The offsets are unposed exactly through each vertex's blended skinning
    map; the fusion scan is the union of the unposed alignments (vertices with scan data nearby),
@@ -75,13 +78,28 @@ class ClothingConfig:
     pose_prior, fine_prior, shape_prior : float
     offset_laplacian : float
         Laplacian weight of the free-form offsets.
-    robust_levels : int
-        Coarse-to-fine levels of the initial alignment that treat every scan point as a surface
-        target (Geman–McClure); the finer levels already use the skin/cloth terms of the tracking,
-        so the per-frame shape is not inflated to loose clothing.
+    robust_levels : tuple of int
+        Coarse-to-fine levels (of 4) of the initial alignment that treat every scan point as a
+        surface target (Geman–McClure); the finer levels use the clothing-aware terms of the shape
+        fit (skin on the body, cloth inside-quadratic / outside-robust), so the per-frame shape is
+        not inflated to loose clothing. Several settings: each frame is aligned with each and the
+        alignment with the lowest clothing-aware objective is kept (experimental: that criterion
+        favours the clothing-aware alignment also on tight garments, where it is worse). On the 12
+        synthetic sequences ``(1,)`` with ``sigma_track=0.005, skin_weight=3`` improves only loose
+        motion A (25.7 -> 18.1 mm) and is worse elsewhere (tight A 2.6 -> 16.0 mm); default ``(4,)``.
     fusion : {"alignments", "points"}
         Fusion scan from the unposed alignment vertices or the unposed scan points (default: the
         scan points, unposed through the blended maps at their closest points on the alignment).
+    align_free_shape : bool
+        Estimate a per-frame shape in the initial alignment (else the pose is tracked with the
+        current canonical shape estimate, starting from the mean shape).
+    skin_weight : float
+        Weight of the skin term relative to the cloth term in the clothing-aware levels and in
+        tracking (uncovered regions: head, hands, feet, forearms are the reliable evidence).
+    predict : bool
+        Align frame ``f >= 2`` from both the previous pose and its constant-velocity prediction
+        (per-joint relative rotation of the two previous frames re-applied) and keep the result
+        with the lower final alignment objective (large inter-frame motion).
     frozen : tuple of str
         Keywords of joint names not estimated (kept at zero rotation): the fingers are not
         resolved by low-resolution scans and fitting them (with the wrists) overfits.
@@ -104,8 +122,11 @@ class ClothingConfig:
     fine_prior: float = 1e-5
     shape_prior: float = 1e-7
     offset_laplacian: float = 2.0
-    robust_levels: int = 4
+    robust_levels: tuple = (4,)
     fusion: str = "points"
+    align_free_shape: bool = True
+    skin_weight: float = 1.0
+    predict: bool = False
     frozen: tuple = ("eye", "toe", "finger", "thumb", "metacarpal")
     seed: int = 0
 
@@ -125,6 +146,10 @@ class ShapeUnderClothing:
         from shellfit.body.anny import is_anny_model
         from shellfit.fitting.clothing_body import SkinnedBody
         from shellfit.fitting.clothing_fusion import uniform_laplacian
+        levels = tuple(config.robust_levels) if isinstance(config.robust_levels, (tuple, list)) else ()
+        if not levels or not all(isinstance(k, int) and 0 <= k <= 4 for k in levels):
+            raise ValueError(f"config.robust_levels: expected a non-empty tuple of ints in [0, 4], got "
+                             f"{config.robust_levels!r}")
         if config.fusion not in ("alignments", "points"):
             raise ValueError(f"config.fusion: expected 'alignments' or 'points', got {config.fusion!r}")
         self.model, self.config = model, config
@@ -139,7 +164,7 @@ class ShapeUnderClothing:
         if mode == "align":
             return TrackTerms("align", sigma_skin=cfg.sigma_skin, sigma_cloth=cfg.sigma_align, reverse=cfg.reverse,
                               pose_prior=cfg.pose_prior, fine_prior=cfg.fine_prior, shape_prior=cfg.shape_prior)
-        return TrackTerms("track", sigma_skin=cfg.sigma_skin, reverse=cfg.reverse,
+        return TrackTerms("track", sigma_skin=cfg.sigma_skin, reverse=cfg.reverse, skin=cfg.skin_weight,
                           sigma_cloth=cfg.sigma_shape if mode == "shape" else cfg.sigma_track,
                           pose_prior=cfg.pose_prior, fine_prior=cfg.fine_prior, shape_prior=cfg.shape_prior)
 
@@ -163,13 +188,37 @@ class ShapeUnderClothing:
         return R, t
 
     def _align(self, z, R, t, pts, labs, first=False):
+        """Coarse-to-fine alignment of one frame for each setting of ``robust_levels``; the result
+        with the lowest clothing-aware objective (skin on the body, cloth inside-quadratic /
+        outside-robust, each with its own per-frame shape) is kept.
+
+        Returns ``z, R, t, cost`` (cost: that objective, or with one setting the final one)."""
         from shellfit.fitting.clothing_body import lm_track
         it = self.config.iterations * (self.config.first_frame_factor if first else 1)
-        for k, groups in enumerate(((0,), (0, 1), (0, 1, 2), (0, 1, 2, 3))):
-            terms = self._terms("align" if k < self.config.robust_levels else "shape")
-            z, R, t, _ = lm_track(self.body, z, R, t, pts, labs, terms, groups=groups,
-                                  free_shape=True, iterations=it)
-        return z, R, t
+        best = None
+        for robust in self.config.robust_levels:
+            z1, R1, t1 = z, R, t
+            for k, groups in enumerate(((0,), (0, 1), (0, 1, 2), (0, 1, 2, 3))):
+                terms = self._terms("align" if k < robust else "shape")
+                z1, R1, t1, cost = lm_track(self.body, z1, R1, t1, pts, labs, terms, groups=groups,
+                                            free_shape=self.config.align_free_shape, iterations=it)
+            if len(self.config.robust_levels) > 1:
+                cost = lm_track(self.body, z1, R1, t1, pts, labs, self._terms("shape"), free_shape=True,
+                                iterations=0)[3]
+            if best is None or cost < best[3]:
+                best = (z1, R1, t1, cost)
+        return best
+
+    def _starts(self, Rs, ts, pts, f):
+        """Initial poses of frame ``f >= 1``: the previous pose, and (``predict``, ``f >= 2``) its
+        constant-velocity prediction ``R_c(f-1) R_c(f-2)^T R_c(f-1)`` per joint."""
+        from shellfit.body.rotations import special_procrustes
+        shift = torch.as_tensor(pts[f].mean(0) - pts[f - 1].mean(0))
+        out = [(Rs[-1], ts[-1] + shift)]
+        if self.config.predict and len(Rs) >= 2:
+            Rp = special_procrustes(Rs[-1] @ Rs[-2].transpose(-1, -2) @ Rs[-1])
+            out.append((Rp, ts[-1] + shift))
+        return out
 
     def _fusion(self, zs, Rs, ts, pts, labs, frames):
         from shellfit.fitting.clothing_fusion import freeform_offsets, fusion_points
@@ -227,10 +276,12 @@ class ShapeUnderClothing:
         zs, Rs, ts = [], [], []
         for f in range(T):
             if f == 0:
-                R, t = self._init_rigid(z, pts[0], labs[0])
+                starts = [self._init_rigid(z, pts[0], labs[0])]
             else:
-                R, t = Rs[-1], ts[-1] + torch.as_tensor(pts[f].mean(0) - pts[f - 1].mean(0))
-            z, R, t = self._align(z, R, t, pts[f], labs[f], first=f == 0)
+                starts = self._starts(Rs, ts, pts, f)
+            z0 = z                                      # restarts: keep the lowest final objective
+            z, R, t, _ = min((self._align(z0, R, t, pts[f], labs[f], first=f == 0) for R, t in starts),
+                             key=lambda x: x[3])
             zs.append(z)
             Rs.append(R)
             ts.append(t)

@@ -298,6 +298,62 @@ def test_refine_path_inserts_geodesic_midpoints(tube):
     assert torch.equal(refine_path(sh, coarse.path, factor=1), coarse.path)
     with pytest.raises(ValueError, match="factor"):
         refine_path(sh, coarse.path, factor=0)
-    # segments whose solve fails fall back to linear interpolation
-    lin = refine_path(sh, coarse.path, NewtonSettings(max_iter=0))
+    # segments whose solve fails keep their initialisation: linear interpolation or the rotation blend
+    lin = refine_path(sh, coarse.path, NewtonSettings(max_iter=0), init="linear")
     assert torch.allclose(lin, resample_path(coarse.path, 4), atol=1e-14)
+    from shellfit.geodesic.paths import rotation_blend
+
+    bl = refine_path(sh, coarse.path, NewtonSettings(max_iter=0))
+    for k in range(2):
+        ref = rotation_blend(sh.topology.edges, coarse.path[k], coarse.path[k + 1], 0.5)
+        assert torch.allclose(bl[2 * k + 1], ref, atol=1e-14)
+
+
+def _lengths(x, e):
+    return (x[e[:, 1]] - x[e[:, 0]]).norm(dim=1)
+
+
+def test_rotation_blend_ends_and_rigid_motion(tube):
+    from shellfit.geodesic.paths import rotation_blend
+
+    v, f, sh = tube
+    e = sh.topology.edges
+    b = bend_cylinder(v, 1.5)
+    x = rotation_blend(e, v, b, [0.0, 1.0])
+    assert (x[0] - v).abs().max() < 1e-10 and (x[1] - b).abs().max() < 1e-10
+    # a rigid motion by 120 degrees: the blend stays congruent (the vertex average shrinks)
+    R = torch.tensor([[-0.5, -0.75 ** 0.5, 0.0], [0.75 ** 0.5, -0.5, 0.0], [0.0, 0.0, 1.0]], dtype=v.dtype)
+    w = v @ R.T + torch.tensor([0.3, -0.2, 0.1], dtype=v.dtype)
+    m = rotation_blend(e, v, w, 0.5)
+    assert rigid_dist(m, v) < 1e-8
+    assert rigid_dist(0.5 * (v + w), v) > 0.1
+    with pytest.raises(ValueError, match="start, end"):
+        rotation_blend(e, v, w[:-1], 0.5)
+
+
+def test_refine_path_bent_tube_midpoint_from_rotation_blend():
+    """Strongly bent tube: the linear midpoint collapses the tube's length (a buckled start), the
+    rotation blend keeps edge lengths and its midpoint solve converges to the same geodesic
+    midpoint in fewer Newton iterations."""
+    from shellfit.geodesic.paths import refine_path, rotation_blend
+
+    v, f = cylinder(12, 12, radius=0.15, length=2.0)
+    sh = DiscreteShell(f, eta=1e-2)
+    e = sh.topology.edges
+    b = bend_cylinder(v, 0.8 * np.pi)
+    l0 = _lengths(v, e)
+    lin, blend = 0.5 * (v + b), rotation_blend(e, v, b, 0.5)
+    assert float((_lengths(lin, e) / l0 - 1).abs().max()) > 0.5
+    assert float((_lengths(blend, e) / l0 - 1).abs().max()) < 0.15
+    st = NewtonSettings(tol=1e-8, raise_on_failure=False)
+    g_lin = geodesic(sh, v, b, 2, "linear", st)
+    g_bl = geodesic(sh, v, b, 2, torch.stack([v, blend, b]), st)
+    assert g_lin.converged and g_bl.converged
+    assert g_bl.iterations < g_lin.iterations
+    assert abs(g_bl.energy - g_lin.energy) < 1e-8 * g_lin.energy
+    assert rigid_dist(g_bl.path[1], g_lin.path[1]) < 1e-5
+    p = refine_path(sh, torch.stack([v, b]), st)
+    assert p.shape == (3, *v.shape)
+    assert rigid_dist(p[1], g_lin.path[1]) < 1e-5
+    with pytest.raises(ValueError, match="init"):
+        refine_path(sh, torch.stack([v, b]), st, init="nope")

@@ -21,7 +21,8 @@ from .newton import NewtonSettings, SolverResult, newton
 
 log = logging.getLogger(__name__)
 
-__all__ = ["GeodesicResult", "geodesic", "path_energy", "path_network", "log_map", "resample_path", "refine_path"]
+__all__ = ["GeodesicResult", "geodesic", "path_energy", "path_network", "log_map", "resample_path", "refine_path",
+           "rotation_blend"]
 
 
 @dataclass
@@ -79,30 +80,130 @@ def resample_path(path: torch.Tensor, steps: int) -> torch.Tensor:
     return (1 - w) * path[i0] + w * path[i0 + 1]
 
 
+def _validate_fraction(t):
+    t = torch.as_tensor(t, dtype=torch.float64).reshape(-1)
+    if not torch.isfinite(t).all():
+        raise ValueError(f"t: expected finite values, got {t.tolist()}")
+    return t
+
+
+def rotation_blend(edges: torch.Tensor, start: torch.Tensor, end: torch.Tensor, t) -> torch.Tensor:
+    """Rotation-aware interpolation of two shells of one topology (an initial guess for midpoints).
+
+    Per vertex ``v`` the rotation ``R_v`` best mapping the one-ring edge vectors of ``start`` onto
+    those of ``end`` (Kabsch) is split as ``R_v(t) = exp(t log R_v)``; every edge ``(i, j)`` gets the
+    target ``mean_{v in {i, j}} R_v(t) ((1 - t) e^A_ij + t R_v^T e^B_ij)`` and the vertices solve
+    the least-squares (graph-Laplacian) fit to these targets, centred at the linear interpolation's
+    centroid. Unlike the vertex average ``(1 - t) A + t B``, which shortens a limb that bends between
+    the two shapes (and starts a Newton solve in a buckled state), this keeps edge lengths: at
+    ``t = 0, 1`` it returns the end points up to round-off (a rigid motion of a shape is blended
+    exactly along the rotation).
+
+    Parameters
+    ----------
+    edges : (E, 2) long tensor, unique undirected edges (``MeshTopology.edges``)
+    start, end : (V, 3) float tensors
+    t : float or sequence of T floats, the interpolation parameters
+
+    Returns
+    -------
+    (V, 3) tensor for a scalar ``t``, else ``(T, V, 3)``; dtype of ``start``.
+    """
+    import numpy as np
+    import scipy.sparse as sp
+    from scipy.sparse.linalg import factorized
+    from scipy.spatial.transform import Rotation
+
+    if start.dim() != 2 or start.shape[1] != 3 or end.shape != start.shape:
+        raise ValueError(f"start, end: expected two (V, 3) tensors, got {tuple(start.shape)} and {tuple(end.shape)}")
+    e = torch.as_tensor(edges).long().cpu().numpy()
+    if e.ndim != 2 or e.shape[1] != 2 or e.size == 0 or e.min() < 0 or e.max() >= start.shape[0]:
+        raise ValueError(f"edges: expected (E, 2) vertex indices below {start.shape[0]}")
+    scalar = torch.as_tensor(t).dim() == 0
+    ts = _validate_fraction(t).numpy()
+    a = start.detach().cpu().numpy().astype(np.float64)
+    b = end.detach().cpu().numpy().astype(np.float64)
+    nv, ne = a.shape[0], e.shape[0]
+    ea, eb = a[e[:, 1]] - a[e[:, 0]], b[e[:, 1]] - b[e[:, 0]]
+    cov = np.einsum("ei,ej->eij", eb, ea)  # sum over the one ring of e_B e_A^T
+    M = np.zeros((nv, 3, 3))
+    np.add.at(M, e[:, 0], cov)
+    np.add.at(M, e[:, 1], cov)
+    U, _, Vt = np.linalg.svd(M)
+    dt = np.sign(np.linalg.det(U @ Vt))
+    dt[dt == 0] = 1.0
+    U[:, :, 2] *= dt[:, None]
+    R = U @ Vt  # (V, 3, 3), R_v e_A ~ e_B
+    rv = Rotation.from_matrix(R).as_rotvec()
+    D = sp.csr_matrix((np.r_[-np.ones(ne), np.ones(ne)], (np.r_[np.arange(ne), np.arange(ne)], np.r_[e[:, 0], e[:, 1]])),
+                      shape=(ne, nv))
+    L = (D.T @ D).tocsc()
+    eps = 1e-8 * float(L.diagonal().mean())  # fixes the translation (and separate components)
+    solve = factorized((L + eps * sp.identity(nv, format="csc")).tocsc())
+    out = []
+    for tk in ts:
+        Rt = Rotation.from_rotvec(tk * rv).as_matrix()
+        tgt = np.zeros((ne, 3))
+        for side in (0, 1):
+            v = e[:, side]
+            u = (1 - tk) * ea + tk * np.einsum("eji,ej->ei", R[v], eb)  # R_v^T e_B
+            tgt += 0.5 * np.einsum("eij,ej->ei", Rt[v], u)
+        lin = (1 - tk) * a + tk * b
+        x = np.stack([solve(D.T @ tgt[:, c] + eps * lin[:, c]) for c in range(3)], 1)
+        out.append(x - x.mean(0) + lin.mean(0))
+    res = torch.as_tensor(np.stack(out), dtype=start.dtype)
+    return res[0] if scalar else res
+
+
 def refine_path(shell: DiscreteShell, path: torch.Tensor, settings: NewtonSettings | None = None,
-                executor=None, factor: int = 2) -> torch.Tensor:
+                executor=None, factor: int = 2, init: str = "blend") -> torch.Tensor:
     """Multiply the steps of a discrete path ``(K + 1, V, 3)`` by ``factor``: between every two
-    consecutive shapes insert the inner shapes of their ``factor``-step geodesic (from the linear
-    interpolation; for ``factor=2`` the 2-step geodesic midpoint ``argmin_x W[s_k, x] + W[x,
-    s_{k+1}]``). Returns ``(factor K + 1, V, 3)``; a far better initial guess for the
-    ``factor K``-step geodesic than linear resampling, which shortens articulated limbs. The
-    ``K`` segment problems are small and independent (``executor.map`` when given)."""
+    consecutive shapes insert the inner shapes of their ``factor``-step geodesic (for ``factor=2``
+    the 2-step geodesic midpoint ``argmin_x W[s_k, x] + W[x, s_{k+1}]``). Returns
+    ``(factor K + 1, V, 3)``; a far better initial guess for the ``factor K``-step geodesic than
+    linear resampling, which shortens articulated limbs. The ``K`` segment problems are small and
+    independent (``executor.map`` when given).
+
+    ``init="blend"`` (default) starts every segment solve from :func:`rotation_blend` of its two
+    shapes and retries a segment that does not converge from the linear interpolation;
+    ``init="linear"`` starts from (and retries from) the linear interpolation only. A segment that
+    converges from no start keeps the rotation blend (a failed solve may end buckled)."""
     K, r = path.shape[0] - 1, int(factor)
     if r < 1:
         raise ValueError(f"factor: expected a positive integer, got {factor!r}")
+    if init not in ("blend", "linear"):
+        raise ValueError(f"init: expected 'blend' or 'linear', got {init!r}")
     if r == 1:
         return path.clone()
-    jobs = [(shell, path[k], path[k + 1], r, "linear", settings) for k in range(K)]
-    segs = [geodesic(*j) for j in jobs] if executor is None else list(executor.map(_geodesic_job, jobs))
+    ts = [j / r for j in range(1, r)]
+    blends = [torch.cat([path[k][None], rotation_blend(shell.topology.edges, path[k], path[k + 1], ts),
+                         path[k + 1][None]]) for k in range(K)] if init == "blend" else [None] * K
+    starts = [["linear"] if b is None else [b, "linear"] for b in blends]
+    segs = [None] * K
+    for attempt in range(2):
+        todo = [k for k in range(K) if (segs[k] is None or not segs[k].converged) and attempt < len(starts[k])]
+        if not todo:
+            break
+        jobs = [(shell, path[k], path[k + 1], r, starts[k][attempt], settings) for k in todo]
+        res = [geodesic(*j) for j in jobs] if executor is None else list(executor.map(_geodesic_job, jobs))
+        for k, g in zip(todo, res):
+            if attempt > 0:
+                log.info("refine_path: segment %d retried from the linear interpolation: converged %s (|g| = %.3g)",
+                         k, g.converged, g.grad_norm)
+            if segs[k] is None or g.converged:
+                segs[k] = g
     out = [path[0]]
     for k in range(K):
         if segs[k].converged:
             out += list(segs[k].path[1:-1])
-        else:  # a failed segment solve may end in a bad (buckled) state: linear interpolation instead
-            log.warning("refine_path: segment %d did not converge (|g| = %.3g), using linear interpolation",
-                        k, segs[k].grad_norm)
-            t = torch.arange(1, r, dtype=path.dtype)[:, None, None] / r
-            out += list((1 - t) * path[k] + t * path[k + 1])
+        else:  # a failed segment solve may end in a bad (buckled) state
+            log.warning("refine_path: segment %d did not converge (|g| = %.3g), using its %s initialisation",
+                        k, segs[k].grad_norm, init)
+            if blends[k] is not None:
+                out += list(blends[k][1:-1])
+            else:
+                t = torch.tensor(ts, dtype=path.dtype)[:, None, None]
+                out += list((1 - t) * path[k] + t * path[k + 1])
         out.append(path[k + 1])
     return torch.stack(out)
 

@@ -357,3 +357,20 @@ def test_refine_path_bent_tube_midpoint_from_rotation_blend():
     assert rigid_dist(p[1], g_lin.path[1]) < 1e-5
     with pytest.raises(ValueError, match="init"):
         refine_path(sh, torch.stack([v, b]), st, init="nope")
+
+
+def test_repair_paths_resolves_bad_refinement():
+    from shellfit.geodesic.means import _repair_paths
+    from shellfit.geodesic.paths import path_energy, resample_path
+
+    v, f = cylinder(12, 12, radius=0.15, length=2.0)
+    sh = DiscreteShell(f, eta=1e-2)
+    b = bend_cylinder(v, 0.8 * np.pi)
+    st = NewtonSettings(tol=1e-8, raise_on_failure=False)
+    coarse = geodesic(sh, v, b, 2, settings=st).path
+    good = geodesic(sh, v, b, 4, settings=st).path
+    bad = resample_path(coarse, 4)  # linear midpoints: the bent tube buckles
+    assert float(path_energy(sh, bad)) > 1.25 * float(path_energy(sh, coarse))
+    out = _repair_paths(sh, torch.stack([coarse, coarse]), torch.stack([good, bad]), 4, st, None)
+    assert torch.equal(out[0], good)  # a good refinement is kept as it is
+    assert float(path_energy(sh, out[1])) == pytest.approx(float(path_energy(sh, good)), rel=1e-8)

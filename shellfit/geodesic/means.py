@@ -273,8 +273,9 @@ def _newton_mean(shell, shapes, K, w, s, mean, executor, t0, max_iter):
     for lev, k in enumerate(levels):
         if lev > 0:  # insert 2-step geodesic midpoints (a few small independent solves per path)
             mid = replace(sub, tol=coarse_tol)
-            paths = torch.stack([refine_path(shell, p, mid, executor) if k == 2 * (p.shape[0] - 1)
-                                 else resample_path(p, k) for p in paths])
+            fine = torch.stack([refine_path(shell, p, mid, executor) if k == 2 * (p.shape[0] - 1)
+                                else resample_path(p, k) for p in paths])
+            paths = _repair_paths(shell, paths, fine, k, mid, executor)
         st = replace(sub, tol=s.tol if k == K else coarse_tol)
         r = spider_newton(shell, shapes, w, k, paths[0, 0], paths[:, 1:-1], st,
                           max_iter=max_iter)
@@ -288,6 +289,31 @@ def _newton_mean(shell, shapes, K, w, s, mean, executor, t0, max_iter):
         paths[zero] = _initial_paths(shell, mean, shapes[zero], K, replace(sub, tol=s.tol * 0.1), executor)
     return MeanResult(mean, paths, r.energy, iters, r.grad_norm, r.grad_norm <= s.tol,
                       time.perf_counter() - t0, history)
+
+
+def _repair_paths(shell, coarse, fine, K, settings, executor, ratio: float = 1.25):
+    """Paths whose refined energy exceeds ``ratio`` times their coarse energy (the discrete path
+    energy of a geodesic hardly changes with ``K``; a much larger value means a bad, e.g. buckled,
+    midpoint) are re-solved as ``K``-step geodesics between their fixed ends (from the refined
+    path); the result replaces the refined path when its energy is lower."""
+    from .paths import path_energy
+
+    e_c = [float(path_energy(shell, p)) for p in coarse]
+    e_f = [float(path_energy(shell, p)) for p in fine]
+    bad = [i for i in range(len(fine)) if e_f[i] > ratio * e_c[i] + 1e-14]
+    if not bad:
+        return fine
+    log.warning("spider level K=%d: re-solving paths %s (refined energy / coarse energy %s)", K, bad,
+                [f"{e_f[i] / max(e_c[i], 1e-300):.3g}" for i in bad])
+    jobs = [(shell, fine[i, 0], fine[i, -1], K, fine[i], settings) for i in bad]
+    geos = [geodesic(*j) for j in jobs] if executor is None else list(executor.map(_geodesic_job, jobs))
+    fine = fine.clone()
+    for i, g in zip(bad, geos):
+        log.info("spider level K=%d: path %d re-solved: E %.6g -> %.6g, converged %s", K, i, e_f[i], g.energy,
+                 g.converged)
+        if g.energy < e_f[i]:
+            fine[i] = g.path
+    return fine
 
 
 def _geodesic_job(args):

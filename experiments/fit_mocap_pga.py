@@ -8,6 +8,12 @@ frames per second, and -- because the per-frame shape is free, so fitted markers
 the shape -- a held-out check: every 5th marker is left out of the fit and its distance to its
 vertex on the fitted mesh is reported, with the max/mean edge stretch; and renders.
 
+``--attach`` places each marker on the 502-vertex mesh: ``surface`` (closest point, a triangle and
+barycentric weights, carry error 3.7 mm on FAUST), ``vertex`` (nearest vertex, 22 mm) or
+``spread=S`` (Gaussian weights over the closest triangle's 1-rings); the default (``spread=0.5``) is the
+held-out choice recorded in ``fitting_pga/attach_validation*.json`` (``--validate --val-attach
+vertex,surface,spread=0.5 --val-out ...``).
+
 ``--validate`` chooses ``gamma`` and the bending factor by 5-fold held-out marker validation on a
 few frames per file (each fitted as a first frame) and estimates the floor of the held-out error:
 markers synthesised on the 6890-vertex FAUST mesh (9.5 mm skin offset) against the true
@@ -34,6 +40,12 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 FILES = (("05_03", "CMU"), ("55_01", "CMU"), ("50002_hips", "MPI"))
+# marker attachment (fitting_pga/attach_validation*.json, frames 0 and 200 of 05_03 and 50002_hips, 5 folds,
+# gamma 10, bending x10): mean held-out RMS vertex 84.0, surface 79.7, spread=0.5 77.5, spread=1 77.1 mm
+DEFAULT_ATTACH = "spread=0.5"
+ATTACH_RULE = ("least mean held-out RMS with fitted RMS <= 25 mm; among candidates within 1 mm of it "
+               "(spread=0.5: 77.5 mm, spread=1: 77.1 mm) the one with the smaller fitted RMS "
+               "(16.9/18.0 vs 20.5/21.0 mm) and max edge stretch (3.38 vs 3.94)")
 
 
 def _render(fit, seq, label_index, frames_to_show, path):
@@ -225,7 +237,8 @@ def main(argv=None) -> int:
                     help="marker attachments compared by --validate (vertex, surface, spread=S; comma list)")
     ap.add_argument("--val-files", default=",".join(f for f, _ in FILES), help="files validated (comma list)")
     ap.add_argument("--attach", default=None,
-                    help="marker attachment: vertex, surface or spread=S (default: the held-out choice)")
+                    help=f"marker attachment: vertex, surface or spread=S (default {DEFAULT_ATTACH}, "
+                         "the held-out choice)")
     ap.add_argument("--sweep", default="", help="gammas for a first-MPI-frame sweep (comma list; default none, "
                                                 "see --validate for the held-out choice)")
     ap.add_argument("--no-holdout", action="store_true")
@@ -261,7 +274,9 @@ def main(argv=None) -> int:
     chosen = json.loads(vpath.read_text())["best_config"] if vpath.is_file() else {"gamma": 100.0, "bending_scale": 1.0}
     args.gamma = chosen["gamma"] if args.gamma is None else args.gamma
     args.bending = chosen["bending_scale"] if args.bending is None else args.bending
-    args.attach = chosen.get("attach", "vertex") if args.attach is None else args.attach
+    apath = figdir / "attach_validation.json"  # vertex vs surface vs spread=0.3 (gamma 3/10/30)
+    apath2 = figdir / "attach_validation_spread.json"  # surface vs spread=0.5 vs spread=1 (gamma 10)
+    args.attach = DEFAULT_ATTACH if args.attach is None else args.attach
     cfg = PGAMocapConfig(gamma=args.gamma, order=args.order, bending_scale=args.bending)
     if args.timing:
         return _timing(model, src, dst, dst_faces, layout_file, cfg, figdir, args.attach)
@@ -331,6 +346,15 @@ def main(argv=None) -> int:
         print(f"first MPI frame, gamma {g:g}: RMS {ss['rms_mm']:.2f} mm, mean {ss['mean_mm']:.2f} mm", flush=True)
     if sweep:
         results["first_mpi_frame_gamma_sweep"] = sweep
+    results["attach_validation"] = {"choice": DEFAULT_ATTACH, "rule": ATTACH_RULE}
+    for key, ap_ in (("vertex_surface", apath), ("spread", apath2)):
+        if ap_.is_file():
+            a = json.loads(ap_.read_text())
+            results["attach_validation"][key] = {
+                "file": f"experiments/results/fitting_pga/{ap_.name}", "best_by_script_rule": a["best"],
+                "aggregate": a["aggregate"],
+                "floor_true_faust_shape_rms_mm": {k: s["true_shape_rms_mm_by_attach"]
+                                                  for k, s in a["synthetic_faust"].items()}}
     if vpath.is_file():
         v = json.loads(vpath.read_text())
         results["validation"] = {"file": "experiments/results/fitting_pga/gamma_validation.json", "best": v["best"],

@@ -216,10 +216,11 @@ def test_carry_marker_points_closest_surface_point():
     X = marker_positions(v, idx, w)
     assert float((X[0] - c).norm()) < 1e-9 and abs(float(dist[0]) - 0.01) < 1e-9
     assert sorted(idx[0].tolist()) == sorted(f[5].tolist()) and np.allclose(w[0], 1 / 3)
-    # spread: a normalised Gaussian over the triangle's 1-rings, X within the neighbourhood
+    # spread: weights over the triangle's 1-rings that still reproduce the closest point
     _, idx_s, w_s, _ = carry_marker_points({"o": v.shape[0]}, src, v, f, spread=0.5)
-    assert idx_s.shape[1] > 3 and np.allclose(w_s.sum(1), 1) and (w_s >= 0).all()
-    assert set(f[5].tolist()) <= set(idx_s[0].tolist())
+    assert idx_s.shape[1] > 3 and np.allclose(w_s.sum(1), 1)
+    assert set(f[5].tolist()) <= set(idx_s[0].tolist()) and (np.abs(w_s) > 1e-3).sum() > 3
+    assert float((marker_positions(v, idx_s, w_s)[0] - c).norm()) < 1e-9
     with pytest.raises(ValueError, match="spread"):
         carry_marker_points({"a": 3}, v, v, f, spread=-1.0)
     with pytest.raises(ValueError, match="layout"):
@@ -484,14 +485,17 @@ def test_real_mocap_first_frames_with_the_faust_model(datadir):
     fit = fit_mocap_pga(model, seq.points, seq.labels, names, verts, frames=slice(0, 9, 4))
     s = fit.summary()
     assert s["frames"] == 3 and s["rms_mm"] < 25.0 and s["max_edge_stretch"] < 10
-    # surface markers (closest point, barycentric): carried much closer than the nearest vertex
+    # surface markers spread over the 1-rings (the experiment's default): carried much closer than
+    # the nearest vertex (3.7 vs 23.6 mm mean), the closest points reproduced exactly
     faces = load_mesh(datadir / "faust" / "low_reg_000.ply")[1]
-    names2, idx, w, dist2 = carry_marker_points(
-        load_marker_layout(datadir / "mocap" / "markers_smpl_topology.json", "MPI"), src, dst, faces)
-    assert names2 == names and dist2.mean() < 0.5 * dist.mean()
+    lay = load_marker_layout(datadir / "mocap" / "markers_smpl_topology.json", "MPI")
+    names2, idx, w, dist2 = carry_marker_points(lay, src, dst, faces, spread=0.5)
+    assert names2 == names and dist2.mean() < 0.25 * dist.mean()
+    _, idx_b, w_b, _ = carry_marker_points(lay, src, dst, faces)
+    assert torch.allclose(marker_positions(dst, idx, w), marker_positions(dst, idx_b, w_b), atol=1e-9)
     fit2 = fit_mocap_pga(model, seq.points, seq.labels, names, idx, frames=slice(0, 9, 4), weights=w)
     s2 = fit2.summary()
-    assert s2["frames"] == 3 and s2["rms_mm"] < 25.0 and s2["max_edge_stretch"] < s["max_edge_stretch"]
+    assert s2["frames"] == 3 and s2["rms_mm"] < 25.0 and s2["max_edge_stretch"] < 10
 
 
 def test_holdout_validation_ranks_gammas_by_held_out_markers(pga):

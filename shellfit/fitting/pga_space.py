@@ -39,7 +39,8 @@ import torch
 from shellfit.linalg import KKTSolver, NotPositiveDefiniteError, SparseSPDSolver
 from shellfit.mesh import procrustes, rigid_constraints, rigid_pivots, vertex_areas
 
-__all__ = ["AnchorSolveResult", "shell_anchor_solve", "anchor_energy", "anchor_weights", "SubmanifoldSpace", "project_simplex",
+__all__ = ["AnchorSolveResult", "shell_anchor_solve", "anchor_energy", "anchor_weights", "SubmanifoldSpace",
+           "project_simplex",
            "simplex_qp"]
 
 log = logging.getLogger(__name__)

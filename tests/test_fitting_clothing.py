@@ -167,7 +167,8 @@ def test_tiny_tight_sequence_recovers_body(model, case):
 
 
 def test_constant_velocity_start(model):
-    """Frame f >= 2 is also started from R(f-1) R(f-2)^T R(f-1): a rotation by a then 2a predicts 3a."""
+    """Frame f >= 2 is also started from R(f-1) R(f-2)^T R(f-1) (a rotation by a then 2a predicts
+    3a) and from the zero pose with the previous orientation."""
     f = ShapeUnderClothing(model, ClothingConfig(predict=True))
     J = model.num_joints
     axis = torch.tensor([0.1, 0.4, -0.2], dtype=D)
@@ -175,11 +176,13 @@ def test_constant_velocity_start(model):
     ts = [torch.zeros(3, dtype=D), torch.tensor([0.0, 0.1, 0.0], dtype=D)]
     pts = [np.zeros((10, 3)), np.ones((10, 3)), 3 * np.ones((10, 3))]
     starts = f._starts(Rs, ts, pts, 2)
-    assert len(starts) == 2
+    assert len(starts) == 3
     assert torch.allclose(starts[0][0], Rs[1]) and torch.allclose(starts[0][1], torch.tensor([2.0, 2.1, 2.0], dtype=D))
     assert torch.allclose(starts[1][0], axis_angle_to_matrix((3 * axis).expand(J, 3)), atol=1e-12)
+    assert torch.equal(starts[2][0][0], Rs[1][0])                                     # prior mean pose,
+    assert torch.equal(starts[2][0][1:], torch.eye(3, dtype=D).expand(J - 1, 3, 3))   # previous orientation
     assert len(ShapeUnderClothing(model, ClothingConfig(predict=False))._starts(Rs, ts, pts, 2)) == 1
-    assert len(f._starts(Rs[:1], ts[:1], pts, 1)) == 1
+    assert len(f._starts(Rs[:1], ts[:1], pts, 1)) == 2
 
 
 def test_alignment_keeps_the_setting_with_the_lowest_clothing_objective(model, case):
@@ -202,6 +205,16 @@ def test_alignment_keeps_the_setting_with_the_lowest_clothing_objective(model, c
     c, Rk = min(singles, key=lambda x: x[0])
     assert cb == pytest.approx(c, rel=1e-12) and torch.allclose(Rb, Rk)
     assert singles[0][0] != pytest.approx(singles[1][0], rel=1e-6)       # the two settings differ
+
+
+def test_tiny_sequence_without_restarts(model, case):
+    """predict=False (warm start from the previous frame only; the default also restarts from the
+    prior mean pose and the constant-velocity prediction) still recovers the tiny case."""
+    from dataclasses import replace
+    _, scans = case
+    res = ShapeUnderClothing(model, replace(_CFG, predict=False)).fit(scans.points, scans.labels)
+    err = [point_to_surface_rms(b.numpy(), v, model.faces) for b, v in zip(scans.body_vertices, res["vertices"])]
+    assert np.mean(err) < 0.008 and max(err) < 0.012, err
 
 
 def test_validation(model):

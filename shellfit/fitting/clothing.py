@@ -5,8 +5,8 @@ The pipeline (:class:`ShapeUnderClothing`):
 
 1. **Per-frame alignment.** The pose of each frame is unknown: frame 0 starts from the best of
    ``yaw_candidates`` rotations about the up axis (centroids matched), later frames from the
-   previous frame and (``predict``) also from its constant-velocity prediction, keeping the
-   lower final objective. Levenberg–Marquardt ICP (:func:`~shellfit.fitting.clothing_body.lm_track`)
+   previous frame and (``predict``) also from its constant-velocity prediction and the prior
+   mean pose, keeping the lowest final objective. Levenberg–Marquardt ICP (:func:`~shellfit.fitting.clothing_body.lm_track`)
    estimates pose, translation and a per-frame shape coarse-to-fine over the kinematic tree
    (root; torso and proximal limbs; distal limbs; fingers and toes), every scan point a target of
    the body surface (Geman–McClure on cloth points) plus a body-to-scan term. ``robust_levels``
@@ -97,9 +97,10 @@ class ClothingConfig:
         Weight of the skin term relative to the cloth term in the clothing-aware levels and in
         tracking (uncovered regions: head, hands, feet, forearms are the reliable evidence).
     predict : bool
-        Align frame ``f >= 2`` from both the previous pose and its constant-velocity prediction
-        (per-joint relative rotation of the two previous frames re-applied) and keep the result
-        with the lower final alignment objective (large inter-frame motion).
+        Align frame ``f >= 1`` also from the prior mean pose (zero joint rotations, previous
+        orientation) and, ``f >= 2``, the constant-velocity prediction of the previous pose
+        (per-joint relative rotation of the two previous frames re-applied); keep the result
+        with the lowest final alignment objective (large inter-frame motion).
     frozen : tuple of str
         Keywords of joint names not estimated (kept at zero rotation): the fingers are not
         resolved by low-resolution scans and fitting them (with the wrists) overfits.
@@ -126,7 +127,7 @@ class ClothingConfig:
     fusion: str = "points"
     align_free_shape: bool = True
     skin_weight: float = 1.0
-    predict: bool = False
+    predict: bool = True
     frozen: tuple = ("eye", "toe", "finger", "thumb", "metacarpal")
     seed: int = 0
 
@@ -210,14 +211,19 @@ class ShapeUnderClothing:
         return best
 
     def _starts(self, Rs, ts, pts, f):
-        """Initial poses of frame ``f >= 1``: the previous pose, and (``predict``, ``f >= 2``) its
-        constant-velocity prediction ``R_c(f-1) R_c(f-2)^T R_c(f-1)`` per joint."""
+        """Initial poses of frame ``f >= 1``: the previous pose, and (``predict``) its
+        constant-velocity prediction ``R_c(f-1) R_c(f-2)^T R_c(f-1)`` per joint (``f >= 2``) and
+        the zero pose with the previous orientation."""
         from shellfit.body.rotations import special_procrustes
         shift = torch.as_tensor(pts[f].mean(0) - pts[f - 1].mean(0))
         out = [(Rs[-1], ts[-1] + shift)]
         if self.config.predict and len(Rs) >= 2:
             Rp = special_procrustes(Rs[-1] @ Rs[-2].transpose(-1, -2) @ Rs[-1])
             out.append((Rp, ts[-1] + shift))
+        if self.config.predict:                         # the prior mean pose, previous orientation
+            R0 = torch.eye(3, dtype=Rs[-1].dtype).repeat(len(Rs[-1]), 1, 1)
+            R0[0] = Rs[-1][0]
+            out.append((R0, ts[-1] + shift))
         return out
 
     def _fusion(self, zs, Rs, ts, pts, labs, frames):

@@ -41,6 +41,18 @@ from shellfit.fitting.clothing import (
     point_to_surface_rms,
     load_scan_folder,
 )
+from shellfit.fitting.clothing_body import (
+    SkinnedBody,
+    cloth_penalty,
+    pose_points,
+    unpose_points,
+    lm_track,
+)
+from shellfit.fitting.clothing_fusion import (
+    freeform_offsets,
+    fusion_points,
+    fit_canonical_shape,
+)
 from shellfit.fitting.pga_mocap import (
     PGAMocapConfig,
     PGAMocapFit,
@@ -90,6 +102,14 @@ __all__ = [
     "estimate_shape_from_folder",
     "point_to_surface_rms",
     "load_scan_folder",
+    "SkinnedBody",
+    "cloth_penalty",
+    "pose_points",
+    "unpose_points",
+    "lm_track",
+    "freeform_offsets",
+    "fusion_points",
+    "fit_canonical_shape",
     "PGAMocapConfig",
     "PGAMocapFit",
     "PGAMocapFitter",

@@ -539,3 +539,14 @@ def test_bending_dominated_frame_energy_still_fits_model_markers(pga):
     assert fb.frame_shell.eta == pytest.approx(10.0 * pga.shell.eta)
     assert fb.space.shell.eta == pytest.approx(pga.shell.eta)  # the model's averages keep eta
     assert fb.fit(pts, list(names)).summary()["rms_mm"] < 0.1
+
+
+def test_attach_option_parses_and_rejects_bad_values():
+    from shellfit.fitting._cli_pga import parse_attach
+
+    assert parse_attach("vertex") is None
+    assert parse_attach("surface") == 0.0
+    assert parse_attach("spread=0.5") == 0.5
+    for bad in ("spread=-1", "spread=x", "nearest", "spread="):
+        with pytest.raises(ValueError, match="--attach"):
+            parse_attach(bad)

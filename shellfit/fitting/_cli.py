@@ -23,6 +23,10 @@ def register(sub) -> None:
                    help="body model .npz (default: the bundled low-res Anny body) or a Shell PGA model .npz "
                         "(shellfit build-model --method pga; detected from the file)")
     p.add_argument("--gamma", type=float, default=None, help="Shell PGA fit: marker weight gamma (default 10)")
+    p.add_argument("--attach", default=None,
+                   help="Shell PGA fit: how markers attach to the model mesh: vertex (nearest vertex), "
+                        "surface (closest point, barycentric) or spread=S (closest point, pull spread "
+                        "over the 1-rings; default spread=0.5)")
     p.add_argument("--bending", type=float, default=None,
                    help="Shell PGA fit: factor on the bending weight of the per-frame energy (default 10)")
     p.add_argument("--project-every", type=int, default=None,

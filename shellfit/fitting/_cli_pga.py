@@ -67,19 +67,36 @@ def edit_command(args) -> int:
     return 0
 
 
-def resolve_pga_markers(labels, layout, layout_file, source_mesh, model_mesh):
-    """Marker names and model vertices for a C3D file: the layout JSON (on the 6890-vertex
-    topology of ``source_mesh``) carried to the model by nearest vertex on ``model_mesh`` (the
-    same body and pose at the model's resolution).
+def parse_attach(text: str):
+    """``--attach`` value: ``vertex`` (None), ``surface`` (0.0) or ``spread=S`` (S >= 0)."""
+    if text == "vertex":
+        return None
+    if text == "surface":
+        return 0.0
+    if text.startswith("spread="):
+        try:
+            s = float(text[len("spread="):])
+        except ValueError:
+            s = float("nan")
+        if s >= 0:
+            return s
+    raise ValueError(f"--attach: expected vertex, surface or spread=S with S >= 0, got {text!r}")
+
+
+def resolve_pga_markers(labels, layout, layout_file, source_mesh, model_mesh, spread=None):
+    """Marker names and model attachments for a C3D file: the layout JSON (on the 6890-vertex
+    topology of ``source_mesh``) carried to ``model_mesh`` (the same body and pose at the model's
+    resolution) by nearest vertex (``spread=None``) or to the closest surface point
+    (``spread >= 0``, see :func:`carry_marker_points`).
 
     Returns
     -------
-    (names, vertices (M,), carried distances (M,), layout name)
+    (names, vertices (M,) or (M, K), weights None or (M, K), carried distances (M,), layout name)
     """
     from shellfit.body.markers import load_marker_layout, match_labels
     from shellfit.mesh import load_mesh
 
-    from .pga_mocap import carry_marker_vertices
+    from .pga_mocap import carry_marker_points, carry_marker_vertices
 
     if layout_file is None or not Path(layout_file).is_file():
         raise FileNotFoundError(f"--layout-file: marker layout file not found ({layout_file})")
@@ -101,9 +118,12 @@ def resolve_pga_markers(labels, layout, layout_file, source_mesh, model_mesh):
         if p is None or not Path(p).is_file():
             raise FileNotFoundError(f"{opt}: mesh not found ({p})")
     src, _ = load_mesh(source_mesh)
-    dst, _ = load_mesh(model_mesh)
-    names, verts, dist = carry_marker_vertices(layouts[layout], src, dst)
-    return names, verts, dist, layout
+    dst, dst_faces = load_mesh(model_mesh)
+    if spread is None:
+        names, verts, dist = carry_marker_vertices(layouts[layout], src, dst)
+        return names, verts, None, dist, layout
+    names, verts, weights, dist = carry_marker_points(layouts[layout], src, dst, dst_faces, spread=spread)
+    return names, verts, weights, dist, layout
 
 
 def fit_mocap_pga(args) -> int:
@@ -121,13 +141,16 @@ def fit_mocap_pga(args) -> int:
     layout_file = args.layout_file or path.parent / "markers_smpl_topology.json"
     source = args.source_mesh or path.parent.parent / "faust" / "tr_reg_000.ply"
     target = getattr(args, "model_mesh", None) or path.parent.parent / "faust" / "low_reg_000.ply"
-    names, verts, dist, layout = resolve_pga_markers(seq.labels, args.layout, layout_file, source, target)
+    spread = parse_attach(getattr(args, "attach", None) or "spread=0.5")
+    names, verts, weights, dist, layout = resolve_pga_markers(seq.labels, args.layout, layout_file, source,
+                                                              target, spread)
     over = {k: v for k, v in (("gamma", args.gamma), ("bending_scale", getattr(args, "bending", None)),
                                     ("project_every", getattr(args, "project_every", None)))
             if v is not None}
-    fitter = PGAMocapFitter(model, names, verts, PGAMocapConfig(**over))
+    fitter = PGAMocapFitter(model, names, verts, PGAMocapConfig(**over), weights=weights)
     fit = fitter.fit(seq.points, seq.labels, frames=parse_frames(args.frames))
     extra = {"layout": layout, "model": "pga", "gamma": fitter.config.gamma,
+             "attach": getattr(args, "attach", None) or "spread=0.5",
              "carried_mean_mm": float(dist.mean() * 1000), "carried_max_mm": float(dist.max() * 1000)}
     summary = write_pga_mocap_fit(args.out, fit, args.meshes_every, extra)
     summary["seconds"] = time.perf_counter() - t0

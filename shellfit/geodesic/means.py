@@ -149,7 +149,10 @@ def geodesic_mean(shell: DiscreteShell, shapes: torch.Tensor, steps: int, weight
     coarsest level started from individually solved paths (independent geodesics from the
     elastic average, optionally in parallel), every level solved by the joint Newton method of
     :func:`shellfit.geodesic.spider.spider_newton` (quadratic convergence, one path factorisation
-    per path and iteration), the finer level started from the resampled coarse paths.
+    per path and iteration), the finer level started from the coarse paths refined by 2-step
+    geodesic midpoints (:func:`~shellfit.geodesic.paths.refine_path`, each midpoint solve started
+    from the rotation-aware blend of its neighbours); a path whose refined energy jumps above 1.25
+    times its coarse energy is re-solved between its ends before the joint step.
 
     ``method="alternating"``: each sweep solves the ``N`` paths from the current mean (independent geodesics, warm started,
     optionally in parallel) and then moves the mean by a Newton step of the reduced energy

@@ -193,6 +193,16 @@ def is_stats_model_file(path) -> bool:
     return isinstance(meta, dict) and meta.get("format") == "shellfit-model"
 
 
+def _layout_points(layout: dict, src_verts):
+    """Marker names and their source positions (M, 3) for a ``name -> vertex`` layout, validated."""
+    src = np.asarray(src_verts, dtype=np.float64)
+    names = tuple(layout)
+    ids = np.asarray([layout[n] for n in names], dtype=np.int64)
+    if ids.size and (ids.min() < 0 or ids.max() >= src.shape[0]):
+        raise ValueError(f"layout: vertex indices must lie in [0, {src.shape[0]}), got [{ids.min()}, {ids.max()}]")
+    return names, src[ids]
+
+
 def carry_marker_vertices(layout: dict, src_verts, dst_verts):
     """Carry ``name -> vertex`` markers from one topology to another by nearest vertex.
 
@@ -212,13 +222,8 @@ def carry_marker_vertices(layout: dict, src_verts, dst_verts):
     """
     from scipy.spatial import cKDTree
 
-    src = np.asarray(src_verts, dtype=np.float64)
-    dst = np.asarray(dst_verts, dtype=np.float64)
-    names = tuple(layout)
-    ids = np.asarray([layout[n] for n in names], dtype=np.int64)
-    if ids.size and (ids.min() < 0 or ids.max() >= src.shape[0]):
-        raise ValueError(f"layout: vertex indices must lie in [0, {src.shape[0]}), got [{ids.min()}, {ids.max()}]")
-    dist, idx = cKDTree(dst).query(src[ids])
+    names, q = _layout_points(layout, src_verts)
+    dist, idx = cKDTree(np.asarray(dst_verts, dtype=np.float64)).query(q)
     return names, idx.astype(np.int64), dist.astype(np.float64)
 
 
@@ -285,14 +290,9 @@ def carry_marker_points(layout: dict, src_verts, dst_verts, dst_faces, spread: f
         import igl
     except ImportError as exc:  # pragma: no cover - libigl is a core dependency here
         raise ImportError("carry_marker_points needs libigl: pip install libigl") from exc
-    src = np.asarray(src_verts, dtype=np.float64)
     dst = np.asarray(dst_verts, dtype=np.float64)
     faces = np.asarray(dst_faces, dtype=np.int64)
-    names = tuple(layout)
-    ids = np.asarray([layout[n] for n in names], dtype=np.int64)
-    if ids.size and (ids.min() < 0 or ids.max() >= src.shape[0]):
-        raise ValueError(f"layout: vertex indices must lie in [0, {src.shape[0]}), got [{ids.min()}, {ids.max()}]")
-    q = src[ids]
+    names, q = _layout_points(layout, src_verts)
     d2, tri, p = igl.point_mesh_squared_distance(q, dst, faces)[:3]
     tri = np.asarray(tri, dtype=np.int64).reshape(-1)
     p = np.asarray(p, dtype=np.float64).reshape(-1, 3)

@@ -5,7 +5,8 @@ from .implicit import adjoint_solve, elastic_average_diff, geodesic_diff
 from .means import MeanResult, elastic_average, geodesic_mean, spider_network
 from .network import Edge, ShellNetwork
 from .newton import ConvergenceError, NewtonSettings, SolverResult, newton
-from .paths import GeodesicResult, geodesic, log_map, path_energy, path_network, refine_path, resample_path
+from .paths import (GeodesicResult, geodesic, log_map, path_energy, path_network, refine_path, resample_path,
+                    rotation_blend)
 from .spider import spider_newton
 
 __all__ = [
@@ -21,6 +22,7 @@ __all__ = [
     "path_network",
     "resample_path",
     "refine_path",
+    "rotation_blend",
     "spider_newton",
     "log_map",
     "exp_step",

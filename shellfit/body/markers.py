@@ -17,7 +17,6 @@ reports labels it does not know.
 """
 from __future__ import annotations
 
-import json
 import logging
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,6 +25,7 @@ import numpy as np
 import torch
 
 from shellfit.mesh.geometry import face_normals
+from shellfit.mesh.io import read_json_file
 
 __all__ = ["MarkerSet", "LabelMatch", "load_marker_layout", "match_labels", "strip_label", "vertex_normals",
            "fit_model_to_mesh", "transfer_to_model"]
@@ -384,12 +384,7 @@ def load_marker_layout(path, layout: str) -> dict:
     dict name -> int vertex index
     """
     path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"marker layout file not found: {path}")
-    try:
-        d = json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"{path}: not valid JSON ({exc})") from exc
+    d = read_json_file(path, "marker layout file")
     layouts = [k for k, v in d.items() if isinstance(v, dict)]
     if layout not in layouts:
         raise ValueError(f"layout: {layout!r} not in {path.name}; available: {layouts}")

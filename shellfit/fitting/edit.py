@@ -31,7 +31,6 @@ model's topology, distinct; one target per index, in the model's units).
 """
 from __future__ import annotations
 
-import json
 import logging
 import math
 import time
@@ -41,6 +40,8 @@ from pathlib import Path
 import numpy as np
 import scipy.sparse as sp
 import torch
+
+from shellfit.mesh.io import read_json_file
 
 from .pga_space import SubmanifoldSpace, shell_anchor_solve
 
@@ -119,12 +120,7 @@ def load_handles(path):
     (indices list, targets list) -- validate against a model with :func:`validate_handles`.
     """
     path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"handles file not found: {path}")
-    try:
-        d = json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"{path}: not valid JSON ({exc})") from exc
+    d = read_json_file(path, "handles file")
     if not isinstance(d, dict) or "indices" not in d or "targets" not in d:
         raise ValueError(f"{path}: expected a JSON object with 'indices' and 'targets'")
     return d["indices"], d["targets"]

@@ -6,6 +6,7 @@ interrupted write never leaves a half-written mesh.
 """
 from __future__ import annotations
 
+import json
 import os
 import tempfile
 from pathlib import Path
@@ -15,7 +16,7 @@ import torch
 
 from .validation import as_numpy, validate_faces, validate_verts
 
-__all__ = ["load_mesh", "load_meshes", "save_mesh", "atomic_path"]
+__all__ = ["load_mesh", "load_meshes", "save_mesh", "atomic_path", "read_json_file"]
 
 
 def load_mesh(path, dtype: torch.dtype = torch.float64, device=None, validate: bool = True):
@@ -130,3 +131,20 @@ def save_mesh(path, verts, faces, vertex_colors=None) -> Path:
     with atomic_path(path) as tmp:
         mesh.export(str(tmp), file_type=path.suffix.lstrip(".").lower() or "ply")
     return path
+
+
+def read_json_file(path, what: str = "JSON file"):
+    """Parse a JSON file, naming ``what`` it is when it is missing and the path when it is not JSON.
+
+    Raises
+    ------
+    FileNotFoundError : ``"{what} not found: {path}"``
+    ValueError : ``"{path}: not valid JSON (...)"``
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{what} not found: {path}")
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{path}: not valid JSON ({exc})") from exc

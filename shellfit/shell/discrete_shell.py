@@ -312,8 +312,13 @@ class DiscreteShell(nn.Module):
     # ------------------------------------------------------------------ Hessians
     def element_hessians(self, ref, deformed, block: str = "dd"):
         """Exact element Hessians: ``[(0, H_faces (3,3,3,3,F)), (1, H_hinges (3,3,4,4,H))]``."""
+        return self._element_hessians(ref, deformed, block, batched=False)
+
+    def _element_hessians(self, ref, deformed, block: str, batched: bool):
         ref, deformed = self._prep(ref, deformed)
-        if ref.dim() != 2:
+        if batched and ref.dim() != 3:
+            raise ValueError(f"ref: expected a batch of meshes (E, V, 3), got shape {tuple(ref.shape)}")
+        if not batched and ref.dim() != 2:
             raise ValueError(f"Hessians are assembled for single meshes (V, 3), got shape {tuple(ref.shape)}")
         ft, ht = self._idx(deformed.device)
         with torch.no_grad():
@@ -386,13 +391,7 @@ def batched_element_hessians(shell: DiscreteShell, ref: torch.Tensor, deformed: 
     list of ``(stencil_index, H)``: ``H (3, 3, 3, 3, E, F)`` for the faces (index 0) and
     ``(3, 3, 4, 4, E, H)`` for the hinges (index 1, absent without bending).
     """
-    ref, deformed = shell._prep(ref, deformed)
-    if ref.dim() != 3:
-        raise ValueError(f"ref: expected a batch of meshes (E, V, 3), got shape {tuple(ref.shape)}")
-    ft, ht = shell._idx(deformed.device)
-    with torch.no_grad():
-        hs = _impl("hess", shell.compiled)(ref, deformed, ft, ht, shell.eta, shell.mu, shell.lam, block)
-    return list(enumerate(hs))
+    return shell._element_hessians(ref, deformed, block, batched=True)
 
 
 def shell_energy(ref: torch.Tensor, deformed: torch.Tensor, faces, eta: float = 1e-3,

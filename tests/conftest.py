@@ -2,9 +2,15 @@
 import os
 from pathlib import Path
 
-import numpy as np
-import pytest
-import torch
+# One BLAS thread, set before numpy loads OpenBLAS: the tests are small (threads only add overhead)
+# and CHOLMOD's supernodal solves under multi-threaded OpenBLAS stall the joint Newton spider of
+# test_newton_spider_matches_alternating_sweeps at |grad| ~ 5e-9 (single-threaded, cholespy and
+# SciPy backends reach 1e-13) -- a known open problem of the CHOLMOD path, see the README.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+import torch  # noqa: E402
 
 
 def data_dir() -> Path:

@@ -137,19 +137,32 @@ def fold_unit(cfg) -> dict:
         name = cfg["label"]
         r = rec["results"].setdefault(name, {"n_modes": [], "seconds": [], "failed": {},
                                              **{e: [] for e in errors}})
+        cache = None  # Shell PGA: log shell and scaled log shells computed once per left-out shape
         for j in cfg["modes"]:
             if j in r["n_modes"]:
                 continue
             jj = min(j, avail)
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             try:
-                kw = {"method": variant} if variant else {}
-                recon = model.reconstruct(verts[i], n_modes=jj, **kw)
+                if cfg["method"] == "pga":
+                    if cache is None:
+                        cache = model.projection_cache(verts[i])
+                    pr = model.project(verts[i], n_modes=jj, method=variant, cache=cache)
+                    recon = pr["reconstruction"]
+                    r.setdefault("scale", []).append(int(pr["scale"]))
+                    r.setdefault("objective_evaluations", []).append(int(pr.get("evaluations", 0)))
+                    r.setdefault("projection_energy", []).append(float(pr["energy"]))
+                else:
+                    kw = {"method": variant} if variant else {}
+                    recon = model.reconstruct(verts[i], n_modes=jj, **kw)
                 vals = {e: float(fn(verts[i], recon)) for e, fn in errors.items()}
             except RuntimeError as exc:  # a diverging solve: recorded, not fatal
                 r["failed"][str(j)] = str(exc)[:200]
                 vals, recon = {e: float("nan") for e in errors}, None
             r["seconds"].append(time.perf_counter() - t0)
+            r.setdefault("cpu_seconds", []).append(time.process_time() - c0)
+            if cache is not None:
+                r["cache_cpu_seconds"] = dict(cache.cpu_seconds)
             r["n_modes"].append(j)
             for e, v in vals.items():
                 r[e].append(v)
@@ -183,17 +196,22 @@ def spec_unit(cfg) -> dict:
     kw = {"method": cfg["variant"]} if cfg["variant"] else {}
     t0 = time.perf_counter()
     best = {e: [] for e in errors}
-    failed = 0
+    failed, redraws, redraw_norms = 0, 0, []
+    c0 = time.process_time()
     for _ in range(cfg["samples"]):
         try:
             s = model.sample(1, n_modes=j, generator=gen, **kw)[0]
         except RuntimeError:
             failed += 1
             continue
+        finally:  # Shell PGA redraws a draw whose shooting diverges: count how often
+            redraws += int(getattr(model, "sample_redraws", 0))
+            redraw_norms += list(getattr(model, "sample_redraw_norms", []))
         for e, fn in errors.items():
             best[e].append(min(float(fn(t, s)) for t in verts))
     rec = {"dataset": cfg["dataset"], "label": cfg["label"], "n_modes": j, "samples": cfg["samples"],
-           "failed_samples": failed, "seed": seed, "seconds": time.perf_counter() - t0,
+           "failed_samples": failed, "redraws": redraws, "redraw_z_norms": redraw_norms, "seed": seed,
+           "seconds": time.perf_counter() - t0, "cpu_seconds": time.process_time() - c0,
            **{e: {"mean": float(np.mean(v)) if v else float("nan"), "std": float(np.std(v)) if v else float("nan"),
                   "values": v} for e, v in best.items()}}
     write_json(out, rec)
@@ -384,9 +402,13 @@ def summarise(args, name: str, units_by_kind) -> dict:
             for i, r in g["rows"].items():
                 per[str(i)] = dict(zip(r["n_modes"], r[e]))
             out[e] = {"mean": mean, "std": std, "num_folds": count, "per_fold": per}
+        cpus = []
         for r in g["rows"].values():
             secs += r["seconds"]
+            cpus += r.get("cpu_seconds", [])
         out["median_reconstruction_seconds"] = float(np.median(secs)) if secs else float("nan")
+        out["median_reconstruction_cpu_seconds"] = float(np.median(cpus)) if cpus else None
+        out["total_reconstruction_cpu_seconds"] = float(np.sum(cpus)) if cpus else None
         out["failed"] = {str(i): r["failed"] for i, r in g["rows"].items() if r["failed"]}
         method = "pga" if lab.startswith("pga") else lab
         res["methods"].setdefault(method, {}).setdefault("generalisation", {})[lab] = out
@@ -396,6 +418,7 @@ def summarise(args, name: str, units_by_kind) -> dict:
         if rec is None:
             continue
         s = spe.setdefault(cfg["label"], {"n_modes": [], "samples": [], "failed_samples": [], "seconds": [],
+                                          "redraws": [], "cpu_seconds": [],
                                           "vertex_distance": {"mean": [], "std": []},
                                           "elastic_energy": {"mean": [], "std": []}})
         if rec["n_modes"] in s["n_modes"]:
@@ -403,6 +426,8 @@ def summarise(args, name: str, units_by_kind) -> dict:
         s["n_modes"].append(rec["n_modes"])
         for k in ("samples", "failed_samples", "seconds"):
             s[k].append(rec[k])
+        for k in ("redraws", "cpu_seconds"):  # None: a unit written before these were recorded
+            s[k].append(rec.get(k))
         for e in ("vertex_distance", "elastic_energy"):
             s[e]["mean"].append(rec[e]["mean"])
             s[e]["std"].append(rec[e]["std"])
@@ -611,7 +636,8 @@ def markdown(res: dict) -> str:
                     extra = f" ({nf})" if nf != res["num_shapes"] else ""
                 else:
                     ns = g["samples"][k] - g["failed_samples"][k]
-                    extra = f" ({ns})"
+                    rd = (g.get("redraws") or [None] * len(g["n_modes"]))[k]
+                    extra = f" ({ns})" if rd is None or not lab.startswith("pga") else f" ({ns}, {rd} redrawn)"
                 cells.append(f"{v * scale:.3g} / {w:.3g}{extra}")
             lines.append(f"| {j} | " + " | ".join(cells) + " |")
     sub = get("pga", "generalisation")

@@ -229,3 +229,26 @@ def test_demo_writes_model_and_meshes(tmp_path, capsys):
     assert (tmp_path / "demo" / "pv_-1.ply").is_file() and (tmp_path / "demo" / "summary.json").is_file()
     assert s["kind"] == "pga" and s["n_modes"] == 1
     assert isinstance(load_model(tmp_path / "demo" / "model.npz"), ShellPGA)
+
+
+def test_shell_pca_has_rank_n_from_the_offset_of_the_elastic_average():
+    """Not centred: n modes; the n-th is the second-order offset of the elastic average from the
+    centroid of the aligned shapes (its variance ~ spread^4, the others ~ spread^2)."""
+    v, f = _tube()
+    ratios = []
+    for sc in (0.5, 0.25):
+        shapes = torch.stack([_bent(v, 0.9 * sc, 0.0), _bent(v, 0.7 * sc, math.pi / 2, 0.2 * sc),
+                              _bent(v, 0.2 * sc, 0.3, -0.1 * sc)])
+        m = ShellPCA(eta=ETA).fit(shapes, f)
+        assert m.eigenvalues.shape[0] == 3  # n modes, not n - 1
+        u = m._aligned(shapes) - m.mean
+        torch.testing.assert_close(m.offset, u.mean(0), atol=1e-12, rtol=0)
+        assert float(m.offset.norm(dim=-1).mean()) > 1e-4 * float(u.norm(dim=-1).mean())  # sum u_i != 0
+        gram = m.inner(u, u)
+        p = np.eye(3) - 1.0 / 3
+        centred = np.linalg.eigvalsh(p @ gram @ p)[::-1] / 3
+        assert abs(centred[-1]) < 1e-12 * centred[0]  # centring removes exactly one direction
+        # total variance about the elastic average = covariance + g(offset, offset)
+        assert m.eigenvalues.sum() == pytest.approx(centred.sum() + m.offset_variance, rel=1e-10)
+        ratios.append(m.eigenvalues[-1] / m.eigenvalues[0])
+    assert ratios[0] / ratios[1] > 3.0  # halving the spread: lambda_n / lambda_1 drops ~4x

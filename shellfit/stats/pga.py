@@ -7,7 +7,7 @@ from __future__ import annotations
 import logging
 import math
 import time
-from dataclasses import replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import torch
@@ -18,9 +18,31 @@ from ._base import ShapeModel, validate_n_modes, validate_shapes
 from ._tasks import elastic_average_task, reflect_task
 from .parallel import ShellSpec, default_settings, executor_pool, parallel_map, validate_executor
 
-__all__ = ["ShellPGA"]
+__all__ = ["ShellPGA", "ProjectionCache"]
 
 log = logging.getLogger(__name__)
+
+
+@dataclass
+class ProjectionCache:
+    """Work shared by the projections of one shape onto a :class:`ShellPGA` model with different
+    numbers of modes (made by :meth:`ShellPGA.projection_cache`).
+
+    Attributes
+    ----------
+    source : (V, 3) the shape as given; verts : (V, 3) the shape rigidly aligned onto the mean
+    path : (K + 1, V, 3) or None, the ``K``-step geodesic from the mean (``path[1]`` = log shell)
+    fine : dict ``m -> (m K + 1, V, 3)``, the ``m K``-step geodesics (``[1]`` = scaled log shell)
+    solutions : dict ``J -> (weights (2J+1,), m)``, the optimised weights per number of modes
+    cpu_seconds : dict, process CPU time spent per stage
+    """
+
+    source: torch.Tensor
+    verts: torch.Tensor
+    path: torch.Tensor | None = None
+    fine: dict = field(default_factory=dict)
+    solutions: dict = field(default_factory=dict)
+    cpu_seconds: dict = field(default_factory=dict)
 
 
 class ShellPGA(ShapeModel):
@@ -59,6 +81,10 @@ class ShellPGA(ShapeModel):
     minimise ``W[q, x(w)]`` over the simplex weights ``w`` (softmax parametrisation, L-BFGS,
     gradients through the implicit adjoint of the elastic average); shoot ``m K`` steps from the mean
     through ``x(w*)`` to rescale. The result is the weights, model coordinates and reconstruction.
+    For a curve over the number of modes (generalisation), :meth:`project_modes` computes the log
+    shell once per shape and every scaled log shell once per scale ``m``, and starts each weight
+    optimisation from the solution with one mode less where that is better than the linear
+    prediction (:class:`ProjectionCache`).
 
     Parameters
     ----------
@@ -118,6 +144,7 @@ class ShellPGA(ShapeModel):
         self.mean_energy = float("nan")
         self._shell = None
         self._anchor_coords = None
+        self.sample_redraws, self.sample_redraw_norms = 0, []
 
     # ----------------------------------------------------------------- persistence
     def _params(self):
@@ -141,6 +168,7 @@ class ShellPGA(ShapeModel):
             setattr(self, k, torch.as_tensor(arrays[k], dtype=torch.float64))
         self.gram = np.asarray(arrays["gram"], dtype=np.float64)
         self._shell, self._anchor_coords = None, None
+        self.sample_redraws, self.sample_redraw_norms = 0, []
 
     @property
     def spec(self) -> ShellSpec:
@@ -334,90 +362,206 @@ class ShellPGA(ShapeModel):
         logs = self.steps * (self.log_shells - self.mean)  # (n, V, 3)
         return torch.einsum("ij,j,ivk->vk", a, x, logs) / self.steps
 
-    def project(self, verts, n_modes: int | None = None, method: str | None = None) -> dict:
+    def projection_cache(self, verts) -> "ProjectionCache":
+        """Set-up shared by projections of one shape ``verts (V, 3)`` with different numbers of
+        modes (:meth:`project` with ``cache=``, :meth:`project_modes`): the rigid pre-alignment,
+        the ``K``-step geodesic from the mean (its first inner shape is the log shell), the scaled
+        log shells of every scale ``m`` used so far and the weights found for every ``J``."""
+        src = self._check_mesh(verts)
+        v = src
+        if self.prealign:
+            R, t, _ = procrustes(src, self.mean)
+            v = apply_rigid(src, R, t)
+        return ProjectionCache(source=src.detach().clone(), verts=v.detach())
+
+    def _log_path(self, cache: "ProjectionCache") -> torch.Tensor:
+        """The ``K``-step geodesic ``(K + 1, V, 3)`` from the mean to the cached shape (computed once)."""
+        from shellfit.geodesic import geodesic
+
+        if cache.path is None:
+            t0 = time.process_time()
+            path = geodesic(self.shell, self.mean, cache.verts, steps=self.steps, init="hierarchical",
+                            settings=self.newton_settings)
+            cache.path = torch.as_tensor(path.path).detach()
+            cache.cpu_seconds["log_path"] = cache.cpu_seconds.get("log_path", 0.0) + time.process_time() - t0
+        return cache.path
+
+    def _scaled_log_shell(self, cache: "ProjectionCache", m: int) -> torch.Tensor:
+        """``q``: first inner shape of the ``m K``-step geodesic from the mean (computed once per ``m``).
+
+        The path is solved in the ``"fixed"`` gauge (a few pivot coordinates of every inner shape held
+        at their initial values instead of the six rigid constraints; twice as fast for the long path,
+        the same shapes up to rigid motions, which ``W`` does not see) and ``q`` is rigidly aligned onto
+        the mean. The initial path is the linear resampling of the finest path already computed for
+        this shape (a smaller ``m``), else the ``m``-step geodesics of the ``K`` segments of the log
+        path (:func:`~shellfit.geodesic.refine_path`); a solve that does not converge from the first
+        is repeated from the second.
+        """
+        from shellfit.geodesic import geodesic, refine_path, resample_path
+
+        path = self._log_path(cache)
+        if m == 1:
+            return path[1]
+        if m in cache.fine:
+            return cache.fine[m][1]
+        t0 = time.process_time()
+        st = self.newton_settings
+        fixed = replace(st, constraint="fixed")
+        seg = replace(fixed, tol=max(st.tol, 1e-4), raise_on_failure=False)
+        steps = m * self.steps
+        inits = []
+        if cache.fine:
+            inits.append(lambda: resample_path(cache.fine[max(cache.fine)], steps))
+        inits.append(lambda: refine_path(self.shell, path, seg, factor=m))
+        for k, make in enumerate(inits):
+            last = k == len(inits) - 1
+            fine = geodesic(self.shell, self.mean, cache.verts, steps=steps, init=make(),
+                            settings=fixed if last else replace(fixed, raise_on_failure=False))
+            if fine.converged or last:
+                break
+            log.info("ShellPGA projection: %d-step path from the resampled finer path did not converge "
+                     "(|g| = %.3g), retrying from the refined log path", steps, fine.grad_norm)
+        fp = torch.as_tensor(fine.path).detach()
+        R, t, _ = procrustes(fp[1:], self.mean.expand_as(fp[1:]))  # placement: W is rigid-invariant
+        fp = torch.cat([fp[:1], apply_rigid(fp[1:], R, t)])
+        cache.fine[m] = fp
+        cache.cpu_seconds["scaled_log_shells"] = cache.cpu_seconds.get("scaled_log_shells", 0.0) + \
+            time.process_time() - t0
+        return fp[1]
+
+    def project(self, verts, n_modes: int | None = None, method: str | None = None, *,
+                cache: "ProjectionCache | None" = None, warm_start: bool = True) -> dict:
         """Project a shape onto the model.
+
+        Parameters
+        ----------
+        verts : (V, 3) float tensor
+        n_modes : int, optional (default ``n_modes``)
+        method : {"submanifold", "tangent"}, optional (default ``self.method``)
+        cache : ProjectionCache, optional
+            From :meth:`projection_cache` of the same ``verts``: the log shell and the scaled log
+            shells are computed once and reused by every call with this cache (see
+            :meth:`project_modes`).
+        warm_start : bool
+            With a cache holding the solution for fewer modes, start the weight optimisation from
+            it (weights rescaled to the new scale ``m``, new modes at their linear prediction) when
+            its objective is lower than that of the linear prediction. Default True.
 
         Returns
         -------
         dict with ``weights (2J+1,)`` (simplex weights on :meth:`anchors`; linear prediction for
         ``method="tangent"``), ``coordinates (J,)`` (standard deviations), ``reconstruction (V, 3)``,
         ``log_shell (V, 3)``, ``scaled_log_shell`` (``q``, the first step of the ``m K``-step
-        geodesic), ``projected (V, 3)`` (the point ``x(w*)`` of ``M_J``), ``scale`` (``m``) and
-        ``energy`` (``W[q, x(w*)]`` at the optimum).
+        geodesic), ``projected (V, 3)`` (the point ``x(w*)`` of ``M_J``), ``scale`` (``m``),
+        ``energy`` (``W[q, x(w*)]`` at the optimum) and ``evaluations`` (objective evaluations).
         """
-        from shellfit.geodesic import geodesic
-
-        verts = self._check_mesh(verts)
         method = self.method if method is None else method
-        if self.prealign:
-            R, t, _ = procrustes(verts, self.mean)
-            verts = apply_rigid(verts, R, t)
+        if method not in ("submanifold", "tangent"):
+            raise ValueError(f"method: expected 'submanifold' or 'tangent', got {method!r}")
+        if cache is None:
+            cache = self.projection_cache(verts)
+        else:
+            v = self._check_mesh(verts)
+            if not torch.equal(v, cache.source):
+                raise ValueError("cache: was made by projection_cache() for another shape than verts")
         j = validate_n_modes(n_modes if n_modes is not None else self.n_modes, self.num_modes_available)
-        path = geodesic(self.shell, self.mean, verts, steps=self.steps, init="hierarchical",
-                        settings=self.newton_settings)
-        s1 = torch.as_tensor(path.path)[1].detach()
+        s1 = self._log_path(cache)[1]
         x = self.tangent_coordinates(s1, j) if j else np.zeros(0)
         sd = np.sqrt(self.eigenvalues[:j])
         if j == 0:
             return {"weights": torch.ones(1, dtype=torch.float64), "coordinates": torch.zeros(0, dtype=torch.float64),
                     "reconstruction": self.mean.clone(), "log_shell": s1, "projected": self.mean.clone(),
-                    "scale": 1, "energy": float(self._energy(s1, self.mean))}
+                    "scale": 1, "energy": float(self._energy(s1, self.mean)), "evaluations": 0}
         w0, m = self._linear_weights(x)
         if method == "tangent":
             rec = self._shoot(self.mean + self.tangent_direction(x), self.steps)
             return {"weights": torch.as_tensor(w0), "coordinates": torch.as_tensor(x / sd), "reconstruction": rec,
                     "log_shell": s1, "projected": self.mean + self.tangent_direction(x), "scale": 1,
-                    "energy": float("nan")}
-        if method != "submanifold":
-            raise ValueError(f"method: expected 'submanifold' or 'tangent', got {method!r}")
-        if m > 1:  # the log shell at scale 1/m: first step of the m K-step geodesic
-            from shellfit.geodesic import refine_path
-
-            # initial guess: the m-step geodesic of every segment of the K-step path (small solves)
-            st = self.newton_settings
-            seg = replace(st, tol=max(st.tol, 1e-4), raise_on_failure=False)
-            fine = geodesic(self.shell, self.mean, verts, steps=m * self.steps,
-                            init=refine_path(self.shell, torch.as_tensor(path.path), seg, factor=m), settings=st)
-            q = torch.as_tensor(fine.path)[1].detach()
-        else:
-            q = s1
-        w, p, energy = self._optimise_weights(q, w0)
+                    "energy": float("nan"), "evaluations": 0}
+        q = self._scaled_log_shell(cache, m)  # the log shell at scale 1/m: first step of the m K-step geodesic
+        starts = [w0]
+        prev = [k for k in cache.solutions if k < j]
+        if warm_start and prev:
+            wp, mp = cache.solutions[max(prev)]
+            kp = (wp.shape[0] - 1) // 2
+            ww = w0.copy()
+            ww[1:2 * kp + 1] = wp[1:] * mp / m
+            ww[0] = 1.0 - ww[1:].sum()
+            if ww[0] > 0:
+                starts.append(ww)
+        t0 = time.process_time()
+        w, p, energy, evals = self._optimise_weights(q, starts)
+        cache.cpu_seconds["weights"] = cache.cpu_seconds.get("weights", 0.0) + time.process_time() - t0
+        cache.solutions[j] = (w, m)
         rec = self._shoot(p, m * self.steps)
         xz = self.tangent_coordinates(p, j) * m / sd
         return {"weights": torch.as_tensor(w), "coordinates": torch.as_tensor(xz), "reconstruction": rec,
-                "log_shell": s1, "scaled_log_shell": q, "projected": p, "scale": m, "energy": energy}
+                "log_shell": s1, "scaled_log_shell": q, "projected": p, "scale": m, "energy": energy,
+                "evaluations": evals}
 
-    def _optimise_weights(self, q, w0: np.ndarray):
-        """``argmin_w W[q, x(w)]`` over the simplex (softmax-parametrised, L-BFGS, adjoint gradients).
+    def project_modes(self, verts, n_modes_list, method: str | None = None, warm_start: bool = True) -> list[dict]:
+        """:meth:`project` of one shape for every number of modes in ``n_modes_list`` (a
+        generalisation curve), sharing one :meth:`projection_cache`: the log shell is computed
+        once, every scaled log shell once per scale, and (``warm_start``) each weight
+        optimisation may start from the solution with fewer modes. Returns a list of dicts."""
+        cache = self.projection_cache(verts)
+        return [self.project(cache.source, int(j), method, cache=cache, warm_start=warm_start)
+                for j in n_modes_list]
 
-        Returns ``(weights (2J+1,), x(w*) (V, 3), W[q, x(w*)])``.
+    def _objective(self, q, anchors, w, init=None):
+        """``(W[q, x(w)] / W[mean, q], x(w))`` without gradients (the elastic average from ``init``)."""
+        from shellfit.geodesic import elastic_average
+
+        res = elastic_average(self.shell, anchors, weights=torch.as_tensor(w), init=init, settings=self.newton_settings)
+        x = torch.as_tensor(res.x).detach()
+        return float(self._energy(q, x)), x
+
+    def _optimise_weights(self, q, starts):
+        """``argmin_w W[q, x(w)]`` over the simplex (softmax-parametrised, L-BFGS, adjoint gradients),
+        from the start of lowest objective among ``starts`` (list of ``(2J+1,)`` weight vectors).
+
+        Returns ``(weights (2J+1,), x(w*) (V, 3), W[q, x(w*)], number of objective evaluations)``;
+        ``w*`` is the best point evaluated (L-BFGS's last iterate or better).
         """
         from shellfit.geodesic import elastic_average_diff
 
-        anchors = self.anchors((w0.shape[0] - 1) // 2)
-        theta = torch.tensor(np.log(np.maximum(w0, 1e-4)), dtype=torch.float64, requires_grad=True)
+        if isinstance(starts, np.ndarray):
+            starts = [starts]
+        anchors = self.anchors((starts[0].shape[0] - 1) // 2)
+        w_start = starts[0]
+        if len(starts) > 1:  # pick the better start (one elastic average each, no gradient)
+            vals = [self._objective(q, anchors, np.maximum(w, 1e-4) / np.maximum(w, 1e-4).sum())[0] for w in starts]
+            w_start = starts[int(np.argmin(vals))]
+        theta = torch.tensor(np.log(np.maximum(w_start, 1e-4)), dtype=torch.float64, requires_grad=True)
         opt = torch.optim.LBFGS([theta], lr=1.0, max_iter=self.projection_iters, tolerance_grad=1e-10,
                                 tolerance_change=1e-14, line_search_fn="strong_wolfe")
         scale = 1.0 / max(float(self._energy(self.mean, q)), 1e-30)  # O(1) objective for the tolerances
 
-        warm = {"x": None}  # warm start of every inner elastic average from the previous one
+        state = {"x": None, "best": None, "evals": 0}  # warm start of every inner average; best point seen
 
         def closure():
             opt.zero_grad()
             w = torch.softmax(theta, 0)
-            x = elastic_average_diff(self.shell, anchors, w, settings=self.newton_settings, init=warm["x"])
-            warm["x"] = x.detach()
+            x = elastic_average_diff(self.shell, anchors, w, settings=self.newton_settings, init=state["x"])
+            state["x"] = x.detach()
             f = self.shell(q, x) * scale
             f.backward()
+            state["evals"] += 1
+            fv = float(f.detach())
+            if state["best"] is None or fv < state["best"][0]:
+                state["best"] = (fv, w.detach().numpy().copy(), x.detach().clone())
             return f
 
         try:
             opt.step(closure)
         except RuntimeError as exc:  # a failed inner solve: keep the best weights found so far
             log.warning("ShellPGA projection: weight optimisation stopped early (%s)", exc)
-        w = torch.softmax(theta.detach(), 0).numpy()
-        p = self.submanifold_point(w)
-        return w, p, float(self._energy(q, p))
+        if state["best"] is None:
+            w = torch.softmax(theta.detach(), 0).numpy()
+            p = self.submanifold_point(w)
+        else:
+            _, w, p = state["best"]
+        return w, p, float(self._energy(q, p)), state["evals"]
 
     def reconstruct(self, verts, n_modes: int | None = None, method: str | None = None) -> torch.Tensor:
         """Reconstruction ``(V, 3)`` of a shape with ``n_modes`` modes (see :meth:`project`)."""
@@ -425,11 +569,18 @@ class ShellPGA(ShapeModel):
 
     def sample(self, num: int, n_modes: int | None = None, generator: torch.Generator | None = None,
                method: str | None = None) -> torch.Tensor:
-        """``num`` random shapes ``(num, V, 3)``: ``z ~ N(0, I_J)`` mapped by :meth:`shape` (a draw
-        whose shooting diverges is redrawn, with a logged warning)."""
+        """``num`` random shapes ``(num, V, 3)``: ``z ~ N(0, I_J)`` mapped by :meth:`shape`.
+
+        A draw whose shooting diverges (far out in a tail) is redrawn, up to 10 times in a row,
+        with a logged warning; the number of redraws of the call is kept in ``sample_redraws``
+        (and ``sample_redraw_norms`` holds ``|z|`` of every rejected draw), so that a
+        specificity estimate can report how often it happened (the accepted draws are then not
+        exactly Gaussian: their tails are thinned).
+        """
         self._check_fitted()
         j = validate_n_modes(n_modes if n_modes is not None else self.n_modes, self.num_modes_available)
         out = []
+        self.sample_redraws, self.sample_redraw_norms = 0, []
         for _ in range(num):
             for attempt in range(10):  # the exponential map may diverge far out in a tail draw: redraw
                 z = torch.randn(j, generator=generator, dtype=torch.float64)
@@ -437,6 +588,8 @@ class ShellPGA(ShapeModel):
                     out.append(self.shape(z, method))
                     break
                 except RuntimeError as exc:
+                    self.sample_redraws += 1
+                    self.sample_redraw_norms.append(float(z.norm()))
                     log.warning("ShellPGA.sample: shooting diverged at |z| = %.2f, redrawing (%s)", float(z.norm()), exc)
             else:
                 raise RuntimeError("ShellPGA.sample: shooting diverged for 10 draws in a row")

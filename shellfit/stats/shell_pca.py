@@ -34,6 +34,18 @@ class ShellPCA(ShapeModel):
     4. Gram matrix ``C_ij = g(u_i, u_j)``; covariance ``C / n`` diagonalised as ``A Lambda A^T``;
        modes ``m_j = sum_i A_ij u_i / sqrt(n lambda_j)`` are ``g``-orthonormal.
 
+    Rank: the ``n`` displacements are *not* centred, so the model has up to ``n`` modes, not
+    ``n - 1``. This is the definition (the mean is the elastic average, not the centroid), not a
+    bug: the average satisfies ``sum_i d_2 W[s_i, mean] = 0``, i.e. ``H sum_i u_i = O(|u|^2)``,
+    so the Euclidean mean of the displacements ``offset = sum_i u_i / n`` is of second order in
+    the spread and the ``n``-th variance of fourth order. For articulated shapes it is not small:
+    the elastic average keeps limb lengths while the centroid of the aligned shapes shortens
+    them, and ``offset`` is that difference. The variances decompose as
+    ``sum_j lambda_j = sum_i g(u_i - offset, u_i - offset) / n + g(offset, offset)``: the
+    covariance of the displacements plus ``offset_variance = g(offset, offset)``, which is
+    recorded (a centred Gram matrix would model shapes about ``mean + offset``, which is not a
+    shell-space mean, and is therefore not used).
+
     Modes are shown both linearly, ``mean + t sqrt(lambda_j) m_j`` (:meth:`shape`), and
     nonlinearly by shooting the discrete exponential map from the mean with initial velocity
     ``t sqrt(lambda_j) m_j`` (:meth:`shoot`).
@@ -59,6 +71,7 @@ class ShellPCA(ShapeModel):
     modes : (r, V, 3) float64 tensor, ``g``-orthonormal
     eigenvalues : (r,), eigenvectors : (n, r)
     mean_energy : float, ``sum_i W[s_i, mean]`` at the average
+    offset : (V, 3), ``sum_i u_i / n``; offset_variance : float, ``g(offset, offset)``
     """
 
     kind = "shell-pca"
@@ -73,16 +86,20 @@ class ShellPCA(ShapeModel):
         self.settings = settings
         self.modes = None
         self.mean_energy = float("nan")
+        self.offset, self.offset_variance = None, float("nan")
         self._shell = None
         self._hess = None
 
     # ----------------------------------------------------------------- persistence
     def _params(self):
         return {"eta": self.eta, "mu": self.mu, "lam": self.lam, "align": self.align,
-                "mean_energy": float(self.mean_energy)}
+                "mean_energy": float(self.mean_energy), "offset_variance": float(self.offset_variance)}
 
     def _extra_arrays(self):
-        return {"modes": self.modes}
+        out = {"modes": self.modes}
+        if self.offset is not None:
+            out["offset"] = self.offset
+        return out
 
     def _restore(self, meta, arrays):
         self.eta, self.mu, self.lam = float(meta["eta"]), float(meta["mu"]), float(meta["lam"])
@@ -90,6 +107,8 @@ class ShellPCA(ShapeModel):
         self.mean_energy = float(meta.get("mean_energy", float("nan")))
         self.settings = None
         self.modes = torch.as_tensor(arrays["modes"], dtype=torch.float64)
+        self.offset = torch.as_tensor(arrays["offset"], dtype=torch.float64) if "offset" in arrays else None
+        self.offset_variance = float(meta.get("offset_variance", float("nan")))  # nan: file of an older version
         self._shell = None
         self._hess = None
 
@@ -138,7 +157,9 @@ class ShellPCA(ShapeModel):
         self.mean = torch.as_tensor(res.x, dtype=torch.float64).detach()
         self.mean_energy = float(res.energy)
         u = self._aligned(verts) - self.mean  # (n, V, 3)
-        gram = self.inner(u, u)
+        gram = self.inner(u, u)  # not centred: see the class docstring (rank n)
+        self.offset = u.mean(0)  # (V, 3), second order in the spread
+        self.offset_variance = float(self.inner(self.offset[None], self.offset[None])[0, 0])
         from shellfit.mesh import mesh_area
 
         self._set_spectrum(gram, n, abs_tol=1e-12 * float(mesh_area(self.mean, faces)))

@@ -598,7 +598,8 @@ def markdown(res: dict) -> str:
              f"W = W[true, other])", "",
              "| | " + " | ".join(n for _, n in LABELS) + " |", "|---" * (len(LABELS) + 1) + "|"]
     row = {"explained variance, 1 / 3 / 5 modes": [], "modes for 99 %": [], "model on all shapes (s)": [],
-           "LOO fold model, median (s)": [], "reconstruction, median (s)": [], "LOO folds evaluated": []}
+           "LOO fold model, median (s)": [], "reconstruction, median (s)": [],
+           "reconstruction CPU, median (s)": [], "LOO folds evaluated": []}
     for lab, _ in LABELS:
         m = meth.get("pga" if lab.startswith("pga") else lab, {})
         c = m.get("compactness")
@@ -610,6 +611,8 @@ def markdown(res: dict) -> str:
         g = get(lab, "generalisation")
         row["LOO fold model, median (s)"].append(f"{g['median_fold_fit_seconds']:.1f}" if g else "-")
         row["reconstruction, median (s)"].append(f"{g['median_reconstruction_seconds']:.2g}" if g else "-")
+        cpu = g.get("median_reconstruction_cpu_seconds") if g else None
+        row["reconstruction CPU, median (s)"].append(f"{cpu:.2g}" if cpu is not None else "-")
         row["LOO folds evaluated"].append(
             ("/".join(str(x) for x in sorted(set(g["vertex_distance"]["num_folds"]))) + f" of {res['num_shapes']}")
             if g else "not run")

@@ -109,3 +109,18 @@ def test_sample_counts_redraws(model, monkeypatch):
     assert model.sample_redraws == 2 and len(model.sample_redraw_norms) == 2
     model.sample(1, n_modes=1, generator=torch.Generator().manual_seed(1))
     assert model.sample_redraws == 0  # per call
+
+
+def test_generalisation_of_pga_uses_one_projection_per_shape(tubes4):
+    from functools import partial
+
+    from shellfit.stats import VertexDistance, generalisation
+
+    shapes, f = tubes4
+    shapes = shapes[[0, 1, 3]]
+    factory = partial(ShellPGA, eta=ETA, steps=2, projection_iters=5)
+    g = generalisation(factory, shapes, f, n_modes_list=[0, 1], errors={"v": VertexDistance()}, left_out=[2])
+    ref = factory().fit(shapes[:2], f)
+    expected = [mean_vertex_distance(shapes[2], ref.project(shapes[2], n_modes=j)["reconstruction"]) for j in (0, 1)]
+    np.testing.assert_allclose(g["v"]["per_shape"][0], expected, rtol=1e-9, atol=1e-12)
+    assert g["v"]["per_shape"][0][1] < g["v"]["per_shape"][0][0]  # one mode beats the mean

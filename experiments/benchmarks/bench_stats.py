@@ -10,6 +10,12 @@ shared with other jobs: the load average is recorded with every row.
 
     OPENBLAS_NUM_THREADS=1 python experiments/benchmarks/bench_stats.py [--datasets faust cactus] \
         [--repeats 3] [--executor process --workers 2] [--json experiments/results/bench_stats.json]
+
+Projection alone, this version against an older ``pga.py`` side by side (alternating runs):
+
+    git show REV:shellfit/stats/pga.py > /tmp/pga_old.py
+    python experiments/benchmarks/bench_stats.py --projection-only MODEL.npz --baseline-pga /tmp/pga_old.py \
+        --repeats 3 --json experiments/results/bench_stats.json   # adds a 'projection' entry
 """
 from __future__ import annotations
 
@@ -82,6 +88,65 @@ def bench(name: str, data: str, repeats: int, steps: int, executor: str, workers
     return rows
 
 
+def _baseline_class(path: str):
+    """``ShellPGA`` from another version of ``shellfit/stats/pga.py`` (e.g. ``git show REV:...``),
+    imported inside the installed package so that its relative imports resolve."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("shellfit.stats._pga_baseline", path)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod
+    spec.loader.exec_module(mod)
+    return mod.ShellPGA
+
+
+def bench_projection(data: str, model_file: str, repeats: int, iters: int, baseline: str | None,
+                     modes: list[int]):
+    """Projection of FAUST ``low_reg_009`` onto a saved 9-shape Shell PGA model: one projection with
+    all modes, and the generalisation curve ``J = modes`` (per-``J`` projections vs one
+    :meth:`~shellfit.stats.ShellPGA.project_modes`), this version and (``baseline``) an older one,
+    alternating runs so both see the same load."""
+    from stats_common import load_dataset
+
+    from shellfit.stats import ShellPGA, mean_vertex_distance
+
+    _, _, test, _, _ = load_dataset(data, "faust")
+    impls = [("this version", ShellPGA)] + ([("baseline", _baseline_class(baseline))] if baseline else [])
+    models = {}
+    for name, cls in impls:
+        models[name] = cls.load(model_file)
+        models[name].projection_iters = iters
+    rows = []
+    jmax = models["this version"].num_modes_available
+    for task in ("single", "curve"):
+        times = {name: [] for name, _ in impls}
+        outs = {}
+        for _ in range(repeats if task == "single" else max(1, repeats - 1)):
+            for name, _ in impls:
+                m = models[name]
+                if task == "single":
+                    fn = lambda m=m: [m.project(test, n_modes=jmax)]  # noqa: E731
+                elif name == "this version":
+                    fn = lambda m=m: m.project_modes(test, modes)  # noqa: E731
+                else:
+                    fn = lambda m=m: [m.project(test, n_modes=j) for j in modes]  # noqa: E731
+                t, out = _time(fn, 1)
+                times[name].append(t)
+                outs[name] = out
+        for name, _ in impls:
+            ts = times[name]
+            t = {"median_s": statistics.median([x["median_s"] for x in ts]), "runs_s": [x["median_s"] for x in ts],
+                 "cpu_s": statistics.median([x["cpu_s"] for x in ts]), "cpu_runs_s": [x["cpu_s"] for x in ts],
+                 "load_avg_1min": [x["load_avg_1min"][0] for x in ts]}
+            what = f"J={jmax}" if task == "single" else f"curve J={modes[0]}..{modes[-1]}"
+            rows.append(_row("faust", f"Shell PGA projection of low_reg_009, submanifold, {what}, {iters} L-BFGS "
+                                      f"iterations ({name})", 1, int(test.shape[0]), t))
+            rows[-1]["energy"] = [float(o["energy"]) for o in outs[name]]
+            rows[-1]["scale"] = [int(o["scale"]) for o in outs[name]]
+            rows[-1]["vertex_error"] = [mean_vertex_distance(test, o["reconstruction"]) for o in outs[name]]
+    return rows
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--data", default=str(REPO.parent / "shared" / "data"))
@@ -93,6 +158,12 @@ def main(argv=None):
     p.add_argument("--threads", type=int, default=1, help="torch threads (default 1, see stats_common)")
     p.add_argument("--no-pca", action="store_true", help="skip the Shell PCA / Euclidean PCA rows")
     p.add_argument("--json", default=None, help="also write the rows to this JSON file")
+    p.add_argument("--projection-only", default=None, metavar="MODEL.npz",
+                   help="only time the projection of FAUST low_reg_009 onto this saved 9-shape Shell PGA model")
+    p.add_argument("--baseline-pga", default=None, metavar="PGA.py",
+                   help="with --projection-only: also time the ShellPGA of this older pga.py (side by side)")
+    p.add_argument("--projection-iters", type=int, default=25, help="L-BFGS iterations (model default 25)")
+    p.add_argument("--curve-modes", type=int, nargs="+", default=list(range(1, 9)))
     args = p.parse_args(argv)
     import logging
 
@@ -102,6 +173,10 @@ def main(argv=None):
     logging.basicConfig(level=logging.WARNING)
     logging.getLogger("shellfit.geodesic.newton").setLevel(logging.ERROR)
     rows = []
+    if args.projection_only:
+        args.datasets = []
+        rows += bench_projection(args.data, args.projection_only, args.repeats, args.projection_iters,
+                                 args.baseline_pga, args.curve_modes)
     for name in args.datasets:
         rows += bench(name, args.data, args.repeats if name == "faust" else 1, args.steps, args.executor,
                       args.workers, not args.no_pca)
@@ -120,7 +195,13 @@ def main(argv=None):
                 "env": {k: os.environ.get(k) for k in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")},
                 "note": "shared 2-core machine, other jobs running: wall times include waiting for the CPU; "
                         "cpu_s is this process plus finished worker processes"}
-        Path(args.json).write_text(json.dumps({"rows": rows, "meta": meta}, indent=2, default=str))
+        payload = {"rows": rows, "meta": meta}
+        if args.projection_only:  # kept next to the model-building rows of an earlier run
+            meta["model_file"] = args.projection_only
+            meta["baseline_pga"] = args.baseline_pga
+            old = json.loads(Path(args.json).read_text()) if Path(args.json).is_file() else {}
+            payload = {**old, "projection": payload}
+        Path(args.json).write_text(json.dumps(payload, indent=2, default=str))
 
 
 if __name__ == "__main__":

@@ -24,7 +24,6 @@ import torch
 from shellfit.mesh import apply_rigid, procrustes
 
 from ._base import validate_shapes
-from ._tasks import loo_task
 from .parallel import ShellSpec, parallel_map
 
 __all__ = [
@@ -108,6 +107,24 @@ def compactness(model) -> dict:
             "explained_variance": (cum / total).tolist()}
 
 
+def _loo_fold(factory, verts, faces, index, n_modes_list, error_fns):
+    """Leave shape ``index`` out, fit ``factory()`` on the rest and reconstruct it with each ``J``.
+
+    A model with ``project_modes`` (Shell PGA) reconstructs all ``J`` from one projection cache (the
+    log shell of the left-out shape is computed once); the others call ``reconstruct`` per ``J``.
+    Returns ``{error name: [error for J in n_modes_list]}``.
+    """
+    keep = [i for i in range(verts.shape[0]) if i != index]
+    model = factory().fit(verts[keep], faces)
+    avail = model.num_modes_available
+    modes = [min(j, avail) for j in n_modes_list]
+    if hasattr(model, "project_modes"):
+        recs = [r["reconstruction"] for r in model.project_modes(verts[index], modes)]
+    else:
+        recs = [model.reconstruct(verts[index], n_modes=j) for j in modes]
+    return {name: [float(fn(verts[index], rec)) for rec in recs] for name, fn in error_fns.items()}
+
+
 def _validate_modes_list(n_modes_list, max_modes: int) -> list[int]:
     if n_modes_list is None:
         return list(range(0, max_modes + 1))
@@ -132,6 +149,9 @@ def generalisation(factory, verts, faces, n_modes_list=None, errors: dict | None
         clipped to its number of modes.
     errors : dict name -> fn(true, other), optional
         Default :func:`default_errors` (vertex distance only).
+        Shell PGA folds project the left-out shape once for all ``J``
+        (:meth:`~shellfit.stats.ShellPGA.project_modes`: log shell computed once, weight
+        optimisations warm-started from ``J - 1``).
     executor : {"serial", "process", "ray"}
         The ``N`` folds are independent and run through :func:`~shellfit.stats.parallel.parallel_map`.
     left_out : list of int, optional
@@ -150,7 +170,7 @@ def generalisation(factory, verts, faces, n_modes_list=None, errors: dict | None
     if not idx or any(i < 0 or i >= n for i in idx):
         raise ValueError(f"left_out: expected indices in [0, {n}), got {left_out}")
     tasks = [(factory, verts, faces, i, modes, errors) for i in idx]
-    folds = parallel_map(loo_task, tasks, executor, max_workers)
+    folds = parallel_map(_loo_fold, tasks, executor, max_workers)
     out = {"n_modes": modes, "left_out": idx}
     for name in errors:
         e = np.asarray([f[name] for f in folds])  # (N, len(modes))
@@ -174,7 +194,9 @@ def specificity(model, train_verts, n_modes_list=None, num_samples: int = 20, er
 
     Returns
     -------
-    dict with ``n_modes`` and, per error name, ``mean`` and ``std`` over samples.
+    dict with ``n_modes``, ``redraws`` (per mode count, draws whose shooting diverged and were
+    redrawn, Shell PGA; 0 for the linear models) and, per error name, ``mean`` and ``std`` over
+    samples.
     """
     train = torch.as_tensor(train_verts, dtype=torch.float64)
     if train.dim() != 3:
@@ -185,10 +207,11 @@ def specificity(model, train_verts, n_modes_list=None, num_samples: int = 20, er
     modes = _validate_modes_list(n_modes_list, avail) if n_modes_list is not None else list(range(1, avail + 1))
     errors = errors if errors is not None else default_errors(model.faces)
     gen = generator if generator is not None else torch.Generator().manual_seed(seed)
-    out = {"n_modes": modes}
+    out = {"n_modes": modes, "redraws": []}
     res = {name: {"mean": [], "std": []} for name in errors}
     for j in modes:
         samples = model.sample(num_samples, n_modes=min(j, avail), generator=gen)  # (S, V, 3)
+        out["redraws"].append(int(getattr(model, "sample_redraws", 0)))  # Shell PGA: diverged draws redrawn
         for name, fn in errors.items():
             best = np.array([min(fn(t, s) for t in train) for s in samples])
             res[name]["mean"].append(float(best.mean()))

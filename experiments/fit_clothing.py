@@ -6,7 +6,10 @@ and key poses) dressed by ``clothed_scans`` (point clouds with holes, 2 mm noise
 labels). Method: :class:`shellfit.fitting.clothing.ShapeUnderClothing` (per-frame alignment with
 free-form offsets, unposing, fusion, canonical shape, pose tracking). Error: RMS point-to-surface
 distance (mm) of the true naked body's vertices to the estimated posed body, per frame and per
-sequence (RMS over its frames); per-frame time = wall time of the whole fit / frames (1 thread).
+sequence (RMS over its frames); per-frame time = wall (and process CPU) time of the whole fit /
+frames (1 thread), with the load average. Ground truth is used for evaluation only; the
+diagnostic ``shape_in_true_pose_rms_mm`` poses the *estimated* shape with the *true* poses
+(rest-shape error vs pose error).
 
 Writes ``fitting_clothing.json`` (rows written after every sequence) and a viewer report
 ``fitting_clothing/report.html`` (scan with labels, estimated body coloured by its error, true
@@ -86,24 +89,30 @@ def main(argv=None) -> int:
         for s in range(args.subjects):
             for style in args.styles.split(","):
                 scans = clothed_scans(model, seqs, subject=s, style=style, num_points=6000, seed=100 + s)
-                t0 = time.perf_counter()
+                t0, c0 = time.perf_counter(), time.process_time()
                 res = fitter.fit(scans.points, scans.labels)
-                sec = time.perf_counter() - t0
+                sec, cpu = time.perf_counter() - t0, time.process_time() - c0
                 per = [point_to_surface_rms(b.numpy(), v, model.faces) * 1000
                        for b, v in zip(scans.body_vertices, res["vertices"])]
+                with torch.no_grad():   # evaluation only: the estimated shape in the true poses
+                    vt = model(res["betas"].expand(args.frames, -1), scans.pose, scans.transl).vertices
+                shape_only = [point_to_surface_rms(b.numpy(), v, model.faces) * 1000
+                              for b, v in zip(scans.body_vertices, vt)]
                 rest_true = model.rest_shape(scans.betas[None]).vertices[0]
                 rest_est = model.rest_shape(res["betas"]).vertices[0]
                 row = {"motion": mname, "subject": s, "style": style, "frames": args.frames,
                        "rms_mm": float(np.sqrt(np.mean(np.square(per)))), "per_frame_rms_mm": per,
                        "max_frame_rms_mm": float(max(per)),
                        "rest_shape_rms_mm": point_to_surface_rms(rest_true.numpy(), rest_est, model.faces) * 1000,
-                       "seconds_per_frame": sec / args.frames,
+                       "shape_in_true_pose_rms_mm": float(np.sqrt(np.mean(np.square(shape_only)))),
+                       "seconds_per_frame": sec / args.frames, "cpu_seconds_per_frame": cpu / args.frames,
+                       "load_average": os.getloadavg()[0],
                        "stage_seconds": {k: round(v, 2) for k, v in res["stage_seconds"].items()}}
                 rows.append(row)
                 print(f"motion {mname} subject {s} {style:5s}: RMS {row['rms_mm']:5.2f} mm  per frame "
                       f"{np.round(per, 2)}  rest shape {row['rest_shape_rms_mm']:.2f} mm  "
                       f"{row['seconds_per_frame']:.1f} s/frame", flush=True)
-                if not args.no_report and s == 0:
+                if not args.no_report and s == 0 and len(images) < 4:
                     try:
                         images.append((f"motion {mname}, subject {s}, {style}, last frame",
                                        _render_row(model, scans, res, args.frames - 1, style, f"{mname}{s}")))
@@ -143,7 +152,11 @@ def _summary(rows):
                       "max_sequence_rms_mm": float(np.max([r["rms_mm"] for r in rs])),
                       "median_frame_rms_mm": float(np.median(frames)), "max_frame_rms_mm": float(frames.max()),
                       "mean_rest_shape_rms_mm": float(np.mean([r["rest_shape_rms_mm"] for r in rs])),
-                      "median_seconds_per_frame": float(np.median([r["seconds_per_frame"] for r in rs]))}
+                      "mean_shape_in_true_pose_rms_mm": float(np.mean([r["shape_in_true_pose_rms_mm"] for r in rs])),
+                      "median_seconds_per_frame": float(np.median([r["seconds_per_frame"] for r in rs])),
+                      "median_cpu_seconds_per_frame": float(np.median([r["cpu_seconds_per_frame"] for r in rs]))}
+        for m in sorted({r["motion"] for r in rs}):
+            out[style][f"motion_{m}_mean_sequence_rms_mm"] = float(np.mean([r["rms_mm"] for r in rs if r["motion"] == m]))
     return out
 
 

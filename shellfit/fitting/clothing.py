@@ -104,6 +104,26 @@ class ClothingConfig:
     frozen : tuple of str
         Keywords of joint names not estimated (kept at zero rotation): the fingers are not
         resolved by low-resolution scans and fitting them (with the wrists) overfits.
+    template_rounds : int
+        Clothed-template pose refinement (:mod:`~shellfit.fitting.clothing_template`) after the
+        alignment: rounds of (shared canonical garment displacement ``D``, re-tracking of all
+        poses against ``T(z) + D``). 0: the per-frame pipeline of the paper (fusion-scan shape,
+        naked-body tracking with the skin and cloth terms, ``rounds`` alternations).
+    shape_rounds : int
+        With ``template_rounds > 0``: alternations of the posed-space sequence shape fit
+        (:func:`~shellfit.fitting.clothing_template.fit_sequence_shape`) and ``template_inner``
+        template rounds.
+    template_inner : int
+    template_sigma : float
+        Geman–McClure scale of the scan points against the clothed template.
+    template_normal : bool
+        ``D`` as a non-negative thickness along the rest normals.
+    template_neighbours : bool
+        Template rounds alternate forward and backward passes that also start each frame from its
+        re-tracked neighbour (:func:`~shellfit.fitting.clothing_template.track_template`).
+    template_skin_pull : bool
+        Restart a frame whose skin vertices are far (> 3 cm on average) from the skin-labelled
+        scan points with the skin vertices pulled to them (a lost forearm or hand).
     seed : int
     """
 
@@ -129,6 +149,13 @@ class ClothingConfig:
     skin_weight: float = 1.0
     predict: bool = True
     frozen: tuple = ("eye", "toe", "finger", "thumb", "metacarpal")
+    template_rounds: int = 3
+    shape_rounds: int = 2
+    template_inner: int = 2
+    template_sigma: float = 0.01
+    template_normal: bool = True
+    template_neighbours: bool = True
+    template_skin_pull: bool = True
     seed: int = 0
 
 
@@ -294,6 +321,8 @@ class ShapeUnderClothing:
             for cb in callbacks:
                 cb("align", f)
         times["align"] = time.perf_counter() - t0
+        if cfg.template_rounds > 0:
+            return self._fit_template(zs, Rs, ts, pts, labs, times, t0, callbacks)
         sel = list(range(T)) if cfg.shape_frames <= 0 else \
             sorted(set(np.linspace(0, T - 1, min(cfg.shape_frames, T)).round().astype(int).tolist()))
         # 2.-4. fusion, canonical shape, tracking; alternated
@@ -325,6 +354,56 @@ class ShapeUnderClothing:
         return {"betas": self.body.betas(zshape).detach(), "shape": zshape.clone(), "pose": full,
                 "transl": torch.stack(ts), "vertices": verts, "fusion_points": fx, "fusion_labels": fl,
                 "seconds": time.perf_counter() - t0, "stage_seconds": times}
+
+
+    def _fit_template(self, zs, Rs, ts, pts, labs, times, t0, callbacks=()):
+        """Stages 2-4 with the clothed template (``template_rounds > 0``): shared garment
+        displacement and pose re-tracking, alternated with the posed-space sequence shape fit."""
+        from shellfit.body.rotations import matrix_to_axis_angle
+        from shellfit.fitting.clothing_body import TrackTerms
+        from shellfit.fitting.clothing_template import (fit_sequence_shape, template_offsets, track_template,
+                                                        vertex_labels)
+        cfg = self.config
+        T = len(pts)
+        terms = TrackTerms("align", sigma_skin=cfg.template_sigma, sigma_cloth=cfg.template_sigma,
+                           reverse=cfg.reverse, pose_prior=cfg.pose_prior, fine_prior=cfg.fine_prior)
+        z = torch.stack(zs).mean(0)
+        D = torch.zeros(self.model.num_vertices, 3, dtype=torch.float64)
+        skin = vertex_labels(self.body, z, D, Rs, ts, pts, labs)
+        skin_v = skin > 0.5
+
+        def refine(z, D, Rs, ts, rounds, tag):
+            for k in range(rounds):
+                nb = cfg.template_neighbours and ("forward", "backward")[k % 2] or "none"
+                ta = time.perf_counter()
+                D = template_offsets(self.body, z, D, Rs, ts, pts, skin=skin, lap=self.lap,
+                                     laplacian=cfg.offset_laplacian, normal=cfg.template_normal)
+                Rs, ts, _ = track_template(self.body, z, D, Rs, ts, pts, labs, terms, iterations=cfg.track_iterations,
+                                           neighbours=nb, skin_vertices=skin_v if cfg.template_skin_pull else None)
+                times[f"{tag}-{k}"] = time.perf_counter() - ta
+                for cb in callbacks:
+                    cb(f"{tag}-{k}", T - 1)
+            return D, Rs, ts
+
+        D, Rs, ts = refine(z, D, Rs, ts, cfg.template_rounds, "template")
+        keep = torch.as_tensor(1.0 - skin)[:, None]
+        for r in range(cfg.shape_rounds):
+            ta = time.perf_counter()
+            zn = fit_sequence_shape(self.body, z, Rs, ts, pts, labs, sigma_skin=cfg.sigma_skin,
+                                    sigma_cloth=cfg.sigma_shape, shape_prior=cfg.shape_prior, seed=cfg.seed + r)
+            times[f"shape-{r}"] = time.perf_counter() - ta
+            log.info("shape round %d: %s", r, np.round(zn.numpy(), 3).tolist())
+            D = (self.body.rest(z)[0] + D - self.body.rest(zn)[0]) * keep      # same clothed template
+            z = zn
+            D, Rs, ts = refine(z, D, Rs, ts, cfg.template_inner, f"track{r}")
+        fx, fl = self._fusion([z] * T, Rs, ts, pts, labs, range(T))
+        with torch.no_grad():
+            rv, rj = self.body.rest(z)
+            verts = torch.stack([self.body.pose(rv, rj, Rs[f], ts[f])["verts"] for f in range(T)])
+            full = torch.stack([matrix_to_axis_angle(R) for R in Rs])
+        return {"betas": self.body.betas(z).detach(), "shape": z.clone(), "pose": full,
+                "transl": torch.stack(ts), "vertices": verts, "fusion_points": fx, "fusion_labels": fl,
+                "garment_offsets": D, "seconds": time.perf_counter() - t0, "stage_seconds": times}
 
 
 def estimate_shape(points, labels, model=None, config: ClothingConfig = ClothingConfig()) -> dict:

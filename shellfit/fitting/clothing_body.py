@@ -252,6 +252,8 @@ class TrackTerms:
         ``sigma_reverse``; in ``track`` mode only vertices whose nearest scan point is skin); 0
         disables it.
     sigma_reverse : float
+    sigma_reverse_skin : float
+        Scale of the skin-vertex-to-skin-point pairs (``skin_vertices`` of :func:`lm_track`).
     pose_prior, fine_prior, shape_prior : float
         Weights of ``|theta|^2`` for body joints, for fingers/toes, and of ``|z|^2``.
     """
@@ -263,6 +265,7 @@ class TrackTerms:
     cloth: float = 1.0
     reverse: float = 0.0
     sigma_reverse: float = 0.03
+    sigma_reverse_skin: float = 0.03
     pose_prior: float = 1e-7
     fine_prior: float = 1e-5
     shape_prior: float = 1e-7
@@ -270,7 +273,7 @@ class TrackTerms:
     def __post_init__(self):
         if self.mode not in ("align", "track"):
             raise ValueError(f"mode: expected 'align' or 'track', got {self.mode!r}")
-        for name in ("sigma_skin", "sigma_cloth", "sigma_reverse"):
+        for name in ("sigma_skin", "sigma_cloth", "sigma_reverse", "sigma_reverse_skin"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name}: expected > 0, got {getattr(self, name)}")
 
@@ -282,7 +285,7 @@ def _validate_scan(pts: np.ndarray, lab: np.ndarray) -> None:
         raise ValueError(f"labels: expected {len(pts)} labels, got {len(lab)}")
 
 
-def _data_cost(body, v, pts, skin, terms, tree):
+def _data_cost(body, v, pts, skin, terms, tree, skin_tree=None, skin_vertices=None):
     """Robust data cost, IRLS weights and the surface query."""
     if not np.isfinite(v).all():
         return np.inf, None
@@ -302,10 +305,18 @@ def _data_cost(body, v, pts, skin, terms, tree):
     rev = None
     if terms.reverse > 0:
         d, j = tree.query(v)
-        r = v - pts[j]
+        q = pts[j]
         rr, wr = _gm(d, terms.sigma_reverse)
         if terms.mode == "track":                       # covered vertices lie inside the clothing
             rr, wr = rr * skin[j], wr * skin[j]
+        if skin_tree is not None:                       # skin vertices to the nearest skin point
+            ds, js = skin_tree.query(v[skin_vertices])
+            q = q.copy()
+            q[skin_vertices] = skin_tree.data[js]
+            rs, ws = _gm(ds, terms.sigma_reverse_skin)
+            rr, wr = rr.copy(), wr.copy()
+            rr[skin_vertices], wr[skin_vertices] = rs, ws
+        r = v - q
         cost += terms.reverse * float(rr.mean())
         rev = (r, wr * terms.reverse / len(v))
     return cost, (s, face, bary, n, lam * w, rev)
@@ -313,7 +324,8 @@ def _data_cost(body, v, pts, skin, terms, tree):
 
 def lm_track(body: SkinnedBody, z: torch.Tensor, R: torch.Tensor, transl: torch.Tensor, points: np.ndarray,
              labels: np.ndarray, terms: TrackTerms, groups=(0, 1, 2, 3), free_shape: bool = False,
-             iterations: int = 10, lam: float = 1e-3):
+             iterations: int = 10, lam: float = 1e-3, offset: torch.Tensor | None = None,
+             skin_vertices: np.ndarray | None = None):
     """Levenberg–Marquardt ICP on the pose (and optionally the shape) of one frame.
 
     Each iteration re-finds the closest points and signed distances on the current body, builds
@@ -339,6 +351,14 @@ def lm_track(body: SkinnedBody, z: torch.Tensor, R: torch.Tensor, transl: torch.
     iterations : int
     lam : float
         Initial damping.
+    offset : (V, 3) float64 tensor or None
+        Canonical per-vertex displacement added to the rest body before posing (SMPL+D: the
+        clothed template ``T(z) + D`` of :mod:`~shellfit.fitting.clothing_template`); the joints
+        stay those of ``T(z)``.
+    skin_vertices : (V,) bool array or None
+        Vertices on uncovered skin: in the body-to-scan term they are matched to the nearest
+        *skin-labelled* scan point (Geman–McClure ``terms.sigma_reverse_skin``), so a forearm
+        or hand lost in the clothing of another body part is pulled back to its own skin points.
 
     Returns
     -------
@@ -350,6 +370,12 @@ def lm_track(body: SkinnedBody, z: torch.Tensor, R: torch.Tensor, transl: torch.
     skin = np.asarray(labels).reshape(-1) == 0
     _validate_scan(pts, skin)
     tree = cKDTree(pts) if terms.reverse > 0 else None
+    skin_tree = None
+    if skin_vertices is not None and terms.reverse > 0 and skin.any():
+        skin_vertices = np.asarray(skin_vertices, dtype=bool).reshape(-1)
+        if len(skin_vertices) != body.model.num_vertices:
+            raise ValueError(f"skin_vertices: expected {body.model.num_vertices} flags, got {len(skin_vertices)}")
+        skin_tree = cKDTree(pts[skin])
     gmask = torch.isin(body.group, torch.as_tensor(list(groups)))
     cols = torch.nonzero(gmask).reshape(-1)                   # active joints optimised
     Ja, nc = body.num_active, int(cols.numel())
@@ -360,9 +386,11 @@ def lm_track(body: SkinnedBody, z: torch.Tensor, R: torch.Tensor, transl: torch.
 
     def evaluate(z_, R_, t_):
         rv, rj = body.rest(z_)
+        if offset is not None:
+            rv = rv + offset
         posed = body.pose(rv, rj, R_, t_)
         v = posed["verts"].numpy()
-        c, extra = _data_cost(body, v, pts, skin, terms, tree)
+        c, extra = _data_cost(body, v, pts, skin, terms, tree, skin_tree, skin_vertices)
         th = matrix_to_axis_angle(R_[body.active[cols]])
         c += float((pw[:, None] * th ** 2).sum()) + (terms.shape_prior * float((z_ ** 2).sum()) if free_shape else 0.0)
         return c, extra, (rv, rj, posed, th)

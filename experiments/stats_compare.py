@@ -349,6 +349,26 @@ def _report(kind, cfg, rec, t0):
 
 
 # ---------------------------------------------------------------------------------------- summary
+def shell_pca_offset(model, verts) -> dict:
+    """Why Shell PCA has ``n`` modes: the displacements from the elastic average do not sum to zero.
+    Their Euclidean mean ``offset`` carries ``g(offset, offset)`` of the total variance; the
+    centred Gram matrix has ``n - 1`` non-zero eigenvalues (see :class:`shellfit.stats.ShellPCA`)."""
+    from shellfit.mesh import generalized_procrustes
+
+    u = model._aligned(generalized_procrustes(verts)[0]) - model.mean
+    gram = model.inner(u, u)
+    n = u.shape[0]
+    p = np.eye(n) - 1.0 / n
+    off = u.mean(0)
+    ov = float(model.inner(off[None], off[None])[0, 0])
+    total = float(np.trace(gram)) / n
+    return {"offset_variance": ov, "total_variance": total, "offset_fraction": ov / total,
+            "centred_variances": (np.linalg.eigvalsh(p @ gram @ p)[::-1] / n).tolist(),
+            "offset_mean_vertex_norm": float(off.norm(dim=-1).mean()),
+            "displacement_mean_vertex_norm": float(u.norm(dim=-1).mean()),
+            "note": "total_variance = trace(Gram) / n = sum of centred_variances + offset_variance"}
+
+
 def summarise(args, name: str, units_by_kind) -> dict:
     full, fold, spec = units_by_kind
     verts, faces, _, eta, units = load_dataset(args.data, name)
@@ -372,6 +392,10 @@ def summarise(args, name: str, units_by_kind) -> dict:
         lam = np.asarray(rec["eigenvalues"])
         m["model"] = {k: v for k, v in rec.items() if k not in ("explained_variance",)}
         m["model"]["gram_eigenvalues"] = (lam * n).tolist()
+        if cfg["method"] == "shell-pca" and Path(cfg["model_file"]).is_file():
+            from shellfit.stats import load_model
+
+            m["offset"] = shell_pca_offset(load_model(cfg["model_file"]), verts)
         m["compactness"] = {"n_modes": list(range(1, lam.size + 1)), "cumulative_variance": np.cumsum(lam).tolist(),
                             "explained_variance": rec["explained_variance"],
                             "modes_for_99": int(np.searchsorted(np.asarray(rec["explained_variance"]), 0.99 - 1e-12) + 1)}
@@ -617,6 +641,14 @@ def markdown(res: dict) -> str:
             ("/".join(str(x) for x in sorted(set(g["vertex_distance"]["num_folds"]))) + f" of {res['num_shapes']}")
             if g else "not run")
     lines += [f"| {k} | " + " | ".join(v) + " |" for k, v in row.items()]
+    off = meth.get("shell-pca", {}).get("offset")
+    if off:
+        lines += ["", f"Shell PCA has {len(meth['shell-pca']['compactness']['n_modes'])} modes for "
+                  f"{res['num_shapes']} shapes: the displacements from the elastic average do not sum to zero; "
+                  f"their mean (|offset| = {off['offset_mean_vertex_norm'] * scale:.3g} {unit} per vertex, against "
+                  f"{off['displacement_mean_vertex_norm'] * scale:.3g} {unit} for the displacements) carries "
+                  f"{100 * off['offset_fraction']:.1f} % of the variance about the elastic average "
+                  f"(the centred Gram matrix has {res['num_shapes'] - 1} non-zero eigenvalues)."]
     for metric, title in (("generalisation", "leave-one-out generalisation"),
                           ("specificity", "specificity (random samples to the nearest training shape)")):
         modes = sorted({j for lab, _ in LABELS if (g := get(lab, metric)) for j in g["n_modes"]})

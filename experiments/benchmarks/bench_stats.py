@@ -101,7 +101,7 @@ def _baseline_class(path: str):
 
 
 def bench_projection(data: str, model_file: str, repeats: int, iters: int, baseline: str | None,
-                     modes: list[int]):
+                     modes: list[int], single_modes: int):
     """Projection of FAUST ``low_reg_009`` onto a saved 9-shape Shell PGA model: one projection with
     all modes, and the generalisation curve ``J = modes`` (per-``J`` projections vs one
     :meth:`~shellfit.stats.ShellPGA.project_modes`), this version and (``baseline``) an older one,
@@ -117,23 +117,27 @@ def bench_projection(data: str, model_file: str, repeats: int, iters: int, basel
         models[name] = cls.load(model_file)
         models[name].projection_iters = iters
     rows = []
-    jmax = models["this version"].num_modes_available
+    jmax = min(single_modes, models["this version"].num_modes_available)
     for task in ("single", "curve"):
-        times = {name: [] for name, _ in impls}
+        names = [n for n, _ in impls]
+        if task == "curve":  # separate the warm starts from the rest
+            names.insert(1, "this version, no warm start")
+            models[names[1]] = models["this version"]
+        times = {name: [] for name in names}
         outs = {}
         for _ in range(repeats if task == "single" else max(1, repeats - 1)):
-            for name, _ in impls:
+            for name in names:
                 m = models[name]
                 if task == "single":
                     fn = lambda m=m: [m.project(test, n_modes=jmax)]  # noqa: E731
-                elif name == "this version":
-                    fn = lambda m=m: m.project_modes(test, modes)  # noqa: E731
+                elif name.startswith("this version"):
+                    fn = lambda m=m, w=(name == "this version"): m.project_modes(test, modes, warm_start=w)  # noqa: E731
                 else:
                     fn = lambda m=m: [m.project(test, n_modes=j) for j in modes]  # noqa: E731
                 t, out = _time(fn, 1)
                 times[name].append(t)
                 outs[name] = out
-        for name, _ in impls:
+        for name in names:
             ts = times[name]
             t = {"median_s": statistics.median([x["median_s"] for x in ts]), "runs_s": [x["median_s"] for x in ts],
                  "cpu_s": statistics.median([x["cpu_s"] for x in ts]), "cpu_runs_s": [x["cpu_s"] for x in ts],
@@ -164,6 +168,8 @@ def main(argv=None):
                    help="with --projection-only: also time the ShellPGA of this older pga.py (side by side)")
     p.add_argument("--projection-iters", type=int, default=25, help="L-BFGS iterations (model default 25)")
     p.add_argument("--curve-modes", type=int, nargs="+", default=list(range(1, 9)))
+    p.add_argument("--single-modes", type=int, default=7,
+                   help="modes of the single projection (7: the 99 %% model of the model-building rows)")
     args = p.parse_args(argv)
     import logging
 
@@ -176,7 +182,7 @@ def main(argv=None):
     if args.projection_only:
         args.datasets = []
         rows += bench_projection(args.data, args.projection_only, args.repeats, args.projection_iters,
-                                 args.baseline_pga, args.curve_modes)
+                                 args.baseline_pga, args.curve_modes, args.single_modes)
     for name in args.datasets:
         rows += bench(name, args.data, args.repeats if name == "faust" else 1, args.steps, args.executor,
                       args.workers, not args.no_pca)

@@ -392,10 +392,11 @@ class ShellPGA(ShapeModel):
         The path is solved in the ``"fixed"`` gauge (a few pivot coordinates of every inner shape held
         at their initial values instead of the six rigid constraints; twice as fast for the long path,
         the same shapes up to rigid motions, which ``W`` does not see) and ``q`` is rigidly aligned onto
-        the mean. The initial path is the linear resampling of the finest path already computed for
-        this shape (a smaller ``m``), else the ``m``-step geodesics of the ``K`` segments of the log
-        path (:func:`~shellfit.geodesic.refine_path`); a solve that does not converge from the first
-        is repeated from the second.
+        the mean (the inner shapes of the cached path are each aligned onto the mean). The initial
+        path is the linear resampling of the finest path already computed for this shape (another
+        ``m``), else the ``m``-step geodesics of the ``K`` segments of the log path
+        (:func:`~shellfit.geodesic.refine_path`); a solve that does not converge from the first is
+        repeated from the second.
         """
         from shellfit.geodesic import geodesic, refine_path, resample_path
 

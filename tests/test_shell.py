@@ -58,7 +58,7 @@ def naive_energy(ref, de, faces, eta, mu=1.0, lam=1.0):
         l = [v for v in t2 if v not in (i, j)][0]
         a1 = 0.5 * np.linalg.norm(np.cross(x[j] - x[i], x[k] - x[i]))
         a2 = 0.5 * np.linalg.norm(np.cross(x[l] - x[i], x[j] - x[i]))
-        d = angle(x, i, j, k, l) - angle(y, i, j, k, l)
+        d = (angle(x, i, j, k, l) - angle(y, i, j, k, l) + math.pi) % (2 * math.pi) - math.pi  # on the circle
         ben += eta * d * d * np.sum((x[j] - x[i]) ** 2) / (a1 + a2)
     return mem, ben
 
@@ -97,6 +97,44 @@ def test_hinge_bent_by_known_angle(phi):
     assert float(sh.bending(flat, bent)) == pytest.approx(eta * phi * phi, rel=1e-12)
     assert abs(float(sh.membrane(flat, bent))) < 1e-14
     assert float(sh(bent, flat)) == pytest.approx(eta * phi * phi, rel=1e-12)
+
+
+def test_hinge_folding_through_the_branch_cut_is_continuous():
+    # dihedral angles live on the circle: 2.8 -> -2.8 rad is a change of 2 pi - 5.6, not 5.6
+    eta = 0.5
+    f = hinge(0.0)[1]
+    sh = DiscreteShell(f, eta=eta)
+    a, b = hinge(2.8)[0], hinge(-2.8)[0]
+    assert float(sh.bending(a, b)) == pytest.approx(eta * (2 * math.pi - 5.6) ** 2, rel=1e-10)
+    assert float(sh.bending(b, a)) == pytest.approx(eta * (2 * math.pi - 5.6) ** 2, rel=1e-10)
+    flat = hinge(0.0)[0]
+    eps = 1e-7
+    below, above = float(sh.bending(flat, hinge(math.pi - eps)[0])), float(sh.bending(flat, hinge(-math.pi + eps)[0]))
+    assert below == pytest.approx(eta * math.pi ** 2, rel=1e-6) and above == pytest.approx(below, rel=1e-6)
+    # gradients and Hessians across the cut (reference at 3.0, deformed at -3.0): finite differences
+    x0 = hinge(-3.0)[0].clone()
+    ref = hinge(3.0)[0]
+    e, g = sh.energy_and_grad(ref, x0, "deformed")
+    assert float(e) == pytest.approx(eta * (2 * math.pi - 6.0) ** 2, rel=1e-10)
+    h = 1e-6
+    fd = torch.zeros_like(x0)
+    for i in range(x0.shape[0]):
+        for c in range(3):
+            xp, xm = x0.clone(), x0.clone()
+            xp[i, c] += h
+            xm[i, c] -= h
+            fd[i, c] = (sh(ref, xp) - sh(ref, xm)) / (2 * h)
+    assert torch.allclose(g, fd, atol=1e-7)
+    H = sh.hessian(ref, x0, "dd").toarray()
+    Hfd = np.zeros_like(H)
+    for k in range(H.shape[0]):
+        xp, xm = x0.clone().reshape(-1), x0.clone().reshape(-1)
+        xp[k] += h
+        xm[k] -= h
+        gp = sh.energy_and_grad(ref, xp.reshape(x0.shape), "deformed")[1].reshape(-1)
+        gm = sh.energy_and_grad(ref, xm.reshape(x0.shape), "deformed")[1].reshape(-1)
+        Hfd[k] = ((gp - gm) / (2 * h)).numpy()
+    assert np.allclose(H, Hfd, atol=1e-6)
 
 
 def test_bent_cylinder_bending_energy_converges_to_integral():

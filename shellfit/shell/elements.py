@@ -29,6 +29,12 @@ Bending (Grinspun et al. 2003, "Discrete shells"):
         \\frac{(\\theta_e - \\tilde\\theta_e)^2 \\, |e|^2}{|T_1^e| + |T_2^e|},
 
 ``theta_e`` the signed dihedral angle (0 when flat), ``|e|``, ``|T_i^e|`` measured on the reference.
+The angles live on a circle (``(-pi, pi]``), so the difference ``theta_e - theta~_e`` is taken on
+it, i.e. wrapped to ``[-pi, pi)`` (:func:`angle_difference`): a hinge that folds through
+``+-pi`` changes its energy continuously instead of jumping by ``(2 pi)^2`` at the branch cut of
+``atan2``. For ``|theta - theta~| < pi`` (every deformation that does not fold a hinge over by
+more than a half turn) the value is unchanged, and as the wrap is locally a shift by a constant,
+gradients and Hessians keep their form.
 This is the convention of the original authors' code (GOAST). The thesis writes the same term as
 ``(theta - theta~)^2 |e|^2 / D_e`` with ``D_e = (|T_1| + |T_2|) / 3``; that expression equals
 three times the one above, i.e. the thesis's ``eta`` corresponds to ``3 * eta`` here.
@@ -37,7 +43,7 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["membrane_stencil", "bending_stencil", "dihedral_stencil"]
+__all__ = ["membrane_stencil", "bending_stencil", "dihedral_stencil", "angle_difference"]
 
 
 def _sub(x, a: int, b: int):
@@ -98,6 +104,13 @@ def dihedral_stencil(x: torch.Tensor) -> torch.Tensor:
     return _angle(*_hinge(x))
 
 
+def angle_difference(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """``a - b`` wrapped to ``[-pi, pi)`` (angles on the circle); derivative 1 in each argument
+    away from the cut ``a - b = pi (mod 2 pi)``."""
+    d = a - b
+    return d - (2 * torch.pi) * torch.floor((d + torch.pi) / (2 * torch.pi)).detach()
+
+
 def bending_stencil(xr: torch.Tensor, xd: torch.Tensor, eta: float = 1.0) -> torch.Tensor:
     """Bending energy of hinges.
 
@@ -114,5 +127,5 @@ def bending_stencil(xr: torch.Tensor, xd: torch.Tensor, eta: float = 1.0) -> tor
     """
     e, n1, n2, ee = _hinge(xr)
     area_sum = 0.5 * (torch.sqrt(_dot(n1, n1)) + torch.sqrt(_dot(n2, n2)))
-    d = _angle(e, n1, n2, ee) - dihedral_stencil(xd)
+    d = angle_difference(_angle(e, n1, n2, ee), dihedral_stencil(xd))
     return (eta * ee / area_sum) * d * d

@@ -12,7 +12,8 @@ variables, mapped back to corner coordinates with the constant linear map
 ``a = x_k - x_i``, ``b = x_l - x_i``; for triangles ``x_1 - x_0`` and ``x_2 - x_0``).
 
 Bending energy per hinge ``E = eta w(S) (theta(S) - theta(S~))^2`` gives, with
-``d = theta - theta~``:
+``d = theta - theta~`` (wrapped to ``[-pi, pi)``, see
+:func:`shellfit.shell.elements.angle_difference`; the wrap is locally a constant shift):
 
 .. math::
     \\partial_{\\tilde x} E = -2 \\eta w d \\nabla\\tilde\\theta, \\quad
@@ -28,6 +29,7 @@ from __future__ import annotations
 import torch
 
 from . import _derivatives as D
+from .elements import angle_difference
 
 __all__ = [
     "bending_grad",
@@ -129,11 +131,11 @@ def bending_grad(xr: torch.Tensor, xd: torch.Tensor, eta: float, wrt: str = "def
     if wrt == "deformed":
         w = D.weight_grad(*_edge_vars(xr, 4))[0]
         tr = D.theta_grad(*_edge_vars(xr, 4))[0]
-        d = tr - td[0]
+        d = angle_difference(tr, td[0])
         return eta * w * d * d, _vec_to_corners([(-2 * eta) * w * d * g for g in td[1:]], 4)
     vr = _edge_vars(xr, 4)
     tr, wr = D.theta_grad(*vr), D.weight_grad(*vr)
-    d = tr[0] - td[0]
+    d = angle_difference(tr[0], td[0])
     w = wr[0]
     energy = eta * w * d * d
     g_ref = _vec_to_corners([eta * d * (d * gw + 2 * w * gt) for gw, gt in zip(wr[1:], tr[1:])], 4)
@@ -161,7 +163,7 @@ def bending_hessian(xr: torch.Tensor, xd: torch.Tensor, eta: float, block: str =
     if block == "dd":
         td = D.theta_hess(*vd)
         wr = D.weight_grad(*vr)[0]
-        d = D.theta_grad(*vr)[0] - td[0]
+        d = angle_difference(D.theta_grad(*vr)[0], td[0])
         c = (2 * eta) * wr
         cd = c * d
         g = td[1:10]
@@ -172,13 +174,13 @@ def bending_hessian(xr: torch.Tensor, xd: torch.Tensor, eta: float, block: str =
     if block == "rd":
         td = D.theta_grad(*vd)
         tr, wr = D.theta_grad(*vr), D.weight_grad(*vr)
-        d = tr[0] - td[0]
+        d = angle_difference(tr[0], td[0])
         left = _vec_to_corners([d * gw + wr[0] * gt for gw, gt in zip(wr[1:], tr[1:])], 4)
         right = _vec_to_corners(list(td[1:]), 4)
         return (-2 * eta) * _outer(left, right)
     if block == "rr":
         tr, wr = D.theta_hess(*vr), D.weight_hess(*vr)
-        d = tr[0] - D.theta_grad(*vd)[0]
+        d = angle_difference(tr[0], D.theta_grad(*vd)[0])
         w = wr[0]
         gt, gw = tr[1:10], wr[1:10]
         ht, hw = tr[10:], wr[10:]

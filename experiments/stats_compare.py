@@ -66,6 +66,7 @@ def _factory(cfg):
         kw["settings"] = newton_settings_for(cfg["dataset"])
     if cfg["method"] == "pga":
         kw["projection_iters"] = cfg["projection_iters"]
+        kw["projection_rtol"] = cfg.get("projection_rtol", 0.0)
     return make_model(cfg["method"], eta=cfg["eta"], steps=cfg["steps"], **kw)
 
 
@@ -79,6 +80,7 @@ def _fit_or_load(cfg, verts, faces, path: Path):
             model.settings = newton_settings_for(cfg["dataset"])
         if cfg["method"] == "pga":
             model.projection_iters = cfg["projection_iters"]
+            model.projection_rtol = cfg.get("projection_rtol", 0.0)
         return model, float(model.fit_seconds)
     t0 = time.perf_counter()
     model = _factory(cfg).fit(verts, faces)
@@ -226,7 +228,8 @@ def plan(args, name: str):
     n = verts.shape[0]
     udir, cdir = Path(args.out) / "units", Path(args.cache) / name
     base = {"data": args.data, "dataset": name, "eta": eta, "steps": args.steps,
-            "projection_iters": args.projection_iters, "dataset_rank": args.datasets.index(name)}
+            "projection_iters": args.projection_iters, "projection_rtol": args.projection_rtol,
+            "dataset_rank": args.datasets.index(name)}
     modes = list(range(1, n - 1))  # LOO models have n - 1 shapes, at most n - 2 modes
     if args.max_modes:
         modes = [j for j in modes if j <= args.max_modes]
@@ -717,6 +720,9 @@ def main(argv=None):
                    help="samples per mode count for the Shell PGA submanifold (default --samples)")
     p.add_argument("--max-modes", type=int, default=None, help="largest number of modes evaluated")
     p.add_argument("--projection-iters", type=int, default=10, help="L-BFGS iterations of the PGA projection")
+    p.add_argument("--projection-rtol", type=float, default=0.0,
+                   help="early stop of the PGA weight optimisation (default 0: all --projection-iters "
+                        "iterations, as in the committed results)")
     p.add_argument("--folds", type=int, default=None, help="leave out only the first F shapes (default all)")
     p.add_argument("--pga-folds", type=int, default=None, help="fewer folds for Shell PGA than for the others")
     p.add_argument("--cache", default="/tmp/shellfit_stats_cache", help="fitted models and reconstructions")

@@ -124,3 +124,20 @@ def test_generalisation_of_pga_uses_one_projection_per_shape(tubes4):
     expected = [mean_vertex_distance(shapes[2], ref.project(shapes[2], n_modes=j)["reconstruction"]) for j in (0, 1)]
     np.testing.assert_allclose(g["v"]["per_shape"][0], expected, rtol=1e-9, atol=1e-12)
     assert g["v"]["per_shape"][0][1] < g["v"]["per_shape"][0][0]  # one mode beats the mean
+
+
+def test_projection_rtol_stops_early_with_a_close_objective(model, unseen):
+    j = model.num_modes_available
+    cache = model.projection_cache(unseen)
+    old = model.projection_rtol
+    try:
+        model.projection_rtol = 0.0  # all projection_iters iterations
+        full = model.project(unseen, j, cache=cache, warm_start=False)
+        model.projection_rtol = 1e-3
+        early = model.project(unseen, j, cache=cache, warm_start=False)
+    finally:
+        model.projection_rtol = old
+    assert early["evaluations"] < full["evaluations"]
+    assert full["energy"] <= early["energy"] <= 1.01 * full["energy"] + 1e-15
+    with pytest.raises(ValueError, match="projection_rtol"):
+        ShellPGA(projection_rtol=-1.0)

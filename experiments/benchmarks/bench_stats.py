@@ -145,6 +145,8 @@ def bench_projection(data: str, model_file: str, repeats: int, iters: int, basel
             what = f"J={jmax}" if task == "single" else f"curve J={modes[0]}..{modes[-1]}"
             rows.append(_row("faust", f"Shell PGA projection of low_reg_009, submanifold, {what}, {iters} L-BFGS "
                                       f"iterations ({name})", 1, int(test.shape[0]), t))
+            rows[-1]["projection_rtol"] = getattr(models[name], "projection_rtol", None)  # None: no early stop
+            rows[-1]["evaluations"] = [o.get("evaluations") for o in outs[name]]
             rows[-1]["energy"] = [float(o["energy"]) for o in outs[name]]
             rows[-1]["scale"] = [int(o["scale"]) for o in outs[name]]
             rows[-1]["vertex_error"] = [mean_vertex_distance(test, o["reconstruction"]) for o in outs[name]]

@@ -45,6 +45,10 @@ class ProjectionCache:
     cpu_seconds: dict = field(default_factory=dict)
 
 
+class _WeightsConverged(Exception):
+    """Raised by the objective of :meth:`ShellPGA._optimise_weights` to end L-BFGS early."""
+
+
 class ShellPGA(ShapeModel):
     r"""Principal geodesic analysis in the space of discrete shells.
 
@@ -101,7 +105,13 @@ class ShellPGA(ShapeModel):
         Results are the same for every executor.
     max_workers : int, optional
     projection_iters : int
-        L-BFGS iterations of the projection onto ``M_J``.
+        L-BFGS iterations of the projection onto ``M_J`` (at most).
+    projection_rtol : float
+        Stop the weight optimisation earlier once the best objective has decreased by less than
+        ``projection_rtol`` (relative) over the last three evaluations; 0 runs all
+        ``projection_iters`` iterations. Default 1e-6 (on FAUST the objective then differs from
+        the 25-iteration result by ~1e-5 relative while a third of the evaluations are saved;
+        see ``experiments/results/bench_stats.json``).
     method : {"submanifold", "tangent"}
         Default of :meth:`project`, :meth:`reconstruct`, :meth:`shape` and :meth:`sample`: the
         nonlinear submanifold ``M_J`` (weights optimised, then shooting), or the cheaper tangent
@@ -125,7 +135,7 @@ class ShellPGA(ShapeModel):
     def __init__(self, eta: float = 1e-3, mu: float = 1.0, lam: float = 1.0, steps: int = 4,
                  n_modes: int | None = None, variance: float | None = None, settings=None,
                  executor: str = "serial", max_workers: int | None = None, projection_iters: int = 25,
-                 prealign: bool = True, method: str = "submanifold"):
+                 prealign: bool = True, method: str = "submanifold", projection_rtol: float = 1e-6):
         super().__init__(n_modes, variance)
         if not eta >= 0:
             raise ValueError(f"eta: expected a non-negative bending weight, got {eta}")
@@ -136,6 +146,9 @@ class ShellPGA(ShapeModel):
         self.executor = validate_executor(executor)
         self.max_workers = max_workers
         self.projection_iters = int(projection_iters)
+        if not projection_rtol >= 0:
+            raise ValueError(f"projection_rtol: expected a non-negative tolerance, got {projection_rtol}")
+        self.projection_rtol = float(projection_rtol)
         self.prealign = bool(prealign)
         if method not in ("submanifold", "tangent"):
             raise ValueError(f"method: expected 'submanifold' or 'tangent', got {method!r}")
@@ -149,7 +162,8 @@ class ShellPGA(ShapeModel):
     # ----------------------------------------------------------------- persistence
     def _params(self):
         return {"eta": self.eta, "mu": self.mu, "lam": self.lam, "steps": self.steps,
-                "projection_iters": self.projection_iters, "prealign": self.prealign, "method": self.method,
+                "projection_iters": self.projection_iters,
+                "projection_rtol": self.projection_rtol, "prealign": self.prealign, "method": self.method,
                 "mean_energy": float(self.mean_energy)}
 
     def _extra_arrays(self):
@@ -160,6 +174,7 @@ class ShellPGA(ShapeModel):
         self.eta, self.mu, self.lam = float(meta["eta"]), float(meta["mu"]), float(meta["lam"])
         self.steps = int(meta["steps"])
         self.projection_iters = int(meta.get("projection_iters", 25))
+        self.projection_rtol = float(meta.get("projection_rtol", 1e-6))  # files of the first version: default
         self.mean_energy = float(meta.get("mean_energy", float("nan")))
         self.settings, self.executor, self.max_workers = None, "serial", None
         self.prealign = bool(meta.get("prealign", True))
@@ -538,7 +553,8 @@ class ShellPGA(ShapeModel):
                                 tolerance_change=1e-14, line_search_fn="strong_wolfe")
         scale = 1.0 / max(float(self._energy(self.mean, q)), 1e-30)  # O(1) objective for the tolerances
 
-        state = {"x": None, "best": None, "evals": 0}  # warm start of every inner average; best point seen
+        state = {"x": None, "best": None, "evals": 0, "history": []}  # warm start of every inner average; best point
+        rtol, window = self.projection_rtol, 3
 
         def closure():
             opt.zero_grad()
@@ -551,10 +567,16 @@ class ShellPGA(ShapeModel):
             fv = float(f.detach())
             if state["best"] is None or fv < state["best"][0]:
                 state["best"] = (fv, w.detach().numpy().copy(), x.detach().clone())
+            hist = state["history"]
+            hist.append(state["best"][0])
+            if rtol > 0 and len(hist) > window and hist[-1 - window] - hist[-1] <= rtol * abs(hist[-1]):
+                raise _WeightsConverged  # leaves L-BFGS; the best point is kept
             return f
 
         try:
             opt.step(closure)
+        except _WeightsConverged:
+            pass
         except RuntimeError as exc:  # a failed inner solve: keep the best weights found so far
             log.warning("ShellPGA projection: weight optimisation stopped early (%s)", exc)
         if state["best"] is None:

@@ -359,8 +359,8 @@ def test_refine_path_bent_tube_midpoint_from_rotation_blend():
         refine_path(sh, torch.stack([v, b]), st, init="nope")
 
 
-def test_repair_paths_resolves_bad_refinement():
-    from shellfit.geodesic.means import _repair_paths
+def test_settle_paths_solves_refined_paths_as_geodesics():
+    from shellfit.geodesic.means import _settle_paths
     from shellfit.geodesic.paths import path_energy, resample_path
 
     v, f = cylinder(12, 12, radius=0.15, length=2.0)
@@ -371,6 +371,8 @@ def test_repair_paths_resolves_bad_refinement():
     good = geodesic(sh, v, b, 4, settings=st).path
     bad = resample_path(coarse, 4)  # linear midpoints: the bent tube buckles
     assert float(path_energy(sh, bad)) > 1.25 * float(path_energy(sh, coarse))
-    out = _repair_paths(sh, torch.stack([coarse, coarse]), torch.stack([good, bad]), 4, st, None)
-    assert torch.equal(out[0], good)  # a good refinement is kept as it is
-    assert float(path_energy(sh, out[1])) == pytest.approx(float(path_energy(sh, good)), rel=1e-8)
+    out = _settle_paths(sh, torch.stack([good, bad]), 4, st, None)
+    for p in out:  # both are (the same) geodesic: ends kept, energy of the direct 4-step solve
+        assert torch.equal(p[0], v) and torch.equal(p[-1], b)
+        assert float(path_energy(sh, p)) == pytest.approx(float(path_energy(sh, good)), rel=1e-8)
+    assert torch.allclose(out[0], good, atol=1e-9)  # an already converged path does not move

@@ -151,8 +151,9 @@ def geodesic_mean(shell: DiscreteShell, shapes: torch.Tensor, steps: int, weight
     :func:`shellfit.geodesic.spider.spider_newton` (quadratic convergence, one path factorisation
     per path and iteration), the finer level started from the coarse paths refined by 2-step
     geodesic midpoints (:func:`~shellfit.geodesic.paths.refine_path`, each midpoint solve started
-    from the rotation-aware blend of its neighbours); a path whose refined energy jumps above 1.25
-    times its coarse energy is re-solved between its ends before the joint step.
+    from the rotation-aware blend of its neighbours) and then settled as independent ``K``-step
+    geodesics between their ends (cheap single-path solves, see :func:`_settle_paths`) before the
+    joint step.
 
     ``method="alternating"``: each sweep solves the ``N`` paths from the current mean (independent geodesics, warm started,
     optionally in parallel) and then moves the mean by a Newton step of the reduced energy
@@ -278,7 +279,7 @@ def _newton_mean(shell, shapes, K, w, s, mean, executor, t0, max_iter):
             mid = replace(sub, tol=coarse_tol)
             fine = torch.stack([refine_path(shell, p, mid, executor) if k == 2 * (p.shape[0] - 1)
                                 else resample_path(p, k) for p in paths])
-            paths = _repair_paths(shell, paths, fine, k, mid, executor)
+            paths = _settle_paths(shell, fine, k, mid, executor)
         st = replace(sub, tol=s.tol if k == K else coarse_tol)
         r = spider_newton(shell, shapes, w, k, paths[0, 0], paths[:, 1:-1], st,
                           max_iter=max_iter)
@@ -294,29 +295,27 @@ def _newton_mean(shell, shapes, K, w, s, mean, executor, t0, max_iter):
                       time.perf_counter() - t0, history)
 
 
-def _repair_paths(shell, coarse, fine, K, settings, executor, ratio: float = 1.25):
-    """Paths whose refined energy exceeds ``ratio`` times their coarse energy (the discrete path
-    energy of a geodesic hardly changes with ``K``; a much larger value means a bad, e.g. buckled,
-    midpoint) are re-solved as ``K``-step geodesics between their fixed ends (from the refined
-    path); the result replaces the refined path when its energy is lower."""
+def _settle_paths(shell, fine, K, settings, executor):
+    """Solve every refined path ``(N, K + 1, V, 3)`` as an independent ``K``-step geodesic between
+    its fixed ends, warm started from the refinement (independent, ``executor.map`` when given).
+
+    A path that is already close to a geodesic takes a few cheap single-path Newton iterations;
+    one that is not (a refined midpoint far from the finer geodesic, e.g. where an input has
+    folded-over triangles to unfold) would otherwise hold back every step of the joint solve, in
+    which each iteration factorises all ``N`` paths. The result replaces the refined path when its
+    energy is lower."""
     from .paths import path_energy
 
-    e_c = [float(path_energy(shell, p)) for p in coarse]
-    e_f = [float(path_energy(shell, p)) for p in fine]
-    bad = [i for i in range(len(fine)) if e_f[i] > ratio * e_c[i] + 1e-14]
-    if not bad:
-        return fine
-    log.warning("spider level K=%d: re-solving paths %s (refined energy / coarse energy %s)", K, bad,
-                [f"{e_f[i] / max(e_c[i], 1e-300):.3g}" for i in bad])
-    jobs = [(shell, fine[i, 0], fine[i, -1], K, fine[i], settings) for i in bad]
+    jobs = [(shell, p[0], p[-1], K, p, settings) for p in fine]
     geos = [geodesic(*j) for j in jobs] if executor is None else list(executor.map(_geodesic_job, jobs))
-    fine = fine.clone()
-    for i, g in zip(bad, geos):
-        log.info("spider level K=%d: path %d re-solved: E %.6g -> %.6g, converged %s", K, i, e_f[i], g.energy,
-                 g.converged)
-        if g.energy < e_f[i]:
-            fine[i] = g.path
-    return fine
+    out = fine.clone()
+    for i, g in enumerate(geos):
+        e0 = float(path_energy(shell, fine[i]))
+        log.info("spider level K=%d: path %d settled in %d iterations: E %.6g -> %.6g, converged %s", K, i,
+                 g.iterations, e0, g.energy, g.converged)
+        if g.energy < e0:
+            out[i] = g.path
+    return out
 
 
 def _geodesic_job(args):

@@ -15,10 +15,19 @@ rigid constraints) is computed without forming the joint matrix:
 with one sparse (rigid-KKT) Cholesky factorisation per path and the reduced system for the mean
 solved by projected preconditioned conjugate gradients (each iteration one solve per path). The
 preconditioner is the metric ``sum_i a_i d2W/dS~2[m, m]`` (positive semi-definite), the exact
-reduced Hessian in a flat space (where ``E = sum_i a_i |s_i - m|^2``). Indefinite path blocks are regularised (``+ tau M``) as in
-:func:`~shellfit.geodesic.newton.newton`; negative curvature of ``S`` stops CG at the last iterate
-(the preconditioned reduced gradient at the first). Every CG iterate ``dm`` has ``b . dm > 0``, so
-``(dm, dP(dm))`` descends: ``g . d = -b . dm - sum_i g_i A_i^+ g_i``. Armijo backtracking on the
+reduced Hessian in a flat space (where ``E = sum_i a_i |s_i - m|^2``). Indefinite path blocks
+are regularised (``+ tau M``) as in
+:func:`~shellfit.geodesic.newton.newton`, and all path blocks are damped the same way after a
+step the line search had to cut below 1/4 (Levenberg--Marquardt: ``tau`` x 10, at least 1e-4;
+divided by 10 after every full step). A geodesic can be very sensitive to its end point (an input
+with folded-over triangles to unfold): then an undamped Newton step moves that path far for a
+small move of the mean, the line search cuts it to a tiny fraction, and the gradient spikes.
+The mean step is a truncated (Steihaug--Toint) CG step in a trust region measured in
+the metric norm ``|dm|_N^2 = dm^T N dm`` with ``N`` the preconditioner: negative curvature of
+``S`` or an iterate leaving the region stops CG on its boundary; the radius starts at
+``sqrt(E)`` (about the distance of the mean to the inputs), shrinks to the accepted step after a
+backtracked line search and doubles after a full step that was truncated. Every CG iterate
+(and boundary point) ``dm`` has ``b . dm > 0``, so ``(dm, dP(dm))`` descends: ``g . d = -b . dm - sum_i g_i A_i^+ g_i``. Armijo backtracking on the
 spider energy.
 
 Every Newton iteration thus costs about one Newton iteration of each path, instead of a full
@@ -39,6 +48,8 @@ from .newton import _SYMBOLIC, NewtonSettings, _constraints, _mass, regularised_
 __all__ = ["spider_newton", "SpiderState"]
 
 log = logging.getLogger(__name__)
+
+_DAMP_MIN = 1e-4  # path regularisation (relative to the Hessian/mass scale) after a short step
 
 
 @dataclass
@@ -61,32 +72,46 @@ def _path_net(shell, mean, target, K, weight):
     return ShellNetwork(shell, fixed, K - 1, [(chain[k], chain[k + 1], weight * K) for k in range(K)])
 
 
-def _pcg(apply_S, prec, b, rtol, max_iter=60):
-    """Projected PCG for ``S x = b``; ``prec`` maps into the constraint space. Returns
-    ``(x, iterations, negative_curvature)``."""
+def _pcg(apply_S, prec, b, rtol, norm_op, radius, max_iter=60):
+    """Projected PCG for ``S x = b`` inside the trust region ``|x|_N <= radius`` (Steihaug--Toint:
+    on negative curvature or when an iterate leaves the region, stop on its boundary along the
+    current search direction); ``prec`` maps into the constraint space, ``norm_op`` is the
+    positive semi-definite matrix ``N`` of the norm. Returns ``(x, iterations, status)`` with status
+    ``"converged"``, ``"negative curvature"``, ``"boundary"`` or ``"max_iter"``."""
+
+    def to_boundary(x, p):
+        Np, Nx = norm_op @ p, norm_op @ x
+        a, bb, c = float(p @ Np), 2 * float(x @ Np), float(x @ Nx) - radius * radius
+        if a <= 0:
+            return x
+        return x + ((-bb + math.sqrt(max(bb * bb - 4 * a * c, 0.0))) / (2 * a)) * p
+
     x = np.zeros_like(b)
     r = b.copy()
     z = prec(r)
     p = z.copy()
     rz = float(r @ z)
     if rz <= 0:
-        return x, 0, rz < 0
+        return x, 0, "converged"
     rz0 = rz
     for it in range(1, max_iter + 1):
         q = apply_S(p)
         pq = float(p @ q)
         if pq <= 0:
-            return (p if it == 1 else x), it, True
+            return to_boundary(x, p), it, "negative curvature"
         alpha = rz / pq
-        x += alpha * p
+        xn = x + alpha * p
+        if float(xn @ (norm_op @ xn)) >= radius * radius:
+            return to_boundary(x, p), it, "boundary"
+        x = xn
         r -= alpha * q
         z = prec(r)
         rz_new = float(r @ z)
         if rz_new <= rtol * rtol * rz0:
-            return x, it, False
+            return x, it, "converged"
         p = z + (rz_new / rz) * p
         rz = rz_new
-    return x, max_iter, False
+    return x, max_iter, "max_iter"
 
 
 def spider_newton(shell, shapes: torch.Tensor, weights: torch.Tensor, steps: int, mean: torch.Tensor,
@@ -119,6 +144,7 @@ def spider_newton(shell, shapes: torch.Tensor, weights: torch.Tensor, steps: int
     sym_m = sym_p = _SYMBOLIC  # symbolic analyses shared with every other solve (exact-pattern keys)
     taus = {i: 0.0 for i in act}
     tau_m = 0.0
+    radius = None  # trust region of the mean step in the metric norm (set at the first iteration)
 
     def pack(m, P):
         return torch.cat([m[None], P.reshape(-1, nv, 3)])
@@ -177,7 +203,9 @@ def spider_newton(shell, shapes: torch.Tensor, weights: torch.Tensor, steps: int
 
         b = -gm + sum(Bt[i] @ u[i][:n] for i in act)
         rtol = max(1e-12, min(0.1, math.sqrt(gn)))
-        dm, cg_it, negc = _pcg(apply_S, prec, b, rtol)
+        if radius is None:  # about the distance of the mean to the inputs (|dm|_N^2 ~ 2 sum_i a_i W[m, m + dm])
+            radius = math.sqrt(max(energy, 1e-300))
+        dm, cg_it, cg_status = _pcg(apply_S, prec, b, rtol, Mg, radius)
         dP = np.zeros((N, (K - 1) * n))
         for i in act:
             dP[i] = -u[i] - solvers[i].solve(embed(Bt[i].T @ dm))[0]
@@ -199,6 +227,13 @@ def spider_newton(shell, shapes: torch.Tensor, weights: torch.Tensor, steps: int
                 accepted = True
                 break
             step *= 0.5
+        if not accepted and abs(slope) <= 1e-12 * max(abs(energy), 1e-300):
+            # round-off regime: energy differences below machine precision, Armijo cannot decide;
+            # take the full step if it reduces the gradient norm (as newton() does)
+            cm, cP = mean + dmt, inner + dPt
+            ce, cg = net.energy_grad(pack(cm, cP))
+            if math.isfinite(ce) and float(cg.norm()) < gn:
+                accepted, step = True, 1.0
         if not accepted:
             log.warning("spider: line search failed at iteration %d (E=%.6g, |g|=%.3g)", it, energy, gn)
             break
@@ -206,11 +241,20 @@ def spider_newton(shell, shapes: torch.Tensor, weights: torch.Tensor, steps: int
         energy, g = net.energy_grad(pack(mean, inner))
         gn = float(g.norm())
         history.append((energy, gn))
+        dm_norm = math.sqrt(max(float(dm @ (Mg @ dm)), 0.0))
+        if step < 1.0:
+            radius = max(step * dm_norm, 1e-12 * radius)
+        elif cg_status in ("boundary", "negative curvature"):
+            radius *= 2
         if step == 1.0:
             for i in act:
-                taus[i] = 0.0 if taus[i] <= settings.reg_init else taus[i] / 100
-            tau_m = 0.0 if tau_m <= settings.reg_init else tau_m / 100
+                taus[i] = 0.0 if taus[i] <= settings.reg_init else taus[i] / 10
+            tau_m = 0.0 if tau_m <= settings.reg_init else tau_m / 10
+        elif step < 0.25:  # the quadratic model was far off: damp the path blocks (Levenberg-Marquardt)
+            for i in act:
+                taus[i] = max(10 * taus[i], _DAMP_MIN)
         log.info("spider newton %d: E=%.12g |grad|=%.3e step=%.3g cg=%d", it, energy, gn, step, cg_it)
-        log.debug("spider newton %d: path taus %s, mean tau %.1e, |dm|=%.3e max|dP|=%.3e, negative curvature %s",
-                  it, [f"{taus[i]:.0e}" for i in act], tau_m, float(np.abs(dm).max()), float(np.abs(dP).max()), negc)
+        log.debug("spider newton %d: path taus %s, mean tau %.1e, |dm|=%.3e max|dP|=%.3e, CG %s, radius %.3g",
+                  it, [f"{taus[i]:.0e}" for i in act], tau_m, float(np.abs(dm).max()), float(np.abs(dP).max()),
+                  cg_status, radius)
     return SpiderState(mean, inner, energy, gn, it, gn <= settings.tol, history)

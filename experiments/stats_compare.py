@@ -149,7 +149,7 @@ def fold_unit(cfg) -> dict:
                 if cfg["method"] == "pga":
                     if cache is None:
                         cache = model.projection_cache(verts[i])
-                    pr = model.project(verts[i], n_modes=jj, method=variant, cache=cache)
+                    pr = model.project(verts[i], n_modes=jj, method=variant, cache=cache, warm_start=True)
                     recon = pr["reconstruction"]
                     r.setdefault("scale", []).append(int(pr["scale"]))
                     r.setdefault("objective_evaluations", []).append(int(pr.get("evaluations", 0)))

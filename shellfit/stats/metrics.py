@@ -150,8 +150,8 @@ def generalisation(factory, verts, faces, n_modes_list=None, errors: dict | None
     errors : dict name -> fn(true, other), optional
         Default :func:`default_errors` (vertex distance only).
         Shell PGA folds project the left-out shape once for all ``J``
-        (:meth:`~shellfit.stats.ShellPGA.project_modes`: log shell computed once, weight
-        optimisations warm-started from ``J - 1``).
+        (:meth:`~shellfit.stats.ShellPGA.project_modes`: the log shell computed once, every
+        scaled log shell once per scale).
     executor : {"serial", "process", "ray"}
         The ``N`` folds are independent and run through :func:`~shellfit.stats.parallel.parallel_map`.
     left_out : list of int, optional

@@ -86,9 +86,9 @@ class ShellPGA(ShapeModel):
     gradients through the implicit adjoint of the elastic average); shoot ``m K`` steps from the mean
     through ``x(w*)`` to rescale. The result is the weights, model coordinates and reconstruction.
     For a curve over the number of modes (generalisation), :meth:`project_modes` computes the log
-    shell once per shape and every scaled log shell once per scale ``m``, and starts each weight
-    optimisation from the solution with one mode less where that is better than the linear
-    prediction (:class:`ProjectionCache`).
+    shell once per shape and every scaled log shell once per scale ``m``, and can start each
+    weight optimisation from the solution with one mode less where that is better than the
+    linear prediction (:class:`ProjectionCache`).
 
     Parameters
     ----------
@@ -446,7 +446,7 @@ class ShellPGA(ShapeModel):
         return fp[1]
 
     def project(self, verts, n_modes: int | None = None, method: str | None = None, *,
-                cache: "ProjectionCache | None" = None, warm_start: bool = True) -> dict:
+                cache: "ProjectionCache | None" = None, warm_start: bool = False) -> dict:
         """Project a shape onto the model.
 
         Parameters
@@ -461,7 +461,9 @@ class ShellPGA(ShapeModel):
         warm_start : bool
             With a cache holding the solution for fewer modes, start the weight optimisation from
             it (weights rescaled to the new scale ``m``, new modes at their linear prediction) when
-            its objective is lower than that of the linear prediction. Default True.
+            its objective is lower than that of the linear prediction. Default False: on FAUST
+            (25 iterations) it saved nothing (``experiments/results/bench_stats.json``);
+            ``experiments/stats_compare.py`` uses it with 10 iterations.
 
         Returns
         -------
@@ -515,11 +517,11 @@ class ShellPGA(ShapeModel):
                 "log_shell": s1, "scaled_log_shell": q, "projected": p, "scale": m, "energy": energy,
                 "evaluations": evals}
 
-    def project_modes(self, verts, n_modes_list, method: str | None = None, warm_start: bool = True) -> list[dict]:
+    def project_modes(self, verts, n_modes_list, method: str | None = None, warm_start: bool = False) -> list[dict]:
         """:meth:`project` of one shape for every number of modes in ``n_modes_list`` (a
         generalisation curve), sharing one :meth:`projection_cache`: the log shell is computed
-        once, every scaled log shell once per scale, and (``warm_start``) each weight
-        optimisation may start from the solution with fewer modes. Returns a list of dicts."""
+        once, every scaled log shell once per scale, and (``warm_start``, see :meth:`project`)
+        each weight optimisation may start from the solution with fewer modes. Returns a list of dicts."""
         cache = self.projection_cache(verts)
         return [self.project(cache.source, int(j), method, cache=cache, warm_start=warm_start)
                 for j in n_modes_list]

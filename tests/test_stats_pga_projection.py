@@ -141,3 +141,28 @@ def test_projection_rtol_stops_early_with_a_close_objective(model, unseen):
     assert full["energy"] <= early["energy"] <= 1.01 * full["energy"] + 1e-15
     with pytest.raises(ValueError, match="projection_rtol"):
         ShellPGA(projection_rtol=-1.0)
+
+
+def test_model_files_of_the_first_version_still_load(model, tubes4, tmp_path):
+    """Files written before projection_rtol (Shell PGA) and offset (Shell PCA) existed."""
+    import json
+
+    from shellfit.stats import ShellPCA, load_model
+
+    shapes, f = tubes4
+    spca = ShellPCA(eta=ETA).fit(shapes, f)
+    for m, drop_meta, drop_arr in ((model, "projection_rtol", None), (spca, "offset_variance", "offset")):
+        path = m.save(tmp_path / f"{m.kind}.npz")
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files if k != drop_arr}
+        meta = json.loads(str(arrays.pop("metadata")))
+        del meta[drop_meta]
+        old = tmp_path / f"{m.kind}_v1.npz"
+        np.savez(old, metadata=np.array(json.dumps(meta)), **arrays)
+        m2 = load_model(old)
+        torch.testing.assert_close(m2.mean, m.mean, atol=0, rtol=0)
+        if m2.kind == "pga":
+            assert m2.projection_rtol == 1e-6
+        else:
+            assert m2.offset is None and math.isnan(m2.offset_variance)
+            torch.testing.assert_close(m2.reconstruct(shapes[1]), m.reconstruct(shapes[1]), atol=1e-12, rtol=0)

@@ -251,3 +251,147 @@ def test_cli_estimate_shape(tmp_path, case):
     assert main(["estimate-shape", str(empty), "--out", str(out)]) == 2
     np.savez(folder / "ground_truth.npz", betas=np.zeros(3))           # labels missing
     assert main(["estimate-shape", str(folder), "--out", str(out)]) == 2
+
+
+# ------------------------------------------------------------------ the clothed template
+def _surface_samples(v, F, n, seed):
+    rng = np.random.default_rng(seed)
+    fi = rng.integers(0, len(F), n)
+    b = rng.dirichlet(np.ones(3), n)
+    return (v[F[fi]] * b[:, :, None]).sum(1), fi
+
+
+def _clothed_template(model, body, z, thickness=0.02):
+    from data_tools.synthetic import garment_regions
+    from shellfit.body.markers import vertex_normals
+    rv = body.rest(z)[0]
+    reg = garment_regions(model)
+    skin = (reg == 0).astype(float)
+    D = torch.as_tensor(np.where(reg > 0, thickness, 0.0))[:, None] * vertex_normals(rv, body.faces)
+    return D, skin
+
+
+def test_template_offsets_recover_a_shared_thickness(model, body):
+    """Scans of a clothed template (2 cm normal thickness on the garment, none on the skin) in two
+    poses: one update of the shared displacement from zero recovers it (skin vertices exactly 0)."""
+    from shellfit.fitting.clothing_template import template_offsets
+    z = torch.zeros(body.num_shape, dtype=D)
+    Dt, skin = _clothed_template(model, body, z)
+    rv, rj = body.rest(z)
+    g = torch.Generator().manual_seed(4)
+    Rs, ts, pts = [], [], []
+    for f in range(2):
+        R = axis_angle_to_matrix(0.15 * torch.randn(model.num_joints, 3, generator=g, dtype=D))
+        t = torch.tensor([0.0, 0.1 * f, 0.0], dtype=D)
+        v = body.pose(rv + Dt, rj, R, t)["verts"].numpy()
+        Rs.append(R), ts.append(t), pts.append(_surface_samples(v, body.faces_np, 4000, f)[0])
+    lap = uniform_laplacian(body.faces_np, model.num_vertices)
+    D0 = torch.zeros(model.num_vertices, 3, dtype=D)
+    D1 = template_offsets(body, z, D0, Rs, ts, pts, skin=skin, lap=lap, laplacian=0.5, normal=True)
+    assert float(D1[skin == 1].abs().max()) == 0.0
+    cov = skin == 0
+    err = float((D1[cov] - Dt[cov]).norm(dim=-1).pow(2).mean().sqrt())
+    assert err < 0.004, err                                   # 2 cm thickness to < 4 mm RMS
+    with pytest.raises(ValueError, match="D"):
+        template_offsets(body, z, D0[:10], Rs, ts, pts)
+    with pytest.raises(ValueError, match="Rs/ts/points"):
+        template_offsets(body, z, D0, Rs, ts[:1], pts)
+
+
+def test_track_template_recovers_the_pose_under_a_thick_garment(model, body):
+    """All scan points on the clothed template (cloth 3 cm off the body): tracking the template
+    recovers the naked body's pose; tracking the naked body with the same terms does not."""
+    from shellfit.fitting.clothing_template import track_template
+    z = torch.zeros(body.num_shape, dtype=D)
+    Dt, skin = _clothed_template(model, body, z, thickness=0.03)
+    rv, rj = body.rest(z)
+    g = torch.Generator().manual_seed(5)
+    pose = 0.04 * torch.randn(model.num_joints, 3, generator=g, dtype=D)
+    pose[~torch.isin(torch.arange(model.num_joints), body.active)] = 0
+    R_true = axis_angle_to_matrix(pose)
+    t = torch.zeros(3, dtype=D)
+    pts, fi = _surface_samples(body.pose(rv + Dt, rj, R_true, t)["verts"].numpy(), body.faces_np, 2500, 0)
+    lab = (skin[body.faces_np[fi]].sum(1) < 2).astype(int)               # 0 skin, 1 cloth
+    naked = body.pose(rv, rj, R_true, t)["verts"]
+    R0 = torch.eye(3, dtype=D).repeat(model.num_joints, 1, 1)          # the zero pose
+    R0[0] = R_true[0]
+    terms = TrackTerms("align", sigma_skin=0.03, sigma_cloth=0.03, reverse=0.3)
+    Rs, ts, costs = track_template(body, z, Dt, [R0], [t], [pts], [lab], terms, iterations=25)
+    err = point_to_surface_rms(naked.numpy(), body.pose(rv, rj, Rs[0], ts[0])["verts"], model.faces)
+    Rn, tn, _ = track_template(body, z, torch.zeros_like(Dt), [R0], [t], [pts], [lab], terms, iterations=25)
+    err_naked = point_to_surface_rms(naked.numpy(), body.pose(rv, rj, Rn[0], tn[0])["verts"], model.faces)
+    err0 = point_to_surface_rms(naked.numpy(), body.pose(rv, rj, R0, t)["verts"], model.faces)
+    assert err < 5e-3 and err < 0.1 * err0 and err < 0.5 * err_naked, (err, err0, err_naked)
+    with pytest.raises(ValueError, match="neighbours"):
+        track_template(body, z, Dt, [R0], [t], [pts], [lab], terms, neighbours="both")
+
+
+def test_fit_sequence_shape_in_posed_space(model, body):
+    """Skin points on the body and cloth points 2 cm outside it, in two known poses: the shape
+    is recovered (the cloth term keeps it inside without inflating it)."""
+    from data_tools.synthetic import garment_regions
+    from shellfit.body.markers import vertex_normals
+    from shellfit.fitting.clothing_template import fit_sequence_shape
+    z_true = torch.logit(torch.tensor([0.3, 0.7, 0.6, 0.35, 0.55, 0.45], dtype=D))
+    rv, rj = body.rest(z_true)
+    reg = garment_regions(model)
+    g = torch.Generator().manual_seed(6)
+    Rs, ts, pts, labs = [], [], [], []
+    for f in range(2):
+        R = axis_angle_to_matrix(0.15 * torch.randn(model.num_joints, 3, generator=g, dtype=D))
+        t = torch.zeros(3, dtype=D)
+        v = body.pose(rv, rj, R, t)["verts"]
+        n = vertex_normals(v, body.faces).numpy()
+        cloth_v = v.numpy() + np.where(reg > 0, 0.02, 0.0)[:, None] * n
+        p, fi = _surface_samples(cloth_v, body.faces_np, 1000, 10 + f)
+        Rs.append(R), ts.append(t), pts.append(p), labs.append(((reg[body.faces_np[fi]] > 0).sum(1) >= 2).astype(int))
+    z = fit_sequence_shape(body, torch.zeros(6, dtype=D), Rs, ts, pts, labs, starts=6, keep=2)
+    err = point_to_surface_rms(rv.numpy(), body.rest(z)[0], model.faces)
+    base = point_to_surface_rms(rv.numpy(), body.rest(torch.zeros(6, dtype=D))[0], model.faces)
+    assert err < 2e-3 and err < 0.25 * base, (err, base)
+    with pytest.raises(ValueError, match="labels"):
+        fit_sequence_shape(body, z, Rs, ts, pts, [labs[0][:5], labs[1]])
+
+
+def test_lm_track_temporal_prior_and_skin_faces_hand_values(model, body):
+    """The temporal prior adds ``w |log(R_target^T R)|^2`` per joint (0 at the target, w a^2 for a
+    target rotated by a on one joint); skin points matched to all faces give the plain cost."""
+    z = torch.zeros(body.num_shape, dtype=D)
+    rv, rj = body.rest(z)
+    g = torch.Generator().manual_seed(7)
+    R = axis_angle_to_matrix(0.1 * torch.randn(model.num_joints, 3, generator=g, dtype=D))
+    t = torch.zeros(3, dtype=D)
+    v = body.pose(rv, rj, R, t)["verts"].numpy()
+    pts = _surface_samples(v, body.faces_np, 600, 1)[0] + 0.003
+    lab = np.arange(600) % 2
+    terms = TrackTerms("align", reverse=0.3)
+    base = lm_track(body, z, R, t, pts, lab, terms, iterations=0)[3]
+    assert lm_track(body, z, R, t, pts, lab, terms, iterations=0, pose_target=R, target_prior=0.5)[3] == \
+        pytest.approx(base, rel=1e-12)
+    Rt = R.clone()
+    c = int(body.active[5])
+    Rt[c] = R[c] @ axis_angle_to_matrix(torch.tensor([0.0, 0.2, 0.0], dtype=D))
+    cost = lm_track(body, z, R, t, pts, lab, terms, iterations=0, pose_target=Rt, target_prior=0.5)[3]
+    assert cost == pytest.approx(base + 0.5 * 0.2 ** 2, rel=1e-9)
+    allf = np.ones(len(body.faces_np), dtype=bool)
+    assert lm_track(body, z, R, t, pts, lab, terms, iterations=0, skin_faces=allf)[3] == pytest.approx(base, rel=1e-12)
+    # skin points restricted to a few faces cost more than on the whole surface
+    few = np.zeros(len(body.faces_np), dtype=bool)
+    few[:50] = True
+    assert lm_track(body, z, R, t, pts, lab, terms, iterations=0, skin_faces=few)[3] > base
+    with pytest.raises(ValueError, match="skin_faces"):
+        lm_track(body, z, R, t, pts, lab, terms, iterations=0, skin_faces=allf[:10])
+    with pytest.raises(ValueError, match="pose_target"):
+        lm_track(body, z, R, t, pts, lab, terms, iterations=0, pose_target=R[:3], target_prior=1.0)
+    with pytest.raises(ValueError, match="skin_vertices"):
+        lm_track(body, z, R, t, pts, lab, terms, iterations=0, skin_vertices=np.ones(5, bool))
+
+
+def test_tiny_tight_sequence_per_frame_scheme(model, case):
+    """template_rounds=0: the paper's per-frame scheme (fusion-scan shape, naked-body tracking)."""
+    from dataclasses import replace
+    _, scans = case
+    res = ShapeUnderClothing(model, replace(_CFG, template_rounds=0)).fit(scans.points, scans.labels)
+    err = [point_to_surface_rms(b.numpy(), v, model.faces) for b, v in zip(scans.body_vertices, res["vertices"])]
+    assert np.mean(err) < 0.008 and max(err) < 0.012, err
+    assert "garment_offsets" not in res

@@ -21,10 +21,24 @@ The pipeline (:class:`ShapeUnderClothing`):
    skin fusion points on the body, cloth fusion points by their signed distance ``s`` to the body,
    quadratic inside (``s < 0``) and Geman–McClure outside, so the body stays inside the clothing
    without being pulled out to it; shape prior.
-4. **Alternation and tracking.** With the shape fixed, every frame's pose is re-tracked with the
-   skin and cloth terms (skin on the surface, cloth inside-quadratic / outside-robust, pose
-   prior), the alignments are redone and unposed, and the shape re-fitted (``rounds`` times); the
-   final per-frame poses come from a last tracking pass.
+4. **Alternation and tracking** (``template_rounds=0``, the paper's per-frame scheme). With the
+   shape fixed, every frame's pose is re-tracked with the skin and cloth terms (skin on the
+   surface, cloth inside-quadratic / outside-robust, pose prior), the alignments are redone and
+   unposed, and the shape re-fitted (``rounds`` times); the final per-frame poses come from a
+   last tracking pass. Under loose garments that never touch the body this pose is poorly
+   determined (the one-sided cloth term lets the body slide inside the garment).
+5. **Clothed template** (default, ``template_rounds > 0``; :mod:`~shellfit.fitting.clothing_template`).
+   Stages 2-4 are replaced by an alternation that couples the frames: one canonical garment
+   displacement ``D`` shared by the sequence (SMPL+D, a non-negative thickness along the rest
+   normals, zero on skin-labelled vertices) is estimated from the unposed free-form alignments,
+   and every pose is re-tracked against the posed clothed template ``T(z) + D`` (all scan points
+   surface targets; skin points matched to skin faces only; forward/backward passes restarting
+   each frame from its neighbour and with the skin vertices pulled to the skin points; a
+   temporal prior to the neighbours' midpoint and a stiffer prior on pelvis/spine/clavicles).
+   The shape is fitted to all frames at once *in their posed spaces* with the paper's skin and
+   cloth terms (:func:`~shellfit.fitting.clothing_template.fit_sequence_shape`; no unposing, so
+   the fit does not depend on the shape used to unpose), alternated with the template tracking.
+   The naked body is posed with the template's poses.
 
 Units are metres (the bundled Anny body). The error reported by :func:`estimate_shape_from_folder`
 is the RMS point-to-surface distance of the true naked body's vertices to the estimated posed body.
@@ -122,8 +136,20 @@ class ClothingConfig:
         Template rounds alternate forward and backward passes that also start each frame from its
         re-tracked neighbour (:func:`~shellfit.fitting.clothing_template.track_template`).
     template_skin_pull : bool
-        Restart a frame whose skin vertices are far (> 3 cm on average) from the skin-labelled
-        scan points with the skin vertices pulled to them (a lost forearm or hand).
+        In the first ``template_rounds``, restart a frame whose skin vertices are far (90th
+        percentile > ``template_lost``) from the skin-labelled scan points with the skin vertices
+        pulled to them (a lost forearm or hand); the lower final cost is kept.
+    template_lost : float
+        0: every frame is restarted (holes make the percentile a poor detector).
+    temporal_prior : float
+        Weight of the temporal smoothness prior of the template tracking (each frame's joints to
+        the midpoint of its neighbours; :func:`~shellfit.fitting.clothing_template.track_template`).
+    stiff_factor : float
+        Pose-prior factor of the joints with a small range of motion (pelvis, spine, clavicle,
+        shoulder girdle, neck) in the template tracking (:class:`~shellfit.fitting.clothing_body.TrackTerms`).
+    template_skin_faces : bool
+        Label-consistent matching in the template tracking: skin-labelled scan points to the
+        skin faces only.
     seed : int
     """
 
@@ -156,6 +182,10 @@ class ClothingConfig:
     template_normal: bool = True
     template_neighbours: bool = True
     template_skin_pull: bool = True
+    stiff_factor: float = 10.0
+    template_skin_faces: bool = True
+    template_lost: float = 0.0
+    temporal_prior: float = 1e-5
     seed: int = 0
 
 
@@ -283,7 +313,8 @@ class ShapeUnderClothing:
         dict
             ``betas (1, K)``, ``shape (P,)``, ``pose (T, J, 3)``, ``transl (T, 3)``,
             ``vertices (T, V, 3)`` (float64 tensors), ``fusion_points (K, 3)`` and
-            ``fusion_labels (K,)`` arrays, ``seconds`` and ``stage_seconds`` (dict).
+            ``fusion_labels (K,)`` arrays, ``seconds`` and ``stage_seconds`` (dict); with the
+            clothed template also ``garment_offsets (V, 3)`` (the shared canonical ``D``).
         """
         from shellfit.body.rotations import matrix_to_axis_angle
         from shellfit.fitting.clothing_body import lm_track
@@ -366,26 +397,30 @@ class ShapeUnderClothing:
         cfg = self.config
         T = len(pts)
         terms = TrackTerms("align", sigma_skin=cfg.template_sigma, sigma_cloth=cfg.template_sigma,
-                           reverse=cfg.reverse, pose_prior=cfg.pose_prior, fine_prior=cfg.fine_prior)
+                           reverse=cfg.reverse, pose_prior=cfg.pose_prior, fine_prior=cfg.fine_prior,
+                           stiff_factor=cfg.stiff_factor)
         z = torch.stack(zs).mean(0)
         D = torch.zeros(self.model.num_vertices, 3, dtype=torch.float64)
         skin = vertex_labels(self.body, z, D, Rs, ts, pts, labs)
         skin_v = skin > 0.5
+        skin_f = skin_v[self.body.faces_np].all(1)
 
-        def refine(z, D, Rs, ts, rounds, tag):
+        def refine(z, D, Rs, ts, rounds, tag, pull):
             for k in range(rounds):
                 nb = cfg.template_neighbours and ("forward", "backward")[k % 2] or "none"
                 ta = time.perf_counter()
                 D = template_offsets(self.body, z, D, Rs, ts, pts, skin=skin, lap=self.lap,
                                      laplacian=cfg.offset_laplacian, normal=cfg.template_normal)
                 Rs, ts, _ = track_template(self.body, z, D, Rs, ts, pts, labs, terms, iterations=cfg.track_iterations,
-                                           neighbours=nb, skin_vertices=skin_v if cfg.template_skin_pull else None)
+                                           neighbours=nb, skin_vertices=skin_v if pull else None, lost=cfg.template_lost,
+                                           skin_faces=skin_f if cfg.template_skin_faces else None,
+                                           temporal=cfg.temporal_prior)
                 times[f"{tag}-{k}"] = time.perf_counter() - ta
                 for cb in callbacks:
                     cb(f"{tag}-{k}", T - 1)
             return D, Rs, ts
 
-        D, Rs, ts = refine(z, D, Rs, ts, cfg.template_rounds, "template")
+        D, Rs, ts = refine(z, D, Rs, ts, cfg.template_rounds, "template", cfg.template_skin_pull)
         keep = torch.as_tensor(1.0 - skin)[:, None]
         for r in range(cfg.shape_rounds):
             ta = time.perf_counter()
@@ -395,7 +430,7 @@ class ShapeUnderClothing:
             log.info("shape round %d: %s", r, np.round(zn.numpy(), 3).tolist())
             D = (self.body.rest(z)[0] + D - self.body.rest(zn)[0]) * keep      # same clothed template
             z = zn
-            D, Rs, ts = refine(z, D, Rs, ts, cfg.template_inner, f"track{r}")
+            D, Rs, ts = refine(z, D, Rs, ts, cfg.template_inner, f"track{r}", False)
         fx, fl = self._fusion([z] * T, Rs, ts, pts, labs, range(T))
         with torch.no_grad():
             rv, rj = self.body.rest(z)

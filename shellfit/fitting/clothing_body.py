@@ -36,6 +36,7 @@ log = logging.getLogger(__name__)
 
 _FINE = ("finger", "metacarpal", "toe", "thumb", "jaw")
 _LIMB = ("lowerleg", "lowerarm", "foot", "wrist", "head", "neck")
+_STIFF = ("pelvis", "spine", "clavicle", "shoulder", "neck")
 
 
 def cloth_penalty(s: torch.Tensor, sigma: float) -> torch.Tensor:
@@ -168,6 +169,8 @@ class SkinnedBody:
             grp.append(0 if j == 0 else 3 if any(k in n for k in _FINE) else 2 if any(k in n for k in _LIMB) else 1)
         self.group = torch.as_tensor(grp)
         self.fine = self.group == 3
+        # joints with a small range of motion (pelvis, spine, clavicle, shoulder girdle, neck)
+        self.stiff = torch.as_tensor([j != 0 and any(k in names[j] for k in _STIFF) for j in act])
 
     @property
     def num_active(self) -> int:
@@ -256,6 +259,10 @@ class TrackTerms:
         Scale of the skin-vertex-to-skin-point pairs (``skin_vertices`` of :func:`lm_track`).
     pose_prior, fine_prior, shape_prior : float
         Weights of ``|theta|^2`` for body joints, for fingers/toes, and of ``|z|^2``.
+    stiff_factor : float
+        The pose prior of the joints with a small range of motion (pelvis, spine, clavicle,
+        shoulder girdle, neck; :attr:`SkinnedBody.stiff`) is ``stiff_factor * pose_prior``:
+        under loose clothing they trade off against the root and the limbs.
     """
 
     mode: str = "align"
@@ -269,6 +276,7 @@ class TrackTerms:
     pose_prior: float = 1e-7
     fine_prior: float = 1e-5
     shape_prior: float = 1e-7
+    stiff_factor: float = 1.0
 
     def __post_init__(self):
         if self.mode not in ("align", "track"):
@@ -285,11 +293,16 @@ def _validate_scan(pts: np.ndarray, lab: np.ndarray) -> None:
         raise ValueError(f"labels: expected {len(pts)} labels, got {len(lab)}")
 
 
-def _data_cost(body, v, pts, skin, terms, tree, skin_tree=None, skin_vertices=None):
+def _data_cost(body, v, pts, skin, terms, tree, skin_tree=None, skin_vertices=None, skin_faces=None):
     """Robust data cost, IRLS weights and the surface query."""
     if not np.isfinite(v).all():
         return np.inf, None
     s, face, bary, n = surface_query(pts, v, body.faces_np)
+    if skin_faces is not None and skin.any():          # skin points: closest point on the skin faces
+        fs = np.nonzero(skin_faces)[0]
+        s2, f2, b2, n2 = surface_query(pts[skin], v, body.faces_np[fs])
+        s, face, bary, n = s.copy(), face.copy(), bary.copy(), n.copy()
+        s[skin], face[skin], bary[skin], n[skin] = s2, fs[f2], b2, n2
     rho, w = np.empty_like(s), np.empty_like(s)
     rho[skin], w[skin] = _gm(s[skin], terms.sigma_skin)
     cl = ~skin
@@ -325,7 +338,8 @@ def _data_cost(body, v, pts, skin, terms, tree, skin_tree=None, skin_vertices=No
 def lm_track(body: SkinnedBody, z: torch.Tensor, R: torch.Tensor, transl: torch.Tensor, points: np.ndarray,
              labels: np.ndarray, terms: TrackTerms, groups=(0, 1, 2, 3), free_shape: bool = False,
              iterations: int = 10, lam: float = 1e-3, offset: torch.Tensor | None = None,
-             skin_vertices: np.ndarray | None = None):
+             skin_vertices: np.ndarray | None = None, skin_faces: np.ndarray | None = None,
+             pose_target: torch.Tensor | None = None, target_prior: float = 0.0):
     """Levenberg–Marquardt ICP on the pose (and optionally the shape) of one frame.
 
     Each iteration re-finds the closest points and signed distances on the current body, builds
@@ -359,6 +373,13 @@ def lm_track(body: SkinnedBody, z: torch.Tensor, R: torch.Tensor, transl: torch.
         Vertices on uncovered skin: in the body-to-scan term they are matched to the nearest
         *skin-labelled* scan point (Geman–McClure ``terms.sigma_reverse_skin``), so a forearm
         or hand lost in the clothing of another body part is pulled back to its own skin points.
+    skin_faces : (F,) bool array or None
+        Faces on uncovered skin: skin-labelled scan points are matched to their closest point on
+        these faces only (label-consistent correspondences), cloth points to the whole surface.
+    pose_target : (J, 3, 3) float64 tensor or None
+        Target local rotations of a temporal prior ``target_prior * sum_c |log(R_target,c^T R_c)|^2``
+        over the estimated joints but the root (e.g. the midpoint of the neighbouring frames).
+    target_prior : float
 
     Returns
     -------
@@ -376,12 +397,19 @@ def lm_track(body: SkinnedBody, z: torch.Tensor, R: torch.Tensor, transl: torch.
         if len(skin_vertices) != body.model.num_vertices:
             raise ValueError(f"skin_vertices: expected {body.model.num_vertices} flags, got {len(skin_vertices)}")
         skin_tree = cKDTree(pts[skin])
+    if skin_faces is not None:
+        skin_faces = np.asarray(skin_faces, dtype=bool).reshape(-1)
+        if len(skin_faces) != len(body.faces_np):
+            raise ValueError(f"skin_faces: expected {len(body.faces_np)} flags, got {len(skin_faces)}")
+        if not skin_faces.any():
+            skin_faces = None
     gmask = torch.isin(body.group, torch.as_tensor(list(groups)))
     cols = torch.nonzero(gmask).reshape(-1)                   # active joints optimised
     Ja, nc = body.num_active, int(cols.numel())
     P = body.num_shape if free_shape else 0
     D = 3 * nc + 3 + P
-    pw = torch.where(body.fine, terms.fine_prior, terms.pose_prior)[cols]          # (nc,)
+    pw = torch.where(body.fine, terms.fine_prior, terms.pose_prior)
+    pw = torch.where(body.stiff, terms.pose_prior * terms.stiff_factor, pw)[cols]  # (nc,)
     pw[body.group[cols] == 0] = 0.0                                               # no prior on the orientation
 
     def evaluate(z_, R_, t_):
@@ -390,15 +418,26 @@ def lm_track(body: SkinnedBody, z: torch.Tensor, R: torch.Tensor, transl: torch.
             rv = rv + offset
         posed = body.pose(rv, rj, R_, t_)
         v = posed["verts"].numpy()
-        c, extra = _data_cost(body, v, pts, skin, terms, tree, skin_tree, skin_vertices)
+        c, extra = _data_cost(body, v, pts, skin, terms, tree, skin_tree, skin_vertices, skin_faces)
         th = matrix_to_axis_angle(R_[body.active[cols]])
         c += float((pw[:, None] * th ** 2).sum()) + (terms.shape_prior * float((z_ ** 2).sum()) if free_shape else 0.0)
-        return c, extra, (rv, rj, posed, th)
+        tr = None
+        if tw is not None:                                  # temporal prior: |log(R_target^T R)|^2
+            tr = matrix_to_axis_angle(Rt.transpose(-1, -2) @ R_[body.active[cols]])
+            c += float((tw[:, None] * tr ** 2).sum())
+        return c, extra, (rv, rj, posed, th, tr)
 
+    tw = Rt = None
+    if pose_target is not None and target_prior > 0:
+        if pose_target.shape != R.shape:
+            raise ValueError(f"pose_target: expected shape {tuple(R.shape)}, got {tuple(pose_target.shape)}")
+        Rt = pose_target[body.active[cols]]
+        tw = torch.full((nc,), float(target_prior), dtype=R.dtype)
+        tw[body.group[cols] == 0] = 0.0
     cost, extra, state = evaluate(z, R, transl)
     for _ in range(iterations):
         s, face, bary, n, w, rev = extra
-        rv, rj, posed, th = state
+        rv, rj, posed, th, tr = state
         y = body.moment_arms(rv, posed)[:, cols].numpy()                          # (V, nc, 3)
         tri = body.faces_np[face]                                                 # (N, 3)
         yp = np.einsum("nk,nkcx->ncx", bary, y[tri])                             # (N, nc, 3)
@@ -434,6 +473,9 @@ def lm_track(body: SkinnedBody, z: torch.Tensor, R: torch.Tensor, transl: torch.
         gp = (pw[:, None] * torch.einsum("cij,cj->ci", Rp, th)).reshape(-1).numpy()
         g[:3 * nc] += gp
         H[np.arange(3 * nc), np.arange(3 * nc)] += np.repeat(pw.numpy(), 3)
+        if tr is not None:                                  # d log(Rt^T R) / d omega ~ Rt^T Rp^T
+            g[:3 * nc] += (tw[:, None] * torch.einsum("cij,cjk,ck->ci", Rp, Rt, tr)).reshape(-1).numpy()
+            H[np.arange(3 * nc), np.arange(3 * nc)] += np.repeat(tw.numpy(), 3)
         if P:
             g[3 * nc + 3:] += terms.shape_prior * z.numpy()
             H[np.arange(3 * nc + 3, D), np.arange(3 * nc + 3, D)] += terms.shape_prior

@@ -26,6 +26,7 @@ from dataclasses import replace
 import numpy as np
 import torch
 
+from shellfit.body.rotations import axis_angle_to_matrix, matrix_to_axis_angle
 from shellfit.fitting.clothing_body import SkinnedBody, TrackTerms, lm_track
 
 __all__ = ["template_offsets", "track_template", "vertex_labels", "fit_sequence_shape"]
@@ -124,7 +125,8 @@ def template_offsets(body: SkinnedBody, z: torch.Tensor, D: torch.Tensor, Rs, ts
 
 def track_template(body: SkinnedBody, z: torch.Tensor, D: torch.Tensor, Rs, ts, points, labels,
                    terms: TrackTerms, iterations: int = 10, groups=(0, 1, 2, 3), neighbours: str = "none",
-                   skin_vertices=None, lost: float = 0.03, pull=(0.2, 0.08)):
+                   skin_vertices=None, lost: float = 0.03, pull=(0.2, 0.08), skin_faces=None,
+                   temporal: float = 0.0):
     """Re-track every frame's pose against the posed clothed template ``T(z) + D``.
 
     Parameters
@@ -145,12 +147,18 @@ def track_template(body: SkinnedBody, z: torch.Tensor, D: torch.Tensor, Rs, ts, 
     skin_vertices : (V,) bool array or None
         Uncovered-skin vertices (:func:`vertex_labels` > 0.5). A frame whose tracked skin
         vertices are on average further than ``lost`` from the nearest skin-labelled scan point
-        (a forearm or hand in a wrong local minimum, inside another part's clothing) is also
+        (90th percentile; a forearm or hand in a wrong local minimum, inside another part's clothing) is also
         restarted with the skin vertices pulled to the skin points (:func:`~shellfit.fitting.clothing_body.lm_track`
         ``skin_vertices``, Geman–McClure scales ``pull`` in turn, weight 1), then tracked with
         ``terms``; the lower final cost is kept.
     lost : float
     pull : tuple of float
+    skin_faces : (F,) bool array or None
+        Label-consistent matching (:func:`~shellfit.fitting.clothing_body.lm_track`).
+    temporal : float
+        Weight of the temporal smoothness prior: each frame's local rotations are pulled to the
+        geodesic midpoint of its neighbours' incoming poses (interior frames only), so a hand
+        inside a scan hole follows its neighbours; constant-velocity motion is not penalised.
 
     Returns
     -------
@@ -163,6 +171,11 @@ def track_template(body: SkinnedBody, z: torch.Tensor, D: torch.Tensor, Rs, ts, 
     T = len(points)
     order = list(range(T)) if neighbours != "backward" else list(range(T - 1, -1, -1))
     outR, outt, costs = list(Rs), list(ts), [0.0] * T
+    targets = [None] * T
+    if temporal > 0 and T > 1:
+        for f in range(1, T - 1):
+            rel = matrix_to_axis_angle(Rs[f - 1].transpose(-1, -2) @ Rs[f + 1])
+            targets[f] = Rs[f - 1] @ axis_angle_to_matrix(0.5 * rel)
     prev = None
     for f in order:
         starts = [(Rs[f], ts[f])]
@@ -172,7 +185,8 @@ def track_template(body: SkinnedBody, z: torch.Tensor, D: torch.Tensor, Rs, ts, 
         best = None
         for R, t in starts:
             _, R1, t1, c = lm_track(body, z, R, t, points[f], labels[f], terms, groups=groups,
-                                    iterations=iterations, offset=D)
+                                    iterations=iterations, offset=D, skin_faces=skin_faces,
+                                    pose_target=targets[f], target_prior=temporal)
             if best is None or c < best[2]:
                 best = (R1, t1, c)
         if skin_vertices is not None and _skin_gap(body, z, D, best[0], best[1], points[f], labels[f],
@@ -181,9 +195,11 @@ def track_template(body: SkinnedBody, z: torch.Tensor, D: torch.Tensor, Rs, ts, 
             for sg in pull:
                 coarse = replace(terms, reverse=1.0, sigma_reverse_skin=sg)
                 _, R1, t1, _ = lm_track(body, z, R1, t1, points[f], labels[f], coarse, groups=groups,
-                                        iterations=iterations, offset=D, skin_vertices=skin_vertices)
+                                        iterations=iterations, offset=D, skin_vertices=skin_vertices,
+                                        skin_faces=skin_faces, pose_target=targets[f], target_prior=temporal)
             _, R1, t1, c = lm_track(body, z, R1, t1, points[f], labels[f], terms, groups=groups,
-                                    iterations=iterations, offset=D)
+                                    iterations=iterations, offset=D, skin_faces=skin_faces,
+                                    pose_target=targets[f], target_prior=temporal)
             if c < best[2]:
                 best = (R1, t1, c)
         outR[f], outt[f], costs[f] = best
@@ -192,15 +208,16 @@ def track_template(body: SkinnedBody, z: torch.Tensor, D: torch.Tensor, Rs, ts, 
     return outR, outt, costs
 
 
-def _skin_gap(body, z, D, R, t, points, labels, skin_vertices) -> float:
-    """Mean distance of the posed skin vertices to the nearest skin-labelled scan point."""
+def _skin_gap(body, z, D, R, t, points, labels, skin_vertices, q: float = 90.0) -> float:
+    """``q``-th percentile of the distances of the posed skin vertices to the nearest
+    skin-labelled scan point (a lost hand is a tenth of the skin vertices)."""
     from scipy.spatial import cKDTree
     sk = np.asarray(labels).reshape(-1) == 0
     if not sk.any() or not np.any(skin_vertices):
         return 0.0
     rv, rj = body.rest(z)
     v = body.pose(rv + D, rj, R, t)["verts"].numpy()[np.asarray(skin_vertices, dtype=bool)]
-    return float(cKDTree(np.asarray(points)[sk]).query(v)[0].mean())
+    return float(np.percentile(cKDTree(np.asarray(points)[sk]).query(v)[0], q))
 
 
 def _posed_bodies(body, z, Rs, ts):

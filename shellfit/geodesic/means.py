@@ -141,7 +141,7 @@ def _mean_step(shell, firsts, w, mean, K, backend):
 
 
 def geodesic_mean(shell: DiscreteShell, shapes: torch.Tensor, steps: int, weights=None,
-                  settings: NewtonSettings | None = None, max_outer: int = 30, joint: bool | str = "auto",
+                  settings: NewtonSettings | None = None, max_outer: int = 60, joint: bool | str = "auto",
                   init: torch.Tensor | None = None, executor=None, method: str = "newton") -> MeanResult:
     """Geodesic (Fréchet) mean by the geodesic spider.
 
@@ -170,7 +170,7 @@ def geodesic_mean(shell: DiscreteShell, shapes: torch.Tensor, steps: int, weight
     settings : NewtonSettings
         ``tol`` is applied to the gradient of the full spider energy.
     max_outer : int
-        Cap on sweeps.
+        Cap on sweeps (alternating) or on the joint Newton iterations of each level (newton).
     joint : bool or "auto"
         Finish with a joint Newton solve over the mean and all inner shapes (quadratic
         convergence; vertex-pinning gauge). "auto": only when the joint system has at most

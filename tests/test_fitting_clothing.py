@@ -13,7 +13,8 @@ from shellfit.fitting.clothing_body import (SkinnedBody, TrackTerms, cloth_penal
 from shellfit.fitting.clothing_fusion import fit_canonical_shape, freeform_offsets, uniform_laplacian
 
 D = torch.float64
-_CFG = ClothingConfig(points=800, iterations=5, track_iterations=6, rounds=1, yaw_candidates=4)
+_CFG = ClothingConfig(points=800, iterations=5, track_iterations=6, rounds=1, yaw_candidates=4, template_rounds=1,
+                      shape_rounds=1, template_inner=1)
 
 
 @pytest.fixture(scope="module")
@@ -207,12 +208,15 @@ def test_alignment_keeps_the_setting_with_the_lowest_clothing_objective(model, c
     assert singles[0][0] != pytest.approx(singles[1][0], rel=1e-6)       # the two settings differ
 
 
+@pytest.mark.slow
 def test_tiny_sequence_without_restarts(model, case):
-    """predict=False (warm start from the previous frame only; the default also restarts from the
-    prior mean pose and the constant-velocity prediction) still recovers the tiny case."""
+    """predict=False and no template restarts (warm start from the previous frame only; the
+    default also restarts from the prior mean pose, the constant-velocity prediction, the
+    neighbours and with the skin pulled) still recovers the tiny case."""
     from dataclasses import replace
     _, scans = case
-    res = ShapeUnderClothing(model, replace(_CFG, predict=False)).fit(scans.points, scans.labels)
+    res = ShapeUnderClothing(model, replace(_CFG, predict=False, template_neighbours=False,
+                                            template_skin_pull=False)).fit(scans.points, scans.labels)
     err = [point_to_surface_rms(b.numpy(), v, model.faces) for b, v in zip(scans.body_vertices, res["vertices"])]
     assert np.mean(err) < 0.008 and max(err) < 0.012, err
 
@@ -345,7 +349,7 @@ def test_fit_sequence_shape_in_posed_space(model, body):
         cloth_v = v.numpy() + np.where(reg > 0, 0.02, 0.0)[:, None] * n
         p, fi = _surface_samples(cloth_v, body.faces_np, 1000, 10 + f)
         Rs.append(R), ts.append(t), pts.append(p), labs.append(((reg[body.faces_np[fi]] > 0).sum(1) >= 2).astype(int))
-    z = fit_sequence_shape(body, torch.zeros(6, dtype=D), Rs, ts, pts, labs, starts=6, keep=2)
+    z = fit_sequence_shape(body, torch.zeros(6, dtype=D), Rs, ts, pts, labs, starts=12)
     err = point_to_surface_rms(rv.numpy(), body.rest(z)[0], model.faces)
     base = point_to_surface_rms(rv.numpy(), body.rest(torch.zeros(6, dtype=D))[0], model.faces)
     assert err < 2e-3 and err < 0.25 * base, (err, base)
@@ -387,6 +391,7 @@ def test_lm_track_temporal_prior_and_skin_faces_hand_values(model, body):
         lm_track(body, z, R, t, pts, lab, terms, iterations=0, skin_vertices=np.ones(5, bool))
 
 
+@pytest.mark.slow
 def test_tiny_tight_sequence_per_frame_scheme(model, case):
     """template_rounds=0: the paper's per-frame scheme (fusion-scan shape, naked-body tracking)."""
     from dataclasses import replace

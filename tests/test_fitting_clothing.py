@@ -229,6 +229,8 @@ def test_validation(model):
         f.fit([np.zeros((10, 2))], [np.zeros(10)])
     with pytest.raises(ValueError, match="fusion"):
         ShapeUnderClothing(model, ClothingConfig(fusion="mesh"))
+    with pytest.raises(ValueError, match="template_rounds"):
+        ShapeUnderClothing(model, ClothingConfig(template_rounds=-1))
     for bad in (4, (), (1, 5)):
         with pytest.raises(ValueError, match="robust_levels"):
             ShapeUnderClothing(model, ClothingConfig(robust_levels=bad))
@@ -250,6 +252,7 @@ def test_cli_estimate_shape(tmp_path, case):
     assert summary["seconds_per_frame"] > 0
     assert (out / "meshes" / "body_000.ply").is_file() and (out / "params.npz").is_file()
     assert main(["estimate-shape", str(tmp_path / "nope"), "--out", str(out)]) == 2
+    assert main(["estimate-shape", str(folder), "--out", str(tmp_path / "o2"), "--template-rounds", "-1"]) == 2
     empty = tmp_path / "empty"
     empty.mkdir()
     assert main(["estimate-shape", str(empty), "--out", str(out)]) == 2

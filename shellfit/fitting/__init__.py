@@ -53,6 +53,12 @@ from shellfit.fitting.clothing_fusion import (
     fusion_points,
     fit_canonical_shape,
 )
+from shellfit.fitting.clothing_template import (
+    template_offsets,
+    track_template,
+    vertex_labels,
+    fit_sequence_shape,
+)
 from shellfit.fitting.pga_mocap import (
     PGAMocapConfig,
     PGAMocapFit,
@@ -110,6 +116,10 @@ __all__ = [
     "freeform_offsets",
     "fusion_points",
     "fit_canonical_shape",
+    "template_offsets",
+    "track_template",
+    "vertex_labels",
+    "fit_sequence_shape",
     "PGAMocapConfig",
     "PGAMocapFit",
     "PGAMocapFitter",

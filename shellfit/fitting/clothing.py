@@ -210,6 +210,10 @@ class ShapeUnderClothing:
                              f"{config.robust_levels!r}")
         if config.fusion not in ("alignments", "points"):
             raise ValueError(f"config.fusion: expected 'alignments' or 'points', got {config.fusion!r}")
+        for name in ("template_rounds", "shape_rounds", "template_inner"):
+            v = getattr(config, name)
+            if not isinstance(v, int) or v < 0:
+                raise ValueError(f"config.{name}: expected a non-negative integer, got {v!r}")
         self.model, self.config = model, config
         self.anny = is_anny_model(model)
         self.body = SkinnedBody(model, frozen=tuple(config.frozen))

@@ -89,6 +89,13 @@ def load_dataset(data: str, name: str):
     return verts, faces, test_v, eta, units
 
 
+def folded_hinges_per_input(verts, faces) -> list[int]:
+    """Number of folded-over interior edges of every input (:func:`shellfit.mesh.folded_hinges`)."""
+    from shellfit.mesh import build_topology, folded_hinges
+
+    return folded_hinges(verts, faces, build_topology(faces).hinge_faces).sum(-1).tolist()
+
+
 def machine() -> dict:
     return {"platform": platform.platform(), "python": platform.python_version(), "torch": torch.__version__,
             "cpu_count": os.cpu_count(), "torch_threads": torch.get_num_threads(),

@@ -23,8 +23,8 @@ sys.path.insert(1, str(Path(__file__).resolve().parents[1]))  # the repository (
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from stats_common import (UP, Timer, load_dataset, machine, model_record, newton_settings_for,  # noqa: E402
-                          newton_tol, parser, save_model_meshes, setup_logging, write_json)
+from stats_common import (UP, Timer, folded_hinges_per_input, load_dataset, machine, model_record,  # noqa: E402
+                          newton_settings_for, newton_tol, parser, save_model_meshes, setup_logging, write_json)
 
 
 def run(args, name: str = "faust", eta: float | None = None):
@@ -33,6 +33,11 @@ def run(args, name: str = "faust", eta: float | None = None):
     from shellfit.stats.demo import render_model_report
 
     verts, faces, test, eta_default, units = load_dataset(args.data, name)
+    if args.exclude:
+        bad = [i for i in args.exclude if not 0 <= i < verts.shape[0]]
+        if bad:
+            raise SystemExit(f"--exclude: indices {bad} out of range 0..{verts.shape[0] - 1}")
+        verts = verts[[i for i in range(verts.shape[0]) if i not in set(args.exclude)]]
     eta = eta if eta is not None else (args.eta if args.eta is not None else eta_default)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -42,7 +47,8 @@ def run(args, name: str = "faust", eta: float | None = None):
     res = {"dataset": name, "num_shapes": int(verts.shape[0]), "num_vertices": int(verts.shape[1]),
            "units": units, "eta": eta, "steps": args.steps, "variance_threshold": args.variance,
            "newton_tol": newton_tol(name), "projection_iters": args.projection_iters,
-           "machine": machine(), "models": {}}
+           "machine": machine(), "models": {}, "excluded_inputs": list(args.exclude or []),
+           "folded_hinges": folded_hinges_per_input(verts, faces)}
     err = ElasticError(faces, eta)
 
     cached = {}
@@ -172,6 +178,8 @@ def main(argv=None, name="faust", description=__doc__):
     p.add_argument("--eta", type=float, default=None, help="bending weight (default: the data set's)")
     p.add_argument("--variance", type=float, default=0.99)
     p.add_argument("--model", default=None, help="a fitted Shell PGA model file to reuse instead of fitting")
+    p.add_argument("--exclude", type=int, nargs="*", default=None,
+                   help="indices of training shapes to leave out (e.g. a pose with folded-over triangles)")
     p.add_argument("--models", default=None,
                    help="folder with {pga,shell-pca,pca}_all.npz fitted on all shapes (stats_compare.py's "
                         "--cache/<dataset>) to reuse instead of fitting")

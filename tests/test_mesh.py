@@ -229,3 +229,14 @@ def test_rigid_constraints_and_pivots():
     d = np.random.default_rng(0).standard_normal(3 * x.shape[0])
     d_proj = d - N @ np.linalg.solve(C @ N, C @ d)
     assert np.abs(C @ d_proj).max() < 1e-12
+
+
+def test_folded_hinges_by_dihedral_angle():
+    from shellfit.mesh import folded_hinges, hinge
+
+    f = hinge(0.0)[1]
+    hf = build_topology(f).hinge_faces
+    # normals at dihedral angle phi have n1 . n2 = cos(phi): folded beyond 120 degrees by default
+    batch = torch.stack([hinge(p)[0] for p in (0.0, 1.0, 2.0, 2.5, -2.9)])
+    assert folded_hinges(batch, f, hf).reshape(-1).tolist() == [False, False, False, True, True]
+    assert folded_hinges(hinge(1.0)[0], f, hf, max_dot=0.6).tolist() == [True]  # cos 1 = 0.54

@@ -292,3 +292,15 @@ def test_faust_euclidean_pca_and_cli(datadir, tmp_path, capsys):
     assert main(["project", str(out), str(datadir / "faust" / "low_reg_009.ply"), "--json"]) == 0
     res = json.loads(capsys.readouterr().out)
     assert 0 < res["vertex_error"] < 0.2  # metres
+
+
+def test_warns_about_inputs_with_inconsistent_folds(caplog):
+    from shellfit.mesh import hinge
+    from shellfit.stats._base import warn_inconsistent_folds
+
+    f = hinge(0.0)[1]
+    shapes = torch.stack([hinge(p)[0] for p in (0.1, 0.3, 2.8, -0.2)])
+    with caplog.at_level("WARNING", logger="shellfit.stats._base"):
+        assert warn_inconsistent_folds(shapes, f) == [2]
+    assert "inputs [2]" in caplog.text
+    assert warn_inconsistent_folds(torch.stack([hinge(2.8)[0]] * 3), f) == []  # shared folds are consistent

@@ -15,6 +15,7 @@ __all__ = [
     "dihedral_angles",
     "vertex_areas",
     "mesh_area",
+    "folded_hinges",
 ]
 
 
@@ -100,3 +101,29 @@ def vertex_areas(verts: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
     idx = faces.reshape(-1)
     src = a.unsqueeze(-1).expand(*a.shape, 3).reshape(*a.shape[:-1], -1)
     return out.index_add_(out.dim() - 1, idx, src)
+
+
+def folded_hinges(verts: torch.Tensor, faces: torch.Tensor, hinge_faces: torch.Tensor,
+                  max_dot: float = -0.5) -> torch.Tensor:
+    """Interior edges whose two faces are folded over: unit normals with ``n1 . n2 < max_dot``
+    (the default -0.5: a dihedral angle beyond 120 degrees).
+
+    A shape with folded hinges that another shape of the same mesh does not have differs from it
+    by an orientation flip of some face, which no deformation reaches without passing that face
+    through zero area; the shell energy of a geodesic between the two is then dominated by
+    near-degenerate triangles.
+
+    Parameters
+    ----------
+    verts : (..., V, 3) float tensor
+    faces : (F, 3) long tensor
+    hinge_faces : (H, 2) long tensor, :attr:`MeshTopology.hinge_faces`
+    max_dot : float
+
+    Returns
+    -------
+    (..., H) bool tensor
+    """
+    n = face_normals(verts, faces)
+    hf = hinge_faces.to(n.device)
+    return (n[..., hf[:, 0], :] * n[..., hf[:, 1], :]).sum(-1) < max_dot

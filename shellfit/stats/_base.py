@@ -40,12 +40,31 @@ __all__ = [
     "validate_shapes",
     "validate_n_modes",
     "read_model_file",
+    "warn_inconsistent_folds",
 ]
 
 log = logging.getLogger(__name__)
 
 FORMAT_VERSION = 1
 _FORMAT_NAME = "shellfit-model"
+
+
+def warn_inconsistent_folds(verts, faces) -> list[int]:
+    """Log a warning for inputs ``verts (N, V, 3)`` with folded-over hinges
+    (:func:`shellfit.mesh.folded_hinges`) that most of the other inputs do not have: geodesics to
+    such a shape pass a face through (near) zero area, and its log shell then dominates a Shell PGA
+    Gram matrix. Returns the indices of those inputs."""
+    from shellfit.mesh import build_topology, folded_hinges
+
+    folded = folded_hinges(verts, faces, build_topology(faces).hinge_faces)  # (N, H)
+    common = folded.float().mean(0) > 0.5
+    odd = (folded & ~common).sum(-1)
+    bad = [i for i in range(verts.shape[0]) if int(odd[i]) > 0]
+    if bad:
+        log.warning("inputs %s have folded-over hinges (adjacent face normals opposed) that most other inputs do "
+                    "not have (%s hinges): paths to them must pass faces through near-zero area, which can dominate "
+                    "the model (see shellfit.mesh.folded_hinges)", bad, [int(odd[i]) for i in bad])
+    return bad
 
 
 def validate_shapes(verts, faces, min_shapes: int = 2, name: str = "verts"):

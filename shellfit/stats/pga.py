@@ -14,7 +14,7 @@ import torch
 
 from shellfit.mesh import apply_rigid, generalized_procrustes, procrustes
 
-from ._base import ShapeModel, validate_n_modes, validate_shapes
+from ._base import ShapeModel, validate_n_modes, validate_shapes, warn_inconsistent_folds
 from ._tasks import elastic_average_task, reflect_task
 from .parallel import ShellSpec, default_settings, executor_pool, parallel_map, validate_executor
 
@@ -215,6 +215,7 @@ class ShellPGA(ShapeModel):
 
         t0 = time.perf_counter()
         verts, faces = validate_shapes(verts, faces)
+        warn_inconsistent_folds(verts, faces)
         if self.prealign:  # W is rigid-invariant: this only gives the solvers good linear initial guesses
             verts = generalized_procrustes(verts)[0]
         self.faces, self._shell, self._anchor_coords = faces, None, None

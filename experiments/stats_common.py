@@ -19,6 +19,8 @@ DATASETS = {
     # name: (folder, file names of the training set, held-out file or None, default eta, units)
     "faust": ("faust", [f"low_reg_{i:03d}.ply" for i in range(9)], "low_reg_009.ply", 1e-4, "m"),
     "cactus": ("cactus", [f"cactus{i}.ply" for i in range(10)], None, 1e-3, "unitless"),
+    # the cactus without pose 8, which has folded-over hinges no other pose has (see folded_hinges_per_input)
+    "cactus9": ("cactus", [f"cactus{i}.ply" for i in range(10) if i != 8], None, 1e-3, "unitless"),
     "faces": ("faces", ["neutral.ply", "smile.ply", "surprise.ply", "disgust.ply"], None, 3.0, "mm"),
 }
 
@@ -176,4 +178,4 @@ NORMALISATION = {
             "Procrustes mean, units^2), NOT divided by n; eigenvalues: gram_eigenvalues / n."),
 }
 
-UP = {"faust": "y", "cactus": "z", "faces": "-x"}  # faces: forehead towards -x
+UP = {"faust": "y", "cactus": "z", "cactus9": "z", "faces": "-x"}  # faces: forehead towards -x

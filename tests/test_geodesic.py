@@ -1,3 +1,5 @@
+import math
+
 import numpy as np
 import pytest
 import torch
@@ -376,3 +378,21 @@ def test_settle_paths_solves_refined_paths_as_geodesics():
         assert torch.equal(p[0], v) and torch.equal(p[-1], b)
         assert float(path_energy(sh, p)) == pytest.approx(float(path_energy(sh, good)), rel=1e-8)
     assert torch.allclose(out[0], good, atol=1e-9)  # an already converged path does not move
+
+
+def test_trust_region_pcg_boundary_and_negative_curvature():
+    from shellfit.geodesic.spider import _pcg
+
+    N = np.diag([2.0, 1.0, 0.5])
+    b = np.array([1.0, -2.0, 0.5])
+    S = np.diag([4.0, 1.0, 3.0])
+    exact = np.linalg.solve(S, b)
+    prec = lambda r: np.linalg.solve(N, r)  # noqa: E731
+    x, _, status = _pcg(lambda v: S @ v, prec, b, 1e-14, N, radius=10.0)
+    assert status == "converged" and np.allclose(x, exact, atol=1e-12)
+    r = 0.5 * math.sqrt(exact @ N @ exact)  # the Newton step leaves a region of half its size
+    x, _, status = _pcg(lambda v: S @ v, prec, b, 1e-14, N, radius=r)
+    assert status == "boundary" and math.isclose(math.sqrt(x @ N @ x), r, rel_tol=1e-12) and b @ x > 0
+    Sneg = np.diag([4.0, -1.0, 3.0])  # indefinite: CG stops on the boundary, still along b
+    x, _, status = _pcg(lambda v: Sneg @ v, prec, b, 1e-14, N, radius=0.7)
+    assert status == "negative curvature" and math.isclose(math.sqrt(x @ N @ x), 0.7, rel_tol=1e-12) and b @ x > 0

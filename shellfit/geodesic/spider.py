@@ -16,9 +16,8 @@ with one sparse (rigid-KKT) Cholesky factorisation per path and the reduced syst
 solved by projected preconditioned conjugate gradients (each iteration one solve per path). The
 preconditioner is the metric ``sum_i a_i d2W/dS~2[m, m]`` (positive semi-definite), the exact
 reduced Hessian in a flat space (where ``E = sum_i a_i |s_i - m|^2``). Indefinite path blocks
-are regularised (``+ tau M``) as in
-:func:`~shellfit.geodesic.newton.newton`, and all path blocks are damped the same way after a
-step the line search had to cut below 1/4 (Levenberg--Marquardt: ``tau`` x 10, at least 1e-4;
+are regularised (``+ tau M``) as in :func:`~shellfit.geodesic.newton.newton`, and all path blocks
+are damped the same way after a step the line search had to cut below 1/4 (Levenberg--Marquardt: ``tau`` x 10, at least 1e-4;
 divided by 10 after every full step). A geodesic can be very sensitive to its end point (an input
 with folded-over triangles to unfold): then an undamped Newton step moves that path far for a
 small move of the mean, the line search cuts it to a tiny fraction, and the gradient spikes.
@@ -27,8 +26,8 @@ the metric norm ``|dm|_N^2 = dm^T N dm`` with ``N`` the preconditioner: negative
 ``S`` or an iterate leaving the region stops CG on its boundary; the radius starts at
 ``sqrt(E)`` (about the distance of the mean to the inputs), shrinks to the accepted step after a
 backtracked line search and doubles after a full step that was truncated. Every CG iterate
-(and boundary point) ``dm`` has ``b . dm > 0``, so ``(dm, dP(dm))`` descends: ``g . d = -b . dm - sum_i g_i A_i^+ g_i``. Armijo backtracking on the
-spider energy.
+(and boundary point) ``dm`` has ``b . dm > 0``, so ``(dm, dP(dm))`` descends:
+``g . d = -b . dm - sum_i g_i A_i^+ g_i``. Armijo backtracking on the spider energy.
 
 Every Newton iteration thus costs about one Newton iteration of each path, instead of a full
 re-solve of all paths after every move of the mean (the alternating "sweeps").

@@ -57,6 +57,23 @@ def _model_shape(pga):
 # ----------------------------------------------------------------- solvers
 
 
+def _check_anchor_derivatives(pga, prior, x, idx, targets, coef, order, gen, weights=None):
+    """Energy, gradient and Hessian of ``anchor_energy`` against central differences along a random
+    direction; the Hessian is symmetric. Returns the Hessian."""
+    e, g, H = anchor_energy(pga.shell, prior, x, idx, targets, coef, order, hessian=True, weights=weights)
+    d = torch.randn(prior.shape, generator=gen, dtype=torch.float64)
+    h = 1e-6
+    ep, gp = anchor_energy(pga.shell, prior, x + h * d, idx, targets, coef, order, weights=weights)
+    em, gm = anchor_energy(pga.shell, prior, x - h * d, idx, targets, coef, order, weights=weights)
+    fd_e = (ep - em) / (2 * h)
+    assert abs(fd_e - float((g * d).sum())) < 1e-6 * max(1.0, abs(fd_e))
+    fd_g = ((gp - gm) / (2 * h)).reshape(-1).numpy()
+    hd = H @ d.reshape(-1).numpy()
+    assert np.linalg.norm(fd_g - hd) < 1e-5 * np.linalg.norm(hd)
+    assert abs(H - H.T).max() < 1e-10
+    return H
+
+
 @pytest.mark.parametrize("order", ["frame", "model"])
 def test_per_frame_objective_gradient_and_hessian_match_finite_differences(pga, order):
     gen = torch.Generator().manual_seed(1)
@@ -66,17 +83,7 @@ def test_per_frame_objective_gradient_and_hessian_match_finite_differences(pga, 
     targets = x[idx] + 0.05 * torch.randn(5, 3, generator=gen, dtype=torch.float64)
     targets[2] = float("nan")
     coef = torch.tensor([3.0, 1.0, 0.0, 2.0, 5.0], dtype=torch.float64)
-    e, g, H = anchor_energy(pga.shell, prior, x, idx, targets, coef, order, hessian=True)
-    d = torch.randn(prior.shape, generator=gen, dtype=torch.float64)
-    h = 1e-6
-    ep, gp = anchor_energy(pga.shell, prior, x + h * d, idx, targets, coef, order)
-    em, gm = anchor_energy(pga.shell, prior, x - h * d, idx, targets, coef, order)
-    fd_e = (ep - em) / (2 * h)
-    assert abs(fd_e - float((g * d).sum())) < 1e-6 * max(1.0, abs(fd_e))
-    fd_g = ((gp - gm) / (2 * h)).reshape(-1).numpy()
-    hd = H @ d.reshape(-1).numpy()
-    assert np.linalg.norm(fd_g - hd) < 1e-5 * np.linalg.norm(hd)
-    assert abs(H - H.T).max() < 1e-10
+    _check_anchor_derivatives(pga, prior, x, idx, targets, coef, order, gen)
 
 
 @pytest.mark.parametrize("order", ["frame", "model"])
@@ -92,17 +99,7 @@ def test_barycentric_anchor_gradient_and_hessian_match_finite_differences(pga, o
     targets = marker_positions(x, idx, w) + 0.05 * torch.randn(5, 3, generator=gen, dtype=torch.float64)
     targets[1] = float("nan")
     coef = torch.tensor([3.0, 0.0, 1.0, 2.0, 5.0], dtype=torch.float64)
-    e, g, H = anchor_energy(pga.shell, prior, x, idx, targets, coef, order, hessian=True, weights=w)
-    d = torch.randn(prior.shape, generator=gen, dtype=torch.float64)
-    h = 1e-6
-    ep, gp = anchor_energy(pga.shell, prior, x + h * d, idx, targets, coef, order, weights=w)
-    em, gm = anchor_energy(pga.shell, prior, x - h * d, idx, targets, coef, order, weights=w)
-    fd_e = (ep - em) / (2 * h)
-    assert abs(fd_e - float((g * d).sum())) < 1e-6 * max(1.0, abs(fd_e))
-    fd_g = ((gp - gm) / (2 * h)).reshape(-1).numpy()
-    hd = H @ d.reshape(-1).numpy()
-    assert np.linalg.norm(fd_g - hd) < 1e-5 * np.linalg.norm(hd)
-    assert abs(H - H.T).max() < 1e-10
+    H = _check_anchor_derivatives(pga, prior, x, idx, targets, coef, order, gen, weights=w)
     # the marker term alone: its Hessian is exactly 2 B^T C B (x) I3 (quadratic, so FD is exact)
     _, _, H0 = anchor_energy(pga.shell, prior, x, idx[:0], targets[:0], coef[:0], order, hessian=True,
                              weights=w[:0])

@@ -197,42 +197,70 @@ def fit_canonical_shape(body: SkinnedBody, z: torch.Tensor, points: np.ndarray, 
         return outs[int(np.argmin(full))]
     pts = np.ascontiguousarray(points, dtype=np.float64)
     isskin = np.asarray(labels).reshape(-1) == 0
-    ns, nc = max(int(isskin.sum()), 1), max(int((~isskin).sum()), 1)
-    lamw = np.where(isskin, skin / ns, cloth / nc)
 
     def evaluate(z_):
         rv = body.rest(z_)[0].numpy()
         s, face, bary, n = surface_query(pts, rv, body.faces_np)
-        rho, w = np.empty_like(s), np.empty_like(s)
-        rho[isskin], w[isskin] = _gm(s[isskin], sigma_skin)
-        sc = s[~isskin]
-        rho[~isskin] = cloth_penalty(torch.from_numpy(sc), sigma_cloth).numpy()
-        w[~isskin] = _cloth_weight(sc, sigma_cloth)
+        lamw, rho, w = skin_cloth_terms(s, isskin, sigma_skin, sigma_cloth, skin, cloth)
         c = float((lamw * rho).sum()) + shape_prior * float((z_ ** 2).sum())
         return c, (s, face, bary, n, lamw * w)
 
     cost, (s, face, bary, n, w) = evaluate(z)
     P = z.numel()
     for _ in range(iterations):
-        Jz = body.rest_jacobian(z).numpy()                                     # (V, 3, P)
-        Jp = np.einsum("nk,nkap->nap", bary, Jz[body.faces_np[face]])
-        Js = -np.einsum("nap,na->np", Jp, n)                                  # (K, P)
+        Js = distance_jacobian(bary, face, n, body.rest_jacobian(z).numpy(), body.faces_np)  # (K, P)
         H = Js.T @ (w[:, None] * Js) + shape_prior * np.eye(P)
         g = Js.T @ (w * s) + shape_prior * z.numpy()
-        ok = False
-        for _ in range(6):
-            step = -np.linalg.solve(H + lam * np.diag(np.diag(H) + 1e-12), g)
-            if np.abs(step).max() > 0.5:
-                lam *= 5
-                continue
-            z1 = z + torch.from_numpy(step)
-            c1, e1 = evaluate(z1)
-            if np.isfinite(c1) and c1 < cost:
-                z, cost, (s, face, bary, n, w) = z1, c1, e1
-                lam = max(lam / 3, 1e-8)
-                ok = True
-                break
-            lam *= 5
-        if not ok or np.abs(step).max() < 1e-6:
+        z, cost, extra, lam, step = lm_shape_step(H, g, z, cost, lam, evaluate)
+        if extra is None or np.abs(step).max() < 1e-6:
             break
+        s, face, bary, n, w = extra
     return z
+
+
+def skin_cloth_terms(s: np.ndarray, isskin: np.ndarray, sigma_skin: float, sigma_cloth: float, skin: float,
+                     cloth: float):
+    """Per-point weights, penalties and IRLS weights of the skin / cloth data terms.
+
+    ``s (K,)`` signed distances of scan points to the body, ``isskin (K,)`` their labels. Skin
+    points: Geman–McClure of ``s`` (scale ``sigma_skin``); cloth points: :func:`cloth_penalty`
+    (quadratic inside, Geman–McClure outside). Returns ``(lam, rho, w)``: the term weights
+    (``skin`` / ``cloth`` over the number of points of the kind), the penalties and their
+    Gauss–Newton weights (``rho ~ w s^2`` locally)."""
+    ns, nc = max(int(isskin.sum()), 1), max(int((~isskin).sum()), 1)
+    lam = np.where(isskin, skin / ns, cloth / nc)
+    rho, w = np.empty_like(s), np.empty_like(s)
+    rho[isskin], w[isskin] = _gm(s[isskin], sigma_skin)
+    sc = s[~isskin]
+    rho[~isskin] = cloth_penalty(torch.from_numpy(sc), sigma_cloth).numpy()
+    w[~isskin] = _cloth_weight(sc, sigma_cloth)
+    return lam, rho, w
+
+
+def distance_jacobian(bary: np.ndarray, face: np.ndarray, normals: np.ndarray, J: np.ndarray,
+                      faces: np.ndarray) -> np.ndarray:
+    """``(K, P)`` derivative of the point-to-surface signed distances (closest points on faces
+    ``face`` with barycentric ``bary``, surface normals ``normals``) with respect to ``P`` shape
+    parameters, from the vertex Jacobian ``J (V, 3, P)``; the closest points move with the surface."""
+    Jp = np.einsum("nk,nkap->nap", bary, J[faces[face]])
+    return -np.einsum("nap,na->np", Jp, normals)
+
+
+def lm_shape_step(H: np.ndarray, g: np.ndarray, z: torch.Tensor, cost: float, lam: float, evaluate):
+    """One Levenberg–Marquardt step on shape parameters ``z``: solve ``(H + lam diag(H)) d = -g``,
+    raise ``lam`` (x 5, at most 6 tries) while a coordinate moves by more than 0.5 or ``evaluate``
+    (``z -> (cost, extra)``) does not decrease, lower it (/ 3) on success.
+
+    Returns ``(z, cost, extra, lam, step)``; ``extra`` is ``None`` when no step was accepted."""
+    step = np.zeros_like(g)
+    for _ in range(6):
+        step = -np.linalg.solve(H + lam * np.diag(np.diag(H) + 1e-12), g)
+        if np.abs(step).max() > 0.5:
+            lam *= 5
+            continue
+        z1 = z + torch.from_numpy(step)
+        c1, e1 = evaluate(z1)
+        if np.isfinite(c1) and c1 < cost:
+            return z1, c1, e1, max(lam / 3, 1e-8), step
+        lam *= 5
+    return z, cost, None, lam, step

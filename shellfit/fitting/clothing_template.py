@@ -227,18 +227,15 @@ def _posed_bodies(body, z, Rs, ts):
 
 def _sequence_cost(body, z, Rs, ts, points, skin_masks, sigma_skin, sigma_cloth, skin, cloth, shape_prior,
                    need_weights=False):
-    from shellfit.fitting.clothing_body import _cloth_weight, _gm, cloth_penalty, surface_query
+    from shellfit.fitting.clothing_body import surface_query
+    from shellfit.fitting.clothing_fusion import skin_cloth_terms
     vs = _posed_bodies(body, z, Rs, ts)
     c, extra = 0.0, []
     T = len(vs)
     for v, p, sk in zip(vs, points, skin_masks):
         s, face, bary, n = surface_query(p, v, body.faces_np)
-        ns, nc = max(int(sk.sum()), 1), max(int((~sk).sum()), 1)
-        lam = np.where(sk, skin / ns, cloth / nc) / T
-        rho, w = np.empty_like(s), np.empty_like(s)
-        rho[sk], w[sk] = _gm(s[sk], sigma_skin)
-        rho[~sk] = cloth_penalty(torch.from_numpy(s[~sk]), sigma_cloth).numpy()
-        w[~sk] = _cloth_weight(s[~sk], sigma_cloth)
+        lam, rho, w = skin_cloth_terms(s, sk, sigma_skin, sigma_cloth, skin, cloth)
+        lam = lam / T
         c += float((lam * rho).sum())
         if need_weights:
             extra.append((s, face, bary, n, lam * w))
@@ -310,6 +307,7 @@ def fit_sequence_shape(body: SkinnedBody, z: torch.Tensor, Rs, ts, points, label
 
 
 def _lm_sequence_shape(body, z, Rs, ts, pts, masks, args, iterations, lam, h):
+    from shellfit.fitting.clothing_fusion import distance_jacobian, lm_shape_step
     shape_prior = args[-1]
     cost, extra = _sequence_cost(body, z, Rs, ts, pts, masks, *args, need_weights=True)
     P = z.numel()
@@ -324,24 +322,12 @@ def _lm_sequence_shape(body, z, Rs, ts, pts, masks, args, iterations, lam, h):
             cols.append([(a - b) / (2 * h) for a, b in zip(vp, vm)])
         for f, (s, face, bary, n, w) in enumerate(extra):
             Jv = np.stack([cols[k][f] for k in range(P)], -1)                   # (V, 3, P)
-            Jp = np.einsum("nk,nkap->nap", bary, Jv[body.faces_np[face]])
-            Js = -np.einsum("nap,na->np", Jp, n)                                # (N, P)
+            Js = distance_jacobian(bary, face, n, Jv, body.faces_np)            # (N, P)
             H += Js.T @ (w[:, None] * Js)
             g += Js.T @ (w * s)
-        ok = False
-        for _ in range(6):
-            step = -np.linalg.solve(H + lam * np.diag(np.diag(H) + 1e-12), g)
-            if np.abs(step).max() > 0.5:
-                lam *= 5
-                continue
-            z1 = z + torch.from_numpy(step)
-            c1, e1 = _sequence_cost(body, z1, Rs, ts, pts, masks, *args, need_weights=True)
-            if np.isfinite(c1) and c1 < cost:
-                z, cost, extra = z1, c1, e1
-                lam = max(lam / 3, 1e-8)
-                ok = True
-                break
-            lam *= 5
-        if not ok or np.abs(step).max() < 1e-6:
+        z, cost, e1, lam, step = lm_shape_step(
+            H, g, z, cost, lam, lambda z_: _sequence_cost(body, z_, Rs, ts, pts, masks, *args, need_weights=True))
+        if e1 is None or np.abs(step).max() < 1e-6:
             break
+        extra = e1
     return z

@@ -98,6 +98,22 @@ def folded_hinges_per_input(verts, faces) -> list[int]:
     return folded_hinges(verts, faces, build_topology(faces).hinge_faces).sum(-1).tolist()
 
 
+def code_version() -> dict:
+    """``{"git_commit": HEAD, "library_modified": bool}`` of the repository the experiment runs from
+    (``library_modified``: uncommitted changes under ``shellfit/`` at the time, which the commit
+    alone does not describe); ``"unknown"`` where git is not available."""
+    import subprocess
+
+    try:
+        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True, text=True,
+                              timeout=20, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--", "shellfit"], cwd=REPO,
+                               capture_output=True, text=True, timeout=20, check=True).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return {"git_commit": "unknown", "library_modified": None}
+    return {"git_commit": head, "library_modified": bool(dirty)}
+
+
 def machine() -> dict:
     return {"platform": platform.platform(), "python": platform.python_version(), "torch": torch.__version__,
             "cpu_count": os.cpu_count(), "torch_threads": torch.get_num_threads(),

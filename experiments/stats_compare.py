@@ -7,7 +7,11 @@ specificity, with errors as mean vertex distance after rigid alignment and as el
 Resumable: every unit of work (the model on all shapes, one leave-one-out fold, the samples of one
 mode count) writes its own JSON under ``OUT/units/`` when done (a fold also after every mode
 count), and fitted models are cached as ``.npz`` under ``--cache``; a rerun skips what is done.
-Units run in a pool of ``--workers`` processes (one torch thread each), longest first.
+Units run in a pool of ``--workers`` processes (one torch thread each), longest first. Every unit
+records the commit it ran at (``git_commit``; a fold unit ``git_commits``, one per run that added
+mode counts, and ``model_file_written`` when it reused a cached model) and whether ``shellfit/`` had
+uncommitted changes; the summary counts the units per commit. ``--note`` adds sentences (which
+subset was run, with which settings) to the summary and the Markdown table.
 
 Shell PGA reconstructions and samples are evaluated two ways: ``pga`` on the nonlinear
 submanifold ``M_J`` (weights optimised with adjoint gradients, then shooting; the paper's
@@ -33,8 +37,8 @@ sys.path.insert(1, str(Path(__file__).resolve().parents[1]))  # the repository (
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from stats_common import (DATASETS, DEFAULT_DATA, UP, load_dataset, machine, model_record,  # noqa: E402
-                          newton_settings_for, newton_tol, parser, setup_logging, write_json)
+from stats_common import (DATASETS, DEFAULT_DATA, UP, code_version, load_dataset, machine,  # noqa: E402
+                          model_record, newton_settings_for, newton_tol, parser, setup_logging, write_json)
 
 METHODS = ("pga", "shell-pca", "pca")
 VARIANTS = {"pga": ("submanifold", "tangent"), "shell-pca": (None,), "pca": (None,)}
@@ -111,6 +115,7 @@ def full_unit(cfg) -> dict:
     model, sec = _fit_or_load(cfg, verts, faces, Path(cfg["model_file"]))
     rec = model_record(model, sec)
     rec["fit_seconds"] = sec
+    rec.update(code_version())
     write_json(out, rec)
     return rec
 
@@ -128,11 +133,18 @@ def fold_unit(cfg) -> dict:
     verts, faces, _, _, _ = load_dataset(cfg["data"], cfg["dataset"])
     i = cfg["index"]
     keep = [k for k in range(verts.shape[0]) if k != i]
-    model, sec = _fit_or_load(cfg, verts[keep], faces, Path(cfg["model_file"]))
+    mpath = Path(cfg["model_file"])
+    if mpath.is_file() and "model_file_written" not in rec:  # a model fitted by an earlier run (maybe another commit)
+        rec["model_file_written"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(mpath.stat().st_mtime))
+    model, sec = _fit_or_load(cfg, verts[keep], faces, mpath)
     errors = _errors(faces, cfg["eta"])
     avail = int(model.num_modes_available)
     rec.update({"dataset": cfg["dataset"], "method": cfg["method"], "left_out": i, "fit_seconds": sec,
                 "modes_available": avail, "eigenvalues": np.asarray(model.eigenvalues).tolist()})
+    ver = code_version()  # one entry per run of this unit (a resumed unit may span commits)
+    if rec.get("git_commits", [None])[-1:] != [ver["git_commit"]]:
+        rec.setdefault("git_commits", []).append(ver["git_commit"])
+    rec["library_modified"] = bool(rec.get("library_modified")) or bool(ver["library_modified"])
     rec.setdefault("results", {})
     recs_file = Path(cfg["recon_file"])
     for variant in (cfg["variant"],):
@@ -213,7 +225,7 @@ def spec_unit(cfg) -> dict:
             best[e].append(min(float(fn(t, s)) for t in verts))
     rec = {"dataset": cfg["dataset"], "label": cfg["label"], "n_modes": j, "samples": cfg["samples"],
            "failed_samples": failed, "redraws": redraws, "redraw_z_norms": redraw_norms, "seed": seed,
-           "seconds": time.perf_counter() - t0, "cpu_seconds": time.process_time() - c0,
+           "seconds": time.perf_counter() - t0, "cpu_seconds": time.process_time() - c0, **code_version(),
            **{e: {"mean": float(np.mean(v)) if v else float("nan"), "std": float(np.std(v)) if v else float("nan"),
                   "values": v} for e, v in best.items()}}
     write_json(out, rec)
@@ -387,6 +399,16 @@ def summarise(args, name: str, units_by_kind) -> dict:
            "errors": {"vertex_distance": f"mean vertex distance after rigid Procrustes alignment ({units})",
                       "elastic_energy": "W[true, reconstruction] with the data set's eta (mu = lambda = 1)"},
            "methods": {}}
+    commits: dict = {}
+    for kind, cfg in list(full) + list(fold) + list(spec):
+        rec = _read_result(Path(cfg["unit_file"]))
+        if rec is not None:
+            for c in rec.get("git_commits") or [rec.get("git_commit", "not recorded (older unit)")]:
+                commits.setdefault(c, []).append(Path(cfg["unit_file"]).stem)
+    res["git_commits"] = {c: len(v) for c, v in commits.items()}
+    notes = _read(Path(args.out) / f"notes_{name}.json")
+    res["notes"] = notes["notes"] if notes else []
+    res["units_by_commit"] = commits
     for kind, cfg in full:
         rec = _read_result(Path(cfg["unit_file"]))
         if rec is None:
@@ -620,10 +642,15 @@ def markdown(res: dict) -> str:
         m = meth.get("pga" if lab.startswith("pga") else lab, {})
         return m.get(metric, {}).get(lab)
 
+    commits = ", ".join(f"{c[:10] if len(c) == 40 else c} ({k} units)" for c, k in res.get("git_commits", {}).items())
     lines = [f"**{res['dataset']}** ({res['num_shapes']} shapes, {res['num_vertices']} vertices, "
              f"eta = {res['eta']:g}, K = {res['steps']}; vertex errors in {unit} after rigid alignment, "
-             f"W = W[true, other])", "",
-             "| | " + " | ".join(n for _, n in LABELS) + " |", "|---" * (len(LABELS) + 1) + "|"]
+             f"W = W[true, other])", ""]
+    if commits:
+        lines += [f"Code: {commits}.", ""]
+    for note in res.get("notes", []):
+        lines += [f"Note: {note}", ""]
+    lines += ["| | " + " | ".join(n for _, n in LABELS) + " |", "|---" * (len(LABELS) + 1) + "|"]
     row = {"explained variance, 1 / 3 / 5 modes": [], "modes for 99 %": [], "model on all shapes (s)": [],
            "LOO fold model, median (s)": [], "reconstruction, median (s)": [],
            "reconstruction CPU, median (s)": [], "LOO folds evaluated": []}
@@ -728,12 +755,19 @@ def main(argv=None):
     p.add_argument("--cache", default="/tmp/shellfit_stats_cache", help="fitted models and reconstructions")
     p.add_argument("--picture-folds", type=int, default=4, help="left-out shapes shown in the picture")
     p.add_argument("--summary-only", action="store_true", help="only collect the finished units")
+    p.add_argument("--note", action="append", default=None,
+                   help="a sentence written into the summary of every data set given (which subset was run, "
+                        "settings); kept in OUT/notes_<dataset>.json for later summaries, replaced "
+                        "by the next --note")
     args = p.parse_args(argv)
     args.data = args.data or str(DEFAULT_DATA)
     setup_logging(args.verbose, args.threads)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     plans = {name: plan(args, name) for name in args.datasets}
+    if args.note is not None:
+        for name in args.datasets:
+            write_json(out / f"notes_{name}.json", {"notes": args.note})
     if not args.summary_only:
         merged = tuple(sum((plans[n][k] for n in args.datasets), []) for k in range(3))
         run_units(args, merged)

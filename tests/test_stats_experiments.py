@@ -24,7 +24,7 @@ def _run_compare(datadir, out, cache, *extra):
 
 def test_compare_pca_units_resume_and_summary(datadir, tmp_path):
     out, cache = tmp_path / "out", tmp_path / "cache"
-    r = _run_compare(datadir, out, cache)
+    r = _run_compare(datadir, out, cache, "--note", "three folds only")
     assert r.returncode == 0, r.stderr[-2000:]
     units = sorted(p.name for p in (out / "units").glob("*.json"))
     assert units == ["faust_pca_all.json", "faust_pca_fold0.json", "faust_pca_fold1.json",
@@ -43,10 +43,20 @@ def test_compare_pca_units_resume_and_summary(datadir, tmp_path):
     per = g["vertex_distance"]["per_fold"]
     assert v[0] == pytest.approx(np.mean([per[str(i)]["1"] for i in range(3)]), rel=1e-12)
     assert pca["compactness"]["explained_variance"][-1] == pytest.approx(1.0)
-    # a rerun recomputes nothing: every unit file is left as it was
+    # every unit records the commit it ran at; the summary counts the units per commit
+    head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True, text=True).stdout.strip()
+    assert json.loads((out / "units" / "faust_pca_all.json").read_text())["git_commit"] == head
+    assert json.loads((out / "units" / "faust_pca_fold1.json").read_text())["git_commits"] == [head]
+    assert json.loads((out / "units" / "faust_pca_spec2.json").read_text())["git_commit"] == head
+    assert res["git_commits"] == {head: 6}
+    assert res["notes"] == ["three folds only"]
+    md = (out / "stats_compare_faust.md").read_text()
+    assert f"Code: {head[:10]} (6 units)." in md and "Note: three folds only" in md
+    # a rerun recomputes nothing: every unit file is left as it was; the note is kept
     r = _run_compare(datadir, out, cache)
     assert r.returncode == 0, r.stderr[-2000:]
     assert {p: p.stat().st_mtime_ns for p in (out / "units").glob("*.json")} == mtimes
+    assert "Note: three folds only" in (out / "stats_compare_faust.md").read_text()
     rows = (out / "stats_compare.csv").read_text().splitlines()
     assert rows[0].startswith("dataset,model,metric,error,n_modes")
     assert any(",generalisation,elastic_energy,7," in r for r in rows)

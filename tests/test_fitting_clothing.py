@@ -403,3 +403,103 @@ def test_tiny_tight_sequence_per_frame_scheme(model, case):
     err = [point_to_surface_rms(b.numpy(), v, model.faces) for b, v in zip(scans.body_vertices, res["vertices"])]
     assert np.mean(err) < 0.008 and max(err) < 0.012, err
     assert "garment_offsets" not in res
+
+
+# ------------------------------------------------------------------ joint shape / pose solve
+def _joint_case(model, body, frames=2, n=600, seed=8):
+    """Scans of a clothed template (2 cm garment on the true shape) in ``frames`` poses."""
+    from data_tools.synthetic import garment_regions
+    z_true = torch.logit(torch.tensor([0.3, 0.7, 0.6, 0.35, 0.55, 0.45], dtype=D))
+    Dt, skin = _clothed_template(model, body, z_true)
+    C = body.rest(z_true)[0] + Dt
+    rj = body.rest(z_true)[1]
+    reg = garment_regions(model)
+    g = torch.Generator().manual_seed(seed)
+    Rs, ts, pts, labs = [], [], [], []
+    for f in range(frames):
+        R = axis_angle_to_matrix(0.15 * torch.randn(model.num_joints, 3, generator=g, dtype=D))
+        t = torch.tensor([0.0, 0.05 * f, 0.0], dtype=D)
+        p, fi = _surface_samples(body.pose(C, rj, R, t)["verts"].numpy(), body.faces_np, n, seed + f)
+        Rs.append(R), ts.append(t), pts.append(p), labs.append(((reg[body.faces_np[fi]] > 0).sum(1) >= 2).astype(int))
+    return z_true, C, Rs, ts, pts, labs, (skin[body.faces_np] > 0.5).all(1), g
+
+
+def test_joint_solve_gradient_matches_finite_differences(model, body):
+    """The Gauss–Newton gradient of the joint objective (pose blocks and the shape border) is half
+    the directional derivative of the exact robust objective (central differences)."""
+    from shellfit.fitting.clothing_joint import JointTerms, _assemble, _Problem
+    z_true, C, Rs, ts, pts, labs, skin_f, g = _joint_case(model, body)
+    terms = JointTerms(pose_prior=0.0, fine_prior=0.0, temporal=0.0, shape_prior=1e-4, sigma_cloth=0.01)
+    z0 = z_true + 0.3 * torch.randn(6, generator=g, dtype=D)
+    R0 = [axis_angle_to_matrix(0.02 * torch.randn(model.num_joints, 3, generator=g, dtype=D)) @ R for R in Rs]
+    prob = _Problem(body, C, pts, [lab == 0 for lab in labs], terms, [None, None], (0, 1, 2, 3), skin_f)
+    _, state = prob.evaluate(z0, R0, ts)
+    _, _, _, gf, gz = _assemble(prob, z0, R0, ts, state, 6, 1e-4)
+    rng = np.random.default_rng(0)
+    dfs = [rng.standard_normal(len(gg)) * 1e-2 for gg in gf]
+    dz = rng.standard_normal(6) * 1e-2
+    pred = 2 * (sum(gg @ d for gg, d in zip(gf, dfs)) + gz @ dz)
+    eps, cs = 1e-3, []
+    for sgn in (1, -1):
+        R1, t1 = [], []
+        for f in range(2):
+            om = torch.zeros(body.num_active, 3, dtype=D)
+            om[prob.cols] = torch.from_numpy(sgn * eps * dfs[f][:3 * prob.nc].reshape(prob.nc, 3))
+            R1.append(body.update(R0[f], state[2][f]["pn"], om))
+            t1.append(ts[f] + torch.from_numpy(sgn * eps * dfs[f][3 * prob.nc:]))
+        cs.append(prob.evaluate(z0 + torch.from_numpy(sgn * eps * dz), R1, t1, need=False)[0])
+    fd = (cs[0] - cs[1]) / (2 * eps)
+    assert abs(fd - pred) < 0.05 * abs(pred), (fd, pred)
+
+
+def test_block_arrow_solve_matches_dense():
+    """The Schur-complement solve of the damped block-arrow system equals a dense solve."""
+    from shellfit.fitting.clothing_joint import _solve_arrow
+    rng = np.random.default_rng(3)
+    B, P, T = 7, 3, 4
+    Hff, Hfz, gf = [], [], []
+    for _ in range(T):
+        A = rng.standard_normal((B, B))
+        Hff.append(A @ A.T + np.eye(B)), Hfz.append(0.3 * rng.standard_normal((B, P))), gf.append(rng.standard_normal(B))
+    A = rng.standard_normal((P, P))
+    Hzz, gz = A @ A.T + T * np.eye(P), rng.standard_normal(P)
+    lam = 0.1
+    dfs, dz = _solve_arrow(Hff, Hfz, Hzz, gf, gz, lam)
+    N = T * B + P
+    H = np.zeros((N, N))
+    for f in range(T):
+        H[f * B:(f + 1) * B, f * B:(f + 1) * B] = Hff[f]
+        H[f * B:(f + 1) * B, T * B:] = Hfz[f]
+        H[T * B:, f * B:(f + 1) * B] = Hfz[f].T
+    H[T * B:, T * B:] = Hzz
+    x = np.linalg.solve(H + lam * np.diag(np.diag(H)), -np.concatenate(gf + [gz]))
+    np.testing.assert_allclose(np.concatenate(dfs + [dz]), x, rtol=1e-9, atol=1e-12)
+
+
+def test_joint_solve_recovers_shape_and_poses(model, body):
+    """From a perturbed shape (muscle and weight off) and poses, a few joint iterations (template,
+    skin and cloth terms) halve the naked-body error of both frames; validation of its inputs."""
+    from shellfit.fitting.clothing_joint import JointTerms, joint_cost, joint_sequence_fit
+    z_true, C, Rs, ts, pts, labs, skin_f, g = _joint_case(model, body, n=500)
+    z0 = z_true + torch.tensor([0.0, 0.0, 0.3, -0.3, 0.0, 0.0], dtype=D)       # muscle / weight off
+    R0 = [axis_angle_to_matrix(0.01 * torch.randn(model.num_joints, 3, generator=g, dtype=D)) @ R for R in Rs]
+    rv, rj = body.rest(z_true)
+    naked = [body.pose(rv, rj, R, t)["verts"].numpy() for R, t in zip(Rs, ts)]
+
+    def err(z, Rs_, ts_):
+        a, b = body.rest(z)
+        return max(point_to_surface_rms(n, body.pose(a, b, R, t)["verts"], model.faces) for n, R, t in zip(naked, Rs_, ts_))
+
+    terms = JointTerms()
+    z1, R1, t1, cost = joint_sequence_fit(body, z0, C, R0, ts, pts, labs, terms, iterations=4, skin_faces=skin_f)
+    assert cost < joint_cost(body, z0, C, R0, ts, pts, labs, terms, skin_faces=skin_f)
+    e0, e1 = err(z0, R0, ts), err(z1, R1, t1)
+    assert e1 < 7e-3 and e1 < 0.5 * e0, (e0, e1)
+    with pytest.raises(ValueError, match="C"):
+        joint_sequence_fit(body, z0, None, R0, ts, pts, labs, terms)
+    with pytest.raises(ValueError, match="z"):
+        joint_sequence_fit(body, z0[:3], C, R0, ts, pts, labs, terms)
+    with pytest.raises(ValueError, match="Rs/ts/points/labels"):
+        joint_sequence_fit(body, z0, C, R0[:1], ts, pts, labs, terms)
+    with pytest.raises(ValueError, match="sigma_cloth"):
+        JointTerms(sigma_cloth=0.0)

@@ -66,6 +66,9 @@ def register(sub) -> None:
     q.add_argument("--template-rounds", type=int, default=None,
                    help="alternations of the shared clothed template and the all-frames shape fit "
                         "(0: the paper's per-frame fusion scheme; default: the config's)")
+    q.add_argument("--joint-iterations", type=int, default=None,
+                   help="iterations of the final joint solve of the shape with all poses (with the clothed "
+                        "template; 0: none; default: the config's)")
     q.add_argument("--out", required=True, help="output folder")
     q.add_argument("--json", action="store_true", help="print the summary as JSON")
     q.set_defaults(func=_estimate_shape)
@@ -225,7 +228,8 @@ def _estimate_shape(args) -> int:
     model = _load_model(args.model)
     over = {k: v for k, v in (("points", args.points), ("shape_frames", args.shape_frames),
                               ("iterations", args.iterations), ("track_iterations", args.iterations),
-                              ("template_rounds", args.template_rounds))
+                              ("template_rounds", args.template_rounds),
+                              ("joint_iterations", args.joint_iterations))
             if v is not None}
     summary = estimate_shape_from_folder(args.scans, args.out, model=model, frames=parse_frames(args.frames),
                                          config=ClothingConfig(**over))

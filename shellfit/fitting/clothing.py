@@ -141,6 +141,13 @@ class ClothingConfig:
         pulled to them (a lost forearm or hand); the lower final cost is kept.
     template_lost : float
         0: every frame is restarted (holes make the percentile a poor detector).
+    joint_iterations : int
+        With ``template_rounds > 0``: Levenberg–Marquardt iterations of the final joint solve of
+        the shared shape with all poses (:func:`~shellfit.fitting.clothing_joint.joint_sequence_fit`:
+        the clothed-template term, the paper's skin and cloth terms on the naked body, pose,
+        temporal and shape priors; block-arrow Gauss–Newton). 0: the alternation's result.
+    joint_template : float
+        Weight of the clothed-template term in the joint solve (the skin and cloth terms weigh 1).
     temporal_prior : float
         Weight of the temporal smoothness prior of the template tracking (each frame's joints to
         the midpoint of its neighbours; :func:`~shellfit.fitting.clothing_template.track_template`).
@@ -186,6 +193,8 @@ class ClothingConfig:
     template_skin_faces: bool = True
     template_lost: float = 0.0
     temporal_prior: float = 1e-5
+    joint_iterations: int = 30
+    joint_template: float = 0.3
     seed: int = 0
 
 
@@ -210,7 +219,7 @@ class ShapeUnderClothing:
                              f"{config.robust_levels!r}")
         if config.fusion not in ("alignments", "points"):
             raise ValueError(f"config.fusion: expected 'alignments' or 'points', got {config.fusion!r}")
-        for name in ("template_rounds", "shape_rounds", "template_inner"):
+        for name in ("template_rounds", "shape_rounds", "template_inner", "joint_iterations"):
             v = getattr(config, name)
             if not isinstance(v, int) or v < 0:
                 raise ValueError(f"config.{name}: expected a non-negative integer, got {v!r}")
@@ -435,6 +444,20 @@ class ShapeUnderClothing:
             D = (self.body.rest(z)[0] + D - self.body.rest(zn)[0]) * keep      # same clothed template
             z = zn
             D, Rs, ts = refine(z, D, Rs, ts, cfg.template_inner, f"track{r}", False)
+        if cfg.joint_iterations > 0:
+            from shellfit.fitting.clothing_joint import JointTerms, joint_sequence_fit
+            ta = time.perf_counter()
+            jt = JointTerms(template=cfg.joint_template, sigma_template=cfg.template_sigma, sigma_skin=cfg.sigma_skin,
+                            sigma_cloth=cfg.sigma_shape, pose_prior=cfg.pose_prior, fine_prior=cfg.fine_prior,
+                            stiff_factor=cfg.stiff_factor, shape_prior=cfg.shape_prior, temporal=cfg.temporal_prior)
+            C = self.body.rest(z)[0] + D
+            zn, Rs, ts, _ = joint_sequence_fit(self.body, z, C if cfg.joint_template > 0 else None, Rs, ts, pts, labs,
+                                               jt, iterations=cfg.joint_iterations,
+                                               skin_faces=skin_f if cfg.template_skin_faces else None)
+            D = (C - self.body.rest(zn)[0]) * keep                               # same clothed template
+            z = zn
+            times["joint"] = time.perf_counter() - ta
+            log.info("joint solve: shape %s", np.round(z.numpy(), 3).tolist())
         fx, fl = self._fusion([z] * T, Rs, ts, pts, labs, range(T))
         with torch.no_grad():
             rv, rj = self.body.rest(z)

@@ -84,6 +84,11 @@ def main(argv=None) -> int:
     out = Path(args.out)
     rows, images = [], []
     load = os.getloadavg()[0]
+    try:
+        import subprocess
+        commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout.strip()
+    except OSError:
+        commit = None
     for mname in args.motions:
         seqs = posed_sequences(model, args.subjects, args.frames, **MOTIONS[mname])
         for s in range(args.subjects):
@@ -98,6 +103,9 @@ def main(argv=None) -> int:
                     vt = model(res["betas"].expand(args.frames, -1), scans.pose, scans.transl).vertices
                 shape_only = [point_to_surface_rms(b.numpy(), v, model.faces) * 1000
                               for b, v in zip(scans.body_vertices, vt)]
+                bj = res.get("before_joint")
+                per_bj = None if bj is None else [point_to_surface_rms(b.numpy(), v, model.faces) * 1000
+                                                  for b, v in zip(scans.body_vertices, bj["vertices"])]
                 rest_true = model.rest_shape(scans.betas[None]).vertices[0]
                 rest_est = model.rest_shape(res["betas"]).vertices[0]
                 row = {"motion": mname, "subject": s, "style": style, "frames": args.frames,
@@ -105,11 +113,14 @@ def main(argv=None) -> int:
                        "max_frame_rms_mm": float(max(per)),
                        "rest_shape_rms_mm": point_to_surface_rms(rest_true.numpy(), rest_est, model.faces) * 1000,
                        "shape_in_true_pose_rms_mm": float(np.sqrt(np.mean(np.square(shape_only)))),
+                       "rms_mm_before_joint": None if per_bj is None else float(np.sqrt(np.mean(np.square(per_bj)))),
+                       "per_frame_rms_mm_before_joint": per_bj,
                        "seconds_per_frame": sec / args.frames, "cpu_seconds_per_frame": cpu / args.frames,
                        "load_average": os.getloadavg()[0],
                        "stage_seconds": {k: round(v, 2) for k, v in res["stage_seconds"].items()}}
                 rows.append(row)
-                print(f"motion {mname} subject {s} {style:5s}: RMS {row['rms_mm']:5.2f} mm  per frame "
+                print(f"motion {mname} subject {s} {style:5s}: RMS {row['rms_mm']:5.2f} mm "
+                      f"(before joint {row['rms_mm_before_joint']})  per frame "
                       f"{np.round(per, 2)}  rest shape {row['rest_shape_rms_mm']:.2f} mm  "
                       f"{row['seconds_per_frame']:.1f} s/frame", flush=True)
                 if not args.no_report and s == 0 and len(images) < 4:
@@ -123,7 +134,7 @@ def main(argv=None) -> int:
                     Path(tmp).write_text(json.dumps(
                         {"rows": rows, "summary": summary, "threads": args.threads, "points_per_frame": args.points,
                          "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in cfg.__dict__.items()},
-                         "motions": MOTIONS, "load_average_at_start": load,
+                         "motions": MOTIONS, "load_average_at_start": load, "git_commit": commit,
                          "targets_mm": {"tight": 3.0, "loose": 5.0}}, indent=2))
     summary = _summary(rows)
     print("summary", json.dumps(summary, indent=1))
@@ -134,7 +145,7 @@ def main(argv=None) -> int:
                      "to the true body (mm, 0-10), and the true body. Method: shellfit.fitting.clothing "
                      "(Zhang et al. CVPR 2017).")
         rep.add_table([{k: (round(v, 2) if isinstance(v, float) else v) for k, v in r.items()
-                        if k not in ("per_frame_rms_mm", "stage_seconds")} for r in rows], caption="per sequence")
+                        if k not in ("per_frame_rms_mm", "stage_seconds", "per_frame_rms_mm_before_joint")} for r in rows], caption="per sequence")
         rep.add_table([{"style": k, **{kk: round(vv, 2) for kk, vv in v.items()}} for k, v in summary.items()],
                       caption="summary (mm, s)")
         for cap, img in images:
@@ -153,10 +164,16 @@ def _summary(rows):
                       "median_frame_rms_mm": float(np.median(frames)), "max_frame_rms_mm": float(frames.max()),
                       "mean_rest_shape_rms_mm": float(np.mean([r["rest_shape_rms_mm"] for r in rs])),
                       "mean_shape_in_true_pose_rms_mm": float(np.mean([r["shape_in_true_pose_rms_mm"] for r in rs])),
+                      "mean_sequence_rms_mm_before_joint": (None if any(r.get("rms_mm_before_joint") is None for r in rs)
+                                                            else float(np.mean([r["rms_mm_before_joint"] for r in rs]))),
                       "median_seconds_per_frame": float(np.median([r["seconds_per_frame"] for r in rs])),
                       "median_cpu_seconds_per_frame": float(np.median([r["cpu_seconds_per_frame"] for r in rs]))}
         for m in sorted({r["motion"] for r in rs}):
-            out[style][f"motion_{m}_mean_sequence_rms_mm"] = float(np.mean([r["rms_mm"] for r in rs if r["motion"] == m]))
+            rm = [r for r in rs if r["motion"] == m]
+            out[style][f"motion_{m}_mean_sequence_rms_mm"] = float(np.mean([r["rms_mm"] for r in rm]))
+            if all(r.get("rms_mm_before_joint") is not None for r in rm):
+                out[style][f"motion_{m}_mean_sequence_rms_mm_before_joint"] = float(
+                    np.mean([r["rms_mm_before_joint"] for r in rm]))
     return out
 
 

@@ -327,7 +327,9 @@ class ShapeUnderClothing:
             ``betas (1, K)``, ``shape (P,)``, ``pose (T, J, 3)``, ``transl (T, 3)``,
             ``vertices (T, V, 3)`` (float64 tensors), ``fusion_points (K, 3)`` and
             ``fusion_labels (K,)`` arrays, ``seconds`` and ``stage_seconds`` (dict); with the
-            clothed template also ``garment_offsets (V, 3)`` (the shared canonical ``D``).
+            clothed template also ``garment_offsets (V, 3)`` (the shared canonical ``D``) and, with
+            the joint solve, ``before_joint`` (dict: ``shape``, ``pose``, ``transl``, ``vertices`` of
+            the alternation before it).
         """
         from shellfit.body.rotations import matrix_to_axis_angle
         from shellfit.fitting.clothing_body import lm_track
@@ -444,8 +446,14 @@ class ShapeUnderClothing:
             D = (self.body.rest(z)[0] + D - self.body.rest(zn)[0]) * keep      # same clothed template
             z = zn
             D, Rs, ts = refine(z, D, Rs, ts, cfg.template_inner, f"track{r}", False)
+        before = None
         if cfg.joint_iterations > 0:
             from shellfit.fitting.clothing_joint import JointTerms, joint_sequence_fit
+            with torch.no_grad():
+                rv, rj = self.body.rest(z)
+                before = {"shape": z.clone(), "transl": torch.stack(ts),
+                          "pose": torch.stack([matrix_to_axis_angle(R) for R in Rs]),
+                          "vertices": torch.stack([self.body.pose(rv, rj, Rs[f], ts[f])["verts"] for f in range(T)])}
             ta = time.perf_counter()
             jt = JointTerms(template=cfg.joint_template, sigma_template=cfg.template_sigma, sigma_skin=cfg.sigma_skin,
                             sigma_cloth=cfg.sigma_shape, pose_prior=cfg.pose_prior, fine_prior=cfg.fine_prior,
@@ -463,9 +471,12 @@ class ShapeUnderClothing:
             rv, rj = self.body.rest(z)
             verts = torch.stack([self.body.pose(rv, rj, Rs[f], ts[f])["verts"] for f in range(T)])
             full = torch.stack([matrix_to_axis_angle(R) for R in Rs])
-        return {"betas": self.body.betas(z).detach(), "shape": z.clone(), "pose": full,
-                "transl": torch.stack(ts), "vertices": verts, "fusion_points": fx, "fusion_labels": fl,
-                "garment_offsets": D, "seconds": time.perf_counter() - t0, "stage_seconds": times}
+        out = {"betas": self.body.betas(z).detach(), "shape": z.clone(), "pose": full,
+               "transl": torch.stack(ts), "vertices": verts, "fusion_points": fx, "fusion_labels": fl,
+               "garment_offsets": D, "seconds": time.perf_counter() - t0, "stage_seconds": times}
+        if before is not None:
+            out["before_joint"] = before
+        return out
 
 
 def estimate_shape(points, labels, model=None, config: ClothingConfig = ClothingConfig()) -> dict:

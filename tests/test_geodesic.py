@@ -263,6 +263,19 @@ def test_newton_spider_matches_alternating_sweeps(tube):
         geodesic_mean(sh, shapes, 2, method="sweeps")
 
 
+def test_spider_path_blocks_in_worker_processes_give_identical_iterates(tube):
+    v, f, sh = tube
+    shapes = torch.stack([v, bend_cylinder(v, 0.8), bend_cylinder(v, -0.5)])
+    st = NewtonSettings(tol=1e-7)
+    a = geodesic_mean(sh, shapes, 4, settings=st)
+    b = geodesic_mean(sh, shapes, 4, settings=st, workers=2)
+    assert a.converged and b.converged
+    assert torch.equal(a.mean, b.mean) and torch.equal(a.paths, b.paths)
+    assert [h[0] for h in a.history] == [h[0] for h in b.history]
+    with pytest.raises(ValueError, match="workers"):
+        geodesic_mean(sh, shapes, 2, workers=0)
+
+
 def test_spider_zero_weight_path_is_a_geodesic_from_the_mean(tube):
     v, f, sh = tube
     shapes = torch.stack([v, bend_cylinder(v, 0.8), bend_cylinder(v, -0.5)])

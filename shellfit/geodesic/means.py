@@ -142,7 +142,8 @@ def _mean_step(shell, firsts, w, mean, K, backend):
 
 def geodesic_mean(shell: DiscreteShell, shapes: torch.Tensor, steps: int, weights=None,
                   settings: NewtonSettings | None = None, max_outer: int = 60, joint: bool | str = "auto",
-                  init: torch.Tensor | None = None, executor=None, method: str = "newton") -> MeanResult:
+                  init: torch.Tensor | None = None, executor=None, method: str = "newton",
+                  workers: int = 1) -> MeanResult:
     """Geodesic (Fréchet) mean by the geodesic spider.
 
     ``method="newton"`` (default): coarse to fine in ``K`` (``K -> K/2 -> ...`` while even), the
@@ -182,6 +183,10 @@ def geodesic_mean(shell: DiscreteShell, shapes: torch.Tensor, steps: int, weight
     method : {"newton", "alternating"}
         Joint Newton by block elimination (default), or the alternating sweeps (``max_outer``,
         ``joint`` apply to these).
+    workers : int
+        Processes holding the path factorisations of the joint Newton solve (``method="newton"``;
+        :class:`~shellfit.geodesic._blocks.ProcessPathBlocks`); 1 keeps them in this process.
+        The iterates are the same.
 
     Returns
     -------
@@ -206,7 +211,9 @@ def geodesic_mean(shell: DiscreteShell, shapes: torch.Tensor, steps: int, weight
         return MeanResult(r.x, paths, r.energy, r.iterations, r.grad_norm, r.converged,
                           time.perf_counter() - t0, r.history)
     if method == "newton":
-        return _newton_mean(shell, shapes, K, w, s, mean, executor, t0, max_outer)
+        if workers is None or int(workers) < 1:
+            raise ValueError(f"workers: expected a positive number of processes, got {workers}")
+        return _newton_mean(shell, shapes, K, w, s, mean, executor, t0, max_outer, int(workers))
     if method != "alternating":
         raise ValueError(f"method: expected 'newton' or 'alternating', got {method!r}")
     net = spider_network(shell, shapes, K, w)
@@ -262,7 +269,14 @@ def _initial_paths(shell, mean, shapes, K, settings, executor):
     return torch.stack([g.path for g in geos])
 
 
-def _newton_mean(shell, shapes, K, w, s, mean, executor, t0, max_iter):
+def _newton_mean(shell, shapes, K, w, s, mean, executor, t0, max_iter, workers=1):
+    from ._blocks import path_blocks
+
+    with path_blocks(shell, shapes, w, workers) as blocks:
+        return _newton_levels(shell, shapes, K, w, s, mean, executor, t0, max_iter, blocks)
+
+
+def _newton_levels(shell, shapes, K, w, s, mean, executor, t0, max_iter, blocks):
     from .paths import refine_path, resample_path
     from .spider import spider_newton
 
@@ -282,7 +296,7 @@ def _newton_mean(shell, shapes, K, w, s, mean, executor, t0, max_iter):
             paths = _settle_paths(shell, fine, k, mid, executor)
         st = replace(sub, tol=s.tol if k == K else coarse_tol)
         r = spider_newton(shell, shapes, w, k, paths[0, 0], paths[:, 1:-1], st,
-                          max_iter=max_iter)
+                          max_iter=max_iter, blocks=blocks)
         mean = r.mean
         paths = torch.cat([mean.expand(shapes.shape[0], 1, *mean.shape), r.inner, shapes[:, None]], 1)
         history += r.history

@@ -30,6 +30,7 @@ import torch
 from ..linalg import KKTSolver, NotPositiveDefiniteError, SparseSPDSolver
 from ..mesh.geometry import vertex_areas
 from ..mesh.rigid import rigid_constraints, rigid_pivots
+from .local import relax_concentrated
 from .network import ShellNetwork
 
 __all__ = ["NewtonSettings", "SolverResult", "ConvergenceError", "newton"]
@@ -68,6 +69,10 @@ class NewtonSettings:
         Raise :class:`ConvergenceError` instead of returning ``converged=False``.
     progress : bool
         Show a tqdm progress bar.
+    relax_rounds : int
+        Before every iteration, up to this many local Newton solves on the few vertices where the
+        gradient concentrates (:func:`shellfit.geodesic.local.relax_concentrated`: nearly
+        degenerate triangles, meshes of at least 2000 vertices); 0 disables them.
     """
 
     tol: float = 1e-8
@@ -79,6 +84,7 @@ class NewtonSettings:
     reg_init: float = 1e-6
     raise_on_failure: bool = False
     progress: bool = False
+    relax_rounds: int = 5
 
 
 @dataclass
@@ -212,8 +218,17 @@ def newton(net: ShellNetwork, x0: torch.Tensor, settings: NewtonSettings | None 
     if s.progress:
         from tqdm.auto import tqdm
         bar = tqdm(total=s.max_iter, desc="newton", leave=False)
+    frozen = None if free is None else torch.as_tensor(~free.reshape(shape)[..., 0], device=x.device)
     while gn > s.tol and it < s.max_iter:
         it += 1
+        if s.relax_rounds > 0:
+            gt = torch.as_tensor(gflat.reshape(shape), dtype=x.dtype, device=x.device)
+            x, energy, gt, nloc = relax_concentrated(net, x, energy, gt, s, s.relax_rounds, frozen)
+            if nloc:
+                gflat = gt.reshape(-1).cpu().numpy()
+                gn = gnorm(gflat)
+                if gn <= s.tol:
+                    break
         H = net.hessian(x)
         m = _mass(net, x)
         C = piv = None

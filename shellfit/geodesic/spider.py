@@ -42,6 +42,8 @@ import numpy as np
 import torch
 
 from .network import ShellNetwork
+from ._blocks import PathBlocks
+from .local import relax_concentrated
 from .newton import _SYMBOLIC, NewtonSettings, _constraints, _mass, regularised_solver
 
 __all__ = ["spider_newton", "SpiderState"]
@@ -62,13 +64,7 @@ class SpiderState:
     iterations: int
     converged: bool
     history: list
-
-
-def _path_net(shell, mean, target, K, weight):
-    fixed = torch.stack([mean, target])
-    ia, ib = K - 1, K
-    chain = [ia] + list(range(K - 1)) + [ib]
-    return ShellNetwork(shell, fixed, K - 1, [(chain[k], chain[k + 1], weight * K) for k in range(K)])
+    factorisations: int = 0  # path-block factorisations (the dominant cost)
 
 
 def _pcg(apply_S, prec, b, rtol, norm_op, radius, max_iter=60):
@@ -114,7 +110,8 @@ def _pcg(apply_S, prec, b, rtol, norm_op, radius, max_iter=60):
 
 
 def spider_newton(shell, shapes: torch.Tensor, weights: torch.Tensor, steps: int, mean: torch.Tensor,
-                  inner: torch.Tensor, settings: NewtonSettings, max_iter: int = 50) -> SpiderState:
+                  inner: torch.Tensor, settings: NewtonSettings, max_iter: int = 50, blocks=None,
+                  reuse: float = 0.5) -> SpiderState:
     """Minimise the spider energy jointly over ``mean (V, 3)`` and ``inner (N, K - 1, V, 3)``.
 
     Parameters
@@ -126,6 +123,14 @@ def spider_newton(shell, shapes: torch.Tensor, weights: torch.Tensor, steps: int
     mean, inner : initial mean and inner path shapes
     settings : NewtonSettings (``tol`` on the Euclidean norm of the full spider gradient)
     max_iter : int, Newton iterations
+    blocks : PathBlocks or ProcessPathBlocks, optional
+        Where the path factorisations live (:mod:`shellfit.geodesic._blocks`; default: this
+        process). Worker processes give the same iterates.
+    reuse : float in [0, 1)
+        Lagged path Hessians: after a full step that reduced the gradient norm at least by this
+        factor, a path whose own gradient did too keeps its factorisation (new right-hand side
+        and coupling, same factor) -- a chord step for the paths that converge anyway, an exact
+        Newton step for the others. 0 refactorises every path at every iteration.
 
     Returns
     -------
@@ -140,7 +145,9 @@ def spider_newton(shell, shapes: torch.Tensor, weights: torch.Tensor, steps: int
     from .means import spider_network
 
     net = spider_network(shell, shapes, K, weights)  # for energies and the full gradient
-    sym_m = sym_p = _SYMBOLIC  # symbolic analyses shared with every other solve (exact-pattern keys)
+    if blocks is None:
+        blocks = PathBlocks(shell, shapes, w)
+    sym_m = _SYMBOLIC  # symbolic analyses shared with every other solve (exact-pattern keys)
     taus = {i: 0.0 for i in act}
     tau_m = 0.0
     radius = None  # trust region of the mean step in the metric norm (set at the first iteration)
@@ -151,32 +158,35 @@ def spider_newton(shell, shapes: torch.Tensor, weights: torch.Tensor, steps: int
     energy, g = net.energy_grad(pack(mean, inner))
     gn = float(g.norm())
     history = [(energy, gn)]
-    it = 0
+    if not 0.0 <= reuse < 1.0:
+        raise ValueError(f"reuse: expected a factor in [0, 1), got {reuse}")
+    it, step, prev, factorisations = 0, 0.0, None, 0
     while gn > settings.tol and it < max_iter:
         it += 1
+        if settings.relax_rounds > 0:  # stiff spots (nearly degenerate triangles) by local Newton solves
+            x, energy, g, nloc = relax_concentrated(net, pack(mean, inner), energy, g, settings,
+                                                    settings.relax_rounds)
+            if nloc:
+                mean, inner = x[0], x[1:].reshape(inner.shape)
+                gn = float(g.norm())
+                if gn <= settings.tol:
+                    break
         gm = g[0].reshape(-1).cpu().numpy()
         gp = g[1:].reshape(N, K - 1, n).cpu().numpy()
-        # ---- path blocks: factorise A_i (rigid KKT, regularised when indefinite)
-        solvers, u = {}, {}
-        for i in act:
-            pn = _path_net(shell, mean, shapes[i], K, w[i])
-            x = inner[i]
-            H = pn.hessian(x)
-            mass = _mass(pn, x)
-            C, piv = _constraints(x, mass)
-            gi = gp[i].reshape(-1)
-            solv, d, taus[i] = regularised_solver(H, gi, mass, taus[i], settings, C=C, pivots=piv,
-                                                  symbolic_cache=sym_p)
-            if solv is None:
-                raise RuntimeError(f"spider: no descent direction for path {i}")
-            solvers[i], u[i] = solv, -d  # u_i = A_i^+ g_i
+        gpn = np.linalg.norm(gp.reshape(N, -1), axis=1)
+        keep = ()
+        if reuse > 0 and step == 1.0 and gn <= reuse * prev[0]:
+            keep = [i for i in act if gpn[i] <= reuse * prev[1][i]]
+        prev = (gn, gpn)
+        # ---- path blocks: factorise A_i (rigid KKT, regularised when indefinite), u_i = A_i^+ g_i
+        taus, bu, fresh = blocks.factor(mean, inner, gp.reshape(N, -1), taus, K, settings, keep)
+        factorisations += len(fresh)
         # ---- mean block and couplings
         firsts = inner[:, 0]
         mnet = ShellNetwork(shell, firsts[act], 1, [(0, 1 + j, w[i] * K) for j, i in enumerate(act)])
         Hmm = mnet.hessian(mean[None])
         mass_m = _mass(mnet, mean[None])
         Cm, pivm = _constraints(mean[None], mass_m)
-        Bt = {i: shell.hessian(mean, firsts[i], "rd") * (w[i] * K) for i in act}  # (n, n): rows m, cols p_i1
         # preconditioner: the metric Hessian sum_i a_i d2W/dS~2[m, m] (positive semi-definite, rigid
         # null space only), the exact reduced Hessian in a flat space; H_mm itself (d2W/dS2 at the
         # far end of the first segment) is often indefinite far from the mean
@@ -186,34 +196,35 @@ def spider_newton(shell, shapes: torch.Tensor, weights: torch.Tensor, steps: int
         if msolv is None:
             raise RuntimeError("spider: mean block not positive definite on any regularisation")
 
-        def embed(v):
-            out = np.zeros((K - 1) * n)
-            out[:n] = v
-            return out
-
         def apply_S(v):
+            terms = blocks.schur(v)
             out = Hmm @ v
-            for i in act:
-                out -= Bt[i] @ solvers[i].solve(embed(Bt[i].T @ v))[0][:n]
+            for i in act:  # summed in path order: the same iterates for every block layout
+                out -= terms[i]
             return out
 
         def prec(r):
             return msolv.solve(r)[0]
 
-        b = -gm + sum(Bt[i] @ u[i][:n] for i in act)
+        def path_steps(dm):
+            steps = blocks.steps(dm)
+            dP = np.zeros((N, (K - 1) * n))
+            for i in act:
+                dP[i] = steps[i]
+            return dP
+
+        b = -gm
+        for i in act:
+            b = b + bu[i]
         rtol = max(1e-12, min(0.1, math.sqrt(gn)))
         if radius is None:  # about the distance of the mean to the inputs (|dm|_N^2 ~ 2 sum_i a_i W[m, m + dm])
             radius = math.sqrt(max(energy, 1e-300))
         dm, cg_it, cg_status = _pcg(apply_S, prec, b, rtol, Mg, radius)
-        dP = np.zeros((N, (K - 1) * n))
-        for i in act:
-            dP[i] = -u[i] - solvers[i].solve(embed(Bt[i].T @ dm))[0]
+        dP = path_steps(dm)
         slope = float(gm @ dm + (gp.reshape(N, -1) * dP).sum())
         if not slope < 0:  # only by round-off: b . dm > 0 for every CG iterate, which makes d descend
             dm = prec(b)
-            dP = np.zeros((N, (K - 1) * n))
-            for i in act:
-                dP[i] = -u[i] - solvers[i].solve(embed(Bt[i].T @ dm))[0]
+            dP = path_steps(dm)
             slope = float(gm @ dm + (gp.reshape(N, -1) * dP).sum())
             log.debug("spider it %d: no descent, preconditioned reduced gradient step", it)
         dmt = torch.as_tensor(dm.reshape(nv, 3), dtype=mean.dtype)
@@ -252,8 +263,9 @@ def spider_newton(shell, shapes: torch.Tensor, weights: torch.Tensor, steps: int
         elif step < 0.25:  # the quadratic model was far off: damp the path blocks (Levenberg-Marquardt)
             for i in act:
                 taus[i] = max(10 * taus[i], _DAMP_MIN)
-        log.info("spider newton %d: E=%.12g |grad|=%.3e step=%.3g cg=%d", it, energy, gn, step, cg_it)
+        log.info("spider newton %d: E=%.12g |grad|=%.3e step=%.3g cg=%d refactorised=%d", it, energy, gn, step,
+                 cg_it, len(fresh))
         log.debug("spider newton %d: path taus %s, mean tau %.1e, |dm|=%.3e max|dP|=%.3e, CG %s, radius %.3g",
                   it, [f"{taus[i]:.0e}" for i in act], tau_m, float(np.abs(dm).max()), float(np.abs(dP).max()),
                   cg_status, radius)
-    return SpiderState(mean, inner, energy, gn, it, gn <= settings.tol, history)
+    return SpiderState(mean, inner, energy, gn, it, gn <= settings.tol, history, factorisations)

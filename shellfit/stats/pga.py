@@ -5,6 +5,7 @@ with principal variations and a nonlinear submanifold built from weighted elasti
 from __future__ import annotations
 
 import logging
+import os
 import math
 import time
 from dataclasses import dataclass, field, replace
@@ -224,7 +225,9 @@ class ShellPGA(ShapeModel):
 
     def _fit(self, verts, geodesic_mean, pool, t0):
         n = verts.shape[0]
-        res = geodesic_mean(self.shell, verts, steps=self.steps, settings=self.newton_settings, executor=pool)
+        workers = (self.max_workers or os.cpu_count() or 1) if self.executor == "process" else 1
+        res = geodesic_mean(self.shell, verts, steps=self.steps, settings=self.newton_settings, executor=pool,
+                            workers=workers)
         self.mean = torch.as_tensor(res.mean, dtype=torch.float64).detach()
         self.mean_energy = float(res.energy)
         self.log_shells = torch.as_tensor(res.paths, dtype=torch.float64)[:, 1].detach().clone()  # (n, V, 3)

@@ -14,7 +14,7 @@ from shellfit.fitting.clothing_fusion import fit_canonical_shape, freeform_offse
 
 D = torch.float64
 _CFG = ClothingConfig(points=800, iterations=5, track_iterations=6, rounds=1, yaw_candidates=4, template_rounds=1,
-                      shape_rounds=1, template_inner=1)
+                      shape_rounds=1, template_inner=1, joint_iterations=5)
 
 
 @pytest.fixture(scope="module")
@@ -165,6 +165,8 @@ def test_tiny_tight_sequence_recovers_body(model, case):
     assert np.mean(err) < 0.008 and max(err) < 0.012 and np.mean(err) < 0.4 * np.mean(base), (err, base)
     assert res["pose"].shape == (2, model.num_joints, 3) and res["vertices"].shape == (2, model.num_vertices, 3)
     assert len(res["fusion_points"]) == len(res["fusion_labels"]) > 0
+    # the joint solve ran after the alternation and kept its starting point
+    assert "joint" in res["stage_seconds"] and res["before_joint"]["vertices"].shape == res["vertices"].shape
 
 
 def test_constant_velocity_start(model):
@@ -231,6 +233,8 @@ def test_validation(model):
         ShapeUnderClothing(model, ClothingConfig(fusion="mesh"))
     with pytest.raises(ValueError, match="template_rounds"):
         ShapeUnderClothing(model, ClothingConfig(template_rounds=-1))
+    with pytest.raises(ValueError, match="joint_iterations"):
+        ShapeUnderClothing(model, ClothingConfig(joint_iterations=-1))
     for bad in (4, (), (1, 5)):
         with pytest.raises(ValueError, match="robust_levels"):
             ShapeUnderClothing(model, ClothingConfig(robust_levels=bad))

@@ -39,6 +39,12 @@ The pipeline (:class:`ShapeUnderClothing`):
    cloth terms (:func:`~shellfit.fitting.clothing_template.fit_sequence_shape`; no unposing, so
    the fit does not depend on the shape used to unpose), alternated with the template tracking.
    The naked body is posed with the template's poses.
+6. **Joint solve** (``joint_iterations > 0``, after stage 5; :mod:`~shellfit.fitting.clothing_joint`).
+   The alternation of stage 5 stalls where pose and shape trade off; a Levenberg–Marquardt solve
+   over the shared shape and all poses at once (block-arrow Gauss–Newton matrix, the shape
+   eliminated by a Schur complement) minimises the paper's skin and cloth terms on the naked
+   body, the clothed-template term (weight ``joint_template``, the template surface held fixed)
+   and the pose, temporal and shape priors. The result before it is returned as ``before_joint``.
 
 Units are metres (the bundled Anny body). The error reported by :func:`estimate_shape_from_folder`
 is the RMS point-to-surface distance of the true naked body's vertices to the estimated posed body.
@@ -147,7 +153,11 @@ class ClothingConfig:
         the clothed-template term, the paper's skin and cloth terms on the naked body, pose,
         temporal and shape priors; block-arrow Gauss–Newton). 0: the alternation's result.
     joint_template : float
-        Weight of the clothed-template term in the joint solve (the skin and cloth terms weigh 1).
+        Weight of the clothed-template term in the joint solve (the cloth term weighs 1).
+    joint_skin : float
+        Weight of the skin term in the joint solve (the uncovered head, forearms, hands and feet
+        are the reliable evidence: on two loose sequences 3 lowers the error by 0.6-0.8 mm
+        against 1).
     temporal_prior : float
         Weight of the temporal smoothness prior of the template tracking (each frame's joints to
         the midpoint of its neighbours; :func:`~shellfit.fitting.clothing_template.track_template`).
@@ -195,6 +205,7 @@ class ClothingConfig:
     temporal_prior: float = 1e-5
     joint_iterations: int = 30
     joint_template: float = 0.3
+    joint_skin: float = 3.0
     seed: int = 0
 
 
@@ -455,8 +466,9 @@ class ShapeUnderClothing:
                           "pose": torch.stack([matrix_to_axis_angle(R) for R in Rs]),
                           "vertices": torch.stack([self.body.pose(rv, rj, Rs[f], ts[f])["verts"] for f in range(T)])}
             ta = time.perf_counter()
-            jt = JointTerms(template=cfg.joint_template, sigma_template=cfg.template_sigma, sigma_skin=cfg.sigma_skin,
-                            sigma_cloth=cfg.sigma_shape, pose_prior=cfg.pose_prior, fine_prior=cfg.fine_prior,
+            jt = JointTerms(template=cfg.joint_template, skin=cfg.joint_skin, sigma_template=cfg.template_sigma,
+                            sigma_skin=cfg.sigma_skin, sigma_cloth=cfg.sigma_shape, pose_prior=cfg.pose_prior,
+                            fine_prior=cfg.fine_prior,
                             stiff_factor=cfg.stiff_factor, shape_prior=cfg.shape_prior, temporal=cfg.temporal_prior)
             C = self.body.rest(z)[0] + D
             zn, Rs, ts, _ = joint_sequence_fit(self.body, z, C if cfg.joint_template > 0 else None, Rs, ts, pts, labs,

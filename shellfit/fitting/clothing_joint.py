@@ -232,7 +232,7 @@ def joint_sequence_fit(body: SkinnedBody, z: torch.Tensor, C: torch.Tensor | Non
     h : float
         Central-difference step of the shape Jacobian.
     fix_shape : bool
-        Keep ``z`` (poses only, still coupled by nothing but the shape: a per-frame solve).
+        Keep ``z``: the frames decouple (the same objective solved for the poses only).
 
     Returns
     -------
@@ -372,3 +372,4 @@ def _solve_arrow(Hff, Hfz, Hzz, gf, gz, lam):
 def _chol_solve(L, b):
     from scipy.linalg import solve_triangular
     return solve_triangular(L.T, solve_triangular(L, b, lower=True), lower=False)
+

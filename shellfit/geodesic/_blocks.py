@@ -24,21 +24,12 @@ import traceback
 import numpy as np
 import torch
 
-from .network import ShellNetwork
 from .newton import _SYMBOLIC, _constraints, _mass, regularised_solver
+from .paths import path_network
 
 __all__ = ["PathBlocks", "ProcessPathBlocks", "path_blocks"]
 
 log = logging.getLogger(__name__)
-
-
-def path_network(shell, mean, target, K, weight):
-    """The energy ``weight K sum_k W[p_k-1, p_k]`` of one path over its ``K - 1`` inner shapes
-    (free indices ``0..K-2``), with ``p_0 = mean`` and ``p_K = target`` fixed."""
-    fixed = torch.stack([mean, target])
-    ia, ib = K - 1, K
-    chain = [ia] + list(range(K - 1)) + [ib]
-    return ShellNetwork(shell, fixed, K - 1, [(chain[k], chain[k + 1], weight * K) for k in range(K)])
 
 
 class _Block:

@@ -149,8 +149,8 @@ def geodesic_mean(shell: DiscreteShell, shapes: torch.Tensor, steps: int, weight
     ``method="newton"`` (default): coarse to fine in ``K`` (``K -> K/2 -> ...`` while even), the
     coarsest level started from individually solved paths (independent geodesics from the
     elastic average, optionally in parallel), every level solved by the joint Newton method of
-    :func:`shellfit.geodesic.spider.spider_newton` (quadratic convergence, one path factorisation
-    per path and iteration), the finer level started from the coarse paths refined by 2-step
+    :func:`shellfit.geodesic.spider.spider_newton` (block elimination, at most one factorisation
+    per path and iteration, lagged for the paths that converge anyway), the finer level started from the coarse paths refined by 2-step
     geodesic midpoints (:func:`~shellfit.geodesic.paths.refine_path`, each midpoint solve started
     from the rotation-aware blend of its neighbours) and then settled as independent ``K``-step
     geodesics between their ends (cheap single-path solves, see :func:`_settle_paths`) before the

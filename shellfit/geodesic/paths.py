@@ -54,13 +54,15 @@ def _check_pair(shell: DiscreteShell, a: torch.Tensor, b: torch.Tensor):
             raise ValueError(f"{name}: contains NaN or Inf")
 
 
-def path_network(shell: DiscreteShell, start: torch.Tensor, end: torch.Tensor, steps: int) -> ShellNetwork:
-    """The path energy as a :class:`ShellNetwork` over the ``steps - 1`` inner shapes."""
+def path_network(shell: DiscreteShell, start: torch.Tensor, end: torch.Tensor, steps: int,
+                 weight: float = 1.0) -> ShellNetwork:
+    """The path energy ``weight K sum_k W[s_{k-1}, s_k]`` as a :class:`ShellNetwork` over the
+    ``steps - 1`` inner shapes (free indices ``0 .. K - 2``; ``start`` and ``end`` fixed)."""
     K = steps
     fixed = torch.stack([start, end]).to(torch.float64)
     ia, ib = K - 1, K  # indices of start and end among free-then-fixed shapes
     chain = [ia] + list(range(K - 1)) + [ib]
-    edges = [(chain[k], chain[k + 1], float(K)) for k in range(K)]
+    edges = [(chain[k], chain[k + 1], float(weight) * K) for k in range(K)]
     return ShellNetwork(shell, fixed, K - 1, edges)
 
 

@@ -30,7 +30,16 @@ backtracked line search and doubles after a full step that was truncated. Every 
 ``g . d = -b . dm - sum_i g_i A_i^+ g_i``. Armijo backtracking on the spider energy.
 
 Every Newton iteration thus costs about one Newton iteration of each path, instead of a full
-re-solve of all paths after every move of the mean (the alternating "sweeps").
+re-solve of all paths after every move of the mean (the alternating "sweeps"). Two things make
+it cheaper still. (1) Lagged path Hessians: after a full step that reduced the gradient norm by at least
+``reuse`` (default 1/2), a path whose own gradient did so too keeps its factorisation for the
+next step (new right-hand side and coupling ``B_i``); it is a chord step for the paths that converge
+anyway, an exact Newton step for the others, and every factorisation (the dominant cost: 1.2 s
+for a 3 x 5261-vertex cactus path) that is skipped saves its Hessian too. (2) Before every
+iteration the few vertices where the gradient concentrates (a nearly degenerate triangle of an
+input) are relaxed by local Newton solves (:mod:`shellfit.geodesic.local`), which stops the
+global iteration from creeping. The path blocks can live in worker processes
+(:class:`~shellfit.geodesic._blocks.ProcessPathBlocks`, identical iterates).
 """
 from __future__ import annotations
 

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import logging
 import os
@@ -98,10 +99,14 @@ def folded_hinges_per_input(verts, faces) -> list[int]:
     return folded_hinges(verts, faces, build_topology(faces).hinge_faces).sum(-1).tolist()
 
 
+@functools.lru_cache(maxsize=1)
 def code_version() -> dict:
     """``{"git_commit": HEAD, "library_modified": bool}`` of the repository the experiment runs from
     (``library_modified``: uncommitted changes under ``shellfit/`` at the time, which the commit
-    alone does not describe); ``"unknown"`` where git is not available."""
+    alone does not describe); ``"unknown"`` where git is not available.
+
+    Read once per process (at the first call, right after the library is imported) and cached: a
+    commit made while a long run is going on does not change the code that run has loaded."""
     import subprocess
 
     try:

@@ -53,6 +53,10 @@ def _setup_worker():
     torch.set_num_threads(1)
     import logging
 
+    import shellfit.geodesic  # noqa: F401  (the library is loaded now: record the commit it comes from)
+    import shellfit.stats  # noqa: F401
+
+    code_version()
     logging.getLogger("shellfit.geodesic.newton").setLevel(logging.ERROR)
 
 
@@ -161,6 +165,13 @@ def fold_unit(cfg) -> dict:
                 if cfg["method"] == "pga":
                     if cache is None:
                         cache = model.projection_cache(verts[i])
+                    cap = cfg.get("max_scale")
+                    if variant == "submanifold" and cap:
+                        sc = predicted_scale(model, cache, jj)
+                        if sc > cap:  # an m K-step geodesic too large for this machine: not evaluated
+                            r.setdefault("skipped_scale", {})[str(j)] = sc
+                            raise _Skipped(f"skipped: scale m = {sc} > --max-scale {cap} "
+                                           f"(a {sc * model.steps}-step geodesic)")
                     pr = model.project(verts[i], n_modes=jj, method=variant, cache=cache, warm_start=True)
                     recon = pr["reconstruction"]
                     r.setdefault("scale", []).append(int(pr["scale"]))
@@ -170,8 +181,11 @@ def fold_unit(cfg) -> dict:
                     kw = {"method": variant} if variant else {}
                     recon = model.reconstruct(verts[i], n_modes=jj, **kw)
                 vals = {e: float(fn(verts[i], recon)) for e, fn in errors.items()}
-            except RuntimeError as exc:  # a diverging solve: recorded, not fatal
-                r["failed"][str(j)] = str(exc)[:200]
+            except _Skipped as exc:
+                r["failed"][str(j)] = str(exc)
+                vals, recon = {e: float("nan") for e in errors}, None
+            except Exception as exc:  # a diverging solve, a factorisation too large: recorded, not fatal
+                r["failed"][str(j)] = f"{type(exc).__name__}: {str(exc)[:200]}"
                 vals, recon = {e: float("nan") for e in errors}, None
             r["seconds"].append(time.perf_counter() - t0)
             r.setdefault("cpu_seconds", []).append(time.process_time() - c0)
@@ -189,6 +203,18 @@ def fold_unit(cfg) -> dict:
     rec["done"] = True
     write_json(out, rec)
     return rec
+
+
+class _Skipped(Exception):
+    """A mode count that is not evaluated (recorded in the unit's ``failed`` with the reason)."""
+
+
+def predicted_scale(model, cache, n_modes: int) -> int:
+    """Scale ``m`` that :meth:`ShellPGA.project` onto ``M_J`` will use for the cached shape (the
+    log shell's tangent coordinates against the radii of the principal variations); the projection
+    then solves an ``m K``-step geodesic. Costs the ``K``-step log path (cached for the projection)."""
+    x = model.tangent_coordinates(model._log_path(cache)[1], n_modes)
+    return int(model._linear_weights(x)[1])
 
 
 def spec_unit(cfg) -> dict:
@@ -241,6 +267,7 @@ def plan(args, name: str):
     udir, cdir = Path(args.out) / "units", Path(args.cache) / name
     base = {"data": args.data, "dataset": name, "eta": eta, "steps": args.steps,
             "projection_iters": args.projection_iters, "projection_rtol": args.projection_rtol,
+            "max_scale": args.max_scale,
             "dataset_rank": args.datasets.index(name)}
     modes = list(range(1, n - 1))  # LOO models have n - 1 shapes, at most n - 2 modes
     if args.max_modes:
@@ -487,11 +514,22 @@ def summarise(args, name: str, units_by_kind) -> dict:
 
 
 def write_csv(path: Path, results: list[dict]):
+    """One row per data set, model, metric, error and number of modes; the rows of data sets not in
+    ``results`` are kept from an existing file (a run of one data set does not drop the others)."""
     from shellfit.mesh import atomic_path
 
+    header = ["dataset", "model", "metric", "error", "n_modes", "value", "std", "num_folds_or_samples"]
+    now = {res["dataset"] for res in results}
+    kept = []
+    if path.is_file():
+        with open(path, newline="") as fh:
+            rows = list(csv.reader(fh))
+        if rows and rows[0] == header:
+            kept = [r for r in rows[1:] if r and r[0] not in now]
     with atomic_path(path) as tmp, open(tmp, "w", newline="") as fh:
         w = csv.writer(fh)
-        w.writerow(["dataset", "model", "metric", "error", "n_modes", "value", "std", "num_folds_or_samples"])
+        w.writerow(header)
+        w.writerows(kept)
         for res in results:
             for method, rec in res["methods"].items():
                 comp = rec.get("compactness")
@@ -705,13 +743,22 @@ def markdown(res: dict) -> str:
                     extra = f" ({ns})" if rd is None or not lab.startswith("pga") else f" ({ns}, {rd} redrawn)"
                 cells.append(f"{v * scale:.3g} / {w:.3g}{extra}")
             lines.append(f"| {j} | " + " | ".join(cells) + " |")
+    skipped = []
+    for lab, name in LABELS:
+        g = get(lab, "generalisation")
+        for f, fails in sorted((g or {}).get("failed", {}).items(), key=lambda t: int(t[0])):
+            for j, why in sorted(fails.items(), key=lambda t: int(t[0])):
+                skipped.append(f"{name}, left out {f}, J = {j}: {why}")
+    if skipped:
+        lines += ["", "not evaluated (not in the means above):", ""] + [f"- {x}" for x in skipped]
     sub = get("pga", "generalisation")
     if sub and min(sub["vertex_distance"]["num_folds"], default=0) < res["num_shapes"]:
         lines += ["", "leave-one-out on the folds where Shell PGA (M_J) was evaluated (same folds for every "
                   f"model), vertex {unit} / W:", "",
                   "| modes | folds | " + " | ".join(n for _, n in LABELS) + " |", "|---" * (len(LABELS) + 2) + "|"]
         for j in sub["n_modes"]:
-            folds = [f for f, r in sub["vertex_distance"]["per_fold"].items() if str(j) in r or j in r]
+            folds = [f for f, r in sub["vertex_distance"]["per_fold"].items()
+                     if np.isfinite(r.get(str(j), r.get(j, float("nan"))))]
             cells = []
             for lab, _ in LABELS:
                 g = get(lab, "generalisation")
@@ -750,6 +797,10 @@ def main(argv=None):
     p.add_argument("--projection-rtol", type=float, default=0.0,
                    help="early stop of the PGA weight optimisation (default 0: all --projection-iters "
                         "iterations, as in the committed results)")
+    p.add_argument("--max-scale", type=int, default=None,
+                   help="Shell PGA on M_J: do not evaluate a mode count whose projection needs scale m above "
+                        "this (an m K-step geodesic; cactus fold 1 at J = 5 asks for m = 17, a 68-step path "
+                        "whose factorisation exceeds CHOLMOD's limits); recorded as skipped with m")
     p.add_argument("--folds", type=int, default=None, help="leave out only the first F shapes (default all)")
     p.add_argument("--pga-folds", type=int, default=None, help="fewer folds for Shell PGA than for the others")
     p.add_argument("--cache", default="/tmp/shellfit_stats_cache", help="fitted models and reconstructions")

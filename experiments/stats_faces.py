@@ -9,6 +9,8 @@ bending energy is scale-free, so eta scales with length^2: eta = 3 mm^2 gives th
 the membrane/bending balance that eta = 1e-4 m^2 gives a FAUST body (area 1.70 m^2). W is in mm^2,
 vertex errors in mm; the Newton gradient tolerance is 1e-4 (1e-6 scaled by the length ratio ~176).
 The mesh files and the model file go to ``--meshes`` (default ``/tmp/shellfit_stats_cache/faces/meshes``).
+``--models CACHE/faces`` reuses the models ``stats_compare.py`` fitted on all shapes (its ``--cache``).
+The commit the run started at is recorded under ``machine.git_commit``.
 """
 from __future__ import annotations
 
@@ -17,7 +19,16 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from stats_faust import main  # noqa: E402
+import stats_faust  # noqa: E402
+from stats_common import code_version, machine  # noqa: E402
+
+
+def _machine_and_commit() -> dict:
+    """``machine()`` plus the commit the run started at (``git_commit``, ``library_modified``)."""
+    return {**machine(), **code_version()}
+
+
+stats_faust.machine = _machine_and_commit  # the faces record names its commit under "machine"
 
 if __name__ == "__main__":
-    main(name="faces", description=__doc__)
+    stats_faust.main(name="faces", description=__doc__)

@@ -79,3 +79,61 @@ def test_committed_model_records_are_consistent(name):
     gram = np.asarray(pga["gram"])
     np.testing.assert_allclose(np.sort(np.linalg.eigvalsh(gram))[::-1][:len(pga["gram_eigenvalues"])], pga["gram_eigenvalues"],
                                rtol=1e-8, atol=1e-12)
+
+
+def _compare_module():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("stats_compare", REPO / "experiments" / "stats_compare.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.mark.parametrize("name", ["faces", "cactus9"])
+def test_committed_comparison_is_consistent(name):
+    """The committed Markdown table is the one the JSON summary gives; fold means are the means of
+    the per-fold values; every unit of these data sets records the commit it ran at."""
+    mod = _compare_module()
+    out = RESULTS / "stats_compare"
+    res = json.loads((out / f"stats_compare_{name}.json").read_text())
+    assert mod.markdown(res) == (out / f"stats_compare_{name}.md").read_text()
+    assert res["git_commits"] and all(len(c) == 40 for c in res["git_commits"]), res["git_commits"]
+    n = res["num_shapes"]
+    for method, rec in res["methods"].items():
+        for lab, g in rec.get("generalisation", {}).items():
+            per = g["vertex_distance"]["per_fold"]
+            for k, j in enumerate(g["n_modes"]):
+                vals = [r[str(j)] for r in per.values() if str(j) in r and np.isfinite(r[str(j)])]
+                assert len(vals) == g["vertex_distance"]["num_folds"][k] <= n
+                assert g["vertex_distance"]["mean"][k] == pytest.approx(np.mean(vals), rel=1e-12)
+        for lab, s in rec.get("specificity", {}).items():
+            assert all(np.isfinite(s["vertex_distance"]["mean"])) and all(np.isfinite(s["elastic_energy"]["mean"]))
+    # the data set's own requirements: faces on all folds and with every model's specificity
+    if name == "faces":
+        for lab in ("pga", "pga-tangent", "shell-pca", "pca"):
+            method = "pga" if lab.startswith("pga") else lab
+            assert res["methods"][method]["generalisation"][lab]["left_out"] == list(range(n)), lab
+        for lab in ("pga", "shell-pca", "pca"):
+            method = "pga" if lab.startswith("pga") else lab
+            assert res["methods"][method]["specificity"][lab]["n_modes"] == [1, 2, 3], lab
+    else:
+        sub = res["methods"]["pga"]["generalisation"]["pga"]
+        assert {1, 3, 5} <= set(sub["n_modes"])
+
+
+def test_csv_keeps_other_data_sets(tmp_path):
+    mod = _compare_module()
+
+    def res(name, value):
+        return {"dataset": name, "methods": {"pca": {"compactness": {"n_modes": [1, 2],
+                                                                     "explained_variance": [value, 1.0]}}}}
+
+    path = tmp_path / "s.csv"
+    mod.write_csv(path, [res("a", 0.5)])
+    mod.write_csv(path, [res("b", 0.6)])
+    mod.write_csv(path, [res("a", 0.7)])  # replaces a's rows, keeps b's
+    rows = path.read_text().splitlines()
+    assert rows[0].startswith("dataset,model,metric")
+    assert sorted(rows[1:]) == sorted(["a,pca,compactness,explained_variance,1,0.7,,", "a,pca,compactness,explained_variance,2,1.0,,",
+                                       "b,pca,compactness,explained_variance,1,0.6,,", "b,pca,compactness,explained_variance,2,1.0,,"])

@@ -1,4 +1,4 @@
-exec(open('/tmp/cl/diag4.py').read().split("print('start'")[0])
+import os; exec(open(os.path.join(os.path.dirname(os.path.abspath(__file__)), 'diag4.py')).read().split("print('start'")[0])
 from shellfit.fitting.clothing_body import surface_query, _gm, cloth_penalty
 zt = torch.logit(d['phen']); Rt = [axis_angle_to_matrix(p) for p in scans.pose]; tt = list(scans.transl)
 terms = cj.JointTerms(template=0.3)

@@ -1,4 +1,4 @@
-exec(open('/tmp/cl/diag4.py').read().split("print('start'")[0])
+import os; exec(open(os.path.join(os.path.dirname(os.path.abspath(__file__)), 'diag4.py')).read().split("print('start'")[0])
 zt = torch.logit(d['phen']); Rt = [axis_angle_to_matrix(p) for p in scans.pose]; tt = list(scans.transl)
 for c in [dict(template=0), dict(template=0, sigma_cloth=0.01), dict(template=0, pose_prior=0, temporal=0, stiff_factor=0), dict()]:
     terms = cj.JointTerms(**c)

@@ -59,6 +59,12 @@ from shellfit.fitting.clothing_template import (
     vertex_labels,
     fit_sequence_shape,
 )
+from shellfit.fitting.clothing_joint import (
+    JointTerms,
+    joint_sequence_fit,
+    joint_cost,
+    temporal_targets,
+)
 from shellfit.fitting.pga_mocap import (
     PGAMocapConfig,
     PGAMocapFit,
@@ -118,6 +124,10 @@ __all__ = [
     "fit_canonical_shape",
     "template_offsets",
     "track_template",
+    "JointTerms",
+    "joint_sequence_fit",
+    "joint_cost",
+    "temporal_targets",
     "vertex_labels",
     "fit_sequence_shape",
     "PGAMocapConfig",

@@ -62,6 +62,8 @@ def main(argv=None) -> int:
     p.add_argument("--data", default=str(ROOT.parent / "shared" / "data"), help="unused (synthetic data)")
     p.add_argument("--out", default=str(ROOT / "experiments" / "results"))
     p.add_argument("--subjects", type=int, default=3)
+    p.add_argument("--only", default="", help="comma-separated subject indices to run (default all; the sequences "
+                   "are still drawn for --subjects subjects)")
     p.add_argument("--frames", type=int, default=6)
     p.add_argument("--motions", default="AB", help="motion settings to run (A: 0.2 rad, 2 keys; B: 0.3 rad, 3 keys)")
     p.add_argument("--styles", default="tight,loose")
@@ -91,7 +93,7 @@ def main(argv=None) -> int:
         commit = None
     for mname in args.motions:
         seqs = posed_sequences(model, args.subjects, args.frames, **MOTIONS[mname])
-        for s in range(args.subjects):
+        for s in (range(args.subjects) if not args.only else [int(x) for x in args.only.split(",")]):
             for style in args.styles.split(","):
                 scans = clothed_scans(model, seqs, subject=s, style=style, num_points=6000, seed=100 + s)
                 t0, c0 = time.perf_counter(), time.process_time()

@@ -507,3 +507,77 @@ def test_joint_solve_recovers_shape_and_poses(model, body):
         joint_sequence_fit(body, z0, C, R0[:1], ts, pts, labs, terms)
     with pytest.raises(ValueError, match="sigma_cloth"):
         JointTerms(sigma_cloth=0.0)
+
+
+# ------------------------------------------------------------------ limb restarts
+def _fast_arm_case(model, body, n=600, seed=11):
+    """Three frames of a clothed template whose right arm swings 0.5 rad per frame; frame 1's arm
+    is then started 1.2 rad off (raised the wrong way)."""
+    from data_tools.synthetic import garment_regions
+    z_true = torch.logit(torch.tensor([0.3, 0.7, 0.6, 0.35, 0.55, 0.45], dtype=D))
+    Dt, skin = _clothed_template(model, body, z_true)
+    C = body.rest(z_true)[0] + Dt
+    rj = body.rest(z_true)[1]
+    reg = garment_regions(model)
+    names = [nm.lower() for nm in model.joint_names]
+    g = torch.Generator().manual_seed(seed)
+    base = 0.05 * torch.randn(model.num_joints, 3, generator=g, dtype=D)
+    base[~torch.isin(torch.arange(model.num_joints), body.active)] = 0
+    arm, elbow = names.index("upperarm01.r"), names.index("lowerarm01.r")
+    Rs, ts, pts, labs = [], [], [], []
+    for f in range(3):
+        pose = base.clone()
+        pose[arm] += torch.tensor([0.0, 0.0, -0.5 + 0.5 * f], dtype=D)
+        pose[elbow] += torch.tensor([0.0, 0.3 * f, 0.0], dtype=D)
+        R, t = axis_angle_to_matrix(pose), torch.tensor([0.0, 0.02 * f, 0.0], dtype=D)
+        p, fi = _surface_samples(body.pose(C, rj, R, t)["verts"].numpy(), body.faces_np, n, seed + f)
+        Rs.append(R), ts.append(t), pts.append(p), labs.append(((reg[body.faces_np[fi]] > 0).sum(1) >= 2).astype(int))
+    R0 = [R.clone() for R in Rs]
+    R0[1][arm] = axis_angle_to_matrix(torch.tensor([0.0, 0.0, 1.2], dtype=D)) @ Rs[1][arm]
+    return z_true, C, Rs, R0, ts, pts, labs, skin > 0.5, (skin[body.faces_np] > 0.5).all(1)
+
+
+def test_limb_chains_cover_the_limbs(body):
+    from shellfit.fitting.clothing_restart import limb_chains
+    chains = dict(limb_chains(body))
+    names = [nm.lower() for nm in body.model.joint_names]
+    assert set(chains) == {"upperarm01.l", "upperarm01.r", "upperleg01.l", "upperleg01.r", "neck01"}
+    arm = {names[j] for j in chains["upperarm01.r"].tolist()}
+    assert {"upperarm01.r", "lowerarm01.r", "wrist.r", "finger1-1.r"} <= arm and "wrist.l" not in arm
+    assert {names[j] for j in chains["neck01"].tolist()} >= {"neck01", "head"}
+    assert limb_chains(body, roots=("nosuchjoint",)) == []
+
+
+def test_limb_restart_recovers_a_lost_arm(model, body):
+    """The right arm of the middle frame started 1.2 rad off: the skin gap flags that chain only;
+    the restart from the neighbours' midpoint recovers the frame (naked-body error < 3 mm, from
+    > 3 cm) and lowers the joint objective; a correct start is left unchanged."""
+    from shellfit.fitting.clothing_joint import JointTerms
+    from shellfit.fitting.clothing_restart import RestartConfig, chain_skin_gaps, limb_chains, limb_restarts
+    z, C, Rs, R0, ts, pts, labs, skin_v, skin_f = _fast_arm_case(model, body)
+    chains = limb_chains(body)
+    gaps = chain_skin_gaps(body, z, R0, ts, pts, labs, skin_v, chains)
+    arm = [nm for nm, _ in chains].index("upperarm01.r")
+    med = np.median(gaps, 0)
+    assert gaps[1, arm] > 10 * med[arm] and (np.delete(gaps, arm, 1) < 2 * np.delete(med, arm)).all(), gaps
+    assert (gaps[[0, 2]] < 2 * med).all(), gaps
+    rv, rj = body.rest(z)
+    naked = body.pose(rv, rj, Rs[1], ts[1])["verts"].numpy()
+
+    def err(R, t):
+        return point_to_surface_rms(naked, body.pose(rv, rj, R, t)["verts"], model.faces)
+
+    terms = JointTerms()
+    R1, t1, info = limb_restarts(body, z, C, R0, ts, pts, labs, terms, skin_vertices=skin_v, skin_faces=skin_f,
+                                 config=RestartConfig(refine=3))
+    assert err(R0[1], ts[1]) > 0.03 and err(R1[1], t1[1]) < 3e-3, (err(R0[1], ts[1]), err(R1[1], t1[1]))
+    assert info["cost_after"] < info["cost_before"]
+    assert {(f, c) for f, c, _ in info["accepted"]} == {(1, "upperarm01.r")}
+    # frames 0 and 2 were not flagged: never touched
+    assert torch.equal(R1[0], R0[0]) and torch.equal(R1[2], R0[2])
+    R2, _, info2 = limb_restarts(body, z, C, Rs, ts, pts, labs, terms, skin_vertices=skin_v, skin_faces=skin_f)
+    assert info2["accepted"] == [] and all(torch.equal(a, b) for a, b in zip(R2, Rs))
+    with pytest.raises(ValueError, match="gate"):
+        RestartConfig(gate=-1.0)
+    with pytest.raises(ValueError, match="skin_vertices"):
+        chain_skin_gaps(body, z, R0, ts, pts, labs, skin_v[:10], chains)

@@ -158,6 +158,12 @@ class ClothingConfig:
         Weight of the skin term in the joint solve (the uncovered head, forearms, hands and feet
         are the reliable evidence: on two loose sequences 3 lowers the error by 0.6-0.8 mm
         against 1).
+    restart_gate, restart_refine : float, int
+        Limb restarts before and after the joint solve
+        (:func:`~shellfit.fitting.clothing_restart.limb_restarts`): chains whose skin vertices lie
+        farther than ``restart_gate`` (median, metres) from the skin points are restarted from
+        the neighbouring frames, each candidate refined by ``restart_refine`` iterations and kept
+        only if the joint objective drops (``restart_refine = 0`` disables them).
     temporal_prior : float
         Weight of the temporal smoothness prior of the template tracking (each frame's joints to
         the midpoint of its neighbours; :func:`~shellfit.fitting.clothing_template.track_template`).
@@ -206,6 +212,8 @@ class ClothingConfig:
     joint_iterations: int = 30
     joint_template: float = 0.3
     joint_skin: float = 3.0
+    restart_gate: float = 0.01
+    restart_refine: int = 10
     seed: int = 0
 
 
@@ -471,9 +479,12 @@ class ShapeUnderClothing:
                             fine_prior=cfg.fine_prior,
                             stiff_factor=cfg.stiff_factor, shape_prior=cfg.shape_prior, temporal=cfg.temporal_prior)
             C = self.body.rest(z)[0] + D
-            zn, Rs, ts, _ = joint_sequence_fit(self.body, z, C if cfg.joint_template > 0 else None, Rs, ts, pts, labs,
-                                               jt, iterations=cfg.joint_iterations,
-                                               skin_faces=skin_f if cfg.template_skin_faces else None)
+            Cj, sf = C if cfg.joint_template > 0 else None, skin_f if cfg.template_skin_faces else None
+            zn, Rs, ts = self._restart(z, Cj, Rs, ts, pts, labs, jt, skin_v, sf, times, "restart0")
+            zn, Rs, ts, _ = joint_sequence_fit(self.body, zn, Cj, Rs, ts, pts, labs, jt,
+                                               iterations=cfg.joint_iterations, skin_faces=sf)
+            zn, Rs, ts = self._restart(zn, Cj, Rs, ts, pts, labs, jt, skin_v, sf, times, "restart1",
+                                       cfg.joint_iterations)
             D = (C - self.body.rest(zn)[0]) * keep                               # same clothed template
             z = zn
             times["joint"] = time.perf_counter() - ta
@@ -489,6 +500,18 @@ class ShapeUnderClothing:
         if before is not None:
             out["before_joint"] = before
         return out
+
+
+    def _restart(self, z, C, Rs, ts, pts, labs, jt, skin_v, sf, times, tag, joint=0):
+        """Limb restarts (:func:`~shellfit.fitting.clothing_restart.restart_sequence`)."""
+        from shellfit.fitting.clothing_restart import RestartConfig, restart_sequence
+        if self.config.restart_refine <= 0:
+            return z, Rs, ts
+        ta = time.perf_counter()
+        rc = RestartConfig(gate=self.config.restart_gate, refine=self.config.restart_refine)
+        z, Rs, ts = restart_sequence(self.body, z, C, Rs, ts, pts, labs, jt, skin_v, sf, rc, joint, tag)
+        times[tag] = time.perf_counter() - ta
+        return z, Rs, ts
 
 
 def estimate_shape(points, labels, model=None, config: ClothingConfig = ClothingConfig()) -> dict:

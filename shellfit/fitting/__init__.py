@@ -65,6 +65,13 @@ from shellfit.fitting.clothing_joint import (
     joint_cost,
     temporal_targets,
 )
+from shellfit.fitting.clothing_restart import (
+    RestartConfig,
+    limb_chains,
+    chain_skin_gaps,
+    limb_restarts,
+    restart_sequence,
+)
 from shellfit.fitting.pga_mocap import (
     PGAMocapConfig,
     PGAMocapFit,
@@ -128,6 +135,11 @@ __all__ = [
     "joint_sequence_fit",
     "joint_cost",
     "temporal_targets",
+    "RestartConfig",
+    "limb_chains",
+    "chain_skin_gaps",
+    "limb_restarts",
+    "restart_sequence",
     "vertex_labels",
     "fit_sequence_shape",
     "PGAMocapConfig",

@@ -335,6 +335,17 @@ def _data_cost(body, v, pts, skin, terms, tree, skin_tree=None, skin_vertices=No
     return cost, (s, face, bary, n, lam * w, rev)
 
 
+
+def skin_face_mask(body: SkinnedBody, skin_faces):
+    """``skin_faces`` as an ``(F,)`` bool array checked against the body's faces, or ``None`` when
+    it is ``None`` or marks no face (then every face counts)."""
+    if skin_faces is None:
+        return None
+    skin_faces = np.asarray(skin_faces, dtype=bool).reshape(-1)
+    if len(skin_faces) != len(body.faces_np):
+        raise ValueError(f"skin_faces: expected {len(body.faces_np)} flags, got {len(skin_faces)}")
+    return skin_faces if skin_faces.any() else None
+
 def lm_track(body: SkinnedBody, z: torch.Tensor, R: torch.Tensor, transl: torch.Tensor, points: np.ndarray,
              labels: np.ndarray, terms: TrackTerms, groups=(0, 1, 2, 3), free_shape: bool = False,
              iterations: int = 10, lam: float = 1e-3, offset: torch.Tensor | None = None,
@@ -397,12 +408,7 @@ def lm_track(body: SkinnedBody, z: torch.Tensor, R: torch.Tensor, transl: torch.
         if len(skin_vertices) != body.model.num_vertices:
             raise ValueError(f"skin_vertices: expected {body.model.num_vertices} flags, got {len(skin_vertices)}")
         skin_tree = cKDTree(pts[skin])
-    if skin_faces is not None:
-        skin_faces = np.asarray(skin_faces, dtype=bool).reshape(-1)
-        if len(skin_faces) != len(body.faces_np):
-            raise ValueError(f"skin_faces: expected {len(body.faces_np)} flags, got {len(skin_faces)}")
-        if not skin_faces.any():
-            skin_faces = None
+    skin_faces = skin_face_mask(body, skin_faces)
     gmask = torch.isin(body.group, torch.as_tensor(list(groups)))
     cols = torch.nonzero(gmask).reshape(-1)                   # active joints optimised
     Ja, nc = body.num_active, int(cols.numel())

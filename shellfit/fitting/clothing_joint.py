@@ -35,7 +35,7 @@ import numpy as np
 import torch
 
 from shellfit.body.rotations import axis_angle_to_matrix, matrix_to_axis_angle
-from shellfit.fitting.clothing_body import SkinnedBody, TrackTerms, _data_cost, surface_query
+from shellfit.fitting.clothing_body import SkinnedBody, TrackTerms, _data_cost, skin_face_mask, surface_query
 
 __all__ = ["JointTerms", "joint_sequence_fit", "joint_cost", "temporal_targets"]
 
@@ -117,6 +117,14 @@ def _validate(body, z, C, Rs, ts, points, labels):
         if p.ndim != 2 or p.shape[1] != 3 or len(p) == 0 or len(s) != len(p):
             raise ValueError(f"points/labels: expected (N > 0, 3) arrays with N labels, got {p.shape}, {s.shape}")
     return pts, skins
+
+
+def _validate_fit(body, z, C, Rs, ts, points, labels, terms, skin_faces):
+    """:func:`_validate` plus the template and skin-face checks of the solvers."""
+    pts, skins = _validate(body, z, C, Rs, ts, points, labels)
+    if terms.template > 0 and C is None:
+        raise ValueError("C: the clothed template is required when terms.template > 0")
+    return pts, skins, skin_face_mask(body, skin_faces)
 
 
 class _Problem:
@@ -241,15 +249,7 @@ def joint_sequence_fit(body: SkinnedBody, z: torch.Tensor, C: torch.Tensor | Non
     cost : float
         Final objective.
     """
-    pts, skins = _validate(body, z, C, Rs, ts, points, labels)
-    if terms.template > 0 and C is None:
-        raise ValueError("C: the clothed template is required when terms.template > 0")
-    if skin_faces is not None:
-        skin_faces = np.asarray(skin_faces, dtype=bool).reshape(-1)
-        if len(skin_faces) != len(body.faces_np):
-            raise ValueError(f"skin_faces: expected {len(body.faces_np)} flags, got {len(skin_faces)}")
-        if not skin_faces.any():
-            skin_faces = None
+    pts, skins, skin_faces = _validate_fit(body, z, C, Rs, ts, points, labels, terms, skin_faces)
     T = len(pts)
     targets = temporal_targets(Rs) if targets is None else list(targets)
     prob = _Problem(body, C, pts, skins, terms, targets, groups, skin_faces)

@@ -30,7 +30,7 @@ from scipy.spatial import cKDTree
 
 from shellfit.body.rotations import axis_angle_to_matrix, matrix_to_axis_angle
 from shellfit.fitting.clothing_body import SkinnedBody
-from shellfit.fitting.clothing_joint import JointTerms, _Problem, _validate, joint_sequence_fit, temporal_targets
+from shellfit.fitting.clothing_joint import JointTerms, _Problem, _validate_fit, joint_sequence_fit, temporal_targets
 
 __all__ = ["RestartConfig", "limb_chains", "chain_skin_gaps", "limb_restarts", "restart_sequence"]
 
@@ -223,15 +223,7 @@ def limb_restarts(body: SkinnedBody, z: torch.Tensor, C, Rs, ts, points, labels,
         ``cost_before``, ``cost_after`` (objective), ``tried`` and ``accepted`` (lists of
         ``(frame, chain name, candidate index)``).
     """
-    pts, skins = _validate(body, z, C, Rs, ts, points, labels)
-    if terms.template > 0 and C is None:
-        raise ValueError("C: the clothed template is required when terms.template > 0")
-    if skin_faces is not None:
-        skin_faces = np.asarray(skin_faces, dtype=bool).reshape(-1)
-        if len(skin_faces) != len(body.faces_np):
-            raise ValueError(f"skin_faces: expected {len(body.faces_np)} flags, got {len(skin_faces)}")
-        if not skin_faces.any():
-            skin_faces = None
+    pts, skins, skin_faces = _validate_fit(body, z, C, Rs, ts, points, labels, terms, skin_faces)
     chains = limb_chains(body) if chains is None else list(chains)
     T = len(pts)
     Rs, ts = [R.clone() for R in Rs], [t.clone() for t in ts]

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from shellfit.body import BodyModel
-from shellfit.body.rotations import axis_angle_to_matrix
+from shellfit.body.rotations import axis_angle_to_matrix, matrix_to_axis_angle
 from shellfit.fitting.clothing import ClothingConfig, ShapeUnderClothing, point_to_surface_rms
 from shellfit.fitting.clothing_body import (SkinnedBody, TrackTerms, cloth_penalty, lm_track, pose_points,
                                             unpose_points)
@@ -537,6 +537,48 @@ def _fast_arm_case(model, body, n=600, seed=11):
     return z_true, C, Rs, R0, ts, pts, labs, skin > 0.5, (skin[body.faces_np] > 0.5).all(1)
 
 
+def test_wrist_hops_turn_a_hand_back(model, body):
+    """The right hand starts turned pi/2 about a wrist axis in every frame (so the neighbours carry
+    the same error and the relative skin gap does not flag the arm): the limb restarts and the
+    refinement keep that minimum; the wrist hops find the hand in every frame (hand vertices
+    RMS < 1 cm from the truth, from > 3 cm; frame error < 3 mm) and lower the objective. The hops
+    are R exp([a e_k]) for +-a (pi once) about each axis."""
+    from shellfit.fitting.clothing_joint import JointTerms
+    from shellfit.fitting.clothing_restart import RestartConfig, _hops, limb_chains, limb_restarts
+    z, C, Rs, _, ts, pts, labs, skin_v, skin_f = _fast_arm_case(model, body)
+    names = [nm.lower() for nm in model.joint_names]
+    w = names.index("wrist.r")
+    turn = axis_angle_to_matrix(torch.tensor([0.0, np.pi / 2, 0.0], dtype=D))
+    R0 = [R.clone() for R in Rs]
+    for R in R0:
+        R[w] = R[w] @ turn
+    rv, rj = body.rest(z)
+
+    def err(R, t, f):
+        naked = body.pose(rv, rj, Rs[f], ts[f])["verts"].numpy()
+        return point_to_surface_rms(naked, body.pose(rv, rj, R, t)["verts"], model.faces)
+
+    terms = JointTerms()
+    off = dict(skin_vertices=skin_v, skin_faces=skin_f)
+    Rn, tn, _ = limb_restarts(body, z, C, R0, ts, pts, labs, terms, config=RestartConfig(refine=3, hop_keep=0), **off)
+    assert min(err(Rn[f], tn[f], f) for f in range(3)) > 5e-3, [err(Rn[f], tn[f], f) for f in range(3)]
+    R1, t1, info = limb_restarts(body, z, C, R0, ts, pts, labs, terms, config=RestartConfig(refine=3), **off)
+    # a hop recovers a frame; a recovered frame may then seed its neighbour through the arm restart
+    assert (0, "wrist.r") in {(f, c) for f, c, _ in info["accepted"]}, info["accepted"]
+    hand = np.isin(body.idx.numpy()[np.arange(model.num_vertices), body.w.numpy().argmax(1)],
+                   limb_chains(body, ("wrist.r",))[0][1].numpy())
+    for f in range(3):
+        naked = body.pose(rv, rj, Rs[f], ts[f])["verts"][hand]
+        h0 = (body.pose(rv, rj, R0[f], ts[f])["verts"][hand] - naked).square().sum(1).mean().sqrt()
+        h1 = (body.pose(rv, rj, R1[f], t1[f])["verts"][hand] - naked).square().sum(1).mean().sqrt()
+        assert h0 > 0.03 and h1 < 0.01 and err(R1[f], t1[f], f) < 3e-3, (f, float(h0), float(h1))
+    assert info["cost_after"] < info["cost_before"]
+    H = _hops(torch.eye(3, dtype=D), (np.pi / 4, np.pi))
+    assert len(H) == 9
+    angles = sorted(round(float(matrix_to_axis_angle(h).norm()), 6) for h in H)
+    assert angles == sorted([round(np.pi / 4, 6)] * 6 + [round(np.pi, 6)] * 3)
+
+
 def test_limb_chains_cover_the_limbs(body):
     from shellfit.fitting.clothing_restart import limb_chains
     chains = dict(limb_chains(body))
@@ -569,15 +611,46 @@ def test_limb_restart_recovers_a_lost_arm(model, body):
 
     terms = JointTerms()
     R1, t1, info = limb_restarts(body, z, C, R0, ts, pts, labs, terms, skin_vertices=skin_v, skin_faces=skin_f,
-                                 config=RestartConfig(refine=3))
+                                 config=RestartConfig(refine=3, hop_keep=0))
     assert err(R0[1], ts[1]) > 0.03 and err(R1[1], t1[1]) < 3e-3, (err(R0[1], ts[1]), err(R1[1], t1[1]))
     assert info["cost_after"] < info["cost_before"]
     assert {(f, c) for f, c, _ in info["accepted"]} == {(1, "upperarm01.r")}
     # frames 0 and 2 were not flagged: never touched
     assert torch.equal(R1[0], R0[0]) and torch.equal(R1[2], R0[2])
-    R2, _, info2 = limb_restarts(body, z, C, Rs, ts, pts, labs, terms, skin_vertices=skin_v, skin_faces=skin_f)
+    R2, _, info2 = limb_restarts(body, z, C, Rs, ts, pts, labs, terms, skin_vertices=skin_v, skin_faces=skin_f,
+                                 config=RestartConfig(hop_keep=0))
     assert info2["accepted"] == [] and all(torch.equal(a, b) for a, b in zip(R2, Rs))
     with pytest.raises(ValueError, match="gate"):
         RestartConfig(gate=-1.0)
+    with pytest.raises(ValueError, match="hop_angles"):
+        RestartConfig(hop_angles=(0.0,))
     with pytest.raises(ValueError, match="skin_vertices"):
         chain_skin_gaps(body, z, R0, ts, pts, labs, skin_v[:10], chains)
+
+
+def test_garment_prior_scale_is_the_clipped_median_thickness(model):
+    from shellfit.fitting.clothing import garment_prior_scale
+    off = torch.zeros(7, 3, dtype=D)
+    off[:5, 2] = torch.tensor([0.004, 0.005, 0.006, 0.03, 0.04], dtype=D)     # median over non-zero: 6 mm
+    assert garment_prior_scale(off, 0.024, 0.1) == pytest.approx(0.25)
+    assert garment_prior_scale(off, 0.024, 0.5) == pytest.approx(0.5)             # clipped below
+    assert garment_prior_scale(off, 0.003, 0.1) == 1.0                            # clipped above
+    assert garment_prior_scale(off, 0.0, 0.1) == 1.0                              # disabled
+    assert garment_prior_scale(torch.zeros(4, 3, dtype=D), 0.02, 0.1) == 1.0   # no cloth vertex
+    for bad in (dict(prior_min_scale=0.0), dict(prior_thickness=-1.0)):
+        with pytest.raises(ValueError, match="prior_thickness"):
+            ShapeUnderClothing(model, ClothingConfig(**bad))
+
+
+def test_skin_points_are_drawn_first():
+    from shellfit.fitting.clothing import _subsample
+    lab = np.r_[np.zeros(30, int), np.ones(170, int)]
+    idx = _subsample(np.random.default_rng(0), lab, 100, 50)
+    assert len(idx) == 100 and len(set(idx.tolist())) == 100 and (np.diff(idx) > 0).all()
+    assert (lab[idx] == 0).sum() == 30                        # every skin point, the rest cloth
+    idx = _subsample(np.random.default_rng(0), lab, 100, 20)
+    assert (lab[idx] == 0).sum() == 20
+    lab2 = np.r_[np.zeros(150, int), np.ones(10, int)]         # few cloth points: skin fills up
+    idx = _subsample(np.random.default_rng(0), lab2, 100, 50)
+    assert len(idx) == 100 and (lab2[idx] == 1).sum() == 10
+    assert len(_subsample(np.random.default_rng(0), lab, 500, 50)) == 200

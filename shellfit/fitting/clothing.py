@@ -38,19 +38,26 @@ The pipeline (:class:`ShapeUnderClothing`):
    The shape is fitted to all frames at once *in their posed spaces* with the paper's skin and
    cloth terms (:func:`~shellfit.fitting.clothing_template.fit_sequence_shape`; no unposing, so
    the fit does not depend on the shape used to unpose), alternated with the template tracking.
-   The naked body is posed with the template's poses.
+   The naked body is posed with the template's poses. Once the template is known, its median
+   garment thickness scales the pose prior of the later stages (:func:`garment_prior_scale`):
+   a close-fitting garment determines the pose of the body under it, a loose one does not.
 6. **Joint solve** (``joint_iterations > 0``, after stage 5; :mod:`~shellfit.fitting.clothing_joint`).
    The alternation of stage 5 stalls where pose and shape trade off; a Levenberg–Marquardt solve
    over the shared shape and all poses at once (block-arrow Gauss–Newton matrix, the shape
    eliminated by a Schur complement) minimises the paper's skin and cloth terms on the naked
    body, the clothed-template term (weight ``joint_template``, the template surface held fixed)
    and the pose, temporal and shape priors. The result before it is returned as ``before_joint``.
+   Limb restarts (:mod:`~shellfit.fitting.clothing_restart`) run before and after it; they also
+   offer each hand rotation hops about its wrist in every frame.
+
+Scan points are subsampled per frame with the skin-labelled points first (``skin_points``).
 
 Units are metres (the bundled Anny body). The error reported by :func:`estimate_shape_from_folder`
 is the RMS point-to-surface distance of the true naked body's vertices to the estimated posed body.
 """
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from dataclasses import dataclass
@@ -62,7 +69,7 @@ import torch
 from shellfit.fitting.losses import point_to_surface
 
 __all__ = ["ClothingConfig", "ShapeUnderClothing", "estimate_shape", "estimate_shape_from_folder",
-           "point_to_surface_rms", "load_scan_folder"]
+           "point_to_surface_rms", "load_scan_folder", "garment_prior_scale"]
 
 log = logging.getLogger(__name__)
 
@@ -77,6 +84,11 @@ class ClothingConfig:
         Frames whose alignments enter the fusion scan (spread evenly; 0: all).
     points : int
         Scan points sampled per frame (seeded).
+    skin_points : int
+        Of those, up to ``skin_points`` are drawn from the skin-labelled points first (the
+        uncovered head, hands and feet are the reliable evidence and a small part of the surface;
+        the hands alone hold 18 % of the vertices of the bundled body); the rest from the cloth
+        points. 0: uniform over all points.
     iterations : int
         LM iterations per coarse-to-fine level of the initial alignment.
     first_frame_factor : int
@@ -164,6 +176,18 @@ class ClothingConfig:
         farther than ``restart_gate`` (median, metres) from the skin points are restarted from
         the neighbouring frames, each candidate refined by ``restart_refine`` iterations and kept
         only if the joint objective drops (``restart_refine = 0`` disables them).
+    prior_thickness, prior_min_scale : float
+        After the first template rounds the pose prior (also of the stiff joints) of the later
+        tracking, the restarts and the joint solve is scaled by ``clip(h / prior_thickness,
+        prior_min_scale, 1)``, ``h`` the median estimated garment thickness
+        (:func:`garment_prior_scale`): a garment 5 mm off the body pins the pose it covers, one
+        2-3 cm off does not. On the synthetic sequences the estimate is 5-8 mm for the tight and
+        23-34 mm for the loose garments, so loose garments keep the full prior.
+        ``prior_thickness = 0`` disables the scaling.
+    restart_hops : tuple of str
+        Chain roots offered rotation hops in every frame by the restarts (the hands: uncovered,
+        18 % of the body's vertices, few scan points each; :class:`~shellfit.fitting.clothing_restart.RestartConfig`);
+        ``()`` disables them.
     temporal_prior : float
         Weight of the temporal smoothness prior of the template tracking (each frame's joints to
         the midpoint of its neighbours; :func:`~shellfit.fitting.clothing_template.track_template`).
@@ -178,6 +202,7 @@ class ClothingConfig:
 
     shape_frames: int = 0
     points: int = 2500
+    skin_points: int = 1500
     iterations: int = 8
     first_frame_factor: int = 3
     track_iterations: int = 15
@@ -214,6 +239,9 @@ class ClothingConfig:
     joint_skin: float = 3.0
     restart_gate: float = 0.01
     restart_refine: int = 10
+    restart_hops: tuple = ("wrist.l", "wrist.r")
+    prior_thickness: float = 0.025
+    prior_min_scale: float = 0.25
     seed: int = 0
 
 
@@ -242,6 +270,9 @@ class ShapeUnderClothing:
             v = getattr(config, name)
             if not isinstance(v, int) or v < 0:
                 raise ValueError(f"config.{name}: expected a non-negative integer, got {v!r}")
+        if not (config.prior_thickness >= 0 and 0 < config.prior_min_scale <= 1):
+            raise ValueError(f"config.prior_thickness / prior_min_scale: expected >= 0 and in (0, 1], got "
+                             f"{config.prior_thickness!r} / {config.prior_min_scale!r}")
         self.model, self.config = model, config
         self.anny = is_anny_model(model)
         self.body = SkinnedBody(model, frozen=tuple(config.frozen))
@@ -364,7 +395,7 @@ class ShapeUnderClothing:
             x, lab = np.asarray(x, dtype=np.float64), np.asarray(lab).reshape(-1)
             if x.ndim != 2 or x.shape[1] != 3 or len(lab) != len(x) or len(x) < 10:
                 raise ValueError(f"points: expected (N >= 10, 3) arrays with N labels, got {x.shape} and {lab.shape}")
-            keep = np.sort(rng.choice(len(x), min(cfg.points, len(x)), replace=False))
+            keep = _subsample(rng, lab, cfg.points, cfg.skin_points)
             pts.append(np.ascontiguousarray(x[keep]))
             labs.append(lab[keep])
         T = len(pts)
@@ -455,6 +486,10 @@ class ShapeUnderClothing:
             return D, Rs, ts
 
         D, Rs, ts = refine(z, D, Rs, ts, cfg.template_rounds, "template", cfg.template_skin_pull)
+        prior_scale = garment_prior_scale(D, cfg.prior_thickness, cfg.prior_min_scale)
+        pose_prior = cfg.pose_prior * prior_scale
+        terms = dataclasses.replace(terms, pose_prior=pose_prior)          # used by refine() from here on
+        log.info("garment thickness: pose prior x %.3g", prior_scale)
         keep = torch.as_tensor(1.0 - skin)[:, None]
         for r in range(cfg.shape_rounds):
             ta = time.perf_counter()
@@ -475,7 +510,7 @@ class ShapeUnderClothing:
                           "vertices": torch.stack([self.body.pose(rv, rj, Rs[f], ts[f])["verts"] for f in range(T)])}
             ta = time.perf_counter()
             jt = JointTerms(template=cfg.joint_template, skin=cfg.joint_skin, sigma_template=cfg.template_sigma,
-                            sigma_skin=cfg.sigma_skin, sigma_cloth=cfg.sigma_shape, pose_prior=cfg.pose_prior,
+                            sigma_skin=cfg.sigma_skin, sigma_cloth=cfg.sigma_shape, pose_prior=pose_prior,
                             fine_prior=cfg.fine_prior,
                             stiff_factor=cfg.stiff_factor, shape_prior=cfg.shape_prior, temporal=cfg.temporal_prior)
             C = self.body.rest(z)[0] + D
@@ -496,7 +531,8 @@ class ShapeUnderClothing:
             full = torch.stack([matrix_to_axis_angle(R) for R in Rs])
         out = {"betas": self.body.betas(z).detach(), "shape": z.clone(), "pose": full,
                "transl": torch.stack(ts), "vertices": verts, "fusion_points": fx, "fusion_labels": fl,
-               "garment_offsets": D, "seconds": time.perf_counter() - t0, "stage_seconds": times}
+               "garment_offsets": D, "pose_prior_scale": prior_scale, "seconds": time.perf_counter() - t0,
+               "stage_seconds": times}
         if before is not None:
             out["before_joint"] = before
         return out
@@ -508,10 +544,37 @@ class ShapeUnderClothing:
         if self.config.restart_refine <= 0:
             return z, Rs, ts
         ta = time.perf_counter()
-        rc = RestartConfig(gate=self.config.restart_gate, refine=self.config.restart_refine)
+        rc = RestartConfig(gate=self.config.restart_gate, refine=self.config.restart_refine,
+                           hop_chains=tuple(self.config.restart_hops))
         z, Rs, ts = restart_sequence(self.body, z, C, Rs, ts, pts, labs, jt, skin_v, sf, rc, joint, tag)
         times[tag] = time.perf_counter() - ta
         return z, Rs, ts
+
+
+def garment_prior_scale(D: torch.Tensor, thickness: float, min_scale: float) -> float:
+    """Factor of the pose prior after the clothed template is known: ``clip(h / thickness,
+    min_scale, 1)`` with ``h`` the median garment thickness ``|D_v|`` over the cloth vertices
+    (``D_v != 0``). Close-fitting garments determine the pose of the body they cover, loose ones
+    do not; ``thickness <= 0`` (or no cloth vertex) gives 1."""
+    if thickness <= 0:
+        return 1.0
+    h = D.norm(dim=-1)
+    h = h[h > 0]
+    if h.numel() == 0:
+        return 1.0
+    return float(min(1.0, max(min_scale, float(h.median()) / thickness)))
+
+
+def _subsample(rng, labels, n, n_skin):
+    """Sorted indices of ``n`` points: up to ``n_skin`` skin points (label 0) first, then the others
+    (uniform when ``n_skin == 0``)."""
+    if n_skin <= 0 or len(labels) <= n:
+        return np.sort(rng.choice(len(labels), min(n, len(labels)), replace=False))
+    skin, cloth = np.flatnonzero(labels == 0), np.flatnonzero(labels != 0)
+    ks = min(len(skin), n_skin, n)
+    kc = min(len(cloth), n - ks)
+    ks = min(len(skin), n - kc)
+    return np.sort(np.concatenate([rng.choice(skin, ks, replace=False), rng.choice(cloth, kc, replace=False)]))
 
 
 def estimate_shape(points, labels, model=None, config: ClothingConfig = ClothingConfig()) -> dict:

@@ -17,7 +17,15 @@ fixed) and keeps the best one only if the exact joint objective
 (:func:`~shellfit.fitting.clothing_joint.joint_cost`, temporal targets recomputed from the
 candidate poses) drops below that of the same refinement started from the current pose (so a
 restart is not credited with what the refinement alone would find). Frames are swept forward then backward, so that a recovered frame
-seeds its neighbour. Nothing here uses the ground truth.
+seeds its neighbour.
+
+The hands (``hop_chains``: the wrists and their descendants) are uncovered and carry many of the
+body's vertices, but few scan points each; a hand turned the wrong way about its forearm is a
+local minimum that the neighbours rarely fix (they drift with it). In every frame each hand is
+therefore also offered *hops* of its wrist rotation, ``R_w \exp([a e_k]_\times)`` for the angles
+``hop_angles`` (both signs, pi once) about each local axis ``e_k``. All candidates of a hand are
+ranked by the unrefined objective of the frame, the best ``hop_keep`` are refined, and the same
+acceptance rule applies. Nothing here uses the ground truth.
 """
 from __future__ import annotations
 
@@ -59,6 +67,13 @@ class RestartConfig:
         Levenberg–Marquardt iterations of the candidate frame (shape fixed).
     sweeps : int
         Forward/backward passes over the frames.
+    hop_chains : tuple of str
+        Chain roots (joint names, lower case) offered rotation hops in every frame (module
+        docstring); ``()`` disables the hops.
+    hop_angles : tuple of float
+        Hop angles (rad, positive; each is tried with both signs about each local axis).
+    hop_keep : int
+        Candidates of a hop chain refined per frame, the best by the unrefined frame objective.
     """
 
     gate: float = 0.01
@@ -66,13 +81,18 @@ class RestartConfig:
     jump: float = 0.35
     refine: int = 10
     sweeps: int = 2
+    hop_chains: tuple = ("wrist.l", "wrist.r")
+    hop_angles: tuple = (np.pi / 4, np.pi / 2, np.pi)
+    hop_keep: int = 2
 
     def __post_init__(self):
         if not self.gate >= 0:
             raise ValueError(f"gate: expected >= 0, got {self.gate}")
         if not self.relative >= 0:
             raise ValueError(f"relative: expected >= 0, got {self.relative}")
-        for name in ("refine", "sweeps"):
+        if not all(0 < a <= np.pi for a in self.hop_angles):
+            raise ValueError(f"hop_angles: expected angles in (0, pi], got {self.hop_angles}")
+        for name in ("refine", "sweeps", "hop_keep"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name}: expected >= 0, got {getattr(self, name)}")
 
@@ -176,6 +196,18 @@ def _candidates(Rs, f, js):
     return out
 
 
+def _hops(R_root, angles):
+    """Rotations ``R_root exp([a e_k]_x)`` for each local axis ``e_k`` and each angle ``+-a`` (pi once)."""
+    out = []
+    for k in range(3):
+        for a in angles:
+            for sgn in ((1.0,) if abs(a - np.pi) < 1e-12 else (1.0, -1.0)):
+                w = torch.zeros(3, dtype=R_root.dtype)
+                w[k] = sgn * a
+                out.append(R_root @ axis_angle_to_matrix(w))
+    return out
+
+
 def _chain_jumps(Rs, f, chains) -> np.ndarray:
     """Largest rotation angle (rad) of each chain's joints away from the neighbours' prediction
     (their geodesic midpoint; at the ends the constant-velocity extrapolation or the neighbour)."""
@@ -225,6 +257,8 @@ def limb_restarts(body: SkinnedBody, z: torch.Tensor, C, Rs, ts, points, labels,
     """
     pts, skins, skin_faces = _validate_fit(body, z, C, Rs, ts, points, labels, terms, skin_faces)
     chains = limb_chains(body) if chains is None else list(chains)
+    hop = limb_chains(body, config.hop_chains) if config.hop_keep > 0 and config.refine > 0 else []
+    names = [n.lower() for n in body.model.joint_names]
     T = len(pts)
     Rs, ts = [R.clone() for R in Rs], [t.clone() for t in ts]
 
@@ -234,9 +268,15 @@ def limb_restarts(body: SkinnedBody, z: torch.Tensor, C, Rs, ts, points, labels,
 
     cost = cost_of(Rs, ts)
     info = {"cost_before": cost, "tried": [], "accepted": []}
-    if T < 2 or not chains:
+    if T < 2 or not (chains or hop):
         info["cost_after"] = cost
         return Rs, ts, info
+
+    def refine(R1, t1, tg, f):
+        _, (R1,), (t1,), _ = joint_sequence_fit(body, z, C, [R1], [t1], [pts[f]], [~skins[f] * 1], terms,
+                                                iterations=config.refine, targets=[tg], skin_faces=skin_faces,
+                                                fix_shape=True)
+        return R1, t1
     for sweep in range(config.sweeps):
         order = range(T) if sweep % 2 == 0 else range(T - 1, -1, -1)
         changed = False
@@ -248,27 +288,41 @@ def limb_restarts(body: SkinnedBody, z: torch.Tensor, C, Rs, ts, points, labels,
                 thr = np.maximum(config.gate, config.relative * np.median(g, 0))
                 jump = _chain_jumps(Rs, f, chains)
                 todo = [c for c in range(len(chains)) if g[f, c] > thr[c] or jump[c] > config.jump]
+            todo = [(c, False) for c in todo] + [(c, True) for c in range(len(hop))]
             if not todo:
                 continue
             tg = temporal_targets(Rs)[f]
-            base = cost
-            if config.refine > 0:                      # the same refinement from the current pose
-                _, (Rb,), (tb,), _ = joint_sequence_fit(body, z, C, [Rs[f]], [ts[f]], [pts[f]], [~skins[f] * 1],
-                                                        terms, iterations=config.refine, targets=[tg],
-                                                        skin_faces=skin_faces, fix_shape=True)
+            base = None
+
+            def baseline():                            # the same refinement from the current pose
+                if config.refine <= 0:
+                    return cost
+                Rb, tb = refine(Rs[f], ts[f], tg, f)
                 Rn, tn = list(Rs), list(ts)
                 Rn[f], tn[f] = Rb, tb
-                base = min(base, cost_of(Rn, tn))
-            for c in todo:
-                name, js = chains[c]
+                return min(cost, cost_of(Rn, tn))
+            for c, is_hop in todo:
+                name, js = (hop if is_hop else chains)[c]
                 best = None
-                for k, Rc in enumerate(_candidates(Rs, f, js)):
+                cands = []
+                for Rc in _candidates(Rs, f, js):
                     R1 = Rs[f].clone()
                     R1[js] = Rc
+                    cands.append(R1)
+                if is_hop:                             # rank with the hops by the unrefined frame objective
+                    r = names.index(name)
+                    for Rh in _hops(Rs[f][r], config.hop_angles):
+                        R1 = Rs[f].clone()
+                        R1[r] = Rh
+                        cands.append(R1)
+                    frame = _Problem(body, C, [pts[f]], [skins[f]], terms, [tg], (0, 1, 2, 3), skin_faces)
+                    score = [frame.evaluate(z, [R1], [ts[f]], need=False)[0] for R1 in [Rs[f]] + cands]
+                    cands = [cands[i - 1] for i in np.argsort(score)[:config.hop_keep] if score[i] < score[0]]
+                if cands and base is None:
+                    base = baseline()
+                for k, R1 in enumerate(cands):
                     if config.refine > 0:
-                        _, (R1,), (t1,), _ = joint_sequence_fit(body, z, C, [R1], [ts[f]], [pts[f]], [~skins[f] * 1],
-                                                                terms, iterations=config.refine, targets=[tg],
-                                                                skin_faces=skin_faces, fix_shape=True)
+                        R1, t1 = refine(R1, ts[f], tg, f)
                     else:
                         t1 = ts[f]
                     Rn, tn = list(Rs), list(ts)

@@ -118,7 +118,7 @@ def main(argv=None) -> int:
                        "rms_mm_before_joint": None if per_bj is None else float(np.sqrt(np.mean(np.square(per_bj)))),
                        "per_frame_rms_mm_before_joint": per_bj,
                        "seconds_per_frame": sec / args.frames, "cpu_seconds_per_frame": cpu / args.frames,
-                       "load_average": os.getloadavg()[0],
+                       "load_average": os.getloadavg()[0], "pose_prior_scale": res.get("pose_prior_scale"),
                        "stage_seconds": {k: round(v, 2) for k, v in res["stage_seconds"].items()}}
                 rows.append(row)
                 print(f"motion {mname} subject {s} {style:5s}: RMS {row['rms_mm']:5.2f} mm "

@@ -34,7 +34,9 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
-MOTIONS = {"A": dict(seed=7, pose_scale=0.2, num_keyposes=2), "B": dict(seed=11, pose_scale=0.3, num_keyposes=3)}
+MOTIONS = {"A": dict(seed=7, pose_scale=0.2, num_keyposes=2), "B": dict(seed=11, pose_scale=0.3, num_keyposes=3),
+           # other subjects and key poses with the settings of A and B (checks of settings chosen on A and B)
+           "W": dict(seed=22, pose_scale=0.2, num_keyposes=2), "V": dict(seed=21, pose_scale=0.3, num_keyposes=3)}
 
 
 def _render_row(model, scans, res, f, style, title):
@@ -65,7 +67,8 @@ def main(argv=None) -> int:
     p.add_argument("--only", default="", help="comma-separated subject indices to run (default all; the sequences "
                    "are still drawn for --subjects subjects)")
     p.add_argument("--frames", type=int, default=6)
-    p.add_argument("--motions", default="AB", help="motion settings to run (A: 0.2 rad, 2 keys; B: 0.3 rad, 3 keys)")
+    p.add_argument("--motions", default="AB", help="motion settings to run (A: 0.2 rad, 2 keys; B: 0.3 rad, 3 keys; "
+                   "W, V: the settings of A, B with other seeds)")
     p.add_argument("--styles", default="tight,loose")
     p.add_argument("--points", type=int, default=2500, help="scan points used per frame")
     p.add_argument("--threads", type=int, default=1)

@@ -180,9 +180,13 @@ class ClothingConfig:
         After the first template rounds the pose prior (also of the stiff joints) of the later
         tracking, the restarts and the joint solve is scaled by ``clip(h / prior_thickness,
         prior_min_scale, 1)``, ``h`` the median estimated garment thickness
-        (:func:`garment_prior_scale`): a garment 5 mm off the body pins the pose it covers, one
-        2-3 cm off does not. On the synthetic sequences the estimate is 5-8 mm for the tight and
-        23-34 mm for the loose garments, so loose garments keep the full prior.
+        (:func:`garment_prior_scale`): a close-fitting garment pins the pose of the body it
+        covers, a loose one does not. On the 12 synthetic sequences the factor is 0.25 (clipped)
+        for every tight and 0.37-0.50 for every loose sequence (median estimated thickness 9-12 mm:
+        the template is fitted around the alignment's shape, which the loose garment inflates).
+        With it, the skin-first sampling and the wrist hops, all 12 sequences improved by 0.2-2.6 mm
+        (``experiments/results/fitting_clothing.json``); the factor alone took one tight sequence
+        from 3.01 to 2.15 mm (motion B, subject 0).
         ``prior_thickness = 0`` disables the scaling.
     restart_hops : tuple of str
         Chain roots offered rotation hops in every frame by the restarts (the hands: uncovered,

@@ -238,7 +238,7 @@ class ClothingConfig:
     template_skin_faces: bool = True
     template_lost: float = 0.0
     temporal_prior: float = 1e-5
-    joint_iterations: int = 30
+    joint_iterations: int = 60
     joint_template: float = 0.3
     joint_skin: float = 3.0
     restart_gate: float = 0.01

@@ -544,7 +544,7 @@ def test_wrist_hops_turn_a_hand_back(model, body):
     RMS < 1 cm from the truth, from > 3 cm; frame error < 3 mm) and lower the objective. The hops
     are R exp([a e_k]) for +-a (pi once) about each axis."""
     from shellfit.fitting.clothing_joint import JointTerms
-    from shellfit.fitting.clothing_restart import RestartConfig, _hops, limb_chains, limb_restarts
+    from shellfit.fitting.clothing_restart import RestartConfig, _hops, _vertex_chain, limb_chains, limb_restarts
     z, C, Rs, _, ts, pts, labs, skin_v, skin_f = _fast_arm_case(model, body)
     names = [nm.lower() for nm in model.joint_names]
     w = names.index("wrist.r")
@@ -565,8 +565,7 @@ def test_wrist_hops_turn_a_hand_back(model, body):
     R1, t1, info = limb_restarts(body, z, C, R0, ts, pts, labs, terms, config=RestartConfig(refine=3), **off)
     # a hop recovers a frame; a recovered frame may then seed its neighbour through the arm restart
     assert (0, "wrist.r") in {(f, c) for f, c, _ in info["accepted"]}, info["accepted"]
-    hand = np.isin(body.idx.numpy()[np.arange(model.num_vertices), body.w.numpy().argmax(1)],
-                   limb_chains(body, ("wrist.r",))[0][1].numpy())
+    hand = _vertex_chain(body, limb_chains(body, ("wrist.r",))) == 0
     for f in range(3):
         naked = body.pose(rv, rj, Rs[f], ts[f])["verts"][hand]
         h0 = (body.pose(rv, rj, R0[f], ts[f])["verts"][hand] - naked).square().sum(1).mean().sqrt()

@@ -185,8 +185,7 @@ class ClothingConfig:
         for every tight and 0.37-0.50 for every loose sequence (median estimated thickness 9-12 mm:
         the template is fitted around the alignment's shape, which the loose garment inflates).
         With it, the skin-first sampling and the wrist hops, all 12 sequences improved by 0.2-2.6 mm
-        (``experiments/results/fitting_clothing.json``); the factor alone took one tight sequence
-        from 3.01 to 2.15 mm (motion B, subject 0).
+        (``experiments/results/fitting_clothing.json``).
         ``prior_thickness = 0`` disables the scaling.
     restart_hops : tuple of str
         Chain roots offered rotation hops in every frame by the restarts (the hands: uncovered,
@@ -474,7 +473,7 @@ class ShapeUnderClothing:
         skin_v = skin > 0.5
         skin_f = skin_v[self.body.faces_np].all(1)
 
-        def refine(z, D, Rs, ts, rounds, tag, pull):
+        def refine(z, D, Rs, ts, rounds, tag, pull, terms):
             for k in range(rounds):
                 nb = cfg.template_neighbours and ("forward", "backward")[k % 2] or "none"
                 ta = time.perf_counter()
@@ -489,10 +488,10 @@ class ShapeUnderClothing:
                     cb(f"{tag}-{k}", T - 1)
             return D, Rs, ts
 
-        D, Rs, ts = refine(z, D, Rs, ts, cfg.template_rounds, "template", cfg.template_skin_pull)
+        D, Rs, ts = refine(z, D, Rs, ts, cfg.template_rounds, "template", cfg.template_skin_pull, terms)
         prior_scale = garment_prior_scale(D, cfg.prior_thickness, cfg.prior_min_scale)
         pose_prior = cfg.pose_prior * prior_scale
-        terms = dataclasses.replace(terms, pose_prior=pose_prior)          # used by refine() from here on
+        later = dataclasses.replace(terms, pose_prior=pose_prior)          # the later template tracking
         log.info("garment thickness: pose prior x %.3g", prior_scale)
         keep = torch.as_tensor(1.0 - skin)[:, None]
         for r in range(cfg.shape_rounds):
@@ -503,7 +502,7 @@ class ShapeUnderClothing:
             log.info("shape round %d: %s", r, np.round(zn.numpy(), 3).tolist())
             D = (self.body.rest(z)[0] + D - self.body.rest(zn)[0]) * keep      # same clothed template
             z = zn
-            D, Rs, ts = refine(z, D, Rs, ts, cfg.template_inner, f"track{r}", False)
+            D, Rs, ts = refine(z, D, Rs, ts, cfg.template_inner, f"track{r}", False, later)
         before = None
         if cfg.joint_iterations > 0:
             from shellfit.fitting.clothing_joint import JointTerms, joint_sequence_fit

@@ -259,6 +259,7 @@ def limb_restarts(body: SkinnedBody, z: torch.Tensor, C, Rs, ts, points, labels,
     chains = limb_chains(body) if chains is None else list(chains)
     hop = limb_chains(body, config.hop_chains) if config.hop_keep > 0 and config.refine > 0 else []
     names = [n.lower() for n in body.model.joint_names]
+    labs = [~s * 1 for s in skins]                              # the checked labels (0 skin)
     T = len(pts)
     Rs, ts = [R.clone() for R in Rs], [t.clone() for t in ts]
 
@@ -273,7 +274,7 @@ def limb_restarts(body: SkinnedBody, z: torch.Tensor, C, Rs, ts, points, labels,
         return Rs, ts, info
 
     def refine(R1, t1, tg, f):
-        _, (R1,), (t1,), _ = joint_sequence_fit(body, z, C, [R1], [t1], [pts[f]], [~skins[f] * 1], terms,
+        _, (R1,), (t1,), _ = joint_sequence_fit(body, z, C, [R1], [t1], [pts[f]], [labs[f]], terms,
                                                 iterations=config.refine, targets=[tg], skin_faces=skin_faces,
                                                 fix_shape=True)
         return R1, t1
@@ -284,7 +285,7 @@ def limb_restarts(body: SkinnedBody, z: torch.Tensor, C, Rs, ts, points, labels,
             if skin_vertices is None or config.gate == 0:
                 todo = range(len(chains))
             else:
-                g = chain_skin_gaps(body, z, Rs, ts, pts, [~s * 1 for s in skins], skin_vertices, chains)
+                g = chain_skin_gaps(body, z, Rs, ts, pts, labs, skin_vertices, chains)
                 thr = np.maximum(config.gate, config.relative * np.median(g, 0))
                 jump = _chain_jumps(Rs, f, chains)
                 todo = [c for c in range(len(chains)) if g[f, c] > thr[c] or jump[c] > config.jump]

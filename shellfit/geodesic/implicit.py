@@ -36,12 +36,11 @@ def adjoint_solve(net: ShellNetwork, x: torch.Tensor, rhs: torch.Tensor, backend
     Examples
     --------
     >>> import torch
-    >>> from shellfit.mesh import icosphere
-    >>> from shellfit.shell import DiscreteShell
     >>> from shellfit.geodesic import adjoint_solve, geodesic, path_network
-    >>> verts, faces = icosphere(1)
+    >>> from shellfit.mesh import sphere_pair
+    >>> from shellfit.shell import DiscreteShell
+    >>> verts, end, faces = sphere_pair()  # a 42-vertex sphere and its copy stretched 1.3x along z
     >>> shell = DiscreteShell(faces, eta=1e-2)
-    >>> end = verts * torch.tensor([1.0, 1.0, 1.3], dtype=verts.dtype)
     >>> x = geodesic(shell, verts, end, steps=2).path[1:-1]  # the minimiser (1, 42, 3)
     >>> p = adjoint_solve(path_network(shell, verts, end, steps=2), x, torch.ones_like(x))
     >>> tuple(p.shape), bool(torch.isfinite(p).all())
@@ -108,12 +107,11 @@ def elastic_average_diff(shell: DiscreteShell, shapes: torch.Tensor, weights: to
     Examples
     --------
     >>> import torch
-    >>> from shellfit.mesh import icosphere
-    >>> from shellfit.shell import DiscreteShell
-    >>> verts, faces = icosphere(1)  # 42 vertices
-    >>> shell = DiscreteShell(faces, eta=1e-2)
-    >>> end = verts * torch.tensor([1.0, 1.0, 1.3], dtype=verts.dtype)  # stretched along z
     >>> from shellfit.geodesic import elastic_average_diff
+    >>> from shellfit.mesh import sphere_pair
+    >>> from shellfit.shell import DiscreteShell
+    >>> verts, end, faces = sphere_pair()  # a 42-vertex sphere and its copy stretched 1.3x along z
+    >>> shell = DiscreteShell(faces, eta=1e-2)
     >>> shapes = torch.stack([verts, end]).requires_grad_(True)
     >>> x = elastic_average_diff(shell, shapes)
     >>> x[:, 2].pow(2).sum().backward()
@@ -159,13 +157,12 @@ def geodesic_diff(shell: DiscreteShell, start: torch.Tensor, end: torch.Tensor, 
 
     Examples
     --------
-    >>> import torch
-    >>> from shellfit.mesh import icosphere
-    >>> from shellfit.shell import DiscreteShell
     >>> from shellfit.geodesic import geodesic_diff, path_energy
-    >>> verts, faces = icosphere(1)  # 42 vertices
+    >>> from shellfit.mesh import sphere_pair
+    >>> from shellfit.shell import DiscreteShell
+    >>> verts, end, faces = sphere_pair()  # a 42-vertex sphere and its copy stretched 1.3x along z
     >>> shell = DiscreteShell(faces, eta=1e-2)
-    >>> end = (verts * torch.tensor([1.0, 1.0, 1.3], dtype=verts.dtype)).requires_grad_()
+    >>> end = end.requires_grad_()
     >>> path = geodesic_diff(shell, verts, end, steps=2)  # (3, 42, 3), differentiable in the ends
     >>> path_energy(shell, path).backward()
     >>> tuple(path.shape), tuple(end.grad.shape), bool(end.grad.abs().sum() > 0)

@@ -57,12 +57,11 @@ def elastic_average(shell: DiscreteShell, shapes: torch.Tensor, weights=None, in
     Examples
     --------
     >>> import torch
-    >>> from shellfit.mesh import icosphere
-    >>> from shellfit.shell import DiscreteShell
-    >>> verts, faces = icosphere(1)  # 42 vertices
-    >>> shell = DiscreteShell(faces, eta=1e-2)
-    >>> end = verts * torch.tensor([1.0, 1.0, 1.3], dtype=verts.dtype)  # stretched along z
     >>> from shellfit.geodesic import elastic_average
+    >>> from shellfit.mesh import sphere_pair
+    >>> from shellfit.shell import DiscreteShell
+    >>> verts, end, faces = sphere_pair()  # a 42-vertex sphere and its copy stretched 1.3x along z
+    >>> shell = DiscreteShell(faces, eta=1e-2)
     >>> r = elastic_average(shell, torch.stack([verts, end]))
     >>> r.converged, tuple(r.x.shape)
     (True, (42, 3))
@@ -187,12 +186,11 @@ def geodesic_mean(shell: DiscreteShell, shapes: torch.Tensor, steps: int, weight
     Examples
     --------
     >>> import torch
-    >>> from shellfit.mesh import icosphere
-    >>> from shellfit.shell import DiscreteShell
-    >>> verts, faces = icosphere(1)  # 42 vertices
-    >>> shell = DiscreteShell(faces, eta=1e-2)
-    >>> end = verts * torch.tensor([1.0, 1.0, 1.3], dtype=verts.dtype)  # stretched along z
     >>> from shellfit.geodesic import geodesic_mean
+    >>> from shellfit.mesh import sphere_pair
+    >>> from shellfit.shell import DiscreteShell
+    >>> verts, end, faces = sphere_pair()  # a 42-vertex sphere and its copy stretched 1.3x along z
+    >>> shell = DiscreteShell(faces, eta=1e-2)
     >>> m = geodesic_mean(shell, torch.stack([verts, end]), steps=2)
     >>> m.converged, tuple(m.paths.shape)
     (True, (2, 3, 42, 3))

@@ -44,13 +44,11 @@ class ShellNetwork:
 
     Examples
     --------
-    >>> import torch
-    >>> from shellfit.mesh import icosphere
-    >>> from shellfit.shell import DiscreteShell
-    >>> verts, faces = icosphere(1)  # 42 vertices
-    >>> shell = DiscreteShell(faces, eta=1e-2)
-    >>> end = verts * torch.tensor([1.0, 1.0, 1.3], dtype=verts.dtype)  # stretched along z
     >>> from shellfit.geodesic import ShellNetwork
+    >>> from shellfit.mesh import sphere_pair
+    >>> from shellfit.shell import DiscreteShell
+    >>> verts, end, faces = sphere_pair()  # a 42-vertex sphere and its copy stretched 1.3x along z
+    >>> shell = DiscreteShell(faces, eta=1e-2)
     >>> net = ShellNetwork(shell, end[None], 1, [(1, 0, 2.0)])  # 2 W[end, x]
     >>> e, g = net.energy_grad(end[None])
     >>> e, float(g.abs().max()) < 1e-12, net.hessian(end[None]).shape

@@ -58,12 +58,11 @@ def newton(net: ShellNetwork, x0: torch.Tensor, settings: NewtonSettings | None 
     Examples
     --------
     >>> import torch
-    >>> from shellfit.mesh import icosphere
-    >>> from shellfit.shell import DiscreteShell
-    >>> verts, faces = icosphere(1)  # 42 vertices
-    >>> shell = DiscreteShell(faces, eta=1e-2)
-    >>> end = verts * torch.tensor([1.0, 1.0, 1.3], dtype=verts.dtype)  # stretched along z
     >>> from shellfit.geodesic import ShellNetwork, newton
+    >>> from shellfit.mesh import sphere_pair
+    >>> from shellfit.shell import DiscreteShell
+    >>> verts, end, faces = sphere_pair()  # a 42-vertex sphere and its copy stretched 1.3x along z
+    >>> shell = DiscreteShell(faces, eta=1e-2)
     >>> net = ShellNetwork(shell, torch.stack([verts, end]), 1, [(1, 0, 1.0), (2, 0, 1.0)])  # W[a, x] + W[b, x]
     >>> r = newton(net, verts[None])
     >>> r.converged, r.grad_norm < 1e-8

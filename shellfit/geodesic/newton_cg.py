@@ -168,12 +168,11 @@ def newton_cg(net: ShellNetwork, x0: torch.Tensor, settings: NewtonSettings | No
     Examples
     --------
     >>> import torch
-    >>> from shellfit.mesh import icosphere
-    >>> from shellfit.shell import DiscreteShell
     >>> from shellfit.geodesic import ShellNetwork
-    >>> verts, faces = icosphere(1)
+    >>> from shellfit.mesh import sphere_pair
+    >>> from shellfit.shell import DiscreteShell
+    >>> verts, end, faces = sphere_pair()  # a 42-vertex sphere and its copy stretched 1.3x along z
     >>> shell = DiscreteShell(faces, eta=1e-2)
-    >>> end = verts * torch.tensor([1.0, 1.0, 1.3], dtype=verts.dtype)
     >>> net = ShellNetwork(shell, torch.stack([verts, end]), 1, [(1, 0, 1.0), (2, 0, 1.0)])
     >>> r = newton_cg(net, verts[None])
     >>> r.converged

@@ -62,13 +62,11 @@ def path_network(shell: DiscreteShell, start: torch.Tensor, end: torch.Tensor, s
 
     Examples
     --------
-    >>> import torch
-    >>> from shellfit.mesh import icosphere
-    >>> from shellfit.shell import DiscreteShell
-    >>> verts, faces = icosphere(1)  # 42 vertices
-    >>> shell = DiscreteShell(faces, eta=1e-2)
-    >>> end = verts * torch.tensor([1.0, 1.0, 1.3], dtype=verts.dtype)  # stretched along z
     >>> from shellfit.geodesic import path_network
+    >>> from shellfit.mesh import sphere_pair
+    >>> from shellfit.shell import DiscreteShell
+    >>> verts, end, faces = sphere_pair()  # a 42-vertex sphere and its copy stretched 1.3x along z
+    >>> shell = DiscreteShell(faces, eta=1e-2)
     >>> net = path_network(shell, verts, end, steps=3)  # two free inner shapes
     >>> net.num_free, net.num_dofs, len(net.edges)
     (2, 252, 3)
@@ -87,12 +85,11 @@ def path_energy(shell: DiscreteShell, path: torch.Tensor) -> torch.Tensor:
     Examples
     --------
     >>> import torch
-    >>> from shellfit.mesh import icosphere
-    >>> from shellfit.shell import DiscreteShell
-    >>> verts, faces = icosphere(1)  # 42 vertices
-    >>> shell = DiscreteShell(faces, eta=1e-2)
-    >>> end = verts * torch.tensor([1.0, 1.0, 1.3], dtype=verts.dtype)  # stretched along z
     >>> from shellfit.geodesic import path_energy
+    >>> from shellfit.mesh import sphere_pair
+    >>> from shellfit.shell import DiscreteShell
+    >>> verts, end, faces = sphere_pair()  # a 42-vertex sphere and its copy stretched 1.3x along z
+    >>> shell = DiscreteShell(faces, eta=1e-2)
     >>> t = torch.linspace(0, 1, 3, dtype=verts.dtype)[:, None, None]
     >>> e = path_energy(shell, (1 - t) * verts + t * end)  # K = 2 linear path
     >>> bool(e > 0), float(path_energy(shell, torch.stack([verts, verts])))
@@ -109,12 +106,11 @@ def resample_path(path: torch.Tensor, steps: int) -> torch.Tensor:
     Examples
     --------
     >>> import torch
-    >>> from shellfit.mesh import icosphere
-    >>> from shellfit.shell import DiscreteShell
-    >>> verts, faces = icosphere(1)  # 42 vertices
-    >>> shell = DiscreteShell(faces, eta=1e-2)
-    >>> end = verts * torch.tensor([1.0, 1.0, 1.3], dtype=verts.dtype)  # stretched along z
     >>> from shellfit.geodesic import resample_path
+    >>> from shellfit.mesh import sphere_pair
+    >>> from shellfit.shell import DiscreteShell
+    >>> verts, end, faces = sphere_pair()  # a 42-vertex sphere and its copy stretched 1.3x along z
+    >>> shell = DiscreteShell(faces, eta=1e-2)
     >>> p = resample_path(torch.stack([verts, end]), 4)
     >>> tuple(p.shape), bool(torch.allclose(p[2], 0.5 * (verts + end)))
     ((5, 42, 3), True)
@@ -158,12 +154,11 @@ def rotation_blend(edges: torch.Tensor, start: torch.Tensor, end: torch.Tensor, 
     Examples
     --------
     >>> import torch
-    >>> from shellfit.mesh import icosphere
-    >>> from shellfit.shell import DiscreteShell
-    >>> verts, faces = icosphere(1)  # 42 vertices
-    >>> shell = DiscreteShell(faces, eta=1e-2)
-    >>> end = verts * torch.tensor([1.0, 1.0, 1.3], dtype=verts.dtype)  # stretched along z
     >>> from shellfit.geodesic import rotation_blend
+    >>> from shellfit.mesh import sphere_pair
+    >>> from shellfit.shell import DiscreteShell
+    >>> verts, end, faces = sphere_pair()  # a 42-vertex sphere and its copy stretched 1.3x along z
+    >>> shell = DiscreteShell(faces, eta=1e-2)
     >>> mid = rotation_blend(shell.topology.edges, verts, end, 0.5)
     >>> tuple(mid.shape), bool(torch.allclose(rotation_blend(shell.topology.edges, verts, end, 0.0), verts, atol=1e-8))
     ((42, 3), True)
@@ -231,12 +226,11 @@ def refine_path(shell: DiscreteShell, path: torch.Tensor, settings: NewtonSettin
     Examples
     --------
     >>> import torch
-    >>> from shellfit.mesh import icosphere
-    >>> from shellfit.shell import DiscreteShell
-    >>> verts, faces = icosphere(1)  # 42 vertices
-    >>> shell = DiscreteShell(faces, eta=1e-2)
-    >>> end = verts * torch.tensor([1.0, 1.0, 1.3], dtype=verts.dtype)  # stretched along z
     >>> from shellfit.geodesic import refine_path
+    >>> from shellfit.mesh import sphere_pair
+    >>> from shellfit.shell import DiscreteShell
+    >>> verts, end, faces = sphere_pair()  # a 42-vertex sphere and its copy stretched 1.3x along z
+    >>> shell = DiscreteShell(faces, eta=1e-2)
     >>> fine = refine_path(shell, torch.stack([verts, end]))  # insert the 2-step geodesic midpoint
     >>> tuple(fine.shape)
     (3, 42, 3)
@@ -308,12 +302,11 @@ def geodesic(shell: DiscreteShell, start: torch.Tensor, end: torch.Tensor, steps
     Examples
     --------
     >>> import torch
-    >>> from shellfit.mesh import icosphere
-    >>> from shellfit.shell import DiscreteShell
-    >>> verts, faces = icosphere(1)  # 42 vertices
-    >>> shell = DiscreteShell(faces, eta=1e-2)
-    >>> end = verts * torch.tensor([1.0, 1.0, 1.3], dtype=verts.dtype)  # stretched along z
     >>> from shellfit.geodesic import geodesic
+    >>> from shellfit.mesh import sphere_pair
+    >>> from shellfit.shell import DiscreteShell
+    >>> verts, end, faces = sphere_pair()  # a 42-vertex sphere and its copy stretched 1.3x along z
+    >>> shell = DiscreteShell(faces, eta=1e-2)
     >>> g = geodesic(shell, verts, end, steps=3)
     >>> g.converged, tuple(g.path.shape)
     (True, (4, 42, 3))
@@ -358,13 +351,11 @@ def log_map(shell: DiscreteShell, base: torch.Tensor, target: torch.Tensor, step
 
     Examples
     --------
-    >>> import torch
-    >>> from shellfit.mesh import icosphere
-    >>> from shellfit.shell import DiscreteShell
-    >>> verts, faces = icosphere(1)  # 42 vertices
-    >>> shell = DiscreteShell(faces, eta=1e-2)
-    >>> end = verts * torch.tensor([1.0, 1.0, 1.3], dtype=verts.dtype)  # stretched along z
     >>> from shellfit.geodesic import log_map
+    >>> from shellfit.mesh import sphere_pair
+    >>> from shellfit.shell import DiscreteShell
+    >>> verts, end, faces = sphere_pair()  # a 42-vertex sphere and its copy stretched 1.3x along z
+    >>> shell = DiscreteShell(faces, eta=1e-2)
     >>> v = log_map(shell, verts, end, steps=2)  # K (s_1 - s_0), about end - verts
     >>> tuple(v.shape), bool(((v - (end - verts)).norm() < 0.5 * (end - verts).norm()))
     ((42, 3), True)

@@ -2,7 +2,7 @@
 from .geometry import (dihedral_angles, edge_lengths, face_areas, face_normals, folded_hinges, mesh_area, vertex_areas,
                        vertex_normals)
 from .io import atomic_path, load_mesh, load_meshes, save_mesh
-from .primitives import bend_cylinder, cylinder, grid, hinge, icosphere, single_triangle
+from .primitives import bend_cylinder, cylinder, grid, hinge, icosphere, single_triangle, sphere_pair
 from .rigid import apply_rigid, generalized_procrustes, procrustes, rigid_constraints, rigid_nullspace, rigid_pivots
 from .topology import MeshTopology, build_topology
 from .validation import (
@@ -22,7 +22,7 @@ __all__ = [
     # rigid motions
     "rigid_constraints", "rigid_nullspace", "rigid_pivots", "procrustes", "apply_rigid", "generalized_procrustes",
     # primitives
-    "icosphere", "grid", "cylinder", "bend_cylinder", "single_triangle", "hinge",
+    "icosphere", "sphere_pair", "grid", "cylinder", "bend_cylinder", "single_triangle", "hinge",
     # validation
     "validate_faces", "validate_verts", "validate_nondegenerate", "validate_manifold", "validate_same_topology",
     "validate_mesh",

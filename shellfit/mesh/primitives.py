@@ -6,7 +6,7 @@ import math
 import numpy as np
 import torch
 
-__all__ = ["icosphere", "grid", "cylinder", "bend_cylinder", "single_triangle", "hinge"]
+__all__ = ["icosphere", "sphere_pair", "grid", "cylinder", "bend_cylinder", "single_triangle", "hinge"]
 
 
 def icosphere(subdivisions: int = 2, radius: float = 1.0, dtype=torch.float64):
@@ -25,6 +25,24 @@ def icosphere(subdivisions: int = 2, radius: float = 1.0, dtype=torch.float64):
 
     m = trimesh.creation.icosphere(subdivisions=subdivisions, radius=radius)
     return torch.as_tensor(np.asarray(m.vertices), dtype=dtype), torch.as_tensor(np.asarray(m.faces), dtype=torch.long)
+
+
+def sphere_pair(subdivisions: int = 1, stretch: float = 1.3, dtype=torch.float64):
+    """An icosphere and a copy stretched by ``stretch`` along z: the smallest non-trivial shell pair
+    (both membrane and bending terms are active), used by the examples of the geodesic calculus.
+
+    Returns ``(verts (V, 3), stretched (V, 3), faces (F, 3))``.
+
+    Examples
+    --------
+    >>> from shellfit.mesh import sphere_pair
+    >>> verts, end, faces = sphere_pair()
+    >>> tuple(end.shape), float(end[:, 2].max() / verts[:, 2].max())
+    ((42, 3), 1.3)
+    """
+    verts, faces = icosphere(subdivisions, dtype=dtype)
+    scale = torch.tensor([1.0, 1.0, stretch], dtype=dtype)
+    return verts, verts * scale, faces
 
 
 def grid(nx: int = 5, ny: int = 5, size: tuple[float, float] = (1.0, 1.0), dtype=torch.float64):

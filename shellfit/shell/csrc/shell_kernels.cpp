@@ -377,6 +377,16 @@ void refdata(int64_t B, const T* ref, int64_t sref, int64_t F, const int64_t* fa
     }
 }
 
+// loads the corners of face f into p (prefetching a face kAhead ahead) and its edge vectors into x
+template <typename T>
+inline const int64_t* gather_face(const T* X, const int64_t* faces, int64_t f, int64_t F, double* p, double* x) {
+    const int64_t* s = faces + 3 * f;
+    if (f + kAhead < F) prefetch(X, s + 3 * kAhead, 3);
+    load(X, s, 3, p);
+    edges(p, 3, x);
+    return s;
+}
+
 // energy (and with gdef != nullptr the gradient in the deformed shape) from cached reference data
 template <typename T>
 void energy_def(int64_t B, int64_t V, const T* def, int64_t sdef, int64_t F, const int64_t* faces,
@@ -397,10 +407,7 @@ void energy_def(int64_t B, int64_t V, const T* def, int64_t sdef, int64_t F, con
             if (G) {
                 for (int i = 0; i < n; ++i) {
                     const int64_t f = f0 + i;
-                    const int64_t* s = faces + 3 * f;
-                    if (f + kAhead < F) prefetch(X, s + 3 * kAhead, 3);
-                    load(X, s, 3, p);
-                    edges(p, 3, x);
+                    const int64_t* s = gather_face(X, faces, f, F, p, x);
                     em += membrane_def(fr + 5 * f, x, mu, lam, g);
                     scatter_grad(g, s, 3, G);
                 }
@@ -408,10 +415,7 @@ void energy_def(int64_t B, int64_t V, const T* def, int64_t sdef, int64_t F, con
             }
             for (int i = 0; i < n; ++i) {
                 const int64_t f = f0 + i;
-                const int64_t* s = faces + 3 * f;
-                if (f + kAhead < F) prefetch(X, s + 3 * kAhead, 3);
-                load(X, s, 3, p);
-                edges(p, 3, x);
+                gather_face(X, faces, f, F, p, x);
                 membrane_def_parts(fr + 5 * f, x, mu, lam, ba + i, bb + i, bc + i);
             }
             for (int i = 0; i < n; ++i) em += bb[i] - bc[i] * std::log(ba[i]);
@@ -499,6 +503,31 @@ void energy_grad_full(int64_t B, int64_t V, const T* ref, int64_t sref, const T*
     }
 }
 
+// element Hessian C (3k x 3k, row 3 a + c, column 3 b + d) of a k-vertex element, stored at
+// o[(((c * 3 + d) * k + a) * k + b) * stride]: one entry of a (3, 3, k, k, ...) tensor
+template <int k, typename T>
+inline void store_element(const double* C, T* o, int64_t stride) {
+    for (int c = 0; c < 3; ++c)
+        for (int d = 0; d < 3; ++d)
+            for (int a = 0; a < k; ++a)
+                for (int b = 0; b < k; ++b)
+                    o[(((c * 3 + d) * k + a) * k + b) * stride] = static_cast<T>(C[(3 * a + c) * 3 * k + 3 * b + d]);
+}
+
+// adds C to the CSR values: pos (k, k) holds the position of entry (0, 0) of corner block (a, b),
+// rstride the distance between the scalar rows of a vertex
+template <int k, typename T>
+inline void add_to_csr(const double* C, const int64_t* s, const int64_t* pos, const int64_t* rstride, T* vals) {
+    for (int a = 0; a < k; ++a) {
+        const int64_t rs = rstride[s[a]];
+        for (int b = 0; b < k; ++b) {
+            T* o = vals + pos[k * a + b];
+            for (int c = 0; c < 3; ++c)
+                for (int d = 0; d < 3; ++d) o[c * rs + d] += static_cast<T>(C[(3 * a + c) * 3 * k + 3 * b + d]);
+        }
+    }
+}
+
 // element Hessians into (3, 3, k, k, B, N) tensors
 template <typename T>
 void element_hessians(int64_t B, const T* ref, int64_t sref, const T* def, int64_t sdef, int64_t F,
@@ -513,24 +542,14 @@ void element_hessians(int64_t B, const T* ref, int64_t sref, const T* def, int64
         for (int64_t f = 0; f < F; ++f) {
             tri_vars(R, X, faces + 3 * f, x);
             membrane_element_hessian(x, mu, lam, block, C);
-            T* o = hf + bi * F + f;
-            for (int c = 0; c < 3; ++c)
-                for (int d = 0; d < 3; ++d)
-                    for (int a = 0; a < 3; ++a)
-                        for (int b = 0; b < 3; ++b)
-                            o[(((c * 3 + d) * 3 + a) * 3 + b) * BF] = static_cast<T>(C[(3 * a + c) * 9 + 3 * b + d]);
+            store_element<3>(C, hf + bi * F + f, BF);
         }
         const int64_t BH = B * H;
         for (int64_t h = 0; h < H; ++h) {
             hinge_vars(R, hinges + 4 * h, x);
             hinge_vars(X, hinges + 4 * h, xd);
             bending_element_hessian(x, xd, eta, block, C);
-            T* o = hh + bi * H + h;
-            for (int c = 0; c < 3; ++c)
-                for (int d = 0; d < 3; ++d)
-                    for (int a = 0; a < 4; ++a)
-                        for (int b = 0; b < 4; ++b)
-                            o[(((c * 3 + d) * 4 + a) * 4 + b) * BH] = static_cast<T>(C[(3 * a + c) * 12 + 3 * b + d]);
+            store_element<4>(C, hh + bi * H + h, BH);
         }
     }
 }
@@ -548,30 +567,14 @@ void assemble(const T* ref, const T* def, int64_t F, const int64_t* faces, int64
         const int64_t* s = faces + 3 * f;
         tri_vars(ref, def, s, x);
         membrane_element_hessian(x, mu, lam, block, C);
-        const int64_t* pos = fpos + 9 * f;
-        for (int a = 0; a < 3; ++a) {
-            const int64_t rs = rstride[s[a]];
-            for (int b = 0; b < 3; ++b) {
-                T* o = vals + pos[3 * a + b];
-                for (int c = 0; c < 3; ++c)
-                    for (int d = 0; d < 3; ++d) o[c * rs + d] += static_cast<T>(C[(3 * a + c) * 9 + 3 * b + d]);
-            }
-        }
+        add_to_csr<3>(C, s, fpos + 9 * f, rstride, vals);
     }
     for (int64_t h = 0; h < H; ++h) {
         const int64_t* s = hinges + 4 * h;
         hinge_vars(ref, s, x);
         hinge_vars(def, s, xd);
         bending_element_hessian(x, xd, eta, block, C);
-        const int64_t* pos = hpos + 16 * h;
-        for (int a = 0; a < 4; ++a) {
-            const int64_t rs = rstride[s[a]];
-            for (int b = 0; b < 4; ++b) {
-                T* o = vals + pos[4 * a + b];
-                for (int c = 0; c < 3; ++c)
-                    for (int d = 0; d < 3; ++d) o[c * rs + d] += static_cast<T>(C[(3 * a + c) * 12 + 3 * b + d]);
-            }
-        }
+        add_to_csr<4>(C, s, hpos + 16 * h, rstride, vals);
     }
 }
 

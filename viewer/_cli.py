@@ -11,6 +11,8 @@ import logging
 import sys
 from pathlib import Path
 
+from shellfit.cli.common import finite as _finite, positive as _positive, positive_int as _positive_int
+
 __all__ = ["register", "main", "build_parser"]
 
 
@@ -22,34 +24,6 @@ def _size(text: str) -> tuple[int, int]:
     if len(parts) in (1, 2) and min(parts) >= 1:
         return (parts[0], parts[0]) if len(parts) == 1 else (parts[0], parts[1])
     raise argparse.ArgumentTypeError(f"size must be N or WxH with positive integers, got {text!r}")
-
-
-def _finite(text: str) -> float:
-    """A finite float (NaN and infinities would give blank pictures)."""
-    try:
-        x = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if x != x or x in (float("inf"), float("-inf")):
-        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
-    return x
-
-
-def _positive(text: str) -> float:
-    x = _finite(text)
-    if not x > 0:
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
-    return x
-
-
-def _positive_int(text: str) -> int:
-    try:
-        x = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-    if x < 1:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}")
-    return x
 
 
 def _view(text: str):

@@ -113,6 +113,7 @@ def save_amass(path, poses, trans, betas, mocap_framerate: float, gender: str = 
     Returns
     -------
     Path
+        The motion file written.
 
     Examples
     --------

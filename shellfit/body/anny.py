@@ -257,6 +257,7 @@ def local_to_anny_pose(model, betas: torch.Tensor, pose: torch.Tensor, transl: t
     Returns
     -------
     (B, J, 4, 4) float tensor
+        Anny's ``local-ref`` bone deltas (the root carries the translation).
 
     Examples
     --------

@@ -90,6 +90,7 @@ def write_pc2(path, vertices, start_frame: float = 0.0, sample_rate: float = 1.0
     Returns
     -------
     Path
+        The point cache written.
 
     Examples
     --------
@@ -165,6 +166,7 @@ def write_gltf_animation(path, vertices, faces, fps: float, up: str = "y") -> Pa
     Returns
     -------
     Path
+        The ``.glb`` file written.
 
     Examples
     --------

@@ -317,6 +317,7 @@ def save_body_model(path, model_or_arrays, compressed: bool = True) -> Path:
     Returns
     -------
     Path
+        The model file written.
 
     Examples
     --------

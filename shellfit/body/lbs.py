@@ -298,10 +298,11 @@ def linear_blend_skinning_sparse(verts: torch.Tensor, indices: torch.Tensor, wei
 
     Parameters
     ----------
-    verts : (B, V, 3) float tensor
+    verts, transforms : as :func:`linear_blend_skinning`
     indices : (V, k) long tensor
+        The joints that influence each vertex.
     weights : (V, k) float tensor
-    transforms : (B, J, 4, 4) float tensor
+        Their weights (rows sum to 1).
 
     Returns
     -------
@@ -309,7 +310,7 @@ def linear_blend_skinning_sparse(verts: torch.Tensor, indices: torch.Tensor, wei
 
     Examples
     --------
-    >>> A = torch.eye(4).repeat(1, 2, 1, 1)
+    >>> A = torch.eye(4).repeat(1, 2, 1, 1)  # two joints
     >>> A[0, 1, :3, 3] = torch.tensor([0.0, 0.0, 2.0])
     >>> linear_blend_skinning_sparse(torch.zeros(1, 1, 3), torch.tensor([[1]]), torch.tensor([[1.0]]), A)[0, 0].tolist()
     [0.0, 0.0, 2.0]
@@ -328,16 +329,8 @@ def dual_quaternion_skinning(verts: torch.Tensor, indices: torch.Tensor, weights
     the hemisphere of its first influence (sign of the 8D dot product), normalises by ``|q|``
     and applies the resulting rigid motion. This follows ``anny.skinning.dual_quaternion_skinning``.
 
-    Parameters
-    ----------
-    verts : (B, V, 3) float tensor
-    indices : (V, k) long tensor
-    weights : (V, k) float tensor
-    transforms : (B, J, 4, 4) float tensor
-
-    Returns
-    -------
-    (B, V, 3) float tensor
+    Arguments and result as :func:`linear_blend_skinning_sparse` (``verts (B, V, 3)``, ``indices``
+    and ``weights (V, k)``, ``transforms (B, J, 4, 4)``; returns ``(B, V, 3)``).
 
     Examples
     --------

@@ -144,3 +144,12 @@ def test_iterations_on_a_near_degenerate_mesh():
 
 
 ITERATION_BOUND = 30
+
+
+@pytest.mark.parametrize("kw", [dict(tol=0.0), dict(tol=float("nan")), dict(max_iter=-1), dict(max_backtracks=0),
+                                dict(armijo=1.0), dict(reg_init=0.0), dict(constraint="none"),
+                                dict(hessian="bfgs"), dict(damping="fast"), dict(linear_solver="gmres")])
+def test_newton_settings_reject_bad_values(kw):
+    name = next(iter(kw))
+    with pytest.raises(ValueError, match=f"NewtonSettings.{name}"):
+        NewtonSettings(**kw)

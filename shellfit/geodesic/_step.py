@@ -8,6 +8,7 @@ and rigid constraints of the free shapes, the process-wide cache of symbolic fac
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -100,6 +101,24 @@ class NewtonSettings:
     damping: str = "legacy"
     linear_solver: str = "direct"
 
+    def __post_init__(self):
+        def bad(name, want):
+            raise ValueError(f"NewtonSettings.{name}: expected {want}, got {getattr(self, name)!r}")
+        if not (isinstance(self.tol, (int, float)) and math.isfinite(self.tol) and self.tol > 0):
+            bad("tol", "a finite number > 0")
+        if not 0 < self.armijo < 1:
+            bad("armijo", "a number in (0, 1)")
+        if not (math.isfinite(self.reg_init) and self.reg_init > 0):
+            bad("reg_init", "a finite number > 0")
+        for name, low in (("max_iter", 0), ("max_backtracks", 1), ("relax_rounds", 0)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < low:
+                bad(name, f"an integer >= {low}")
+        for name, allowed in (("constraint", ("rigid", "fixed")), ("hessian", ("exact", "auto", "clamp", "abs")),
+                              ("damping", ("legacy", "gain")), ("linear_solver", ("direct", "cg"))):
+            if getattr(self, name) not in allowed:
+                bad(name, " or ".join(repr(a) for a in allowed))
+
 
 @dataclass
 class SolverResult:
@@ -116,6 +135,22 @@ class SolverResult:
     def summary(self) -> dict:
         return {"energy": self.energy, "grad_norm": self.grad_norm, "iterations": self.iterations,
                 "converged": self.converged, "seconds": self.seconds}
+
+
+def armijo_backtracking(net, x: torch.Tensor, direction: torch.Tensor, energy: float, slope: float,
+                        settings: NewtonSettings):
+    """Halve the step from 1 until ``E(x + t d) <= E(x) + armijo t slope`` (at most ``max_backtracks``
+    tries; NaN/inf energies, e.g. from inverted triangles, count as rejections).
+
+    Returns ``(x + t d, E(x + t d), t, accepted)`` for the last step ``t`` tried.
+    """
+    for k in range(settings.max_backtracks):
+        step = 0.5 ** k
+        xn = x + step * direction
+        en = net.energy(xn)
+        if math.isfinite(en) and en <= energy + settings.armijo * step * slope:
+            return xn, en, step, True
+    return xn, en, step, False
 
 
 def lumped_mass(net, x: torch.Tensor) -> np.ndarray:

@@ -182,6 +182,7 @@ def geodesic_mean(shell: DiscreteShell, shapes: torch.Tensor, steps: int, weight
     Returns
     -------
     MeanResult
+        The mean, the paths ``(N, K + 1, V, 3)`` from it to the inputs, the energy and the iteration record.
 
     Examples
     --------

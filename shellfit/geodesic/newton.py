@@ -25,7 +25,7 @@ import time
 import numpy as np
 import torch
 
-from ._step import (SYMBOLIC, ConvergenceError, NewtonSettings, SolverResult, lumped_mass, regularised_solver,
+from ._step import (SYMBOLIC, armijo_backtracking, ConvergenceError, NewtonSettings, SolverResult, lumped_mass, regularised_solver,
                     rigid_system)
 from .local import relax_concentrated
 from .network import ShellNetwork
@@ -152,16 +152,8 @@ def newton(net: ShellNetwork, x0: torch.Tensor, settings: NewtonSettings | None 
             log.warning("newton: could not find a descent direction")
             break
         # Armijo backtracking; NaN/inf energies (inverted triangles) count as rejections
-        step = 1.0
         dt = torch.as_tensor(d.reshape(shape), dtype=x.dtype, device=x.device)
-        accepted = False
-        for _ in range(s.max_backtracks):
-            xn = x + step * dt
-            en = net.energy(xn)
-            if math.isfinite(en) and en <= energy + s.armijo * step * slope:
-                accepted = True
-                break
-            step *= 0.5
+        xn, en, step, accepted = armijo_backtracking(net, x, dt, energy, slope, s)
         if not accepted and abs(slope) <= 1e-12 * max(abs(energy), 1e-300):
             # round-off regime: energy differences are below machine precision, so Armijo cannot
             # decide; take the full Newton step if it reduces the gradient norm

@@ -26,7 +26,7 @@ import time
 import torch
 
 from ..mesh.geometry import vertex_areas
-from ._step import ConvergenceError, NewtonSettings, SolverResult, lumped_mass, rigid_system
+from ._step import ConvergenceError, armijo_backtracking, NewtonSettings, SolverResult, lumped_mass, rigid_system
 from .network import ShellNetwork
 
 __all__ = ["ElementHessianOperator", "newton_cg"]
@@ -164,6 +164,7 @@ def newton_cg(net: ShellNetwork, x0: torch.Tensor, settings: NewtonSettings | No
     Returns
     -------
     SolverResult
+        As :func:`~shellfit.geodesic.newton.newton` returns (``history``: energy and gradient norm per Newton step).
 
     Examples
     --------
@@ -239,14 +240,7 @@ def newton_cg(net: ShellNetwork, x0: torch.Tensor, settings: NewtonSettings | No
         if direction is None:
             log.warning("newton_cg: no descent direction at iteration %d", it)
             break
-        step, accepted = 1.0, False
-        for _ in range(s.max_backtracks):
-            xn = x + step * direction
-            en = net.energy(xn)
-            if math.isfinite(en) and en <= energy + s.armijo * step * slope:
-                accepted = True
-                break
-            step *= 0.5
+        xn, en, step, accepted = armijo_backtracking(net, x, direction, energy, slope, s)
         if not accepted:
             xn = x + direction  # round-off regime: accept when the gradient norm drops
             en, gnew = net.energy_grad(xn)

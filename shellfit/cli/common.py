@@ -115,6 +115,46 @@ positive_int = int_at_least(1)
 nonneg_int = int_at_least(0)
 
 
+def device_name(text: str) -> str:
+    """A torch device spelling (``cpu``, ``cuda``, ``cuda:1``, ``mps``); availability is checked by
+    :func:`solver_device` once torch is imported."""
+    import re
+    if not re.fullmatch(r"(cpu|cuda|mps|xpu)(:\d+)?", text):
+        raise argparse.ArgumentTypeError(f"expected a device such as cpu, cuda or cuda:1, got {text!r}")
+    return text
+
+
+def add_solver_options(p) -> None:
+    """``--device`` and ``--linear-solver`` of the shell-space solvers."""
+    p.add_argument("--device", type=device_name, default="cpu",
+                   help="where the energies and the Newton solves run (default cpu); any other device uses the "
+                        "matrix-free Newton-CG solver")
+    p.add_argument("--linear-solver", choices=["auto", "direct", "cg"], default="auto",
+                   help="Newton's linear solver: sparse Cholesky (direct, CPU only) or matrix-free CG; "
+                        "auto: direct on the CPU, cg elsewhere")
+
+
+def solver_device(args):
+    """``(torch.device, linear_solver)`` from ``--device`` / ``--linear-solver``; a device that this
+    machine lacks, or ``direct`` off the CPU, is a :class:`CLIError`."""
+    import torch
+
+    dev = torch.device(args.device)
+    backend = {"cuda": torch.cuda, "mps": getattr(torch.backends, "mps", None),
+               "xpu": getattr(torch, "xpu", None)}.get(dev.type)
+    if dev.type != "cpu":
+        if backend is None or not backend.is_available():
+            raise CLIError(f"--device {args.device}: no {dev.type} device is available on this machine")
+        if dev.type == "cuda" and dev.index is not None and dev.index >= torch.cuda.device_count():
+            raise CLIError(f"--device {args.device}: this machine has {torch.cuda.device_count()} CUDA device(s)")
+    solver = args.linear_solver
+    if solver == "auto":
+        solver = "direct" if dev.type == "cpu" else "cg"
+    if solver == "direct" and dev.type != "cpu":
+        raise CLIError(f"--linear-solver direct: the sparse Cholesky runs on the CPU only; use cg with --device {args.device}")
+    return dev, solver
+
+
 def parse_frames(text):
     """``--frames`` value: ``"a:b:step"`` (Python slice, any part optional, negatives count from
     the end) or ``"i"`` (one frame) -> ``slice`` or None.

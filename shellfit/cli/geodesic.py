@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import re
 
-from .common import add_command, mesh_out, nonneg, out_dir, positive, positive_int, progress_enabled, ready
+from .common import add_command, add_solver_options, mesh_out, nonneg, out_dir, positive, positive_int, progress_enabled, ready
 
 __all__ = ["register"]
 
@@ -31,6 +31,7 @@ def register(sub) -> None:
                    help="folder for path_00.ply ... path_K.ply and summary.json (absent, empty or a previous "
                         "geodesic output, unless --overwrite)")
     p.add_argument("--overwrite", action="store_true", help="replace a non-empty --out folder")
+    add_solver_options(p)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_geodesic)
 
@@ -45,6 +46,7 @@ def register(sub) -> None:
     m.add_argument("--tol", type=positive, default=1e-8)
     m.add_argument("--max-iter", type=positive_int, default=100)
     m.add_argument("--out", default=None, help="output mesh file for the mean (.ply, .obj, .off, .stl)")
+    add_solver_options(m)
     m.add_argument("--json", action="store_true")
     m.set_defaults(func=_mean)
 
@@ -67,12 +69,15 @@ def _geodesic(args) -> int:
     from shellfit.mesh import save_mesh
     from shellfit.shell import DiscreteShell
 
-    from .common import CLIError, check_finite, emit
+    from .common import CLIError, check_finite, emit, solver_device
 
+    dev, solver = solver_device(args)
     verts, faces = _load([args.a, args.b])
-    shell = DiscreteShell(faces, eta=args.eta, num_verts=verts.shape[1])
+    shell = DiscreteShell(faces, eta=args.eta, num_verts=verts.shape[1]).to(dev)
+    verts = verts.to(dev)
     res = geodesic(shell, verts[0], verts[1], args.steps, init=args.init,
-                   settings=NewtonSettings(tol=args.tol, max_iter=args.max_iter, progress=progress_enabled(args)))
+                   settings=NewtonSettings(tol=args.tol, max_iter=args.max_iter, progress=progress_enabled(args),
+                                           linear_solver=solver))
     if not res.converged:
         raise CLIError(f"the geodesic solver did not converge: |grad| = {res.grad_norm:.3e} after "
                        f"{res.iterations} iterations (tolerance {args.tol:g}); nothing written")
@@ -80,10 +85,11 @@ def _geodesic(args) -> int:
     check_finite(out, "the geodesic")
     if dest is not None:
         with staged_dir(dest) as tmp:
-            for k, s in enumerate(res.path):
+            for k, s in enumerate(res.path.cpu()):
                 save_mesh(tmp / f"path_{k:02d}.ply", s, faces)
             write_json(tmp / "summary.json", {"command": "geodesic", "a": str(args.a), "b": str(args.b),
-                                              "steps": args.steps, "eta": args.eta, **out})
+                                              "steps": args.steps, "eta": args.eta,
+                                              "device": str(dev), "linear_solver": solver, **out})
         out["out"] = str(dest)
     emit(args, out, [f"path energy: {out['energy']:.12g}", f"iterations:  {out['iterations']}",
                      f"grad norm:   {out['grad_norm']:.3e}", f"seconds:     {out['seconds']:.3f}"]
@@ -108,13 +114,17 @@ def _mean(args) -> int:
     from shellfit.mesh import save_mesh
     from shellfit.shell import DiscreteShell
 
-    from .common import check_finite, emit
+    from .common import check_finite, emit, solver_device
 
+    dev, solver = solver_device(args)
     verts, faces = _load(args.meshes)
-    shell = DiscreteShell(faces, eta=args.eta, num_verts=verts.shape[1])
-    st = NewtonSettings(tol=args.tol, max_iter=args.max_iter, progress=progress_enabled(args))
+    shell = DiscreteShell(faces, eta=args.eta, num_verts=verts.shape[1]).to(dev)
+    verts = verts.to(dev)
+    st = NewtonSettings(tol=args.tol, max_iter=args.max_iter, progress=progress_enabled(args), linear_solver=solver)
     if args.geodesic:
-        r = geodesic_mean(shell, verts, args.steps, weights=args.weights, settings=st)
+        # the joint spider Newton factorises on the CPU; with CG the alternating sweeps use Newton-CG
+        method = "newton" if solver == "direct" else "alternating"
+        r = geodesic_mean(shell, verts, args.steps, weights=args.weights, settings=st, method=method)
         x, summ = r.mean, r.summary()
     else:
         r = elastic_average(shell, verts, weights=args.weights, settings=st)
@@ -124,7 +134,7 @@ def _mean(args) -> int:
                        f"{summ['iterations']} iterations; nothing written")
     check_finite(summ, "the mean")
     if args.out:
-        save_mesh(args.out, x, faces)
+        save_mesh(args.out, x.cpu(), faces)
         summ["out"] = args.out
     emit(args, summ, [f"energy:     {summ['energy']:.12g}", f"iterations: {summ['iterations']}",
                       f"grad norm:  {summ['grad_norm']:.3e}", f"seconds:    {summ['seconds']:.3f}"]

@@ -120,21 +120,28 @@ class NewtonSettings:
                 bad(name, " or ".join(repr(a) for a in allowed))
 
 
-@dataclass
-class SolverResult:
-    """Outcome of a solve: the free shapes and convergence information."""
+@dataclass(kw_only=True)
+class SolveRecord:
+    """Convergence record shared by the solver results: final energy and gradient norm, Newton
+    iterations, convergence flag, wall seconds and ``history`` (energy, gradient norm) per step."""
 
-    x: torch.Tensor
     energy: float
-    grad_norm: float
     iterations: int
+    grad_norm: float
     converged: bool
     seconds: float
     history: list = field(default_factory=list)
 
     def summary(self) -> dict:
-        return {"energy": self.energy, "grad_norm": self.grad_norm, "iterations": self.iterations,
+        return {"energy": self.energy, "iterations": self.iterations, "grad_norm": self.grad_norm,
                 "converged": self.converged, "seconds": self.seconds}
+
+
+@dataclass(kw_only=True)
+class SolverResult(SolveRecord):
+    """Outcome of a solve: the free shapes ``x (num_free, V, 3)`` and the convergence record."""
+
+    x: torch.Tensor
 
 
 def armijo_backtracking(net, x: torch.Tensor, direction: torch.Tensor, energy: float, slope: float,

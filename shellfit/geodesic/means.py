@@ -18,7 +18,7 @@ import torch
 
 from ..shell import DiscreteShell
 from ._blocks import path_blocks
-from ._step import NewtonSettings, SolverResult, descent_direction, lumped_mass, rigid_system, validate_weights
+from ._step import NewtonSettings, SolveRecord, SolverResult, descent_direction, lumped_mass, rigid_system, validate_weights
 from .network import ShellNetwork
 from .newton import newton
 from .paths import geodesic, path_energy, refine_path, resample_path
@@ -90,22 +90,12 @@ def _reverse_average(shell, targets, w, init, settings):
     return res
 
 
-@dataclass
-class MeanResult:
+@dataclass(kw_only=True)
+class MeanResult(SolveRecord):
     """Geodesic mean ``mean (V, 3)`` and the paths ``(N, K + 1, V, 3)`` from it to the inputs."""
 
     mean: torch.Tensor
     paths: torch.Tensor
-    energy: float
-    iterations: int
-    grad_norm: float
-    converged: bool
-    seconds: float
-    history: list
-
-    def summary(self) -> dict:
-        return {"energy": self.energy, "iterations": self.iterations, "grad_norm": self.grad_norm,
-                "converged": self.converged, "seconds": self.seconds}
 
 
 def _pack(mean, paths):
@@ -212,8 +202,8 @@ def geodesic_mean(shell: DiscreteShell, shapes: torch.Tensor, steps: int, weight
     if K == 1:
         r = _reverse_average(shell, shapes, w, mean, s)
         paths = torch.stack([torch.stack([r.x, shapes[i]]) for i in range(N)])
-        return MeanResult(r.x, paths, r.energy, r.iterations, r.grad_norm, r.converged,
-                          time.perf_counter() - t0, r.history)
+        return MeanResult(mean=r.x, paths=paths, energy=r.energy, iterations=r.iterations, grad_norm=r.grad_norm,
+                          converged=r.converged, seconds=time.perf_counter() - t0, history=r.history)
     if method == "newton":
         if workers is None or int(workers) < 1:
             raise ValueError(f"workers: expected a positive number of processes, got {workers}")
@@ -263,7 +253,8 @@ def geodesic_mean(shell: DiscreteShell, shapes: torch.Tensor, steps: int, weight
         energy, gn = res.energy, res.grad_norm
         history += res.history
         it += res.iterations
-    return MeanResult(mean, paths, energy, it, gn, gn <= s.tol, time.perf_counter() - t0, history)
+    return MeanResult(mean=mean, paths=paths, energy=energy, iterations=it, grad_norm=gn, converged=gn <= s.tol,
+                      seconds=time.perf_counter() - t0, history=history)
 
 
 def _initial_paths(shell, mean, shapes, K, settings, executor):
@@ -304,8 +295,8 @@ def _newton_levels(shell, shapes, K, w, s, mean, executor, t0, max_iter, blocks)
     zero = [i for i in range(shapes.shape[0]) if w[i] == 0]
     if zero:  # paths that do not enter the energy: geodesics from the final mean
         paths[zero] = _initial_paths(shell, mean, shapes[zero], K, replace(sub, tol=s.tol * 0.1), executor)
-    return MeanResult(mean, paths, r.energy, iters, r.grad_norm, r.grad_norm <= s.tol,
-                      time.perf_counter() - t0, history)
+    return MeanResult(mean=mean, paths=paths, energy=r.energy, iterations=iters, grad_norm=r.grad_norm,
+                      converged=r.grad_norm <= s.tol, seconds=time.perf_counter() - t0, history=history)
 
 
 def _settle_paths(shell, fine, K, settings, executor):

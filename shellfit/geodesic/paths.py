@@ -17,7 +17,7 @@ import torch
 
 from ..shell import DiscreteShell
 from .network import ShellNetwork
-from ._step import NewtonSettings, SolverResult
+from ._step import NewtonSettings, SolveRecord, SolverResult
 from .newton import newton
 
 log = logging.getLogger(__name__)
@@ -26,25 +26,18 @@ __all__ = ["GeodesicResult", "geodesic", "path_energy", "path_network", "log_map
            "rotation_blend"]
 
 
-@dataclass
-class GeodesicResult:
+@dataclass(kw_only=True)
+class GeodesicResult(SolveRecord):
     """A discrete geodesic ``path (K + 1, V, 3)`` with ``path[0] = start``, ``path[K] = end``."""
 
     path: torch.Tensor
-    energy: float
-    iterations: int
-    grad_norm: float
-    converged: bool
-    seconds: float
-    history: list
 
     @property
     def steps(self) -> int:
         return self.path.shape[0] - 1
 
     def summary(self) -> dict:
-        return {"steps": self.steps, "energy": self.energy, "iterations": self.iterations,
-                "grad_norm": self.grad_norm, "converged": self.converged, "seconds": self.seconds}
+        return {"steps": self.steps, **super().summary()}
 
 
 def _check_pair(shell: DiscreteShell, a: torch.Tensor, b: torch.Tensor):
@@ -320,7 +313,8 @@ def geodesic(shell: DiscreteShell, start: torch.Tensor, end: torch.Tensor, steps
     K = steps
     if K == 1:
         e = float(shell(start, end))
-        return GeodesicResult(torch.stack([start, end]), e, 0, 0.0, True, 0.0, [])
+        return GeodesicResult(path=torch.stack([start, end]), energy=e, iterations=0, grad_norm=0.0, converged=True,
+                              seconds=0.0)
     if isinstance(init, torch.Tensor):
         if init.shape != (K + 1, shell.num_verts, 3):
             raise ValueError(f"init: expected shape {(K + 1, shell.num_verts, 3)}, got {tuple(init.shape)}")
@@ -340,7 +334,8 @@ def geodesic(shell: DiscreteShell, start: torch.Tensor, end: torch.Tensor, steps
     net = path_network(shell, start, end, K)
     res: SolverResult = newton(net, p0[1:-1], settings)
     path = torch.cat([start[None], res.x, end[None]])
-    return GeodesicResult(path, res.energy, res.iterations, res.grad_norm, res.converged, res.seconds, res.history)
+    return GeodesicResult(path=path, energy=res.energy, iterations=res.iterations, grad_norm=res.grad_norm,
+                          converged=res.converged, seconds=res.seconds, history=res.history)
 
 
 def log_map(shell: DiscreteShell, base: torch.Tensor, target: torch.Tensor, steps: int,

@@ -20,8 +20,20 @@ from shellfit.fitting.scans.io import (
     scan_files,
 )
 from shellfit.fitting.scans.normals import estimate_normals, orient_normals, pca_normals
+from shellfit.fitting.scans.segment import (
+    ScanSegmenter,
+    SegmentationConfig,
+    SegmentationResult,
+    body_residuals,
+    knn_graph,
+    segment_scan,
+    smooth_labels,
+    unary_log_odds,
+)
 
 __all__ = [
     "Scan", "SCAN_SUFFIXES", "UNIT_SCALES", "detect_units", "load_scan", "load_scans", "scan_files",
     "pca_normals", "orient_normals", "estimate_normals",
+    "SegmentationConfig", "SegmentationResult", "segment_scan", "body_residuals", "unary_log_odds", "knn_graph",
+    "smooth_labels", "ScanSegmenter",
 ]

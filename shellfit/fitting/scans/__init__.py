@@ -19,6 +19,13 @@ from shellfit.fitting.scans.io import (
     load_scans,
     scan_files,
 )
+from shellfit.fitting.scans.metrics import (
+    SegmentationScore,
+    SurfaceError,
+    point_surface_distance,
+    segmentation_accuracy,
+    surface_error,
+)
 from shellfit.fitting.scans.normals import estimate_normals, orient_normals, pca_normals
 from shellfit.fitting.scans.segment import (
     ScanSegmenter,
@@ -36,4 +43,5 @@ __all__ = [
     "pca_normals", "orient_normals", "estimate_normals",
     "SegmentationConfig", "SegmentationResult", "segment_scan", "body_residuals", "unary_log_odds", "knn_graph",
     "smooth_labels", "ScanSegmenter",
+    "SurfaceError", "SegmentationScore", "point_surface_distance", "surface_error", "segmentation_accuracy",
 ]

@@ -1,0 +1,225 @@
+"""Body shape under clothing from raw scans, evaluated on the independent generator (issue 16).
+
+Data: :mod:`data_tools.clothed_scans` (full-resolution Anny bodies or a body-model file, remeshed
+sliding garments, a first-hit ray-casting scanner), ``--subjects`` seeds x ``--motions`` x
+``--frames``, tight and loose. ``--role evaluation`` uses ``EVALUATION_SEEDS`` (for reported numbers
+only); ``--role development`` the development seeds (for building and tuning). The scans are read
+back from the written PLY files with :func:`shellfit.fitting.scans.load_scans` (no labels); the
+ground truth is read only to evaluate.
+
+Method under test: a *fitter* ``fitter(scans, segment) -> dict`` with
+
+- ``scans``: list of :class:`shellfit.fitting.scans.Scan` of one sequence (metres);
+- ``segment``: the segmentation hook ``segment(points (N, 3), body_vertices (V, 3), body_faces (F, 3))
+  -> skin probability (N,)``, called by the fitter between rounds: :class:`~shellfit.fitting.scans.ScanSegmenter`
+  for the method, :func:`naive_segment` (every point skin: the body is fitted to the whole scan,
+  the naive baseline of Yang et al.) for the baseline;
+- returns ``rest_vertices (V, 3)`` (naked body, zero pose), ``faces (F, 3)``, ``posed_vertices
+  (T, V, 3)`` and optionally ``skin``: per frame the final skin probability of every scan point.
+
+Metrics (:mod:`shellfit.fitting.scans.metrics`), all against data the method was not fitted on:
+rest-shape error (two-sided, area-weighted vertex-to-surface RMS and mean, per garment region,
+estimate vs true zero-pose body), posed error per frame (two-sided), segmentation accuracy, CPU
+seconds per frame. ``--fitter legacy`` wraps today's labelled pipeline
+(:func:`shellfit.fitting.clothing.estimate_shape`) with labels from the hook (round 0 all skin,
+then ``--rounds`` re-segmentations against the fitted bodies) until the engine fitter lands;
+``--fitter template`` returns the fitter's template body (a do-nothing reference for the rest-shape
+error only). ``--segmentation-only`` evaluates the segmentation hook against the *true* posed body
+(an upper bound of that step, not a result of the method).
+
+Usage::
+
+    python -m experiments.fit_clothing_raw --role development --segmentation-only --data /tmp/clothed_dev
+    python -m experiments.fit_clothing_raw --role evaluation --fitter legacy --threads 1 \\
+        --data /tmp/clothed_eval --out experiments/results/fitting_clothing_raw.json
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from experiments._record import Run
+
+log = logging.getLogger(__name__)
+
+
+def naive_segment(points, body_vertices, body_faces) -> np.ndarray:
+    """The naive baseline's hook: every scan point is skin (the body is fitted to the whole scan)."""
+    return np.ones(len(points))
+
+
+def generate(data, role: str = "evaluation", subjects: int = 3, motions: int = 2, frames: int = 10,
+             styles=("tight", "loose"), model_path=None) -> list:
+    """The sequence folders under ``data`` (generated when missing)."""
+    from data_tools.clothed_scans import DEVELOPMENT_SEEDS, EVALUATION_SEEDS, body_model, clothed_sequence, \
+        write_sequence
+
+    seeds = (EVALUATION_SEEDS if role == "evaluation" else DEVELOPMENT_SEEDS)[:subjects]
+    model = source = None
+    folders = []
+    for style in styles:
+        for seed in seeds:
+            for m in range(motions):
+                folder = Path(data) / style / f"s{seed}_m{m}"
+                if not (folder / "ground_truth.npz").is_file() or \
+                        len(list((folder / "scans").glob("*.ply"))) != frames:
+                    if model is None:
+                        model, source = body_model(model_path)
+                    write_sequence(folder, clothed_sequence(model, seed, m, style, frames, source=source))
+                folders.append(folder)
+    return folders
+
+
+def evaluate_sequence(folder, fitter, segment_factory, seg_only: bool = False) -> dict:
+    """Run ``fitter`` on one written sequence and measure it against the ground truth."""
+    from data_tools.clothed_scans import read_ground_truth
+    from shellfit.fitting.scans import load_scans, segmentation_accuracy, surface_error
+
+    scans = load_scans(Path(folder) / "scans", units="m")
+    gt = read_ground_truth(folder)
+    Fb = gt["body_faces"]
+    row = {"sequence": str(Path(folder).relative_to(Path(folder).parents[1])), "role": gt["meta"]["role"],
+           "seed": gt["meta"]["seed"], "motion": gt["meta"]["motion"], "style": gt["meta"]["style"]["name"],
+           "frames": len(scans), "points_per_frame": float(np.mean([s.num_points for s in scans])),
+           "in_model": gt["meta"]["model"].get("in_model")}
+    seg = segment_factory(scans)
+    if seg_only:
+        accs = [segmentation_accuracy(seg(s.points, gt["body_vertices"][t], Fb), gt["labels"][t]).accuracy
+                for t, s in enumerate(scans)]
+        row["segmentation_accuracy_true_body"] = float(np.mean(accs))
+        return row
+    c0, w0 = time.process_time(), time.perf_counter()
+    est = fitter(scans, seg)
+    row["cpu_seconds_per_frame"] = (time.process_time() - c0) / len(scans)
+    row["wall_seconds_per_frame"] = (time.perf_counter() - w0) / len(scans)
+    Fe = np.asarray(est["faces"])
+    rest_true = gt["rest_vertices"]
+    rest_est = np.asarray(est["rest_vertices"], dtype=np.float64)
+    from scipy.spatial import cKDTree
+
+    parts_est = gt["body_parts"][cKDTree(rest_true).query(rest_est)[1]]   # regions carried by proximity
+    names = {0: "uncovered", 1: "upper garment", 2: "lower garment"}
+    rest = surface_error(rest_est, Fe, rest_true, Fb, parts_est, gt["body_parts"], names)
+    row["rest_shape"] = {"rms_mm": 1000 * rest.rms, "mean_mm": 1000 * rest.mean,
+                         "parts_rms_mm": {k: 1000 * v["rms"] for k, v in rest.parts.items()}}
+    if est.get("posed_vertices") is not None:
+        per = [surface_error(np.asarray(v), Fe, gt["body_vertices"][t], Fb)
+               for t, v in enumerate(est["posed_vertices"])]
+        row["posed"] = {"rms_mm": 1000 * float(np.sqrt(np.mean([e.rms ** 2 for e in per]))),
+                        "mean_mm": 1000 * float(np.mean([e.mean for e in per])),
+                        "per_frame_rms_mm": [1000 * e.rms for e in per]}
+    if est.get("skin") is not None:
+        row["segmentation_accuracy"] = float(np.mean([segmentation_accuracy(p, gt["labels"][t]).accuracy
+                                                      for t, p in enumerate(est["skin"])]))
+    return row
+
+
+def template_fitter(model):
+    """The fitter's template body in zero pose: a do-nothing reference (rest-shape error only)."""
+    def fit(scans, segment):
+        v = model.rest_shape(torch.zeros(1, model.num_betas, dtype=torch.float64)).vertices[0].numpy()
+        return {"rest_vertices": v, "faces": model.faces.numpy(), "posed_vertices": None}
+    return fit
+
+
+def legacy_fitter(model, rounds: int = 1, config=None):
+    """Today's labelled pipeline with labels from the hook: round 0 every point skin (naive), then
+    ``rounds`` times: segment each frame against the fitted posed body and refit (skipped for the
+    naive hook)."""
+    from shellfit.fitting.clothing import ClothingConfig, estimate_shape
+
+    cfg = config or ClothingConfig()
+
+    def fit(scans, segment):
+        pts = [s.points for s in scans]
+        labels = [np.zeros(len(p), dtype=np.int8) for p in pts]
+        res = estimate_shape(pts, labels, model, cfg)
+        skin = [np.ones(len(p)) for p in pts]
+        if segment is not naive_segment:
+            for _ in range(rounds):
+                F = model.faces.numpy()
+                skin = [segment(p, res["vertices"][t].numpy(), F) for t, p in enumerate(pts)]
+                labels = [(s < 0.5).astype(np.int8) for s in skin]
+                res = estimate_shape(pts, labels, model, cfg)
+        rest = model.rest_shape(res["betas"].reshape(1, -1)).vertices[0].numpy()
+        return {"rest_vertices": rest, "faces": model.faces.numpy(), "posed_vertices": res["vertices"].numpy(),
+                "skin": skin}
+    return fit
+
+
+def summarise(rows) -> dict:
+    out = {}
+    for style in sorted({r["style"] for r in rows}):
+        for method in sorted({r["method"] for r in rows}):
+            rs = [r for r in rows if r["style"] == style and r["method"] == method]
+            if not rs:
+                continue
+            s = {"sequences": len(rs)}
+            for key in ("rest_shape", "posed"):
+                vals = [r[key]["rms_mm"] for r in rs if key in r]
+                if vals:
+                    s[f"mean_{key}_rms_mm"] = float(np.mean(vals))
+                    s[f"max_{key}_rms_mm"] = float(np.max(vals))
+            for key in ("segmentation_accuracy", "segmentation_accuracy_true_body", "cpu_seconds_per_frame"):
+                vals = [r[key] for r in rs if key in r]
+                if vals:
+                    s[f"mean_{key}"] = float(np.mean(vals))
+            out[f"{style}/{method}"] = s
+    return out
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m experiments.fit_clothing_raw", description=__doc__.split("\n\n")[0])
+    p.add_argument("--role", choices=["development", "evaluation"], default="development")
+    p.add_argument("--data", default=None, help="sequence folder (default /tmp/clothed_scans_<role>)")
+    p.add_argument("--model", default=None, help="generator body-model file (default: full-resolution Anny)")
+    p.add_argument("--subjects", type=int, default=3)
+    p.add_argument("--motions", type=int, default=2)
+    p.add_argument("--frames", type=int, default=10)
+    p.add_argument("--styles", default="tight,loose")
+    p.add_argument("--fitter", choices=["legacy", "template"], default="legacy")
+    p.add_argument("--rounds", type=int, default=1)
+    p.add_argument("--segmentation-only", action="store_true")
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--out", default=None, help="results JSON (default: print only)")
+    args = p.parse_args(argv)
+    logging.basicConfig(level=logging.INFO)
+    torch.set_num_threads(args.threads)
+    run = Run(argv)
+    from shellfit.body import BodyModel
+    from shellfit.fitting.scans import ScanSegmenter
+
+    data = Path(args.data or f"/tmp/clothed_scans_{args.role}")
+    folders = generate(data, args.role, args.subjects, args.motions, args.frames, args.styles.split(","), args.model)
+    model = BodyModel.default(dtype=torch.float64)
+    fit = legacy_fitter(model, args.rounds) if args.fitter == "legacy" else template_fitter(model)
+    methods = {"ours": lambda scans: ScanSegmenter(scans=scans)}
+    if not args.segmentation_only:
+        methods["naive"] = lambda scans: naive_segment
+    rows = []
+    for folder in folders:
+        for name, factory in methods.items():
+            row = evaluate_sequence(folder, fit, factory, args.segmentation_only)
+            row["method"] = name
+            rows.append(row)
+            log.info("%s %s: %s", row["sequence"], name, {k: v for k, v in row.items() if k not in ("sequence",)})
+    payload = {"role": args.role, "fitter": args.fitter, "segmentation_only": args.segmentation_only,
+               "what": ("segmentation against the TRUE posed body (upper bound of that step)" if args.segmentation_only
+                        else "errors against the independent generator's ground truth"),
+               "targets": {"rest_shape_rms_mm": {"tight": 5, "loose": 8}, "posed_rms_mm": {"tight": 3, "loose": 6},
+                           "segmentation_accuracy": 0.95},
+               "rows": rows, "summary": summarise(rows)}
+    if args.out:
+        run.write_json(Path(args.out), payload)
+    for k, v in payload["summary"].items():
+        print(k, v)
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    raise SystemExit(main())

@@ -1,0 +1,36 @@
+"""Wiring of experiments/fit_clothing_raw.py on a tiny development set (no fitter run)."""
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from experiments.fit_clothing_raw import evaluate_sequence, generate, naive_segment, summarise
+from shellfit.fitting.scans import ScanSegmenter
+
+BUNDLED = Path(__file__).resolve().parents[1] / "shellfit" / "body" / "assets" / "anny_lowres.npz"
+
+
+def test_truth_fitter_scores_zero_and_hooks_run(tmp_path):
+    (folder,) = generate(tmp_path, "development", subjects=1, motions=1, frames=2, styles=("loose",),
+                         model_path=BUNDLED)
+    from data_tools.clothed_scans import read_ground_truth
+    gt = read_ground_truth(folder)
+    assert gt["meta"]["model"]["in_model"] is False and gt["meta"]["role"] == "development"
+
+    def truth(scans, segment):
+        skin = [segment(s.points, gt["body_vertices"][t], gt["body_faces"]) for t, s in enumerate(scans)]
+        return {"rest_vertices": gt["rest_vertices"], "faces": gt["body_faces"],
+                "posed_vertices": gt["body_vertices"], "skin": skin}
+
+    row = evaluate_sequence(folder, truth, lambda scans: ScanSegmenter(scans=scans))
+    assert row["rest_shape"]["rms_mm"] == 0.0 and row["posed"]["rms_mm"] < 1e-3   # float32 storage
+    assert row["segmentation_accuracy"] > 0.9
+    naive = evaluate_sequence(folder, truth, lambda scans: naive_segment)
+    assert naive["segmentation_accuracy"] == pytest.approx(float(np.mean([1 - lab.mean() for lab in gt["labels"]])))
+    row["method"], naive["method"] = "ours", "naive"
+    s = summarise([row, naive])
+    assert set(s) == {"loose/ours", "loose/naive"}
+    # the generated folder is reused, not regenerated
+    mtime = (folder / "ground_truth.npz").stat().st_mtime_ns
+    generate(tmp_path, "development", subjects=1, motions=1, frames=2, styles=("loose",), model_path=BUNDLED)
+    assert (folder / "ground_truth.npz").stat().st_mtime_ns == mtime

@@ -305,11 +305,9 @@ def covered_regions(model, rest_vertices, rest_joints, sleeve: float, legs: floa
 
 
 def _vertex_normals(v, f):
-    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
-    n = np.zeros_like(v)
-    for c in range(3):
-        np.add.at(n, f[:, c], fn)
-    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+    from shellfit.mesh import vertex_normals
+
+    return vertex_normals(torch.as_tensor(v, dtype=torch.float64), torch.as_tensor(f, dtype=torch.long)).numpy()
 
 
 def _folds(x, rng_state, wavelength, t=0.0):

@@ -146,15 +146,10 @@ def _mesh_normals(v, f, name):
         rep = repair_mesh(v, f, max_hole=0.0, name=name)
     for a in rep.actions:
         log.info("%s: %s (for the normals only; the scan's points are kept)", name, a)
-    rv, rf = rep.verts, rep.faces
-    fn = np.cross(rv[rf[:, 1]] - rv[rf[:, 0]], rv[rf[:, 2]] - rv[rf[:, 0]])   # (F', 3), |.| = 2 area
-    vn = np.zeros_like(rv)
-    for c in range(3):
-        np.add.at(vn, rf[:, c], fn)
-    ln = np.linalg.norm(vn, axis=1)
-    good = ln > 0
-    vn[good] /= ln[good, None]
-    vn[~good] = np.nan
+    from ._validate import vertex_normals_np
+
+    vn = vertex_normals_np(rep.verts, rep.faces)
+    vn[np.linalg.norm(vn, axis=1) < 0.5] = np.nan        # in no face, or its faces cancel
     out = np.full_like(v, np.nan)
     ok = rep.index >= 0
     out[ok] = vn[rep.index[ok]]

@@ -26,25 +26,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ._validate import as_faces, as_points
+
 __all__ = ["SurfaceError", "SegmentationScore", "point_surface_distance", "surface_error", "segmentation_accuracy"]
-
-
-def _verts(x, name):
-    a = np.asarray(x.detach().cpu().numpy() if hasattr(x, "detach") else x, dtype=np.float64)
-    if a.ndim != 2 or a.shape[1] != 3 or len(a) == 0:
-        raise ValueError(f"{name}: expected a non-empty (V, 3) array, got shape {tuple(a.shape)}")
-    if not np.isfinite(a).all():
-        raise ValueError(f"{name}: contains NaN or Inf coordinates")
-    return np.ascontiguousarray(a)
-
-
-def _faces(f, nv, name):
-    a = np.asarray(f.detach().cpu().numpy() if hasattr(f, "detach") else f)
-    if a.ndim != 2 or a.shape[1] != 3 or len(a) == 0 or not np.issubdtype(a.dtype, np.integer):
-        raise ValueError(f"{name}: expected a non-empty integer (F, 3) array, got shape {tuple(a.shape)} {a.dtype}")
-    if a.min() < 0 or a.max() >= nv:
-        raise ValueError(f"{name}: indices must lie in [0, {nv}), got [{int(a.min())}, {int(a.max())}]")
-    return np.ascontiguousarray(a, dtype=np.int64)
 
 
 def point_surface_distance(points, verts, faces) -> np.ndarray:
@@ -70,9 +54,9 @@ def point_surface_distance(points, verts, faces) -> np.ndarray:
     """
     import igl
 
-    P = _verts(points, "points")
-    V = _verts(verts, "verts")
-    F = _faces(faces, len(V), "faces")
+    P = as_points(points, "points")
+    V = as_points(verts, "verts")
+    F = as_faces(faces, len(V), "faces")
     d2 = np.asarray(igl.point_mesh_squared_distance(P, V, F)[0], dtype=np.float64).reshape(-1)
     return np.sqrt(np.maximum(d2, 0.0))
 
@@ -154,8 +138,8 @@ def surface_error(verts_a, faces_a, verts_b, faces_b, parts_a=None, parts_b=None
     >>> round(err.rms, 6) > 0, surface_error(a.vertices, a.faces, a.vertices, a.faces).rms
     (True, 0.0)
     """
-    Va, Vb = _verts(verts_a, "verts_a"), _verts(verts_b, "verts_b")
-    Fa, Fb = _faces(faces_a, len(Va), "faces_a"), _faces(faces_b, len(Vb), "faces_b")
+    Va, Vb = as_points(verts_a, "verts_a"), as_points(verts_b, "verts_b")
+    Fa, Fb = as_faces(faces_a, len(Va), "faces_a"), as_faces(faces_b, len(Vb), "faces_b")
     if (parts_a is None) != (parts_b is None):
         raise ValueError("parts_a, parts_b: give part labels for both meshes or for neither")
     dab = point_surface_distance(Va, Vb, Fb)

@@ -19,18 +19,13 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
+from ._validate import as_points
+
 __all__ = ["pca_normals", "orient_normals", "estimate_normals"]
 
 
 def _validate_points(points, name: str = "points") -> np.ndarray:
-    p = np.asarray(points, dtype=np.float64)
-    if p.ndim != 2 or p.shape[1] != 3:
-        raise ValueError(f"{name}: expected shape (N, 3), got {tuple(p.shape)}")
-    if len(p) < 3:
-        raise ValueError(f"{name}: expected at least 3 points, got {len(p)}")
-    if not np.isfinite(p).all():
-        raise ValueError(f"{name}: contains NaN or Inf coordinates")
-    return p
+    return as_points(points, name, min_points=3)
 
 
 def _knn(p: np.ndarray, k: int):

@@ -51,6 +51,8 @@ from dataclasses import dataclass, replace
 import numpy as np
 import scipy.sparse as sp
 
+from ._validate import as_faces, as_points
+
 __all__ = ["SegmentationConfig", "SegmentationResult", "segment_scan", "body_residuals", "unary_log_odds",
            "smooth_labels", "knn_graph", "ScanSegmenter"]
 
@@ -156,27 +158,6 @@ class SegmentationResult:
     config: SegmentationConfig
 
 
-def _as_points(x, name):
-    a = np.asarray(x.detach().cpu().numpy() if hasattr(x, "detach") else x, dtype=np.float64)
-    if a.ndim != 2 or a.shape[1] != 3:
-        raise ValueError(f"{name}: expected shape (N, 3), got {tuple(a.shape)}")
-    if len(a) == 0:
-        raise ValueError(f"{name}: expected at least one point, got 0")
-    if not np.isfinite(a).all():
-        raise ValueError(f"{name}: contains NaN or Inf coordinates")
-    return np.ascontiguousarray(a)
-
-
-def _as_faces(f, num_verts):
-    a = np.asarray(f.detach().cpu().numpy() if hasattr(f, "detach") else f)
-    if a.ndim != 2 or a.shape[1] != 3 or not np.issubdtype(a.dtype, np.integer) or len(a) == 0:
-        raise ValueError(f"body_faces: expected a non-empty integer array of shape (F, 3), got "
-                         f"{tuple(a.shape)} {a.dtype}")
-    if a.min() < 0 or a.max() >= num_verts:
-        raise ValueError(f"body_faces: indices must lie in [0, {num_verts}), got [{int(a.min())}, {int(a.max())}]")
-    return np.ascontiguousarray(a, dtype=np.int64)
-
-
 def body_residuals(points, body_vertices, body_faces, normals=None, oriented: bool = True):
     """Signed distance of scan points to the body and the agreement of normals.
 
@@ -206,14 +187,14 @@ def body_residuals(points, body_vertices, body_faces, normals=None, oriented: bo
     """
     import igl
 
-    P = _as_points(points, "points")
-    V = _as_points(body_vertices, "body_vertices")
-    F = _as_faces(body_faces, len(V))
+    P = as_points(points, "points")
+    V = as_points(body_vertices, "body_vertices")
+    F = as_faces(body_faces, len(V), "body_faces")
     out = igl.signed_distance(P, V, F, sign_type=igl.SIGNED_DISTANCE_TYPE_PSEUDONORMAL)
     s, tri = np.asarray(out[0], dtype=np.float64).reshape(-1), np.asarray(out[1], dtype=np.int64).reshape(-1)
     if normals is None:
         return s, None
-    n = _as_points(normals, "normals")
+    n = as_points(normals, "normals")
     if n.shape != P.shape:
         raise ValueError(f"normals: expected shape {P.shape} like points, got {n.shape}")
     fn = np.cross(V[F[tri, 1]] - V[F[tri, 0]], V[F[tri, 2]] - V[F[tri, 0]])   # (N, 3)
@@ -326,7 +307,7 @@ def knn_graph(points, k: int = 10) -> sp.csr_matrix:
     """
     from scipy.spatial import cKDTree
 
-    P = _as_points(points, "points")
+    P = as_points(points, "points")
     N = len(P)
     kk = int(min(k + 1, N))
     _, idx = cKDTree(P).query(P, k=kk)
@@ -455,7 +436,7 @@ def segment_scan(points, normals, body_vertices, body_faces, config: Segmentatio
     >>> float(((res.skin > 0.5) == ~cloth).mean()) > 0.97
     True
     """
-    P = _as_points(points, "points")
+    P = as_points(points, "points")
     s, a = body_residuals(P, body_vertices, body_faces, normals=normals, oriented=oriented)
     u, cfg = unary_log_odds(s, a, config, oriented=oriented)
     if cfg.method == "none" or cfg.smoothness == 0:
@@ -517,7 +498,7 @@ class ScanSegmenter:
     def __call__(self, points, body_vertices, body_faces) -> np.ndarray:
         from .normals import pca_normals
 
-        P = _as_points(points, "points")
+        P = as_points(points, "points")
         n = self._normals.get(self._key(P))
         oriented = n is not None
         if n is None:

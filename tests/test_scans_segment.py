@@ -44,6 +44,13 @@ def test_recovers_known_labelling_tight_without_normals():
     assert _acc(res.skin, cloth) >= 0.95
 
 
+def test_tight_layer_with_agreeing_normals_does_not_collapse_into_skin():
+    # a tight garment's normals agree with the body's as well as the skin's do (the generator's case)
+    pts, u, cloth, V, F = _capped_sphere(offset=0.0045, noise=0.0015, fold=0.001, seed=8)
+    res = segment_scan(pts, u, V, F, oriented=True)
+    assert _acc(res.skin, cloth) >= 0.95 and 0.3 < res.config.prior_skin < 0.7
+
+
 def test_smoothing_helps_on_noisy_input():
     pts, u, cloth, V, F = _capped_sphere(offset=0.01, noise=0.006, seed=2)
     raw = segment_scan(pts, None, V, F, SegmentationConfig(method="none"))

@@ -27,6 +27,8 @@ second moment; :math:`\tau, h_0` by matching the cloth-weighted mean :math:`h_0 
 variance :math:`\sigma^2 + \tau^2`; all within bounds), so a tight and a loose garment need no
 separate settings. Moment matching is not the exact M step of the shifted EMG; it is a stable
 fixed point on the tests' cases (a lower end placed further below the mean collapsed the mixture).
+The E steps use the distances only: with the normal term in them, a tight garment, whose normals
+agree with the body's, collapsed into the skin class on the development data.
 
 A **smoothness prior** couples neighbouring points of the scan's symmetrised k-nearest-neighbour
 graph with a Potts energy :math:`\sum_{ij} w\,[x_i \ne x_j]`, :math:`w = \lambda / k`
@@ -74,7 +76,11 @@ class SegmentationConfig:
     cloth_scale : float
         Mean thickness above it, :math:`\\tau`, of the exponential part of the cloth model.
     kappa_skin, kappa_cloth : float
-        Concentration of the normal agreement on skin and on cloth (0 ignores the normals).
+        Concentration of the normal agreement on skin and on cloth (0 ignores the normals). The
+        defaults are weak: on the development sequences of :mod:`data_tools.clothed_scans` a cloth
+        point's normal agrees with the body's nearly as well as a skin point's (tight garments),
+        and a strong normal term (8 vs 1) cost up to 1 % accuracy there; the term mainly flags
+        points whose normal opposes the body's.
     prior_skin : float
         Prior probability of skin, in (0, 1).
     adapt : bool
@@ -96,8 +102,8 @@ class SegmentationConfig:
     sigma: float = 0.004
     cloth_offset: float = 0.0
     cloth_scale: float = 0.015
-    kappa_skin: float = 8.0
-    kappa_cloth: float = 1.0
+    kappa_skin: float = 6.0
+    kappa_cloth: float = 3.0
     prior_skin: float = 0.5
     adapt: bool = True
     em_iterations: int = 8
@@ -260,9 +266,9 @@ def unary_log_odds(signed_distance, agreement=None, config: SegmentationConfig =
         raise ValueError(f"agreement: expected shape {s.shape} like signed_distance, got {a.shape}")
     cfg = config
 
-    def odds(c):
+    def odds(c, normals=True):
         u = _log_skin_distance(s, c.sigma) - _log_cloth_distance(s, c.sigma, c.cloth_scale, c.cloth_offset)
-        if a is not None:
+        if a is not None and normals:
             u = u + _log_vmf(a, c.kappa_skin, oriented) - _log_vmf(a, c.kappa_cloth, oriented)
         return u + np.log(c.prior_skin) - np.log1p(-c.prior_skin)
 
@@ -270,7 +276,7 @@ def unary_log_odds(signed_distance, agreement=None, config: SegmentationConfig =
         # start from the tightest skin class: a wide start lets it swallow a tight garment
         cfg = replace(cfg, sigma=cfg.sigma_bounds[0])
         for _ in range(cfg.em_iterations):
-            q = _sigmoid(odds(cfg))                              # E step
+            q = _sigmoid(odds(cfg, normals=False))               # E step (distances only, see above)
             w_s, w_c = q.sum(), (1 - q).sum()
             pi = float(np.clip(w_s / len(s), 0.02, 0.98))      # M step (clipped)
             sig = float(np.clip(np.sqrt((q * s**2).sum() / max(w_s, 1e-12)), *cfg.sigma_bounds))

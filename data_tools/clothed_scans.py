@@ -242,25 +242,29 @@ def _up(model) -> int:
     return {"x": 0, "y": 1, "z": 2}[str(model.meta.get("up_axis", "y")).lower()]
 
 
+def _side(name: str):
+    """``"l"``, ``"r"`` or None from a joint name (Anny ``upperarm01.L``, SMPL ``L_Shoulder``, ``left_hip``)."""
+    n = name.lower()
+    for side, word in (("l", "left"), ("r", "right")):
+        if n.endswith("." + side) or n.startswith(side + "_") or n.startswith(word):
+            return side
+    return None
+
+
 def _limb_chains(model):
-    """``{"arm": [(root, end), ...], "leg": [...]}`` joint indices found by name, per side."""
+    """``{"arm": [(root, end), ...], "leg": [...]}``: joint indices found by name, one pair per side."""
     names = [n.lower() for n in model.joint_names]
 
     def find(keys, side):
-        for k in keys:
-            for j, n in enumerate(names):
-                if k in n and (n.endswith(side) or n.startswith(side[1:] + "_") or f"{side[1:]}_" in n[:3]):
-                    return j
-        return None
+        return next((j for k in keys for j, n in enumerate(names) if k in n and _side(n) == side), None)
 
     chains = {"arm": [], "leg": []}
-    for side in (".l", ".r"):
-        a0, a1 = find(("upperarm", "shoulder"), side), find(("wrist", "hand"), side)
-        l0, l1 = find(("upperleg", "hip", "thigh"), side), find(("foot", "ankle"), side)
-        if a0 is not None and a1 is not None:
-            chains["arm"].append((a0, a1))
-        if l0 is not None and l1 is not None:
-            chains["leg"].append((l0, l1))
+    for side in ("l", "r"):
+        for kind, roots, ends in (("arm", ("upperarm", "shoulder"), ("wrist", "hand")),
+                                  ("leg", ("upperleg", "hip", "thigh"), ("foot", "ankle"))):
+            j0, j1 = find(roots, side), find(ends, side)
+            if j0 is not None and j1 is not None:
+                chains[kind].append((j0, j1))
     return chains
 
 

@@ -139,3 +139,14 @@ def test_full_resolution_anny_body(tmp_path):
     assert model.num_vertices == 13718 and not src["in_model"]
     seq = clothed_sequence(model, DEVELOPMENT_SEEDS[0], 0, "loose", num_frames=2, source=src)
     assert seq.body_vertices.shape == (2, 13718, 3) and len(seq.scans[0]) > 20000
+
+
+def test_sleeve_and_trouser_lengths(model):
+    from data_tools.clothed_scans import _side, covered_regions
+    out = model(torch.zeros(1, model.num_betas, dtype=torch.float64))
+    v, j = out.vertices[0].numpy(), out.joints[0].numpy()
+    short = covered_regions(model, v, j, sleeve=0.2, legs=0.4)
+    long = covered_regions(model, v, j, sleeve=1.0, legs=1.0)
+    assert (long == 1).sum() > (short == 1).sum() + 20 and (long == 2).sum() > (short == 2).sum() + 20
+    assert ((short > 0) <= (long > 0)).all()                    # a longer garment covers a superset
+    assert [_side(n) for n in ("upperarm01.L", "L_Shoulder", "right_hip", "spine01")] == ["l", "l", "r", None]

@@ -51,6 +51,17 @@ def test_tight_layer_with_agreeing_normals_does_not_collapse_into_skin():
     assert _acc(res.skin, cloth) >= 0.95 and 0.3 < res.config.prior_skin < 0.7
 
 
+@pytest.mark.parametrize("error", [-0.006, 0.006])
+def test_a_body_too_thin_or_too_wide_shifts_the_skin_class(error):
+    # the body estimate 6 mm too small / too large: EM moves the skin class with it
+    pts, u, cloth, V, F = _capped_sphere(offset=0.02, noise=0.0015, fold=0.005, seed=9)
+    res = segment_scan(pts, None, V * (R + error) / R, F)
+    assert _acc(res.skin, cloth) >= 0.95
+    assert res.config.skin_offset == pytest.approx(-error, abs=0.0015)
+    no_shift = segment_scan(pts, None, V * (R + error) / R, F, SegmentationConfig(skin_offset_bound=0.0))
+    assert _acc(no_shift.skin, cloth) < _acc(res.skin, cloth)
+
+
 def test_smoothing_helps_on_noisy_input():
     pts, u, cloth, V, F = _capped_sphere(offset=0.01, noise=0.006, seed=2)
     raw = segment_scan(pts, None, V, F, SegmentationConfig(method="none"))
@@ -173,7 +184,7 @@ def test_validation():
     with pytest.raises(ValueError, match="body_vertices"):
         segment_scan(pts, None, np.full_like(V, np.nan), F)
     for bad in (dict(sigma=0.0), dict(prior_skin=1.0), dict(method="crf"), dict(damping=1.0),
-                dict(sigma_bounds=(0.1, 0.01)), dict(smoothness=-1.0)):
+                dict(sigma_bounds=(0.1, 0.01)), dict(smoothness=-1.0), dict(skin_offset=0.1)):
         with pytest.raises(ValueError, match=next(iter(bad)).split("_")[0]):
             SegmentationConfig(**bad)
     with pytest.raises(ValueError, match="config"):

@@ -6,11 +6,13 @@ Here every scan point :math:`p_i` gets a **data term** from its relation to the 
 
 - the signed distance :math:`s_i` to the body (positive outside; sign from the body's
   pseudonormal, the body mesh closed and outward-oriented). Skin lies on the body up to the fit
-  error and scanner noise, :math:`s \mid \text{skin} \sim \mathcal N(0, \sigma^2)`; cloth lies
+  error and scanner noise, :math:`s \mid \text{skin} \sim \mathcal N(\mu, \sigma^2)` (:math:`\mu = 0`
+  for a right body; EM estimates it, so a body that is a few mm too thin or too wide shifts the
+  skin class instead of turning it into cloth); cloth lies
   outside at a thickness :math:`h = h_0 + e`, :math:`e \sim \operatorname{Exp}(\tau)`, seen through
-  the same noise, :math:`s \mid \text{cloth} \sim h + \mathcal N(0, \sigma^2)`: the
+  the same noise, :math:`s \mid \text{cloth} \sim \mu + h + \mathcal N(0, \sigma^2)`: the
   exponentially modified Gaussian shifted by :math:`h_0 \ge 0` (a constant-thickness tight
-  garment: small :math:`\tau`; a loose one with folds: large :math:`\tau`), with :math:`x = s - h_0`
+  garment: small :math:`\tau`; a loose one with folds: large :math:`\tau`), with :math:`x = s - \mu - h_0`
 
   .. math:: p(s \mid \text{cloth}) = \frac{1}{2\tau} \exp\Big(\frac{\sigma^2}{2\tau^2} - \frac{x}{\tau}\Big)
             \operatorname{erfc}\Big(\frac{\sigma^2/\tau - x}{\sqrt 2\, \sigma}\Big);
@@ -21,9 +23,10 @@ Here every scan point :math:`p_i` gets a **data term** from its relation to the 
   :math:`|a_i|` is used (:math:`\propto \cosh \kappa |a|`).
 
 The unary log-odds of skin are :math:`u_i = \log\frac{p(s_i, a_i \mid \text{skin})\,\pi}{p(s_i, a_i \mid
-\text{cloth})\,(1 - \pi)}`. With ``adapt`` the parameters :math:`\pi, \sigma, h_0, \tau` are first
-re-estimated by a few EM steps of this two-class mixture (the skin variance from the skin-weighted
-second moment; :math:`\tau, h_0` by matching the cloth-weighted mean :math:`h_0 + \tau` and
+\text{cloth})\,(1 - \pi)}`. With ``adapt`` the parameters :math:`\pi, \mu, \sigma, h_0, \tau` are first
+re-estimated by a few EM steps of this two-class mixture from a few starts of :math:`\mu` (the
+likeliest result is kept; :math:`\mu` and :math:`\sigma` from the skin-weighted moments;
+:math:`\tau, h_0` by matching the cloth-weighted mean :math:`h_0 + \tau` of :math:`s - \mu` and its
 variance :math:`\sigma^2 + \tau^2`; all within bounds), so a tight and a loose garment need no
 separate settings. Moment matching is not the exact M step of the shifted EMG; it is a stable
 fixed point on the tests' cases (a lower end placed further below the mean collapsed the mixture).
@@ -71,6 +74,13 @@ class SegmentationConfig:
     ----------
     sigma : float
         Std of a skin point's signed distance to the body (fit error and scanner noise).
+    skin_offset : float
+        Mean signed distance :math:`\\mu` of skin points (0 when the body is right; a body estimate
+        that is too thin or too wide shifts it).
+    skin_offset_bound : float
+        EM keeps :math:`|\\mu|` within this bound (EM runs from a few starts of :math:`\\mu` and keeps
+        the likeliest). A wider bound lets a noisy scan (6 mm noise, 1 cm garment) find a likelier
+        but wrong split (accuracy 0.99 at 8 mm, 0.72 at 15 mm on the tests' sphere).
     cloth_offset : float
         Minimum garment thickness :math:`h_0` (>= 0).
     cloth_scale : float
@@ -84,7 +94,7 @@ class SegmentationConfig:
     prior_skin : float
         Prior probability of skin, in (0, 1).
     adapt : bool
-        Re-estimate ``prior_skin, sigma, cloth_offset, cloth_scale`` by EM on this scan first.
+        Re-estimate ``prior_skin, skin_offset, sigma, cloth_offset, cloth_scale`` by EM on this scan first.
     em_iterations : int
     sigma_bounds, cloth_scale_bounds : (float, float)
         Ranges the EM estimates are clipped to.
@@ -100,6 +110,8 @@ class SegmentationConfig:
     """
 
     sigma: float = 0.004
+    skin_offset: float = 0.0
+    skin_offset_bound: float = 0.008
     cloth_offset: float = 0.0
     cloth_scale: float = 0.015
     kappa_skin: float = 6.0
@@ -119,6 +131,9 @@ class SegmentationConfig:
         for name in ("sigma", "cloth_scale"):
             if not (getattr(self, name) > 0 and np.isfinite(getattr(self, name))):
                 raise ValueError(f"{name}: expected a positive finite length, got {getattr(self, name)}")
+        if not (self.skin_offset_bound >= 0 and abs(self.skin_offset) <= self.skin_offset_bound):
+            raise ValueError(f"skin_offset: expected |skin_offset| <= skin_offset_bound >= 0, got "
+                             f"{self.skin_offset}, {self.skin_offset_bound}")
         if not (self.cloth_offset >= 0 and np.isfinite(self.cloth_offset)):
             raise ValueError(f"cloth_offset: expected a finite length >= 0, got {self.cloth_offset}")
         if not 0 < self.prior_skin < 1:
@@ -154,7 +169,7 @@ class SegmentationResult:
     agreement : (N,) float64 array or None
         Normal agreement ``n . m`` (``|n . m|`` for unoriented normals); None without normals.
     config : SegmentationConfig
-        The settings used, with the EM estimates in ``prior_skin, sigma, cloth_offset, cloth_scale``.
+        The settings used, with the EM estimates in ``prior_skin, skin_offset, sigma, cloth_offset, cloth_scale``.
     """
 
     skin: np.ndarray
@@ -267,24 +282,49 @@ def unary_log_odds(signed_distance, agreement=None, config: SegmentationConfig =
     cfg = config
 
     def odds(c, normals=True):
-        u = _log_skin_distance(s, c.sigma) - _log_cloth_distance(s, c.sigma, c.cloth_scale, c.cloth_offset)
+        x = s - c.skin_offset
+        u = _log_skin_distance(x, c.sigma) - _log_cloth_distance(x, c.sigma, c.cloth_scale, c.cloth_offset)
         if a is not None and normals:
             u = u + _log_vmf(a, c.kappa_skin, oriented) - _log_vmf(a, c.kappa_cloth, oriented)
         return u + np.log(c.prior_skin) - np.log1p(-c.prior_skin)
 
     if cfg.adapt:
-        # start from the tightest skin class: a wide start lets it swallow a tight garment
-        cfg = replace(cfg, sigma=cfg.sigma_bounds[0])
-        for _ in range(cfg.em_iterations):
-            q = _sigmoid(odds(cfg, normals=False))               # E step (distances only, see above)
-            w_s, w_c = q.sum(), (1 - q).sum()
-            pi = float(np.clip(w_s / len(s), 0.02, 0.98))      # M step (clipped)
-            sig = float(np.clip(np.sqrt((q * s**2).sum() / max(w_s, 1e-12)), *cfg.sigma_bounds))
-            mean = float(((1 - q) * s).sum() / max(w_c, 1e-12))
-            var = float(((1 - q) * (s - mean) ** 2).sum() / max(w_c, 1e-12))
-            tau = float(np.clip(np.sqrt(max(var - sig**2, 0.0)), *cfg.cloth_scale_bounds))
-            cfg = replace(cfg, prior_skin=pi, sigma=sig, cloth_scale=tau, cloth_offset=max(mean - tau, 0.0))
+        lo, hi = -cfg.skin_offset_bound, cfg.skin_offset_bound
+        starts = sorted({float(np.clip(m, lo, hi)) for m in (cfg.skin_offset, np.percentile(s, 5), lo / 2, hi / 2)})
+        best = None
+        for m0 in starts:                                        # a few starts, keep the likeliest
+            c = _em(s, replace(cfg, sigma=cfg.sigma_bounds[0], skin_offset=m0), odds, lo, hi)
+            ll = _log_likelihood(s, c)
+            if best is None or ll > best[0] + 1e-9:
+                best = (ll, c)
+        cfg = best[1]
     return odds(cfg), cfg
+
+
+def _em(s, cfg, odds, lo, hi):
+    """EM on the distances (E step without the normal term); starts from the tightest skin class,
+    since a wide start lets it swallow a tight garment."""
+    for _ in range(cfg.em_iterations):
+        q = _sigmoid(odds(cfg, normals=False))                   # E step
+        w_s, w_c = q.sum(), (1 - q).sum()
+        pi = float(np.clip(w_s / len(s), 0.02, 0.98))          # M step (clipped)
+        mu = float(np.clip((q * s).sum() / max(w_s, 1e-12), lo, hi))
+        x = s - mu
+        sig = float(np.clip(np.sqrt((q * x**2).sum() / max(w_s, 1e-12)), *cfg.sigma_bounds))
+        mean = float(((1 - q) * x).sum() / max(w_c, 1e-12))
+        var = float(((1 - q) * (x - mean) ** 2).sum() / max(w_c, 1e-12))
+        tau = float(np.clip(np.sqrt(max(var - sig**2, 0.0)), *cfg.cloth_scale_bounds))
+        cfg = replace(cfg, prior_skin=pi, skin_offset=mu, sigma=sig, cloth_scale=tau,
+                      cloth_offset=max(mean - tau, 0.0))
+    return cfg
+
+
+def _log_likelihood(s, c) -> float:
+    """Mixture log-likelihood of the distances under ``c``."""
+    x = s - c.skin_offset
+    return float(np.logaddexp(np.log(c.prior_skin) + _log_skin_distance(x, c.sigma),
+                              np.log1p(-c.prior_skin) + _log_cloth_distance(x, c.sigma, c.cloth_scale,
+                                                                           c.cloth_offset)).sum())
 
 
 def _sigmoid(x):

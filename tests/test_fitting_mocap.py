@@ -133,8 +133,8 @@ def test_engine_recovers_perturbed_poses(model, markers, truth):
 
 
 _FAST = dict(shape_frames=4, window=5, stage1_rounds=3, stage1_iters=30)
-# nearly no priors: the exact-model regime; there the default 10 cm robust scale lets a swapped knee pair pull
-# a leg over, 5 cm does not (with the default priors, 10 cm is robust: the unknown-shape test)
+# nearly no priors: the exact-model regime (stage II's sequential warm start keeps every frame within reach of the
+# robust term, so a swapped knee pair is not followed: test_label_swap_is_not_followed)
 _TIGHT = dict(_FAST, pose_prior=1e-6, stage1_pose_prior=None, sigma=0.05, smooth=1e-6, slide_std=0.0,
               offset_std=0.0, gn_iters=20)
 
@@ -178,10 +178,6 @@ def _rest_shape_error(model, fit, betas):
 _UNKNOWN = dict(shape_frames=4, window=5, pose_prior_start=(1000.0,))   # the strong-start restart only (time)
 
 
-@pytest.mark.xfail(strict=True, reason="regression of the engine port (README, Fitting: 'Known regression'): with the exact marker Jacobian "
-                   "the default 10 cm Geman-McClure scale lets the swapped knee labels pull a leg over in stage II; "
-                   "sigma=0.05 fits every frame to 0.6 mm on this sequence; the default is to be re-chosen on the "
-                   "development files")
 def test_unknown_shape_fits_markers_and_label_swaps_are_robust(model, markers, truth):
     """Shape, marker placement and poses from noise-free markers with a label swap (stage I anneals
     the pose prior and the robust scale; without it the body came out 26 cm too tall with contorted
@@ -245,9 +241,6 @@ def test_select_frames_prefers_complete_frames():
         select_frames(obs[0], 2)
 
 
-@pytest.mark.xfail(strict=True, reason="regression of the engine port (README, Fitting: 'Known regression'): with nearly no priors "
-                   "(_TIGHT) and the exact marker Jacobian, stage II follows the swapped knee labels even at the "
-                   "5 cm Geman-McClure scale (the former approximate-Jacobian solver did not)")
 def test_label_swap_is_not_followed(model, markers, truth):
     obs = truth["obs"].copy()
     i, j = markers.index("LKNE"), markers.index("RKNE")
@@ -314,3 +307,29 @@ def test_real_cmu_sequence(datadir):
     fit = MocapFitter(BodyModel.default(dtype=D), MarkerSet.default_cmu()).fit(seq.points, seq.labels,
                                                                               frames=slice(0, 120))
     assert fit.summary()["rms_mm"] < 10.0
+
+
+def test_block_max_step_caps_every_step_and_reaches_the_same_minimum():
+    """The engine's per-frame trust radius (used on stage II rotations): each accepted step of a row is at
+    most ``max_step`` long, and the capped solve reaches the uncapped minimum (closed form here)."""
+    from shellfit.fitting.engine import Block, Problem, Residual
+    target = torch.tensor([[[3.0, -4.0], [0.1, 0.2]], [[0.0, 0.5], [-2.0, 0.0]]], dtype=D)   # (T=2, rows=2, 2)
+
+    def make(cap):
+        def fn(p, d):
+            return (p["x"] - d["y"]) + 0.1 * p["x"] ** 3               # mildly nonlinear, minimum solved below
+        return Problem({"x": Block(torch.zeros_like(target), per_frame=True, max_step=cap)},
+                       {"r": Residual(fn, data={"y": target})})
+    seen = []
+    capped = solve_least_squares(make(0.5), config=LMConfig(iterations=200, ftol=0.0),
+                                 callback=lambda it, c, v: seen.append(v["x"].clone()))
+    free = solve_least_squares(make(None), config=LMConfig(iterations=200, ftol=0.0))
+    steps = torch.stack([b - a for a, b in zip([torch.zeros_like(target)] + seen[:-1], seen)])
+    assert float(steps.norm(dim=-1).max()) <= 0.5 + 1e-12
+    x = capped.values["x"]
+    torch.testing.assert_close(x + 0.1 * x ** 3, target, atol=1e-8, rtol=0)      # the stationary point
+    torch.testing.assert_close(x, free.values["x"], atol=1e-8, rtol=0)
+    with pytest.raises(ValueError, match="max_step"):
+        Block(torch.zeros(3), per_frame=False, max_step=0.5)
+    with pytest.raises(ValueError, match="max_step"):
+        Block(torch.zeros(2, 3), per_frame=True, max_step=0.0)

@@ -52,6 +52,10 @@ class Block:
         Box bounds, enforced by projection after every step (additive blocks only).
     retract : callable(value, delta) -> value or None
         Update rule for a step ``delta`` (same shape as ``value``); None: ``value + delta``.
+    max_step : float or None
+        Trust radius of an additive per-frame block: a frame's step is scaled down so that no row
+        (last dimension) of it is longer than ``max_step`` (e.g. radians per joint for axis-angle
+        rotations); a projection like the bounds, so the gain ratio uses the step taken.
     """
 
     value: torch.Tensor
@@ -59,6 +63,7 @@ class Block:
     lower: object = None
     upper: object = None
     retract: Callable | None = None
+    max_step: float | None = None
 
     def __post_init__(self):
         if not isinstance(self.value, torch.Tensor) or not self.value.is_floating_point():
@@ -67,6 +72,10 @@ class Block:
             raise ValueError("value: a per-frame block needs a leading frame dimension")
         if self.retract is not None and (self.lower is not None or self.upper is not None):
             raise ValueError("lower/upper: bounds need an additive block (retract None)")
+        if self.max_step is not None and (not self.per_frame or self.retract is not None or self.value.dim() < 2
+                                          or not float(self.max_step) > 0):
+            raise ValueError(f"max_step: expected a positive number on an additive per-frame block of shape "
+                             f"(T, ..., k), got {self.max_step!r} on shape {tuple(self.value.shape)}")
 
     @property
     def size(self) -> int:
@@ -74,7 +83,11 @@ class Block:
         return self.value[0].numel() if self.per_frame else self.value.numel()
 
     def apply(self, value: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:
-        """``retract(value, delta)`` projected onto the box."""
+        """``retract(value, delta)`` projected onto the box (``delta`` first scaled to ``max_step``)."""
+        if self.max_step is not None:
+            longest = delta.norm(dim=-1).reshape(delta.shape[0], -1).amax(-1)              # (T,)
+            f = torch.clamp(float(self.max_step) / longest.clamp_min(1e-300), max=1.0)
+            delta = delta * f.reshape(-1, *[1] * (delta.dim() - 1))
         out = value + delta if self.retract is None else self.retract(value, delta)
         if self.lower is not None or self.upper is not None:
             lo = None if self.lower is None else torch.as_tensor(self.lower, dtype=out.dtype)

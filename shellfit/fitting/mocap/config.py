@@ -71,6 +71,13 @@ class MocapConfig:
         Levenberg–Marquardt iterations per window, the first ``gn_l2_iters`` with a squared marker term.
     window : int
         Frames optimised jointly in stage II.
+    track_iters : int
+        Stage II sequential warm start: before a window's joint solve, each of its frames starts from
+        the frame before it and takes this many robust Levenberg–Marquardt steps alone (0: every frame
+        of the window starts from the frame before the window).
+    max_rotation_step : float or None
+        Stage II trust radius: no joint turns by more than this (radians) in one Levenberg–Marquardt
+        step (None: no limit; joints that few markers pin down otherwise drift by whole turns).
     frozen : tuple of str
         Joint-name keywords of joints kept at zero rotation (folded into their parents).
     seed : int
@@ -99,6 +106,8 @@ class MocapConfig:
     gn_l2_iters: int = 3
     history: int = 20
     window: int = 8
+    track_iters: int = 5
+    max_rotation_step: float | None = 0.5
     lm_lambda: float = 1e-3
     extrapolate: float = 0.0
     lm_ftol: float = 1e-6

@@ -38,7 +38,7 @@ import torch
 
 from shellfit.body.anny import is_anny_model
 from shellfit.body.markers import MarkerSet, match_labels
-from shellfit.fitting.engine import SOLVER_NAME, LMConfig, Stage, Trainer
+from shellfit.fitting.engine import SOLVER_NAME, LMConfig, Stage, Trainer, solve_least_squares
 from shellfit.fitting.losses import l2_prior, marker_loss, marker_residuals
 from shellfit.fitting.mocap.body import MarkerBody, rigid_init
 from shellfit.fitting.mocap.config import MocapConfig, _as_tuple, select_frames
@@ -350,7 +350,8 @@ class MocapFitter:
                 n = state["n"]
                 rot = torch.cat([p.orient[:n, None], p.pose[:n]], 1).detach()
                 return pose_problem(body, mb, rest_j, state["obs"], rot, p.transl[:n].detach(), scale=scale,
-                                    sigma=sigma, pose_prior=cfg.pose_prior, smooth=cfg.smooth, prev=state["prev"])
+                                    sigma=sigma, pose_prior=cfg.pose_prior, smooth=cfg.smooth, prev=state["prev"],
+                                    max_step=cfg.max_rotation_step)
             return build
 
         def data(p):
@@ -392,6 +393,34 @@ class MocapFitter:
                         x1 = t[last:last + 1].clone()
                         v = (x1 - t[last - 1:last]) * cfg.extrapolate if last >= 1 else torch.zeros_like(x1)
                         t[:] = x1 + steps.reshape(-1, *[1] * (t.dim() - 1)) * v
+            if cfg.track_iters:
+                track(p)
+
+        def data_cost(o_t, orient, pose, transl):
+            pred = body.markers_at(rest_v, rest_j, orient, pose, transl, normal, slide)
+            return float(marker_loss(pred, o_t, "gm", cfg.sigma))
+
+        def track(p):
+            # sequential warm start: frame t starts from the tracked frame t - 1 (a window's far frames,
+            # all started from the frame before the window, can be out of the robust term's reach, where
+            # the LM follows a swapped label pair); robust per-frame LM steps with the smoothness to t - 1
+            prev = state["prev"]
+            lm = LMConfig(iterations=int(cfg.track_iters), lam=cfg.lm_lambda, ftol=cfg.lm_ftol)
+            with torch.no_grad():
+                start = [x[:1].clone() for x in (p.orient, p.pose, p.transl)]    # the window's warm start
+                for t in range(state["n"]):
+                    o_t = state["obs"][t:t + 1]
+                    if t > 0 and data_cost(o_t, p.orient[t - 1:t], p.pose[t - 1:t], p.transl[t - 1:t]) < \
+                            data_cost(o_t, *start):
+                        for x in (p.orient, p.pose, p.transl):
+                            x[t] = x[t - 1]
+                    rot = torch.cat([p.orient[t:t + 1, None], p.pose[t:t + 1]], 1)
+                    prob = pose_problem(body, mb, rest_j, state["obs"][t:t + 1], rot, p.transl[t:t + 1], scale=scale,
+                                        sigma=cfg.sigma, pose_prior=cfg.pose_prior, smooth=cfg.smooth, prev=prev,
+                                        max_step=cfg.max_rotation_step)
+                    out = solve_least_squares(prob, config=lm).values
+                    p.orient[t], p.pose[t], p.transl[t] = out["rot"][0, 0], out["rot"][0, 1:], out["transl"][0]
+                    prev = vec(p, t + 1)[t:t + 1].clone()
 
         def collect(i, p):
             n = state["n"]
@@ -399,7 +428,8 @@ class MocapFitter:
 
         trainer = Trainer(prm, terms, stages, callbacks=self.callbacks, seed=cfg.seed)
         res = trainer.fit_sequence(len(starts), prepare, collect, checkpoint=checkpoint)
-        self.last_stages = sorted({(h["stage"], h["solver"]) for h in res.history})
+        self.last_stages = sorted({(h["stage"], h["solver"]) for h in res.history} |
+                                  ({("pose-track", SOLVER_NAME)} if cfg.track_iters else set()))
         cat = {k: torch.cat([o[k] for o in res.outputs], 0) for k in ("orient", "pose", "transl")}
         return cat["orient"], cat["pose"], cat["transl"]
 

@@ -30,7 +30,8 @@ def _vec(rot: torch.Tensor, transl: torch.Tensor) -> torch.Tensor:
 
 
 def pose_problem(body, rest_markers, rest_joints, obs, rot, transl, *, scale: float, sigma: float | None,
-                 pose_prior: float, smooth: float = 0.0, prev: torch.Tensor | None = None) -> Problem:
+                 pose_prior: float, smooth: float = 0.0, prev: torch.Tensor | None = None,
+                 max_step: float | None = None) -> Problem:
     """The pose problem of a window of frames.
 
     Parameters
@@ -49,6 +50,8 @@ def pose_problem(body, rest_markers, rest_joints, obs, rot, transl, *, scale: fl
     pose_prior, smooth : float
     prev : (1, 3 Jr + 3) float tensor or None
         The frame before the window as ``[rot, 10 transl]``.
+    max_step : float or None
+        Trust radius of the rotations: no joint turns by more than this (radians) in one LM step.
 
     Returns
     -------
@@ -102,5 +105,5 @@ def pose_problem(body, rest_markers, rest_joints, obs, rot, transl, *, scale: fl
         def prev_jac(p, d):
             return prev_res(p, d), {"diagonal": dg * d["first"]}
         res["prev"] = Residual(prev_res, "frame", weight=smooth, data={"ref": ref, "first": first}, jacobian=prev_jac)
-    return Problem({"rot": Block(rot.detach().clone(), per_frame=True),
+    return Problem({"rot": Block(rot.detach().clone(), per_frame=True, max_step=max_step),
                     "transl": Block(transl.detach().clone(), per_frame=True)}, res)

@@ -298,6 +298,15 @@ def test_cli_fit_mocap(tmp_path, model, markers, truth):
     with pytest.raises(ValueError, match="frames"):
         parse_frames("a:b")
     assert main(["fit-mocap", str(tmp_path / "missing.c3d"), "--out", str(out)]) == 2
+    # held-out protocol: K markers spread over the body, every 2nd frame interpolated
+    rc = main(["fit-mocap", str(path), "--frames", "0:8", "--out", str(tmp_path / "ho"), "--json", "--shape-frames", "2",
+               "--stage1-rounds", "1", "--holdout", "3", "--holdout-frames", "2", "--meshes-every", "0"])
+    s = json.loads((tmp_path / "ho" / "summary.json").read_text())
+    assert rc == 0 and len(s["holdout_markers"]) == 3 and s["holdout_frames"] == 4 and s["fitted_frames"] == 4
+    assert all(k in s for k in ("holdout_rms_mm", "holdout_mean_mm", "holdout_frames_rms_mm", "rms_mm"))
+    assert main(["fit-mocap", str(path), "--out", str(tmp_path / "bad"), "--holdout-markers", "NOPE"]) == 2
+    assert main(["fit-mocap", str(path), "--out", str(tmp_path / "bad"), "--holdout", "2",
+                 "--holdout-markers", "LKNE"]) == 2
 
 
 @pytest.mark.data
@@ -333,3 +342,66 @@ def test_block_max_step_caps_every_step_and_reaches_the_same_minimum():
         Block(torch.zeros(3), per_frame=False, max_step=0.5)
     with pytest.raises(ValueError, match="max_step"):
         Block(torch.zeros(2, 3), per_frame=True, max_step=0.0)
+
+
+def test_interpolate_poses_is_slerp_and_linear_translation():
+    from shellfit.body.rotations import axis_angle_to_matrix, matrix_to_axis_angle
+    from shellfit.fitting.mocap.holdout import interpolate_poses
+    g = torch.Generator().manual_seed(5)
+    pose = 0.8 * torch.randn(3, 4, 3, generator=g, dtype=D)
+    tr = torch.randn(3, 3, generator=g, dtype=D)
+    q, t = interpolate_poses([0, 4, 6], pose, tr, [0, 1, 4, 5, 6, 9])
+    torch.testing.assert_close(axis_angle_to_matrix(q[[0, 2, 4]]), axis_angle_to_matrix(pose))   # at the knots
+    torch.testing.assert_close(t[1], 0.75 * tr[0] + 0.25 * tr[1])
+    torch.testing.assert_close(t[5], tr[2])                                   # beyond the last: kept
+    # naive slerp per joint through unit quaternions (sign chosen for the short arc)
+    from scipy.spatial.transform import Rotation, Slerp
+    for j in range(4):
+        s = Slerp([0, 4], Rotation.from_rotvec(pose[:2, j].numpy()))
+        want = s([1]).as_matrix()[0]
+        torch.testing.assert_close(axis_angle_to_matrix(q[1, j]), torch.as_tensor(want), atol=1e-10, rtol=0)
+    # invariance: a common rotation applied on the left to both ends turns the interpolant the same way
+    Rg = axis_angle_to_matrix(torch.tensor([0.3, -0.2, 0.9], dtype=D))
+    rotated = matrix_to_axis_angle(Rg @ axis_angle_to_matrix(pose))
+    q2, _ = interpolate_poses([0, 4, 6], rotated, tr, [1])
+    torch.testing.assert_close(axis_angle_to_matrix(q2[0]), Rg @ axis_angle_to_matrix(q[1]), atol=1e-10, rtol=0)
+    with pytest.raises(ValueError, match="times"):
+        interpolate_poses([0, 0, 1], pose, tr, [0])
+    with pytest.raises(ValueError, match="pose"):
+        interpolate_poses([0, 1], pose, tr, [0])
+
+
+def test_marker_folds_and_spread_markers():
+    from shellfit.fitting.mocap.holdout import holdout_frame_mask, marker_folds, spread_markers
+    rng = np.random.default_rng(0)
+    pts = np.concatenate([rng.normal(0, 0.01, (10, 3)), rng.normal(1, 0.01, (10, 3))])   # two far clusters
+    folds = marker_folds(pts, 4, seed=3)
+    assert sorted(np.concatenate(folds).tolist()) == list(range(20))
+    for f in folds:                                                           # each fold covers both clusters
+        assert (f < 10).any() and (f >= 10).any()
+    pick = spread_markers(pts, 2, seed=1)
+    assert (pick < 10).sum() == 1
+    assert np.array_equal(spread_markers(pts, 5, seed=1), spread_markers(pts, 5, seed=1))
+    assert holdout_frame_mask(8, 4).tolist() == [False, False, False, True] * 2
+    with pytest.raises(ValueError, match="count"):
+        spread_markers(pts, 20)
+    with pytest.raises(ValueError, match="folds"):
+        marker_folds(pts, 1)
+    with pytest.raises(ValueError, match="every"):
+        holdout_frame_mask(8, 1)
+
+
+def test_holdout_markers_and_frames_are_scored_not_fitted(model, markers, truth):
+    held = ["LKNE", "RELB", "LFHD"]
+    fit = MocapFitter(model, markers, MocapConfig(**_TIGHT)).fit(truth["obs"], markers.names, shape=truth["logit"],
+                                                                 holdout=held, holdout_frames=4)
+    s = fit.summary()
+    cols = [markers.names.index(n) for n in held]
+    assert np.isnan(fit.residuals[:, cols]).all() and np.isnan(fit.residuals[[3, 7]]).all()
+    assert fit.fitted.tolist() == [True, True, True, False] * 2
+    assert sorted(s["holdout_per_marker_mm"]) == sorted(held) and s["holdout_frames"] == 2
+    # in-model markers: the held-out ones are predicted to a few mm (placement from stage I, which saw them)
+    assert 0 < s["holdout_rms_mm"] < 6.0 and s["rms_mm"] < 1.5
+    assert 0 < s["holdout_frames_rms_mm"] < 80.0 and s["holdout_frames_rms_mm"] > s["rms_mm"]
+    with pytest.raises(ValueError, match="holdout"):
+        MocapFitter(model, markers, MocapConfig(**_TIGHT)).fit(truth["obs"], markers.names, holdout=["NOPE"])

@@ -65,6 +65,15 @@ def register(sub) -> None:
     p.add_argument("--shape-frames", type=positive_int, default=None, help="stage I frames (default 12)")
     p.add_argument("--stage1-rounds", type=positive_int, default=None,
                    help="stage I pose/shape alternations (default 5)")
+    p.add_argument("--holdout-markers", default=None, metavar="A,B,...",
+                   help="held-out markers (layout names): placed by stage I, not fitted by stage II, scored "
+                        "(holdout_rms_mm, holdout_mean_mm, holdout_per_marker_mm in the summary)")
+    p.add_argument("--holdout", type=positive_int, default=None, metavar="K",
+                   help="hold out K markers spread over the body (seeded farthest-point rule, --holdout-seed)")
+    p.add_argument("--holdout-seed", type=nonneg_int, default=0, help="seed of --holdout (default 0)")
+    p.add_argument("--holdout-frames", type=nonneg_int, default=0, metavar="N",
+                   help="every N-th frame (N >= 2) is not fitted: its pose is interpolated (slerp) and its "
+                        "markers scored (holdout_frames_rms_mm)")
     p.add_argument("--checkpoint", action="store_true",
                    help=f"checkpoint stage II in OUT/{CHECKPOINT}; run again after an interrupt to resume")
     p.add_argument("--report", action="store_true",
@@ -288,6 +297,9 @@ def _fit_mocap(args) -> int:
         from shellfit.fitting.pga_mocap import is_stats_model_file
 
         if is_stats_model_file(args.model):
+            for opt, off in (("holdout_markers", None), ("holdout", None), ("holdout_frames", 0)):
+                if getattr(args, opt) != off:
+                    raise CLIError(f"--{opt.replace('_', '-')}: only for the body model fit, not a Shell PGA --model")
             return _fit_mocap_pga(args, dest, frames)
     for opt in ("gamma", "attach", "bending", "project_every", "model_mesh"):
         if getattr(args, opt) is not None:
@@ -324,12 +336,33 @@ def _fit_body(args, seq, model, markers, layout, dest, frames, path, t0) -> int:
     over = {k: v for k, v in (("window", args.window), ("shape_frames", args.shape_frames),
                               ("stage1_rounds", args.stage1_rounds)) if v is not None}
     cfg = MocapConfig(**over)
+    if args.holdout_markers is not None and args.holdout is not None:
+        raise CLIError("--holdout-markers and --holdout: give one of them")
+    if args.holdout_frames == 1:
+        raise CLIError("--holdout-frames: expected 0 or N >= 2 (N = 1 would fit no frame)")
+    fitter = MocapFitter(model, markers, cfg)
+    holdout = []
+    if args.holdout_markers is not None:
+        holdout = [n.strip() for n in args.holdout_markers.split(",") if n.strip()]
+        if not holdout:
+            raise CLIError("--holdout-markers: expected comma-separated marker names")
+    elif args.holdout is not None:
+        n = len(fitter.matched_names(seq.labels))
+        if args.holdout > n - 4:
+            raise CLIError(f"--holdout: {args.holdout} of the {n} matched markers leaves fewer than 4 to fit")
+        holdout = fitter.holdout_folds(seq.labels, count=args.holdout, seed=args.holdout_seed)[0]
     ckpt = None
     if args.checkpoint:
         dest.mkdir(parents=True, exist_ok=True)
         ckpt = dest / CHECKPOINT
     with log_progress(args, "fit-mocap"):
-        fit = MocapFitter(model, markers, cfg).fit(seq.points, seq.labels, frames=frames, checkpoint=ckpt)
+        try:
+            fit = fitter.fit(seq.points, seq.labels, frames=frames, checkpoint=ckpt, holdout=holdout,
+                             holdout_frames=args.holdout_frames)
+        except ValueError as e:
+            if str(e).startswith("holdout"):
+                raise CLIError(f"--{str(e).split(':')[0].replace('_', '-')}: {str(e).split(':', 1)[1].strip()}")
+            raise
     extra = {"command": "fit-mocap", "file": str(path), "layout": layout, "markers": len(fit.markers)}
     with staged_dir(dest, keep=(CHECKPOINT,) if ckpt is not None else ()) as tmp:
         summary = write_mocap_fit(tmp, fit, model, args.meshes_every, extra)
@@ -341,6 +374,10 @@ def _fit_body(args, seq, model, markers, layout, dest, frames, path, t0) -> int:
     emit(args, summary, [f"{path.name}: {summary['frames']} frames, layout {layout} ({len(fit.markers)} markers)",
                          f"marker RMS {summary['rms_mm']:.2f} mm, mean {summary['mean_mm']:.2f} mm, "
                          f"max {summary['max_mm']:.1f} mm",
+                         *([f"held-out markers ({len(fit.holdout)}): RMS {summary['holdout_rms_mm']:.2f} mm, "
+                            f"mean {summary['holdout_mean_mm']:.2f} mm"] if fit.holdout else []),
+                         *([f"held-out frames ({summary['holdout_frames']}): RMS {summary['holdout_frames_rms_mm']:.2f} mm"]
+                           if "holdout_frames" in summary else []),
                          f"stage II {summary['fps']:.1f} frames/s, total {summary['seconds']:.1f} s",
                          f"wrote {dest}"])
     return 0

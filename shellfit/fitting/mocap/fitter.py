@@ -42,6 +42,7 @@ from shellfit.fitting.engine import SOLVER_NAME, LMConfig, Stage, Trainer, solve
 from shellfit.fitting.losses import l2_prior, marker_loss, marker_residuals
 from shellfit.fitting.mocap.body import MarkerBody, rigid_init
 from shellfit.fitting.mocap.config import MocapConfig, _as_tuple, select_frames
+from shellfit.fitting.mocap.holdout import holdout_frame_mask, interpolate_poses, marker_folds, spread_markers
 from shellfit.fitting.mocap.problems import TRANSL_SCALE, pose_problem
 
 __all__ = ["MocapConfig", "MocapFit", "MocapFitter", "fit_mocap", "select_frames"]
@@ -96,6 +97,14 @@ class MocapFit:
         Fitted model markers (metres; slide included).
     observed : (T, M, 3) float64 array or None
         The observed markers matched to ``markers`` (NaN where missing).
+    stages : list of (stage, solver)
+    holdout : tuple of str
+        Held-out markers (stage II did not fit them).
+    fitted : (T,) bool array or None
+        False at held-out frames (pose interpolated).
+    holdout_residuals : (T, M) float64 array or None
+        Distances (metres) of the held-out markers (all frames) and of every marker in the held-out
+        frames; NaN elsewhere. ``residuals`` holds the fitted markers in the fitted frames only.
     """
 
     betas: torch.Tensor
@@ -110,17 +119,45 @@ class MocapFit:
     predicted: np.ndarray | None = None
     observed: np.ndarray | None = None
     stages: list = field(default_factory=list)
+    holdout: tuple = ()
+    fitted: np.ndarray | None = None
+    holdout_residuals: np.ndarray | None = None
 
     def summary(self) -> dict:
-        """``rms_mm, mean_mm, max_mm`` over all visible marker observations, ``frames``, per-frame RMS."""
-        r = self.residuals[~np.isnan(self.residuals)] * 1000.0
-        per = np.sqrt(np.nanmean(self.residuals ** 2, axis=1)) * 1000.0 if self.residuals.size else np.zeros(0)
-        return {"rms_mm": float(np.sqrt(np.mean(r ** 2))) if r.size else float("nan"),
-                "mean_mm": float(r.mean()) if r.size else float("nan"),
-                "max_mm": float(r.max()) if r.size else float("nan"),
-                "median_frame_rms_mm": float(np.nanmedian(per)) if per.size else float("nan"),
-                "frames": int(len(self.frames)), **self.timings,
-                "solver": SOLVER_NAME, "stages": [list(s) for s in self.stages]}
+        """``rms_mm, mean_mm, max_mm`` (the fit residual: fitted markers in fitted frames), ``frames``,
+        per-frame RMS; with held-out markers ``holdout_rms_mm, holdout_mean_mm, holdout_max_mm`` and
+        ``holdout_per_marker_mm`` (RMS per marker) over the fitted frames; with held-out frames
+        ``holdout_frames_rms_mm, holdout_frames_mean_mm`` over their fitted markers."""
+        with np.errstate(invalid="ignore"):
+            rows = self.residuals if self.fitted is None else self.residuals[self.fitted]
+            per = np.sqrt(np.nanmean(rows ** 2, axis=1)) * 1000.0 if rows.size else np.zeros(0)
+        out = {**_stats(self.residuals, ""), "median_frame_rms_mm": float(np.nanmedian(per)) if per.size else float("nan"),
+               "frames": int(len(self.frames)), **self.timings,
+               "solver": SOLVER_NAME, "stages": [list(s) for s in self.stages]}
+        if self.holdout_residuals is None:
+            return out
+        fitted = np.ones(len(self.frames), dtype=bool) if self.fitted is None else self.fitted
+        cols = [self.markers.names.index(n) for n in self.holdout]
+        if cols:
+            h = self.holdout_residuals[fitted][:, cols]
+            with np.errstate(invalid="ignore"):
+                per_m = np.sqrt(np.nanmean(h ** 2, axis=0)) * 1000.0
+            out.update(_stats(h, "holdout_"), holdout_markers=list(self.holdout),
+                       holdout_per_marker_mm={n: float(v) for n, v in zip(self.holdout, per_m) if np.isfinite(v)})
+        if not fitted.all():
+            keep = np.setdiff1d(np.arange(len(self.markers)), cols)
+            out.update(_stats(self.holdout_residuals[~fitted][:, keep], "holdout_frames_"),
+                       holdout_frames=int((~fitted).sum()), fitted_frames=int(fitted.sum()))
+        return out
+
+
+def _stats(res: np.ndarray, prefix: str) -> dict:
+    """``{prefix}rms_mm, {prefix}mean_mm, {prefix}max_mm`` of the finite distances (metres) in ``res``."""
+    r = res[~np.isnan(res)] * 1000.0
+    if not r.size:
+        return {f"{prefix}rms_mm": float("nan"), f"{prefix}mean_mm": float("nan"), f"{prefix}max_mm": float("nan")}
+    return {f"{prefix}rms_mm": float(np.sqrt(np.mean(r ** 2))), f"{prefix}mean_mm": float(r.mean()),
+            f"{prefix}max_mm": float(r.max())}
 
 
 class MocapFitter:
@@ -161,7 +198,29 @@ class MocapFitter:
         ms = self.layout.subset(names)
         return MarkerBody(self.model, ms, self.config.frozen, self.dtype)
 
-    def fit(self, points, labels, frames=None, checkpoint=None, shape=None) -> MocapFit:
+    def matched_names(self, labels) -> list:
+        """The layout markers that ``labels`` match (the markers a fit uses), silently."""
+        match = match_labels(labels, self.layout.names, report=False)
+        return [self.layout.names[i] for i in match.marker_index.tolist()]
+
+    def holdout_folds(self, labels, folds: int = 0, count: int = 0, seed: int = 0) -> list:
+        """Held-out marker sets spread over the body (seeded farthest-point rule on the rest body):
+        ``count`` markers (one set), or the matched markers split into ``folds`` folds.
+
+        Returns
+        -------
+        list of list of str
+        """
+        names = self.matched_names(labels)
+        with torch.no_grad():
+            v = self.model(torch.zeros(1, self.model.num_betas, dtype=self.dtype)).vertices
+            pts = self.layout.subset(names).positions(v, self.model.faces)[0].numpy()
+        if count:
+            return [[names[i] for i in spread_markers(pts, count, seed)]]
+        return [[names[i] for i in f] for f in marker_folds(pts, folds, seed)]
+
+    def fit(self, points, labels, frames=None, checkpoint=None, shape=None, holdout=(),
+            holdout_frames: int = 0) -> MocapFit:
         """Fit a sequence.
 
         Parameters
@@ -178,6 +237,13 @@ class MocapFitter:
         shape : (P,) float tensor or None
             Known shape parameters (Anny: phenotype logits; otherwise betas), kept fixed; stage I
             then estimates only the marker placement and the poses.
+        holdout : sequence of str
+            Held-out markers (layout names): stage I places them with the others, stage II fits the
+            poses without them; ``MocapFit.holdout_residuals`` holds their errors.
+        holdout_frames : int
+            ``N >= 2``: every ``N``-th frame (:func:`~shellfit.fitting.mocap.holdout.holdout_frame_mask`)
+            is fitted by neither stage; its pose is interpolated (slerp, linear translation) and its
+            markers are scored (``MocapFit.fitted`` is False there). 0: every frame is fitted.
 
         Returns
         -------
@@ -199,28 +265,44 @@ class MocapFitter:
             raise ValueError(f"labels: only {len(match.marker_index)} labels match the marker layout "
                              f"({list(self.layout.names)[:6]}...)")
         names = [self.layout.names[i] for i in match.marker_index.tolist()]
+        held = _holdout_columns(holdout, names)
+        fitted = ~holdout_frame_mask(len(idx), holdout_frames)                          # (T,)
+        if not fitted.any():
+            raise ValueError(f"holdout_frames: {holdout_frames} leaves no frame of {len(idx)} to fit")
         body = self._body(names)
         obs = torch.as_tensor(pts[idx][:, match.label_index.numpy()], dtype=self.dtype)   # (T, M, 3)
+        rows = torch.as_tensor(np.flatnonzero(fitted))
         t0 = time.perf_counter()
-        shape, dbeta, normal, slide, first = self._stage1(body, obs, names, shape)
+        shape, dbeta, normal, slide, first = self._stage1(body, obs[rows], names, shape)
         t1 = time.perf_counter()
         with torch.no_grad():
             betas = body.betas(shape[None], None if dbeta is None else dbeta[None])
             rest_v, rest_j = body.rest(betas)
-        orient, pose, transl = self._stage2(body, obs, rest_v, rest_j, normal, slide, first, checkpoint)
+        obs2 = obs[rows].clone()
+        obs2[:, held] = float("nan")                                                  # stage II without them
+        orient, pose, transl = self._stage2(body, obs2, rest_v, rest_j, normal, slide, first, checkpoint)
         t2 = time.perf_counter()
         with torch.no_grad():
+            full = body.full_pose(orient, pose)
+            transl = transl.detach()
+            if not fitted.all():                                                      # held-out frames
+                full, transl = interpolate_poses(rows.numpy(), full, transl, np.arange(len(idx)))
+                orient, pose = full[:, 0], full[:, body.kept[1:]]
             pred = body.markers_at(rest_v, rest_j, orient, pose, transl, normal, slide)
             dist, vis = marker_residuals(pred, obs)
-            res = torch.where(vis, dist, torch.full_like(dist, float("nan"))).numpy()
-            full = body.full_pose(orient, pose)
+            dist = torch.where(vis, dist, torch.full_like(dist, float("nan"))).numpy()
+        is_held = np.zeros(len(names), dtype=bool)
+        is_held[held] = True
+        res = np.where(fitted[:, None] & ~is_held[None], dist, np.nan)
         placed = MarkerSet(tuple(names), body.markers.faces, body.markers.bary, normal.detach().clone())
-        T = len(idx)
-        return MocapFit(betas=betas.detach(), shape=shape.detach(), pose=full, transl=transl.detach(),
+        T = int(fitted.sum())
+        return MocapFit(betas=betas.detach(), shape=shape.detach(), pose=full, transl=transl,
                         markers=placed, slide=slide.detach(), residuals=res, frames=idx,
                         timings={"stage1_s": t1 - t0, "stage2_s": t2 - t1, "fps": T / max(t2 - t1, 1e-9)},
                         predicted=pred.detach().numpy(), observed=obs.numpy(),
-                        stages=sorted(set(self.stage1_stages) | set(self.last_stages)))
+                        stages=sorted(set(self.stage1_stages) | set(self.last_stages)),
+                        holdout=tuple(names[i] for i in held), fitted=fitted,
+                        holdout_residuals=np.where(is_held[None] | ~fitted[:, None], dist, np.nan))
 
     # ------------------------------------------------------------------ stage I
     def _initial_shape(self):
@@ -432,6 +514,21 @@ class MocapFitter:
                                   ({("pose-track", SOLVER_NAME)} if cfg.track_iters else set()))
         cat = {k: torch.cat([o[k] for o in res.outputs], 0) for k in ("orient", "pose", "transl")}
         return cat["orient"], cat["pose"], cat["transl"]
+
+
+def _holdout_columns(holdout, names) -> list:
+    """Columns of the held-out markers among the fitted ``names`` (ValueError naming unknown ones)."""
+    from shellfit.body.labels import strip_label
+
+    want = [strip_label(str(n)) for n in holdout]
+    bad = [n for n in want if n not in names]
+    if bad:
+        raise ValueError(f"holdout: markers {bad} are not among the {len(names)} matched markers "
+                         f"({', '.join(names[:8])}, ...)")
+    cols = sorted({names.index(n) for n in want})
+    if len(names) - len(cols) < 4:
+        raise ValueError(f"holdout: {len(cols)} held-out markers leave fewer than 4 of {len(names)} to fit")
+    return cols
 
 
 def _write_rot(p, values) -> None:

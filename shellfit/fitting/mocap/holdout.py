@@ -1,0 +1,181 @@
+r"""Held-out evaluation of a motion-capture fit (MoSh's protocol, Loper et al. 2014, Sec. 6).
+
+Two kinds of data the poses were not fitted to:
+
+* **held-out markers**: stage I estimates the body shape and the placement of *every* marker from the
+  shape frames, held-out ones included; stage II fits the poses without the held-out markers, whose
+  predicted latent positions are then compared with their observations;
+* **held-out frames**: every ``N``-th frame is not fitted; its pose is interpolated from the fitted
+  neighbours (geodesic interpolation of every joint rotation, i.e. slerp, and linear translation)
+  and its markers are scored.
+
+:func:`spread_markers` chooses markers spread over the body by a seeded farthest-point rule;
+:func:`marker_folds` splits a layout into folds of such markers (rotating K-fold over markers).
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from shellfit.body.rotations import axis_angle_to_matrix, matrix_to_axis_angle
+
+__all__ = ["spread_markers", "marker_folds", "holdout_frame_mask", "interpolate_poses"]
+
+
+def _validate_points(points) -> np.ndarray:
+    x = np.asarray(points, dtype=np.float64)
+    if x.ndim != 2 or x.shape[1] != 3 or x.shape[0] == 0 or not np.isfinite(x).all():
+        raise ValueError(f"points: expected a finite (M, 3) array with M >= 1, got shape {x.shape}")
+    return x
+
+
+def spread_markers(points, count: int, seed: int = 0) -> np.ndarray:
+    """``count`` markers spread over the body: farthest-point order from a seeded random first marker.
+
+    Parameters
+    ----------
+    points : (M, 3) float array
+        Marker positions on the rest body (any units).
+    count : int
+        ``1 <= count < M`` (at least one marker must stay fitted).
+    seed : int
+        Seeds the first marker (``numpy.random.default_rng``; the global RNG is not touched).
+
+    Returns
+    -------
+    (count,) int64 array
+        Marker indices, in the order they were picked.
+
+    Examples
+    --------
+    >>> pts = np.array([[0., 0, 0], [0.01, 0, 0], [1., 0, 0], [0, 1., 0]])
+    >>> sorted(spread_markers(pts, 3, seed=0).tolist()) in ([0, 2, 3], [1, 2, 3])
+    True
+    """
+    x = _validate_points(points)
+    if not 1 <= int(count) < len(x):
+        raise ValueError(f"count: expected 1 <= count < {len(x)} (markers), got {count}")
+    order = _farthest_order(x, int(np.random.default_rng(seed).integers(len(x))))
+    return order[:int(count)]
+
+
+def _farthest_order(x: np.ndarray, first: int) -> np.ndarray:
+    order = [first]
+    d = np.linalg.norm(x - x[first], axis=1)
+    for _ in range(len(x) - 1):                              # sequential by nature (greedy)
+        k = int(np.argmax(d))
+        order.append(k)
+        d = np.minimum(d, np.linalg.norm(x - x[k], axis=1))
+    return np.asarray(order, dtype=np.int64)
+
+
+def marker_folds(points, folds: int, seed: int = 0) -> list:
+    """Split the markers into ``folds`` disjoint folds, each spread over the body.
+
+    The markers are put in farthest-point order (seeded first marker) and dealt out round robin, so
+    every fold takes every ``folds``-th marker of that order.
+
+    Parameters
+    ----------
+    points : (M, 3) float array
+    folds : int
+        ``2 <= folds <= M``.
+    seed : int
+
+    Returns
+    -------
+    list of (n_f,) int64 arrays
+        Sorted marker indices per fold; together they are ``0 .. M-1`` once each.
+
+    Examples
+    --------
+    >>> f = marker_folds(np.random.default_rng(0).random((10, 3)), 3)
+    >>> sorted(np.concatenate(f).tolist()) == list(range(10)), [len(a) for a in f]
+    (True, [4, 3, 3])
+    """
+    x = _validate_points(points)
+    if not 2 <= int(folds) <= len(x):
+        raise ValueError(f"folds: expected 2 <= folds <= {len(x)} (markers), got {folds}")
+    order = _farthest_order(x, int(np.random.default_rng(seed).integers(len(x))))
+    return [np.sort(order[f::int(folds)]) for f in range(int(folds))]
+
+
+def holdout_frame_mask(num_frames: int, every: int) -> np.ndarray:
+    """Frames left out: positions ``every - 1, 2 every - 1, ...`` (the first frame is always fitted).
+
+    Parameters
+    ----------
+    num_frames : int
+    every : int
+        ``>= 2`` (``every = 4``: one frame in four is held out); 0 holds out nothing.
+
+    Returns
+    -------
+    (num_frames,) bool array
+        True where the frame is held out.
+
+    Examples
+    --------
+    >>> holdout_frame_mask(9, 4).nonzero()[0].tolist()
+    [3, 7]
+    """
+    if int(num_frames) < 0:
+        raise ValueError(f"num_frames: expected >= 0, got {num_frames}")
+    if int(every) == 0:
+        return np.zeros(int(num_frames), dtype=bool)
+    if int(every) < 2:
+        raise ValueError(f"every: expected 0 or >= 2, got {every}")
+    k = np.arange(int(num_frames))
+    return (k % int(every)) == int(every) - 1
+
+
+def interpolate_poses(times, pose: torch.Tensor, transl: torch.Tensor, query) -> tuple:
+    r"""Poses at ``query`` times from poses known at ``times``.
+
+    Every joint rotation is interpolated along the geodesic of SO(3) (slerp),
+
+    .. math:: R(t) = R_a \exp\big(u \log(R_a^\top R_b)\big), \qquad u = \frac{t - t_a}{t_b - t_a},
+
+    between the neighbouring known times ``t_a <= t <= t_b``, the translation linearly; outside the
+    known range the nearest known pose is kept.
+
+    Parameters
+    ----------
+    times : (T,) increasing float/int array
+    pose : (T, J, 3) float tensor
+        Axis-angle rotations.
+    transl : (T, 3) float tensor
+    query : (Q,) float/int array
+
+    Returns
+    -------
+    (pose (Q, J, 3), transl (Q, 3))
+
+    Examples
+    --------
+    >>> p = torch.tensor([[[0., 0, 0]], [[0., 0, 1.0]]], dtype=torch.float64)
+    >>> q, t = interpolate_poses([0, 2], p, torch.zeros(2, 3, dtype=torch.float64), [1])
+    >>> round(float(q[0, 0, 2]), 6)
+    0.5
+    """
+    ts = np.asarray(times, dtype=np.float64)
+    qs = np.asarray(query, dtype=np.float64)
+    if ts.ndim != 1 or len(ts) == 0 or (np.diff(ts) <= 0).any():
+        raise ValueError(f"times: expected a non-empty increasing 1-D array, got {ts.tolist()[:8]}")
+    if pose.dim() != 3 or pose.shape[0] != len(ts) or pose.shape[-1] != 3:
+        raise ValueError(f"pose: expected shape ({len(ts)}, J, 3), got {tuple(pose.shape)}")
+    if transl.shape != (len(ts), 3):
+        raise ValueError(f"transl: expected shape ({len(ts)}, 3), got {tuple(transl.shape)}")
+    if qs.ndim != 1:
+        raise ValueError(f"query: expected a 1-D array, got shape {qs.shape}")
+    b = np.clip(np.searchsorted(ts, qs, side="left"), 1, max(len(ts) - 1, 1))
+    a = b - 1 if len(ts) > 1 else b * 0
+    b = np.minimum(b, len(ts) - 1)
+    span = np.where(ts[b] > ts[a], ts[b] - ts[a], 1.0)
+    u = torch.as_tensor(np.clip((qs - ts[a]) / span, 0.0, 1.0), dtype=pose.dtype)            # (Q,)
+    ia, ib = torch.as_tensor(a), torch.as_tensor(b)
+    Ra, Rb = axis_angle_to_matrix(pose[ia]), axis_angle_to_matrix(pose[ib])                 # (Q, J, 3, 3)
+    rel = matrix_to_axis_angle(Ra.transpose(-1, -2) @ Rb)                                   # (Q, J, 3)
+    R = Ra @ axis_angle_to_matrix(u[:, None, None] * rel)
+    tr = (1 - u)[:, None] * transl[ia] + u[:, None] * transl[ib]
+    return matrix_to_axis_angle(R), tr

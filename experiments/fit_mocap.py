@@ -11,6 +11,19 @@ residual lines, per-frame and per-marker RMS) to ``--out/fitting_mocap/NAME/`` p
 ``--out/fitting_mocap/report.html`` (``--no-report`` to skip); ``--fits DIR`` also writes the full
 outputs (params, residuals, meshes every 50th frame) per file.
 
+Held-out protocol (``--folds K``, default 3): every file is fitted ``K`` times, a rotating K-fold over
+its markers (folds spread over the body by a seeded farthest-point rule,
+:meth:`~shellfit.fitting.mocap.MocapFitter.holdout_folds`): stage I places every marker, stage II fits
+the poses without the fold; in the same fits every ``--holdout-frames``-th frame (default 4) is fitted
+by neither stage and its pose is interpolated. Per file the JSON reports, pooled over the folds:
+the fit residual (fitted markers in fitted frames), the held-out marker error (every marker held out
+once; RMS, mean and per marker) and the held-out frame error (fitted markers of the interpolated frames).
+``--folds 0`` fits every marker and frame once (fit residual only).
+
+Development and evaluation files are fixed: ``05_03`` is the development file (settings such as the
+stage II warm start and trust radius were chosen on it); ``55_01`` and ``50002_hips`` are evaluation
+files, never used to choose a setting.
+
 Usage::
 
     python -m experiments.fit_mocap --threads 1 --out experiments/results
@@ -22,6 +35,7 @@ from __future__ import annotations
 import argparse
 import logging
 import os
+import time
 from pathlib import Path
 
 import torch
@@ -29,6 +43,33 @@ import torch
 from experiments._record import Run
 
 ROOT = Path(__file__).resolve().parents[1]
+DEVELOPMENT = frozenset({"05_03"})            # settings are chosen on these files only; the others evaluate
+
+
+def pooled(fits) -> dict:
+    """Fit residual, held-out marker and held-out frame errors pooled over the folds (mm)."""
+    import numpy as np
+
+    def stats(parts, prefix):
+        r = np.concatenate([p[~np.isnan(p)] for p in parts]) * 1000.0 if parts else np.zeros(0)
+        return {} if not r.size else {f"{prefix}rms_mm": float(np.sqrt(np.mean(r ** 2))),
+                                      f"{prefix}mean_mm": float(r.mean()), f"{prefix}max_mm": float(r.max())}
+    out = stats([f.residuals for f in fits], "")
+    per_marker = {}
+    for f in fits:
+        s = f.summary()
+        per_marker.update(s.get("holdout_per_marker_mm", {}))
+        out.setdefault("frames", s["frames"])
+    held = [f.holdout_residuals[f.fitted][:, [f.markers.names.index(n) for n in f.holdout]] for f in fits if f.holdout]
+    out.update(stats(held, "holdout_"))
+    if per_marker:
+        out["holdout_per_marker_mm"] = per_marker
+    frames = [f.holdout_residuals[~f.fitted][:, [i for i, n in enumerate(f.markers.names) if n not in f.holdout]]
+              for f in fits if f.fitted is not None and not f.fitted.all()]
+    out.update(stats(frames, "holdout_frames_"))
+    t = [f.timings for f in fits]
+    out.update(stage1_s=float(np.median([x["stage1_s"] for x in t])), fps=float(np.median([x["fps"] for x in t])))
+    return out
 
 
 def main(argv=None) -> int:
@@ -41,6 +82,10 @@ def main(argv=None) -> int:
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--report-frames", type=int, default=4, help="frames rendered per file")
     p.add_argument("--no-report", action="store_true", help="skip the viewer reports")
+    p.add_argument("--folds", type=int, default=3, help="K-fold over markers (0: no held-out markers)")
+    p.add_argument("--holdout-frames", type=int, default=4, help="every N-th frame held out (0: none)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the marker folds")
+    p.add_argument("--name", default="fitting_mocap", help="result file name (without .json)")
     args = p.parse_args(argv)
     run = Run(argv)
     logging.basicConfig(level=logging.WARNING)
@@ -59,26 +104,40 @@ def main(argv=None) -> int:
         seq = read_c3d(path)
         markers, layout = resolve_markers(model, seq.labels, "auto", data / "mocap" / "markers_smpl_topology.json",
                                           data / "faust" / "tr_reg_000.ply")
-        fit = MocapFitter(model, markers).fit(seq.points, seq.labels, frames=parse_frames(args.frames))
-        s = fit.summary()
+        fitter = MocapFitter(model, markers)
+        folds = fitter.holdout_folds(seq.labels, folds=args.folds, seed=args.seed) if args.folds else [[]]
+        fits, c0 = [], time.process_time()
+        for k, fold in enumerate(folds):
+            fit = fitter.fit(seq.points, seq.labels, frames=parse_frames(args.frames), holdout=fold,
+                             holdout_frames=args.holdout_frames)
+            fits.append(fit)
+            s = fit.summary()
+            print(f"{name:12s} fold {k}: {len(fold)} held out, fit RMS {s['rms_mm']:.2f} mm, held-out markers "
+                  f"{s.get('holdout_rms_mm', float('nan')):.2f} mm, held-out frames "
+                  f"{s.get('holdout_frames_rms_mm', float('nan')):.2f} mm, stage I {s['stage1_s']:.0f} s", flush=True)
         if args.fits:
-            write_mocap_fit(Path(args.fits) / name, fit, model, meshes_every=50)
-        results[name] = {**s, "layout": layout, "markers": len(fit.markers), "threads": args.threads,
-                         "load_average": list(os.getloadavg())}
+            write_mocap_fit(Path(args.fits) / name, fits[0], model, meshes_every=50)
+        results[name] = {**pooled(fits), "cpu_s_per_fit": (time.process_time() - c0) / len(fits), "layout": layout, "markers": len(fits[0].markers), "folds": args.folds,
+                         "holdout_frames_every": args.holdout_frames, "threads": args.threads,
+                         "role": "development" if name in DEVELOPMENT else "evaluation",
+                         "per_fold": [f.summary() for f in fits], "load_average": list(os.getloadavg())}
+        s = results[name]
         if not args.no_report:
-            render_mocap_report(fit, model, reports / name, num_frames=args.report_frames,
-                                title=f"{name}: body model fit ({layout}, {len(fit.markers)} markers)")
-        print(f"{name:12s} {layout:4s} {len(fit.markers):3d} markers {s['frames']:5d} frames  "
-              f"RMS {s['rms_mm']:6.2f} mm  mean {s['mean_mm']:6.2f}  max {s['max_mm']:6.1f}  "
-              f"median frame RMS {s['median_frame_rms_mm']:5.2f}  stage II {s['fps']:6.1f} frames/s")
-    run.write_json(out / "fitting_mocap.json", results)
+            render_mocap_report(fits[0], model, reports / name, num_frames=args.report_frames,
+                                title=f"{name}: body model fit ({layout}, {len(fits[0].markers)} markers)")
+        print(f"{name:12s} {layout:4s} {s['markers']:3d} markers {s['frames']:5d} frames  fit RMS {s['rms_mm']:6.2f} mm  "
+              f"held-out markers RMS {s.get('holdout_rms_mm', float('nan')):6.2f} mm  held-out frames RMS "
+              f"{s.get('holdout_frames_rms_mm', float('nan')):6.2f} mm  CPU {s['cpu_s_per_fit']:.0f} s per fit", flush=True)
+    run.write_json(out / f"{args.name}.json", {"config": {"frames": args.frames, "folds": args.folds,
+                                                         "holdout_frames": args.holdout_frames, "seed": args.seed,
+                                                         "development": sorted(DEVELOPMENT)}, "files": results})
     if not args.no_report:
         import viewer
         rep = viewer.Report("Body-model mocap fits (MoSh-style) on the real C3D files")
         rep.add_text("Marker residuals over all visible markers (mm) and stage II throughput (1 thread, "
                      "shared machine). Per-file reports: " + ", ".join(f"{n}/report.html" for n in results))
-        rep.add_table([{"file": n, **{k: r[k] for k in ("layout", "markers", "frames", "rms_mm", "mean_mm", "max_mm",
-                                                         "median_frame_rms_mm", "stage1_s", "fps")}}
+        rep.add_table([{"file": n, **{k: r.get(k) for k in ("role", "layout", "markers", "frames", "rms_mm",
+                                                             "holdout_rms_mm", "holdout_frames_rms_mm", "stage1_s", "fps")}}
                        for n, r in results.items()], "summary")
         rep.write(reports)
     return 0

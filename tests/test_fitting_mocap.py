@@ -283,7 +283,7 @@ def test_cli_fit_mocap(tmp_path, model, markers, truth):
                "--stage1-rounds", "1", "--report"])
     assert rc == 0
     html = (out / "report" / "report.html").read_text()
-    assert "frames.png" in html and "per-marker residuals" in html
+    assert "frames.png" in html and "per-marker residuals" in html and "rejected by the robust term" in html
     import imageio.v2 as imageio
     img = imageio.imread(out / "report" / "frames.png")
     assert img.ndim == 3 and img.std() > 1.0                     # rendered, not blank
@@ -292,6 +292,11 @@ def test_cli_fit_mocap(tmp_path, model, markers, truth):
     assert sorted(p.name for p in (out / "meshes").iterdir()) == [f"frame_{i:05d}.ply" for i in (0, 2, 4, 6)]
     with np.load(out / "params.npz") as z:
         assert z["pose"].shape == (4, model.num_joints, 3) and list(z["frames"]) == [0, 2, 4, 6]
+    from shellfit.fitting import MocapFit
+    back = MocapFit.load(out / "fit.npz")                             # AMASS layout, read back
+    assert back.pose.shape == (4, model.num_joints, 3) and list(back.frames) == [0, 2, 4, 6]
+    assert summary["labels"]["unknown_count"] == 0 and summary["labels"]["matched"] == len(markers.names)
+    assert "outliers" in summary and summary["outliers"]["rejected"] >= 0
     rows = (out / "residuals.csv").read_text().splitlines()
     assert len(rows) == 5 and rows[0].startswith("frame,")
     assert parse_frames("5") == slice(5, 6) and parse_frames("::3") == slice(None, None, 3)
@@ -405,3 +410,57 @@ def test_holdout_markers_and_frames_are_scored_not_fitted(model, markers, truth)
     assert 0 < s["holdout_frames_rms_mm"] < 80.0 and s["holdout_frames_rms_mm"] > s["rms_mm"]
     with pytest.raises(ValueError, match="holdout"):
         MocapFitter(model, markers, MocapConfig(**_TIGHT)).fit(truth["obs"], markers.names, holdout=["NOPE"])
+
+
+def test_outlier_report_counts_swaps_spikes_and_ghosts():
+    from shellfit.fitting.mocap.outliers import outlier_report
+    T, M = 10, 4
+    pred = np.zeros((T, M, 3))
+    pred[:, :, 0] = np.arange(M)                                  # markers 1 m apart along x
+    obs = pred.copy()
+    obs[2:4, [0, 1]] = obs[2:4, [1, 0]]                           # a swapped pair over 2 frames
+    obs[6, 2] += [0, 0.5, 0]                                      # a spike
+    obs[3:9, 3] += [0, 0, 0.4]                                    # a ghost: 6 frames off
+    obs[5, 1] = np.nan
+    res = np.linalg.norm(pred - obs, axis=-1)
+    rep = outlier_report(res, pred, obs, 0.1, frames=np.arange(100, 110))
+    assert (rep["swaps"], rep["spikes"], rep["ghosts"]) == (2, 1, 1)
+    assert rep["rejected"] == 4 + 1 + 6 and rep["frames_with_outliers"] == 7
+    assert rep["rejected_fraction"] == pytest.approx(11 / 39)
+    assert [r["frame"] for r in rep["per_frame"]] == [102, 103, 104, 105, 106, 107, 108]
+    assert rep["per_frame"][1]["markers"] == [0, 1, 3]
+    assert outlier_report(res, pred, obs, 1.0)["rejected"] == 0              # nothing beyond a 1 m scale
+    with pytest.raises(ValueError, match="sigma"):
+        outlier_report(res, pred, obs, 0.0)
+    with pytest.raises(ValueError, match="residuals"):
+        outlier_report(res[:, :3], pred, obs, 0.1)
+
+
+def test_mocap_fit_save_load_amass_roundtrip(tmp_path, model, markers, truth):
+    from shellfit.body.amass import load_amass
+    from shellfit.fitting import MocapFit
+    obs = truth["obs"].copy()
+    i, j = markers.index("LKNE"), markers.index("RKNE")
+    obs[3:6, [i, j]] = obs[3:6, [j, i]]
+    fit = MocapFitter(model, markers, MocapConfig(**_TIGHT)).fit(obs, markers.names, shape=truth["logit"],
+                                                                 holdout=["LFHD"], holdout_frames=4)
+    s = fit.summary()
+    # frames 4, 5 fitted with the swap (frame 3 is a held-out frame): two swap runs, 4 rejected observations
+    assert s["outliers"]["swaps"] == 2 and s["outliers"]["rejected"] == 4 and s["outliers"]["frames_with_outliers"] == 2
+    assert {"LKNE", "RKNE"} <= set(s["outlier_frames"][0]["markers"])
+    p = fit.save(tmp_path / "fit.npz", mocap_framerate=30.0, surface_model_type="anny-lowres")
+    amass = load_amass(p)                                          # the AMASS layout
+    assert amass.poses.shape == (8, 3 * model.num_joints) and amass.mocap_framerate == 30.0
+    assert amass.surface_model_type == "anny-lowres" and amass.betas.shape == (model.num_betas,)
+    back = MocapFit.load(p)
+    for k in ("betas", "shape", "pose", "transl", "slide"):
+        torch.testing.assert_close(getattr(back, k), getattr(fit, k), rtol=0, atol=0)
+    assert back.markers.names == fit.markers.names and torch.equal(back.markers.faces, fit.markers.faces)
+    np.testing.assert_array_equal(back.residuals, fit.residuals)
+    timing = ("stage1_s", "stage2_s", "fps")                        # not stored
+    assert back.summary() == {k: v for k, v in fit.summary().items() if k not in timing}
+    with torch.no_grad():                                          # the body of a frame is reproduced
+        v0 = model(fit.betas, fit.pose[2:3], fit.transl[2:3]).vertices
+        v1 = model(**{k: torch.as_tensor(v) for k, v in amass.body_inputs().items() if k != "pose_repr"},
+                   pose_repr=amass.body_inputs()["pose_repr"]).vertices[2:3]
+    torch.testing.assert_close(v0, v1)

@@ -32,8 +32,8 @@ def register(sub) -> None:
                     inputs=("file", "model", "layout_file", "source_mesh", "model_mesh"),
                     help="fit the body model to a C3D marker file (MoSh-style)",
                     description="Fit body shape, marker placement and per-frame pose to C3D markers. "
-                                "Writes params.npz, residuals.csv (mm), meshes/frame_*.ply, markers.npz "
-                                "and summary.json to --out (as a whole: a temporary sibling folder swapped in).")
+                                "Writes params.npz, fit.npz (AMASS layout), residuals.csv (mm), meshes/frame_*.ply, "
+                                "markers.npz and summary.json to --out (as a whole: a temporary sibling folder swapped in).")
     p.add_argument("file", help="C3D file")
     p.add_argument("--model", default=None,
                    help="body model .npz (default: the bundled low-res Anny body) or a Shell PGA model .npz "
@@ -112,8 +112,8 @@ def resolve_markers(model, labels, layout="auto", layout_file=None, source_mesh=
         if not layouts:
             raise FileNotFoundError("--layout auto: no layout file found (give --layout-file)")
         cmu_names = MarkerSet.default_cmu().names if default_model else list(layouts.get("CMU") or [])
-        counts = {k: len(match_labels(labels, list(v) if v is not None else cmu_names).marker_index)
-                  for k, v in layouts.items()}
+        counts = {k: len(match_labels(labels, list(v) if v is not None else cmu_names, report=False).marker_index)
+                  for k, v in layouts.items()}                   # silent probes: the fit reports unknown labels once
         layout = max(counts, key=counts.get)
         log.info("layout auto: %s (matched labels %s)", layout, counts)
     if layout == "CMU" and default_model:
@@ -130,10 +130,12 @@ def resolve_markers(model, labels, layout="auto", layout_file=None, source_mesh=
     return transfer_to_model(ms, v, f, model, rotation=rot), layout
 
 
-def write_mocap_fit(out, fit, model, meshes_every: int = 1, extra: dict | None = None) -> dict:
+def write_mocap_fit(out, fit, model, meshes_every: int = 1, extra: dict | None = None,
+                    mocap_framerate: float | None = None) -> dict:
     """Write a :class:`~shellfit.fitting.MocapFit` into the folder ``out``: ``params.npz``,
-    ``residuals.csv`` (mm, empty where missing), ``markers.npz``, ``meshes/frame_XXXXX.ply`` and
-    ``summary.json`` (strict JSON: a NaN summary is refused; all files atomic).
+    ``residuals.csv`` (mm, empty where missing), ``markers.npz``, ``meshes/frame_XXXXX.ply``,
+    ``summary.json`` (strict JSON: a NaN summary is refused; all files atomic) and, with a frame
+    rate, ``fit.npz`` in the AMASS layout (:meth:`MocapFit.save`, read back by ``MocapFit.load``).
 
     Returns
     -------
@@ -161,6 +163,9 @@ def write_mocap_fit(out, fit, model, meshes_every: int = 1, extra: dict | None =
             for f, row in zip(fit.frames, fit.residuals * 1000.0):
                 fh.write(f"{int(f)}," + ",".join("" if np.isnan(x) else f"{x:.3f}" for x in row) + "\n")
     fit.markers.save(out / "markers.npz")
+    if mocap_framerate is not None and np.isfinite(mocap_framerate) and mocap_framerate > 0:
+        name = getattr(model, "meta", {}).get("name", "") if isinstance(getattr(model, "meta", None), dict) else ""
+        fit.save(out / "fit.npz", mocap_framerate=float(mocap_framerate), surface_model_type=str(name))
     if meshes_every > 0:
         with torch.no_grad():
             for i in range(0, len(fit.frames), meshes_every):
@@ -321,7 +326,6 @@ def _fit_mocap(args) -> int:
     try:
         markers, layout = resolve_markers(model, seq.labels, args.layout, layout_file, source,
                                           default_model=args.model is None)
-        _report_unknown(seq.labels, markers.names, path)
         return _fit_body(args, seq, model, markers, layout, dest, frames, path, t0)
     finally:
         logging.getLogger("shellfit.body.markers").removeFilter(quiet)
@@ -363,9 +367,12 @@ def _fit_body(args, seq, model, markers, layout, dest, frames, path, t0) -> int:
             if str(e).startswith("holdout"):
                 raise CLIError(f"--{str(e).split(':')[0].replace('_', '-')}: {str(e).split(':', 1)[1].strip()}")
             raise
-    extra = {"command": "fit-mocap", "file": str(path), "layout": layout, "markers": len(fit.markers)}
+    from shellfit.body.labels import match_labels
+
+    labels = match_labels(seq.labels, markers.names, report=False).summary()  # count + short list, once
+    extra = {"command": "fit-mocap", "file": str(path), "layout": layout, "markers": len(fit.markers), "labels": labels}
     with staged_dir(dest, keep=(CHECKPOINT,) if ckpt is not None else ()) as tmp:
-        summary = write_mocap_fit(tmp, fit, model, args.meshes_every, extra)
+        summary = write_mocap_fit(tmp, fit, model, args.meshes_every, extra, mocap_framerate=seq.rate)
         if args.report:
             from shellfit.fitting.mocap import render_mocap_report
             render_mocap_report(fit, model, tmp / "report", title=f"{path.name}: body model fit ({layout})")

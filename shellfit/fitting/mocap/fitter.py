@@ -42,6 +42,7 @@ from shellfit.fitting.engine import SOLVER_NAME, LMConfig, Stage, Trainer, solve
 from shellfit.fitting.losses import l2_prior, marker_loss, marker_residuals
 from shellfit.fitting.mocap.body import MarkerBody, rigid_init
 from shellfit.fitting.mocap.config import MocapConfig, _as_tuple, select_frames
+from shellfit.fitting.mocap.outliers import outlier_report
 from shellfit.fitting.mocap.holdout import holdout_frame_mask, interpolate_poses, marker_folds, spread_markers
 from shellfit.fitting.mocap.problems import TRANSL_SCALE, pose_problem
 
@@ -122,6 +123,65 @@ class MocapFit:
     holdout: tuple = ()
     fitted: np.ndarray | None = None
     holdout_residuals: np.ndarray | None = None
+    sigma: float = 0.1
+
+    def outliers(self, max_listed: int = 50) -> dict:
+        """Observations the robust marker term rejected (:func:`~shellfit.fitting.mocap.outliers.outlier_report`),
+        with marker names in the per-frame list."""
+        if self.predicted is None or self.observed is None:
+            raise ValueError("predicted/observed: the fit holds no marker positions (loaded without them)")
+        rep = outlier_report(self.residuals, self.predicted, self.observed, self.sigma, self.frames,
+                             max_listed=max_listed)
+        for row in rep["per_frame"]:
+            row["markers"] = [self.markers.names[i] for i in row["markers"]]
+        return rep
+
+    def save(self, path, mocap_framerate: float, gender: str = "neutral", surface_model_type: str = ""):
+        """Write the fit as an AMASS-layout ``.npz`` (:func:`shellfit.body.amass.save_amass`: ``poses``,
+        ``trans``, ``betas``, ``mocap_framerate``, ``gender``, ``surface_model_type``) plus the marker
+        placement, residuals and held-out data as extra arrays; :meth:`load` reads it back.
+
+        Returns
+        -------
+        Path
+        """
+        from shellfit.body.amass import save_amass
+
+        extras = {"shape": self.shape, "marker_names": np.asarray(self.markers.names), "marker_faces": self.markers.faces,
+                  "marker_bary": self.markers.bary, "marker_offsets": self.markers.offsets, "slide": self.slide,
+                  "residuals": self.residuals, "frames": self.frames, "holdout": np.asarray(self.holdout, dtype=str),
+                  "sigma": np.asarray(self.sigma),
+                  "stages": np.asarray([f"{a}|{b}" for a, b in self.stages], dtype=str)}
+        for k in ("fitted", "holdout_residuals", "predicted", "observed"):
+            if getattr(self, k) is not None:
+                extras[k] = getattr(self, k)
+        return save_amass(path, self.pose, self.transl, self.betas, mocap_framerate, gender, surface_model_type, extras)
+
+    @classmethod
+    def load(cls, path) -> "MocapFit":
+        """Read a fit written by :meth:`save` (an AMASS file without the extras loads with empty placement)."""
+        from shellfit.body.amass import load_amass
+
+        m = load_amass(path)
+        x = m.extras
+        d = torch.float64
+        T = m.num_frames
+        pose = torch.as_tensor(m.poses, dtype=d).reshape(T, -1, 3)
+        names = tuple(str(n) for n in x.get("marker_names", np.zeros(0, dtype=str)))
+        M = len(names)
+        markers = MarkerSet(names, torch.as_tensor(x.get("marker_faces", np.zeros((M, 3), np.int64))).long(),
+                            torch.as_tensor(x.get("marker_bary", np.zeros((M, 3))), dtype=d),
+                            torch.as_tensor(x.get("marker_offsets", np.zeros(M)), dtype=d))
+        opt = {k: np.asarray(x[k]) for k in ("fitted", "holdout_residuals", "predicted", "observed") if k in x}
+        if "fitted" in opt:
+            opt["fitted"] = opt["fitted"].astype(bool)
+        return cls(betas=torch.as_tensor(m.betas, dtype=d)[None], shape=torch.as_tensor(x.get("shape", m.betas), dtype=d),
+                   pose=pose, transl=torch.as_tensor(m.trans, dtype=d), markers=markers,
+                   slide=torch.as_tensor(x.get("slide", np.zeros((M, 2))), dtype=d),
+                   residuals=np.asarray(x.get("residuals", np.full((T, M), np.nan))),
+                   frames=np.asarray(x.get("frames", np.arange(T))),
+                   stages=[tuple(str(s).split("|", 1)) for s in x.get("stages", [])],
+                   holdout=tuple(str(n) for n in x.get("holdout", [])), sigma=float(x.get("sigma", 0.1)), **opt)
 
     def summary(self) -> dict:
         """``rms_mm, mean_mm, max_mm`` (the fit residual: fitted markers in fitted frames), ``frames``,
@@ -134,6 +194,10 @@ class MocapFit:
         out = {**_stats(self.residuals, ""), "median_frame_rms_mm": float(np.nanmedian(per)) if per.size else float("nan"),
                "frames": int(len(self.frames)), **self.timings,
                "solver": SOLVER_NAME, "stages": [list(s) for s in self.stages]}
+        if self.predicted is not None and self.observed is not None:
+            rep = self.outliers(max_listed=20)
+            out["outliers"] = {k: v for k, v in rep.items() if k != "per_frame"}
+            out["outlier_frames"] = rep["per_frame"]
         if self.holdout_residuals is None:
             return out
         fitted = np.ones(len(self.frames), dtype=bool) if self.fitted is None else self.fitted
@@ -302,7 +366,8 @@ class MocapFitter:
                         predicted=pred.detach().numpy(), observed=obs.numpy(),
                         stages=sorted(set(self.stage1_stages) | set(self.last_stages)),
                         holdout=tuple(names[i] for i in held), fitted=fitted,
-                        holdout_residuals=np.where(is_held[None] | ~fitted[:, None], dist, np.nan))
+                        holdout_residuals=np.where(is_held[None] | ~fitted[:, None], dist, np.nan),
+                        sigma=float(cfg.sigma))
 
     # ------------------------------------------------------------------ stage I
     def _initial_shape(self):

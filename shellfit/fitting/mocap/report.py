@@ -1,6 +1,8 @@
 """HTML report of a motion-capture fit (through the optional ``viewer`` package, imported lazily)."""
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import torch
 
@@ -46,7 +48,9 @@ def render_mocap_report(fit: MocapFit, model, out, num_frames: int = 4, title: s
     up = str(model.meta.get("up_axis", "y")).lower() if hasattr(model, "meta") else "y"
     faces = model.faces.numpy()
     imgs, labels = [], []
-    per = np.sqrt(np.nanmean(fit.residuals ** 2, axis=1)) * 1000.0
+    with np.errstate(invalid="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)                  # held-out frames / markers: all NaN
+        per = np.sqrt(np.nanmean(fit.residuals ** 2, axis=1)) * 1000.0
     for view in views:
         for i in idx:
             with torch.no_grad():
@@ -67,4 +71,13 @@ def render_mocap_report(fit: MocapFit, model, out, num_frames: int = 4, title: s
              else float("nan"), "visible": float(np.isfinite(fit.residuals[:, m]).mean())}
             for m, n in enumerate(fit.markers.names)]
     rep.add_table(sorted(rows, key=lambda r: -np.nan_to_num(r["rms_mm"])), "per-marker residuals (worst first)")
+    if s.get("holdout_per_marker_mm"):
+        rep.add_table([{"marker": n, "rms_mm": v} for n, v in s["holdout_per_marker_mm"].items()],
+                      "held-out markers (placed by stage I, not fitted by stage II)")
+    if "outliers" in s:
+        rep.add_table(s["outliers"], f"observations rejected by the robust term (beyond "
+                                     f"{s['outliers']['threshold_mm']:.0f} mm): swap, spike and ghost runs")
+        if s["outlier_frames"]:
+            rep.add_table([{"frame": r["frame"], "rejected": r["rejected"], "markers": " ".join(r["markers"])}
+                           for r in s["outlier_frames"]], "frames with the most rejected observations")
     return rep.write(out)

@@ -3,6 +3,8 @@ from shellfit.fitting.mocap.body import DEFAULT_FROZEN, MarkerBody, left_jacobia
 from shellfit.fitting.mocap.problems import pose_problem
 from shellfit.fitting.mocap.config import MocapConfig, select_frames
 from shellfit.fitting.mocap.fitter import MocapFit, MocapFitter, fit_mocap
+from shellfit.fitting.mocap.holdout import holdout_frame_mask, interpolate_poses, marker_folds, spread_markers
+from shellfit.fitting.mocap.outliers import outlier_report
 from shellfit.fitting.mocap.report import render_mocap_report
 
 __all__ = [
@@ -17,4 +19,9 @@ __all__ = [
     "fit_mocap",
     "select_frames",
     "render_mocap_report",
+    "holdout_frame_mask",
+    "interpolate_poses",
+    "marker_folds",
+    "spread_markers",
+    "outlier_report",
 ]

@@ -72,8 +72,10 @@ def _farthest_order(x: np.ndarray, first: int) -> np.ndarray:
 def marker_folds(points, folds: int, seed: int = 0) -> list:
     """Split the markers into ``folds`` disjoint folds, each spread over the body.
 
-    The markers are put in farthest-point order (seeded first marker) and dealt out round robin, so
-    every fold takes every ``folds``-th marker of that order.
+    The markers are taken in farthest-point order (seeded first marker) in rounds of ``folds``; in
+    each round every fold receives one marker, each marker going to the fold (of those still open in
+    the round) whose markers are farthest from it (largest minimum distance). So a fold never takes a
+    whole cluster (the four head markers land in four folds) and the fold sizes differ by at most one.
 
     Parameters
     ----------
@@ -90,14 +92,23 @@ def marker_folds(points, folds: int, seed: int = 0) -> list:
     Examples
     --------
     >>> f = marker_folds(np.random.default_rng(0).random((10, 3)), 3)
-    >>> sorted(np.concatenate(f).tolist()) == list(range(10)), [len(a) for a in f]
-    (True, [4, 3, 3])
+    >>> sorted(np.concatenate(f).tolist()) == list(range(10)), sorted(len(a) for a in f)
+    (True, [3, 3, 4])
     """
     x = _validate_points(points)
-    if not 2 <= int(folds) <= len(x):
+    F = int(folds)
+    if not 2 <= F <= len(x):
         raise ValueError(f"folds: expected 2 <= folds <= {len(x)} (markers), got {folds}")
     order = _farthest_order(x, int(np.random.default_rng(seed).integers(len(x))))
-    return [np.sort(order[f::int(folds)]) for f in range(int(folds))]
+    out = [[] for _ in range(F)]
+    for r in range(0, len(order), F):                        # one marker per fold and round
+        open_ = list(range(F))
+        for m in order[r:r + F]:
+            gap = [np.linalg.norm(x[out[f]] - x[m], axis=1).min() if out[f] else np.inf for f in open_]
+            f = open_[int(np.argmax(gap))]
+            out[f].append(int(m))
+            open_.remove(f)
+    return [np.sort(np.asarray(f, dtype=np.int64)) for f in out]
 
 
 def holdout_frame_mask(num_frames: int, every: int) -> np.ndarray:

@@ -133,8 +133,8 @@ def test_engine_recovers_perturbed_poses(model, markers, truth):
 
 
 _FAST = dict(shape_frames=4, window=5, stage1_rounds=3, stage1_iters=30)
-# nearly no priors: the exact-model regime; there the default 10 cm robust scale lets a swapped knee pair pull
-# a leg over, 5 cm does not (with the default priors, 10 cm is robust: the unknown-shape test)
+# nearly no priors: the exact-model regime (stage II's sequential warm start keeps every frame within reach of the
+# robust term, so a swapped knee pair is not followed: test_label_swap_is_not_followed)
 _TIGHT = dict(_FAST, pose_prior=1e-6, stage1_pose_prior=None, sigma=0.05, smooth=1e-6, slide_std=0.0,
               offset_std=0.0, gn_iters=20)
 
@@ -178,10 +178,6 @@ def _rest_shape_error(model, fit, betas):
 _UNKNOWN = dict(shape_frames=4, window=5, pose_prior_start=(1000.0,))   # the strong-start restart only (time)
 
 
-@pytest.mark.xfail(strict=True, reason="regression of the engine port (README, Fitting: 'Known regression'): with the exact marker Jacobian "
-                   "the default 10 cm Geman-McClure scale lets the swapped knee labels pull a leg over in stage II; "
-                   "sigma=0.05 fits every frame to 0.6 mm on this sequence; the default is to be re-chosen on the "
-                   "development files")
 def test_unknown_shape_fits_markers_and_label_swaps_are_robust(model, markers, truth):
     """Shape, marker placement and poses from noise-free markers with a label swap (stage I anneals
     the pose prior and the robust scale; without it the body came out 26 cm too tall with contorted
@@ -245,9 +241,6 @@ def test_select_frames_prefers_complete_frames():
         select_frames(obs[0], 2)
 
 
-@pytest.mark.xfail(strict=True, reason="regression of the engine port (README, Fitting: 'Known regression'): with nearly no priors "
-                   "(_TIGHT) and the exact marker Jacobian, stage II follows the swapped knee labels even at the "
-                   "5 cm Geman-McClure scale (the former approximate-Jacobian solver did not)")
 def test_label_swap_is_not_followed(model, markers, truth):
     obs = truth["obs"].copy()
     i, j = markers.index("LKNE"), markers.index("RKNE")
@@ -290,7 +283,7 @@ def test_cli_fit_mocap(tmp_path, model, markers, truth):
                "--stage1-rounds", "1", "--report"])
     assert rc == 0
     html = (out / "report" / "report.html").read_text()
-    assert "frames.png" in html and "per-marker residuals" in html
+    assert "frames.png" in html and "per-marker residuals" in html and "rejected by the robust term" in html
     import imageio.v2 as imageio
     img = imageio.imread(out / "report" / "frames.png")
     assert img.ndim == 3 and img.std() > 1.0                     # rendered, not blank
@@ -299,12 +292,26 @@ def test_cli_fit_mocap(tmp_path, model, markers, truth):
     assert sorted(p.name for p in (out / "meshes").iterdir()) == [f"frame_{i:05d}.ply" for i in (0, 2, 4, 6)]
     with np.load(out / "params.npz") as z:
         assert z["pose"].shape == (4, model.num_joints, 3) and list(z["frames"]) == [0, 2, 4, 6]
+    from shellfit.fitting import MocapFit
+    back = MocapFit.load(out / "fit.npz")                             # AMASS layout, read back
+    assert back.pose.shape == (4, model.num_joints, 3) and list(back.frames) == [0, 2, 4, 6]
+    assert summary["labels"]["unknown_count"] == 0 and summary["labels"]["matched"] == len(markers.names)
+    assert "outliers" in summary and summary["outliers"]["rejected"] >= 0
     rows = (out / "residuals.csv").read_text().splitlines()
     assert len(rows) == 5 and rows[0].startswith("frame,")
     assert parse_frames("5") == slice(5, 6) and parse_frames("::3") == slice(None, None, 3)
     with pytest.raises(ValueError, match="frames"):
         parse_frames("a:b")
     assert main(["fit-mocap", str(tmp_path / "missing.c3d"), "--out", str(out)]) == 2
+    # held-out protocol: K markers spread over the body, every 2nd frame interpolated
+    rc = main(["fit-mocap", str(path), "--frames", "0:8", "--out", str(tmp_path / "ho"), "--json", "--shape-frames", "2",
+               "--stage1-rounds", "1", "--holdout", "3", "--holdout-frames", "2", "--meshes-every", "0"])
+    s = json.loads((tmp_path / "ho" / "summary.json").read_text())
+    assert rc == 0 and len(s["holdout_markers"]) == 3 and s["holdout_frames"] == 4 and s["fitted_frames"] == 4
+    assert all(k in s for k in ("holdout_rms_mm", "holdout_mean_mm", "holdout_frames_rms_mm", "rms_mm"))
+    assert main(["fit-mocap", str(path), "--out", str(tmp_path / "bad"), "--holdout-markers", "NOPE"]) == 2
+    assert main(["fit-mocap", str(path), "--out", str(tmp_path / "bad"), "--holdout", "2",
+                 "--holdout-markers", "LKNE"]) == 2
 
 
 @pytest.mark.data
@@ -314,3 +321,146 @@ def test_real_cmu_sequence(datadir):
     fit = MocapFitter(BodyModel.default(dtype=D), MarkerSet.default_cmu()).fit(seq.points, seq.labels,
                                                                               frames=slice(0, 120))
     assert fit.summary()["rms_mm"] < 10.0
+
+
+def test_block_max_step_caps_every_step_and_reaches_the_same_minimum():
+    """The engine's per-frame trust radius (used on stage II rotations): each accepted step of a row is at
+    most ``max_step`` long, and the capped solve reaches the uncapped minimum (closed form here)."""
+    from shellfit.fitting.engine import Block, Problem, Residual
+    target = torch.tensor([[[3.0, -4.0], [0.1, 0.2]], [[0.0, 0.5], [-2.0, 0.0]]], dtype=D)   # (T=2, rows=2, 2)
+
+    def make(cap):
+        def fn(p, d):
+            return (p["x"] - d["y"]) + 0.1 * p["x"] ** 3               # mildly nonlinear, minimum solved below
+        return Problem({"x": Block(torch.zeros_like(target), per_frame=True, max_step=cap)},
+                       {"r": Residual(fn, data={"y": target})})
+    seen = []
+    capped = solve_least_squares(make(0.5), config=LMConfig(iterations=200, ftol=0.0),
+                                 callback=lambda it, c, v: seen.append(v["x"].clone()))
+    free = solve_least_squares(make(None), config=LMConfig(iterations=200, ftol=0.0))
+    steps = torch.stack([b - a for a, b in zip([torch.zeros_like(target)] + seen[:-1], seen)])
+    assert float(steps.norm(dim=-1).max()) <= 0.5 + 1e-12
+    x = capped.values["x"]
+    torch.testing.assert_close(x + 0.1 * x ** 3, target, atol=1e-8, rtol=0)      # the stationary point
+    torch.testing.assert_close(x, free.values["x"], atol=1e-8, rtol=0)
+    with pytest.raises(ValueError, match="max_step"):
+        Block(torch.zeros(3), per_frame=False, max_step=0.5)
+    with pytest.raises(ValueError, match="max_step"):
+        Block(torch.zeros(2, 3), per_frame=True, max_step=0.0)
+
+
+def test_interpolate_poses_is_slerp_and_linear_translation():
+    from shellfit.body.rotations import axis_angle_to_matrix, matrix_to_axis_angle
+    from shellfit.fitting.mocap.holdout import interpolate_poses
+    g = torch.Generator().manual_seed(5)
+    pose = 0.8 * torch.randn(3, 4, 3, generator=g, dtype=D)
+    tr = torch.randn(3, 3, generator=g, dtype=D)
+    q, t = interpolate_poses([0, 4, 6], pose, tr, [0, 1, 4, 5, 6, 9])
+    torch.testing.assert_close(axis_angle_to_matrix(q[[0, 2, 4]]), axis_angle_to_matrix(pose))   # at the knots
+    torch.testing.assert_close(t[1], 0.75 * tr[0] + 0.25 * tr[1])
+    torch.testing.assert_close(t[5], tr[2])                                   # beyond the last: kept
+    # naive slerp per joint through unit quaternions (sign chosen for the short arc)
+    from scipy.spatial.transform import Rotation, Slerp
+    for j in range(4):
+        s = Slerp([0, 4], Rotation.from_rotvec(pose[:2, j].numpy()))
+        want = s([1]).as_matrix()[0]
+        torch.testing.assert_close(axis_angle_to_matrix(q[1, j]), torch.as_tensor(want), atol=1e-10, rtol=0)
+    # invariance: a common rotation applied on the left to both ends turns the interpolant the same way
+    Rg = axis_angle_to_matrix(torch.tensor([0.3, -0.2, 0.9], dtype=D))
+    rotated = matrix_to_axis_angle(Rg @ axis_angle_to_matrix(pose))
+    q2, _ = interpolate_poses([0, 4, 6], rotated, tr, [1])
+    torch.testing.assert_close(axis_angle_to_matrix(q2[0]), Rg @ axis_angle_to_matrix(q[1]), atol=1e-10, rtol=0)
+    with pytest.raises(ValueError, match="times"):
+        interpolate_poses([0, 0, 1], pose, tr, [0])
+    with pytest.raises(ValueError, match="pose"):
+        interpolate_poses([0, 1], pose, tr, [0])
+
+
+def test_marker_folds_and_spread_markers():
+    from shellfit.fitting.mocap.holdout import holdout_frame_mask, marker_folds, spread_markers
+    rng = np.random.default_rng(0)
+    pts = np.concatenate([rng.normal(0, 0.01, (10, 3)), rng.normal(1, 0.01, (10, 3))])   # two far clusters
+    folds = marker_folds(pts, 4, seed=3)
+    assert sorted(np.concatenate(folds).tolist()) == list(range(20))
+    for f in folds:                                                           # each fold covers both clusters
+        assert (f < 10).any() and (f >= 10).any()
+    pick = spread_markers(pts, 2, seed=1)
+    assert (pick < 10).sum() == 1
+    assert np.array_equal(spread_markers(pts, 5, seed=1), spread_markers(pts, 5, seed=1))
+    assert holdout_frame_mask(8, 4).tolist() == [False, False, False, True] * 2
+    with pytest.raises(ValueError, match="count"):
+        spread_markers(pts, 20)
+    with pytest.raises(ValueError, match="folds"):
+        marker_folds(pts, 1)
+    with pytest.raises(ValueError, match="every"):
+        holdout_frame_mask(8, 1)
+
+
+def test_holdout_markers_and_frames_are_scored_not_fitted(model, markers, truth):
+    held = ["LKNE", "RELB", "LFHD"]
+    fit = MocapFitter(model, markers, MocapConfig(**_TIGHT)).fit(truth["obs"], markers.names, shape=truth["logit"],
+                                                                 holdout=held, holdout_frames=4)
+    s = fit.summary()
+    cols = [markers.names.index(n) for n in held]
+    assert np.isnan(fit.residuals[:, cols]).all() and np.isnan(fit.residuals[[3, 7]]).all()
+    assert fit.fitted.tolist() == [True, True, True, False] * 2
+    assert sorted(s["holdout_per_marker_mm"]) == sorted(held) and s["holdout_frames"] == 2
+    # in-model markers: the held-out ones are predicted to a few mm (placement from stage I, which saw them)
+    assert 0 < s["holdout_rms_mm"] < 6.0 and s["rms_mm"] < 1.5
+    assert 0 < s["holdout_frames_rms_mm"] < 80.0 and s["holdout_frames_rms_mm"] > s["rms_mm"]
+    with pytest.raises(ValueError, match="holdout"):
+        MocapFitter(model, markers, MocapConfig(**_TIGHT)).fit(truth["obs"], markers.names, holdout=["NOPE"])
+
+
+def test_outlier_report_counts_swaps_spikes_and_ghosts():
+    from shellfit.fitting.mocap.outliers import outlier_report
+    T, M = 10, 4
+    pred = np.zeros((T, M, 3))
+    pred[:, :, 0] = np.arange(M)                                  # markers 1 m apart along x
+    obs = pred.copy()
+    obs[2:4, [0, 1]] = obs[2:4, [1, 0]]                           # a swapped pair over 2 frames
+    obs[6, 2] += [0, 0.5, 0]                                      # a spike
+    obs[3:9, 3] += [0, 0, 0.4]                                    # a ghost: 6 frames off
+    obs[5, 1] = np.nan
+    res = np.linalg.norm(pred - obs, axis=-1)
+    rep = outlier_report(res, pred, obs, 0.1, frames=np.arange(100, 110))
+    assert (rep["swaps"], rep["spikes"], rep["ghosts"]) == (2, 1, 1)
+    assert rep["rejected"] == 4 + 1 + 6 and rep["frames_with_outliers"] == 7
+    assert rep["rejected_fraction"] == pytest.approx(11 / 39)
+    assert [r["frame"] for r in rep["per_frame"]] == [102, 103, 104, 105, 106, 107, 108]
+    assert rep["per_frame"][1]["markers"] == [0, 1, 3]
+    assert outlier_report(res, pred, obs, 1.0)["rejected"] == 0              # nothing beyond a 1 m scale
+    with pytest.raises(ValueError, match="sigma"):
+        outlier_report(res, pred, obs, 0.0)
+    with pytest.raises(ValueError, match="residuals"):
+        outlier_report(res[:, :3], pred, obs, 0.1)
+
+
+def test_mocap_fit_save_load_amass_roundtrip(tmp_path, model, markers, truth):
+    from shellfit.body.amass import load_amass
+    from shellfit.fitting import MocapFit
+    obs = truth["obs"].copy()
+    i, j = markers.index("LKNE"), markers.index("RKNE")
+    obs[3:6, [i, j]] = obs[3:6, [j, i]]
+    fit = MocapFitter(model, markers, MocapConfig(**_TIGHT)).fit(obs, markers.names, shape=truth["logit"],
+                                                                 holdout=["LFHD"], holdout_frames=4)
+    s = fit.summary()
+    # frames 4, 5 fitted with the swap (frame 3 is a held-out frame): two swap runs, 4 rejected observations
+    assert s["outliers"]["swaps"] == 2 and s["outliers"]["rejected"] == 4 and s["outliers"]["frames_with_outliers"] == 2
+    assert {"LKNE", "RKNE"} <= set(s["outlier_frames"][0]["markers"])
+    p = fit.save(tmp_path / "fit.npz", mocap_framerate=30.0, surface_model_type="anny-lowres")
+    amass = load_amass(p)                                          # the AMASS layout
+    assert amass.poses.shape == (8, 3 * model.num_joints) and amass.mocap_framerate == 30.0
+    assert amass.surface_model_type == "anny-lowres" and amass.betas.shape == (model.num_betas,)
+    back = MocapFit.load(p)
+    for k in ("betas", "shape", "pose", "transl", "slide"):
+        torch.testing.assert_close(getattr(back, k), getattr(fit, k), rtol=0, atol=0)
+    assert back.markers.names == fit.markers.names and torch.equal(back.markers.faces, fit.markers.faces)
+    np.testing.assert_array_equal(back.residuals, fit.residuals)
+    timing = ("stage1_s", "stage2_s", "fps")                        # not stored
+    assert back.summary() == {k: v for k, v in fit.summary().items() if k not in timing}
+    with torch.no_grad():                                          # the body of a frame is reproduced
+        v0 = model(fit.betas, fit.pose[2:3], fit.transl[2:3]).vertices
+        v1 = model(**{k: torch.as_tensor(v) for k, v in amass.body_inputs().items() if k != "pose_repr"},
+                   pose_repr=amass.body_inputs()["pose_repr"]).vertices[2:3]
+    torch.testing.assert_close(v0, v1)

@@ -38,10 +38,12 @@ import torch
 
 from shellfit.body.anny import is_anny_model
 from shellfit.body.markers import MarkerSet, match_labels
-from shellfit.fitting.engine import SOLVER_NAME, LMConfig, Stage, Trainer
+from shellfit.fitting.engine import SOLVER_NAME, LMConfig, Stage, Trainer, solve_least_squares
 from shellfit.fitting.losses import l2_prior, marker_loss, marker_residuals
 from shellfit.fitting.mocap.body import MarkerBody, rigid_init
 from shellfit.fitting.mocap.config import MocapConfig, _as_tuple, select_frames
+from shellfit.fitting.mocap.outliers import outlier_report
+from shellfit.fitting.mocap.holdout import holdout_frame_mask, interpolate_poses, marker_folds, spread_markers
 from shellfit.fitting.mocap.problems import TRANSL_SCALE, pose_problem
 
 __all__ = ["MocapConfig", "MocapFit", "MocapFitter", "fit_mocap", "select_frames"]
@@ -96,6 +98,14 @@ class MocapFit:
         Fitted model markers (metres; slide included).
     observed : (T, M, 3) float64 array or None
         The observed markers matched to ``markers`` (NaN where missing).
+    stages : list of (stage, solver)
+    holdout : tuple of str
+        Held-out markers (stage II did not fit them).
+    fitted : (T,) bool array or None
+        False at held-out frames (pose interpolated).
+    holdout_residuals : (T, M) float64 array or None
+        Distances (metres) of the held-out markers (all frames) and of every marker in the held-out
+        frames; NaN elsewhere. ``residuals`` holds the fitted markers in the fitted frames only.
     """
 
     betas: torch.Tensor
@@ -110,17 +120,108 @@ class MocapFit:
     predicted: np.ndarray | None = None
     observed: np.ndarray | None = None
     stages: list = field(default_factory=list)
+    holdout: tuple = ()
+    fitted: np.ndarray | None = None
+    holdout_residuals: np.ndarray | None = None
+    sigma: float = 0.1
+
+    def outliers(self, max_listed: int = 50) -> dict:
+        """Observations the robust marker term rejected (:func:`~shellfit.fitting.mocap.outliers.outlier_report`),
+        with marker names in the per-frame list."""
+        if self.predicted is None or self.observed is None:
+            raise ValueError("predicted/observed: the fit holds no marker positions (loaded without them)")
+        rep = outlier_report(self.residuals, self.predicted, self.observed, self.sigma, self.frames,
+                             max_listed=max_listed)
+        for row in rep["per_frame"]:
+            row["markers"] = [self.markers.names[i] for i in row["markers"]]
+        return rep
+
+    def save(self, path, mocap_framerate: float, gender: str = "neutral", surface_model_type: str = ""):
+        """Write the fit as an AMASS-layout ``.npz`` (:func:`shellfit.body.amass.save_amass`: ``poses``,
+        ``trans``, ``betas``, ``mocap_framerate``, ``gender``, ``surface_model_type``) plus the marker
+        placement, residuals and held-out data as extra arrays; :meth:`load` reads it back.
+
+        Returns
+        -------
+        Path
+        """
+        from shellfit.body.amass import save_amass
+
+        extras = {"shape": self.shape, "marker_names": np.asarray(self.markers.names), "marker_faces": self.markers.faces,
+                  "marker_bary": self.markers.bary, "marker_offsets": self.markers.offsets, "slide": self.slide,
+                  "residuals": self.residuals, "frames": self.frames, "holdout": np.asarray(self.holdout, dtype=str),
+                  "sigma": np.asarray(self.sigma),
+                  "stages": np.asarray([f"{a}|{b}" for a, b in self.stages], dtype=str)}
+        for k in ("fitted", "holdout_residuals", "predicted", "observed"):
+            if getattr(self, k) is not None:
+                extras[k] = getattr(self, k)
+        return save_amass(path, self.pose, self.transl, self.betas, mocap_framerate, gender, surface_model_type, extras)
+
+    @classmethod
+    def load(cls, path) -> "MocapFit":
+        """Read a fit written by :meth:`save` (an AMASS file without the extras loads with empty placement)."""
+        from shellfit.body.amass import load_amass
+
+        m = load_amass(path)
+        x = m.extras
+        d = torch.float64
+        T = m.num_frames
+        pose = torch.as_tensor(m.poses, dtype=d).reshape(T, -1, 3)
+        names = tuple(str(n) for n in x.get("marker_names", np.zeros(0, dtype=str)))
+        M = len(names)
+        markers = MarkerSet(names, torch.as_tensor(x.get("marker_faces", np.zeros((M, 3), np.int64))).long(),
+                            torch.as_tensor(x.get("marker_bary", np.zeros((M, 3))), dtype=d),
+                            torch.as_tensor(x.get("marker_offsets", np.zeros(M)), dtype=d))
+        opt = {k: np.asarray(x[k]) for k in ("fitted", "holdout_residuals", "predicted", "observed") if k in x}
+        if "fitted" in opt:
+            opt["fitted"] = opt["fitted"].astype(bool)
+        return cls(betas=torch.as_tensor(m.betas, dtype=d)[None], shape=torch.as_tensor(x.get("shape", m.betas), dtype=d),
+                   pose=pose, transl=torch.as_tensor(m.trans, dtype=d), markers=markers,
+                   slide=torch.as_tensor(x.get("slide", np.zeros((M, 2))), dtype=d),
+                   residuals=np.asarray(x.get("residuals", np.full((T, M), np.nan))),
+                   frames=np.asarray(x.get("frames", np.arange(T))),
+                   stages=[tuple(str(s).split("|", 1)) for s in x.get("stages", [])],
+                   holdout=tuple(str(n) for n in x.get("holdout", [])), sigma=float(x.get("sigma", 0.1)), **opt)
 
     def summary(self) -> dict:
-        """``rms_mm, mean_mm, max_mm`` over all visible marker observations, ``frames``, per-frame RMS."""
-        r = self.residuals[~np.isnan(self.residuals)] * 1000.0
-        per = np.sqrt(np.nanmean(self.residuals ** 2, axis=1)) * 1000.0 if self.residuals.size else np.zeros(0)
-        return {"rms_mm": float(np.sqrt(np.mean(r ** 2))) if r.size else float("nan"),
-                "mean_mm": float(r.mean()) if r.size else float("nan"),
-                "max_mm": float(r.max()) if r.size else float("nan"),
-                "median_frame_rms_mm": float(np.nanmedian(per)) if per.size else float("nan"),
-                "frames": int(len(self.frames)), **self.timings,
-                "solver": SOLVER_NAME, "stages": [list(s) for s in self.stages]}
+        """``rms_mm, mean_mm, max_mm`` (the fit residual: fitted markers in fitted frames), ``frames``,
+        per-frame RMS; with held-out markers ``holdout_rms_mm, holdout_mean_mm, holdout_max_mm`` and
+        ``holdout_per_marker_mm`` (RMS per marker) over the fitted frames; with held-out frames
+        ``holdout_frames_rms_mm, holdout_frames_mean_mm`` over their fitted markers."""
+        with np.errstate(invalid="ignore"):
+            rows = self.residuals if self.fitted is None else self.residuals[self.fitted]
+            per = np.sqrt(np.nanmean(rows ** 2, axis=1)) * 1000.0 if rows.size else np.zeros(0)
+        out = {**_stats(self.residuals, ""), "median_frame_rms_mm": float(np.nanmedian(per)) if per.size else float("nan"),
+               "frames": int(len(self.frames)), **self.timings,
+               "solver": SOLVER_NAME, "stages": [list(s) for s in self.stages]}
+        if self.predicted is not None and self.observed is not None:
+            rep = self.outliers(max_listed=20)
+            out["outliers"] = {k: v for k, v in rep.items() if k != "per_frame"}
+            out["outlier_frames"] = rep["per_frame"]
+        if self.holdout_residuals is None:
+            return out
+        fitted = np.ones(len(self.frames), dtype=bool) if self.fitted is None else self.fitted
+        cols = [self.markers.names.index(n) for n in self.holdout]
+        if cols:
+            h = self.holdout_residuals[fitted][:, cols]
+            with np.errstate(invalid="ignore"):
+                per_m = np.sqrt(np.nanmean(h ** 2, axis=0)) * 1000.0
+            out.update(_stats(h, "holdout_"), holdout_markers=list(self.holdout),
+                       holdout_per_marker_mm={n: float(v) for n, v in zip(self.holdout, per_m) if np.isfinite(v)})
+        if not fitted.all():
+            keep = np.setdiff1d(np.arange(len(self.markers)), cols)
+            out.update(_stats(self.holdout_residuals[~fitted][:, keep], "holdout_frames_"),
+                       holdout_frames=int((~fitted).sum()), fitted_frames=int(fitted.sum()))
+        return out
+
+
+def _stats(res: np.ndarray, prefix: str) -> dict:
+    """``{prefix}rms_mm, {prefix}mean_mm, {prefix}max_mm`` of the finite distances (metres) in ``res``."""
+    r = res[~np.isnan(res)] * 1000.0
+    if not r.size:
+        return {f"{prefix}rms_mm": float("nan"), f"{prefix}mean_mm": float("nan"), f"{prefix}max_mm": float("nan")}
+    return {f"{prefix}rms_mm": float(np.sqrt(np.mean(r ** 2))), f"{prefix}mean_mm": float(r.mean()),
+            f"{prefix}max_mm": float(r.max())}
 
 
 class MocapFitter:
@@ -161,7 +262,29 @@ class MocapFitter:
         ms = self.layout.subset(names)
         return MarkerBody(self.model, ms, self.config.frozen, self.dtype)
 
-    def fit(self, points, labels, frames=None, checkpoint=None, shape=None) -> MocapFit:
+    def matched_names(self, labels) -> list:
+        """The layout markers that ``labels`` match (the markers a fit uses), silently."""
+        match = match_labels(labels, self.layout.names, report=False)
+        return [self.layout.names[i] for i in match.marker_index.tolist()]
+
+    def holdout_folds(self, labels, folds: int = 0, count: int = 0, seed: int = 0) -> list:
+        """Held-out marker sets spread over the body (seeded farthest-point rule on the rest body):
+        ``count`` markers (one set), or the matched markers split into ``folds`` folds.
+
+        Returns
+        -------
+        list of list of str
+        """
+        names = self.matched_names(labels)
+        with torch.no_grad():
+            v = self.model(torch.zeros(1, self.model.num_betas, dtype=self.dtype)).vertices
+            pts = self.layout.subset(names).positions(v, self.model.faces)[0].numpy()
+        if count:
+            return [[names[i] for i in spread_markers(pts, count, seed)]]
+        return [[names[i] for i in f] for f in marker_folds(pts, folds, seed)]
+
+    def fit(self, points, labels, frames=None, checkpoint=None, shape=None, holdout=(),
+            holdout_frames: int = 0) -> MocapFit:
         """Fit a sequence.
 
         Parameters
@@ -178,6 +301,13 @@ class MocapFitter:
         shape : (P,) float tensor or None
             Known shape parameters (Anny: phenotype logits; otherwise betas), kept fixed; stage I
             then estimates only the marker placement and the poses.
+        holdout : sequence of str
+            Held-out markers (layout names): stage I places them with the others, stage II fits the
+            poses without them; ``MocapFit.holdout_residuals`` holds their errors.
+        holdout_frames : int
+            ``N >= 2``: every ``N``-th frame (:func:`~shellfit.fitting.mocap.holdout.holdout_frame_mask`)
+            is fitted by neither stage; its pose is interpolated (slerp, linear translation) and its
+            markers are scored (``MocapFit.fitted`` is False there). 0: every frame is fitted.
 
         Returns
         -------
@@ -199,28 +329,45 @@ class MocapFitter:
             raise ValueError(f"labels: only {len(match.marker_index)} labels match the marker layout "
                              f"({list(self.layout.names)[:6]}...)")
         names = [self.layout.names[i] for i in match.marker_index.tolist()]
+        held = _holdout_columns(holdout, names)
+        fitted = ~holdout_frame_mask(len(idx), holdout_frames)                          # (T,)
+        if not fitted.any():
+            raise ValueError(f"holdout_frames: {holdout_frames} leaves no frame of {len(idx)} to fit")
         body = self._body(names)
         obs = torch.as_tensor(pts[idx][:, match.label_index.numpy()], dtype=self.dtype)   # (T, M, 3)
+        rows = torch.as_tensor(np.flatnonzero(fitted))
         t0 = time.perf_counter()
-        shape, dbeta, normal, slide, first = self._stage1(body, obs, names, shape)
+        shape, dbeta, normal, slide, first = self._stage1(body, obs[rows], names, shape)
         t1 = time.perf_counter()
         with torch.no_grad():
             betas = body.betas(shape[None], None if dbeta is None else dbeta[None])
             rest_v, rest_j = body.rest(betas)
-        orient, pose, transl = self._stage2(body, obs, rest_v, rest_j, normal, slide, first, checkpoint)
+        obs2 = obs[rows].clone()
+        obs2[:, held] = float("nan")                                                  # stage II without them
+        orient, pose, transl = self._stage2(body, obs2, rest_v, rest_j, normal, slide, first, checkpoint)
         t2 = time.perf_counter()
         with torch.no_grad():
+            full = body.full_pose(orient, pose)
+            transl = transl.detach()
+            if not fitted.all():                                                      # held-out frames
+                full, transl = interpolate_poses(rows.numpy(), full, transl, np.arange(len(idx)))
+                orient, pose = full[:, 0], full[:, body.kept[1:]]
             pred = body.markers_at(rest_v, rest_j, orient, pose, transl, normal, slide)
             dist, vis = marker_residuals(pred, obs)
-            res = torch.where(vis, dist, torch.full_like(dist, float("nan"))).numpy()
-            full = body.full_pose(orient, pose)
+            dist = torch.where(vis, dist, torch.full_like(dist, float("nan"))).numpy()
+        is_held = np.zeros(len(names), dtype=bool)
+        is_held[held] = True
+        res = np.where(fitted[:, None] & ~is_held[None], dist, np.nan)
         placed = MarkerSet(tuple(names), body.markers.faces, body.markers.bary, normal.detach().clone())
-        T = len(idx)
-        return MocapFit(betas=betas.detach(), shape=shape.detach(), pose=full, transl=transl.detach(),
+        T = int(fitted.sum())
+        return MocapFit(betas=betas.detach(), shape=shape.detach(), pose=full, transl=transl,
                         markers=placed, slide=slide.detach(), residuals=res, frames=idx,
                         timings={"stage1_s": t1 - t0, "stage2_s": t2 - t1, "fps": T / max(t2 - t1, 1e-9)},
                         predicted=pred.detach().numpy(), observed=obs.numpy(),
-                        stages=sorted(set(self.stage1_stages) | set(self.last_stages)))
+                        stages=sorted(set(self.stage1_stages) | set(self.last_stages)),
+                        holdout=tuple(names[i] for i in held), fitted=fitted,
+                        holdout_residuals=np.where(is_held[None] | ~fitted[:, None], dist, np.nan),
+                        sigma=float(cfg.sigma))
 
     # ------------------------------------------------------------------ stage I
     def _initial_shape(self):
@@ -350,7 +497,8 @@ class MocapFitter:
                 n = state["n"]
                 rot = torch.cat([p.orient[:n, None], p.pose[:n]], 1).detach()
                 return pose_problem(body, mb, rest_j, state["obs"], rot, p.transl[:n].detach(), scale=scale,
-                                    sigma=sigma, pose_prior=cfg.pose_prior, smooth=cfg.smooth, prev=state["prev"])
+                                    sigma=sigma, pose_prior=cfg.pose_prior, smooth=cfg.smooth, prev=state["prev"],
+                                    max_step=cfg.max_rotation_step)
             return build
 
         def data(p):
@@ -392,6 +540,34 @@ class MocapFitter:
                         x1 = t[last:last + 1].clone()
                         v = (x1 - t[last - 1:last]) * cfg.extrapolate if last >= 1 else torch.zeros_like(x1)
                         t[:] = x1 + steps.reshape(-1, *[1] * (t.dim() - 1)) * v
+            if cfg.track_iters:
+                track(p)
+
+        def data_cost(o_t, orient, pose, transl):
+            pred = body.markers_at(rest_v, rest_j, orient, pose, transl, normal, slide)
+            return float(marker_loss(pred, o_t, "gm", cfg.sigma))
+
+        def track(p):
+            # sequential warm start: frame t starts from the tracked frame t - 1 (a window's far frames,
+            # all started from the frame before the window, can be out of the robust term's reach, where
+            # the LM follows a swapped label pair); robust per-frame LM steps with the smoothness to t - 1
+            prev = state["prev"]
+            lm = LMConfig(iterations=int(cfg.track_iters), lam=cfg.lm_lambda, ftol=cfg.lm_ftol)
+            with torch.no_grad():
+                start = [x[:1].clone() for x in (p.orient, p.pose, p.transl)]    # the window's warm start
+                for t in range(state["n"]):
+                    o_t = state["obs"][t:t + 1]
+                    if t > 0 and data_cost(o_t, p.orient[t - 1:t], p.pose[t - 1:t], p.transl[t - 1:t]) < \
+                            data_cost(o_t, *start):
+                        for x in (p.orient, p.pose, p.transl):
+                            x[t] = x[t - 1]
+                    rot = torch.cat([p.orient[t:t + 1, None], p.pose[t:t + 1]], 1)
+                    prob = pose_problem(body, mb, rest_j, state["obs"][t:t + 1], rot, p.transl[t:t + 1], scale=scale,
+                                        sigma=cfg.sigma, pose_prior=cfg.pose_prior, smooth=cfg.smooth, prev=prev,
+                                        max_step=cfg.max_rotation_step)
+                    out = solve_least_squares(prob, config=lm).values
+                    p.orient[t], p.pose[t], p.transl[t] = out["rot"][0, 0], out["rot"][0, 1:], out["transl"][0]
+                    prev = vec(p, t + 1)[t:t + 1].clone()
 
         def collect(i, p):
             n = state["n"]
@@ -399,9 +575,25 @@ class MocapFitter:
 
         trainer = Trainer(prm, terms, stages, callbacks=self.callbacks, seed=cfg.seed)
         res = trainer.fit_sequence(len(starts), prepare, collect, checkpoint=checkpoint)
-        self.last_stages = sorted({(h["stage"], h["solver"]) for h in res.history})
+        self.last_stages = sorted({(h["stage"], h["solver"]) for h in res.history} |
+                                  ({("pose-track", SOLVER_NAME)} if cfg.track_iters else set()))
         cat = {k: torch.cat([o[k] for o in res.outputs], 0) for k in ("orient", "pose", "transl")}
         return cat["orient"], cat["pose"], cat["transl"]
+
+
+def _holdout_columns(holdout, names) -> list:
+    """Columns of the held-out markers among the fitted ``names`` (ValueError naming unknown ones)."""
+    from shellfit.body.labels import strip_label
+
+    want = [strip_label(str(n)) for n in holdout]
+    bad = [n for n in want if n not in names]
+    if bad:
+        raise ValueError(f"holdout: markers {bad} are not among the {len(names)} matched markers "
+                         f"({', '.join(names[:8])}, ...)")
+    cols = sorted({names.index(n) for n in want})
+    if len(names) - len(cols) < 4:
+        raise ValueError(f"holdout: {len(cols)} held-out markers leave fewer than 4 of {len(names)} to fit")
+    return cols
 
 
 def _write_rot(p, values) -> None:

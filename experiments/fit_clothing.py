@@ -15,10 +15,16 @@ Writes ``NAME.json`` (``--name``, default ``fitting_clothing``; rows written aft
 with the provenance of the run) and a viewer report ``NAME/report.html`` (scan with labels,
 estimated body coloured by its error, true body) to ``--out``.
 
+``--compare OLD_ROOT`` runs every sequence twice in one run, with the previous implementation (a
+checkout of the code before the engine port, e.g. ``../main``) and with this checkout, each fit in
+its own subprocess (``--jobs`` at a time, 1 thread each), and writes one file with the old and the
+new row of every sequence side by side (CPU s per frame, rest-shape error, posed error).
+
 Usage::
 
     python -m experiments.fit_clothing --threads 1 --out experiments/results
     python -m experiments.fit_clothing --threads 1 --motions VW --only 0 --name fitting_clothing_heldout
+    python -m experiments.fit_clothing --compare ../main --jobs 3 --no-report --name fitting_clothing_old_vs_new
 """
 from __future__ import annotations
 
@@ -59,6 +65,99 @@ def _render_row(model, scans, res, f, style, title):
     return tile_images([a, b, c], cols=3, labels=[f"{title} scan ({style})", "estimate (error, mm)", "true body"])
 
 
+def _evaluate(model, scans, res, frames) -> dict:
+    """Errors of one fit against the ground truth (evaluation only)."""
+    from shellfit.fitting.clothing import point_to_surface_rms
+    per = [point_to_surface_rms(b.numpy(), v, model.faces) * 1000 for b, v in zip(scans.body_vertices, res["vertices"])]
+    with torch.no_grad():   # the estimated shape in the true poses
+        vt = model(res["betas"].expand(frames, -1), scans.pose, scans.transl).vertices
+    shape_only = [point_to_surface_rms(b.numpy(), v, model.faces) * 1000 for b, v in zip(scans.body_vertices, vt)]
+    rest_true = model.rest_shape(scans.betas[None]).vertices[0]
+    rest_est = model.rest_shape(res["betas"]).vertices[0]
+    return {"rms_mm": float(np.sqrt(np.mean(np.square(per)))), "per_frame_rms_mm": per,
+            "max_frame_rms_mm": float(max(per)),
+            "rest_shape_rms_mm": point_to_surface_rms(rest_true.numpy(), rest_est, model.faces) * 1000,
+            "shape_in_true_pose_rms_mm": float(np.sqrt(np.mean(np.square(shape_only))))}
+
+
+def worker(spec: dict) -> dict:
+    """One fit (``spec``: motion, subject, style, frames, subjects, points) with the ``shellfit`` on
+    ``PYTHONPATH`` (old flat or new nested configuration); CPU and wall seconds of the fit."""
+    torch.set_num_threads(1)
+    from data_tools.synthetic import clothed_scans, posed_sequences
+    from shellfit.body import BodyModel
+    from shellfit.fitting.clothing import ClothingConfig, ShapeUnderClothing
+    model = BodyModel.default(dtype=torch.float64)
+    nested = hasattr(ClothingConfig, "from_flat")
+    cfg = ClothingConfig.from_flat(points=spec["points"]) if nested else ClothingConfig(points=spec["points"])
+    seqs = posed_sequences(model, spec["subjects"], spec["frames"], **MOTIONS[spec["motion"]])
+    s = spec["subject"]
+    scans = clothed_scans(model, seqs, subject=s, style=spec["style"], num_points=6000, seed=100 + s)
+    t0, c0 = time.perf_counter(), time.process_time()
+    res = ShapeUnderClothing(model, cfg).fit(scans.points, scans.labels)
+    sec, cpu = time.perf_counter() - t0, time.process_time() - c0
+    out = {**spec, **_evaluate(model, scans, res, spec["frames"]), "seconds_per_frame": sec / spec["frames"],
+           "cpu_seconds_per_frame": cpu / spec["frames"], "load_average": os.getloadavg()[0],
+           "stage_seconds": {k: round(v, 2) for k, v in res["stage_seconds"].items()}}
+    out["stages"] = sorted({f"{a}:{b}" for a, b in res["stages"]}) if "stages" in res else None
+    return out
+
+
+def compare(args, run) -> int:
+    """Old (``--compare`` root) against new (this checkout) on every sequence, one run, one file."""
+    import subprocess
+    import sys
+    from concurrent.futures import ThreadPoolExecutor
+    old_root = Path(args.compare).resolve()
+    specs = [{"motion": m, "subject": s, "style": st, "frames": args.frames, "subjects": args.subjects,
+              "points": args.points}
+             for m in args.motions for s in (range(args.subjects) if not args.only else
+                                             [int(x) for x in args.only.split(",")])
+             for st in args.styles.split(",")]
+    jobs = [(impl, root, sp) for sp in specs for impl, root in (("old", old_root), ("new", ROOT))]
+
+    def one(job):
+        impl, root, sp = job
+        env = dict(os.environ, PYTHONPATH=str(root), OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+        code = ("import importlib.util, json, sys; s = importlib.util.spec_from_file_location('fc', %r); "
+                "m = importlib.util.module_from_spec(s); s.loader.exec_module(m); "
+                "print(json.dumps(m.worker(json.loads(sys.argv[1]))))" % str(Path(__file__).resolve()))
+        p = subprocess.run([sys.executable, "-c", code, json.dumps(sp)], env=env, cwd=str(root),
+                           capture_output=True, text=True)
+        if p.returncode:
+            raise RuntimeError(f"{impl} worker {sp} failed:\n{p.stderr[-3000:]}")
+        row = json.loads(p.stdout.strip().splitlines()[-1])
+        print(f"{impl} {sp['motion']}{sp['subject']} {sp['style']:5s}: posed {row['rms_mm']:.2f} mm, rest "
+              f"{row['rest_shape_rms_mm']:.2f} mm, {row['cpu_seconds_per_frame']:.1f} CPU s/frame", flush=True)
+        return impl, row
+
+    load0 = os.getloadavg()
+    with ThreadPoolExecutor(max_workers=max(1, args.jobs)) as ex:
+        done = list(ex.map(one, jobs))
+    load1 = os.getloadavg()
+    rows = []
+    for sp in specs:
+        key = (sp["motion"], sp["subject"], sp["style"])
+        pair = {impl: r for impl, r in done if (r["motion"], r["subject"], r["style"]) == key}
+        rows.append({"motion": sp["motion"], "subject": sp["subject"], "style": sp["style"], "frames": sp["frames"],
+                     "old": pair["old"], "new": pair["new"]})
+    summary = {}
+    for st in sorted({r["style"] for r in rows}):
+        rs = [r for r in rows if r["style"] == st]
+        summary[st] = {f"{impl}_{k}": float(np.median([r[impl][k] for r in rs])) if "cpu" in k else
+                       float(np.mean([r[impl][k] for r in rs]))
+                       for impl in ("old", "new") for k in ("cpu_seconds_per_frame", "rest_shape_rms_mm", "rms_mm",
+                                                            "shape_in_true_pose_rms_mm")}
+        summary[st]["sequences"] = len(rs)
+    run.write_json(Path(args.out) / f"{args.name}.json", {
+        "rows": rows, "summary": summary, "threads": 1, "jobs": args.jobs, "points_per_frame": args.points,
+        "old_root": str(old_root), "load_average_start_end": [load0, load1], "motions": MOTIONS,
+        "note": "summary: mean errors (mm) and median CPU s per frame over the sequences of each style; "
+                "old = the previous hand-written LM implementation, new = the engine port"})
+    print("summary", json.dumps(summary, indent=1))
+    return 0
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--data", default=str(ROOT.parent / "shared" / "data"), help="unused (synthetic data)")
@@ -74,18 +173,23 @@ def main(argv=None) -> int:
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--no-report", action="store_true")
     p.add_argument("--name", default="fitting_clothing", help="result file OUT/NAME.json and report folder OUT/NAME/")
+    p.add_argument("--compare", default=None, metavar="OLD_ROOT",
+                   help="run every sequence with the checkout at OLD_ROOT and with this one (one file)")
+    p.add_argument("--jobs", type=int, default=1, help="parallel fits with --compare (1 thread each)")
     p.add_argument("--config", default="{}", help="JSON of ClothingConfig overrides, e.g. "
                    "'{\"robust_levels\": [1], \"sigma_track\": 0.005, \"skin_weight\": 3}'")
     args = p.parse_args(argv)
     run = Run(argv)
     torch.set_num_threads(args.threads)
+    if args.compare:
+        return compare(args, run)
     from data_tools.synthetic import clothed_scans, posed_sequences
     from shellfit.body import BodyModel
     from shellfit.fitting.clothing import ClothingConfig, ShapeUnderClothing, point_to_surface_rms
     model = BodyModel.default(dtype=torch.float64)
     over = json.loads(args.config)
     over = {k: (tuple(v) if isinstance(v, list) else v) for k, v in over.items()}
-    cfg = ClothingConfig(points=args.points, **over)
+    cfg = ClothingConfig.from_flat(points=args.points, **over)
     fitter = ShapeUnderClothing(model, cfg)
     out = Path(args.out)
     rows, images = [], []
@@ -132,7 +236,7 @@ def main(argv=None) -> int:
                 summary = _summary(rows)
                 run.write_json(out / f"{args.name}.json", {
                     "rows": rows, "summary": summary, "threads": args.threads, "points_per_frame": args.points,
-                    "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in cfg.__dict__.items()},
+                    "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in cfg.flat().items()},
                     "motions": MOTIONS, "targets_mm": {"tight": 3.0, "loose": 5.0}})
     summary = _summary(rows)
     print("summary", json.dumps(summary, indent=1))

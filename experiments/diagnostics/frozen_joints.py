@@ -1,12 +1,12 @@
 """What the shape-under-clothing evaluation cannot recover, and how few points the hands get.
 
 1. Share of the body's vertices whose dominant skinning joint is a wrist or below it (the hands).
-2. The floor set by the joints the fit keeps at zero (``ClothingConfig.frozen``: eyes, toes,
+2. The floor set by the joints the fit keeps at zero (``ClothingConfig.terms.frozen``: eyes, toes,
    fingers, metacarpals): RMS point-to-surface distance (mm) of the true body to the true body
    with those joints zeroed, per frame of each sequence of ``fit_clothing.py``.
 3. Scan points per hand: points whose nearest true-body vertex is a hand vertex, among the
    6,000-point scans, and the expected number per hand among the 2,500 used per frame when they
-   are drawn uniformly and with the skin points first (``ClothingConfig.skin_points``).
+   are drawn uniformly and with the skin points first (``ClothingConfig.sampling.skin_points``).
 
 Usage (from the repository root; about 30 s)::
 
@@ -24,8 +24,8 @@ from experiments._record import RESULTS, Run
 from experiments.fit_clothing import MOTIONS
 from shellfit.body import BodyModel
 from shellfit.fitting.clothing import ClothingConfig, point_to_surface_rms
-from shellfit.fitting.clothing_body import SkinnedBody
-from shellfit.fitting.clothing_restart import limb_chains
+from shellfit.fitting.clothing import SkinnedBody
+from shellfit.fitting.clothing import limb_chains
 
 
 def hand_vertices(body) -> np.ndarray:
@@ -44,9 +44,9 @@ def main(argv=None):
     torch.set_num_threads(1)
     model = BodyModel.default(dtype=torch.float64)
     cfg = ClothingConfig()
-    body = SkinnedBody(model, frozen=cfg.frozen)
+    body = SkinnedBody(model, frozen=cfg.terms.frozen)
     names = [n.lower() for n in model.joint_names]
-    frozen = [j for j, n in enumerate(names) if j > 0 and any(k in n for k in cfg.frozen)]
+    frozen = [j for j, n in enumerate(names) if j > 0 and any(k in n for k in cfg.terms.frozen)]
     hand = hand_vertices(body)
     out = {"vertices": model.num_vertices, "hand_vertices": int(hand.sum()),
            "hand_vertex_share": float(hand.mean()), "frozen_joints": len(frozen), "floor_mm": {}, "hand_points": {}}
@@ -67,8 +67,8 @@ def main(argv=None):
                     x, lab = np.asarray(scans.points[f]), np.asarray(scans.labels[f]).reshape(-1)
                     on_hand = hand[cKDTree(scans.body_vertices[f].numpy()).query(x)[1]] & (lab == 0)
                     n_skin = int((lab == 0).sum())
-                    uniform = on_hand.sum() * cfg.points / len(x) / 2
-                    first = on_hand.sum() * min(1.0, cfg.skin_points / n_skin) / 2
+                    uniform = on_hand.sum() * cfg.sampling.points / len(x) / 2
+                    first = on_hand.sum() * min(1.0, cfg.sampling.skin_points / n_skin) / 2
                     rows.append({"frame": f, "scan_points": len(x), "skin_points": n_skin,
                                  "hand_points": int(on_hand.sum()), "per_hand_uniform": round(float(uniform), 1),
                                  "per_hand_skin_first": round(float(first), 1)})

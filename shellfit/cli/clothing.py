@@ -69,7 +69,7 @@ def _estimate_shape(args) -> int:
                               ("template_rounds", args.template_rounds),
                               ("joint_iterations", args.joint_iterations))
             if v is not None}
-    config = ClothingConfig(**over)
+    config = ClothingConfig.from_flat(**over)
     check_scan_folder(args.scans, frames)
     model = load_body_model(args.model)
     with log_progress(args, "estimate-shape"), staged_dir(dest) as tmp:

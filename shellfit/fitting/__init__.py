@@ -36,41 +36,33 @@ from shellfit.fitting.mocap import (
 from shellfit.fitting.clothing import (
     ClothingConfig,
     ShapeUnderClothing,
+    SequenceState,
     estimate_shape,
     estimate_shape_from_folder,
     point_to_surface_rms,
     load_scan_folder,
-)
-from shellfit.fitting.clothing_body import (
     SkinnedBody,
     cloth_penalty,
     pose_points,
     unpose_points,
-    lm_track,
-)
-from shellfit.fitting.clothing_fusion import (
+    track,
     freeform_offsets,
     fusion_points,
     fit_canonical_shape,
-)
-from shellfit.fitting.clothing_template import (
+    fit_shape,
     template_offsets,
     track_template,
     vertex_labels,
-    fit_sequence_shape,
-)
-from shellfit.fitting.clothing_joint import (
     JointTerms,
     joint_sequence_fit,
     joint_cost,
     temporal_targets,
-)
-from shellfit.fitting.clothing_restart import (
     RestartConfig,
     limb_chains,
     chain_skin_gaps,
     limb_restarts,
     restart_sequence,
+    residual_segment,
 )
 from shellfit.fitting.pga_mocap import (
     PGAMocapConfig,
@@ -125,7 +117,9 @@ __all__ = [
     "cloth_penalty",
     "pose_points",
     "unpose_points",
-    "lm_track",
+    "track",
+    "SequenceState",
+    "residual_segment",
     "freeform_offsets",
     "fusion_points",
     "fit_canonical_shape",
@@ -141,7 +135,7 @@ __all__ = [
     "limb_restarts",
     "restart_sequence",
     "vertex_labels",
-    "fit_sequence_shape",
+    "fit_shape",
     "PGAMocapConfig",
     "PGAMocapFit",
     "PGAMocapFitter",

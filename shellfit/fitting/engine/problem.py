@@ -103,6 +103,11 @@ class Residual:
         or ``(r, {"diagonal": (d_cur, d_prev)})`` with ``(T - 1, nf)`` diagonals when ``r (T - 1, nf, 1)``
         is a diagonal map of the concatenated free per-frame blocks (temporal differences); likewise
         a frame residual ``r (T, nf, 1)`` may return ``{"diagonal": d (T, nf)}`` (priors).
+    group_weight : str or None
+        Name of an entry of ``data`` holding non-negative per-group weights of the same leading
+        shape as the residual's groups (``(T, G)`` for a frame residual): the block's objective is
+        then ``weight sum_g group_weight_g rho(|r_g|^2)`` (per-point weights that differ between
+        frames, zero for padding). None: every group weighs 1.
     """
 
     fn: Callable
@@ -111,6 +116,7 @@ class Residual:
     weight: float = 1.0
     data: Mapping = field(default_factory=dict)
     jacobian: Callable | None = None
+    group_weight: str | None = None
 
     def __post_init__(self):
         if self.kind not in _KINDS:
@@ -119,6 +125,17 @@ class Residual:
             raise ValueError(f"weight: expected >= 0, got {self.weight!r}")
         if self.jacobian is not None and self.kind == "shared":
             raise ValueError("jacobian: only frame and pair residuals take an analytic Jacobian")
+        if self.group_weight is not None and self.group_weight not in self.data:
+            raise ValueError(f"group_weight: {self.group_weight!r} is not an entry of data")
+
+    def group_weights(self, s: torch.Tensor):
+        """``weight`` times the per-group weights (broadcast to the squared norms ``s``)."""
+        if self.group_weight is None:
+            return self.weight
+        gw = self.data[self.group_weight]
+        if gw.shape != s.shape:
+            raise ValueError(f"group_weight: expected shape {tuple(s.shape)}, got {tuple(gw.shape)}")
+        return self.weight * gw
 
 
 @dataclass
@@ -264,7 +281,8 @@ class Problem:
         terms, total = {}, None
         for name, res in self.residual_values(values).items():
             r = self.residuals[name]
-            c = r.weight * r.loss.rho(_sq(res))
+            sq = _sq(res)
+            c = r.group_weights(sq) * r.loss.rho(sq)
             c = c.reshape(c.shape[0], -1).sum(1) if (per_frame and r.kind == "frame") else c.sum()
             terms[name] = float(c.sum())
             total = c if total is None else total + c
@@ -295,11 +313,11 @@ class Problem:
             else:
                 res, Jf, Js = self._jac_shared(r, values, fs)
             s = _sq(res)                                                   # (..., G)
-            c = r.weight * r.loss.rho(s)
+            c = r.group_weights(s) * r.loss.rho(s)
             c = c.reshape(c.shape[0], -1).sum(1) if (per_frame and r.kind == "frame") else c.sum()
             terms[name] = float(c.sum())
             total = c if total is None else total + c
-            w = (r.weight * r.loss.weight(s)).repeat_interleave(res.shape[-1], -1)   # (..., G k)
+            w = (r.group_weights(s) * r.loss.weight(s)).repeat_interleave(res.shape[-1], -1)   # (..., G k)
             w = w.reshape(*res.shape[:-2], -1) if r.kind != "shared" else w.reshape(-1)
             e = res.reshape(w.shape)
             if r.kind == "frame" and isinstance(Jf, tuple):               # diagonal Jacobian (T, nf)

@@ -1,0 +1,104 @@
+"""Initial per-frame alignment of shape under clothing (stage 1), on the engine.
+
+Frame 0 starts from the best of ``yaw_candidates`` rotations about the up axis (centroids matched;
+all candidates tracked in one batched engine solve), later frames from the previous frame and
+(``predict``) its constant-velocity prediction and the prior mean pose; each start is aligned
+coarse-to-fine over the kinematic tree (root; torso and proximal limbs; distal limbs; fingers and
+toes) with a per-frame shape, and the start with the lowest final objective is kept.
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from shellfit.body.rotations import axis_angle_to_matrix, special_procrustes
+from shellfit.fitting.clothing.body import SkinnedBody
+from shellfit.fitting.clothing.config import ClothingConfig
+from shellfit.fitting.clothing.terms import ScanFrames
+from shellfit.fitting.clothing.tracking import TrackTerms, track
+
+__all__ = ["stage_terms", "align_sequence"]
+
+LEVELS = ((0,), (0, 1), (0, 1, 2), (0, 1, 2, 3))
+
+
+def stage_terms(cfg: ClothingConfig, mode: str) -> TrackTerms:
+    """Tracking terms of the alignment (``"align"``), the clothing-aware levels (``"shape"``) and the
+    per-frame scheme's tracking (``"track"``)."""
+    t = cfg.terms
+    if mode == "align":
+        return TrackTerms("align", sigma_skin=t.sigma_skin, sigma_cloth=t.sigma_align, reverse=t.reverse,
+                          pose_prior=t.pose_prior, fine_prior=t.fine_prior, shape_prior=t.shape_prior)
+    return TrackTerms("track", sigma_skin=t.sigma_skin, reverse=t.reverse, skin=t.skin_weight,
+                      sigma_cloth=t.sigma_shape if mode == "shape" else t.sigma_track,
+                      pose_prior=t.pose_prior, fine_prior=t.fine_prior, shape_prior=t.shape_prior)
+
+
+def _init_rigid(body: SkinnedBody, cfg: ClothingConfig, z, frame: ScanFrames, up: int):
+    """Orientation (best yaw, batched over the candidates) and translation of the first frame."""
+    J = body.model.num_joints
+    rv, rj = body.rest(z)
+    c0 = rv.mean(0)
+    pts = frame.points[0]
+    n = cfg.align.yaw_candidates
+    R = torch.eye(3, dtype=torch.float64).repeat(n, J, 1, 1)
+    t = torch.zeros(n, 3, dtype=torch.float64)
+    for i, a in enumerate(np.linspace(0, 2 * np.pi, n, endpoint=False)):
+        aa = torch.zeros(3, dtype=torch.float64)
+        aa[up] = float(a)
+        R[i, 0] = axis_angle_to_matrix(aa)
+        t[i] = torch.as_tensor(pts.mean(0)) - (R[i, 0] @ (c0 - rj[0]) + rj[0])
+    r = track(body, frame.subset([0] * n), R, t, z, stage_terms(cfg, "align"), groups=(0,), iterations=3)
+    k = int(np.argmin(r.cost))
+    return r.R[k], r.transl[k]
+
+
+def _align(body, cfg: ClothingConfig, z, R, t, frame: ScanFrames, first: bool):
+    """Coarse-to-fine alignment of one frame for each setting of ``robust_levels``; returns
+    ``(z, R, t, cost)`` of the lowest clothing-aware objective (one setting: its final objective)."""
+    it = cfg.align.iterations * (cfg.align.first_frame_factor if first else 1)
+    best = None
+    for robust in cfg.align.robust_levels:
+        z1, R1, t1 = z, R[None], t[None]
+        for k, groups in enumerate(LEVELS):
+            terms = stage_terms(cfg, "align" if k < robust else "shape")
+            r = track(body, frame, R1, t1, z1, terms, groups=groups, free_shape=cfg.align.free_shape, iterations=it)
+            z1, R1, t1, cost = r.z, r.R, r.transl, float(r.cost[0])
+        if len(cfg.align.robust_levels) > 1:
+            cost = float(track(body, frame, R1, t1, z1, stage_terms(cfg, "shape"), free_shape=True,
+                               iterations=0).cost[0])
+        if best is None or cost < best[3]:
+            best = (z1, R1[0], t1[0], cost)
+    return best
+
+
+def _starts(cfg: ClothingConfig, Rs, ts, frames: ScanFrames, f: int):
+    """Initial poses of frame ``f >= 1``: the previous pose, and (``predict``) its constant-velocity
+    prediction ``R_c(f-1) R_c(f-2)^T R_c(f-1)`` per joint and the zero pose with the previous orientation."""
+    shift = torch.as_tensor(frames.points[f].mean(0) - frames.points[f - 1].mean(0))
+    out = [(Rs[-1], ts[-1] + shift)]
+    if cfg.align.predict and len(Rs) >= 2:
+        out.append((special_procrustes(Rs[-1] @ Rs[-2].transpose(-1, -2) @ Rs[-1]), ts[-1] + shift))
+    if cfg.align.predict:
+        R0 = torch.eye(3, dtype=Rs[-1].dtype).repeat(len(Rs[-1]), 1, 1)
+        R0[0] = Rs[-1][0]
+        out.append((R0, ts[-1] + shift))
+    return out
+
+
+def align_sequence(body: SkinnedBody, cfg: ClothingConfig, frames: ScanFrames, up: int, callbacks=()):
+    """Stage 1 over all frames, warm-started. Returns per-frame shapes ``(T, P)``, rotations
+    ``(T, J, 3, 3)`` and translations ``(T, 3)``."""
+    z = torch.zeros(body.num_shape, dtype=torch.float64)
+    zs, Rs, ts = [], [], []
+    for f in range(len(frames)):
+        frame = frames.subset([f])
+        starts = [_init_rigid(body, cfg, z, frame, up)] if f == 0 else _starts(cfg, Rs, ts, frames, f)
+        z0 = z
+        z, R, t, _ = min((_align(body, cfg, z0, R, t, frame, first=f == 0) for R, t in starts), key=lambda x: x[3])
+        zs.append(z)
+        Rs.append(R)
+        ts.append(t)
+        for cb in callbacks:
+            cb("align", f)
+    return torch.stack(zs), torch.stack(Rs), torch.stack(ts)

@@ -1,0 +1,249 @@
+"""Settings of shape under clothing, one nested dataclass per stage (metres).
+
+:class:`ClothingConfig` groups them; :meth:`ClothingConfig.from_flat` accepts the former flat field
+names (``points``, ``template_rounds``, ``joint_iterations``, ...; :data:`FLAT_NAMES`), so that
+command lines and JSON overrides written for the flat configuration keep working.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+
+__all__ = ["SamplingConfig", "TermsConfig", "AlignConfig", "TrackConfig", "FusionConfig", "TemplateConfig",
+           "JointConfig", "RestartStageConfig", "ClothingConfig", "FLAT_NAMES"]
+
+
+def _check(obj, positive=(), at_least_one=()):
+    """Finite, non-negative numbers; ``positive`` > 0; ``at_least_one`` >= 1 (ValueError naming the field)."""
+    name = type(obj).__name__
+    for f in dataclasses.fields(obj):
+        v = getattr(obj, f.name)
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            continue
+        if not math.isfinite(v):
+            raise ValueError(f"{name}.{f.name}: expected a finite number, got {v!r}")
+        if v < 0:
+            raise ValueError(f"{name}.{f.name}: expected >= 0, got {v!r}")
+        if f.name in positive and not v > 0:
+            raise ValueError(f"{name}.{f.name}: expected a positive robust scale, got {v!r}")
+        if f.name in at_least_one and v < 1:
+            raise ValueError(f"{name}.{f.name}: expected >= 1, got {v!r}")
+    for f in dataclasses.fields(obj):
+        v = getattr(obj, f.name)
+        if f.type in ("int",) and not isinstance(v, int):
+            raise ValueError(f"{name}.{f.name}: expected an integer, got {v!r}")
+
+
+@dataclass(frozen=True)
+class SamplingConfig:
+    """Scan points per frame (seeded): ``points`` in all, up to ``skin_points`` of them skin-labelled
+    first (0: uniform)."""
+
+    points: int = 2500
+    skin_points: int = 1500
+    seed: int = 0
+
+    def __post_init__(self):
+        _check(self, at_least_one=("points",))
+
+
+@dataclass(frozen=True)
+class TermsConfig:
+    """Scales and weights shared by the stages.
+
+    ``sigma_skin``: Geman–McClure scale of skin points; ``sigma_align``: of cloth points in the
+    alignment; ``sigma_track`` / ``sigma_shape``: the outside branch of the clothing term in tracking
+    and in the shape fits; ``reverse``: weight of the body-to-scan term; ``pose_prior``,
+    ``fine_prior`` (fingers/toes), ``shape_prior``; ``stiff_factor``: pose-prior factor of pelvis,
+    spine, clavicles, neck in the template tracking and the joint solve; ``skin_weight``: skin term
+    relative to the cloth term in the clothing-aware tracking; ``temporal_prior``: weight of the
+    temporal prior; ``frozen``: keywords of joint names not estimated.
+    """
+
+    sigma_skin: float = 0.01
+    sigma_align: float = 0.02
+    sigma_track: float = 0.03
+    sigma_shape: float = 0.0015
+    reverse: float = 0.3
+    pose_prior: float = 4e-6
+    fine_prior: float = 1e-5
+    shape_prior: float = 1e-7
+    stiff_factor: float = 10.0
+    skin_weight: float = 1.0
+    temporal_prior: float = 1e-5
+    frozen: tuple = ("eye", "toe", "finger", "thumb", "metacarpal")
+
+    def __post_init__(self):
+        _check(self, positive=("sigma_skin", "sigma_align", "sigma_track", "sigma_shape"))
+
+
+@dataclass(frozen=True)
+class AlignConfig:
+    """Initial per-frame alignment: ``iterations`` per coarse-to-fine level (frame 0:
+    ``first_frame_factor`` times more), ``yaw_candidates`` for frame 0, ``robust_levels`` (levels of 4
+    that treat every scan point as a surface target; several: each is tried and the lowest
+    clothing-aware objective kept), ``free_shape`` (per-frame shape), ``predict`` (also start from the
+    constant-velocity prediction and the mean pose)."""
+
+    iterations: int = 8
+    first_frame_factor: int = 3
+    yaw_candidates: int = 12
+    robust_levels: tuple = (4,)
+    free_shape: bool = True
+    predict: bool = True
+
+    def __post_init__(self):
+        _check(self, at_least_one=("iterations",))
+        lv = self.robust_levels
+        if not isinstance(lv, (tuple, list)) or not lv or not all(isinstance(k, int) and 0 <= k <= 4 for k in lv):
+            raise ValueError(f"AlignConfig.robust_levels: expected a non-empty tuple of ints in [0, 4], got {lv!r}")
+
+
+@dataclass(frozen=True)
+class TrackConfig:
+    """Pose tracking: engine ``iterations`` per frame and pass; ``offset_laplacian``: Laplacian weight of
+    the free-form offsets."""
+
+    iterations: int = 15
+    offset_laplacian: float = 2.0
+
+    def __post_init__(self):
+        _check(self)
+
+
+@dataclass(frozen=True)
+class FusionConfig:
+    """The paper's per-frame scheme (``TemplateConfig.rounds == 0``): ``rounds`` shape / pose
+    alternations, ``shape_frames`` frames in the fusion scan (0: all), ``source`` of the fusion
+    points (``"points"`` or ``"alignments"``)."""
+
+    rounds: int = 2
+    shape_frames: int = 0
+    source: str = "points"
+
+    def __post_init__(self):
+        _check(self, at_least_one=("rounds",))
+        if self.source not in ("alignments", "points"):
+            raise ValueError(f"FusionConfig.source: expected 'alignments' or 'points', got {self.source!r}")
+
+
+@dataclass(frozen=True)
+class TemplateConfig:
+    """Clothed template ``T(z) + D``: ``rounds`` of (shared displacement, re-tracking) after the
+    alignment (0: the per-frame scheme); ``shape_rounds`` posed-space shape fits, each followed by
+    ``inner`` template rounds; ``sigma`` of scan points against the template; ``normal`` (``D`` a
+    non-negative thickness along the rest normals); ``neighbours`` (forward/backward passes);
+    ``skin_pull`` and ``lost`` (restart a frame with the skin vertices pulled to the skin points when
+    their 90th-percentile gap exceeds ``lost``, in the first rounds); ``skin_faces`` (skin points to
+    skin faces only); after the first rounds the pose prior is scaled by ``clip(h / prior_thickness,
+    prior_min_scale, 1)`` with ``h`` the median garment thickness (``prior_thickness = 0``: off)."""
+
+    rounds: int = 3
+    shape_rounds: int = 2
+    inner: int = 2
+    sigma: float = 0.01
+    normal: bool = True
+    neighbours: bool = True
+    skin_pull: bool = True
+    lost: float = 0.0
+    skin_faces: bool = True
+    prior_thickness: float = 0.025
+    prior_min_scale: float = 0.25
+
+    def __post_init__(self):
+        _check(self, positive=("sigma",))
+        if not 0 < self.prior_min_scale <= 1:
+            raise ValueError(f"TemplateConfig.prior_min_scale: expected in (0, 1], got {self.prior_min_scale!r}")
+
+
+@dataclass(frozen=True)
+class JointConfig:
+    """Joint solve of the shape with all poses (after the template stage): engine ``iterations``
+    (0: none), weights of the clothed-template term (``template``) and of the skin term (``skin``)."""
+
+    iterations: int = 60
+    template: float = 0.3
+    skin: float = 3.0
+
+    def __post_init__(self):
+        _check(self)
+
+
+@dataclass(frozen=True)
+class RestartStageConfig:
+    """Limb restarts before and after the joint solve: ``gate`` (metres), ``refine`` engine iterations
+    per candidate (0: off), ``hops`` (chain roots offered rotation hops)."""
+
+    gate: float = 0.01
+    refine: int = 10
+    hops: tuple = ("wrist.l", "wrist.r")
+
+    def __post_init__(self):
+        _check(self)
+
+
+@dataclass(frozen=True)
+class ClothingConfig:
+    """Settings of :class:`~shellfit.fitting.clothing.pipeline.ShapeUnderClothing`, one section per stage."""
+
+    sampling: SamplingConfig = field(default_factory=SamplingConfig)
+    terms: TermsConfig = field(default_factory=TermsConfig)
+    align: AlignConfig = field(default_factory=AlignConfig)
+    track: TrackConfig = field(default_factory=TrackConfig)
+    fusion: FusionConfig = field(default_factory=FusionConfig)
+    template: TemplateConfig = field(default_factory=TemplateConfig)
+    joint: JointConfig = field(default_factory=JointConfig)
+    restart: RestartStageConfig = field(default_factory=RestartStageConfig)
+
+    def __post_init__(self):
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if not isinstance(v, f.default_factory):
+                raise ValueError(f"{f.name}: expected a {f.default_factory.__name__}, got {type(v).__name__}")
+
+    @classmethod
+    def from_flat(cls, **flat) -> "ClothingConfig":
+        """A configuration from the former flat field names (:data:`FLAT_NAMES`)."""
+        return cls().replace_flat(**flat)
+
+    def replace_flat(self, **flat) -> "ClothingConfig":
+        """A copy with settings given by their former flat names (:data:`FLAT_NAMES`)."""
+        unknown = sorted(set(flat) - set(FLAT_NAMES))
+        if unknown:
+            raise ValueError(f"config: unknown setting(s) {unknown}; expected names of {sorted(FLAT_NAMES)}")
+        sections = {}
+        for k, v in flat.items():
+            sec, name = FLAT_NAMES[k]
+            sections.setdefault(sec, {})[name] = tuple(v) if isinstance(v, list) else v
+        return dataclasses.replace(self, **{s: dataclasses.replace(getattr(self, s), **kw) for s, kw in sections.items()})
+
+    def flat(self) -> dict:
+        """The settings under their flat names (for result files)."""
+        return {k: getattr(getattr(self, s), n) for k, (s, n) in FLAT_NAMES.items()}
+
+
+#: Former flat field name -> (section, field) of :class:`ClothingConfig`.
+FLAT_NAMES = {
+    "points": ("sampling", "points"), "skin_points": ("sampling", "skin_points"), "seed": ("sampling", "seed"),
+    "sigma_skin": ("terms", "sigma_skin"), "sigma_align": ("terms", "sigma_align"),
+    "sigma_track": ("terms", "sigma_track"), "sigma_shape": ("terms", "sigma_shape"),
+    "reverse": ("terms", "reverse"), "pose_prior": ("terms", "pose_prior"), "fine_prior": ("terms", "fine_prior"),
+    "shape_prior": ("terms", "shape_prior"), "stiff_factor": ("terms", "stiff_factor"),
+    "skin_weight": ("terms", "skin_weight"), "temporal_prior": ("terms", "temporal_prior"),
+    "frozen": ("terms", "frozen"),
+    "iterations": ("align", "iterations"), "first_frame_factor": ("align", "first_frame_factor"),
+    "yaw_candidates": ("align", "yaw_candidates"), "robust_levels": ("align", "robust_levels"),
+    "align_free_shape": ("align", "free_shape"), "predict": ("align", "predict"),
+    "track_iterations": ("track", "iterations"), "offset_laplacian": ("track", "offset_laplacian"),
+    "rounds": ("fusion", "rounds"), "shape_frames": ("fusion", "shape_frames"), "fusion": ("fusion", "source"),
+    "template_rounds": ("template", "rounds"), "shape_rounds": ("template", "shape_rounds"),
+    "template_inner": ("template", "inner"), "template_sigma": ("template", "sigma"),
+    "template_normal": ("template", "normal"), "template_neighbours": ("template", "neighbours"),
+    "template_skin_pull": ("template", "skin_pull"), "template_lost": ("template", "lost"),
+    "template_skin_faces": ("template", "skin_faces"), "prior_thickness": ("template", "prior_thickness"),
+    "prior_min_scale": ("template", "prior_min_scale"),
+    "joint_iterations": ("joint", "iterations"), "joint_template": ("joint", "template"),
+    "joint_skin": ("joint", "skin"),
+    "restart_gate": ("restart", "gate"), "restart_refine": ("restart", "refine"), "restart_hops": ("restart", "hops"),
+}

@@ -1,0 +1,165 @@
+r"""Joint solve of the shared body shape and all the poses of a clothed scan sequence.
+
+Unknowns: per frame the local rotations of the estimated joints and the translation, shared the
+shape parameters ``z``. The objective sums, per frame ``f``,
+
+.. math::
+    E_f = \lambda_t \Big[ \frac{1}{|S_f|} \sum_{x \in S_f} \rho_{\sigma_t}(d(x, C_f))
+          + \frac{1}{|C_f|} \sum_{x \in C_f} \rho_{\sigma_t}(d(x, C_f)) \Big]
+        + \frac{\lambda_s}{|S_f|} \sum_{x \in S_f} \rho_{\sigma_s}(d(x, B_f))
+        + \frac{\lambda_c}{|C_f|} \sum_{x \in C_f} c_{\sigma_c}(s(x, B_f))
+        + \sum_j w_j |\theta_{f,j}|^2 + \tau \sum_j |\log(\bar R_{f,j}^T R_{f,j})|^2
+
+plus ``T lambda_z |z|^2``: ``C_f`` the clothed template (a fixed canonical surface posed with the
+joints of ``T(z)``; skin points matched to its skin faces only), ``B_f`` the naked body ``T(z)``
+in the same pose, ``rho`` Geman–McClure, ``c`` the clothing term, ``w_j`` the pose prior,
+``\bar R_f`` the temporal target (the geodesic midpoint of the neighbours' poses at the start).
+
+It is one engine problem (:class:`~shellfit.fitting.clothing.terms.SequenceProblem`) with
+per-frame ``rot``/``transl`` blocks and the shared ``shape`` block: the Gauss–Newton matrix has the
+block-arrow structure of bundle adjustment and the engine eliminates the shape by the Schur
+complement of the frame blocks (:func:`shellfit.fitting.engine.solve_block_arrow`).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from shellfit.body.rotations import axis_angle_to_matrix, matrix_to_axis_angle
+from shellfit.fitting.clothing.body import SkinnedBody
+from shellfit.fitting.clothing.terms import PoseTerms, ScanFrames, SequenceProblem, Surface
+from shellfit.fitting.clothing.tracking import estimated_joints, prior_weights, temporal_terms
+from shellfit.fitting.engine import LMConfig, solve_least_squares
+
+__all__ = ["JointTerms", "JointResult", "joint_problem", "joint_sequence_fit", "joint_cost", "temporal_targets"]
+
+
+@dataclass(frozen=True)
+class JointTerms:
+    """Weights and scales of the joint objective (metres).
+
+    Attributes
+    ----------
+    template : float
+        Weight ``lambda_t`` of the scan-to-clothed-template term (0 disables it).
+    sigma_template : float
+    skin, cloth : float
+        Weights ``lambda_s``, ``lambda_c`` of the naked-body skin and cloth terms.
+    sigma_skin, sigma_cloth : float
+    pose_prior, fine_prior, stiff_factor : float
+    shape_prior : float
+        ``lambda_z`` (per frame).
+    temporal : float
+        ``tau``.
+    """
+
+    template: float = 1.0
+    sigma_template: float = 0.01
+    skin: float = 1.0
+    cloth: float = 1.0
+    sigma_skin: float = 0.01
+    sigma_cloth: float = 0.0015
+    pose_prior: float = 4e-6
+    fine_prior: float = 1e-5
+    stiff_factor: float = 10.0
+    shape_prior: float = 1e-7
+    temporal: float = 1e-5
+
+    def __post_init__(self):
+        for name in ("sigma_template", "sigma_skin", "sigma_cloth"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name}: expected > 0, got {getattr(self, name)}")
+        for name in ("template", "skin", "cloth", "pose_prior", "fine_prior", "stiff_factor", "shape_prior",
+                     "temporal"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"{name}: expected >= 0, got {getattr(self, name)}")
+
+
+@dataclass
+class JointResult:
+    """``z (P,)``, ``R (T, J, 3, 3)``, ``transl (T, 3)``, final objective ``cost`` and the engine result."""
+
+    z: torch.Tensor
+    R: torch.Tensor
+    transl: torch.Tensor
+    cost: float
+    result: object = None
+
+
+def temporal_targets(R: torch.Tensor) -> list:
+    """Geodesic midpoints ``R_{f-1} exp(log(R_{f-1}^T R_{f+1}) / 2)`` of the neighbours' local rotations
+    for the interior frames (``None`` at the ends); ``R (T, J, 3, 3)``."""
+    T = len(R)
+    out = [None] * T
+    for f in range(1, T - 1):
+        rel = matrix_to_axis_angle(R[f - 1].transpose(-1, -2) @ R[f + 1])
+        out[f] = R[f - 1] @ axis_angle_to_matrix(0.5 * rel)
+    return out
+
+
+def joint_problem(body: SkinnedBody, frames: ScanFrames, z, C, R, transl, terms: JointTerms, targets=None,
+                  groups=(0, 1, 2, 3), skin_faces=None, free=("rot", "transl", "shape")) -> SequenceProblem:
+    """The engine problem of the joint objective (module docstring).
+
+    Parameters
+    ----------
+    body : SkinnedBody
+    frames : ScanFrames
+    z : (P,) tensor
+    C : (V, 3) tensor or None
+        Canonical clothed template (required when ``terms.template > 0``).
+    R : (T, J, 3, 3) tensor
+    transl : (T, 3) tensor
+    terms : JointTerms
+    targets : list of (J, 3, 3) tensors or None, or None
+        Temporal targets (default :func:`temporal_targets` of ``R``).
+    groups : tuple of int
+    skin_faces : (F,) bool array or None
+        Faces of uncovered skin (the template term's label-consistent matching).
+    free : sequence of str
+    """
+    T = len(frames)
+    if terms.template > 0 and C is None:
+        raise ValueError("C: the clothed template is required when terms.template > 0")
+    if C is not None and C.shape != (body.num_vertices, 3):
+        raise ValueError(f"C: expected shape ({body.num_vertices}, 3), got {tuple(C.shape)}")
+    cols = estimated_joints(body, groups)
+    surfaces = [Surface("naked", mode="cloth", sigma_skin=terms.sigma_skin, sigma_cloth=terms.sigma_cloth,
+                        skin=terms.skin, cloth=terms.cloth)]
+    if terms.template > 0:
+        surfaces.append(Surface("template", canonical="fixed", x=C, mode="gm", sigma_skin=terms.sigma_template,
+                                sigma_cloth=terms.sigma_template, skin=terms.template, cloth=terms.template,
+                                skin_faces=skin_faces))
+    targets = temporal_targets(R) if targets is None else list(targets)
+    tg, tw = temporal_terms(body, cols, targets, terms.temporal, T)
+    pose = PoseTerms(prior_weights(body, cols, terms.pose_prior, terms.fine_prior, terms.stiff_factor), tg, tw,
+                     T * terms.shape_prior if "shape" in free else 0.0)
+    return SequenceProblem(body, frames, R, transl, z, cols, surfaces, None, pose, free)
+
+
+def joint_cost(body: SkinnedBody, frames: ScanFrames, z, C, R, transl, terms: JointTerms = JointTerms(), targets=None,
+               skin_faces=None, per_frame: bool = False):
+    """The joint objective at the given point (``per_frame``: ``(T,)`` frame costs without the shape prior)."""
+    sp = joint_problem(body, frames, z, C, R, transl, terms, targets, skin_faces=skin_faces,
+                       free=("rot", "transl") if per_frame else ("rot", "transl", "shape"))
+    values = sp.problem.values()
+    if per_frame:
+        return sp.problem.cost(values, per_frame=True)[0].numpy()
+    return float(sp.problem.cost(values)[0])
+
+
+def joint_sequence_fit(body: SkinnedBody, frames: ScanFrames, z, C, R, transl, terms: JointTerms = JointTerms(),
+                       iterations: int = 10, targets=None, groups=(0, 1, 2, 3), skin_faces=None,
+                       fix_shape: bool = False, lam: float = 1e-3) -> JointResult:
+    """Levenberg–Marquardt on the shared shape and all poses (module docstring) through the engine.
+
+    ``fix_shape``: the same objective for the poses only (the frames decouple and are solved batched).
+    Returns a :class:`JointResult` (its ``result.solver`` is the engine's).
+    """
+    free = ("rot", "transl") if fix_shape else ("rot", "transl", "shape")
+    sp = joint_problem(body, frames, z, C, R, transl, terms, targets, groups, skin_faces, free)
+    res = solve_least_squares(sp.problem, list(free), LMConfig(iterations=iterations, lam=lam, ftol=1e-6))
+    R1, t1, z1 = sp.unpack(res.values)
+    return JointResult(z1, R1, t1, float(res.cost), res)

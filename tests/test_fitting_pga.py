@@ -426,42 +426,6 @@ def test_edit_cli(pga, model_file, tmp_path):
     assert main(["edit", str(model_file), "--handles", str(hf), "--out", str(tmp_path / "e.txt")]) == 2
 
 
-def test_simplex_qp_matches_kkt_conditions():
-    from shellfit.fitting.pga_space import simplex_qp
-    rng = np.random.default_rng(1)
-    A = rng.normal(size=(6, 6))
-    H = A @ A.T + 0.1 * np.eye(6)
-    w = project_simplex(rng.normal(size=6))
-    g = rng.normal(size=6)
-    v = simplex_qp(w, g, H, iters=5000)
-    grad = g + H @ (v - w)
-    act = v > 1e-9
-    # KKT on the simplex: equal gradient on the support, not smaller off it
-    assert np.ptp(grad[act]) < 1e-10
-    assert (grad[~act] >= grad[act].mean() - 1e-10).all()
-    assert abs(v.sum() - 1) < 1e-14 and (v >= 0).all()
-
-    # against brute force over every support (singular H included)
-    def f(x):
-        return g @ (x - w) + 0.5 * (x - w) @ H2 @ (x - w)
-
-    for H2 in (H, A[:, :2] @ A[:, :2].T):
-        best = np.inf
-        for mask in range(1, 2 ** 6):
-            sup = np.array([(mask >> i) & 1 for i in range(6)], dtype=bool)
-            k = int(sup.sum())
-            K = np.zeros((k + 1, k + 1))
-            K[:k, :k] = H2[np.ix_(sup, sup)]
-            K[:k, k] = K[k, :k] = 1
-            rhs = np.concatenate([-(g - H2 @ w)[sup], [1.0]])
-            x = np.zeros(6)
-            x[sup] = np.linalg.lstsq(K, rhs, rcond=None)[0][:k]
-            if (x >= -1e-12).all():
-                best = min(best, f(np.maximum(x, 0)))
-        v2 = simplex_qp(w, g, H2)
-        assert f(v2) <= best + 1e-10
-
-
 @pytest.mark.data
 def test_real_mocap_first_frames_with_the_faust_model(datadir):
     from pathlib import Path

@@ -24,6 +24,7 @@ from .parallel import ShellSpec, parallel_map
 from .pca import EuclideanPCA
 from .pga import ShellPGA
 from .shell_pca import ShellPCA
+from .submanifold import Submanifold
 
 __all__ = [
     "ShapeModel",
@@ -31,6 +32,7 @@ __all__ = [
     "EuclideanPCA",
     "ShellPCA",
     "ShellPGA",
+    "Submanifold",
     "FORMAT_VERSION",
     "MODEL_CLASSES",
     "load_model",

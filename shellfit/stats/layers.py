@@ -10,6 +10,10 @@ import numpy as np
 import torch
 from torch import nn
 
+from shellfit.geodesic import NewtonSettings
+
+from .submanifold import Submanifold
+
 __all__ = ["LinearShapeLayer", "ShellPGALayer", "model_layer"]
 
 
@@ -57,8 +61,8 @@ class ShellPGALayer(nn.Module):
 
     The output is the weighted elastic average of the anchors ``{mean, p_+1, p_-1, ...}``;
     gradients with respect to the weights come from the implicit adjoint of the elastic average
-    (:func:`shellfit.geodesic.elastic_average_diff`). Pass ``softmax=True`` to feed unconstrained
-    logits instead of simplex weights.
+    (:meth:`shellfit.stats.submanifold.Submanifold.differentiable`, the one implementation of
+    ``M_J``). Pass ``softmax=True`` to feed unconstrained logits instead of simplex weights.
 
     Examples
     --------
@@ -79,18 +83,18 @@ class ShellPGALayer(nn.Module):
         self.register_buffer("faces", model.faces.clone())
         self.shell = model.shell
         self.softmax = bool(softmax)
+        self.submanifold = Submanifold(self.shell, self.anchors, NewtonSettings())
 
     @property
     def n_weights(self) -> int:
         return int(self.anchors.shape[0])
 
     def forward(self, weights: torch.Tensor) -> torch.Tensor:
-        from shellfit.geodesic import elastic_average_diff
-
         if weights.shape != (self.n_weights,):
             raise ValueError(f"weights: expected shape ({self.n_weights},), got {tuple(weights.shape)}")
         w = torch.softmax(weights, 0) if self.softmax else weights
-        return elastic_average_diff(self.shell, self.anchors, w)
+        self.submanifold.anchors = self.anchors.detach()  # the buffer (moved with the module)
+        return self.submanifold.differentiable(w)
 
 
 def model_layer(model, n_modes: int | None = None, **kwargs) -> nn.Module:

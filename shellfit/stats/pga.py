@@ -329,27 +329,32 @@ class ShellPGA(ShapeModel):
         rho = np.stack([self._anchor_coords[2 * idx, idx], -self._anchor_coords[2 * idx + 1, idx]], 1)
         return np.maximum(rho, 1e-12)
 
+    def submanifold(self, n_modes: int | None = None, settings=None) -> "Submanifold":
+        """``M_J`` as a :class:`~shellfit.stats.submanifold.Submanifold` (weights -> point, weight
+        Jacobian, differentiable point) on :meth:`anchors`; ``settings`` of its elastic averages
+        (default the model's Newton settings)."""
+        from .submanifold import Submanifold
+
+        self._check_fitted()
+        return Submanifold(self.shell, self.anchors(n_modes), self.newton_settings if settings is None else settings)
+
     def submanifold_point(self, weights, differentiable: bool = False) -> torch.Tensor:
         """The point of ``M_J`` with simplex ``weights (2J + 1,)`` (order of :meth:`anchors`), ``(V, 3)``.
 
         With ``differentiable=True`` the result carries gradients w.r.t. ``weights`` (implicit
-        adjoint of the elastic average).
+        adjoint of the elastic average). Evaluated by :meth:`submanifold`.
         """
-        from shellfit.geodesic import elastic_average, elastic_average_diff
-
         self._check_fitted()
         w = torch.as_tensor(weights, dtype=torch.float64)
         if w.dim() != 1 or w.shape[0] % 2 != 1:
             raise ValueError(f"weights: expected shape (2J + 1,), got {tuple(w.shape)}")
-        anchors = self.anchors((w.shape[0] - 1) // 2)
+        sub = self.submanifold((w.shape[0] - 1) // 2)
         if differentiable:
-            return elastic_average_diff(self.shell, anchors, w)
+            return sub.differentiable(w)
         if (w.detach() < -1e-12).any():
             raise ValueError("weights: expected non-negative weights on the simplex")
-        init = anchors[0] + torch.einsum("a,avk->vk", w.detach(), anchors - anchors[0])
-        res = elastic_average(self.shell, anchors, weights=w.detach() / w.detach().sum(), init=init,
-                              settings=self.newton_settings)
-        return torch.as_tensor(res.x).detach()
+        wd = w.detach().numpy()
+        return sub.point(wd / wd.sum(), init=sub.linear_guess(wd))
 
     def _linear_weights(self, x: np.ndarray):
         """Simplex weights ``(2J+1,)`` and integer scale ``m`` placing tangent coordinates ``x (J,)``."""
@@ -568,12 +573,9 @@ class ShellPGA(ShapeModel):
         return [self.project(cache.source, int(j), method, cache=cache, warm_start=warm_start)
                 for j in n_modes_list]
 
-    def _objective(self, q, anchors, w, init=None):
-        """``(W[q, x(w)] / W[mean, q], x(w))`` without gradients (the elastic average from ``init``)."""
-        from shellfit.geodesic import elastic_average
-
-        res = elastic_average(self.shell, anchors, weights=torch.as_tensor(w), init=init, settings=self.newton_settings)
-        x = torch.as_tensor(res.x).detach()
+    def _objective(self, q, sub, w, init=None):
+        """``(W[q, x(w)], x(w))`` without gradients (the elastic average from ``init``)."""
+        x = sub.point(w, init=init)
         return float(self._energy(q, x)), x
 
     def _optimise_weights(self, q, starts):
@@ -583,14 +585,12 @@ class ShellPGA(ShapeModel):
         Returns ``(weights (2J+1,), x(w*) (V, 3), W[q, x(w*)], number of objective evaluations)``;
         ``w*`` is the best point evaluated (L-BFGS's last iterate or better).
         """
-        from shellfit.geodesic import elastic_average_diff
-
         if isinstance(starts, np.ndarray):
             starts = [starts]
-        anchors = self.anchors((starts[0].shape[0] - 1) // 2)
+        sub = self.submanifold((starts[0].shape[0] - 1) // 2)
         w_start = starts[0]
         if len(starts) > 1:  # pick the better start (one elastic average each, no gradient)
-            vals = [self._objective(q, anchors, np.maximum(w, 1e-4) / np.maximum(w, 1e-4).sum())[0] for w in starts]
+            vals = [self._objective(q, sub, np.maximum(w, 1e-4) / np.maximum(w, 1e-4).sum())[0] for w in starts]
             w_start = starts[int(np.argmin(vals))]
         theta = torch.tensor(np.log(np.maximum(w_start, 1e-4)), dtype=torch.float64, requires_grad=True)
         opt = torch.optim.LBFGS([theta], lr=1.0, max_iter=self.projection_iters, tolerance_grad=1e-10,
@@ -603,7 +603,7 @@ class ShellPGA(ShapeModel):
         def closure():
             opt.zero_grad()
             w = torch.softmax(theta, 0)
-            x = elastic_average_diff(self.shell, anchors, w, settings=self.newton_settings, init=state["x"])
+            x = sub.differentiable(w, init=state["x"])
             state["x"] = x.detach()
             f = self.shell(q, x) * scale
             f.backward()

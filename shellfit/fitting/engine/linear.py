@@ -26,6 +26,9 @@ import torch
 __all__ = ["NotPositiveDefinite", "solve_block_arrow", "dense_matrix", "solve_kkt"]
 
 
+_DENSE_KKT = 64  # KKT systems up to this size are solved densely (torch); larger ones by shellfit.linalg
+
+
 class NotPositiveDefinite(RuntimeError):
     """A block of the damped system is not positive definite."""
 
@@ -126,7 +129,8 @@ def dense_matrix(Hff, Hfs=None, Hss=None, Hoff=None) -> torch.Tensor:
 
 
 def solve_kkt(H: torch.Tensor, b: torch.Tensor, C: torch.Tensor, r: torch.Tensor):
-    """Solve ``H x + C^T nu = b``, ``C x = r`` with :class:`shellfit.linalg.KKTSolver`.
+    """Solve ``H x + C^T nu = b``, ``C x = r`` with :class:`shellfit.linalg.KKTSolver` (systems of
+    at most 64 unknowns and constraints by one dense ``torch.linalg.solve``).
 
     Parameters
     ----------
@@ -140,6 +144,14 @@ def solve_kkt(H: torch.Tensor, b: torch.Tensor, C: torch.Tensor, r: torch.Tensor
     x : (n,) float tensor
     nu : (c,) float tensor
     """
+    n, c = H.shape[0], C.shape[0]
+    if n + c <= _DENSE_KKT:                      # small systems (model weights): one dense solve
+        K = torch.zeros(n + c, n + c, dtype=H.dtype)
+        K[:n, :n], K[:n, n:], K[n:, :n] = H, C.T, C
+        sol, info = torch.linalg.solve_ex(K, torch.cat([b, r]))
+        if bool(info != 0) or not bool(torch.isfinite(sol).all()) or torch.linalg.matrix_rank(C) < c:
+            raise ValueError("C: the constraint rows are dependent or the KKT matrix is singular")
+        return sol[:n], sol[n:]
     import scipy.linalg
     import scipy.sparse as sp
 

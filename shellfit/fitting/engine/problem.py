@@ -102,7 +102,14 @@ class Residual:
         residuals (per-frame blocks only): ``jacobian(p_cur, p_prev, data) -> (r, {block: (J_cur, J_prev)})``,
         or ``(r, {"diagonal": (d_cur, d_prev)})`` with ``(T - 1, nf)`` diagonals when ``r (T - 1, nf, 1)``
         is a diagonal map of the concatenated free per-frame blocks (temporal differences); likewise
-        a frame residual ``r (T, nf, 1)`` may return ``{"diagonal": d (T, nf)}`` (priors).
+        a frame residual ``r (T, nf, 1)`` may return ``{"diagonal": d (T, nf)}`` (priors). Shared
+        residuals: ``jacobian(p) -> (r (G, k), {block: (G k, n_block)})`` over shared blocks, or
+        ``(r, {"normal": (H (ns, ns), g (ns,))})`` over the concatenated free shared blocks. A frame
+        residual with the squared loss may instead return its Gauss-Newton model directly,
+        ``(r, {"normal": (H (T, nf, nf), g (T, nf))})`` over the concatenated free per-frame blocks
+        (no free shared block), meaning ``|r(x + d)|^2 ~ |r(x)|^2 + 2 g.d + d^T H d`` (``H = J^T J``,
+        ``g = J^T r`` for a true residual): an energy ``E`` enters as ``r = sqrt(E)`` with a model
+        of its Hessian, e.g. ``J^T (d^2 E) J / 2`` through a layer's Jacobian ``J``.
     """
 
     fn: Callable
@@ -117,8 +124,6 @@ class Residual:
             raise ValueError(f"kind: expected one of {_KINDS}, got {self.kind!r}")
         if not float(self.weight) >= 0:
             raise ValueError(f"weight: expected >= 0, got {self.weight!r}")
-        if self.jacobian is not None and self.kind == "shared":
-            raise ValueError("jacobian: only frame and pair residuals take an analytic Jacobian")
 
 
 @dataclass
@@ -235,6 +240,39 @@ class Problem:
             return torch.cat(parts, -1)
         return diff(ff, dxf, 1), diff(fs, dxs, 0)
 
+    def flat_bounds(self, values: dict, keys):
+        """Lower and upper bounds ``(n,)`` of the concatenated shared blocks ``keys`` (+-inf where none)."""
+        lo, hi = [], []
+        for k in keys:
+            b, v = self.blocks[k], values[k]
+            lo.append(torch.full_like(v, -torch.inf) if b.lower is None
+                      else torch.as_tensor(b.lower, dtype=v.dtype).expand_as(v))
+            hi.append(torch.full_like(v, torch.inf) if b.upper is None
+                      else torch.as_tensor(b.upper, dtype=v.dtype).expand_as(v))
+        return torch.cat([x.reshape(-1) for x in lo]), torch.cat([x.reshape(-1) for x in hi])
+
+    def active_bounds(self, values: dict, free, gf, gs):
+        """Unknowns held at their bound in the next step (active set of a projected Newton step,
+        Bertsekas 1982): at the lower bound with a gradient pushing below it, or at the upper bound
+        with one pushing above it. Returns ``(mask_f (T, nf) or None, mask_s (ns,) or None)``, or
+        ``(None, None)`` when no free block has bounds."""
+        ff, fs = self.split(free)
+        if not any(self.blocks[k].lower is not None or self.blocks[k].upper is not None for k in ff + fs):
+            return None, None
+
+        def at(k, bound, lead, cmp):
+            v = values[k]
+            m = torch.zeros_like(v, dtype=torch.bool) if bound is None else cmp(v, torch.as_tensor(bound, dtype=v.dtype))
+            return m.reshape(*v.shape[:lead], -1)
+
+        def masks(keys, g, lead):
+            if g is None:
+                return None
+            lo = torch.cat([at(k, self.blocks[k].lower, lead, torch.le) for k in keys], -1)
+            hi = torch.cat([at(k, self.blocks[k].upper, lead, torch.ge) for k in keys], -1)
+            return (lo & (g > 0)) | (hi & (g < 0))
+        return masks(ff, gf, 1), masks(fs, gs, 0)
+
     # ------------------------------------------------------------------ evaluation
     def _inputs(self, values: dict):
         pf = {k: v for k, v in values.items() if self.blocks[k].per_frame}
@@ -302,7 +340,16 @@ class Problem:
             w = (r.weight * r.loss.weight(s)).repeat_interleave(res.shape[-1], -1)   # (..., G k)
             w = w.reshape(*res.shape[:-2], -1) if r.kind != "shared" else w.reshape(-1)
             e = res.reshape(w.shape)
-            if r.kind == "frame" and isinstance(Jf, tuple):               # diagonal Jacobian (T, nf)
+            if r.kind == "frame" and isinstance(Jf, tuple) and Jf[0] == "normal":   # supplied model
+                if r.loss.kind != "squared":
+                    raise ValueError(f"jacobian: residual {name!r} supplies a Gauss-Newton model and needs the "
+                                     f"squared loss, got {r.loss.kind!r}")
+                if fs:
+                    raise ValueError(f"jacobian: residual {name!r} supplies a per-frame Gauss-Newton model; "
+                                     f"free shared blocks {fs} are not supported with it")
+                Hff += r.weight * Jf[1]
+                gf += r.weight * Jf[2]
+            elif r.kind == "frame" and isinstance(Jf, tuple):             # diagonal Jacobian (T, nf)
                 d = Jf[1]
                 if d.shape[-1] != e.shape[-1]:
                     raise ValueError(f"jacobian: a diagonal frame Jacobian needs {d.shape[-1]} residuals per frame, "
@@ -322,6 +369,12 @@ class Problem:
                     gs += (WJs.transpose(1, 2) @ e[..., None])[..., 0].sum(0)
             elif r.kind == "pair":
                 Hoff = self._add_pair(Hff, Hoff, Hfs, Hss, gf, gs, Jf, Js, w, e, nf, dt)
+            elif isinstance(Jf, tuple) and Jf[0] == "normal":                    # supplied shared model
+                if r.loss.kind != "squared":
+                    raise ValueError(f"jacobian: residual {name!r} supplies a Gauss-Newton model and needs the "
+                                     f"squared loss, got {r.loss.kind!r}")
+                Hss += r.weight * Jf[1]
+                gs += r.weight * Jf[2]
             elif Js is not None:
                 WJs = Js * w[:, None]
                 Hss += WJs.T @ Js
@@ -372,6 +425,8 @@ class Problem:
             T, m = res.shape[0], res[0].numel()
             if "diagonal" in jac:
                 return res, ("diagonal", jac["diagonal"]), None
+            if "normal" in jac:
+                return res, ("normal",) + tuple(jac["normal"]), None
             z = res.new_zeros
 
             def cat(keys):
@@ -443,6 +498,14 @@ class Problem:
 
     def _jac_shared(self, r: Residual, values, fs):
         _, ps = self._inputs(values)
+        if r.jacobian is not None:
+            res, jac = r.jacobian(ps)
+            if "normal" in jac:
+                return res, ("normal",) + tuple(jac["normal"]), None
+            m = res.numel()
+            Js = torch.cat([jac[k].reshape(m, -1) if k in jac else res.new_zeros(m, self.blocks[k].size)
+                            for k in fs], -1) if fs else None
+            return res, None, Js
         fixed_s = {k: v for k, v in ps.items() if k not in fs}
         xs = tuple(ps[k] for k in fs)
         blocks = self.blocks

@@ -6,7 +6,8 @@ Each iteration linearises the problem (IRLS weights of the robust losses, Gauss-
 .. math:: (H + \lambda \operatorname{diag}(H))\, \delta = -g
 
 through the Schur complement of the shared block (:func:`~shellfit.fitting.engine.linear.solve_block_arrow`),
-applies the step (retractions, box projections) and compares the actual decrease of the objective
+applies the step (retractions, box projections; unknowns at a bound whose gradient pushes out
+of the box are held for the step, the active set of a projected Newton method) and compares the actual decrease of the objective
 ``F`` with the decrease predicted by the quadratic model, the gain ratio
 
 .. math:: \varrho = \frac{(F(x) - F(x + \delta)) / 2}{-(g^\top \delta + \tfrac12 \delta^\top H \delta)} .
@@ -112,6 +113,57 @@ def _damped(lin: Linearization, lam: torch.Tensor, min_diag: float):
     return Hff, Hss
 
 
+def _hold(lin: Linearization, mf, ms) -> Linearization:
+    """The system with the unknowns of masks ``mf (T, nf)`` / ``ms (ns,)`` held (zero step): their
+    rows and columns removed (identity on the diagonal, zero gradient)."""
+    if (mf is None or not bool(mf.any())) and (ms is None or not bool(ms.any())):
+        return lin
+    kf = None if mf is None else (~mf).to(lin.gf.dtype)
+    ks = None if ms is None else (~ms).to(lin.gs.dtype)
+    Hff = Hoff = Hfs = Hss = gf = gs = None
+    if lin.Hff is not None:
+        Hff = lin.Hff * kf[:, :, None] * kf[:, None, :] + torch.diag_embed(1.0 - kf)
+        gf = lin.gf * kf
+        if lin.Hoff is not None:
+            Hoff = lin.Hoff * kf[1:, :, None] * kf[:-1, None, :]
+    if lin.Hss is not None:
+        Hss = lin.Hss * ks[:, None] * ks[None, :] + torch.diag(1.0 - ks)
+        gs = lin.gs * ks
+    if lin.Hfs is not None:
+        Hfs = lin.Hfs * kf[:, :, None] * ks[None, None, :]
+    return Linearization(lin.cost, lin.terms, Hff, Hoff, Hfs, Hss, gf, gs)
+
+
+def _constrained_step(problem: Problem, values: dict, fs, Hss, gs, constraints, held):
+    """Step ``x`` of the damped system under ``C (x_now + x) = d``, the ``held`` unknowns fixed and
+    the box kept: a free unknown the KKT step would carry across its bound is pinned to the bound
+    and the step solved again (at most once per unknown)."""
+    C, d = constraints
+    xs_now = torch.cat([values[k].reshape(-1) for k in fs])
+    lo, hi = problem.flat_bounds(values, fs)
+    ns = xs_now.shape[0]
+    pinned = torch.zeros(ns, dtype=torch.bool) if held is None else held.clone()
+    target = torch.zeros_like(xs_now)                   # step of the pinned unknowns
+    eye = torch.eye(ns, dtype=C.dtype)
+    xs = None
+    for _ in range(ns + 1):
+        Ca, ra = torch.cat([C, eye[pinned]]), torch.cat([d - C @ xs_now, target[pinned]])
+        try:
+            step, _ = solve_kkt(Hss, -gs, Ca, ra)
+        except ValueError:                                # pinned rows dependent on C: keep the last step
+            break
+        xs = torch.where(pinned, target, step)          # pinned unknowns exactly at their bound / held
+        new = xs_now + xs
+        below, above = (~pinned) & (new < lo), (~pinned) & (new > hi)
+        if not bool((below | above).any()):
+            break
+        target = torch.where(below, lo - xs_now, torch.where(above, hi - xs_now, target))
+        pinned = pinned | below | above
+    if xs is None:
+        raise NotPositiveDefinite("constrained step: no solvable KKT system")
+    return xs
+
+
 def _quad(lin: Linearization, xf, xs):
     """``g^T x + x^T H x / 2`` (per frame when there is no shared block)."""
     out = 0.0
@@ -171,16 +223,15 @@ def solve_least_squares(problem: Problem, free=None, config: LMConfig = LMConfig
         if _gmax(lin) < config.gtol:
             converged = True
             break
-        Hff, Hss = _damped(lin, lam, config.min_diag)
+        held = problem.active_bounds(values, free, lin.gf, lin.gs)
+        sys_ = _hold(lin, *held)
+        Hff, Hss = _damped(sys_, lam, config.min_diag)
         try:
             if constraints is not None:
-                C, d = constraints
-                xs_now = torch.cat([values[k].reshape(-1) for k in fs])
-                xs, _ = solve_kkt(Hss, -lin.gs, C, d - C @ xs_now)
-                xf = None
+                xs, xf = _constrained_step(problem, values, fs, Hss, sys_.gs, constraints, held[1]), None
             else:
-                xf, xs = solve_block_arrow(Hff, None if lin.gf is None else -lin.gf, lin.Hfs, Hss,
-                                           None if lin.gs is None else -lin.gs, lin.Hoff)
+                xf, xs = solve_block_arrow(Hff, None if sys_.gf is None else -sys_.gf, sys_.Hfs, Hss,
+                                           None if sys_.gs is None else -sys_.gs, sys_.Hoff)
         except NotPositiveDefinite:
             lam, nu = lam * nu, nu * 2
             continue
@@ -192,8 +243,10 @@ def solve_least_squares(problem: Problem, free=None, config: LMConfig = LMConfig
         actual = 0.5 * (cost - new_cost)
         rho = actual / torch.as_tensor(pred, dtype=dt).clamp_min(1e-300)
         ok = (actual > 0) & torch.isfinite(new_cost)
-        if constraints is not None:
-            ok = ok | torch.as_tensor(it == 0)          # the first step restores feasibility
+        if constraints is not None and it == 0:         # a first step that restores feasibility is taken
+            C, d = constraints
+            xs_now = torch.cat([values[k].reshape(-1) for k in fs])
+            ok = ok | ((C @ xs_now - d).abs().max() > 1e-12 * (1.0 + d.abs().max()))
         ok = ok.reshape(-1).expand(B) if ok.numel() == 1 else ok
         rho = rho.reshape(-1).expand(B) if rho.numel() == 1 else rho
         if not bool(ok.any()):
@@ -211,8 +264,12 @@ def solve_least_squares(problem: Problem, free=None, config: LMConfig = LMConfig
                        if problem.blocks[k].per_frame else v) for k, v in new.items()}
         small = float(torch.where(ok, actual, torch.zeros_like(actual)).sum()) <= config.ftol * float(cost.sum())
         values = new
-        lin = problem.linearize(values, free, per_frame=sep)
-        cost = lin.cost
+        if it + 1 == int(config.iterations):      # last iteration: the objective only, no Jacobian
+            cost, terms = problem.cost(values, per_frame=sep)
+            lin = Linearization(cost, terms)
+        else:
+            lin = problem.linearize(values, free, per_frame=sep)
+            cost = lin.cost
         res.history.append(float(cost.sum()))
         if callback is not None:
             callback(it, float(cost.sum()), values)

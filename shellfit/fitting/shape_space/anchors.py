@@ -31,7 +31,9 @@ import torch
 from shellfit.linalg import NotPositiveDefiniteError, SparseSPDSolver
 from shellfit.mesh import vertex_areas
 
-__all__ = ["AnchorSolveResult", "shell_anchor_solve", "anchor_energy", "anchor_weights"]
+__all__ = ["AnchorSolveResult", "shell_anchor_solve", "anchor_energy", "anchor_weights", "NEWTON_SOLVER"]
+
+NEWTON_SOLVER = "shape_space.shell_anchor_solve (Newton, exact sparse Hessian)"
 
 log = logging.getLogger(__name__)
 
@@ -140,7 +142,7 @@ def anchor_weights(idx, weights=None):
 
 def shell_anchor_solve(shell, prior, x0, idx=None, targets=None, coef=None, order: str = "frame",
                        fixed=None, tol: float = 1e-8, max_iter: int = 30, reg_init: float = 1e-8,
-                       backend: str = "auto", weights=None) -> AnchorSolveResult:
+                       backend: str = "auto", weights=None, preconditioner: dict | None = None) -> AnchorSolveResult:
     """Minimise ``W_order(x, prior) + sum_l coef_l |X_l(x) - targets_l|^2`` by Newton's method
     (``X_l = x[idx_l]``, or ``sum_k w_lk x[idx_lk]`` with ``weights``, see :func:`anchor_energy`).
 
@@ -160,6 +162,12 @@ def shell_anchor_solve(shell, prior, x0, idx=None, targets=None, coef=None, orde
     fixed : (V,) bool tensor, optional, vertices held at ``x0`` (hard constraints)
     tol : float, stop when the gradient norm over the free unknowns is below ``tol``
     max_iter : int
+    preconditioner : dict, optional
+        A store kept by the caller across solves of similar systems (consecutive mocap frames):
+        each Newton system is first solved by conjugate gradients preconditioned with the last
+        Cholesky factor kept there (inexact Newton, relative residual ``min(0.1, sqrt |g|)``); a
+        fresh factorisation is made (and kept) only when that fails to converge in 25 iterations
+        or gives no descent direction.
 
     Returns
     -------
@@ -193,8 +201,12 @@ def shell_anchor_solve(shell, prior, x0, idx=None, targets=None, coef=None, orde
         H = (_shell_hessian(shell, prior, x, order) + Hm).tocsr()
         gf = free(g.reshape(-1).numpy())
         Hf = H if fi is None else H[fi][:, fi]
-        d, tau = _damped_newton_step(Hf, gf, tau, reg_init, lambda: free(np.repeat(
-            vertex_areas(x, shell.faces).numpy(), 3)), backend, symbolic)
+        d = None
+        if preconditioner is not None and tau == 0:
+            d = _preconditioned_step(Hf, gf, preconditioner, gn)
+        if d is None:
+            d, tau = _damped_newton_step(Hf, gf, tau, reg_init, lambda: free(np.repeat(
+                vertex_areas(x, shell.faces).numpy(), 3)), backend, symbolic, preconditioner)
         if d is None:
             log.warning("shell_anchor_solve: no descent direction at iteration %d", it)
             break
@@ -212,7 +224,22 @@ def shell_anchor_solve(shell, prior, x0, idx=None, targets=None, coef=None, orde
     return AnchorSolveResult(x=x, energy=energy, grad_norm=gn, iterations=it, converged=gn <= tol)
 
 
-def _damped_newton_step(Hf, gf, tau, reg_init, mass_fn, backend, symbolic):
+def _preconditioned_step(Hf, gf, store: dict, gn: float):
+    """Inexact Newton direction by CG preconditioned with ``store["factor"]`` (None if it fails)."""
+    from scipy.sparse.linalg import LinearOperator, cg
+
+    fac = store.get("factor")
+    if fac is None or fac.n != gf.shape[0]:
+        return None
+    M = LinearOperator(Hf.shape, matvec=fac.solve, dtype=np.float64)
+    d, info = cg(Hf, -gf, rtol=min(0.1, math.sqrt(gn)), maxiter=25, M=M)
+    if info != 0 or not np.all(np.isfinite(d)) or float(gf @ d) >= 0:
+        return None
+    store["cg_steps"] = store.get("cg_steps", 0) + 1
+    return d
+
+
+def _damped_newton_step(Hf, gf, tau, reg_init, mass_fn, backend, symbolic, store=None):
     """Newton direction of ``Hf d = -gf``, with ``Hf + tau scale M`` (lumped mass ``M``, ``tau``
     raised 10x from ``reg_init``) until the factorisation succeeds and ``d`` is a descent direction.
     Returns ``(d or None, tau)``."""
@@ -226,8 +253,12 @@ def _damped_newton_step(Hf, gf, tau, reg_init, mass_fn, backend, symbolic):
                 scale_mass = float(np.abs(Hf.diagonal()).mean() / mass.mean()) * mass
             A = (Hf + sp.diags(tau * scale_mass)).tocsr()
         try:
-            d = SparseSPDSolver(A, backend=backend, symbolic_cache=symbolic).solve(-gf)
+            fac = SparseSPDSolver(A, backend=backend, symbolic_cache=symbolic)
+            d = fac.solve(-gf)
             if np.all(np.isfinite(d)) and float(gf @ d) < 0:
+                if store is not None and tau == 0:
+                    store["factor"] = fac
+                    store["factorisations"] = store.get("factorisations", 0) + 1
                 return d, tau
         except NotPositiveDefiniteError:
             pass

@@ -48,14 +48,14 @@ from shellfit.mesh.io import read_json_file
 
 from shellfit.fitting.engine import SOLVER_NAME
 
-from .anchors import _SYMBOLIC, shell_anchor_solve
+from .anchors import _SYMBOLIC, NEWTON_SOLVER, shell_anchor_solve
 from .space import FIT_STAGE, SubmanifoldSpace
 
 __all__ = ["EditResult", "ModelEditor", "edit", "load_handles", "validate_handles", "CORRECTION_STAGE",
            "CORRECTION_SOLVER"]
 
 CORRECTION_STAGE = "elastic-correction"
-CORRECTION_SOLVER = "shape_space.shell_anchor_solve (Newton, exact sparse Hessian)"
+CORRECTION_SOLVER = NEWTON_SOLVER
 
 log = logging.getLogger(__name__)
 

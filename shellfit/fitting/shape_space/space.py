@@ -101,6 +101,7 @@ class SubmanifoldSpace:
         self.num_weights = self.submanifold.num_weights
         self._jacobians: dict = {}  # last few (weights bytes) -> dx/dw
         self.last_result = None  # LMResult of the last fit
+        self.reuse_radius = 0.0  # see jacobian()
 
     @property
     def evaluations(self) -> int:
@@ -129,8 +130,15 @@ class SubmanifoldSpace:
 
     def jacobian(self, w, x: torch.Tensor) -> np.ndarray:
         """``dx/dw (3V, N)`` at ``x = x(w)`` (:meth:`shellfit.stats.Submanifold.jacobian`), the last
-        few cached by weights."""
-        key = np.asarray(w, dtype=np.float64).tobytes()
+        few cached by weights. With ``reuse_radius > 0`` a cached Jacobian at weights within that
+        max-norm distance is returned instead (a Gauss-Newton model with a slightly stale
+        Jacobian; the engine's gain ratio still measures every step on the exact objective)."""
+        w = np.asarray(w, dtype=np.float64)
+        key = w.tobytes()
+        if key not in self._jacobians and self.reuse_radius > 0:
+            for k, J in reversed(list(self._jacobians.items())):
+                if np.abs(np.frombuffer(k) - w).max() <= self.reuse_radius:
+                    return J
         if key not in self._jacobians:
             while len(self._jacobians) >= 4:
                 self._jacobians.pop(next(iter(self._jacobians)))

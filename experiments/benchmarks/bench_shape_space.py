@@ -99,7 +99,8 @@ def worker(args) -> dict:
 
 def _run(root: Path, args, cases) -> dict:
     env = dict(os.environ, PYTHONPATH=str(root), OMP_NUM_THREADS=str(args.threads), MKL_NUM_THREADS=str(args.threads))
-    cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", "--threads", str(args.threads), "--data",
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", "--old-root", args.old_root, "--threads",
+           str(args.threads), "--data",
            args.data, "--cases", *cases]
     p = subprocess.run(cmd, env=env, cwd=str(root), capture_output=True, text=True)
     if p.returncode:

@@ -73,9 +73,14 @@ class Block:
         """Unknowns of the block (of one frame for a per-frame block)."""
         return self.value[0].numel() if self.per_frame else self.value.numel()
 
+    def update(self, value: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:
+        """``retract(value, delta)`` (``value + delta``), not projected: Jacobians are taken through it,
+        so that an unknown at its bound keeps its derivative."""
+        return value + delta if self.retract is None else self.retract(value, delta)
+
     def apply(self, value: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:
         """``retract(value, delta)`` projected onto the box."""
-        out = value + delta if self.retract is None else self.retract(value, delta)
+        out = self.update(value, delta)
         if self.lower is not None or self.upper is not None:
             lo = None if self.lower is None else torch.as_tensor(self.lower, dtype=out.dtype)
             hi = None if self.upper is None else torch.as_tensor(self.upper, dtype=out.dtype)
@@ -442,9 +447,9 @@ class Problem:
         def single(d, xf1, fix1, data1):
             df, ds = d[:len(ff)], d[len(ff):]
             p = dict(fixed_s)
-            p.update({k: blocks[k].apply(x, dd) for k, x, dd in zip(fs, xs, ds)})
+            p.update({k: blocks[k].update(x, dd) for k, x, dd in zip(fs, xs, ds)})
             p.update({k: v[None] for k, v in fix1.items()})
-            p.update({k: blocks[k].apply(x, dd)[None] for k, x, dd in zip(ff, xf1, df)})
+            p.update({k: blocks[k].update(x, dd)[None] for k, x, dd in zip(ff, xf1, df)})
             out = r.fn(p, {k: v[None] for k, v in data1.items()})[0]
             return out.reshape(-1), out
 
@@ -476,14 +481,14 @@ class Problem:
         blocks = self.blocks
 
         def frame_dict(x1, d):
-            return {k: (blocks[k].apply(v, d[k]) if k in d else v)[None] for k, v in x1.items()}
+            return {k: (blocks[k].update(v, d[k]) if k in d else v)[None] for k, v in x1.items()}
 
         n = len(ff)
 
         def single(d, c1, p1, data1):
             dc, dp, ds = d[:n], d[n:2 * n], d[2 * n:]
             sh = dict(fixed_s)
-            sh.update({k: blocks[k].apply(x, dd) for k, x, dd in zip(fs, xs, ds)})
+            sh.update({k: blocks[k].update(x, dd) for k, x, dd in zip(fs, xs, ds)})
             pc = {**frame_dict(c1, dict(zip(ff, dc))), **sh}
             pp = {**frame_dict(p1, dict(zip(ff, dp))), **sh}
             out = r.fn(pc, pp, {k: v[None] for k, v in data1.items()})[0]
@@ -512,7 +517,7 @@ class Problem:
 
         def f(ds):
             p = dict(fixed_s)
-            p.update({k: blocks[k].apply(x, d) for k, x, d in zip(fs, xs, ds)})
+            p.update({k: blocks[k].update(x, d) for k, x, d in zip(fs, xs, ds)})
             out = r.fn(p)
             return out.reshape(-1), out
 

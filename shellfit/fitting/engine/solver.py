@@ -135,30 +135,41 @@ def _hold(lin: Linearization, mf, ms) -> Linearization:
 
 
 def _constrained_step(problem: Problem, values: dict, fs, Hss, gs, constraints, held):
-    """Step ``x`` of the damped system under ``C (x_now + x) = d``, the ``held`` unknowns fixed and
-    the box kept: a free unknown the KKT step would carry across its bound is pinned to the bound
-    and the step solved again (at most once per unknown)."""
+    """Step ``x`` of the damped quadratic model under ``C (x_now + x) = d`` and the box: a primal
+    active-set method (Nocedal & Wright, Alg. 16.3) on the bounds, started from the unknowns held at
+    a bound (``held``). A free unknown the step would carry across its bound is pinned there and
+    the step solved again; once the step is feasible, a pinned unknown whose multiplier says the
+    model decreases into the box is released. Pinned unknowns are set exactly."""
     C, d = constraints
     xs_now = torch.cat([values[k].reshape(-1) for k in fs])
     lo, hi = problem.flat_bounds(values, fs)
-    ns = xs_now.shape[0]
+    ns, nc = xs_now.shape[0], C.shape[0]
     pinned = torch.zeros(ns, dtype=torch.bool) if held is None else held.clone()
     target = torch.zeros_like(xs_now)                   # step of the pinned unknowns
     eye = torch.eye(ns, dtype=C.dtype)
     xs = None
-    for _ in range(ns + 1):
+    for _ in range(2 * ns + 2):
         Ca, ra = torch.cat([C, eye[pinned]]), torch.cat([d - C @ xs_now, target[pinned]])
         try:
-            step, _ = solve_kkt(Hss, -gs, Ca, ra)
+            step, nu = solve_kkt(Hss, -gs, Ca, ra)
         except ValueError:                                # pinned rows dependent on C: keep the last step
             break
-        xs = torch.where(pinned, target, step)          # pinned unknowns exactly at their bound / held
+        xs = torch.where(pinned, target, step)
         new = xs_now + xs
         below, above = (~pinned) & (new < lo), (~pinned) & (new > hi)
-        if not bool((below | above).any()):
+        if bool((below | above).any()):
+            target = torch.where(below, lo - xs_now, torch.where(above, hi - xs_now, target))
+            pinned = pinned | below | above
+            continue
+        mult = torch.zeros(ns, dtype=C.dtype)
+        mult[pinned] = nu[nc:]                              # H x + C^T nu + e_i mult_i = -g
+        at_lo = pinned & (new <= lo)
+        wrong = torch.where(at_lo, mult, -mult)             # > 0: the model decreases into the box
+        wrong = torch.where(pinned, wrong, torch.zeros_like(wrong))
+        j = int(torch.argmax(wrong))
+        if float(wrong[j]) <= 1e-12 * (1.0 + float(gs.abs().max())):
             break
-        target = torch.where(below, lo - xs_now, torch.where(above, hi - xs_now, target))
-        pinned = pinned | below | above
+        pinned[j] = False
     if xs is None:
         raise NotPositiveDefinite("constrained step: no solvable KKT system")
     return xs
@@ -224,11 +235,11 @@ def solve_least_squares(problem: Problem, free=None, config: LMConfig = LMConfig
             converged = True
             break
         held = problem.active_bounds(values, free, lin.gf, lin.gs)
-        sys_ = _hold(lin, *held)
+        sys_ = lin if constraints is not None else _hold(lin, *held)   # constrained: held by pinning
         Hff, Hss = _damped(sys_, lam, config.min_diag)
         try:
             if constraints is not None:
-                xs, xf = _constrained_step(problem, values, fs, Hss, sys_.gs, constraints, held[1]), None
+                xs, xf = _constrained_step(problem, values, fs, Hss, lin.gs, constraints, held[1]), None
             else:
                 xf, xs = solve_block_arrow(Hff, None if sys_.gf is None else -sys_.gf, sys_.Hfs, Hss,
                                            None if sys_.gs is None else -sys_.gs, sys_.Hoff)

@@ -3,7 +3,7 @@
 Edits (handles on the model mean, metres): raise the right hand, spread the feet, lean the head
 forward, and a sparse-handle reconstruction of a FAUST pose (20 handles taken from
 ``low_reg_009``). Each edit in hard mode (handles met exactly) and soft mode (weight 1e3), timed
-cold (a fresh :class:`~shellfit.fitting.edit.ModelEditor`, model-space fit from the mean; the
+cold (a fresh :class:`~shellfit.fitting.shape_space.edit.ModelEditor`, model-space fit from the mean; the
 editor's one-off set-up, the weight Jacobian at the mean, timed apart) and, for
 an interactive drag of the hand in 5 steps, warm (each edit starts from the previous weights).
 Writes ``fitting_edit.json`` and before/after renders with handles.
@@ -69,7 +69,7 @@ def main(argv=None) -> int:
     torch.set_num_threads(1)
     logging.basicConfig(level=logging.ERROR)
     import viewer
-    from shellfit.fitting.edit import ModelEditor
+    from shellfit.fitting.shape_space import ModelEditor
     from shellfit.stats import load_model
 
     data, out = Path(args.data), Path(args.out)
@@ -97,7 +97,9 @@ def main(argv=None) -> int:
             cpu.append(dc)
             entry[mode] = {"seconds": dt, "cpu_seconds": dc, "model_fit_seconds": r.timings["model_fit"],
                            "correction_seconds": r.timings["correction"], "handle_error_max": r.handle_error,
-                           "model_handle_error_max": r.model_handle_error, "energy": r.energy}
+                           "model_handle_error_max": r.model_handle_error, "energy": r.energy,
+                           "model_rss": float(((r.model_verts[idx] - tgt) ** 2).sum()),
+                           "stages": [list(x) for x in r.stages]}
             shapes[mode] = r
         if len(spec) > 2:  # a real shape behind the handles: full-shape error of the edit
             truth = spec[2]
@@ -137,7 +139,7 @@ def main(argv=None) -> int:
     res["timing_note"] = ("cold: a fresh ModelEditor per edit, fit started at the mean; its one-off set-up (the "
                           "weight Jacobian at the mean, setup_seconds) is not part of the edit time. ""seconds: wall clock on a 2-core machine shared with other jobs (see load averages); "
                           "cpu_seconds: this process's CPU time (1 thread), closer to an unloaded core")
-    res["target_seconds"] = 1.0
+    res["target_seconds"] = 0.2  # issue 15: median per edit
     res["load_average_end"] = os.getloadavg()[0]
     from viewer.report import Report
     rep = Report("Model-constrained editing with the FAUST Shell PGA model")

@@ -69,7 +69,7 @@ def _carry(lay, src, dst, faces, attach):
     """Markers on the 502-vertex mesh: ``attach`` 'vertex' (nearest vertex), 'surface' (closest
     point: triangle + barycentric weights) or 'spread=S' (Gaussian over the closest triangle's
     1-rings, sigma = S mean edge lengths). Returns names, vertices (M, K), weights (M, K), distance."""
-    from shellfit.fitting.pga_mocap import carry_marker_points, carry_marker_vertices
+    from shellfit.fitting.shape_space import carry_marker_points, carry_marker_vertices
 
     if attach == "vertex":
         names, verts, dist = carry_marker_vertices(lay, src, dst)
@@ -85,7 +85,7 @@ def _timing(model, src, dst, faces, layout_file, cfg, figdir, attach) -> int:
     """Wall-clock and CPU time per frame (after the first) on 20 frames of each file."""
     from shellfit.io.c3d import read_c3d
     from shellfit.body.markers import load_marker_layout
-    from shellfit.fitting.pga_mocap import PGAMocapFitter
+    from shellfit.fitting.shape_space import PGAMocapFitter
 
     data = Path(layout_file).parents[1]
     res = {"load_average_start": os.getloadavg()[0], "threads": 1, "frames": "0:80:4", "attach": attach,
@@ -134,7 +134,7 @@ def _validate(args, model, src, dst, faces, layout_file, figdir) -> int:
     the FAUST mesh itself (carry error + skin offset) and the fit's held-out error on them."""
     from shellfit.io.c3d import read_c3d
     from shellfit.body.markers import load_marker_layout
-    from shellfit.fitting.pga_mocap import PGAMocapConfig, holdout_validation, marker_positions
+    from shellfit.fitting.shape_space import PGAMocapConfig, holdout_validation, marker_positions
 
     data = Path(args.data)
     gammas = [float(x) for x in args.val_gammas.split(",")]
@@ -260,7 +260,7 @@ def main(argv=None) -> int:
     from shellfit.io.c3d import read_c3d
     from shellfit.body.markers import load_marker_layout, match_labels
     from shellfit.cli import parse_frames
-    from shellfit.fitting.pga_mocap import PGAMocapConfig, PGAMocapFitter, marker_positions, write_pga_mocap_fit
+    from shellfit.fitting.shape_space import PGAMocapConfig, PGAMocapFitter, marker_positions, write_pga_mocap_fit
     from shellfit.mesh import load_mesh
     from shellfit.stats import load_model
 
@@ -302,6 +302,7 @@ def main(argv=None) -> int:
         entry = {k: s[k] for k in ("rms_mm", "mean_mm", "max_mm", "frames", "seconds", "fps",
                                    "first_frame_rms_mm", "first_frame_seconds", "scale", "markers",
                                    "max_edge_stretch", "mean_edge_stretch")}
+        entry["solver"], entry["stages"] = s.get("solver"), s.get("stages")  # absent before the engine port
         entry["cpu_seconds"] = cpu_fit
         entry["fps_cpu"] = (len(fit.frames) - 1) / max(cpu_fit - fit.first_seconds * cpu_fit / fit.seconds, 1e-9)
         entry.update(layout=layout, carried_mean_mm=float(dist.mean() * 1e3), carried_max_mm=float(dist.max() * 1e3),

@@ -111,19 +111,19 @@ def _run(root: Path, args, cases) -> dict:
 def _rows(res) -> list:
     rows = []
     if res["old"].get("edit"):
-        o = statistics.median(r["edit"]["cpu_s"] for r in res["old"]["edit"])
-        n = statistics.median(r["edit"]["cpu_s"] for r in res["new"]["edit"])
+        o = statistics.median(r["cpu_s"] for r in res["old"]["edit"])
+        n = statistics.median(r["cpu_s"] for r in res["new"]["edit"])
         rows.append({"case": "editing, median per edit", "size": "8 cold edits, 502 vertices", "unit": "CPU s",
                      "old": o, "new": n, "speedup": o / n, "anchor": 0.2,
-                     "old_wall_s": statistics.median(r["edit"]["wall_s"] for r in res["old"]["edit"]),
-                     "new_wall_s": statistics.median(r["edit"]["wall_s"] for r in res["new"]["edit"])})
+                     "old_wall_s": statistics.median(r["wall_s"] for r in res["old"]["edit"]),
+                     "new_wall_s": statistics.median(r["wall_s"] for r in res["new"]["edit"])})
     if res["old"].get("mocap"):
-        o = statistics.median(r["mocap"]["cpu_s_per_frame"] for r in res["old"]["mocap"])
-        n = statistics.median(r["mocap"]["cpu_s_per_frame"] for r in res["new"]["mocap"])
+        o = statistics.median(r["cpu_s_per_frame"] for r in res["old"]["mocap"])
+        n = statistics.median(r["cpu_s_per_frame"] for r in res["new"]["mocap"])
         rows.append({"case": "Shell PGA mocap, per frame", "size": "05_03 0:84:4, 41 markers", "unit": "CPU s",
                      "old": o, "new": n, "speedup": o / n, "anchor": 5.0,
-                     "old_wall_s": statistics.median(r["mocap"]["wall_s_per_frame"] for r in res["old"]["mocap"]),
-                     "new_wall_s": statistics.median(r["mocap"]["wall_s_per_frame"] for r in res["new"]["mocap"]),
+                     "old_wall_s": statistics.median(r["wall_s_per_frame"] for r in res["old"]["mocap"]),
+                     "new_wall_s": statistics.median(r["wall_s_per_frame"] for r in res["new"]["mocap"]),
                      "old_rms_mm": res["old"]["mocap"][0]["rms_mm"], "new_rms_mm": res["new"]["mocap"][0]["rms_mm"]})
     return rows
 

@@ -33,7 +33,7 @@ def _edit(args) -> int:
     ready(args)
 
     from shellfit.fitting import ModelEditor, load_handles
-    from shellfit.fitting.edit import validate_handles
+    from shellfit.fitting.shape_space import validate_handles
     from shellfit.io.files import atomic_path
     from shellfit.mesh import save_mesh
     from shellfit.stats import load_model

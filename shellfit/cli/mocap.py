@@ -189,14 +189,14 @@ def resolve_pga_markers(labels, layout, layout_file, source_mesh, model_mesh, sp
     """Marker names and model attachments for a C3D file: the layout JSON (on the 6890-vertex
     topology of ``source_mesh``) carried to ``model_mesh`` (the same body and pose at the model's
     resolution, ``num_verts`` vertices when given) by nearest vertex (``spread=None``) or to the
-    closest surface point (``spread >= 0``, see :func:`shellfit.fitting.pga_mocap.carry_marker_points`).
+    closest surface point (``spread >= 0``, see :func:`shellfit.fitting.shape_space.markers.carry_marker_points`).
 
     Returns
     -------
     (names, vertices (M,) or (M, K), weights None or (M, K), carried distances (M,), layout name)
     """
     from shellfit.body.markers import load_marker_layout, match_labels
-    from shellfit.fitting.pga_mocap import carry_marker_points, carry_marker_vertices
+    from shellfit.fitting.shape_space import carry_marker_points, carry_marker_vertices
     from shellfit.mesh import load_mesh
 
     if layout_file is None or not Path(layout_file).is_file():
@@ -285,7 +285,7 @@ def _fit_mocap(args) -> int:
     if args.model is not None:
         if not Path(args.model).is_file():
             raise FileNotFoundError(f"--model: model file not found: {args.model}")
-        from shellfit.fitting.pga_mocap import is_stats_model_file
+        from shellfit.fitting.shape_space import is_stats_model_file
 
         if is_stats_model_file(args.model):
             return _fit_mocap_pga(args, dest, frames)
@@ -347,9 +347,9 @@ def _fit_body(args, seq, model, markers, layout, dest, frames, path, t0) -> int:
 
 
 def _fit_mocap_pga(args, dest: Path, frames) -> int:
-    """``shellfit fit-mocap FILE --model pga.npz``: Shell PGA fit (see :mod:`shellfit.fitting.pga_mocap`)."""
+    """``shellfit fit-mocap FILE --model pga.npz``: Shell PGA fit (see :mod:`shellfit.fitting.shape_space.pga_mocap`)."""
     from shellfit.fitting import PGAMocapConfig, PGAMocapFitter
-    from shellfit.fitting.pga_mocap import write_pga_mocap_fit
+    from shellfit.fitting.shape_space import write_pga_mocap_fit
     from shellfit.io.c3d import read_c3d
     from shellfit.io.files import staged_dir, write_json
     from shellfit.stats import load_model

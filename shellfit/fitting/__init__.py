@@ -72,14 +72,14 @@ from shellfit.fitting.clothing_restart import (
     limb_restarts,
     restart_sequence,
 )
-from shellfit.fitting.pga_mocap import (
+from shellfit.fitting.shape_space import (
     PGAMocapConfig,
     PGAMocapFit,
     PGAMocapFitter,
     fit_mocap_pga,
     carry_marker_vertices,
 )
-from shellfit.fitting.edit import (
+from shellfit.fitting.shape_space import (
     EditResult,
     ModelEditor,
     edit,

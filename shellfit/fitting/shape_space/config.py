@@ -40,6 +40,10 @@ class PGAMocapConfig:
         The projection's Gauss-Newton model reuses the weight Jacobian of an earlier frame whose
         weights are within this max-norm distance (0: a new Jacobian whenever the weights moved);
         every step is still measured on the exact objective.
+    extrapolate : bool
+        Start each frame's Newton solve from the linear extrapolation ``2 s_{f-1} - s_{f-2}`` of
+        the last two fitted shapes (False: from ``s_{f-1}``); the same minimiser to the Newton
+        tolerance, fewer iterations.
     newton_preconditioner : bool
         Solve each frame's Newton systems by conjugate gradients preconditioned with the last
         frame's Cholesky factor (a new factorisation only when that fails); False: a sparse
@@ -58,6 +62,7 @@ class PGAMocapConfig:
     bending_scale: float = 10.0
     jacobian_reuse: float = 0.02
     newton_preconditioner: bool = True
+    extrapolate: bool = True
 
     def __post_init__(self):
         if not (np.isfinite(self.gamma) and self.gamma > 0):

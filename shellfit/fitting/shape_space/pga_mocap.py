@@ -176,16 +176,9 @@ class PGAMocapFitter:
                                   tol=c.newton_tol, max_iter=iters, weights=wts,
                                   preconditioner=self._factor if c.newton_preconditioner else None)
 
-    def fit(self, points, labels, frames=None, progress: bool = False) -> PGAMocapFit:
-        """Fit the frames ``frames`` (slice or index array; default all) of ``points (T, L, 3)``
-        (metres, NaN missing) with C3D ``labels`` (length L).
-
-        Raises
-        ------
-        ValueError
-            Bad shapes, fewer than 3 labels matching the markers, or fewer than 3 visible
-            markers on the first frame (no similarity alignment possible).
-        """
+    def _select(self, points, labels, frames):
+        """Validated observations: frame indices ``(T,)``, observed markers ``(T, M', 3)``, their
+        model anchors ``idx (M', K)``, ``wts (M', K)`` and names."""
         from shellfit.body.markers import match_labels
 
         pts = np.asarray(points, dtype=np.float64)
@@ -198,31 +191,50 @@ class PGAMocapFitter:
             raise ValueError(f"labels: only {m.marker_index.numel()} labels match the {len(self.names)} markers")
         li, mi = m.label_index.numpy(), m.marker_index.numpy()
         idx_all = np.arange(pts.shape[0])
-        fr = idx_all[frames] if frames is not None else idx_all
-        fr = np.atleast_1d(fr)
+        fr = np.atleast_1d(idx_all[frames] if frames is not None else idx_all)
         if fr.size == 0:
             raise ValueError("frames: selects no frame")
-        obs_all = pts[fr][:, li]  # (T, M', 3)
-        idx = torch.as_tensor(self.vertices[mi])
-        wts = torch.as_tensor(self.weights[mi])
-        names = tuple(self.names[i] for i in mi)
+        return (fr, pts[fr][:, li], torch.as_tensor(self.vertices[mi]), torch.as_tensor(self.weights[mi]),
+                tuple(self.names[i] for i in mi))
+
+    def _similarity(self, obs0, idx, wts, frame: int):
+        """Similarity ``capture = c R model + t`` of the mean's markers onto the first frame's
+        visible markers (Umeyama)."""
+        vis0 = np.isfinite(obs0).all(-1)
+        if vis0.sum() < 3:
+            raise ValueError(f"points: the first frame {frame} has only {int(vis0.sum())} visible markers")
+        R, t, sc = procrustes(marker_positions(self.model.mean, idx, wts)[vis0], torch.as_tensor(obs0[vis0]),
+                              scale=True)
+        return R.double(), t.double(), float(sc)
+
+    def _first_frame(self, s, w, prior, idx, wts, obs, vis):
+        """The first frame: a fit to the mean, then ``first_rounds`` projection/fit alternations."""
+        c = self.config
+        res = self._solve(prior, s, idx, wts, obs, vis, c.first_newton_iters)
+        nit = res.iterations
+        for _ in range(c.first_rounds):
+            w, prior, _ = self.space.project(res.x, w, prior, iters=max(c.projection_iters, 3))
+            res = self._solve(prior, res.x, idx, wts, obs, vis, c.first_newton_iters)
+            nit += res.iterations
+        return res.x, w, prior, nit
+
+    def fit(self, points, labels, frames=None, progress: bool = False) -> PGAMocapFit:
+        """Fit the frames ``frames`` (slice or index array; default all) of ``points (T, L, 3)``
+        (metres, NaN missing) with C3D ``labels`` (length L).
+
+        Raises
+        ------
+        ValueError
+            Bad shapes, fewer than 3 labels matching the markers, or fewer than 3 visible
+            markers on the first frame (no similarity alignment possible).
+        """
+        fr, obs_all, idx, wts, names = self._select(points, labels, frames)
         c = self.config
         self._factor = {}  # each fit starts without a preconditioner: fits are reproducible
         t0 = time.perf_counter()
-        # first frame: similarity alignment of the mean's marker vertices to the visible markers
-        vis0 = np.isfinite(obs_all[0]).all(-1)
-        if vis0.sum() < 3:
-            raise ValueError(f"points: the first frame {int(fr[0])} has only {int(vis0.sum())} visible markers")
+        R, t, sc = self._similarity(obs_all[0], idx, wts, int(fr[0]))
         mean = self.model.mean
-        R, t, sc = procrustes(marker_positions(mean, idx, wts)[vis0], torch.as_tensor(obs_all[0][vis0]), scale=True)
-        R, t, sc = R.double(), t.double(), float(sc)
-
-        def to_model(x):  # capture -> model frame, x' = R^T (x - t) / c
-            return torch.as_tensor((x - t.numpy()) @ R.numpy() / sc)
-
-        space = self.space
-        w, prior = space.mean_weights(), mean.clone()
-        s = mean.clone()
+        w, prior, s, s_prev = self.space.mean_weights(), mean.clone(), mean.clone(), None
         out_v, out_r, out_w, its, stretch = [], [], [], [], []
         edges = self.space.shell.topology.edges
         len0 = edge_lengths(mean, edges)
@@ -232,22 +244,18 @@ class PGAMocapFitter:
             from tqdm.auto import tqdm
             bar = tqdm(total=len(fr), desc="pga mocap", leave=False)
         for i, f in enumerate(fr):
-            obs = to_model(obs_all[i])
+            obs = torch.as_tensor((obs_all[i] - t.numpy()) @ R.numpy() / sc)  # model frame: R^T (x - t) / c
             vis = np.isfinite(obs_all[i]).all(-1)
             if i == 0:
-                res = self._solve(prior, s, idx, wts, obs, vis, c.first_newton_iters)
-                nit = res.iterations
-                for _ in range(c.first_rounds):
-                    w, prior, _ = space.project(res.x, w, prior, iters=max(c.projection_iters, 3))
-                    res = self._solve(prior, res.x, idx, wts, obs, vis, c.first_newton_iters)
-                    nit += res.iterations
+                s_new, w, prior, nit = self._first_frame(s, w, prior, idx, wts, obs, vis)
                 first_seconds = time.perf_counter() - t0
             else:
                 if c.projection_iters > 0 and i % c.project_every == 0:
-                    w, prior, _ = space.project(s, w, prior, iters=c.projection_iters)
-                res = self._solve(prior, s, idx, wts, obs, vis, c.newton_iters)
-                nit = res.iterations
-            s = res.x
+                    w, prior, _ = self.space.project(s, w, prior, iters=c.projection_iters)
+                s0 = 2 * s - s_prev if (c.extrapolate and i >= 2) else s
+                res = self._solve(prior, s0, idx, wts, obs, vis, c.newton_iters)
+                s_new, nit = res.x, res.iterations
+            s_prev, s = s, s_new
             its.append(nit)
             r = (marker_positions(s, idx, wts) - torch.nan_to_num(obs)).norm(dim=-1).numpy() * sc  # capture units
             r[~vis] = np.nan

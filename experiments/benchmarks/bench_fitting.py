@@ -10,6 +10,14 @@ default ``../main``; new: this checkout) with ``--threads`` threads, alternating
 * **mocap end to end** (stage I + II) on frames ``0:600`` of ``mocap/55_01.c3d`` (CMU, 43 markers):
   CPU s and wall s of one fit, residual RMS. Anchor: <= 60 CPU s.
 
+* **editing** (``--cases edit``): the 8 cold edits of ``experiments/edit_pga.py`` with the FAUST
+  502-vertex Shell PGA model (4 handle sets x hard/soft, a fresh ``ModelEditor`` each, set-up
+  apart): median CPU s and wall s per edit over the edits and ``--repeats`` runs; model-space
+  residual and ``W[model, edit]`` of every edit. Anchor: 0.2 s per edit.
+* **Shell PGA mocap** (``--cases pga``): ``mocap/05_03.c3d`` frames ``0:84:4``, markers
+  ``spread=0.5``; CPU s per frame after the first = (fit of 21 frames - fit of the first) / 20,
+  median of ``--repeats`` runs; marker fit residual RMS. Anchor: 5x the old per-frame time.
+
 Residual RMS is a fit residual over every visible marker (all of them fitted), not an accuracy.
 
 Usage::
@@ -34,6 +42,90 @@ def _cpu_wall():
     return time.process_time(), time.perf_counter()
 
 
+MODEL = ROOT / "experiments" / "results" / "stats_faust" / "model_pga.npz"
+
+
+def _edit_case(data: Path) -> dict:
+    """The 8 cold edits of experiments/edit_pga.py: median CPU / wall s per edit and per-edit results."""
+    import numpy as np
+    import torch
+
+    from experiments.edit_pga import _edits
+    from shellfit.fitting.edit import ModelEditor
+    from shellfit.stats import load_model
+
+    model = load_model(MODEL)
+    edits, _, _ = _edits(model.mean, data)
+    cpu, wall, rows = [], [], {}
+    for name, spec in edits.items():
+        for mode in ("hard", "soft"):
+            ed = ModelEditor(model, warm_start=False)
+            c0, w0 = time.process_time(), time.perf_counter()
+            r = ed.edit(spec[0], spec[1], mode=mode)
+            cpu.append(time.process_time() - c0)
+            wall.append(time.perf_counter() - w0)
+            s = r.model_verts[torch.as_tensor(spec[0])] - torch.as_tensor(spec[1])
+            rows[f"{name}/{mode}"] = {"cpu_s": cpu[-1], "energy": r.energy, "handle_error": r.handle_error,
+                                      "model_rss": float((s ** 2).sum()),
+                                      "stages": [list(x) for x in getattr(r, "stages", [])]}
+    return {"cpu_s": float(np.median(cpu)), "wall_s": float(np.median(wall)), "edits": rows}
+
+
+def _mocap_case(data: Path) -> dict:
+    """Shell PGA mocap on 05_03 frames 0:84:4: CPU / wall s per frame after the first, residual RMS."""
+    from experiments.fit_mocap_pga import _carry
+    from shellfit.body.markers import load_marker_layout
+    from shellfit.fitting.pga_mocap import PGAMocapConfig, PGAMocapFitter
+    from shellfit.io.c3d import read_c3d
+    from shellfit.mesh import load_mesh
+    from shellfit.stats import load_model
+
+    model = load_model(MODEL)
+    src, _ = load_mesh(data / "faust" / "tr_reg_000.ply")
+    dst, faces = load_mesh(data / "faust" / "low_reg_000.ply")
+    lay = load_marker_layout(data / "mocap" / "markers_smpl_topology.json", "CMU")
+    names, verts, wts, _ = _carry(lay, src, dst, faces, "spread=0.5")
+    seq = read_c3d(data / "mocap" / "05_03.c3d")
+    fitter = PGAMocapFitter(model, names, verts, PGAMocapConfig(), wts)
+    c0, w0 = time.process_time(), time.perf_counter()
+    fitter.fit(seq.points, seq.labels, frames=slice(0, 1))
+    c1, w1 = time.process_time(), time.perf_counter()
+    fit = fitter.fit(seq.points, seq.labels, frames=slice(0, 84, 4))
+    c2, w2 = time.process_time(), time.perf_counter()
+    n = len(fit.frames) - 1
+    s = fit.summary()
+    return {"frames": len(fit.frames), "markers": s["markers"], "cpu_s_per_frame": ((c2 - c1) - (c1 - c0)) / n,
+            "wall_s_per_frame": ((w2 - w1) - (w1 - w0)) / n, "rms_mm": s["rms_mm"],
+            "max_edge_stretch": s["max_edge_stretch"], "stages": s.get("stages")}
+
+
+def shape_space_worker(args, out: dict) -> None:
+    """The editing and Shell PGA mocap cases (``--cases edit pga``), ``--repeats`` runs each."""
+    if "edit" in args.cases:
+        out["edit"] = [_edit_case(Path(args.data)) for _ in range(args.repeats)]
+    if "pga" in args.cases:
+        out["pga"] = [_mocap_case(Path(args.data)) for _ in range(args.repeats)]
+
+
+def shape_space_rows(res) -> list:
+    """Table rows of the editing and Shell PGA mocap cases (medians over the repeats)."""
+    rows = []
+    for case, key, wall, extra in (
+            ("edit", "cpu_s", "wall_s", {"case": "editing, median per edit", "size": "8 cold edits, 502 verts",
+                                         "anchor": 0.2}),
+            ("pga", "cpu_s_per_frame", "wall_s_per_frame", {"case": "Shell PGA mocap, per frame",
+                                                            "size": "05_03 0:84:4, 41 markers", "anchor": 5.0})):
+        if case not in res["old"]:
+            continue
+        med = {i: statistics.median(r[key] for r in res[i][case]) for i in ("old", "new")}
+        rows.append({**extra, "unit": "CPU s", "old": med["old"], "new": med["new"], "speedup": med["old"] / med["new"],
+                     "old_wall_s": statistics.median(r[wall] for r in res["old"][case]),
+                     "new_wall_s": statistics.median(r[wall] for r in res["new"][case]),
+                     "old_rms_mm": res["old"][case][0].get("rms_mm", float("nan")),
+                     "new_rms_mm": res["new"][case][0].get("rms_mm", float("nan"))})
+    return rows
+
+
 def worker(args) -> dict:
     import numpy as np
     import torch
@@ -42,9 +134,12 @@ def worker(args) -> dict:
     from shellfit.body import BodyModel
     from shellfit.body.markers import MarkerSet, match_labels
     from shellfit.fitting.mocap import MocapConfig, MocapFitter
+    out = {}
+    shape_space_worker(args, out)
+    if not {"stage2", "e2e"} & set(args.cases):
+        return out
     model = BodyModel.default(dtype=torch.float64)
     ms = MarkerSet.default_cmu()
-    out = {}
     if "stage2" in args.cases:
         seq = read_c3d(Path(args.data) / "mocap" / "05_03.c3d")
         match = match_labels(seq.labels, ms.names)
@@ -125,6 +220,7 @@ def main(argv=None) -> int:
                      "new": n["cpu_s"], "speedup": o["cpu_s"] / n["cpu_s"], "anchor": 60.0, "old_wall_s": o["wall_s"],
                      "new_wall_s": n["wall_s"], "old_rms_mm": o["rms_mm"], "new_rms_mm": n["rms_mm"],
                      "new_stages": n.get("stages")})
+    rows += shape_space_rows(res)
     print(f"threads {args.threads}, load average {load0[0]:.2f} (start) {load1[0]:.2f} (end) on "
           f"{os.cpu_count()} cores; old = {args.old_root}, new = {ROOT}")
     print(f"{'case':18s} {'size':30s} {'unit':17s} {'old':>9s} {'new':>9s} {'x':>6s} {'anchor':>7s}  RMS old/new mm")

@@ -7,11 +7,10 @@ import pytest
 import torch
 
 from shellfit.cli import main
-from shellfit.fitting.edit import ModelEditor, edit, load_handles, validate_handles
-from shellfit.fitting.pga_mocap import (PGAMocapConfig, PGAMocapFitter, carry_marker_points, carry_marker_vertices,
-                                        fit_mocap_pga, is_stats_model_file, marker_positions)
-from shellfit.fitting.pga_space import (SubmanifoldSpace, anchor_energy, anchor_weights, project_simplex,
-                                        shell_anchor_solve)
+from shellfit.fitting.shape_space import (ModelEditor, PGAMocapConfig, PGAMocapFitter, SubmanifoldSpace,
+                                          anchor_energy, anchor_weights, carry_marker_points, carry_marker_vertices,
+                                          edit, fit_mocap_pga, is_stats_model_file, load_handles, marker_positions,
+                                          project_simplex, shell_anchor_solve, validate_handles)
 from shellfit.mesh import apply_rigid, bend_cylinder, cylinder, rigid_nullspace, save_mesh
 from shellfit.stats import EuclideanPCA, ShellPGA
 
@@ -463,7 +462,7 @@ def test_holdout_validation_ranks_gammas_by_held_out_markers(pga):
     """Noise-free markers of a tube bent beyond the model: a tiny gamma stays near the prior
     (large held-out error), more weight moves the whole shape towards the markers, so held-out
     markers (never fitted) get closer too; the rule picks the admissible minimiser."""
-    from shellfit.fitting.pga_mocap import holdout_validation
+    from shellfit.fitting.shape_space import holdout_validation
 
     v, _ = cylinder(n_around=8, n_along=6, radius=0.25, length=1.5)
     vid = np.arange(0, v.shape[0], 3)
@@ -511,3 +510,18 @@ def test_attach_option_parses_and_rejects_bad_values():
     for bad in ("spread=-1", "spread=x", "nearest", "spread="):
         with pytest.raises(ValueError, match="--attach"):
             parse_attach(bad)
+
+
+def test_old_module_paths_re_export_the_shape_space_names():
+    import importlib
+
+    import shellfit.fitting as fitting
+    from shellfit.fitting import shape_space
+
+    # (the attribute shellfit.fitting.edit is the function edit, as before: import the modules by name)
+    for mod in [importlib.import_module(f"shellfit.fitting.{m}") for m in ("edit", "pga_mocap", "pga_space")]:
+        for name in mod.__all__:
+            assert getattr(mod, name) is getattr(shape_space, name), (mod.__name__, name)
+    for name in ("PGAMocapConfig", "PGAMocapFit", "PGAMocapFitter", "fit_mocap_pga", "carry_marker_vertices",
+                 "EditResult", "ModelEditor", "edit", "load_handles"):
+        assert getattr(fitting, name) is getattr(shape_space, name)

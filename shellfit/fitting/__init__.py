@@ -72,14 +72,14 @@ from shellfit.fitting.clothing_restart import (
     limb_restarts,
     restart_sequence,
 )
-from shellfit.fitting.shape_space import (
+from shellfit.fitting.pga_mocap import (
     PGAMocapConfig,
     PGAMocapFit,
     PGAMocapFitter,
     fit_mocap_pga,
     carry_marker_vertices,
 )
-from shellfit.fitting.shape_space import (
+from shellfit.fitting.edit import (
     EditResult,
     ModelEditor,
     edit,

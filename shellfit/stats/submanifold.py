@@ -38,6 +38,19 @@ class Submanifold:
     shell : DiscreteShell, the model's energy ``W``
     anchors : (N, V, 3) float64 tensor
     settings : NewtonSettings, optional, of the elastic averages
+
+    Examples
+    --------
+    >>> import torch
+    >>> from shellfit.mesh import bend_cylinder, cylinder
+    >>> from shellfit.stats import ShellPGA
+    >>> pipe, faces = cylinder(6, 4, length=1.0)
+    >>> model = ShellPGA(eta=1e-2, steps=2).fit(torch.stack([bend_cylinder(pipe, a) for a in (-0.5, 0.1, 0.5)]), faces)
+    >>> sub = model.submanifold(1)  # anchors (mean, p+1, p-1)
+    >>> x = sub.point([0.5, 0.5, 0.0])
+    >>> J = sub.jacobian([0.5, 0.5, 0.0], x)  # dx/dw, (3V, 3)
+    >>> tuple(x.shape), J.shape, bool(abs(J @ [0.5, 0.5, 0.0]).max() < 1e-8)  # x(c w) = x(w)
+    ((24, 3), (72, 3), True)
     """
 
     def __init__(self, shell, anchors: torch.Tensor, settings=None):

@@ -189,7 +189,7 @@ def _run(root: Path, args, cases) -> dict:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--data", default=str(ROOT.parent / "shared" / "data"))
-    p.add_argument("--old-root", required=True, help="a checkout of the previous code (e.g. git worktree add OLD 684a557)")
+    p.add_argument("--old-root", help="a checkout of the previous code (e.g. git worktree add OLD 684a557); required")
     p.add_argument("--frames", type=int, default=240)
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--threads", type=int, default=1)
@@ -200,6 +200,8 @@ def main(argv=None) -> int:
     if args.worker:
         print(json.dumps(worker(args)))
         return 0
+    if not args.old_root:
+        p.error("--old-root is required")
     load0 = os.getloadavg()
     res = {"old": {}, "new": {}}
     for case in args.cases:                                   # alternate old / new per case

@@ -147,7 +147,7 @@ class ModelEditor:
     ----------
     model : ShellPGA (fitted)
     n_modes : int, optional, modes ``J`` of the submanifold (default the model's)
-    fit_iters : int, outer Levenberg--Marquardt iterations of the model-space fit
+    fit_iters : int, Levenberg--Marquardt iterations of the model-space fit on the engine
     tol : float, gradient tolerance of the elastic correction
     warm_start : bool, start each model-space fit from the previous edit's weights (interactive
         editing); the first edit starts at the mean

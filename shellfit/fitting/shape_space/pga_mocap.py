@@ -14,13 +14,14 @@ are mapped back to the capture frame (metres; residuals reported in mm). Then, f
           + \gamma \sum_l m_{fl} \, \| X_l(s) - x'_{fl} \|^2
 
 (``m_fl = 0`` for a missing marker) by Newton's method with the exact shell Hessian plus the
-marker term (:func:`~shellfit.fitting.shape_space.anchors.shell_anchor_solve`), warm started from
-``s_{f-1}``. ``W`` is invariant to rigid motions of ``s``, so the body moves freely; the markers
+marker term (:func:`~shellfit.fitting.shape_space.anchors.shell_anchor_solve`; each Newton system
+solved by conjugate gradients preconditioned with the previous frame's Cholesky factor), started
+from the extrapolation ``2 s_{f-1} - s_{f-2}``. ``W`` is invariant to rigid motions of ``s``, so the body moves freely; the markers
 fix its placement. ``P(s) = x(w*)``, ``w* = argmin_w W[s, x(w)]``, is the point of the model's
 submanifold ``M_J`` (weighted elastic averages of the mean and the principal variations) nearest
-to ``s`` in elastic energy, computed by projected Levenberg--Marquardt on the weights
-(:class:`~shellfit.fitting.shape_space.space.SubmanifoldSpace`), warm started from the previous frame's
-weights; on the first frame ``P`` is the mean, then ``first_rounds`` projection/fit alternations.
+to ``s`` in elastic energy, a least-squares problem on the fitting engine over the simplex weights
+(:meth:`~shellfit.fitting.shape_space.space.SubmanifoldSpace.project`), warm started from the
+previous frame's weights; on the first frame ``P`` is the mean, then ``first_rounds`` projection/fit alternations.
 
 Notes
 -----

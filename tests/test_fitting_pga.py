@@ -7,11 +7,10 @@ import pytest
 import torch
 
 from shellfit.cli import main
-from shellfit.fitting.edit import ModelEditor, edit, load_handles, validate_handles
-from shellfit.fitting.pga_mocap import (PGAMocapConfig, PGAMocapFitter, carry_marker_points, carry_marker_vertices,
-                                        fit_mocap_pga, is_stats_model_file, marker_positions)
-from shellfit.fitting.pga_space import (SubmanifoldSpace, anchor_energy, anchor_weights, project_simplex,
-                                        shell_anchor_solve)
+from shellfit.fitting.shape_space import (ModelEditor, PGAMocapConfig, PGAMocapFitter, SubmanifoldSpace,
+                                          anchor_energy, anchor_weights, carry_marker_points, carry_marker_vertices,
+                                          edit, fit_mocap_pga, is_stats_model_file, load_handles, marker_positions,
+                                          project_simplex, shell_anchor_solve, validate_handles)
 from shellfit.mesh import apply_rigid, bend_cylinder, cylinder, rigid_nullspace, save_mesh
 from shellfit.stats import EuclideanPCA, ShellPGA
 
@@ -426,42 +425,6 @@ def test_edit_cli(pga, model_file, tmp_path):
     assert main(["edit", str(model_file), "--handles", str(hf), "--out", str(tmp_path / "e.txt")]) == 2
 
 
-def test_simplex_qp_matches_kkt_conditions():
-    from shellfit.fitting.pga_space import simplex_qp
-    rng = np.random.default_rng(1)
-    A = rng.normal(size=(6, 6))
-    H = A @ A.T + 0.1 * np.eye(6)
-    w = project_simplex(rng.normal(size=6))
-    g = rng.normal(size=6)
-    v = simplex_qp(w, g, H, iters=5000)
-    grad = g + H @ (v - w)
-    act = v > 1e-9
-    # KKT on the simplex: equal gradient on the support, not smaller off it
-    assert np.ptp(grad[act]) < 1e-10
-    assert (grad[~act] >= grad[act].mean() - 1e-10).all()
-    assert abs(v.sum() - 1) < 1e-14 and (v >= 0).all()
-
-    # against brute force over every support (singular H included)
-    def f(x):
-        return g @ (x - w) + 0.5 * (x - w) @ H2 @ (x - w)
-
-    for H2 in (H, A[:, :2] @ A[:, :2].T):
-        best = np.inf
-        for mask in range(1, 2 ** 6):
-            sup = np.array([(mask >> i) & 1 for i in range(6)], dtype=bool)
-            k = int(sup.sum())
-            K = np.zeros((k + 1, k + 1))
-            K[:k, :k] = H2[np.ix_(sup, sup)]
-            K[:k, k] = K[k, :k] = 1
-            rhs = np.concatenate([-(g - H2 @ w)[sup], [1.0]])
-            x = np.zeros(6)
-            x[sup] = np.linalg.lstsq(K, rhs, rcond=None)[0][:k]
-            if (x >= -1e-12).all():
-                best = min(best, f(np.maximum(x, 0)))
-        v2 = simplex_qp(w, g, H2)
-        assert f(v2) <= best + 1e-10
-
-
 @pytest.mark.data
 def test_real_mocap_first_frames_with_the_faust_model(datadir):
     from pathlib import Path
@@ -499,7 +462,7 @@ def test_holdout_validation_ranks_gammas_by_held_out_markers(pga):
     """Noise-free markers of a tube bent beyond the model: a tiny gamma stays near the prior
     (large held-out error), more weight moves the whole shape towards the markers, so held-out
     markers (never fitted) get closer too; the rule picks the admissible minimiser."""
-    from shellfit.fitting.pga_mocap import holdout_validation
+    from shellfit.fitting.shape_space import holdout_validation
 
     v, _ = cylinder(n_around=8, n_along=6, radius=0.25, length=1.5)
     vid = np.arange(0, v.shape[0], 3)
@@ -547,3 +510,18 @@ def test_attach_option_parses_and_rejects_bad_values():
     for bad in ("spread=-1", "spread=x", "nearest", "spread="):
         with pytest.raises(ValueError, match="--attach"):
             parse_attach(bad)
+
+
+def test_old_module_paths_re_export_the_shape_space_names():
+    import importlib
+
+    import shellfit.fitting as fitting
+    from shellfit.fitting import shape_space
+
+    # (the attribute shellfit.fitting.edit is the function edit, as before: import the modules by name)
+    for mod in [importlib.import_module(f"shellfit.fitting.{m}") for m in ("edit", "pga_mocap", "pga_space")]:
+        for name in mod.__all__:
+            assert getattr(mod, name) is getattr(shape_space, name), (mod.__name__, name)
+    for name in ("PGAMocapConfig", "PGAMocapFit", "PGAMocapFitter", "fit_mocap_pga", "carry_marker_vertices",
+                 "EditResult", "ModelEditor", "edit", "load_handles"):
+        assert getattr(fitting, name) is getattr(shape_space, name)

@@ -327,6 +327,24 @@ def test_consistent_zoomout_latent_ratio():
         consistent_zoomout(res.network, 24, latent_ratio=0.0)
 
 
+def test_consistent_zoomout_step_high_schedule(monkeypatch):
+    import shellfit.correspondence.refine as refine_mod
+
+    v, f = bumpy_sphere(3)
+    v2, f2, perm = shuffled(v, f, seed=5)
+    res = match_shapes([v, v2], [f, f2], replace(SMALL, refine="none"))
+    net = consistent_zoomout(res.network, 28, step=2, step_high=(16, 6))
+    assert net.k == 28 and (net.p2p(0, 1) == np.argsort(perm)).mean() > 0.99
+    seen = []
+    real = refine_mod._groupwise
+    monkeypatch.setattr(refine_mod, "_groupwise", lambda n, sizes, *a, **k: seen.append(list(sizes)) or real(n, sizes, *a, **k))
+    consistent_zoomout(res.network, 28, step=2, step_high=(16, 6))
+    consistent_zoomout(res.network, 28, step=2)
+    assert seen == [[14, 16, 22, 28], list(range(14, 29, 2))]  # from k = 12: steps of 2 up to 16, then of 6
+    with pytest.raises(ValueError, match="step_high"):
+        consistent_zoomout(res.network, 28, step=2, step_high=(16, 0))
+
+
 def test_dirichlet_ratio_identity_invariance_and_tears():
     v, f = bumpy_sphere(2)
     b = laplace_beltrami_basis(v, f, k=10)
@@ -458,3 +476,24 @@ def test_cli_match_writes_all_pairs(tmp_path):
     assert not (tmp_path / "x").exists()
     assert main(["match", str(tmp_path / "a.ply"), str(tmp_path / "b.ply"), "--out", str(tmp_path / "y"),
                  "--k-alternatives", "8,x"]) == 2
+
+
+def test_cli_match_k_final_default_is_the_library_default(monkeypatch, tmp_path):
+    """``shellfit match`` without --k-final uses MatchConfig's k_final (no copy of the number in the CLI)."""
+    import shellfit.correspondence.pipeline as pipeline_mod
+    from shellfit.cli.main import build_parser, main
+    from shellfit.mesh import icosphere, save_mesh
+
+    assert build_parser().parse_args(["match", "a.ply", "b.ply", "--out", "o"]).k_final is None
+    seen = []
+
+    def fake(verts, faces, cfg, strict=False):
+        seen.append(cfg)
+        raise ValueError("mesh 0: stop here")
+
+    monkeypatch.setattr(pipeline_mod, "match_shapes", fake)
+    v, f = icosphere(1)
+    paths = [str(save_mesh(tmp_path / f"{i}.ply", v, f)) for i in range(2)]
+    assert main(["match", *paths, "--out", str(tmp_path / "o"), "-q"]) == 2
+    assert main(["match", *paths, "--out", str(tmp_path / "o"), "-q", "--k-final", "40"]) == 2
+    assert [c.k_final for c in seen] == [MatchConfig().k_final, 40]

@@ -32,7 +32,8 @@ def register(sub) -> None:
                    help="output folder: absent, empty or a previous match output (else refused unless --overwrite)")
     p.add_argument("--overwrite", action="store_true", help="replace a non-empty --out folder")
     p.add_argument("--k", type=positive_int, default=30, help="size of the initial maps (default 30)")
-    p.add_argument("--k-final", type=positive_int, default=100, help="map size after ZoomOut refinement (default 100)")
+    p.add_argument("--k-final", type=positive_int, default=None,
+                   help="map size after ZoomOut refinement (default: the library's, MatchConfig.k_final)")
     p.add_argument("--refine", choices=["zoomout", "icp", "none"], default="zoomout",
                    help="refinement: consistent ZoomOut (default), groupwise spectral ICP, or none")
     p.add_argument("--k-alternatives", default="20",
@@ -74,6 +75,7 @@ def _match(args) -> int:
     import re
     import time
     import warnings
+    from dataclasses import replace
     import numpy as np
 
     from shellfit.correspondence.evaluation import fmap_cycle_residual, p2p_cycle_residual
@@ -90,8 +92,9 @@ def _match(args) -> int:
         verts.append(v.numpy())
         faces.append(f.numpy())
     t_load = time.perf_counter() - t0
-    cfg = MatchConfig(k=args.k, k_final=args.k_final, refine=args.refine, reference=ref,
-                      k_start=min(20, args.k), k_alternatives=alts)
+    cfg = MatchConfig(k=args.k, refine=args.refine, reference=ref, k_start=min(20, args.k), k_alternatives=alts)
+    if args.k_final is not None:
+        cfg = replace(cfg, k_final=args.k_final)
     with log_progress(args, "match"), warnings.catch_warnings():
         warnings.simplefilter("ignore")  # repairs are logged by the library (stderr) and listed in the summary
         try:

@@ -48,29 +48,28 @@ def nearest_neighbors(query, ref, method: str = "auto", chunk: int = 4096) -> np
 def nearest_neighbors_both(a, b, chunk: int = 2048) -> tuple:
     """Nearest neighbours in both directions, ``(a -> b (m,), b -> a (n,))`` for ``a (m, d)``, ``b (n, d)``.
 
-    Brute force in float32 sharing one product ``a b^T`` between the two directions (half the work of
-    two :func:`nearest_neighbors` calls): row ``i`` of ``|b|^2 - 2 a b^T`` is minimised over ``b``,
-    column ``j`` of ``|a|^2 - 2 a b^T`` over ``a``.
+    Brute force in float32: for each direction one chunked product of the points with one appended
+    column (``[a, 1] [b, -|b|^2/2]^T``), maximised along its rows.
     """
     a = np.ascontiguousarray(a, dtype=np.float32)
     b = np.ascontiguousarray(b, dtype=np.float32)
     if a.ndim != 2 or b.ndim != 2 or a.shape[1] != b.shape[1]:
         raise ValueError(f"a, b: expected (m, d) and (n, d) with the same d, got {a.shape} and {b.shape}")
-    an = np.einsum("md,md->m", a, a)
-    bn = np.einsum("nd,nd->n", b, b)
+    # argmin_j |a_i - b_j|^2 = argmax_j (a_i . b_j - |b_j|^2 / 2): one product with an appended column per
+    # direction, reduced along contiguous rows (a column-wise argmin of one shared product is several
+    # times slower in numpy than a second product)
+    ones_a = np.ones((a.shape[0], 1), dtype=np.float32)
+    ones_b = np.ones((b.shape[0], 1), dtype=np.float32)
+    a1 = np.hstack([a, ones_a])
+    b1 = np.hstack([b, -0.5 * np.einsum("nd,nd->n", b, b)[:, None]])
+    a2 = np.hstack([a, -0.5 * np.einsum("md,md->m", a, a)[:, None]])
+    b2 = np.hstack([b, ones_b])
     ab = np.empty(a.shape[0], dtype=np.int64)
-    best = np.full(b.shape[0], np.inf, dtype=np.float32)
-    ba = np.zeros(b.shape[0], dtype=np.int64)
+    ba = np.empty(b.shape[0], dtype=np.int64)
     for s in range(0, a.shape[0], chunk):
-        G = a[s:s + chunk] @ b.T  # (c, n)
-        G *= -2.0
-        ab[s:s + chunk] = (G + bn[None, :]).argmin(1)
-        G += an[s:s + chunk, None]
-        arg = G.argmin(0)
-        val = G[arg, np.arange(G.shape[1])]
-        better = val < best
-        best[better] = val[better]
-        ba[better] = arg[better] + s
+        ab[s:s + chunk] = (a1[s:s + chunk] @ b1.T).argmax(1)
+    for s in range(0, b.shape[0], chunk):
+        ba[s:s + chunk] = (b2[s:s + chunk] @ a2.T).argmax(1)
     return ab, ba
 
 

@@ -37,6 +37,7 @@ class MatchConfig:
     n_ops : int, descriptors used for the commutativity and orientation operators
     reference : int or 'auto' (spectral medoid, :func:`choose_reference`)
     step : int, ZoomOut size increment
+    step_high : ``(k_switch, step2)`` or None, increment ``step2`` above size ``k_switch``
     k_start : int or None, size the consistent ZoomOut starts from (leading block of the k x k maps)
     latent_ratio : float, fraction of the latent functions used for the point maps inside the
         consistent ZoomOut (see :func:`.refine.consistent_zoomout`)
@@ -63,18 +64,19 @@ class MatchConfig:
     """
 
     k: int = 30
-    k_final: int = 100
+    k_final: int = 150
     refine: str = "zoomout"
-    n_eigs: int = 120
+    n_eigs: int = 160
     n_descr_eigs: int = 100
     n_wks: int = 50
     n_hks: int = 0
     n_ops: int = 25
     reference: object = "auto"
     step: int = 5
+    step_high: tuple | None = (100, 10)
     k_start: int | None = 20
     latent_ratio: float = 0.8
-    subsample: int = 1000
+    subsample: int = 2000
     max_neighbors: int | None = 4
     icp_iter: int = 10
     init: str = "sync"
@@ -304,7 +306,7 @@ def _run_from_size(full, ref, k, cfg, timings):
     t0 = time.perf_counter()
     if cfg.refine == "zoomout":
         net = consistent_zoomout(initial, cfg.k_final, cfg.step, cfg.subsample, cfg.max_neighbors,
-                                 k_start=cfg.k_start, latent_ratio=cfg.latent_ratio)
+                                 k_start=cfg.k_start, latent_ratio=cfg.latent_ratio, step_high=cfg.step_high)
     elif cfg.refine == "icp":
         net = groupwise_icp(initial, cfg.icp_iter, cfg.subsample, cfg.max_neighbors)
     else:

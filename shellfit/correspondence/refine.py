@@ -149,7 +149,8 @@ def _groupwise(net: FunctionalMapNetwork, sizes: list, subsample: int, max_neigh
 
 def consistent_zoomout(net: FunctionalMapNetwork, k_final: int, step: int = 5, subsample: int = 1000,
                        max_neighbors: int | None = None, n_sync: int = 5, seed: int = 0,
-                       k_start: int | None = None, latent_ratio: float = 1.0) -> FunctionalMapNetwork:
+                       k_start: int | None = None, latent_ratio: float = 1.0,
+                       step_high: tuple | None = None) -> FunctionalMapNetwork:
     """Consistent groupwise ZoomOut from ``net.k`` to ``k_final`` in steps of ``step`` (see module docstring).
 
     Parameters
@@ -166,6 +167,8 @@ def consistent_zoomout(net: FunctionalMapNetwork, k_final: int, step: int = 5, s
     latent_ratio : float, the point maps of each step use only the leading ``ceil(latent_ratio * k)``
         latent functions (columns of ``Y_i``, i.e. the reference's lowest frequencies), which are
         more reliable than the newest ones (as the truncated canonical latent basis of Huang et al. 2020)
+    step_high : ``(k_switch, step2)`` or None, steps of ``step2`` instead of ``step`` once the size exceeds
+        ``k_switch`` (the high frequencies move little per step, so larger steps there save time)
     """
     if k_start is not None and k_start < net.k:
         Yt = np.stack([_polar(y[:k_start, :k_start]) for y in net.Y])
@@ -174,7 +177,14 @@ def consistent_zoomout(net: FunctionalMapNetwork, k_final: int, step: int = 5, s
         raise ValueError(f"step: expected >= 1, got {step}")
     if k_final < net.k:
         raise ValueError(f"k_final: expected >= the current size {net.k}, got {k_final}")
-    sizes = list(range(net.k + step, k_final, step)) + [k_final] if k_final > net.k else []
+    sizes = []
+    k = net.k
+    while k < k_final:
+        big = step_high is not None and k >= int(step_high[0])
+        if big and int(step_high[1]) < 1:
+            raise ValueError(f"step_high: expected a step >= 1, got {step_high[1]}")
+        k = min(k + (int(step_high[1]) if big else step), k_final)
+        sizes.append(k)
     return _groupwise(net, sizes, subsample, max_neighbors, n_sync, seed, latent_ratio)
 
 

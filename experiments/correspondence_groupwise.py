@@ -224,6 +224,27 @@ def run_pyfm(tc, k=30, k_final=80, step=5, n_eigs=100, czo_repeats=3, pairwise_z
     return zo_p2p, czo, tz
 
 
+def time_lb_stage(tc, k: int = 100) -> dict:
+    """Laplace–Beltrami stage alone, ours (:func:`laplace_beltrami_basis`, no cache) against pyFM's
+    ``TriMesh(v, f, area_normalize=True).process(k)`` on the same meshes, same ``k``: process CPU and wall
+    seconds summed over the meshes, and the CPU ratio ours / pyFM."""
+    from pyFM.mesh import TriMesh
+
+    from shellfit.correspondence import laplace_beltrami_basis
+
+    ours, pyfm = [0.0, 0.0], [0.0, 0.0]
+    for v, f in zip(tc.verts, tc.faces):
+        kk = min(k, len(v) - 2)
+        with Clock() as c:
+            laplace_beltrami_basis(v, f, k=kk, cache=False)
+        ours = [ours[0] + c.wall, ours[1] + c.cpu]
+        with Clock() as c:
+            TriMesh(v, f, area_normalize=True).process(k=kk, verbose=False)
+        pyfm = [pyfm[0] + c.wall, pyfm[1] + c.cpu]
+    return {"k": k, "ours_cpu_s": ours[1], "ours_wall_s": ours[0], "pyfm_cpu_s": pyfm[1], "pyfm_wall_s": pyfm[0],
+            "cpu_ratio_ours_over_pyfm": ours[1] / max(pyfm[1], 1e-12)}
+
+
 def plot_curves(results: dict, path: Path) -> None:
     try:
         import matplotlib
@@ -254,7 +275,11 @@ def run_collection(name: str, data: Path, cfg: MatchConfig, pyfm: bool = True, s
     """All methods on one collection; evaluation (geodesics) timed apart from compute."""
     tc, A, S, info = build_collection(name, data, seed)
     entry = {"collection": name, **info, "num_vertices": [len(v) for v in tc.verts], "methods": {}, "timings": {},
-             "cycle_residual": {}, "load_average_start": list(os.getloadavg())}
+             "cycle_residual": {}, "load_average_start": list(os.getloadavg()),
+             "seed_role": info.get("split", "real collection (remeshing seed 7 fixed; no setting tuned on it)"),
+             "evaluation": f"{N_ANCHORS} anchors per shape, geodesic distance predicted -> true match on the target "
+                           f"(method in 'geodesics'), divided by sqrt(target area); mean over anchors per ordered "
+                           f"pair, then mean and worst over pairs"}
     with Clock() as c_ev:
         ev = CollectionEvaluator(tc.verts, tc.faces, A, S, method=geodesics)
     entry["geodesics"] = ev.methods
@@ -291,6 +316,11 @@ def run_collection(name: str, data: Path, cfg: MatchConfig, pyfm: bool = True, s
               f"{len(r['pairs'])} compute {tm['total']:6.1f} s (cpu {tm['total_cpu']:6.1f} s)  "
               + ", ".join(f"{k} {v:.1f}" if not isinstance(v, list) else f"{k} {v}" for k, v in tm.items()
                            if not k.startswith("total")), flush=True)
+    if pyfm:
+        entry["lb_stage"] = time_lb_stage(tc)
+        lb = entry["lb_stage"]
+        print(f"{name:9s} Laplace-Beltrami stage (k {lb['k']}): ours {lb['ours_cpu_s']:.2f} s CPU, pyFM "
+              f"{lb['pyfm_cpu_s']:.2f} s CPU, ratio {lb['cpu_ratio_ours_over_pyfm']:.2f}", flush=True)
     for rep in entry.get("pyfm_czo_repeats", []):
         print(f"{name:9s}   pyFM Consistent ZoomOut run: mean {rep['mean']:.4f} worst {rep['worst']:.4f} "
               f"flipped {rep['flipped']} compute {rep['total']:.1f} s (cpu {rep['total_cpu']:.1f} s)", flush=True)

@@ -127,6 +127,26 @@ def template_fitter(model):
     return fit
 
 
+def engine_fitter(model, config=None):
+    """The method: :class:`shellfit.fitting.clothing.ShapeUnderClothing` on the engine with no labels;
+    the ``segment`` hook re-estimates the skin/cloth split between its rounds. The final labels of
+    every scan point come from the hook against the fitted posed body."""
+    from shellfit.fitting.clothing import ClothingConfig, ShapeUnderClothing
+
+    suc = ShapeUnderClothing(model, config or ClothingConfig())
+    F = model.faces.numpy()
+
+    def fit(scans, segment):
+        pts = [s.points for s in scans]
+        res = suc.fit(pts, labels=None, segment=segment)
+        rest = suc.body.rest(res["shape"])[0].detach().numpy()
+        posed = res["vertices"].detach().numpy()
+        skin = [segment(p, posed[t], F) for t, p in enumerate(pts)]
+        return {"rest_vertices": rest, "faces": F, "posed_vertices": posed, "skin": skin,
+                "stages": res["stages"]}
+    return fit
+
+
 def legacy_fitter(model, rounds: int = 1, config=None):
     """Today's labelled pipeline with labels from the hook: round 0 every point skin (naive), then
     ``rounds`` times: segment each frame against the fitted posed body and refit (skipped for the
@@ -182,7 +202,7 @@ def main(argv=None) -> int:
     p.add_argument("--motions", type=int, default=2)
     p.add_argument("--frames", type=int, default=10)
     p.add_argument("--styles", default="tight,loose")
-    p.add_argument("--fitter", choices=["legacy", "template"], default="legacy")
+    p.add_argument("--fitter", choices=["engine", "legacy", "template"], default="engine")
     p.add_argument("--rounds", type=int, default=1)
     p.add_argument("--segmentation-only", action="store_true")
     p.add_argument("--threads", type=int, default=1)
@@ -197,7 +217,8 @@ def main(argv=None) -> int:
     data = Path(args.data or f"/tmp/clothed_scans_{args.role}")
     folders = generate(data, args.role, args.subjects, args.motions, args.frames, args.styles.split(","), args.model)
     model = BodyModel.default(dtype=torch.float64)
-    fit = legacy_fitter(model, args.rounds) if args.fitter == "legacy" else template_fitter(model)
+    fit = {"engine": lambda: engine_fitter(model), "legacy": lambda: legacy_fitter(model, args.rounds),
+           "template": lambda: template_fitter(model)}[args.fitter]()
     methods = {"ours": lambda scans: ScanSegmenter(scans=scans)}
     if not args.segmentation_only:
         methods["naive"] = lambda scans: naive_segment

@@ -235,14 +235,15 @@ def _scan_folder(folder, nan=False, truncate_gt=False):
 
 def test_estimate_shape_bad_scan_folders_named(tmp_path, capsys):
     trunc = _scan_folder(tmp_path / "trunc", truncate_gt=True)
-    assert main(["estimate-shape", str(trunc), "--out", str(tmp_path / "o")]) == 2
+    assert main(["estimate-shape", str(trunc), "--out", str(tmp_path / "o"), "--labels",
+                 str(trunc / "ground_truth.npz")]) == 2
     line = one_line_error(capsys.readouterr().err)
-    assert "ground_truth.npz" in line and "truncated or corrupt" in line
+    assert "ground_truth.npz" in line and "not a readable .npz" in line
     nan = _scan_folder(tmp_path / "nan", nan=True)
     t0 = time.process_time()
     assert main(["estimate-shape", str(nan), "--out", str(tmp_path / "o")]) == 2
     line = one_line_error(capsys.readouterr().err)
-    assert "scan_000.ply" in line and "not finite" in line
+    assert "scan_000.ply" in line and "NaN or Inf" in line
     assert time.process_time() - t0 < 30                          # at load time, not after the fit
     assert not (tmp_path / "o").exists()
 

@@ -558,13 +558,37 @@ def test_cli_estimate_shape(tmp_path, case):
     _, scans = case
     folder = save_clothed_scans(tmp_path / "scans", scans)
     out = tmp_path / "out"
-    rc = main(["estimate-shape", str(folder), "--out", str(out), "--points", "300", "--frames", "0:1",
-               "--iterations", "2", "--template-rounds", "1", "--joint-iterations", "2", "--json"])
+    args = ["--points", "300", "--frames", "0:1", "--iterations", "2", "--template-rounds", "1",
+            "--joint-iterations", "2", "--json"]
+    rc = main(["estimate-shape", str(folder), "--out", str(out), "--labels", str(folder / "ground_truth.npz"), *args])
     assert rc == 0
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["frames"] == 1 and len(summary["per_frame_rms_mm"]) == 1 and summary["rms_mm"] > 0
-    assert (out / "meshes" / "body_000.ply").is_file() and (out / "params.npz").is_file()
+    assert summary["frames"] == 1 and summary["labels"] == "given"
+    for name in ("shape.ply", "params.npz", "labels_000.npy", "meshes/body_000.ply"):
+        assert (out / name).is_file(), name
+    assert np.array_equal(np.load(out / "labels_000.npy"), scans.labels[0].astype(np.int8))
     assert main(["estimate-shape", str(tmp_path / "nope"), "--out", str(out)]) == 2
     assert main(["estimate-shape", str(folder), "--out", str(tmp_path / "o2"), "--template-rounds", "-1"]) == 2
     np.savez(folder / "ground_truth.npz", betas=np.zeros(3))           # labels missing
-    assert main(["estimate-shape", str(folder), "--out", str(out)]) == 2
+    assert main(["estimate-shape", str(folder), "--out", str(tmp_path / "o3"), "--labels",
+                 str(folder / "ground_truth.npz")]) == 2
+
+
+def test_cli_estimate_shape_never_reads_labels_by_default(tmp_path, case):
+    """Raw scans only: the labels file is deleted and the default path still fits and estimates labels."""
+    from data_tools.synthetic import save_clothed_scans
+    from shellfit.cli import main
+    _, scans = case
+    folder = save_clothed_scans(tmp_path / "scans", scans)
+    (folder / "ground_truth.npz").unlink()
+    for body in folder.glob("body_*.ply"):
+        body.unlink()
+    out = tmp_path / "out"
+    assert main(["estimate-shape", str(folder / "scan_000.ply"), str(folder / "scan_001.ply"), "--out", str(out),
+                 "--units", "m", "--points", "300", "--iterations", "2", "--template-rounds", "1",
+                 "--joint-iterations", "2", "--json"]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["labels"] == "estimated" and summary["frames"] == 2
+    lab = np.load(out / "labels_001.npy")
+    assert lab.shape == (len(scans.points[1]),) and set(np.unique(lab)) <= {0, 1}
+    assert any(st[0].startswith("segment") for st in summary["stages"])

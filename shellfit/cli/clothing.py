@@ -14,13 +14,25 @@ def _previous(folder: Path) -> bool:
 
 
 def register(sub) -> None:
-    q = add_command(sub, "estimate-shape", inputs=("scans", "model"), help="body shape under clothing from a clothed scan sequence",
-                    description="Estimate the naked body shape and per-frame pose from clothed scans "
-                                "(a folder written by data_tools.synthetic.save_clothed_scans: scan_XXX.ply, "
-                                "ground_truth.npz with labels_XXX; body_XXX.ply, if present, is used to "
-                                "report the error). Writes params.npz, meshes/body_XXX.ply, summary.json.")
-    q.add_argument("scans", help="scan folder")
+    q = add_command(sub, "estimate-shape", inputs=("scans", "model", "labels", "truth"),
+                    help="body shape under clothing from raw clothed scans",
+                    description="Estimate the naked body shape and per-frame pose from a sequence of clothed scans: "
+                                "PLY/OBJ meshes or point clouds of any size, with holes, any winding, no normals and "
+                                "any vertex order, no labels. The skin/cloth split of every scan point is estimated "
+                                "with the fit. SCANS is a folder (its .ply/.obj files in natural order; scan_*.ply "
+                                "only, if there are such) or a list of files. Writes shape.ply (naked body, zero "
+                                "pose), meshes/body_XXX.ply, params.npz, labels_XXX.npy (0 skin, 1 cloth) and "
+                                "summary.json.")
+    q.add_argument("scans", nargs="+", help="scan folder or scan files")
+    q.add_argument("--units", choices=["m", "cm", "mm"], default=None,
+                   help="units of the scans (default: detected from their size, with a warning)")
     q.add_argument("--model", default=None, help="body model .npz (default: the bundled low-res Anny body)")
+    q.add_argument("--labels", default=None, metavar="NPZ",
+                   help="known skin/cloth labels labels_XXX (0 skin, 1 cloth; experiments only: a generator's "
+                        "ground_truth.npz); default: estimated")
+    q.add_argument("--truth", default=None, metavar="NPZ",
+                   help="ground truth (data_tools.clothed_scans ground_truth.npz): adds two-sided rest-shape "
+                        "and posed errors and the segmentation accuracy to the summary")
     q.add_argument("--frames", type=frames_type, default=None, metavar="a:b:step",
                    help="frames to use (Python slice; negative values count from the end)")
     q.add_argument("--points", type=positive_int, default=None, help="scan points sampled per frame (default 2500)")
@@ -40,9 +52,31 @@ def register(sub) -> None:
     q.set_defaults(func=_estimate_shape)
 
 
+def scan_paths(scans, frames=None):
+    """The selected scan files and their frame numbers: ``scans`` is one folder (``scan_*.ply`` if it
+    holds such files, else every ``.ply``/``.obj`` in natural order) or a list of files."""
+    from shellfit.fitting.scans import scan_files
+
+    try:
+        if len(scans) == 1 and Path(scans[0]).is_dir():
+            folder = Path(scans[0])
+            legacy = sorted(folder.glob("scan_*.ply"))
+            files = legacy if legacy else scan_files(folder)
+        else:
+            files = scan_files(scans)
+    except ValueError as exc:
+        raise CLIError(str(exc).replace("paths_or_folder: ", "")) from None
+    idx = list(range(len(files)))
+    if frames is not None:
+        idx = idx[frames]
+    if not idx:
+        raise CLIError(f"--frames selects none of the {len(files)} scans")
+    return [files[i] for i in idx], idx
+
+
 def check_scan_folder(folder, frames=None) -> int:
-    """Check a scan folder before any work (:func:`shellfit.fitting.load_scan_folder` validates every
-    selected scan and names the bad file). Returns the number of selected frames."""
+    """Check a labelled scan folder before any work (:func:`shellfit.fitting.load_scan_folder` validates
+    every selected scan and names the bad file). Returns the number of selected frames."""
     from shellfit.fitting import load_scan_folder
 
     try:
@@ -57,7 +91,8 @@ def _estimate_shape(args) -> int:
     frames = parse_frames(args.frames)
     ready(args)
 
-    from shellfit.fitting import ClothingConfig, estimate_shape_from_folder
+    from shellfit.fitting.clothing import ClothingConfig, estimate_shape_from_scans, read_frame_labels, read_truth
+    from shellfit.fitting.scans import load_scans
     from shellfit.io.files import staged_dir, write_json
 
     from .body import load_body_model
@@ -70,16 +105,23 @@ def _estimate_shape(args) -> int:
                               ("joint_iterations", args.joint_iterations))
             if v is not None}
     config = ClothingConfig.from_flat(**over)
-    check_scan_folder(args.scans, frames)
+    files, idx = scan_paths(args.scans, frames)
+    try:   # everything read and checked before any work
+        scans = load_scans(files, units=args.units)
+        labels = None if args.labels is None else read_frame_labels(args.labels, idx, [s.num_points for s in scans])
+        truth = None if args.truth is None else read_truth(args.truth)
+    except ValueError as exc:
+        raise CLIError(str(exc)) from None
     model = load_body_model(args.model)
     with log_progress(args, "estimate-shape"), staged_dir(dest) as tmp:
-        summary = estimate_shape_from_folder(args.scans, tmp, model=model, frames=frames, config=config)
-        summary = {"command": "estimate-shape", "scans": str(args.scans), **summary,
-                   "seconds": time.perf_counter() - t0}
+        summary = estimate_shape_from_scans(scans, tmp, model=model, indices=idx, config=config, labels=labels,
+                                            truth=truth)
+        summary = {"command": "estimate-shape", "scans": [str(f) for f in files], "units": scans[0].units,
+                   **summary, "seconds": time.perf_counter() - t0}
         write_json(tmp / "summary.json", summary)  # strict: refuses NaN (the folder is then discarded)
-    lines = [f"{summary['frames']} frames, {summary['seconds_per_frame']:.1f} s per frame"]
-    if "rms_mm" in summary:
-        lines.append(f"RMS point-to-surface error to the true body: {summary['rms_mm']:.2f} mm")
+    lines = [f"{summary['frames']} frames, {summary['seconds_per_frame']:.1f} s per frame, labels {summary['labels']}"]
+    if "rest_shape_rms_mm" in summary:
+        lines.append(f"rest-shape error (two-sided RMS) to the true body: {summary['rest_shape_rms_mm']:.2f} mm")
     lines.append(f"wrote {dest}")
     emit(args, summary, lines)
     return 0

@@ -10,7 +10,8 @@ import torch
 from shellfit.fitting.clothing.config import ClothingConfig
 from shellfit.fitting.losses import point_to_surface
 
-__all__ = ["point_to_surface_rms", "load_scan_folder", "estimate_shape_from_folder"]
+__all__ = ["point_to_surface_rms", "load_scan_folder", "estimate_shape_from_folder", "estimate_shape_from_scans",
+           "read_frame_labels", "read_truth"]
 
 
 def point_to_surface_rms(points, verts, faces) -> float:
@@ -85,36 +86,159 @@ def load_scan_folder(folder, frames=None):
     return points, labels, (bodies if len(bodies) == len(idx) else None), faces
 
 
-def estimate_shape_from_folder(scans_dir, out, model=None, frames=None, config: ClothingConfig = ClothingConfig()) -> dict:
-    """Run :func:`estimate_shape` on a scan folder, write ``params.npz``, ``meshes/body_XXX.ply`` and
-    ``summary.json`` to ``out`` (atomic) and evaluate against the ground-truth bodies when present
-    (RMS point-to-surface distance of the true body vertices to the estimate, mm, per frame).
+def read_frame_labels(path, indices, counts) -> list:
+    """Per-frame skin/cloth labels (0 skin, 1 cloth) ``labels_XXX`` of the frames ``indices`` from an
+    ``.npz`` (a generator's ``ground_truth.npz``); ValueError naming the file and the key."""
+    path = Path(path)
+    try:
+        with np.load(path) as z:
+            found = {k: z[k] for k in z.files if k.startswith("labels_")}
+    except (OSError, ValueError, EOFError) as exc:
+        raise ValueError(f"{path}: not a readable .npz archive ({exc})") from None
+    out = []
+    for t, n in zip(indices, counts):
+        key = f"labels_{t:03d}"
+        if key not in found:
+            raise ValueError(f"{path}: missing {key}")
+        lab = np.asarray(found[key]).reshape(-1)
+        if len(lab) != n:
+            raise ValueError(f"{path}: {key} has {len(lab)} labels, the scan has {n} points")
+        out.append(lab)
+    return out
+
+
+def read_truth(path) -> dict:
+    """Ground truth for evaluation (``rest_vertices``, ``body_vertices (T, V, 3)``, ``body_faces``,
+    optional ``labels_XXX``) from an ``.npz``; ValueError naming the file."""
+    path = Path(path)
+    try:
+        with np.load(path) as z:
+            gt = {k: z[k] for k in z.files}
+    except (OSError, ValueError, EOFError) as exc:
+        raise ValueError(f"{path}: not a readable .npz archive ({exc})") from None
+    missing = [k for k in ("rest_vertices", "body_faces") if k not in gt]
+    if missing:
+        raise ValueError(f"{path}: missing {', '.join(missing)} (expected a clothed_scans ground_truth.npz)")
+    return gt
+
+
+def _evaluate(truth: dict, indices, rest, posed, faces, skin) -> dict:
+    """Two-sided rest-shape and posed errors (mm) and segmentation accuracy against ``truth``."""
+    from shellfit.fitting.scans.metrics import segmentation_accuracy, surface_error
+    Fb = truth["body_faces"]
+    out = {"rest_shape_rms_mm": 1000 * surface_error(rest, faces, truth["rest_vertices"], Fb).rms}
+    if "body_vertices" in truth:
+        per = [1000 * surface_error(posed[i], faces, truth["body_vertices"][t], Fb).rms for i, t in enumerate(indices)]
+        out.update(posed_rms_mm=float(np.sqrt(np.mean(np.square(per)))), per_frame_posed_rms_mm=per)
+    keys = [f"labels_{t:03d}" for t in indices]
+    if all(k in truth for k in keys):
+        out["segmentation_accuracy"] = float(np.mean([segmentation_accuracy(p, truth[k]).accuracy
+                                                      for p, k in zip(skin, keys)]))
+    return out
+
+
+def estimate_shape_from_scans(scans, out, model=None, indices=None, config: ClothingConfig = ClothingConfig(),
+                              labels=None, segment=None, truth=None) -> dict:
+    """Body shape under clothing from raw scans (no labels needed), written to ``out``.
+
+    Parameters
+    ----------
+    scans : list of :class:`shellfit.fitting.scans.Scan`
+        One sequence, in metres (:func:`shellfit.fitting.scans.load_scans`).
+    out : str or Path
+        Folder for ``shape.ply`` (naked body, zero pose), ``meshes/body_XXX.ply`` (posed),
+        ``params.npz`` (``betas``, ``shape``, ``poses (T, J, 3)`` axis-angle, ``transl``),
+        ``labels_XXX.npy`` (0 skin, 1 cloth for every scan point, from the final fit) and
+        ``summary.json``; files are written atomically.
+    model : BodyModel or None
+        Default: the bundled body.
+    indices : list of int or None
+        Frame numbers of the scans (file names and the keys of ``labels`` / ``truth``); default 0..T-1.
+    labels : list of (N_f,) int arrays or None
+        Known labels (experiments only); None: estimated jointly with the fit by ``segment``.
+    segment : callable or None
+        The segmentation hook; default :class:`shellfit.fitting.scans.ScanSegmenter` over ``scans``.
+    truth : dict or None
+        Ground truth (:func:`read_truth`): adds two-sided rest-shape and posed errors and the
+        segmentation accuracy to the summary.
 
     Returns
     -------
     dict
-        Summary (``rms_mm`` over all frames, ``per_frame_rms_mm``, ``frames``, ``seconds_per_frame``).
+        The summary written to ``summary.json``.
     """
     import json
 
     from shellfit.fitting.clothing.pipeline import ShapeUnderClothing
+    from shellfit.fitting.scans import ScanSegmenter
     from shellfit.mesh.io import atomic_path, save_mesh
     if model is None:
         from shellfit.body import BodyModel
         model = BodyModel.default(dtype=torch.float64)
-    points, labels, bodies, _ = load_scan_folder(scans_dir, frames)
-    res = ShapeUnderClothing(model, config).fit(points, labels)
+    indices = list(range(len(scans))) if indices is None else list(indices)
+    if labels is None and segment is None:
+        segment = ScanSegmenter(scans=scans)
+    suc = ShapeUnderClothing(model, config)
+    points = [s.points for s in scans]
+    res = suc.fit(points, labels, segment=None if labels is not None else segment)
+    faces = model.faces.numpy()
+    with torch.no_grad():
+        rest = suc.body.rest(res["shape"])[0].numpy()
+    posed = res["vertices"].detach().numpy()
+    if labels is not None:
+        skin = [(np.asarray(lab).reshape(-1) == 0).astype(np.float64) for lab in labels]
+    else:  # every scan point against the final posed body
+        skin = [np.asarray(segment(p, posed[i], faces), dtype=np.float64) for i, p in enumerate(points)]
     out = Path(out)
     with atomic_path(out / "params.npz") as tmp:
         with open(tmp, "wb") as fh:
-            np.savez(fh, betas=res["betas"].numpy(), shape=res["shape"].numpy(), pose=res["pose"].numpy(),
-                     transl=res["transl"].numpy())
-    for t, v in enumerate(res["vertices"]):
-        save_mesh(out / "meshes" / f"body_{t:03d}.ply", v, model.faces)
-    summary = {"frames": len(points), "seconds": res["seconds"], "seconds_per_frame": res["seconds"] / len(points)}
-    if bodies is not None:
-        per = [point_to_surface_rms(b, v, model.faces) * 1000 for b, v in zip(bodies, res["vertices"])]
-        summary.update(rms_mm=float(np.sqrt(np.mean(np.square(per)))), per_frame_rms_mm=per)
+            np.savez(fh, betas=res["betas"].numpy(), shape=res["shape"].numpy(), poses=res["pose"].numpy(),
+                     transl=res["transl"].numpy(), frames=np.asarray(indices))
+    save_mesh(out / "shape.ply", torch.as_tensor(rest), model.faces)
+    for i, t in enumerate(indices):
+        save_mesh(out / "meshes" / f"body_{t:03d}.ply", torch.as_tensor(posed[i]), model.faces)
+        with atomic_path(out / f"labels_{t:03d}.npy") as tmp:
+            with open(tmp, "wb") as fh:
+                np.save(fh, (skin[i] < 0.5).astype(np.int8))
+    T = len(points)
+    summary = {"frames": T, "seconds": res["seconds"], "seconds_per_frame": res["seconds"] / T,
+               "labels": "given" if labels is not None else "estimated",
+               "cloth_fraction": [float(np.mean(s < 0.5)) for s in skin],
+               "stages": [list(x) for x in res["stages"]]}
+    if truth is not None:
+        summary.update(_evaluate(truth, indices, rest, posed, faces, skin))
     with atomic_path(out / "summary.json") as tmp:
-        Path(tmp).write_text(json.dumps(summary, indent=2))
+        Path(tmp).write_text(json.dumps(summary, indent=2, allow_nan=False))
+    return summary
+
+
+def estimate_shape_from_folder(scans_dir, out, model=None, frames=None, config: ClothingConfig = ClothingConfig()) -> dict:
+    """The labelled experiment mode on a :func:`data_tools.synthetic.save_clothed_scans` folder
+    (``scan_XXX.ply`` and ``ground_truth.npz`` with the labels): :func:`estimate_shape_from_scans`
+    with the folder's labels, plus the RMS distance of the true bodies ``body_XXX.ply`` (when present)
+    to the estimate (``rms_mm``, ``per_frame_rms_mm``, one-sided).
+
+    Returns
+    -------
+    dict
+        The summary.
+    """
+    import json
+
+    from shellfit.fitting.scans import Scan
+    from shellfit.mesh.io import atomic_path
+    points, labels, bodies, _ = load_scan_folder(scans_dir, frames)
+    scans = [Scan(p, np.zeros_like(p), None, None, "m", "none") for p in points]
+    summary = estimate_shape_from_scans(scans, out, model, config=config, labels=labels)
+    if bodies is not None:
+        import trimesh
+        faces = None
+        per = []
+        for t, b in enumerate(bodies):
+            est = trimesh.load(Path(out) / "meshes" / f"body_{t:03d}.ply", process=False)
+            faces = np.asarray(est.faces)
+            per.append(point_to_surface_rms(b, np.asarray(est.vertices), faces) * 1000)
+        summary.update(rms_mm=float(np.sqrt(np.mean(np.square(per)))), per_frame_rms_mm=per)
+        with atomic_path(Path(out) / "summary.json") as tmp:
+            Path(tmp).write_text(json.dumps(summary, indent=2, allow_nan=False))
     return summary

@@ -574,7 +574,12 @@ class ShellPGA(ShapeModel):
                 for j in n_modes_list]
 
     def _objective(self, q, sub, w, init=None):
-        """``(W[q, x(w)], x(w))`` without gradients (the elastic average from ``init``)."""
+        """``(W[q, x(w)], x(w))`` without gradients (the elastic average from ``init``); ``sub`` a
+        :class:`~shellfit.stats.submanifold.Submanifold` or its anchors ``(2J + 1, V, 3)``."""
+        from .submanifold import Submanifold
+
+        if not isinstance(sub, Submanifold):
+            sub = Submanifold(self.shell, sub, self.newton_settings)
         x = sub.point(w, init=init)
         return float(self._energy(q, x)), x
 

@@ -46,6 +46,13 @@ ROOT = Path(__file__).resolve().parents[1]
 DEVELOPMENT = frozenset({"05_03"})            # settings are chosen on these files only; the others evaluate
 
 
+def write(run, out, args, results, complete=False) -> None:
+    run.write_json(out / f"{args.name}.json", {"config": {"frames": args.frames, "folds": args.folds,
+                                                         "holdout_frames": args.holdout_frames, "seed": args.seed,
+                                                         "files": args.files, "development": sorted(DEVELOPMENT)},
+                                              "complete": complete, "files": results})
+
+
 def pooled(fits) -> dict:
     """Fit residual, held-out marker and held-out frame errors pooled over the folds (mm)."""
     import numpy as np
@@ -125,12 +132,11 @@ def main(argv=None) -> int:
         if not args.no_report:
             render_mocap_report(fits[0], model, reports / name, num_frames=args.report_frames,
                                 title=f"{name}: body model fit ({layout}, {len(fits[0].markers)} markers)")
+        write(run, out, args, results)                 # after every file: an interrupted run keeps what it finished
         print(f"{name:12s} {layout:4s} {s['markers']:3d} markers {s['frames']:5d} frames  fit RMS {s['rms_mm']:6.2f} mm  "
               f"held-out markers RMS {s.get('holdout_rms_mm', float('nan')):6.2f} mm  held-out frames RMS "
               f"{s.get('holdout_frames_rms_mm', float('nan')):6.2f} mm  CPU {s['cpu_s_per_fit']:.0f} s per fit", flush=True)
-    run.write_json(out / f"{args.name}.json", {"config": {"frames": args.frames, "folds": args.folds,
-                                                         "holdout_frames": args.holdout_frames, "seed": args.seed,
-                                                         "development": sorted(DEVELOPMENT)}, "files": results})
+    write(run, out, args, results, complete=True)
     if not args.no_report:
         import viewer
         rep = viewer.Report("Body-model mocap fits (MoSh-style) on the real C3D files")

@@ -315,8 +315,8 @@ def test_track_recovers_a_perturbed_pose_batched(model, body):
     err = point_to_surface_rms(v, body.pose(rv, rj, r.R[0], r.transl[0])["verts"], model.faces)
     assert err < 1.5e-3 and err < 0.1 * err0, (err, err0)
     one = track(body, frames.subset([1]), R02[None], t0[:1], z, terms, iterations=50, ftol=1e-10)
-    torch.testing.assert_close(one.R[0], r.R[1], rtol=0, atol=1e-9)
-    assert one.cost[0] == pytest.approx(r.cost[1], rel=1e-9)
+    torch.testing.assert_close(one.R[0], r.R[1], rtol=0, atol=5e-5)        # same minimum (the batch stops jointly)
+    assert one.cost[0] == pytest.approx(r.cost[1], rel=1e-6)
     with pytest.raises(ValueError, match="free_shape"):
         track(body, frames, torch.stack([R0, R02]), t0, z, terms, free_shape=True)
     with pytest.raises(ValueError, match="mode"):

@@ -2,6 +2,7 @@
 pipeline on it, writing ``params.npz``, ``meshes/body_XXX.ply``, ``labels_XXX.npy`` and ``summary.json``."""
 from __future__ import annotations
 
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -35,7 +36,6 @@ def load_scan_folder(folder, frames=None):
     Every selected scan is checked before it is returned (finite, non-empty points; labels of
     matching length; a readable archive): ValueError naming the file.
     """
-    import zipfile
 
     import trimesh
     folder = Path(folder)
@@ -93,7 +93,7 @@ def read_frame_labels(path, indices, counts) -> list:
     try:
         with np.load(path) as z:
             found = {k: z[k] for k in z.files if k.startswith("labels_")}
-    except (OSError, ValueError, EOFError) as exc:
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
         raise ValueError(f"{path}: not a readable .npz archive ({exc})") from None
     out = []
     for t, n in zip(indices, counts):
@@ -114,7 +114,7 @@ def read_truth(path) -> dict:
     try:
         with np.load(path) as z:
             gt = {k: z[k] for k in z.files}
-    except (OSError, ValueError, EOFError) as exc:
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
         raise ValueError(f"{path}: not a readable .npz archive ({exc})") from None
     missing = [k for k in ("rest_vertices", "body_faces") if k not in gt]
     if missing:

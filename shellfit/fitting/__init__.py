@@ -78,20 +78,15 @@ from shellfit.fitting.edit import (
     load_handles,
 )
 
+from shellfit.fitting import losses as _losses
+from shellfit.fitting.clothing import estimate_shape_from_scans
+from shellfit.fitting.scans import ScanSegmenter, load_scans
+
 __all__ = [
-    "squared",
-    "geman_mcclure",
-    "huber",
-    "robust",
-    "point_to_point",
-    "closest_points",
-    "point_to_surface",
-    "signed_distance",
-    "marker_residuals",
-    "marker_loss",
-    "l2_prior",
-    "angle_limit_prior",
-    "temporal_smoothness",
+    *_losses.__all__,
+    "estimate_shape_from_scans",
+    "ScanSegmenter",
+    "load_scans",
     "Stage",
     "Trainer",
     "FitResult",

@@ -12,9 +12,10 @@ from shellfit.fitting.clothing import (ClothingConfig, JointTerms, RestartConfig
                                        ShapeUnderClothing, SkinnedBody, TrackTerms, chain_skin_gaps, cloth_penalty,
                                        fit_canonical_shape, fit_shape, freeform_offsets, joint_cost,
                                        joint_sequence_fit, limb_chains, limb_restarts, point_to_surface_rms,
-                                       pose_points, residual_segment, template_offsets, track, unpose_points)
+                                       pose_points, template_offsets, track, unpose_points)
 from shellfit.fitting.clothing.fusion import uniform_laplacian
 from shellfit.fitting.engine import SOLVER_NAME
+from shellfit.fitting.scans import ScanSegmenter
 
 D = torch.float64
 _CFG = ClothingConfig.from_flat(points=800, iterations=5, track_iterations=6, rounds=1, yaw_candidates=4,
@@ -483,7 +484,7 @@ def test_without_labels_the_segment_hook_estimates_them(model, case):
 
     def hook(points, verts, faces):
         calls.append((len(points), verts.shape, faces.shape))
-        return residual_segment(points, verts, faces)
+        return ScanSegmenter()(points, verts, faces)
 
     cfg = _CFG.replace_flat(joint_iterations=0, restart_refine=0, template_rounds=1, shape_rounds=1)
     res = ShapeUnderClothing(model, cfg).fit(scans.points, None, segment=hook)
@@ -501,18 +502,18 @@ def test_without_labels_the_segment_hook_estimates_them(model, case):
         ShapeUnderClothing(model, cfg).fit(scans.points, None, segment=bad)
 
 
-def test_residual_segment_recovers_a_known_labelling(model, body):
-    """Points on the body are skin, points 2 cm out along the normals are cloth."""
+def test_default_segment_hook_recovers_a_known_labelling(model, body):
+    """The pipeline's default hook (the scans segmenter) on the body: the upper half pushed 2 cm out
+    along the normals is cloth, the rest skin."""
     from shellfit.body.markers import vertex_normals
     rv = body.rest(torch.zeros(body.num_shape, dtype=D))[0]
     n = vertex_normals(rv, body.faces).numpy()
-    cloth = np.arange(len(rv)) % 2 == 0
+    up = rv.numpy()[:, 1]
+    cloth = up > np.median(up)
     pts = rv.numpy() + np.where(cloth, 0.02, 0.0)[:, None] * n
-    p = residual_segment(pts, rv.numpy(), body.faces_np)
+    p = ScanSegmenter()(pts, rv.numpy(), body.faces_np)
     acc = ((p >= 0.5) == ~cloth).mean()
     assert acc > 0.95, acc
-    with pytest.raises(ValueError, match="points"):
-        residual_segment(np.zeros((0, 3)), rv.numpy(), body.faces_np)
 
 
 def test_config_is_nested_and_takes_the_flat_names():

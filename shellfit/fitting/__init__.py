@@ -62,7 +62,6 @@ from shellfit.fitting.clothing import (
     chain_skin_gaps,
     limb_restarts,
     restart_sequence,
-    residual_segment,
 )
 from shellfit.fitting.pga_mocap import (
     PGAMocapConfig,
@@ -114,7 +113,6 @@ __all__ = [
     "unpose_points",
     "track",
     "SequenceState",
-    "residual_segment",
     "freeform_offsets",
     "fusion_points",
     "fit_canonical_shape",

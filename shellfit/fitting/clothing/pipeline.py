@@ -21,8 +21,8 @@ offsets, per-frame skin labels) and record ``(stage, solver)`` in it.
 alignments, canonical shape fit, clothing-aware tracking, ``fusion.rounds`` alternations.
 
 Labels: with ``labels`` given they are the per-point skin/cloth labels (0 skin); with
-``labels=None`` a ``segment`` hook (:mod:`~shellfit.fitting.clothing.segment`; default
-:func:`~shellfit.fitting.clothing.segment.residual_segment`) estimates them after the alignment and
+``labels=None`` a ``segment`` hook (see :mod:`~shellfit.fitting.scans.segment`; default
+:class:`~shellfit.fitting.scans.ScanSegmenter`) estimates them after the alignment and
 after every round. Units are metres.
 """
 from __future__ import annotations
@@ -39,7 +39,7 @@ from shellfit.fitting.clothing.config import ClothingConfig
 from shellfit.fitting.clothing.fusion import fit_canonical_shape, fit_shape, freeform_offsets, fusion_points, uniform_laplacian
 from shellfit.fitting.clothing.joint import JointTerms, joint_sequence_fit
 from shellfit.fitting.clothing.restart import RestartConfig, restart_sequence
-from shellfit.fitting.clothing.segment import residual_segment
+from shellfit.fitting.scans.segment import ScanSegmenter
 from shellfit.fitting.clothing.state import SequenceState
 from shellfit.fitting.clothing.terms import ScanFrames
 from shellfit.fitting.clothing.template import template_offsets, track_template, vertex_labels
@@ -142,8 +142,8 @@ class ShapeUnderClothing:
         callbacks : sequence of callables
             Called as ``cb(stage_name, frame)`` (progress).
         segment : callable or None
-            Segmentation hook (:mod:`~shellfit.fitting.clothing.segment`), used only when
-            ``labels is None`` (default :func:`~shellfit.fitting.clothing.segment.residual_segment`).
+            Segmentation hook (:mod:`~shellfit.fitting.scans.segment`), used only when
+            ``labels is None`` (default :class:`~shellfit.fitting.scans.ScanSegmenter`).
 
         Returns
         -------
@@ -156,7 +156,7 @@ class ShapeUnderClothing:
         """
         t0 = time.perf_counter()
         if labels is None and segment is None:
-            segment = residual_segment
+            segment = ScanSegmenter()
         elif labels is not None:
             segment = None
         pts, skin = self._inputs(points, labels)

@@ -593,3 +593,22 @@ def test_cli_estimate_shape_never_reads_labels_by_default(tmp_path, case):
     lab = np.load(out / "labels_001.npy")
     assert lab.shape == (len(scans.points[1]),) and set(np.unique(lab)) <= {0, 1}
     assert any(st[0].startswith("segment") for st in summary["stages"])
+
+
+def test_clothing_report_pictures(tmp_path, model):
+    """report.html with the label overlay and, given the truth, the distance heat map of the shape."""
+    pytest.importorskip("viewer")
+    from shellfit.report import load_viewer
+    if load_viewer() is None:
+        pytest.skip("no offscreen rendering here")
+    from shellfit.fitting.clothing.report import render_clothing_report
+    v = model.rest_shape(torch.zeros(1, model.num_betas, dtype=D)).vertices[0].numpy()
+    F = model.faces.numpy()
+    rng = np.random.default_rng(0)
+    pts = [v + 0.01 * rng.standard_normal(v.shape) for _ in range(2)]
+    skin = [rng.random(len(v)) for _ in range(2)]
+    html = render_clothing_report(tmp_path, pts, skin, np.stack([v, v]), F, v, {"frames": 2},
+                                  truth={"rest_vertices": 1.01 * v, "body_faces": F})
+    assert html.is_file() and (tmp_path / "frames.png").is_file() and (tmp_path / "shape.png").is_file()
+    with pytest.raises(ValueError, match="points/skin/posed"):
+        render_clothing_report(tmp_path, pts, skin[:1], np.stack([v, v]), F, v, {})

@@ -21,8 +21,8 @@ def register(sub) -> None:
                                 "any vertex order, no labels. The skin/cloth split of every scan point is estimated "
                                 "with the fit. SCANS is a folder (its .ply/.obj files in natural order; scan_*.ply "
                                 "only, if there are such) or a list of files. Writes shape.ply (naked body, zero "
-                                "pose), meshes/body_XXX.ply, params.npz, labels_XXX.npy (0 skin, 1 cloth) and "
-                                "summary.json.")
+                                "pose), meshes/body_XXX.ply, params.npz, labels_XXX.npy (0 skin, 1 cloth), "
+                                "summary.json and report.html.")
     q.add_argument("scans", nargs="+", help="scan folder or scan files")
     q.add_argument("--units", choices=["m", "cm", "mm"], default=None,
                    help="units of the scans (default: detected from their size, with a warning)")
@@ -48,6 +48,7 @@ def register(sub) -> None:
     q.add_argument("--out", required=True,
                    help="output folder (absent, empty or a previous estimate-shape output, unless --overwrite)")
     q.add_argument("--overwrite", action="store_true", help="replace a non-empty --out folder")
+    q.add_argument("--no-report", action="store_true", help="skip report.html and its pictures")
     q.add_argument("--json", action="store_true", help="print the summary as JSON")
     q.set_defaults(func=_estimate_shape)
 
@@ -115,7 +116,7 @@ def _estimate_shape(args) -> int:
     model = load_body_model(args.model)
     with log_progress(args, "estimate-shape"), staged_dir(dest) as tmp:
         summary = estimate_shape_from_scans(scans, tmp, model=model, indices=idx, config=config, labels=labels,
-                                            truth=truth)
+                                            truth=truth, report=not args.no_report)
         summary = {"command": "estimate-shape", "scans": [str(f) for f in files], "units": scans[0].units,
                    **summary, "seconds": time.perf_counter() - t0}
         write_json(tmp / "summary.json", summary)  # strict: refuses NaN (the folder is then discarded)

@@ -138,7 +138,7 @@ def _evaluate(truth: dict, indices, rest, posed, faces, skin) -> dict:
 
 
 def estimate_shape_from_scans(scans, out, model=None, indices=None, config: ClothingConfig = ClothingConfig(),
-                              labels=None, segment=None, truth=None) -> dict:
+                              labels=None, segment=None, truth=None, report: bool = True) -> dict:
     """Body shape under clothing from raw scans (no labels needed), written to ``out``.
 
     Parameters
@@ -161,6 +161,9 @@ def estimate_shape_from_scans(scans, out, model=None, indices=None, config: Clot
     truth : dict or None
         Ground truth (:func:`read_truth`): adds two-sided rest-shape and posed errors and the
         segmentation accuracy to the summary.
+    report : bool
+        Also write ``report.html`` with its pictures (:func:`~shellfit.fitting.clothing.report.render_clothing_report`;
+        skipped with a logged warning when the viewer is not usable).
 
     Returns
     -------
@@ -209,7 +212,23 @@ def estimate_shape_from_scans(scans, out, model=None, indices=None, config: Clot
         summary.update(_evaluate(truth, indices, rest, posed, faces, skin))
     with atomic_path(out / "summary.json") as tmp:
         Path(tmp).write_text(json.dumps(summary, indent=2, allow_nan=False))
+    if report:
+        _report(out, points, skin, posed, faces, rest, summary, model, truth, indices)
     return summary
+
+
+def _report(out, points, skin, posed, faces, rest, summary, model, truth, indices) -> None:
+    import logging
+
+    from shellfit.report import load_viewer
+    if load_viewer() is None:
+        return
+    from shellfit.fitting.clothing.report import render_clothing_report
+    up = str(model.meta.get("up_axis", "y")).lower() if hasattr(model, "meta") else "y"
+    try:
+        render_clothing_report(out, points, skin, posed, faces, rest, summary, up=up, truth=truth, indices=indices)
+    except Exception as exc:  # pictures are optional: the estimate is already written
+        logging.getLogger(__name__).warning("report skipped: %s", exc)
 
 
 def estimate_shape_from_folder(scans_dir, out, model=None, frames=None, config: ClothingConfig = ClothingConfig()) -> dict:
@@ -229,7 +248,7 @@ def estimate_shape_from_folder(scans_dir, out, model=None, frames=None, config: 
     from shellfit.mesh.io import atomic_path
     points, labels, bodies, _ = load_scan_folder(scans_dir, frames)
     scans = [Scan(p, np.zeros_like(p), None, None, "m", "none") for p in points]
-    summary = estimate_shape_from_scans(scans, out, model, config=config, labels=labels)
+    summary = estimate_shape_from_scans(scans, out, model, config=config, labels=labels, report=False)
     if bodies is not None:
         import trimesh
         faces = None

@@ -6,7 +6,7 @@ from pathlib import Path
 
 from .common import CLIError, add_command, frames_type, log_progress, nonneg_int, out_dir, parse_frames, positive_int, ready
 
-__all__ = ["register", "check_scan_folder"]
+__all__ = ["register", "scan_paths"]
 
 
 def _previous(folder: Path) -> bool:
@@ -73,18 +73,6 @@ def scan_paths(scans, frames=None):
     if not idx:
         raise CLIError(f"--frames selects none of the {len(files)} scans")
     return [files[i] for i in idx], idx
-
-
-def check_scan_folder(folder, frames=None) -> int:
-    """Check a labelled scan folder before any work (:func:`shellfit.fitting.load_scan_folder` validates
-    every selected scan and names the bad file). Returns the number of selected frames."""
-    from shellfit.fitting import load_scan_folder
-
-    try:
-        points, _, _, _ = load_scan_folder(folder, frames)
-    except (ValueError, IndexError) as exc:
-        raise CLIError(str(exc)) from None
-    return len(points)
 
 
 def _estimate_shape(args) -> int:

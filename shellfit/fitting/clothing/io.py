@@ -86,15 +86,20 @@ def load_scan_folder(folder, frames=None):
     return points, labels, (bodies if len(bodies) == len(idx) else None), faces
 
 
+def _read_npz(path: Path) -> dict:
+    """Every array of an ``.npz``; ValueError naming the file when it is not a readable archive."""
+    try:
+        with np.load(path) as z:
+            return {k: z[k] for k in z.files}
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
+        raise ValueError(f"{path}: not a readable .npz archive ({exc})") from None
+
+
 def read_frame_labels(path, indices, counts) -> list:
     """Per-frame skin/cloth labels (0 skin, 1 cloth) ``labels_XXX`` of the frames ``indices`` from an
     ``.npz`` (a generator's ``ground_truth.npz``); ValueError naming the file and the key."""
     path = Path(path)
-    try:
-        with np.load(path) as z:
-            found = {k: z[k] for k in z.files if k.startswith("labels_")}
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
-        raise ValueError(f"{path}: not a readable .npz archive ({exc})") from None
+    found = _read_npz(path)
     out = []
     for t, n in zip(indices, counts):
         key = f"labels_{t:03d}"
@@ -111,11 +116,7 @@ def read_truth(path) -> dict:
     """Ground truth for evaluation (``rest_vertices``, ``body_vertices (T, V, 3)``, ``body_faces``,
     optional ``labels_XXX``) from an ``.npz``; ValueError naming the file."""
     path = Path(path)
-    try:
-        with np.load(path) as z:
-            gt = {k: z[k] for k in z.files}
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
-        raise ValueError(f"{path}: not a readable .npz archive ({exc})") from None
+    gt = _read_npz(path)
     missing = [k for k in ("rest_vertices", "body_faces") if k not in gt]
     if missing:
         raise ValueError(f"{path}: missing {', '.join(missing)} (expected a clothed_scans ground_truth.npz)")
@@ -170,15 +171,33 @@ def estimate_shape_from_scans(scans, out, model=None, indices=None, config: Clot
     dict
         The summary written to ``summary.json``.
     """
-    import json
-
-    from shellfit.fitting.clothing.pipeline import ShapeUnderClothing
-    from shellfit.fitting.scans import ScanSegmenter
-    from shellfit.mesh.io import atomic_path, save_mesh
     if model is None:
         from shellfit.body import BodyModel
         model = BodyModel.default(dtype=torch.float64)
     indices = list(range(len(scans))) if indices is None else list(indices)
+    summary, points, skin, posed, rest = _fit_and_write(scans, Path(out), model, indices, config, labels, segment)
+    faces = model.faces.numpy()
+    if truth is not None:
+        summary.update(_evaluate(truth, indices, rest, posed, faces, skin))
+    _write_summary(Path(out), summary)
+    if report:
+        _report(out, points, skin, posed, faces, rest, summary, model, truth, indices)
+    return summary
+
+
+def _write_summary(out: Path, summary: dict) -> None:
+    import json
+
+    from shellfit.mesh.io import atomic_path
+    with atomic_path(out / "summary.json") as tmp:
+        Path(tmp).write_text(json.dumps(summary, indent=2, allow_nan=False))
+
+
+def _fit_and_write(scans, out: Path, model, indices, config, labels, segment):
+    """Fit, write params, shape, meshes and labels; returns ``(summary, points, skin, posed, rest)``."""
+    from shellfit.fitting.clothing.pipeline import ShapeUnderClothing
+    from shellfit.fitting.scans import ScanSegmenter
+    from shellfit.mesh.io import atomic_path, save_mesh
     if labels is None and segment is None:
         segment = ScanSegmenter(scans=scans)
     suc = ShapeUnderClothing(model, config)
@@ -192,7 +211,6 @@ def estimate_shape_from_scans(scans, out, model=None, indices=None, config: Clot
         skin = [(np.asarray(lab).reshape(-1) == 0).astype(np.float64) for lab in labels]
     else:  # every scan point against the final posed body
         skin = [np.asarray(segment(p, posed[i], faces), dtype=np.float64) for i, p in enumerate(points)]
-    out = Path(out)
     with atomic_path(out / "params.npz") as tmp:
         with open(tmp, "wb") as fh:
             np.savez(fh, betas=res["betas"].numpy(), shape=res["shape"].numpy(), poses=res["pose"].numpy(),
@@ -208,13 +226,7 @@ def estimate_shape_from_scans(scans, out, model=None, indices=None, config: Clot
                "labels": "given" if labels is not None else "estimated",
                "cloth_fraction": [float(np.mean(s < 0.5)) for s in skin],
                "stages": [list(x) for x in res["stages"]]}
-    if truth is not None:
-        summary.update(_evaluate(truth, indices, rest, posed, faces, skin))
-    with atomic_path(out / "summary.json") as tmp:
-        Path(tmp).write_text(json.dumps(summary, indent=2, allow_nan=False))
-    if report:
-        _report(out, points, skin, posed, faces, rest, summary, model, truth, indices)
-    return summary
+    return summary, points, skin, posed, rest
 
 
 def _report(out, points, skin, posed, faces, rest, summary, model, truth, indices) -> None:
@@ -242,22 +254,16 @@ def estimate_shape_from_folder(scans_dir, out, model=None, frames=None, config: 
     dict
         The summary.
     """
-    import json
-
     from shellfit.fitting.scans import Scan
-    from shellfit.mesh.io import atomic_path
+    if model is None:
+        from shellfit.body import BodyModel
+        model = BodyModel.default(dtype=torch.float64)
     points, labels, bodies, _ = load_scan_folder(scans_dir, frames)
     scans = [Scan(p, np.zeros_like(p), None, None, "m", "none") for p in points]
-    summary = estimate_shape_from_scans(scans, out, model, config=config, labels=labels, report=False)
+    out = Path(out)
+    summary, _, _, posed, _ = _fit_and_write(scans, out, model, list(range(len(scans))), config, labels, None)
     if bodies is not None:
-        import trimesh
-        faces = None
-        per = []
-        for t, b in enumerate(bodies):
-            est = trimesh.load(Path(out) / "meshes" / f"body_{t:03d}.ply", process=False)
-            faces = np.asarray(est.faces)
-            per.append(point_to_surface_rms(b, np.asarray(est.vertices), faces) * 1000)
+        per = [point_to_surface_rms(b, v, model.faces) * 1000 for b, v in zip(bodies, posed)]
         summary.update(rms_mm=float(np.sqrt(np.mean(np.square(per)))), per_frame_rms_mm=per)
-        with atomic_path(Path(out) / "summary.json") as tmp:
-            Path(tmp).write_text(json.dumps(summary, indent=2, allow_nan=False))
+    _write_summary(out, summary)
     return summary

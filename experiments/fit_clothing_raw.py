@@ -20,17 +20,16 @@ Method under test: a *fitter* ``fitter(scans, segment) -> dict`` with
 Metrics (:mod:`shellfit.fitting.scans.metrics`), all against data the method was not fitted on:
 rest-shape error (two-sided, area-weighted vertex-to-surface RMS and mean, per garment region,
 estimate vs true zero-pose body), posed error per frame (two-sided), segmentation accuracy, CPU
-seconds per frame. ``--fitter legacy`` wraps today's labelled pipeline
-(:func:`shellfit.fitting.clothing.estimate_shape`) with labels from the hook (round 0 all skin,
-then ``--rounds`` re-segmentations against the fitted bodies) until the engine fitter lands;
-``--fitter template`` returns the fitter's template body (a do-nothing reference for the rest-shape
+seconds per frame. ``--fitter engine`` (default) is the method: the pipeline with no labels, the
+hook re-estimating them between its rounds; ``--fitter template`` returns the fitter's template body
+(a do-nothing reference for the rest-shape
 error only). ``--segmentation-only`` evaluates the segmentation hook against the *true* posed body
 (an upper bound of that step, not a result of the method).
 
 Usage::
 
     python -m experiments.fit_clothing_raw --role development --segmentation-only --data /tmp/clothed_dev
-    python -m experiments.fit_clothing_raw --role evaluation --fitter legacy --threads 1 \\
+    python -m experiments.fit_clothing_raw --role evaluation --threads 1 \\
         --data /tmp/clothed_eval --out experiments/results/fitting_clothing_raw.json
 """
 from __future__ import annotations
@@ -147,31 +146,6 @@ def engine_fitter(model, config=None):
     return fit
 
 
-def legacy_fitter(model, rounds: int = 1, config=None):
-    """Today's labelled pipeline with labels from the hook: round 0 every point skin (naive), then
-    ``rounds`` times: segment each frame against the fitted posed body and refit (skipped for the
-    naive hook)."""
-    from shellfit.fitting.clothing import ClothingConfig, estimate_shape
-
-    cfg = config or ClothingConfig()
-
-    def fit(scans, segment):
-        pts = [s.points for s in scans]
-        labels = [np.zeros(len(p), dtype=np.int8) for p in pts]
-        res = estimate_shape(pts, labels, model, cfg)
-        skin = [np.ones(len(p)) for p in pts]
-        if segment is not naive_segment:
-            for _ in range(rounds):
-                F = model.faces.numpy()
-                skin = [segment(p, res["vertices"][t].numpy(), F) for t, p in enumerate(pts)]
-                labels = [(s < 0.5).astype(np.int8) for s in skin]
-                res = estimate_shape(pts, labels, model, cfg)
-        rest = model.rest_shape(res["betas"].reshape(1, -1)).vertices[0].numpy()
-        return {"rest_vertices": rest, "faces": model.faces.numpy(), "posed_vertices": res["vertices"].numpy(),
-                "skin": skin}
-    return fit
-
-
 def summarise(rows) -> dict:
     out = {}
     for style in sorted({r["style"] for r in rows}):
@@ -202,8 +176,7 @@ def main(argv=None) -> int:
     p.add_argument("--motions", type=int, default=2)
     p.add_argument("--frames", type=int, default=10)
     p.add_argument("--styles", default="tight,loose")
-    p.add_argument("--fitter", choices=["engine", "legacy", "template"], default="engine")
-    p.add_argument("--rounds", type=int, default=1)
+    p.add_argument("--fitter", choices=["engine", "template"], default="engine")
     p.add_argument("--segmentation-only", action="store_true")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--out", default=None, help="results JSON (default: print only)")
@@ -217,8 +190,7 @@ def main(argv=None) -> int:
     data = Path(args.data or f"/tmp/clothed_scans_{args.role}")
     folders = generate(data, args.role, args.subjects, args.motions, args.frames, args.styles.split(","), args.model)
     model = BodyModel.default(dtype=torch.float64)
-    fit = {"engine": lambda: engine_fitter(model), "legacy": lambda: legacy_fitter(model, args.rounds),
-           "template": lambda: template_fitter(model)}[args.fitter]()
+    fit = engine_fitter(model) if args.fitter == "engine" else template_fitter(model)
     methods = {"ours": lambda scans: ScanSegmenter(scans=scans)}
     if not args.segmentation_only:
         methods["naive"] = lambda scans: naive_segment

@@ -322,3 +322,18 @@ def test_compiled_kernels_match_eager():
     assert torch.allclose(a.grad_deformed(ref, de), b.grad_deformed(ref, de), rtol=1e-10, atol=1e-13)
     d = (a.hessian_deformed(ref, de) - b.hessian_deformed(ref, de)).toarray()
     assert np.abs(d).max() < 1e-10
+
+
+def test_sphere_shell_is_the_sphere_pair_with_its_shell():
+    from shellfit.mesh import sphere_pair
+    from shellfit.shell import sphere_shell
+
+    shell, verts, end = sphere_shell(eta=0.05, subdivisions=2, stretch=1.5)
+    v0, v1, faces = sphere_pair(2, 1.5)
+    assert torch.equal(verts, v0) and torch.equal(end, v1)
+    assert torch.equal(shell.topology.faces, faces)
+    assert (shell.eta, shell.mu, shell.lam) == (0.05, 1.0, 1.0)
+    assert torch.allclose(verts.norm(dim=-1), torch.ones(len(verts), dtype=verts.dtype))
+    assert torch.allclose(end[:, 2], 1.5 * verts[:, 2]) and torch.equal(end[:, :2], verts[:, :2])
+    # both terms are active between the two shapes
+    assert float(shell(verts, end)) > float(DiscreteShell(faces, eta=0.0)(verts, end)) > 0

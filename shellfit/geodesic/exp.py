@@ -70,10 +70,8 @@ def exp_step(shell: DiscreteShell, prev: torch.Tensor, cur: torch.Tensor, direct
     --------
     >>> from shellfit.geodesic import NewtonSettings
     >>> from shellfit.geodesic import exp_step, geodesic
-    >>> from shellfit.mesh import sphere_pair
-    >>> from shellfit.shell import DiscreteShell
-    >>> verts, end, faces = sphere_pair()  # a 42-vertex sphere and its copy stretched 1.3x along z
-    >>> shell = DiscreteShell(faces, eta=1e-2)
+    >>> from shellfit.shell import sphere_shell
+    >>> shell, verts, end = sphere_shell()  # eta = 1e-2 on a 42-vertex sphere; end: stretched 1.3x along z
     >>> g = geodesic(shell, verts, end, steps=2, settings=NewtonSettings(tol=1e-10))
     >>> r = exp_step(shell, g.path[0], g.path[1])  # shoots the last shape back
     >>> r.converged, bool((r.x - end).abs().max() < 1e-6)
@@ -157,10 +155,8 @@ def exp_map(shell: DiscreteShell, s0: torch.Tensor, s1: torch.Tensor, steps: int
     Examples
     --------
     >>> from shellfit.geodesic import exp_map
-    >>> from shellfit.mesh import sphere_pair
-    >>> from shellfit.shell import DiscreteShell
-    >>> verts, end, faces = sphere_pair()  # a 42-vertex sphere and its copy stretched 1.3x along z
-    >>> shell = DiscreteShell(faces, eta=1e-2)
+    >>> from shellfit.shell import sphere_shell
+    >>> shell, verts, end = sphere_shell()  # eta = 1e-2 on a 42-vertex sphere; end: stretched 1.3x along z
     >>> s1 = verts + 0.05 * (end - verts)
     >>> tuple(exp_map(shell, verts, s1, steps=3).shape)
     (4, 42, 3)
@@ -185,10 +181,8 @@ def exponential(shell: DiscreteShell, base: torch.Tensor, v: torch.Tensor, steps
     Examples
     --------
     >>> from shellfit.geodesic import exponential
-    >>> from shellfit.mesh import sphere_pair
-    >>> from shellfit.shell import DiscreteShell
-    >>> verts, end, faces = sphere_pair()  # a 42-vertex sphere and its copy stretched 1.3x along z
-    >>> shell = DiscreteShell(faces, eta=1e-2)
+    >>> from shellfit.shell import sphere_shell
+    >>> shell, verts, end = sphere_shell()  # eta = 1e-2 on a 42-vertex sphere; end: stretched 1.3x along z
     >>> path = exponential(shell, verts, 0.1 * (end - verts), steps=2)
     >>> tuple(path.shape)
     (3, 42, 3)
@@ -207,10 +201,8 @@ def reflect(shell: DiscreteShell, base: torch.Tensor, shape: torch.Tensor,
     Examples
     --------
     >>> from shellfit.geodesic import reflect
-    >>> from shellfit.mesh import sphere_pair
-    >>> from shellfit.shell import DiscreteShell
-    >>> verts, end, faces = sphere_pair()  # a 42-vertex sphere and its copy stretched 1.3x along z
-    >>> shell = DiscreteShell(faces, eta=1e-2)
+    >>> from shellfit.shell import sphere_shell
+    >>> shell, verts, end = sphere_shell()  # eta = 1e-2 on a 42-vertex sphere; end: stretched 1.3x along z
     >>> r = reflect(shell, verts, end)  # (r, verts, end) is a 2-step geodesic
     >>> tuple(r.shape), bool(r[:, 2].abs().max() < verts[:, 2].abs().max())  # compressed along z
     ((42, 3), True)

@@ -37,10 +37,8 @@ def adjoint_solve(net: ShellNetwork, x: torch.Tensor, rhs: torch.Tensor, backend
     --------
     >>> import torch
     >>> from shellfit.geodesic import adjoint_solve, geodesic, path_network
-    >>> from shellfit.mesh import sphere_pair
-    >>> from shellfit.shell import DiscreteShell
-    >>> verts, end, faces = sphere_pair()  # a 42-vertex sphere and its copy stretched 1.3x along z
-    >>> shell = DiscreteShell(faces, eta=1e-2)
+    >>> from shellfit.shell import sphere_shell
+    >>> shell, verts, end = sphere_shell()  # eta = 1e-2 on a 42-vertex sphere; end: stretched 1.3x along z
     >>> x = geodesic(shell, verts, end, steps=2).path[1:-1]  # the minimiser (1, 42, 3)
     >>> p = adjoint_solve(path_network(shell, verts, end, steps=2), x, torch.ones_like(x))
     >>> tuple(p.shape), bool(torch.isfinite(p).all())
@@ -108,10 +106,8 @@ def elastic_average_diff(shell: DiscreteShell, shapes: torch.Tensor, weights: to
     --------
     >>> import torch
     >>> from shellfit.geodesic import elastic_average_diff
-    >>> from shellfit.mesh import sphere_pair
-    >>> from shellfit.shell import DiscreteShell
-    >>> verts, end, faces = sphere_pair()  # a 42-vertex sphere and its copy stretched 1.3x along z
-    >>> shell = DiscreteShell(faces, eta=1e-2)
+    >>> from shellfit.shell import sphere_shell
+    >>> shell, verts, end = sphere_shell()  # eta = 1e-2 on a 42-vertex sphere; end: stretched 1.3x along z
     >>> shapes = torch.stack([verts, end]).requires_grad_(True)
     >>> x = elastic_average_diff(shell, shapes)
     >>> x[:, 2].pow(2).sum().backward()
@@ -158,10 +154,8 @@ def geodesic_diff(shell: DiscreteShell, start: torch.Tensor, end: torch.Tensor, 
     Examples
     --------
     >>> from shellfit.geodesic import geodesic_diff, path_energy
-    >>> from shellfit.mesh import sphere_pair
-    >>> from shellfit.shell import DiscreteShell
-    >>> verts, end, faces = sphere_pair()  # a 42-vertex sphere and its copy stretched 1.3x along z
-    >>> shell = DiscreteShell(faces, eta=1e-2)
+    >>> from shellfit.shell import sphere_shell
+    >>> shell, verts, end = sphere_shell()  # eta = 1e-2 on a 42-vertex sphere; end: stretched 1.3x along z
     >>> end = end.requires_grad_()
     >>> path = geodesic_diff(shell, verts, end, steps=2)  # (3, 42, 3), differentiable in the ends
     >>> path_energy(shell, path).backward()

@@ -58,10 +58,8 @@ def elastic_average(shell: DiscreteShell, shapes: torch.Tensor, weights=None, in
     --------
     >>> import torch
     >>> from shellfit.geodesic import elastic_average
-    >>> from shellfit.mesh import sphere_pair
-    >>> from shellfit.shell import DiscreteShell
-    >>> verts, end, faces = sphere_pair()  # a 42-vertex sphere and its copy stretched 1.3x along z
-    >>> shell = DiscreteShell(faces, eta=1e-2)
+    >>> from shellfit.shell import sphere_shell
+    >>> shell, verts, end = sphere_shell()  # eta = 1e-2 on a 42-vertex sphere; end: stretched 1.3x along z
     >>> r = elastic_average(shell, torch.stack([verts, end]))
     >>> r.converged, tuple(r.x.shape)
     (True, (42, 3))
@@ -178,10 +176,8 @@ def geodesic_mean(shell: DiscreteShell, shapes: torch.Tensor, steps: int, weight
     --------
     >>> import torch
     >>> from shellfit.geodesic import geodesic_mean
-    >>> from shellfit.mesh import sphere_pair
-    >>> from shellfit.shell import DiscreteShell
-    >>> verts, end, faces = sphere_pair()  # a 42-vertex sphere and its copy stretched 1.3x along z
-    >>> shell = DiscreteShell(faces, eta=1e-2)
+    >>> from shellfit.shell import sphere_shell
+    >>> shell, verts, end = sphere_shell()  # eta = 1e-2 on a 42-vertex sphere; end: stretched 1.3x along z
     >>> m = geodesic_mean(shell, torch.stack([verts, end]), steps=2)
     >>> m.converged, tuple(m.paths.shape)
     (True, (2, 3, 42, 3))

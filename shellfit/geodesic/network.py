@@ -45,10 +45,8 @@ class ShellNetwork:
     Examples
     --------
     >>> from shellfit.geodesic import ShellNetwork
-    >>> from shellfit.mesh import sphere_pair
-    >>> from shellfit.shell import DiscreteShell
-    >>> verts, end, faces = sphere_pair()  # a 42-vertex sphere and its copy stretched 1.3x along z
-    >>> shell = DiscreteShell(faces, eta=1e-2)
+    >>> from shellfit.shell import sphere_shell
+    >>> shell, verts, end = sphere_shell()  # eta = 1e-2 on a 42-vertex sphere; end: stretched 1.3x along z
     >>> net = ShellNetwork(shell, end[None], 1, [(1, 0, 2.0)])  # 2 W[end, x]
     >>> e, g = net.energy_grad(end[None])
     >>> e, float(g.abs().max()) < 1e-12, net.hessian(end[None]).shape

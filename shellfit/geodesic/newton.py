@@ -59,10 +59,8 @@ def newton(net: ShellNetwork, x0: torch.Tensor, settings: NewtonSettings | None 
     --------
     >>> import torch
     >>> from shellfit.geodesic import ShellNetwork, newton
-    >>> from shellfit.mesh import sphere_pair
-    >>> from shellfit.shell import DiscreteShell
-    >>> verts, end, faces = sphere_pair()  # a 42-vertex sphere and its copy stretched 1.3x along z
-    >>> shell = DiscreteShell(faces, eta=1e-2)
+    >>> from shellfit.shell import sphere_shell
+    >>> shell, verts, end = sphere_shell()  # eta = 1e-2 on a 42-vertex sphere; end: stretched 1.3x along z
     >>> net = ShellNetwork(shell, torch.stack([verts, end]), 1, [(1, 0, 1.0), (2, 0, 1.0)])  # W[a, x] + W[b, x]
     >>> r = newton(net, verts[None])
     >>> r.converged, r.grad_norm < 1e-8

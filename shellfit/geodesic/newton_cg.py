@@ -170,10 +170,8 @@ def newton_cg(net: ShellNetwork, x0: torch.Tensor, settings: NewtonSettings | No
     --------
     >>> import torch
     >>> from shellfit.geodesic import ShellNetwork
-    >>> from shellfit.mesh import sphere_pair
-    >>> from shellfit.shell import DiscreteShell
-    >>> verts, end, faces = sphere_pair()  # a 42-vertex sphere and its copy stretched 1.3x along z
-    >>> shell = DiscreteShell(faces, eta=1e-2)
+    >>> from shellfit.shell import sphere_shell
+    >>> shell, verts, end = sphere_shell()  # eta = 1e-2 on a 42-vertex sphere; end: stretched 1.3x along z
     >>> net = ShellNetwork(shell, torch.stack([verts, end]), 1, [(1, 0, 1.0), (2, 0, 1.0)])
     >>> r = newton_cg(net, verts[None])
     >>> r.converged

@@ -56,10 +56,8 @@ def path_network(shell: DiscreteShell, start: torch.Tensor, end: torch.Tensor, s
     Examples
     --------
     >>> from shellfit.geodesic import path_network
-    >>> from shellfit.mesh import sphere_pair
-    >>> from shellfit.shell import DiscreteShell
-    >>> verts, end, faces = sphere_pair()  # a 42-vertex sphere and its copy stretched 1.3x along z
-    >>> shell = DiscreteShell(faces, eta=1e-2)
+    >>> from shellfit.shell import sphere_shell
+    >>> shell, verts, end = sphere_shell()  # eta = 1e-2 on a 42-vertex sphere; end: stretched 1.3x along z
     >>> net = path_network(shell, verts, end, steps=3)  # two free inner shapes
     >>> net.num_free, net.num_dofs, len(net.edges)
     (2, 252, 3)
@@ -79,10 +77,8 @@ def path_energy(shell: DiscreteShell, path: torch.Tensor) -> torch.Tensor:
     --------
     >>> import torch
     >>> from shellfit.geodesic import path_energy
-    >>> from shellfit.mesh import sphere_pair
-    >>> from shellfit.shell import DiscreteShell
-    >>> verts, end, faces = sphere_pair()  # a 42-vertex sphere and its copy stretched 1.3x along z
-    >>> shell = DiscreteShell(faces, eta=1e-2)
+    >>> from shellfit.shell import sphere_shell
+    >>> shell, verts, end = sphere_shell()  # eta = 1e-2 on a 42-vertex sphere; end: stretched 1.3x along z
     >>> t = torch.linspace(0, 1, 3, dtype=verts.dtype)[:, None, None]
     >>> e = path_energy(shell, (1 - t) * verts + t * end)  # K = 2 linear path
     >>> bool(e > 0), float(path_energy(shell, torch.stack([verts, verts])))
@@ -100,10 +96,8 @@ def resample_path(path: torch.Tensor, steps: int) -> torch.Tensor:
     --------
     >>> import torch
     >>> from shellfit.geodesic import resample_path
-    >>> from shellfit.mesh import sphere_pair
-    >>> from shellfit.shell import DiscreteShell
-    >>> verts, end, faces = sphere_pair()  # a 42-vertex sphere and its copy stretched 1.3x along z
-    >>> shell = DiscreteShell(faces, eta=1e-2)
+    >>> from shellfit.shell import sphere_shell
+    >>> shell, verts, end = sphere_shell()  # eta = 1e-2 on a 42-vertex sphere; end: stretched 1.3x along z
     >>> p = resample_path(torch.stack([verts, end]), 4)
     >>> tuple(p.shape), bool(torch.allclose(p[2], 0.5 * (verts + end)))
     ((5, 42, 3), True)
@@ -148,10 +142,8 @@ def rotation_blend(edges: torch.Tensor, start: torch.Tensor, end: torch.Tensor, 
     --------
     >>> import torch
     >>> from shellfit.geodesic import rotation_blend
-    >>> from shellfit.mesh import sphere_pair
-    >>> from shellfit.shell import DiscreteShell
-    >>> verts, end, faces = sphere_pair()  # a 42-vertex sphere and its copy stretched 1.3x along z
-    >>> shell = DiscreteShell(faces, eta=1e-2)
+    >>> from shellfit.shell import sphere_shell
+    >>> shell, verts, end = sphere_shell()  # eta = 1e-2 on a 42-vertex sphere; end: stretched 1.3x along z
     >>> mid = rotation_blend(shell.topology.edges, verts, end, 0.5)
     >>> tuple(mid.shape), bool(torch.allclose(rotation_blend(shell.topology.edges, verts, end, 0.0), verts, atol=1e-8))
     ((42, 3), True)
@@ -220,10 +212,8 @@ def refine_path(shell: DiscreteShell, path: torch.Tensor, settings: NewtonSettin
     --------
     >>> import torch
     >>> from shellfit.geodesic import refine_path
-    >>> from shellfit.mesh import sphere_pair
-    >>> from shellfit.shell import DiscreteShell
-    >>> verts, end, faces = sphere_pair()  # a 42-vertex sphere and its copy stretched 1.3x along z
-    >>> shell = DiscreteShell(faces, eta=1e-2)
+    >>> from shellfit.shell import sphere_shell
+    >>> shell, verts, end = sphere_shell()  # eta = 1e-2 on a 42-vertex sphere; end: stretched 1.3x along z
     >>> fine = refine_path(shell, torch.stack([verts, end]))  # insert the 2-step geodesic midpoint
     >>> tuple(fine.shape)
     (3, 42, 3)
@@ -296,10 +286,8 @@ def geodesic(shell: DiscreteShell, start: torch.Tensor, end: torch.Tensor, steps
     --------
     >>> import torch
     >>> from shellfit.geodesic import geodesic
-    >>> from shellfit.mesh import sphere_pair
-    >>> from shellfit.shell import DiscreteShell
-    >>> verts, end, faces = sphere_pair()  # a 42-vertex sphere and its copy stretched 1.3x along z
-    >>> shell = DiscreteShell(faces, eta=1e-2)
+    >>> from shellfit.shell import sphere_shell
+    >>> shell, verts, end = sphere_shell()  # eta = 1e-2 on a 42-vertex sphere; end: stretched 1.3x along z
     >>> g = geodesic(shell, verts, end, steps=3)
     >>> g.converged, tuple(g.path.shape)
     (True, (4, 42, 3))
@@ -347,10 +335,8 @@ def log_map(shell: DiscreteShell, base: torch.Tensor, target: torch.Tensor, step
     Examples
     --------
     >>> from shellfit.geodesic import log_map
-    >>> from shellfit.mesh import sphere_pair
-    >>> from shellfit.shell import DiscreteShell
-    >>> verts, end, faces = sphere_pair()  # a 42-vertex sphere and its copy stretched 1.3x along z
-    >>> shell = DiscreteShell(faces, eta=1e-2)
+    >>> from shellfit.shell import sphere_shell
+    >>> shell, verts, end = sphere_shell()  # eta = 1e-2 on a 42-vertex sphere; end: stretched 1.3x along z
     >>> v = log_map(shell, verts, end, steps=2)  # K (s_1 - s_0), about end - verts
     >>> tuple(v.shape), bool(((v - (end - verts)).norm() < 0.5 * (end - verts).norm()))
     ((42, 3), True)

@@ -83,15 +83,20 @@ def spider_network(shell: DiscreteShell, shapes: torch.Tensor, steps: int, weigh
 
     Examples
     --------
+    The geodesic mean is a stationary point of this energy, and its energy is the network's:
+
     >>> import torch
-    >>> from shellfit.geodesic import spider_network
-    >>> from shellfit.mesh import sphere_pair
-    >>> from shellfit.shell import DiscreteShell
-    >>> verts, end, faces = sphere_pair()  # a 42-vertex sphere and its copy stretched 1.3x along z
-    >>> shell = DiscreteShell(faces, eta=1e-2)
-    >>> net = spider_network(shell, torch.stack([verts, end]), steps=3)
-    >>> net.num_free  # the mean and 2 inner shapes per path
-    5
+    >>> from shellfit.geodesic import geodesic_mean, spider_network
+    >>> from shellfit.shell import sphere_shell
+    >>> shell, verts, end = sphere_shell()  # eta = 1e-2 on a 42-vertex sphere; end: stretched 1.3x along z
+    >>> shapes = torch.stack([verts, end])
+    >>> net = spider_network(shell, shapes, steps=2)
+    >>> net.num_free  # the mean and 1 inner shape per path
+    3
+    >>> m = geodesic_mean(shell, shapes, steps=2)
+    >>> e, g = net.energy_grad(torch.cat([m.mean[None], m.paths[:, 1:-1].reshape(-1, 42, 3)]))
+    >>> abs(e - m.energy) < 1e-12, float(g.norm()) < 1e-8
+    (True, True)
     """
     N, K = shapes.shape[0], steps
     w = validate_weights(weights, N)

@@ -2,6 +2,7 @@
 from .assembly import BlockPattern
 from .discrete_shell import DiscreteShell, gather_stencils, scatter_stencils, shell_energy
 from .elements import bending_stencil, dihedral_stencil, membrane_stencil
+from .examples import sphere_shell
 
 __all__ = [
     "DiscreteShell",
@@ -12,4 +13,5 @@ __all__ = [
     "dihedral_stencil",
     "gather_stencils",
     "scatter_stencils",
+    "sphere_shell",
 ]

@@ -66,15 +66,15 @@ class BodyOutput:
     transl : (B, 3) float tensor or None
     """
 
-    vertices: torch.Tensor | None
-    joints: torch.Tensor
-    transforms: torch.Tensor
-    rest_vertices: torch.Tensor
-    rest_joints: torch.Tensor
-    rotmats: torch.Tensor
-    full_pose: torch.Tensor | None = None
-    betas: torch.Tensor | None = None
-    transl: torch.Tensor | None = None
+    vertices: torch.Tensor | None  # (B, V, 3) posed
+    joints: torch.Tensor  # (B, J, 3) posed
+    transforms: torch.Tensor  # (B, J, 4, 4) rest -> posed
+    rest_vertices: torch.Tensor  # (B, V, 3) shaped, unposed
+    rest_joints: torch.Tensor  # (B, J, 3) shaped, unposed
+    rotmats: torch.Tensor  # (B, J, 3, 3) local
+    full_pose: torch.Tensor | None = None  # (B, 3J) axis-angle or (B, J, 3, 3)
+    betas: torch.Tensor | None = None  # (B, K)
+    transl: torch.Tensor | None = None  # (B, 3)
 
     @property
     def v_shaped(self) -> torch.Tensor:
@@ -287,10 +287,13 @@ class BodyModel(torch.nn.Module):
 
     @property
     def num_betas(self) -> int:
+        """K, the number of shape coefficients (rows of ``shapedirs``); shorter ``betas`` are
+        zero-padded to K."""
         return int(self.shapedirs.shape[0])
 
     @property
     def parents(self) -> tuple:
+        """Parent index of every joint, ``-1`` for the root (joint 0)."""
         return self.tree.parents
 
     def extra_repr(self) -> str:

@@ -56,16 +56,18 @@ class LBBasis:
         Factor the input vertices were multiplied with (``1/sqrt(area)`` when area-normalised, else 1).
     """
 
-    verts: np.ndarray
-    faces: np.ndarray
-    evals: np.ndarray
-    evecs: np.ndarray
-    mass: sp.spmatrix
-    stiff: sp.spmatrix
-    scale: float
+    verts: np.ndarray  # (V, 3), times scale
+    faces: np.ndarray  # (F, 3)
+    evals: np.ndarray  # (k,) ascending
+    evecs: np.ndarray  # (V, k) mass-orthonormal
+    mass: sp.spmatrix  # (V, V) lumped areas
+    stiff: sp.spmatrix  # (V, V) cotangent, PSD
+    scale: float  # 1/sqrt(area) or 1
 
     @property
     def k(self) -> int:
+        """Size of the basis: the number of eigenpairs kept (``evals``, the columns of
+        ``evecs``)."""
         return int(self.evals.shape[0])
 
     @property
@@ -74,6 +76,8 @@ class LBBasis:
 
     @property
     def area(self) -> float:
+        """Surface area of :attr:`verts` (so 1 when area-normalised): the sum of the lumped
+        vertex areas."""
         return float(self.mass.diagonal().sum())
 
     def project(self, funcs: np.ndarray, k: int | None = None) -> np.ndarray:

@@ -63,29 +63,29 @@ class MatchConfig:
     fmap, group : weights of the pairwise and groupwise energies
     """
 
-    k: int = 30
-    k_final: int = 150
-    refine: str = "zoomout"
-    n_eigs: int = 160
-    n_descr_eigs: int = 100
-    n_wks: int = 50
-    n_hks: int = 0
-    n_ops: int = 25
-    reference: object = "auto"
-    step: int = 5
-    step_high: tuple | None = (100, 10)
-    k_start: int | None = 20
-    latent_ratio: float = 0.8
-    subsample: int = 2000
-    max_neighbors: int | None = 4
-    icp_iter: int = 10
-    init: str = "sync"
-    sync_max_shapes: int = 8
-    k_alternatives: tuple = (20,)
-    alt_trigger: float = 1.3
-    alt_abs: float = 3.0
-    fmap: FMapConfig = field(default_factory=FMapConfig)
-    group: GroupwiseConfig = field(default_factory=GroupwiseConfig)
+    k: int = 30  # stage: pairwise and groupwise maps
+    k_final: int = 150  # stage: refinement
+    refine: str = "zoomout"  # stage: refinement
+    n_eigs: int = 160  # stage: basis
+    n_descr_eigs: int = 100  # stage: descriptors
+    n_wks: int = 50  # stage: descriptors
+    n_hks: int = 0  # stage: descriptors
+    n_ops: int = 25  # stage: descriptors
+    reference: object = "auto"  # stage: pairwise maps
+    step: int = 5  # stage: refinement (ZoomOut)
+    step_high: tuple | None = (100, 10)  # stage: refinement (ZoomOut)
+    k_start: int | None = 20  # stage: refinement (consistent ZoomOut)
+    latent_ratio: float = 0.8  # stage: refinement (consistent ZoomOut)
+    subsample: int = 2000  # stage: refinement
+    max_neighbors: int | None = 4  # stage: refinement
+    icp_iter: int = 10  # stage: refinement (ICP)
+    init: str = "sync"  # stage: groupwise initialisation
+    sync_max_shapes: int = 8  # stage: groupwise initialisation
+    k_alternatives: tuple = (20,)  # stage: per-shape selection
+    alt_trigger: float = 1.3  # stage: per-shape selection
+    alt_abs: float = 3.0  # stage: per-shape selection
+    fmap: FMapConfig = field(default_factory=FMapConfig)  # stage: pairwise maps
+    group: GroupwiseConfig = field(default_factory=GroupwiseConfig)  # stage: groupwise maps
 
 
 @dataclass(frozen=True)

@@ -56,13 +56,13 @@ class MocapSequence:
     first_frame : int
     """
 
-    points: np.ndarray
-    labels: tuple
-    rate: float
-    units: str = "m"
-    source_units: str = "m"
-    first_frame: int = 0
-    descriptions: tuple = field(default=())
+    points: np.ndarray  # (T, M, 3) metres, NaN where missing
+    labels: tuple  # M labels, as in the file
+    rate: float  # frames per second
+    units: str = "m"  # of points: "m"
+    source_units: str = "m"  # the file's POINT:UNITS
+    first_frame: int = 0  # the file's first frame number
+    descriptions: tuple = field(default=())  # M marker descriptions, as in the file
 
     @property
     def num_frames(self) -> int:
@@ -70,6 +70,8 @@ class MocapSequence:
 
     @property
     def num_markers(self) -> int:
+        """M, the number of marker trajectories: the second axis of :attr:`points`, one per
+        entry of :attr:`labels`."""
         return int(self.points.shape[1])
 
     @property

@@ -44,14 +44,14 @@ class MeshTopology:
     (5, 1, [0, 1, 2, 3])
     """
 
-    num_verts: int
-    faces: torch.Tensor
-    edges: torch.Tensor
-    face_edges: torch.Tensor
-    hinge_verts: torch.Tensor
-    hinge_faces: torch.Tensor
-    hinge_edges: torch.Tensor
-    boundary_edges: torch.Tensor
+    num_verts: int  # V
+    faces: torch.Tensor  # (F, 3)
+    edges: torch.Tensor  # (E, 2), i < j
+    face_edges: torch.Tensor  # (F, 3) edge opposite each corner
+    hinge_verts: torch.Tensor  # (H, 4) (i, j, k, l)
+    hinge_faces: torch.Tensor  # (H, 2) (T1, T2)
+    hinge_edges: torch.Tensor  # (H,)
+    boundary_edges: torch.Tensor  # (B, 2) directed as in their face
 
     @property
     def num_faces(self) -> int:
@@ -59,6 +59,8 @@ class MeshTopology:
 
     @property
     def num_edges(self) -> int:
+        """E, the number of unique undirected edges, interior (:attr:`num_hinges` of them) and
+        boundary."""
         return int(self.edges.shape[0])
 
     @property

@@ -50,19 +50,19 @@ class PGAMocapConfig:
         Cholesky per Newton iteration.
     """
 
-    gamma: float = 10.0
-    order: str = "frame"
-    n_modes: int | None = None
-    projection_iters: int = 1
-    project_every: int = 1
-    first_rounds: int = 3
-    newton_tol: float = 1e-7
-    newton_iters: int = 15
-    first_newton_iters: int = 60
-    bending_scale: float = 10.0
-    jacobian_reuse: float = 0.02
-    newton_preconditioner: bool = True
-    extrapolate: bool = True
+    gamma: float = 10.0  # marker weight, per squared model unit
+    order: str = "frame"  # W[s_f, P] ("frame") or W[P, s_f] ("model")
+    n_modes: int | None = None  # J; None: the model's
+    projection_iters: int = 1  # LM iterations per projection onto M_J
+    project_every: int = 1  # frames between projections
+    first_rounds: int = 3  # projection/fit alternations on frame 0
+    newton_tol: float = 1e-7  # gradient norm
+    newton_iters: int = 15  # per frame
+    first_newton_iters: int = 60  # on frame 0
+    bending_scale: float = 10.0  # factor on eta in the frame energy only
+    jacobian_reuse: float = 0.02  # max-norm weight distance that reuses a Jacobian
+    newton_preconditioner: bool = True  # CG with the last frame's Cholesky factor
+    extrapolate: bool = True  # start from 2 s_{f-1} - s_{f-2}
 
     def __post_init__(self):
         if not (np.isfinite(self.gamma) and self.gamma > 0):

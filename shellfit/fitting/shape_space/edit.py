@@ -79,19 +79,19 @@ class EditResult:
         (``submanifold-handles``, ``engine.levenberg_marquardt``) and the elastic correction
     """
 
-    verts: torch.Tensor
-    model_verts: torch.Tensor
-    weights: np.ndarray
-    rotation: torch.Tensor
-    translation: torch.Tensor
-    handle_error: float
-    model_handle_error: float
-    energy: float
-    seconds: float
-    timings: dict
-    mode: str
-    weight: float
-    stages: list = field(default_factory=list)
+    verts: torch.Tensor  # (V, 3) the edited shape
+    model_verts: torch.Tensor  # (V, 3) the nearest model shape R x(w*) + t
+    weights: np.ndarray  # (2J + 1,) submanifold weights w*
+    rotation: torch.Tensor  # (3, 3) R
+    translation: torch.Tensor  # (3,) t, model units
+    handle_error: float  # max handle distance of verts, model units
+    model_handle_error: float  # the same for model_verts
+    energy: float  # W[model_verts, verts], the elastic cost of the correction
+    seconds: float  # wall seconds of the whole edit
+    timings: dict  # wall seconds per part: model_fit, correction
+    mode: str  # "hard" (handles met exactly) or "soft"
+    weight: float  # handle penalty of the soft mode
+    stages: list = field(default_factory=list)  # (stage, solver) pairs, in order
 
     def summary(self) -> dict:
         return {"mode": self.mode, "weight": self.weight, "handle_error": self.handle_error,

@@ -177,6 +177,7 @@ def load_amass(path) -> AmassMotion:
     Returns
     -------
     AmassMotion
+        ``poses``, ``trans`` and ``betas`` as float64 arrays; keys outside the layout in ``extras``.
 
     Examples
     --------

@@ -117,9 +117,15 @@ def write_pc2(path, vertices, start_frame: float = 0.0, sample_rate: float = 1.0
 def read_pc2(path) -> PointCache:
     """Read a ``.pc2`` point cache (see the module docstring for the layout).
 
+    Parameters
+    ----------
+    path : str or Path
+        A file written by :func:`write_pc2` or by Blender's PC2 exporter.
+
     Returns
     -------
     PointCache
+        The ``(T, V, 3)`` float32 positions with the header's start frame and sample rate.
 
     Examples
     --------

@@ -69,6 +69,7 @@ def matrix_to_quaternion(R: torch.Tensor) -> torch.Tensor:
     Parameters
     ----------
     R : (..., 3, 3) float tensor
+        Rotation matrices (orthonormal, det +1; not checked).
 
     Returns
     -------
@@ -98,6 +99,7 @@ def quaternion_to_matrix(q: torch.Tensor) -> torch.Tensor:
     Parameters
     ----------
     q : (..., 4) float tensor
+        Quaternions, scalar last; any nonzero length (normalised first).
 
     Returns
     -------
@@ -130,10 +132,12 @@ def matrix_to_axis_angle(R: torch.Tensor) -> torch.Tensor:
     Parameters
     ----------
     R : (..., 3, 3) float tensor
+        Rotation matrices.
 
     Returns
     -------
     (..., 3) float tensor
+        Rotation axis times angle (radians); the zero vector for the identity.
 
     Examples
     --------
@@ -194,10 +198,12 @@ def special_procrustes(M: torch.Tensor) -> torch.Tensor:
     Parameters
     ----------
     M : (..., 3, 3) float tensor
+        Any matrices (e.g. a rotation perturbed by noise or by a linear update).
 
     Returns
     -------
     (..., 3, 3) float tensor
+        Rotations, ``det R = +1``.
 
     Examples
     --------

@@ -233,13 +233,17 @@ def point_to_surface(points: torch.Tensor, verts: torch.Tensor, faces: torch.Ten
     Parameters
     ----------
     points : (N, 3) float tensor
+        Query points, in the mesh's units.
     verts : (V, 3) float tensor
+        Mesh vertices.
     faces : (F, 3) long tensor
     squared_distance : bool
+        Return squared distances (smooth everywhere) rather than distances.
 
     Returns
     -------
     (N,) float tensor
+        Squared or plain distance of each point to its closest point on the mesh.
     """
     _validate_points(points, "points")
     _validate_points(verts, "verts")

@@ -65,10 +65,12 @@ def vertex_normals(verts: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
     ----------
     verts : (..., V, 3) float tensor
     faces : (F, 3) long tensor
+        Consistently oriented faces (counter-clockwise seen from the normal's side).
 
     Returns
     -------
     (..., V, 3) float tensor
+        Unit normals (zero where undefined, see above).
 
     Examples
     --------
@@ -139,6 +141,7 @@ def dihedral_angles(verts: torch.Tensor, hinge_verts: torch.Tensor) -> torch.Ten
     ----------
     verts : (..., V, 3) float tensor
     hinge_verts : (H, 4) long tensor
+        ``(i, j, k, l)`` per hinge, as in :attr:`shellfit.mesh.MeshTopology.hinge_verts`.
 
     Returns
     -------

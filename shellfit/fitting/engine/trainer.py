@@ -44,9 +44,14 @@ OPTIMIZERS = ("lbfgs", "adam", "lsq")
 class Stage:
     """One stage of a schedule.
 
+    The stage runs ``anneal_steps`` rounds in order; round ``r`` runs ``iterations`` optimiser
+    iterations with the weights :meth:`weights_at` ``(r)`` on the parameters named by ``free``,
+    and records one history row (losses, seconds, solver) under ``name``.
+
     Attributes
     ----------
     name : str
+        Label of the stage in the history rows, the callbacks and the logs.
     iterations : int
         L-BFGS iterations (``max_iter`` of one ``step``), Adam steps, or Levenberg-Marquardt
         iterations, per anneal round.

@@ -128,6 +128,8 @@ def surface_error(verts_a, faces_a, verts_b, faces_b, parts_a=None, parts_b=None
     Returns
     -------
     SurfaceError
+        Symmetric and one-sided RMS / mean, per-vertex distances and per-part errors, in the
+        meshes' units.
 
     Examples
     --------

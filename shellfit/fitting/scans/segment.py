@@ -468,6 +468,7 @@ def segment_scan(points, normals, body_vertices, body_faces, config: Segmentatio
     Returns
     -------
     SegmentationResult
+        Skin probability of every point, with the unary terms and the EM estimates behind it.
 
     Examples
     --------
@@ -518,12 +519,12 @@ class ScanSegmenter:
     >>> import numpy as np, trimesh
     >>> from shellfit.fitting.scans import ScanSegmenter
     >>> body = trimesh.creation.icosphere(3)
-    >>> u = np.random.default_rng(0).normal(size=(2000, 3))
-    >>> u /= np.linalg.norm(u, axis=1, keepdims=True)
-    >>> pts = u * np.where(u[:, 2] < 0, 1.03, 1.0)[:, None]
-    >>> skin = ScanSegmenter()(pts, body.vertices, body.faces)
-    >>> skin.shape, float(((skin > 0.5) == (u[:, 2] >= 0)).mean()) > 0.97
-    ((2000,), True)
+    >>> v = body.vertices                                    # the scan: the body's own vertices,
+    >>> pts = v * np.where(v[:, 2] < 0, 1.03, 1.0)[:, None]  # the lower half 3 cm out (cloth)
+    >>> seg = ScanSegmenter()
+    >>> skin = seg(pts, body.vertices, body.faces)
+    >>> skin.shape, float(((skin > 0.5) == (v[:, 2] >= 0)).mean()) > 0.97, seg.last.skin is skin
+    ((642,), True, True)
     """
 
     def __init__(self, config: SegmentationConfig = SegmentationConfig(), scans=None, normal_neighbours: int = 12):

@@ -19,6 +19,31 @@ def test_no_code_under_results():
     assert code == [], f"code under experiments/results/: {code}"
 
 
+def _expand_braces(pattern: str) -> list:
+    m = re.search(r"\{([^}]*)\}", pattern)
+    if not m:
+        return [pattern]
+    return [q for alt in m.group(1).split(",") for q in _expand_braces(pattern[:m.start()] + alt + pattern[m.end():])]
+
+
+def test_readme_result_files_exist_and_are_indexed():
+    """Every ``experiments/results/...`` path (or glob / brace pattern) the top-level README cites
+    matches a file, and every concrete one has a row in the index of ``experiments/README.md``."""
+    readme = (REPO / "README.md").read_text()
+    index = (EXPERIMENTS / "README.md").read_text()
+    cited = set(re.findall(r"experiments/results/(?:[^`\s),;{]|\{[^}]*\})+", readme))
+    assert cited, "the README cites no result file"
+    missing, unindexed = [], []
+    for c in sorted(cited):
+        rel = c[len("experiments/"):]
+        if not any(list(EXPERIMENTS.glob(q.rstrip("/"))) for q in _expand_braces(rel)):
+            missing.append(c)
+        if not any(ch in c for ch in "*{") and rel not in index:
+            unindexed.append(c)
+    assert missing == [], f"README cites result files that do not exist: {missing}"
+    assert unindexed == [], f"README cites result files missing from experiments/README.md's index: {unindexed}"
+
+
 def test_no_experiment_script_edits_sys_path():
     bad = []
     for p in EXPERIMENTS.rglob("*.py"):

@@ -145,8 +145,12 @@ def test_known_shape_recovers_pose_submillimetre(model, markers, truth):
     s = fit.summary()
     assert s["rms_mm"] < 1.0, s
     # the markers were made on the posed mesh (posed normals); the fitted latent markers turn their 9.5 mm offset
-    # with the blended bone rotation (< 2 mm apart in these poses): the vertices agree to about a millimetre
-    assert float(err.mean()) < 1.5e-3 and float(err.max()) < 2e-2   # far from markers (hands, skull) less
+    # with the blended bone rotation (< 2 mm apart in these poses): the vertices agree to about a millimetre.
+    # Far from markers less: the markers do not separate Anny's split bones (shoulder01 / upperarm01, the
+    # forearm twist pair, neck02 / head), so with the 1e-6 prior their split depends on the start (an anchor
+    # frame starts from stage I): the worst vertex, on the upper arm, is 2.8 cm off at 0.2 mm marker RMS
+    assert float(err.mean()) < 1.5e-3 and float(err.max()) < 3e-2
+    assert float(err.median()) < 1e-3
 
 
 def test_missing_markers_do_not_crash_or_bias(model, markers, truth):

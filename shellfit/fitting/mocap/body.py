@@ -33,8 +33,9 @@ class MarkerBody:
     markers : MarkerSet
         On ``model.faces``.
     frozen : tuple of str
-        Keywords of joint names to fold away (kept at zero rotation); a joint with a kept
-        descendant is always kept.
+        Keywords of joint names to fold away (kept at zero rotation): a folded joint's skinning
+        weights go to its nearest kept ancestor and its kept descendants hang from that ancestor,
+        which is exact while the folded joint does not rotate (the root is always kept).
     dtype : torch dtype
     """
 
@@ -47,13 +48,6 @@ class MarkerBody:
         parents = list(model.parents)
         keep = np.array([not any(k in n.lower() for k in frozen) for n in model.joint_names])
         keep[0] = True
-        changed = True
-        while changed:                                       # keep ancestors of kept joints
-            changed = False
-            for j in range(1, J):
-                if keep[j] and not keep[parents[j]]:
-                    keep[parents[j]] = True
-                    changed = True
         kept = np.flatnonzero(keep)
         target = np.arange(J)
         for j in range(J):                                   # nearest kept ancestor
@@ -86,7 +80,31 @@ class MarkerBody:
                 desc[a, d] = 1.0
                 a = rp[a]
         self.descendants = desc
+        self._sparse_layout()
         self.anny = is_anny_model(model)
+
+    def _sparse_layout(self) -> None:
+        """Index sets of the sparse skinning: marker ``m`` moves with the few bones ``slot_bone[m]``
+        that weigh on its triangle's corners (``K`` slots, padding weighs 0), and depends on the joints
+        of ``P`` (marker, joint) pairs: the joints whose subtree holds one of its bones."""
+        wk = self.weights[self.tri] * self.bary[:, :, None]                      # (M, 3, Jr)
+        used = (wk != 0).any(1)                                                  # (M, Jr)
+        K = max(1, int(used.sum(1).max()))
+        bone = torch.argsort((~used).to(torch.int8), dim=1, stable=True)[:, :K]  # (M, K) used bones first
+        valid = torch.gather(used, 1, bone).to(self.dtype)                        # (M, K)
+        self.slot_bone = bone
+        self.slot_corner_weights = torch.gather(wk, 2, bone[:, None].expand(-1, 3, -1)) * valid[:, None]   # (M, 3, K)
+        self.slot_weights = self.slot_corner_weights.sum(1)                     # (M, K) marker weight of the bone
+        pm, pc = torch.nonzero(used.to(self.dtype) @ self.descendants.T > 0, as_tuple=True)   # (P,) pairs
+        inside = self.descendants[pc[:, None], bone[pm]] * valid[pm]             # (P, K) bone in subtree(c)
+        self.pair_marker, self.pair_joint = pm, pc
+        self.pair_weight = (inside * self.slot_weights[pm]).sum(1)              # (P,) marker weight of subtree(c)
+        ip, ik = torch.nonzero(inside, as_tuple=True)                           # (N,) slots inside a pair's subtree
+        self._inside = (ip, pm[ip] * K + ik)                                     # pair, flat (marker, slot)
+        Jr, x = self.num_joints, torch.arange(3)
+        # flat offsets of the pairs' 3 x 3 blocks in one frame's (M, 3, Jr, 3) Jacobian
+        self._pair_dest = (pm[:, None, None] * (9 * Jr) + x[None, :, None] * (3 * Jr) + 3 * pc[:, None, None]
+                           + x[None, None, :]).reshape(-1)
 
     @property
     def num_joints(self) -> int:
@@ -203,13 +221,14 @@ class MarkerBody:
         A = lbs.skinning_transforms(wr, wp, j, transl)[:, :, :3, :]              # (B, Jr, 3, 4)
         return A, wr, wp + transl[:, None]
 
-    def _bone_parts(self, rest_markers: torch.Tensor, A: torch.Tensor) -> torch.Tensor:
-        """Per-bone contributions ``q_d = sum_k b_k w_kd A_d v_k + w_md R_d o`` ``(B, Jr, M, 3)``."""
+    def _slot_parts(self, rest_markers: torch.Tensor, A: torch.Tensor) -> torch.Tensor:
+        """Per-slot contributions ``q_mk = R_d p_mk + w_md t_d`` ``(B, M, K, 3)`` of the bones
+        ``d = slot_bone[m, k]``, with ``p_mk = sum_c b_c w_cd v_c + w_md o_m`` in the rest frame."""
         corners, off = rest_markers[:, :3], rest_markers[:, 3]
-        wk = self.weights.to(A)[self.tri] * self.bary.to(A)[:, :, None]          # (M, 3, Jr)
-        pv = torch.einsum("bdxy,mky->bdmkx", A[..., :3], corners) + A[..., 3][:, :, None, None]   # (B, Jr, M, 3, 3)
-        q = torch.einsum("mkd,bdmkx->bdmx", wk, pv)
-        return q + self.marker_weights.to(A).T[None, :, :, None] * torch.einsum("bdxy,my->bdmx", A[..., :3], off)
+        w = self.slot_weights.to(A)                                               # (M, K)
+        p = torch.einsum("mck,mcx->mkx", self.slot_corner_weights.to(A), corners) + w[..., None] * off[:, None]
+        Ag = A[:, self.slot_bone]                                                 # (B, M, K, 3, 4)
+        return (Ag[..., :3] @ p[..., None])[..., 0] + w[..., None] * Ag[..., 3]
 
     def skin(self, rest_markers: torch.Tensor, rest_joints: torch.Tensor, rot: torch.Tensor,
              transl: torch.Tensor) -> torch.Tensor:
@@ -221,15 +240,17 @@ class MarkerBody:
         .. math:: m = \sum_k b_k \sum_d w_{kd} A_d v_k + \sum_d w_{md} R_d o_m .
         """
         A = self.transforms(rest_joints, rot, transl)[0]
-        return self._bone_parts(rest_markers, A).sum(1)
+        return self._slot_parts(rest_markers, A).sum(2)
 
     def skin_jacobian(self, rest_markers: torch.Tensor, rest_joints: torch.Tensor, rot: torch.Tensor,
-                      transl: torch.Tensor):
+                      transl: torch.Tensor, mask: torch.Tensor | None = None):
         r"""Posed markers and their exact Jacobian with respect to the local axis-angles and the translation.
 
         A rotation ``omega_c`` of the subtree of joint ``c`` about the world joint ``j_c`` moves marker
         ``m`` by ``-[y_{mc}]_\times omega_c`` with ``y_{mc} = sum_{d in subtree(c)} (q_{dm} - w_{md} j_c)``
-        (``q_d`` the bone's part of the marker, :meth:`skin`). A change ``delta`` of the local
+        (``q_d`` the bone's part of the marker, :meth:`skin`). Only the bones that weigh on the marker
+        enter (its slots) and only the joints whose subtree holds one of them (the precomputed
+        (marker, joint) pairs, about a quarter of all): the Jacobian is assembled from those blocks. A change ``delta`` of the local
         axis-angle ``theta_c`` is the world rotation ``omega_c = W_{p(c)} J_l(theta_c) delta``
         (``W_p`` the parent's world rotation, ``J_l`` the left Jacobian of SO(3)), so
 
@@ -242,6 +263,8 @@ class MarkerBody:
         rest_joints : (Jr, 3) float tensor
         rot : (B, Jr, 3) float tensor
         transl : (B, 3) float tensor
+        mask : (B, M) float tensor or None
+            Multiplies the Jacobian rows of every marker (0: a missing marker).
 
         Returns
         -------
@@ -250,18 +273,23 @@ class MarkerBody:
         d_transl : (B, M, 3, 3) float tensor
         """
         A, wr, jw = self.transforms(rest_joints, rot, transl)
-        B = A.shape[0]
-        wm = self.marker_weights.to(A)                                            # (M, Jr)
-        desc = self.descendants.to(A)                                             # (Jr c, Jr d)
-        q = self._bone_parts(rest_markers, A)                                     # (B, Jr, M, 3)
-        m = q.sum(1)
-        y = torch.einsum("cd,bdmx->bmcx", desc, q) - (wm @ desc.T)[None, :, :, None] * jw[:, None]   # (B, M, Jr, 3)
+        B, Jr, M = A.shape[0], A.shape[1], self.num_markers
+        q = self._slot_parts(rest_markers, A)                                     # (B, M, K, 3)
+        m = q.sum(2)
+        pm, pc = self.pair_marker, self.pair_joint                                # (P,) (marker, joint) pairs
+        ip, islot = self._inside
+        y = (-self.pair_weight.to(A))[None, :, None] * jw[:, pc]                 # (B, P, 3)
+        y = y.index_add_(1, ip, q.reshape(B, -1, 3)[:, islot])                    # + sum of the subtree's bones
         par = self.tree.parent_index.to(rot.device)
         Wp = torch.cat([torch.eye(3, dtype=A.dtype).expand(B, 1, 3, 3), wr[:, par[1:]]], 1)   # (B, Jr, 3, 3)
-        G = Wp @ left_jacobian(rot)                                               # (B, Jr, 3, 3)
-        d_rot = -torch.einsum("bmcxk,bckj->bmxcj", _skew(y), G)                  # (B, M, 3, Jr, 3)
-        d_tr = wm.sum(1)[None, :, None, None] * torch.eye(3, dtype=A.dtype)      # (1, M, 3, 3)
-        return m, d_rot, d_tr.expand(B, -1, 3, 3)
+        G = (Wp @ left_jacobian(rot))[:, pc]                                      # (B, P, 3, 3)
+        blk = torch.linalg.cross(G, y[..., None].expand_as(G), dim=-2)            # -[y]_x G, column by column
+        d_tr = self.marker_weights.to(A).sum(1)[None, :, None, None] * torch.eye(3, dtype=A.dtype)   # (1, M, 3, 3)
+        if mask is not None:
+            blk = blk * mask.to(A)[:, pm, None, None]
+            d_tr = d_tr * mask.to(A)[:, :, None, None]
+        d_rot = A.new_zeros(B, M * 9 * Jr).index_copy_(1, self._pair_dest, blk.reshape(B, -1))
+        return m, d_rot.view(B, M, 3, Jr, 3), d_tr.expand(B, -1, 3, 3)
 
     def markers_at(self, rest_verts, rest_joints, orient, pose, transl, normal_offsets, slide=None):
         """Posed markers ``(B, M, 3)``: :meth:`rest_markers` skinned by :meth:`skin`."""

@@ -107,6 +107,7 @@ class MocapConfig:
     history: int = 20
     window: int = 8
     track_iters: int = 5
+    refine: int = 2
     max_rotation_step: float | None = 0.5
     lm_lambda: float = 1e-3
     extrapolate: float = 0.0

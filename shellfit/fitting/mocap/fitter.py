@@ -45,6 +45,7 @@ from shellfit.fitting.mocap.config import MocapConfig, _as_tuple, select_frames
 from shellfit.fitting.mocap.outliers import outlier_report
 from shellfit.fitting.mocap.holdout import holdout_frame_mask, interpolate_poses, marker_folds, spread_markers
 from shellfit.fitting.mocap.problems import TRANSL_SCALE, pose_problem
+from shellfit.fitting.mocap.tracking import track_poses
 
 __all__ = ["MocapConfig", "MocapFit", "MocapFitter", "fit_mocap", "select_frames"]
 
@@ -469,13 +470,24 @@ class MocapFitter:
                 best = (hist[-1]["total"], prm)
         prm = best[1]
         log.info("stage I: %d frames, shape %s", len(sel), prm.shape.detach().numpy().round(3))
-        first = {k: getattr(prm, k)[:1].detach().clone() for k in ("orient", "pose", "transl")}   # first stage I frame
+        first = {k: getattr(prm, k).detach().clone() for k in ("orient", "pose", "transl")}   # the stage I frames
+        first["frames"] = sel.clone()
         normal, slide = (t.detach() for t in placement(prm))
         return prm.shape.detach(), prm.dbeta.detach() if prm.dbeta.numel() else None, normal, slide, first
 
     # ------------------------------------------------------------------ stage II
     def _stage2(self, body: MarkerBody, obs: torch.Tensor, rest_v, rest_j, normal, slide, first, checkpoint):
         cfg = self.config
+        if cfg.solver == "gn":                               # chains from the stage I frames (tracking.py)
+            with torch.no_grad():
+                mb = body.rest_markers(rest_v, normal, slide)
+            frames = first.get("frames", torch.zeros(1, dtype=torch.long))
+            rot0 = torch.cat([first["orient"][:, None], first["pose"]], 1)
+            rot, transl, stages = track_poses(body, mb, rest_j, obs, frames.numpy(), rot0, first["transl"], cfg,
+                                              self.callbacks, checkpoint)
+            self.last_stages = sorted(stages)
+            return rot[:, 0], rot[:, 1:], transl
+        first = {k: first[k][:1] for k in ("orient", "pose", "transl")}   # windows: from the first stage I frame
         T, W = obs.shape[0], max(1, int(cfg.window))
         starts = list(range(0, T, W))
         prm = _PoseParams(W, body.num_joints, self.dtype)

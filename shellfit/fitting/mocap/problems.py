@@ -9,7 +9,11 @@ first) and ``transl (T, 3)``. Residual blocks:
 * ``pose``: the non-root rotations (L2 prior), weight ``pose_prior``;
 * ``smooth``: first differences of ``[rot, 10 transl]`` between consecutive frames (a pair
   residual: the per-frame system is block tridiagonal), weight ``smooth``;
-* ``prev``: the difference of the first frame to the frame before the window, weight ``smooth``.
+* ``prev``: the difference of the first frame to the frame before the window, or of every frame to
+  its own fixed reference (a tracked predecessor, a neighbour held fixed), weight ``smooth``;
+* ``next``: the difference of every frame to a fixed reference of its successor, weight ``smooth``
+  (with ``prev``: the two-sided smoothness of a frame whose neighbours are held, a Jacobi step of
+  the temporal coupling that keeps the frames separable).
 
 The objective is ``scale sum rho(|m - o|^2) + pose_prior |theta|^2 + smooth sum |x_t - x_{t-1}|^2``,
 the stage II / stage I pose objective of :mod:`shellfit.fitting.mocap.fitter`.
@@ -31,7 +35,9 @@ def _vec(rot: torch.Tensor, transl: torch.Tensor) -> torch.Tensor:
 
 def pose_problem(body, rest_markers, rest_joints, obs, rot, transl, *, scale: float, sigma: float | None,
                  pose_prior: float, smooth: float = 0.0, prev: torch.Tensor | None = None,
-                 max_step: float | None = None) -> Problem:
+                 max_step: float | None = None, prev_mask: torch.Tensor | None = None,
+                 next: torch.Tensor | None = None, next_mask: torch.Tensor | None = None,
+                 consecutive: bool = True) -> Problem:
     """The pose problem of a window of frames.
 
     Parameters
@@ -48,8 +54,16 @@ def pose_problem(body, rest_markers, rest_joints, obs, rot, transl, *, scale: fl
     sigma : float or None
         Geman-McClure scale (None: squared marker term).
     pose_prior, smooth : float
-    prev : (1, 3 Jr + 3) float tensor or None
-        The frame before the window as ``[rot, 10 transl]``.
+    prev : (1, 3 Jr + 3) or (T, 3 Jr + 3) float tensor or None
+        The frame before the window as ``[rot, 10 transl]`` (one row: a reference of the first frame
+        only), or a fixed reference of every frame's predecessor (``T`` rows).
+    prev_mask, next_mask : (T,) float tensor or None
+        Which frames have a reference (None: every frame with ``T`` rows).
+    next : (T, 3 Jr + 3) float tensor or None
+        Fixed references of every frame's successor.
+    consecutive : bool
+        The ``T`` frames are consecutive (the ``smooth`` pair residual couples them); False: a batch
+        of separate frames (no pair residual; the problem stays frame-separable).
     max_step : float or None
         Trust radius of the rotations: no joint turns by more than this (radians) in one LM step.
 
@@ -66,11 +80,9 @@ def pose_problem(body, rest_markers, rest_joints, obs, rot, transl, *, scale: fl
         return (body.skin(rest_markers, rest_joints, p["rot"], p["transl"]) - d["obs"]) * d["vis"][..., None]
 
     def data_jac(p, d):
-        m, dr, dt = body.skin_jacobian(rest_markers, rest_joints, p["rot"], p["transl"])
-        v = d["vis"][..., None]
+        m, dr, dt = body.skin_jacobian(rest_markers, rest_joints, p["rot"], p["transl"], mask=d["vis"])
         n = m.shape[0]
-        return (m - d["obs"]) * v, {"rot": (dr * v[..., None, None]).reshape(n, -1, 3 * Jr),
-                                    "transl": (dt * v[..., None]).reshape(n, -1, 3)}
+        return (m - d["obs"]) * d["vis"][..., None], {"rot": dr.reshape(n, -1, 3 * Jr), "transl": dt.reshape(n, -1, 3)}
 
     D = 3 * Jr + 3
     dg = torch.cat([torch.ones(3 * Jr, dtype=rot.dtype), torch.full((3,), TRANSL_SCALE, dtype=rot.dtype)])   # (D,)
@@ -86,7 +98,7 @@ def pose_problem(body, rest_markers, rest_joints, obs, rot, transl, *, scale: fl
     res = {"data": Residual(data, "frame", loss, scale, {"obs": obs0, "vis": vis}, jacobian=data_jac)}
     if pose_prior > 0:
         res["pose"] = Residual(prior, "frame", weight=pose_prior, jacobian=prior_jac)
-    if smooth > 0 and T > 1:
+    if smooth > 0 and T > 1 and consecutive:
         def diff(c, q, d):
             return (_vec(c["rot"], c["transl"]) - _vec(q["rot"], q["transl"]))[:, :, None]    # (T - 1, D, 1)
 
@@ -94,16 +106,27 @@ def pose_problem(body, rest_markers, rest_joints, obs, rot, transl, *, scale: fl
             n = c["rot"].shape[0]
             return diff(c, q, d), {"diagonal": (dg.expand(n, D), -dg.expand(n, D))}
         res["smooth"] = Residual(diff, "pair", weight=smooth, jacobian=diff_jac)
-    if smooth > 0 and prev is not None:
-        first = torch.zeros(T, 1, dtype=rot.dtype)
-        first[0] = 1.0
-        ref = prev.to(rot).expand(T, -1)
-
-        def prev_res(p, d):
-            return ((_vec(p["rot"], p["transl"]) - d["ref"]) * d["first"])[:, :, None]
-
-        def prev_jac(p, d):
-            return prev_res(p, d), {"diagonal": dg * d["first"]}
-        res["prev"] = Residual(prev_res, "frame", weight=smooth, data={"ref": ref, "first": first}, jacobian=prev_jac)
+    for name, ref, mask in (("prev", prev, prev_mask), ("next", next, next_mask)):
+        if smooth > 0 and ref is not None:
+            res[name] = _reference(name, ref, mask, T, rot.dtype, smooth, dg)
     return Problem({"rot": Block(rot.detach().clone(), per_frame=True, max_step=max_step),
                     "transl": Block(transl.detach().clone(), per_frame=True)}, res)
+
+
+def _reference(name, ref, mask, T, dtype, smooth, dg) -> Residual:
+    """The residual ``x_t - ref_t`` (``[rot, 10 transl]``) of the frames with a reference, weight ``smooth``."""
+    ref = torch.as_tensor(ref, dtype=dtype)
+    if ref.dim() != 2 or ref.shape[0] not in (1, T) or ref.shape[1] != dg.shape[0]:
+        raise ValueError(f"{name}: expected shape (1 or {T}, {dg.shape[0]}), got {tuple(ref.shape)}")
+    if mask is None:
+        mask = torch.zeros(T, dtype=dtype)
+        mask[:ref.shape[0]] = 1.0                                            # one row: the first frame
+    mask = torch.as_tensor(mask, dtype=dtype).reshape(T, 1)
+    ref = ref.expand(T, -1) if ref.shape[0] == 1 else ref
+
+    def fn(p, d):
+        return ((_vec(p["rot"], p["transl"]) - d["ref"]) * d["mask"])[:, :, None]
+
+    def jac(p, d):
+        return fn(p, d), {"diagonal": dg * d["mask"]}
+    return Residual(fn, "frame", weight=smooth, data={"ref": ref, "mask": mask}, jacobian=jac)

@@ -49,6 +49,7 @@ DEVELOPMENT = frozenset({"05_03"})            # settings are chosen on these fil
 def write(run, out, args, results, complete=False) -> None:
     run.write_json(out / f"{args.name}.json", {"config": {"frames": args.frames, "folds": args.folds,
                                                          "holdout_frames": args.holdout_frames, "seed": args.seed,
+                                                         "fold_rule": fold_rule(args),
                                                          "files": args.files, "development": sorted(DEVELOPMENT)},
                                               "complete": complete, "files": results})
 
@@ -75,8 +76,17 @@ def pooled(fits) -> dict:
               for f in fits if f.fitted is not None and not f.fitted.all()]
     out.update(stats(frames, "holdout_frames_"))
     t = [f.timings for f in fits]
-    out.update(stage1_s=float(np.median([x["stage1_s"] for x in t])), fps=float(np.median([x["fps"] for x in t])))
+    out.update(stage1_s=float(np.median([x["stage1_s"] for x in t])), fps=float(np.median([x["fps"] for x in t])),
+               stage1_cpu_s=float(t[0]["stage1_cpu_s"]), fps_cpu=float(np.median([x["fps_cpu"] for x in t])))
     return out
+
+
+def fold_rule(args) -> str:
+    """The held-out marker rule of the run, in words."""
+    if not args.folds:
+        return "none"
+    return (f"{args.folds}-fold over markers, seed {args.seed}, the markers of one limb dealt to different folds "
+            f"({'MarkerBody.segments' if not args.farthest else 'farthest-point rounds'}); stage I shared by the folds")
 
 
 def main(argv=None) -> int:
@@ -92,6 +102,7 @@ def main(argv=None) -> int:
     p.add_argument("--folds", type=int, default=3, help="K-fold over markers (0: no held-out markers)")
     p.add_argument("--holdout-frames", type=int, default=4, help="every N-th frame held out (0: none)")
     p.add_argument("--seed", type=int, default=0, help="seed of the marker folds")
+    p.add_argument("--farthest", action="store_true", help="folds by farthest-point rounds, not by limb")
     p.add_argument("--name", default="fitting_mocap", help="result file name (without .json)")
     args = p.parse_args(argv)
     run = Run(argv)
@@ -112,19 +123,22 @@ def main(argv=None) -> int:
         markers, layout = resolve_markers(model, seq.labels, "auto", data / "mocap" / "markers_smpl_topology.json",
                                           data / "faust" / "tr_reg_000.ply")
         fitter = MocapFitter(model, markers)
-        folds = fitter.holdout_folds(seq.labels, folds=args.folds, seed=args.seed) if args.folds else [[]]
-        fits, c0 = [], time.process_time()
-        for k, fold in enumerate(folds):
-            fit = fitter.fit(seq.points, seq.labels, frames=parse_frames(args.frames), holdout=fold,
-                             holdout_frames=args.holdout_frames)
-            fits.append(fit)
+        folds = fitter.holdout_folds(seq.labels, folds=args.folds, seed=args.seed,
+                                     by_segment=not args.farthest) if args.folds else [[]]
+        c0, w0 = time.process_time(), time.perf_counter()
+        fits = fitter.fit_folds(seq.points, seq.labels, folds, frames=parse_frames(args.frames),
+                                holdout_frames=args.holdout_frames)       # stage I once, stage II per fold
+        cpu, wall = time.process_time() - c0, time.perf_counter() - w0
+        for k, (fold, fit) in enumerate(zip(folds, fits)):
             s = fit.summary()
             print(f"{name:12s} fold {k}: {len(fold)} held out, fit RMS {s['rms_mm']:.2f} mm, held-out markers "
                   f"{s.get('holdout_rms_mm', float('nan')):.2f} mm, held-out frames "
                   f"{s.get('holdout_frames_rms_mm', float('nan')):.2f} mm, stage I {s['stage1_s']:.0f} s", flush=True)
         if args.fits:
             write_mocap_fit(Path(args.fits) / name, fits[0], model, meshes_every=50)
-        results[name] = {**pooled(fits), "cpu_s_per_fit": (time.process_time() - c0) / len(fits), "layout": layout, "markers": len(fits[0].markers), "folds": args.folds,
+        results[name] = {**pooled(fits), "cpu_s": cpu, "wall_s": wall, "layout": layout,
+                         "markers": len(fits[0].markers), "folds": args.folds, "fold_rule": fold_rule(args),
+                         "fold_markers": folds,
                          "holdout_frames_every": args.holdout_frames, "threads": args.threads,
                          "role": "development" if name in DEVELOPMENT else "evaluation",
                          "per_fold": [f.summary() for f in fits], "load_average": list(os.getloadavg())}
@@ -135,7 +149,8 @@ def main(argv=None) -> int:
         write(run, out, args, results)                 # after every file: an interrupted run keeps what it finished
         print(f"{name:12s} {layout:4s} {s['markers']:3d} markers {s['frames']:5d} frames  fit RMS {s['rms_mm']:6.2f} mm  "
               f"held-out markers RMS {s.get('holdout_rms_mm', float('nan')):6.2f} mm  held-out frames RMS "
-              f"{s.get('holdout_frames_rms_mm', float('nan')):6.2f} mm  CPU {s['cpu_s_per_fit']:.0f} s per fit", flush=True)
+              f"{s.get('holdout_frames_rms_mm', float('nan')):6.2f} mm  CPU {s['cpu_s']:.0f} s ({len(fits)} fits, one stage I)",
+              flush=True)
     write(run, out, args, results, complete=True)
     if not args.no_report:
         import viewer

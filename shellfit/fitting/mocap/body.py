@@ -106,6 +106,24 @@ class MarkerBody:
         self._pair_dest = (pm[:, None, None] * (9 * Jr) + x[None, :, None] * (3 * Jr) + 3 * pc[:, None, None]
                            + x[None, None, :]).reshape(-1)
 
+    def segments(self) -> np.ndarray:
+        """Body segment (limb) of every marker ``(M,) int64``: the branch of the reduced kinematic tree
+        that holds the marker's most weighted bone, named by the joint just below the branching joint
+        it hangs from (a leg, an arm, the head, the torso); the root's own markers form segment 0."""
+        parents = self.tree.parents
+        children = np.bincount(np.asarray(parents[1:], dtype=np.int64), minlength=len(parents))
+        seg = []
+        for d in self.marker_weights.argmax(1).tolist():
+            while d > 0 and children[parents[d]] < 2:        # up to the child of a branching joint
+                d = parents[d]
+            seg.append(d)
+        return np.asarray(seg, dtype=np.int64)
+
+    def joint_weights(self, keywords, factor: float) -> torch.Tensor:
+        """``(Jr,)`` multipliers: ``factor`` for the kept joints whose name contains one of ``keywords``, else 1."""
+        names = [self.model.joint_names[int(j)].lower() for j in self.kept]
+        return torch.tensor([float(factor) if any(k in n for k in keywords) else 1.0 for n in names], dtype=self.dtype)
+
     @property
     def num_joints(self) -> int:
         """Joints of the reduced kinematic tree."""
@@ -314,13 +332,18 @@ def left_jacobian(aa: torch.Tensor) -> torch.Tensor:
 
     .. math:: J_l(a) = I + \frac{1 - \cos t}{t^2} K + \frac{t - \sin t}{t^3} K^2, \quad K = [a]_\times,\ t = |a|
 
+    The coefficients switch to their Taylor series below ``t^2 = 1e-6`` (``J_l(0) = I``).
+
     Parameters
     ----------
     aa : (..., 3) float tensor
+        Axis-angle vectors ``a = t * axis`` (radians), as :func:`~shellfit.body.rotations.axis_angle_to_matrix`.
 
     Returns
     -------
     (..., 3, 3) float tensor
+        ``J_l(a)``: maps a change ``delta`` of the axis-angle to the world-frame rotation increment it
+        causes (the rotation rate, for :meth:`MarkerBody.skin_jacobian`).
     """
     t2 = (aa * aa).sum(-1)
     small = t2 < 1e-6

@@ -15,105 +15,101 @@ __all__ = ["MocapConfig", "select_frames"]
 class MocapConfig:
     """Settings of :class:`MocapFitter` (lengths in metres, angles in radians).
 
-    Attributes
-    ----------
-    offset, offset_std : float
-        Nominal marker distance from the skin and the std of its prior (0: fixed at ``offset``).
-    slide_std : float
-        Std of the tangential marker slide prior (0: no slide).
-    shape_frames : int
-        Frames used by stage I (spread evenly over the selected frames, moved to nearby frames with
-        (nearly) all markers visible: :func:`select_frames`).
-    sigma : float
-        Geman–McClure scale of the marker term (``"sigma2"`` scaling).
-    sigma_start : float
-        Stage I starts with this wide robust scale and shrinks it geometrically to ``sigma`` over
-        ``stage1_rounds`` (graduated non-convexity; label swaps stop pulling once it is small).
-    pose_prior_start : float or tuple of float
-        Stage I restarts, one per value: the pose prior weight starts there and shrinks
-        geometrically to ``pose_prior`` (a strong start makes the shape explain the marker
-        distances before the poses may bend: without it a body of the wrong height fits the
-        markers with contorted limbs); the restart with the lowest final stage I objective is
-        kept (with a known shape only the first is run).
-    noise : float
-        Marker noise level that normalises the data term (residuals are measured in units of it).
-    pose_prior, shape_prior, smooth : float
-        Weights of the pose L2 prior (non-root joints), the shape prior and the first-order temporal
-        smoothness (stage II, pose and translation to the previous frames).
-    stage1_pose_prior : float or None
-        Final pose prior weight of stage I (None: ``pose_prior``); stronger than stage II's so that
-        the shape and marker placement, shared by all frames, are not fitted to contorted poses of
-        the few stage I frames.
-    beta_std : float
-        Anny models: std (in units of the phenotype-induced spread of each beta) of the free beta
-        correction added to the phenotype shape (0 would forbid it; not used for other models).
-    stage1_rounds : int
-        Stage I annealing rounds of the joint shape + pose fit (L-BFGS, ``sigma_start -> sigma``,
-        ``pose_prior_start -> pose_prior``).
-    stage1_refine : int
-        Stage I alternations, after the annealing, of per-frame poses (Levenberg–Marquardt) and
-        shape + marker placement (L-BFGS).
-    stage1_iters, stage2_iters : int
-        L-BFGS iterations of each stage I step / of each stage II window (robust term).
-    stage2_l2_iters : int
-        Stage II iterations with a squared marker term before the robust one (0: none).
-    history : int
-        L-BFGS history of stage II.
-    solver : {"gn", "lbfgs"}
-        Stage II solver: the engine's Levenberg–Marquardt on the pose problem
-        (:func:`~shellfit.fitting.mocap.problems.pose_problem`) or L-BFGS on the terms.
-    lm_lambda, lm_ftol : float
-        Initial damping and relative-decrease stop of the Levenberg–Marquardt stages.
-    extrapolate : float
-        Stage II warm start of a window: the last fitted frame plus this fraction of its velocity
-        per frame ahead (0: the last frame, as a constant).
-    gn_iters, gn_l2_iters : int
-        Levenberg–Marquardt iterations per window, the first ``gn_l2_iters`` with a squared marker term.
-    window : int
-        Frames optimised jointly in stage II.
-    track_iters : int
-        Stage II sequential warm start: before a window's joint solve, each of its frames starts from
-        the frame before it and takes this many robust Levenberg–Marquardt steps alone (0: every frame
-        of the window starts from the frame before the window).
-    max_rotation_step : float or None
-        Stage II trust radius: no joint turns by more than this (radians) in one Levenberg–Marquardt
-        step (None: no limit; joints that few markers pin down otherwise drift by whole turns).
-    frozen : tuple of str
-        Joint-name keywords of joints kept at zero rotation (folded into their parents).
-    seed : int
+    Every field is documented where it is defined (attribute docstrings, read by Sphinx autodoc). Stage I
+    fits shape, marker placement and the poses of ``shape_frames`` frames; stage II (``solver="gn"``)
+    tracks every frame along chains from the stage I frames (:mod:`shellfit.fitting.mocap.tracking`).
     """
 
+    # --- marker placement (stage I) and the marker term
     offset: float = 0.0095
+    """Nominal marker distance from the skin (skin plus marker radius)."""
     offset_std: float = 0.003
+    """Std of the normal-offset prior (0: the offset is fixed at ``offset``)."""
     slide_std: float = 0.02
+    """Std of the tangential marker slide prior (0: no slide)."""
     shape_frames: int = 12
+    """Frames used by stage I, spread evenly over the selected frames and moved to nearby frames with (nearly)
+    all markers visible (:func:`select_frames`); they are also stage II's chain anchors."""
     sigma: float = 0.1
+    """Geman–McClure scale of the marker term (``"sigma2"`` scaling); a marker farther than it from its
+    prediction stops pulling (label swaps, ghosts)."""
     sigma_start: float = 0.3
+    """Stage I starts with this wide robust scale and shrinks it geometrically to ``sigma`` over
+    ``stage1_rounds`` (graduated non-convexity)."""
     noise: float = 0.005
+    """Marker noise level that normalises the data term (residuals in units of it)."""
+
+    # --- priors
     pose_prior: float = 0.05
+    """Weight of the L2 prior on the non-root joint rotations (stage II)."""
     pose_prior_start: tuple = (1000.0, 0.05)
+    """Stage I restarts, one per value: the pose prior weight starts there and shrinks geometrically to the
+    final stage I weight (a strong start makes the shape explain the marker distances before the poses may
+    bend); the restart with the lowest final stage I objective is kept (with a known shape only the first is
+    run)."""
+    secondary: tuple = ()
+    """Joint-name keywords of *secondary* joints: split bones the markers hardly separate from their neighbour
+    (Anny's second thigh, shin, upper-arm and forearm bones, inner spine and neck bones, the shoulder and
+    pelvis bones); their pose prior is ``secondary_prior`` times stronger (a soft fold)."""
+    secondary_prior: float = 1.0
+    """Multiplier of the pose prior on the ``secondary`` joints (1: none)."""
     stage1_pose_prior: float | None = 0.5
+    """Final pose prior weight of stage I (None: ``pose_prior``); stronger than stage II's so that the shape and
+    placement, shared by all frames, are not fitted to contorted poses of a few frames."""
     shape_prior: float = 0.1
+    """Weight of the shape prior (L2 on the betas or phenotype logits)."""
     beta_std: float = 0.0
+    """Anny models: std (in units of the phenotype-induced spread of each beta) of a free beta correction added
+    to the phenotype shape (0: none; unused for other models)."""
     smooth: float = 2.0
+    """Weight of the first-order temporal smoothness of ``[rotations, 10 translation]`` (stage II)."""
+
+    # --- stage I schedule
     stage1_iters: int = 60
+    """L-BFGS iterations of each stage I step."""
     stage1_rounds: int = 5
+    """Annealing rounds of the joint shape + pose fit (``sigma_start -> sigma``, prior start -> final)."""
     stage1_refine: int = 2
-    stage2_iters: int = 30
-    stage2_l2_iters: int = 30
+    """Alternations, after the annealing, of per-frame poses (Levenberg–Marquardt) and shape + placement."""
+
+    # --- stage II
     solver: str = "gn"
+    """Stage II solver: ``"gn"``, the engine's Levenberg–Marquardt along chains from the stage I frames
+    (:func:`~shellfit.fitting.mocap.tracking.track_poses`), or ``"lbfgs"``, L-BFGS on windows of ``window``
+    frames (``stage2_l2_iters`` squared, then ``stage2_iters`` robust iterations, with ``history``; each window
+    starts from the last frame of the one before plus ``extrapolate`` times its velocity per frame)."""
     gn_iters: int = 12
-    gn_l2_iters: int = 3
-    history: int = 20
-    window: int = 8
-    track_iters: int = 5
+    """Levenberg–Marquardt iterations of the stage I pose steps and of stage II's anchor frames."""
+    track_iters: int = 3
+    """Robust Levenberg–Marquardt iterations of every chain step (each frame from its predecessor, with the
+    smoothness to it); the relative-decrease stop ``lm_ftol`` ends them early."""
     refine: int = 2
+    """Jacobi refinement rounds after the chains: one step of every frame with the two-sided smoothness to its
+    neighbours held at their current values."""
     max_rotation_step: float | None = 0.5
+    """Trust radius: no joint turns by more than this in one Levenberg–Marquardt step (None: no limit; joints
+    few markers pin down otherwise drift by whole turns)."""
     lm_lambda: float = 1e-3
-    extrapolate: float = 0.0
+    """Initial damping of the Levenberg–Marquardt stages (relative to ``diag(H)``)."""
     lm_ftol: float = 1e-6
+    """Relative-decrease stop of the Levenberg–Marquardt stages."""
+    window: int = 8
+    """``solver="lbfgs"``: frames per window."""
+    stage2_iters: int = 30
+    """``solver="lbfgs"``: robust L-BFGS iterations per window."""
+    stage2_l2_iters: int = 30
+    """``solver="lbfgs"``: L-BFGS iterations with a squared marker term before the robust ones (0: none)."""
+    history: int = 20
+    """``solver="lbfgs"``: L-BFGS history size."""
+    extrapolate: float = 0.0
+    """``solver="lbfgs"``: a window starts from the last fitted frame plus this fraction of its velocity per
+    frame ahead (0: the last frame, as a constant)."""
+
+    # --- model
     frozen: tuple = DEFAULT_FROZEN
+    """Joint-name keywords of joints kept at zero rotation, folded into their nearest kept ancestor."""
     seed: int = 0
+    """Seed of the Trainer's generator (the global RNG is not touched)."""
 
 
 def _as_tuple(v) -> tuple:

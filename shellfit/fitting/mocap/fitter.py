@@ -94,7 +94,8 @@ class MocapFit:
     frames : (T,) int array
         Frame indices fitted.
     timings : dict
-        ``stage1_s``, ``stage2_s``, ``fps`` (stage II frames per second).
+        ``stage1_s``, ``stage2_s``, ``fps`` (stage II frames per second), wall clock; ``stage1_cpu_s``,
+        ``stage2_cpu_s``, ``fps_cpu`` the same in CPU seconds of the process.
     predicted : (T, M, 3) float64 array or None
         Fitted model markers (metres; slide included).
     observed : (T, M, 3) float64 array or None
@@ -268,9 +269,11 @@ class MocapFitter:
         match = match_labels(labels, self.layout.names, report=False)
         return [self.layout.names[i] for i in match.marker_index.tolist()]
 
-    def holdout_folds(self, labels, folds: int = 0, count: int = 0, seed: int = 0) -> list:
+    def holdout_folds(self, labels, folds: int = 0, count: int = 0, seed: int = 0, by_segment: bool = True) -> list:
         """Held-out marker sets spread over the body (seeded farthest-point rule on the rest body):
-        ``count`` markers (one set), or the matched markers split into ``folds`` folds.
+        ``count`` markers (one set), or the matched markers split into ``folds`` folds (``by_segment``:
+        the markers of one limb in different folds, :func:`~shellfit.fitting.mocap.holdout.marker_folds`
+        with :meth:`MarkerBody.segments`).
 
         Returns
         -------
@@ -282,7 +285,8 @@ class MocapFitter:
             pts = self.layout.subset(names).positions(v, self.model.faces)[0].numpy()
         if count:
             return [[names[i] for i in spread_markers(pts, count, seed)]]
-        return [[names[i] for i in f] for f in marker_folds(pts, folds, seed)]
+        groups = self._body(names).segments() if by_segment else None
+        return [[names[i] for i in f] for f in marker_folds(pts, folds, seed, groups)]
 
     def fit(self, points, labels, frames=None, checkpoint=None, shape=None, holdout=(),
             holdout_frames: int = 0) -> MocapFit:
@@ -314,6 +318,25 @@ class MocapFitter:
         -------
         MocapFit
         """
+        return self._fit(points, labels, frames, checkpoint, shape, [holdout], holdout_frames)[0]
+
+    def fit_folds(self, points, labels, folds, frames=None, shape=None, holdout_frames: int = 0) -> list:
+        """Fits of one sequence with each fold of markers held out in turn (a K-fold over markers).
+
+        Stage I is run once: it places every marker, held-out ones included, on the same fitted frames
+        for every fold, so its result is the same for all of them; stage II is run per fold without
+        the fold's markers. Parameters as :meth:`fit`; ``folds`` is a sequence of held-out marker sets.
+
+        Returns
+        -------
+        list of MocapFit
+            One per fold (``timings["stage1_s"]`` is the shared stage I's).
+        """
+        if not len(folds):
+            raise ValueError("folds: expected at least one fold of held-out markers")
+        return self._fit(points, labels, frames, None, shape, [list(f) for f in folds], holdout_frames)
+
+    def _fit(self, points, labels, frames, checkpoint, shape, folds, holdout_frames) -> list:
         cfg = self.config
         pts = np.asarray(points, dtype=np.float64)
         if pts.ndim != 3 or pts.shape[2] != 3:
@@ -330,45 +353,51 @@ class MocapFitter:
             raise ValueError(f"labels: only {len(match.marker_index)} labels match the marker layout "
                              f"({list(self.layout.names)[:6]}...)")
         names = [self.layout.names[i] for i in match.marker_index.tolist()]
-        held = _holdout_columns(holdout, names)
+        helds = [_holdout_columns(h, names) for h in folds]
         fitted = ~holdout_frame_mask(len(idx), holdout_frames)                          # (T,)
         if not fitted.any():
             raise ValueError(f"holdout_frames: {holdout_frames} leaves no frame of {len(idx)} to fit")
         body = self._body(names)
         obs = torch.as_tensor(pts[idx][:, match.label_index.numpy()], dtype=self.dtype)   # (T, M, 3)
         rows = torch.as_tensor(np.flatnonzero(fitted))
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         shape, dbeta, normal, slide, first = self._stage1(body, obs[rows], names, shape)
-        t1 = time.perf_counter()
+        t1, c1 = time.perf_counter(), time.process_time()
         with torch.no_grad():
             betas = body.betas(shape[None], None if dbeta is None else dbeta[None])
             rest_v, rest_j = body.rest(betas)
-        obs2 = obs[rows].clone()
-        obs2[:, held] = float("nan")                                                  # stage II without them
-        orient, pose, transl = self._stage2(body, obs2, rest_v, rest_j, normal, slide, first, checkpoint)
-        t2 = time.perf_counter()
-        with torch.no_grad():
-            full = body.full_pose(orient, pose)
-            transl = transl.detach()
-            if not fitted.all():                                                      # held-out frames
-                full, transl = interpolate_poses(rows.numpy(), full, transl, np.arange(len(idx)))
-                orient, pose = full[:, 0], full[:, body.kept[1:]]
-            pred = body.markers_at(rest_v, rest_j, orient, pose, transl, normal, slide)
-            dist, vis = marker_residuals(pred, obs)
-            dist = torch.where(vis, dist, torch.full_like(dist, float("nan"))).numpy()
-        is_held = np.zeros(len(names), dtype=bool)
-        is_held[held] = True
-        res = np.where(fitted[:, None] & ~is_held[None], dist, np.nan)
         placed = MarkerSet(tuple(names), body.markers.faces, body.markers.bary, normal.detach().clone())
-        T = int(fitted.sum())
-        return MocapFit(betas=betas.detach(), shape=shape.detach(), pose=full, transl=transl,
-                        markers=placed, slide=slide.detach(), residuals=res, frames=idx,
-                        timings={"stage1_s": t1 - t0, "stage2_s": t2 - t1, "fps": T / max(t2 - t1, 1e-9)},
-                        predicted=pred.detach().numpy(), observed=obs.numpy(),
-                        stages=sorted(set(self.stage1_stages) | set(self.last_stages)),
-                        holdout=tuple(names[i] for i in held), fitted=fitted,
-                        holdout_residuals=np.where(is_held[None] | ~fitted[:, None], dist, np.nan),
-                        sigma=float(cfg.sigma))
+        out = []
+        for held in helds:
+            t1, c1 = time.perf_counter(), time.process_time()
+            obs2 = obs[rows].clone()
+            obs2[:, held] = float("nan")                                              # stage II without them
+            orient, pose, transl = self._stage2(body, obs2, rest_v, rest_j, normal, slide, first, checkpoint)
+            t2, c2 = time.perf_counter(), time.process_time()
+            with torch.no_grad():
+                full = body.full_pose(orient, pose)
+                transl = transl.detach()
+                if not fitted.all():                                                  # held-out frames
+                    full, transl = interpolate_poses(rows.numpy(), full, transl, np.arange(len(idx)))
+                    orient, pose = full[:, 0], full[:, body.kept[1:]]
+                pred = body.markers_at(rest_v, rest_j, orient, pose, transl, normal, slide)
+                dist, vis = marker_residuals(pred, obs)
+                dist = torch.where(vis, dist, torch.full_like(dist, float("nan"))).numpy()
+            is_held = np.zeros(len(names), dtype=bool)
+            is_held[held] = True
+            T = int(fitted.sum())
+            timings = {"stage1_s": t1 - t0 if not out else out[0].timings["stage1_s"], "stage2_s": t2 - t1,
+                       "fps": T / max(t2 - t1, 1e-9), "stage1_cpu_s": c1 - c0 if not out else
+                       out[0].timings["stage1_cpu_s"], "stage2_cpu_s": c2 - c1, "fps_cpu": T / max(c2 - c1, 1e-9)}
+            out.append(MocapFit(betas=betas.detach(), shape=shape.detach(), pose=full, transl=transl,
+                                markers=placed, slide=slide.detach(),
+                                residuals=np.where(fitted[:, None] & ~is_held[None], dist, np.nan), frames=idx,
+                                timings=timings, predicted=pred.detach().numpy(), observed=obs.numpy(),
+                                stages=sorted(set(self.stage1_stages) | set(self.last_stages)),
+                                holdout=tuple(names[i] for i in held), fitted=fitted,
+                                holdout_residuals=np.where(is_held[None] | ~fitted[:, None], dist, np.nan),
+                                sigma=float(cfg.sigma)))
+        return out
 
     # ------------------------------------------------------------------ stage I
     def _initial_shape(self):
@@ -487,7 +516,8 @@ class MocapFitter:
                                               self.callbacks, checkpoint)
             self.last_stages = sorted(stages)
             return rot[:, 0], rot[:, 1:], transl
-        first = {k: first[k][:1] for k in ("orient", "pose", "transl")}   # windows: from the first stage I frame
+        # L-BFGS on windows, each warm-started from the window before (the first from the first stage I frame)
+        first = {k: first[k][:1] for k in ("orient", "pose", "transl")}
         T, W = obs.shape[0], max(1, int(cfg.window))
         starts = list(range(0, T, W))
         prm = _PoseParams(W, body.num_joints, self.dtype)
@@ -503,15 +533,6 @@ class MocapFitter:
 
         def vec(p, n):
             return torch.cat([p.orient[:n], p.pose[:n].reshape(n, -1), p.transl[:n] * TRANSL_SCALE], 1)
-
-        def problem(sigma):
-            def build(p, weights):
-                n = state["n"]
-                rot = torch.cat([p.orient[:n, None], p.pose[:n]], 1).detach()
-                return pose_problem(body, mb, rest_j, state["obs"], rot, p.transl[:n].detach(), scale=scale,
-                                    sigma=sigma, pose_prior=cfg.pose_prior, smooth=cfg.smooth, prev=state["prev"],
-                                    max_step=cfg.max_rotation_step)
-            return build
 
         def data(p):
             n = state["n"]
@@ -532,14 +553,8 @@ class MocapFitter:
         terms = {"data": data, "data_l2": data_l2, "pose": lambda p: l2_prior(p.pose[:state["n"]]), "smooth": smooth}
         reg = {"pose": cfg.pose_prior, "smooth": cfg.smooth}
         it, l2 = int(cfg.stage2_iters), int(cfg.stage2_l2_iters)
-        if cfg.solver == "gn":
-            lm = LMConfig(lam=cfg.lm_lambda, ftol=cfg.lm_ftol)
-            stages = ([Stage("pose-lm-l2", cfg.gn_l2_iters, {}, optimizer="lsq", problem=problem(None),
-                             write=_write_rot, lm=lm)] if cfg.gn_l2_iters else []) + \
-                [Stage("pose-lm", cfg.gn_iters, {}, optimizer="lsq", problem=problem(cfg.sigma), write=_write_rot, lm=lm)]
-        else:
-            stages = ([Stage("pose-l2", l2, {"data_l2": 1.0, **reg}, history=cfg.history)] if l2 else []) + \
-                [Stage("pose-robust", it, {"data": 1.0, **reg}, history=cfg.history)]
+        stages = ([Stage("pose-l2", l2, {"data_l2": 1.0, **reg}, history=cfg.history)] if l2 else []) + \
+            [Stage("pose-robust", it, {"data": 1.0, **reg}, history=cfg.history)]
 
         def prepare(i, p):
             state.update(obs=obs[starts[i]:starts[i] + n_of(i)], n=n_of(i))

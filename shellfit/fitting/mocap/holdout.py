@@ -62,20 +62,29 @@ def spread_markers(points, count: int, seed: int = 0) -> np.ndarray:
 def _farthest_order(x: np.ndarray, first: int) -> np.ndarray:
     order = [first]
     d = np.linalg.norm(x - x[first], axis=1)
+    d[first] = -np.inf
     for _ in range(len(x) - 1):                              # sequential by nature (greedy)
-        k = int(np.argmax(d))
+        k = int(np.argmax(d))                                # coincident points: each once all the same
         order.append(k)
         d = np.minimum(d, np.linalg.norm(x - x[k], axis=1))
+        d[order] = -np.inf
     return np.asarray(order, dtype=np.int64)
 
 
-def marker_folds(points, folds: int, seed: int = 0) -> list:
+def marker_folds(points, folds: int, seed: int = 0, groups=None) -> list:
     """Split the markers into ``folds`` disjoint folds, each spread over the body.
 
-    The markers are taken in farthest-point order (seeded first marker) in rounds of ``folds``; in
-    each round every fold receives one marker, each marker going to the fold (of those still open in
-    the round) whose markers are farthest from it (largest minimum distance). So a fold never takes a
-    whole cluster (the four head markers land in four folds) and the fold sizes differ by at most one.
+    Without ``groups`` the markers are taken in farthest-point order (seeded first marker) in rounds
+    of ``folds``; in each round every fold receives one marker, each marker going to the fold (of
+    those still open in the round) whose markers are farthest from it (largest minimum distance). So
+    a fold never takes a whole cluster (the four head markers land in four folds).
+
+    With ``groups`` (a body segment per marker, e.g. :meth:`MarkerBody.segments`) the markers are
+    dealt to the folds in turn, segment after segment (largest first; within a segment in
+    farthest-point order): the markers of a segment with at most ``folds`` markers all land in
+    different folds, so no fold removes two markers of one limb while another fold keeps them all.
+
+    Either way the fold sizes differ by at most one.
 
     Parameters
     ----------
@@ -83,6 +92,7 @@ def marker_folds(points, folds: int, seed: int = 0) -> list:
     folds : int
         ``2 <= folds <= M``.
     seed : int
+    groups : (M,) int array or None
 
     Returns
     -------
@@ -99,8 +109,20 @@ def marker_folds(points, folds: int, seed: int = 0) -> list:
     F = int(folds)
     if not 2 <= F <= len(x):
         raise ValueError(f"folds: expected 2 <= folds <= {len(x)} (markers), got {folds}")
-    order = _farthest_order(x, int(np.random.default_rng(seed).integers(len(x))))
+    rng = np.random.default_rng(seed)
+    order = _farthest_order(x, int(rng.integers(len(x))))
     out = [[] for _ in range(F)]
+    if groups is not None:
+        g = np.asarray(groups).reshape(-1)
+        if g.shape[0] != len(x):
+            raise ValueError(f"groups: expected {len(x)} entries (one per marker), got {g.shape[0]}")
+        ids, counts = np.unique(g, return_counts=True)
+        k = int(rng.integers(F))                             # seeded first fold
+        for gid in ids[np.argsort(-counts, kind="stable")]:  # largest segment first
+            for m in order[g[order] == gid]:                 # farthest-point order within the segment
+                out[k % F].append(int(m))
+                k += 1
+        return [np.sort(np.asarray(f, dtype=np.int64)) for f in out]
     for r in range(0, len(order), F):                        # one marker per fold and round
         open_ = list(range(F))
         for m in order[r:r + F]:

@@ -6,7 +6,7 @@ first) and ``transl (T, 3)``. Residual blocks:
 * ``data``: ``m_t(rot_t, transl_t) - o_t`` per visible marker (3-vectors, missing markers masked),
   weight ``1 / noise^2``, Geman-McClure (``"sigma2"``) or squared; analytic Jacobian
   (:meth:`~shellfit.fitting.mocap.body.MarkerBody.skin_jacobian`);
-* ``pose``: the non-root rotations (L2 prior), weight ``pose_prior``;
+* ``pose``: the non-root rotations (L2 prior), weight ``pose_prior`` (times a per-joint multiplier);
 * ``smooth``: first differences of ``[rot, 10 transl]`` between consecutive frames (a pair
   residual: the per-frame system is block tridiagonal), weight ``smooth``;
 * ``prev``: the difference of the first frame to the frame before the window, or of every frame to
@@ -37,7 +37,7 @@ def pose_problem(body, rest_markers, rest_joints, obs, rot, transl, *, scale: fl
                  pose_prior: float, smooth: float = 0.0, prev: torch.Tensor | None = None,
                  max_step: float | None = None, prev_mask: torch.Tensor | None = None,
                  next: torch.Tensor | None = None, next_mask: torch.Tensor | None = None,
-                 consecutive: bool = True) -> Problem:
+                 consecutive: bool = True, joint_prior: torch.Tensor | None = None) -> Problem:
     """The pose problem of a window of frames.
 
     Parameters
@@ -61,6 +61,9 @@ def pose_problem(body, rest_markers, rest_joints, obs, rot, transl, *, scale: fl
         Which frames have a reference (None: every frame with ``T`` rows).
     next : (T, 3 Jr + 3) float tensor or None
         Fixed references of every frame's successor.
+    joint_prior : (Jr,) float tensor or None
+        Per-joint multipliers of ``pose_prior`` (the root's is ignored; None: all 1), e.g. a stronger
+        prior on split bones that the markers do not separate from their neighbours.
     consecutive : bool
         The ``T`` frames are consecutive (the ``smooth`` pair residual couples them); False: a batch
         of separate frames (no pair residual; the problem stays frame-separable).
@@ -86,7 +89,10 @@ def pose_problem(body, rest_markers, rest_joints, obs, rot, transl, *, scale: fl
 
     D = 3 * Jr + 3
     dg = torch.cat([torch.ones(3 * Jr, dtype=rot.dtype), torch.full((3,), TRANSL_SCALE, dtype=rot.dtype)])   # (D,)
-    pmask = torch.cat([torch.zeros(3, dtype=rot.dtype), torch.ones(3 * Jr - 3, dtype=rot.dtype),
+    jp = torch.ones(Jr, dtype=rot.dtype) if joint_prior is None else torch.as_tensor(joint_prior, dtype=rot.dtype)
+    if jp.shape != (Jr,) or not bool((jp >= 0).all()):
+        raise ValueError(f"joint_prior: expected {Jr} non-negative multipliers, got shape {tuple(jp.shape)}")
+    pmask = torch.cat([torch.zeros(3, dtype=rot.dtype), jp[1:].sqrt().repeat_interleave(3),
                        torch.zeros(3, dtype=rot.dtype)])                       # non-root rotations
 
     def prior(p, d):

@@ -1,0 +1,169 @@
+"""Stage II of the mocap fit: chains from the stage I frames, the Jacobi refinement, sparse skinning, folds."""
+import numpy as np
+import pytest
+import torch
+
+from shellfit.body import BodyModel
+from shellfit.body.markers import MarkerSet
+from shellfit.fitting import MarkerBody, MocapConfig, MocapFitter
+from shellfit.fitting.mocap import pose_problem
+from shellfit.fitting.mocap.holdout import marker_folds
+from shellfit.fitting.mocap.tracking import _refine_round, chain_plan
+
+D = torch.float64
+
+
+@pytest.fixture(scope="module")
+def model():
+    return BodyModel.default(dtype=D)
+
+
+@pytest.fixture(scope="module")
+def markers():
+    return MarkerSet.default_cmu()
+
+
+def test_chain_plan_covers_every_frame_once_from_its_neighbour():
+    T, anchors = 23, [2, 9, 10, 20]
+    plan = chain_plan(anchors, T)
+    assert plan[0][0].tolist() == anchors and plan[0][1].tolist() == [0, 1, 2, 3]
+    seen = np.concatenate([f for f, _ in plan])
+    assert sorted(seen.tolist()) == list(range(T))                  # every frame exactly once
+    row_frame = dict(zip(plan[0][1].tolist() + [4 + k for k in range(4)], anchors + anchors))
+    for frames, rows in plan[1:]:                                   # predecessor: the row's last frame, 1 away
+        for f, r in zip(frames.tolist(), rows.tolist()):
+            assert abs(f - row_frame[r]) == 1
+            row_frame[r] = f
+    assert len(plan) == 1 + max(2, 20 - 15, 22 - 20, (9 - 2) // 2)   # the longest chain
+    assert len(chain_plan([0], 5)) == 5 and len(chain_plan([4], 5)) == 5
+    for bad in ([3, 3], [5, 1], [-1], [23], []):
+        with pytest.raises(ValueError, match="anchors"):
+            chain_plan(bad, T)
+
+
+def test_inner_joints_fold_exactly_and_the_sparse_jacobian_is_exact(model, markers):
+    """A folded inner joint (its children re-hung from its parent) changes nothing while it does not rotate;
+    the sparse marker Jacobian equals autograd on the folded tree too."""
+    inner = ("upperleg02", "lowerarm02", "spine04", "neck02")
+    from shellfit.fitting.mocap.body import DEFAULT_FROZEN
+    full = MarkerBody(model, markers)
+    red = MarkerBody(model, markers, DEFAULT_FROZEN + inner)
+    assert red.num_joints == full.num_joints - 6                    # two legs, two arms, one spine, one neck
+    g = torch.Generator().manual_seed(3)
+    betas = 0.1 * torch.randn(1, model.num_betas, generator=g, dtype=D)
+    rot = 0.4 * torch.randn(2, red.num_joints, 3, generator=g, dtype=D)
+    tr = torch.randn(2, 3, generator=g, dtype=D)
+    rv, rj = red.rest(betas)
+    mb = red.rest_markers(rv, markers.offsets.to(D))
+    pose = red.full_pose(rot[:, 0], rot[:, 1:])                      # inner joints at zero
+    rvf, rjf = full.rest(betas)
+    want = full.skin(full.rest_markers(rvf, markers.offsets.to(D)), rjf, pose[:, full.kept], tr)
+    torch.testing.assert_close(red.skin(mb, rj, rot, tr), want, atol=1e-12, rtol=0)
+    mask = torch.ones(2, len(markers), dtype=D)
+    mask[1, 5] = 0.0
+    m, dr, dt = red.skin_jacobian(mb, rj, rot, tr, mask=mask)
+    J = torch.autograd.functional.jacobian(lambda r, t: red.skin(mb, rj, r, t), (rot, tr))
+    ref = torch.stack([J[0][i, :, :, i] for i in range(2)]) * mask[..., None, None, None]
+    torch.testing.assert_close(dr, ref)
+    torch.testing.assert_close(dt, torch.stack([J[1][i, :, :, i] for i in range(2)]) * mask[..., None, None])
+    assert red.pair_marker.numel() < 0.5 * len(markers) * red.num_joints          # the sparsity used
+
+
+def test_reference_residuals_equal_autograd_and_keep_frames_separable(model, markers):
+    body = MarkerBody(model, markers.subset(markers.names[:10]))
+    rv, rj = body.rest(torch.zeros(1, model.num_betas, dtype=D))
+    mb = body.rest_markers(rv, torch.full((10,), 0.0095, dtype=D))
+    g = torch.Generator().manual_seed(6)
+    T, n = 4, 3 * body.num_joints + 3
+    rot = 0.3 * torch.randn(T, body.num_joints, 3, generator=g, dtype=D)
+    tr = 0.1 * torch.randn(T, 3, generator=g, dtype=D)
+    obs = body.skin(mb, rj, rot + 0.05, tr + 0.01)
+    prev, nxt = torch.randn(T, n, generator=g, dtype=D), torch.randn(T, n, generator=g, dtype=D)
+    pm, nm = torch.tensor([0.0, 1, 1, 1], dtype=D), torch.tensor([1.0, 1, 1, 0], dtype=D)
+    prob = pose_problem(body, mb, rj, obs, rot, tr, scale=4e4, sigma=0.05, pose_prior=0.3, smooth=2.0, prev=prev,
+                        prev_mask=pm, next=nxt, next_mask=nm, consecutive=False)
+    assert prob.separable(None) and "smooth" not in prob.residuals
+    a = prob.linearize(prob.values(), per_frame=True)
+    for r in prob.residuals.values():
+        r.jacobian = None
+    b = prob.linearize(prob.values(), per_frame=True)
+    torch.testing.assert_close(a.Hff, b.Hff, rtol=1e-9, atol=1e-9)
+    torch.testing.assert_close(a.gf, b.gf, rtol=1e-9, atol=1e-9)
+    # closed form of the reference terms: smooth * mask * |x - ref|^2 per frame
+    x = torch.cat([rot.reshape(T, -1), 10.0 * tr], 1)
+    assert a.terms["prev"] == pytest.approx(float(2.0 * (pm[:, None] * (x - prev) ** 2).sum()))
+    assert a.terms["next"] == pytest.approx(float(2.0 * (nm[:, None] * (x - nxt) ** 2).sum()))
+    with pytest.raises(ValueError, match="next"):
+        pose_problem(body, mb, rj, obs, rot, tr, scale=1.0, sigma=None, pose_prior=0.0, smooth=1.0,
+                     next=torch.zeros(2, n, dtype=D))
+
+
+def test_jacobi_refinement_reaches_a_stationary_point_of_the_joint_objective(model, markers):
+    """Rounds of one-step frame solves with the neighbours held converge to a point where the gradient of
+    the coupled objective (data + prior + smoothness over consecutive frames) vanishes."""
+    body = MarkerBody(model, markers)
+    rv, rj = body.rest(torch.zeros(1, model.num_betas, dtype=D))
+    mb = body.rest_markers(rv, markers.offsets.to(D))
+    g = torch.Generator().manual_seed(7)
+    T = 5
+    rot = 0.2 * torch.randn(T, body.num_joints, 3, generator=g, dtype=D)
+    tr = 0.05 * torch.randn(T, 3, generator=g, dtype=D)
+    obs = body.skin(mb, rj, rot, tr) + 0.004 * torch.randn(T, len(markers), 3, generator=g, dtype=D)
+    # Jacobi contracts a direction the markers do not see by smooth / (smooth + pose_prior) per round: a
+    # prior of the smoothness' size makes 60 rounds plenty (with stage II's 0.05 those directions barely move)
+    cfg = dict(scale=1e3, sigma=0.1, pose_prior=2.0, smooth=2.0)
+
+    def problem(o, r, t, **refs):
+        return pose_problem(body, mb, rj, o, r, t, consecutive=False, **cfg, **refs)
+
+    joint = pose_problem(body, mb, rj, obs, rot, tr, **cfg)          # the coupled objective (pair residual)
+    g0 = joint.linearize(joint.values()).gf.abs().max()
+    r, t = rot + 0.03, tr.clone()
+    for _ in range(60):
+        r, t = _refine_round(problem, obs, r, t)
+    at = pose_problem(body, mb, rj, obs, r, t, **cfg)
+    lin = at.linearize(at.values())
+    assert float(lin.gf.abs().max()) < 1e-6 * float(g0) + 1e-9
+    start = pose_problem(body, mb, rj, obs, rot + 0.03, tr, **cfg)
+    assert lin.cost < start.cost(start.values())[0]                 # and the coupled objective went down
+
+
+def test_marker_folds_by_segment_put_one_limb_in_different_folds(model, markers):
+    body = MarkerBody(model, markers)
+    seg = body.segments()
+    names = list(markers.names)
+    legs = {seg[names.index("LKNE")], seg[names.index("RKNE")]}
+    assert len(legs) == 2 and seg[names.index("LANK")] == seg[names.index("LKNE")]
+    assert seg[names.index("LWRA")] == seg[names.index("LELB")] != seg[names.index("RELB")]
+    with torch.no_grad():
+        pts = markers.positions(model(torch.zeros(1, model.num_betas, dtype=D)).vertices, model.faces)[0].numpy()
+    for F in (3, 8):
+        folds = marker_folds(pts, F, seed=1, groups=seg)
+        assert sorted(np.concatenate(folds).tolist()) == list(range(len(names)))
+        assert max(map(len, folds)) - min(map(len, folds)) <= 1
+        for s in np.unique(seg):
+            members = np.flatnonzero(seg == s)
+            per_fold = [np.isin(members, f).sum() for f in folds]
+            assert max(per_fold) == int(np.ceil(len(members) / F))     # as spread as the fold count allows
+    with pytest.raises(ValueError, match="groups"):
+        marker_folds(pts, 3, groups=seg[:-1])
+
+
+def test_fit_folds_shares_stage_one_and_equals_separate_fits(model, markers):
+    from data_tools.synthetic import posed_sequences
+    seq = posed_sequences(model, 1, 6, num_keyposes=2, pose_scale=0.2, seed=5)
+    with torch.no_grad():
+        verts = model(seq.betas[:1], seq.pose[0], seq.transl[0]).vertices
+    obs = markers.positions(verts, model.faces).numpy()
+    cfg = MocapConfig(shape_frames=3, stage1_rounds=2, stage1_iters=15, stage1_refine=1, pose_prior_start=(1000.0,))
+    fitter = MocapFitter(model, markers, cfg)
+    folds = [["LKNE", "RELB"], ["LFHD", "RTOE"]]
+    both = fitter.fit_folds(obs, markers.names, folds, holdout_frames=3)
+    one = fitter.fit(obs, markers.names, holdout=folds[1], holdout_frames=3)
+    assert [f.holdout for f in both] == [("LKNE", "RELB"), ("LFHD", "RTOE")]
+    torch.testing.assert_close(both[1].pose, one.pose, atol=1e-10, rtol=0)
+    torch.testing.assert_close(both[0].betas, both[1].betas, atol=0, rtol=0)          # one stage I
+    assert both[0].timings["stage1_cpu_s"] == both[1].timings["stage1_cpu_s"]
+    assert ("pose-track", "engine.levenberg_marquardt") in both[0].stages
+    with pytest.raises(ValueError, match="folds"):
+        fitter.fit_folds(obs, markers.names, [])

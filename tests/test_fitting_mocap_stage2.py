@@ -80,8 +80,13 @@ def test_reference_residuals_equal_autograd_and_keep_frames_separable(model, mar
     obs = body.skin(mb, rj, rot + 0.05, tr + 0.01)
     prev, nxt = torch.randn(T, n, generator=g, dtype=D), torch.randn(T, n, generator=g, dtype=D)
     pm, nm = torch.tensor([0.0, 1, 1, 1], dtype=D), torch.tensor([1.0, 1, 1, 0], dtype=D)
+    hinge = MarkerBody(model, markers).hinge_axes()
+    assert len(hinge[0]) == 12 and torch.allclose(hinge[1].norm(dim=-1), torch.ones(12, dtype=D))
+    knee = hinge[1][0]
+    assert abs(float(knee[0])) > 0.9                                # the knee flexes about the body's left-right axis
+    hinge = (torch.tensor([1, 2]), hinge[1][:2])                    # on the 10-marker body: joints 1, 2
     prob = pose_problem(body, mb, rj, obs, rot, tr, scale=4e4, sigma=0.05, pose_prior=0.3, smooth=2.0, prev=prev,
-                        prev_mask=pm, next=nxt, next_mask=nm, consecutive=False)
+                        prev_mask=pm, next=nxt, next_mask=nm, consecutive=False, hinge=hinge, hinge_prior=3.0)
     assert prob.separable(None) and "smooth" not in prob.residuals
     a = prob.linearize(prob.values(), per_frame=True)
     for r in prob.residuals.values():
@@ -93,6 +98,13 @@ def test_reference_residuals_equal_autograd_and_keep_frames_separable(model, mar
     x = torch.cat([rot.reshape(T, -1), 10.0 * tr], 1)
     assert a.terms["prev"] == pytest.approx(float(2.0 * (pm[:, None] * (x - prev) ** 2).sum()))
     assert a.terms["next"] == pytest.approx(float(2.0 * (nm[:, None] * (x - nxt) ** 2).sum()))
+    th = rot[:, 1:3]                                                 # hinge: off-axis part only
+    off = th - (th * hinge[1]).sum(-1, keepdim=True) * hinge[1]
+    assert a.terms["hinge"] == pytest.approx(float(3.0 * (off ** 2).sum()))
+    on = rot.clone()
+    on[:, 1:3] = 0.7 * hinge[1]                                      # turning about the axis is free
+    p2 = pose_problem(body, mb, rj, obs, on, tr, scale=4e4, sigma=0.05, pose_prior=0.0, hinge=hinge, hinge_prior=3.0)
+    assert p2.cost(p2.values())[1]["hinge"] == pytest.approx(0.0, abs=1e-20)
     with pytest.raises(ValueError, match="next"):
         pose_problem(body, mb, rj, obs, rot, tr, scale=1.0, sigma=None, pose_prior=0.0, smooth=1.0,
                      next=torch.zeros(2, n, dtype=D))

@@ -124,6 +124,50 @@ class MarkerBody:
         names = [self.model.joint_names[int(j)].lower() for j in self.kept]
         return torch.tensor([float(factor) if any(k in n for k in keywords) else 1.0 for n in names], dtype=self.dtype)
 
+    def hinge_axes(self) -> tuple:
+        """Allowed rotation axes of the hinge and twist joints of the reduced tree, from the rest skeleton
+        (zero betas; world-aligned local frames at rest, where these axis-angles live).
+
+        Knees (``lowerleg01``) and elbows (``lowerarm01``) flex about the normal of the plane of their two
+        bones (the knee's: thigh and foot direction, the leg being straight at rest); the split bones of
+        the limbs (``upperleg02``, ``lowerleg02``, ``upperarm02``, ``lowerarm02``) only twist, about their
+        bone. Joints whose names or neighbours are absent are skipped.
+
+        Returns
+        -------
+        joints : (H,) int64 tensor
+            Indices into the reduced tree.
+        axes : (H, 3) float tensor
+            Unit axes.
+        """
+        names = list(self.model.joint_names)
+        with torch.no_grad():
+            J = self.model.rest_shape(torch.zeros(1, self.model.num_betas, dtype=self.dtype), cache=False).joints[0]
+        kept = {names[int(j)]: i for i, j in enumerate(self.kept)}
+
+        def at(n):
+            return J[names.index(n)] if n in names else None
+
+        rules = []
+        for side in ("L", "R"):
+            def nm(b):
+                return f"{b}.{side}"
+            hip, knee, foot, toe = at(nm("upperleg01")), at(nm("lowerleg01")), at(nm("foot")), at(nm("toe1-1"))
+            if None not in (hip, knee, foot, toe):
+                rules.append((nm("lowerleg01"), torch.linalg.cross(knee - hip, toe - foot, dim=-1)))
+            sh, el, wr = at(nm("upperarm01")), at(nm("lowerarm01")), at(nm("wrist"))
+            if None not in (sh, el, wr):
+                rules.append((nm("lowerarm01"), torch.linalg.cross(el - sh, wr - el, dim=-1)))
+            for bone, child in (("upperleg02", "lowerleg01"), ("lowerleg02", "foot"), ("upperarm02", "lowerarm01"),
+                                ("lowerarm02", "wrist")):
+                a, b = at(nm(bone)), at(nm(child))
+                if a is not None and b is not None:
+                    rules.append((nm(bone), b - a))
+        rules = [(kept[n], v / v.norm()) for n, v in rules if n in kept and float(v.norm()) > 0]
+        if not rules:
+            return torch.zeros(0, dtype=torch.long), torch.zeros(0, 3, dtype=self.dtype)
+        return torch.tensor([j for j, _ in rules], dtype=torch.long), torch.stack([v for _, v in rules]).to(self.dtype)
+
     @property
     def num_joints(self) -> int:
         """Joints of the reduced kinematic tree."""

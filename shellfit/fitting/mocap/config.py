@@ -53,6 +53,9 @@ class MocapConfig:
     pelvis bones); their pose prior is ``secondary_prior`` times stronger (a soft fold)."""
     secondary_prior: float = 1.0
     """Multiplier of the pose prior on the ``secondary`` joints (1: none)."""
+    hinge_prior: float = 0.0
+    """Stage II weight of the rotation of the knees and elbows off their flexion axis and of the split limb bones
+    off their twist axis (:meth:`~shellfit.fitting.mocap.body.MarkerBody.hinge_axes`; 0: none)."""
     stage1_pose_prior: float | None = 0.5
     """Final pose prior weight of stage I (None: ``pose_prior``); stronger than stage II's so that the shape and
     placement, shared by all frames, are not fitted to contorted poses of a few frames."""

@@ -7,6 +7,7 @@ first) and ``transl (T, 3)``. Residual blocks:
   weight ``1 / noise^2``, Geman-McClure (``"sigma2"``) or squared; analytic Jacobian
   (:meth:`~shellfit.fitting.mocap.body.MarkerBody.skin_jacobian`);
 * ``pose``: the non-root rotations (L2 prior), weight ``pose_prior`` (times a per-joint multiplier);
+* ``hinge``: the rotation of hinge and twist joints off their one allowed axis, weight ``hinge_prior``;
 * ``smooth``: first differences of ``[rot, 10 transl]`` between consecutive frames (a pair
   residual: the per-frame system is block tridiagonal), weight ``smooth``;
 * ``prev``: the difference of the first frame to the frame before the window, or of every frame to
@@ -37,7 +38,8 @@ def pose_problem(body, rest_markers, rest_joints, obs, rot, transl, *, scale: fl
                  pose_prior: float, smooth: float = 0.0, prev: torch.Tensor | None = None,
                  max_step: float | None = None, prev_mask: torch.Tensor | None = None,
                  next: torch.Tensor | None = None, next_mask: torch.Tensor | None = None,
-                 consecutive: bool = True, joint_prior: torch.Tensor | None = None) -> Problem:
+                 consecutive: bool = True, joint_prior: torch.Tensor | None = None,
+                 hinge: tuple | None = None, hinge_prior: float = 0.0) -> Problem:
     """The pose problem of a window of frames.
 
     Parameters
@@ -64,6 +66,11 @@ def pose_problem(body, rest_markers, rest_joints, obs, rot, transl, *, scale: fl
     joint_prior : (Jr,) float tensor or None
         Per-joint multipliers of ``pose_prior`` (the root's is ignored; None: all 1), e.g. a stronger
         prior on split bones that the markers do not separate from their neighbours.
+    hinge : (joints (H,) int64 tensor, axes (H, 3) float tensor) or None
+        Joints that should turn about one axis only (:meth:`MarkerBody.hinge_axes`).
+    hinge_prior : float
+        Weight of ``|theta_j - (theta_j . a_j) a_j|^2`` over the ``hinge`` joints (the rotation off the
+        allowed axis): a knee or elbow that flexes, a split limb bone that twists.
     consecutive : bool
         The ``T`` frames are consecutive (the ``smooth`` pair residual couples them); False: a batch
         of separate frames (no pair residual; the problem stays frame-separable).
@@ -112,6 +119,8 @@ def pose_problem(body, rest_markers, rest_joints, obs, rot, transl, *, scale: fl
             n = c["rot"].shape[0]
             return diff(c, q, d), {"diagonal": (dg.expand(n, D), -dg.expand(n, D))}
         res["smooth"] = Residual(diff, "pair", weight=smooth, jacobian=diff_jac)
+    if hinge_prior > 0 and hinge is not None and len(hinge[0]):
+        res["hinge"] = _hinge(hinge[0], hinge[1].to(rot.dtype), Jr, hinge_prior)
     for name, ref, mask in (("prev", prev, prev_mask), ("next", next, next_mask)):
         if smooth > 0 and ref is not None:
             res[name] = _reference(name, ref, mask, T, rot.dtype, smooth, dg)
@@ -136,3 +145,20 @@ def _reference(name, ref, mask, T, dtype, smooth, dg) -> Residual:
     def jac(p, d):
         return fn(p, d), {"diagonal": dg * d["mask"]}
     return Residual(fn, "frame", weight=smooth, data={"ref": ref, "mask": mask}, jacobian=jac)
+
+
+def _hinge(joints, axes, Jr, weight) -> Residual:
+    """``(I - a a^T) theta_j`` of the hinge joints; the Gauss-Newton model is exact (a projector, linear)."""
+    P = torch.eye(3, dtype=axes.dtype) - axes[:, :, None] * axes[:, None, :]       # (H, 3, 3) projectors
+    n = 3 * Jr + 3
+    H = torch.zeros(n, n, dtype=axes.dtype)
+    for j, Pj in zip(joints.tolist(), P):
+        H[3 * j:3 * j + 3, 3 * j:3 * j + 3] = Pj                                  # P^T P = P
+
+    def fn(p, d):
+        return torch.einsum("hxy,thy->thx", P, p["rot"][:, joints])               # (T, H, 3)
+
+    def jac(p, d):
+        x = _vec(p["rot"], p["transl"])                                            # (T, n)
+        return fn(p, d), {"normal": (H.expand(x.shape[0], n, n), x @ H)}
+    return Residual(fn, "frame", weight=weight, jacobian=jac)

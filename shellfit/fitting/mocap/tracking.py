@@ -99,7 +99,8 @@ def track_poses(body, rest_markers, rest_joints, obs, anchors, rot0, transl0, cf
     transl0 : (K, 3) float tensor
         Start poses of the anchors (stage I).
     cfg : MocapConfig
-        ``sigma, noise, pose_prior, secondary, secondary_prior, smooth, max_rotation_step, gn_iters`` (anchor iterations),
+        ``sigma, noise, pose_prior, secondary, secondary_prior, hinge_prior, smooth, max_rotation_step,
+        gn_iters`` (anchor iterations),
         ``track_iters`` (per chain step), ``refine`` (Jacobi rounds), ``lm_lambda, lm_ftol``.
     callbacks : sequence of Callback
     checkpoint : path or None
@@ -116,11 +117,13 @@ def track_poses(body, rest_markers, rest_joints, obs, anchors, rot0, transl0, cf
     lm = LMConfig(lam=cfg.lm_lambda, ftol=cfg.lm_ftol)
 
     jp = body.joint_weights(cfg.secondary, cfg.secondary_prior)
+    hinge = body.hinge_axes() if cfg.hinge_prior > 0 else None
 
     def problem(o, rot, transl, **refs):
         return pose_problem(body, rest_markers, rest_joints, o, rot, transl, scale=scale, sigma=cfg.sigma,
                             pose_prior=cfg.pose_prior, smooth=cfg.smooth, max_step=cfg.max_rotation_step,
-                            consecutive=False, joint_prior=jp, **refs)
+                            consecutive=False, joint_prior=jp, hinge=hinge,
+                            hinge_prior=cfg.hinge_prior, **refs)
 
     # anchors: refitted alone from their stage I poses with stage II's markers; only outlier-free ones start
     # chains (stage I's wide robust scale may have half followed a swapped label pair there)

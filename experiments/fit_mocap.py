@@ -1,27 +1,30 @@
 """Fit the bundled body model to the real C3D files (MoSh-style) and record marker residuals.
 
 For each of ``mocap/05_03.c3d`` (CMU, 41 matched markers), ``mocap/55_01.c3d`` (CMU) and
-``mocap/50002_hips.c3d`` (MPI layout carried from the SMPL topology, ~81 matched markers):
-stage I (shape + marker placement on 12 frames) and stage II (per-frame pose, windows of 8,
-Levenberg–Marquardt with a Geman–McClure marker term). Writes ``fitting_mocap.json`` (summary per
-file: RMS/mean/max marker residual over all visible markers in mm, median per-frame RMS, stage
-timings, stage II frames per second) to ``--out``, and an HTML report per file through the viewer
-(offscreen pyrender: a few frames with the fitted body, the model and observed markers and the
-residual lines, per-frame and per-marker RMS) to ``--out/fitting_mocap/NAME/`` plus an index
-``--out/fitting_mocap/report.html`` (``--no-report`` to skip); ``--fits DIR`` also writes the full
-outputs (params, residuals, meshes every 50th frame) per file.
+``mocap/50002_hips.c3d`` (MPI layout carried from the SMPL topology, ~87 matched markers):
+stage I (shape + marker placement on 12 frames) and stage II (every frame's pose and translation,
+tracked along chains from the stage I frames by the engine's Levenberg–Marquardt with a Geman–McClure
+marker term, :mod:`shellfit.fitting.mocap.tracking`). Writes ``NAME.json`` (``--name``; summary per
+file: RMS/mean/max marker residuals in mm, stage timings in CPU and wall seconds, stage II frames per
+second) to ``--out``, and an HTML report per file through the viewer (offscreen pyrender: a few frames
+with the fitted body, the model and observed markers and the residual lines, per-frame and per-marker
+RMS) to ``--out/fitting_mocap/NAME/`` plus an index ``--out/fitting_mocap/report.html`` (``--no-report``
+to skip); ``--fits DIR`` also writes the full outputs (params, residuals, meshes every 50th frame) per file.
 
-Held-out protocol (``--folds K``, default 3): every file is fitted ``K`` times, a rotating K-fold over
-its markers (folds spread over the body by a seeded farthest-point rule,
-:meth:`~shellfit.fitting.mocap.MocapFitter.holdout_folds`): stage I places every marker, stage II fits
-the poses without the fold; in the same fits every ``--holdout-frames``-th frame (default 4) is fitted
-by neither stage and its pose is interpolated. Per file the JSON reports, pooled over the folds:
-the fit residual (fitted markers in fitted frames), the held-out marker error (every marker held out
-once; RMS, mean and per marker) and the held-out frame error (fitted markers of the interpolated frames).
-``--folds 0`` fits every marker and frame once (fit residual only).
+Held-out protocol (``--folds K``, default 8): every file is fitted ``K`` times, a rotating K-fold over
+its markers (:meth:`~shellfit.fitting.mocap.MocapFitter.holdout_folds`: the markers of one limb dealt
+to different folds, so a fold removes at most one marker of a limb with at most ``K`` markers;
+``--farthest`` for the former farthest-point rounds): stage I places every marker, held-out ones
+included, once per file (:meth:`~shellfit.fitting.mocap.MocapFitter.fit_folds`: it sees the same frames
+and markers for every fold), stage II fits the poses without the fold; in the same fits every
+``--holdout-frames``-th frame (default 4) is fitted by neither stage and its pose is interpolated. Per
+file the JSON reports, pooled over the folds: the fit residual (fitted markers in fitted frames), the
+held-out marker error (every marker held out once; RMS, mean and per marker) and the held-out frame
+error (fitted markers of the interpolated frames). ``--folds 0`` fits every marker and frame once (fit
+residual only).
 
-Development and evaluation files are fixed: ``05_03`` is the development file (settings such as the
-stage II warm start and trust radius were chosen on it); ``55_01`` and ``50002_hips`` are evaluation
+Development and evaluation files are fixed: ``05_03`` is the development file (the stage II scheme,
+its priors, the fold count and rule were chosen on it); ``55_01`` and ``50002_hips`` are evaluation
 files, never used to choose a setting.
 
 Usage::
@@ -99,7 +102,7 @@ def main(argv=None) -> int:
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--report-frames", type=int, default=4, help="frames rendered per file")
     p.add_argument("--no-report", action="store_true", help="skip the viewer reports")
-    p.add_argument("--folds", type=int, default=3, help="K-fold over markers (0: no held-out markers)")
+    p.add_argument("--folds", type=int, default=8, help="K-fold over markers (0: no held-out markers)")
     p.add_argument("--holdout-frames", type=int, default=4, help="every N-th frame held out (0: none)")
     p.add_argument("--seed", type=int, default=0, help="seed of the marker folds")
     p.add_argument("--farthest", action="store_true", help="folds by farthest-point rounds, not by limb")

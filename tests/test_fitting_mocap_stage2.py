@@ -44,11 +44,12 @@ def test_chain_plan_covers_every_frame_once_from_its_neighbour():
 def test_inner_joints_fold_exactly_and_the_sparse_jacobian_is_exact(model, markers):
     """A folded inner joint (its children re-hung from its parent) changes nothing while it does not rotate;
     the sparse marker Jacobian equals autograd on the folded tree too."""
-    inner = ("upperleg02", "lowerarm02", "spine04", "neck02")
+    inner = ("spine04", "neck02", "shoulder01")
     from shellfit.fitting.mocap.body import DEFAULT_FROZEN
     full = MarkerBody(model, markers)
     red = MarkerBody(model, markers, DEFAULT_FROZEN + inner)
-    assert red.num_joints == full.num_joints - 6                    # two legs, two arms, one spine, one neck
+    assert red.num_joints == full.num_joints - 4                    # one spine, one neck, two shoulder bones
+    assert MarkerBody(model, markers, ()).num_joints == model.num_joints
     g = torch.Generator().manual_seed(3)
     betas = 0.1 * torch.randn(1, model.num_betas, generator=g, dtype=D)
     rot = 0.4 * torch.randn(2, red.num_joints, 3, generator=g, dtype=D)
@@ -80,8 +81,10 @@ def test_reference_residuals_equal_autograd_and_keep_frames_separable(model, mar
     obs = body.skin(mb, rj, rot + 0.05, tr + 0.01)
     prev, nxt = torch.randn(T, n, generator=g, dtype=D), torch.randn(T, n, generator=g, dtype=D)
     pm, nm = torch.tensor([0.0, 1, 1, 1], dtype=D), torch.tensor([1.0, 1, 1, 0], dtype=D)
-    hinge = MarkerBody(model, markers).hinge_axes()
+    from shellfit.fitting.mocap.body import DEFAULT_FROZEN
+    hinge = MarkerBody(model, markers, DEFAULT_FROZEN[:6]).hinge_axes()   # the limb split bones kept: 12 hinges
     assert len(hinge[0]) == 12 and torch.allclose(hinge[1].norm(dim=-1), torch.ones(12, dtype=D))
+    assert len(MarkerBody(model, markers).hinge_axes()[0]) == 4      # folded by default: knees and elbows
     knee = hinge[1][0]
     assert abs(float(knee[0])) > 0.9                                # the knee flexes about the body's left-right axis
     hinge = (torch.tensor([1, 2]), hinge[1][:2])                    # on the 10-marker body: joints 1, 2

@@ -20,7 +20,12 @@ from shellfit.body.rotations import axis_angle_to_matrix, matrix_to_axis_angle
 
 __all__ = ["MarkerBody", "rigid_init", "left_jacobian", "DEFAULT_FROZEN"]
 
-DEFAULT_FROZEN = ("finger", "metacarpal", "toe", "eye", "thumb", "jaw")
+DEFAULT_FROZEN = ("finger", "metacarpal", "toe", "eye", "thumb", "jaw", "upperleg02", "lowerleg02", "upperarm02",
+                  "lowerarm02")
+"""Joints folded by default: those that carry no marker motion (fingers, toes, eyes, jaw) and the second bone
+of each limb segment of Anny's rig (thigh, shin, upper arm, forearm), which the markers do not separate
+from the first (chosen on the development file 05_03: held-out marker error 34.4 -> 25.5 mm at 8 folds,
+held-out frames 24 -> 6.2 mm, fit residual 3.4 -> 4.8 mm)."""
 _TORSO = ("C7", "CLAV", "STRN", "T10", "LFWT", "RFWT", "LBWT", "RBWT", "LSHO", "RSHO", "RBAC", "LFHD", "RFHD",
           "LBHD", "RBHD")
 

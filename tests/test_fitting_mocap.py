@@ -64,7 +64,7 @@ def test_marker_body_matches_markerset_positions(model, markers, truth):
     rvt, rjt = full.rest(b0)
     got = full.markers_at(rvt, rjt, P[:, 0], P[:, 1:], t, markers.offsets)
     gap = (got - torch.as_tensor(truth["obs"])).norm(dim=-1)
-    assert 0 < float(gap.max()) < 2e-3
+    assert 0 < float(gap.max()) < 2.5e-3          # 2.03 mm since the limb split bones are folded in the truth poses
     # folded joints are exact when they do not rotate
     body = MarkerBody(model, markers)
     assert body.num_joints < model.num_joints

@@ -2,10 +2,12 @@
 from shellfit.fitting.mocap.body import DEFAULT_FROZEN, MarkerBody, left_jacobian, rigid_init
 from shellfit.fitting.mocap.problems import pose_problem
 from shellfit.fitting.mocap.config import MocapConfig, select_frames
-from shellfit.fitting.mocap.fitter import MocapFit, MocapFitter, fit_mocap
+from shellfit.fitting.mocap.fitter import MocapFitter, fit_mocap
+from shellfit.fitting.mocap.result import MocapFit
 from shellfit.fitting.mocap.holdout import holdout_frame_mask, interpolate_poses, marker_folds, spread_markers
 from shellfit.fitting.mocap.outliers import outlier_report
 from shellfit.fitting.mocap.report import render_mocap_report
+from shellfit.fitting.mocap.tracking import chain_plan, track_poses
 
 __all__ = [
     "DEFAULT_FROZEN",
@@ -24,4 +26,6 @@ __all__ = [
     "marker_folds",
     "spread_markers",
     "outlier_report",
+    "chain_plan",
+    "track_poses",
 ]

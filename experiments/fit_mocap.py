@@ -1,27 +1,30 @@
 """Fit the bundled body model to the real C3D files (MoSh-style) and record marker residuals.
 
 For each of ``mocap/05_03.c3d`` (CMU, 41 matched markers), ``mocap/55_01.c3d`` (CMU) and
-``mocap/50002_hips.c3d`` (MPI layout carried from the SMPL topology, ~81 matched markers):
-stage I (shape + marker placement on 12 frames) and stage II (per-frame pose, windows of 8,
-Levenberg–Marquardt with a Geman–McClure marker term). Writes ``fitting_mocap.json`` (summary per
-file: RMS/mean/max marker residual over all visible markers in mm, median per-frame RMS, stage
-timings, stage II frames per second) to ``--out``, and an HTML report per file through the viewer
-(offscreen pyrender: a few frames with the fitted body, the model and observed markers and the
-residual lines, per-frame and per-marker RMS) to ``--out/fitting_mocap/NAME/`` plus an index
-``--out/fitting_mocap/report.html`` (``--no-report`` to skip); ``--fits DIR`` also writes the full
-outputs (params, residuals, meshes every 50th frame) per file.
+``mocap/50002_hips.c3d`` (MPI layout carried from the SMPL topology, ~87 matched markers):
+stage I (shape + marker placement on 12 frames) and stage II (every frame's pose and translation,
+tracked along chains from the stage I frames by the engine's Levenberg–Marquardt with a Geman–McClure
+marker term, :mod:`shellfit.fitting.mocap.tracking`). Writes ``NAME.json`` (``--name``; summary per
+file: RMS/mean/max marker residuals in mm, stage timings in CPU and wall seconds, stage II frames per
+second) to ``--out``, and an HTML report per file through the viewer (offscreen pyrender: a few frames
+with the fitted body, the model and observed markers and the residual lines, per-frame and per-marker
+RMS) to ``--out/fitting_mocap/NAME/`` plus an index ``--out/fitting_mocap/report.html`` (``--no-report``
+to skip); ``--fits DIR`` also writes the full outputs (params, residuals, meshes every 50th frame) per file.
 
-Held-out protocol (``--folds K``, default 3): every file is fitted ``K`` times, a rotating K-fold over
-its markers (folds spread over the body by a seeded farthest-point rule,
-:meth:`~shellfit.fitting.mocap.MocapFitter.holdout_folds`): stage I places every marker, stage II fits
-the poses without the fold; in the same fits every ``--holdout-frames``-th frame (default 4) is fitted
-by neither stage and its pose is interpolated. Per file the JSON reports, pooled over the folds:
-the fit residual (fitted markers in fitted frames), the held-out marker error (every marker held out
-once; RMS, mean and per marker) and the held-out frame error (fitted markers of the interpolated frames).
-``--folds 0`` fits every marker and frame once (fit residual only).
+Held-out protocol (``--folds K``, default 8): every file is fitted ``K`` times, a rotating K-fold over
+its markers (:meth:`~shellfit.fitting.mocap.MocapFitter.holdout_folds`: the markers of one limb dealt
+to different folds, so a fold removes at most one marker of a limb with at most ``K`` markers;
+``--farthest`` for the former farthest-point rounds): stage I places every marker, held-out ones
+included, once per file (:meth:`~shellfit.fitting.mocap.MocapFitter.fit_folds`: it sees the same frames
+and markers for every fold), stage II fits the poses without the fold; in the same fits every
+``--holdout-frames``-th frame (default 4) is fitted by neither stage and its pose is interpolated. Per
+file the JSON reports, pooled over the folds: the fit residual (fitted markers in fitted frames), the
+held-out marker error (every marker held out once; RMS, mean and per marker) and the held-out frame
+error (fitted markers of the interpolated frames). ``--folds 0`` fits every marker and frame once (fit
+residual only).
 
-Development and evaluation files are fixed: ``05_03`` is the development file (settings such as the
-stage II warm start and trust radius were chosen on it); ``55_01`` and ``50002_hips`` are evaluation
+Development and evaluation files are fixed: ``05_03`` is the development file (the stage II scheme,
+its priors, the fold count and rule were chosen on it); ``55_01`` and ``50002_hips`` are evaluation
 files, never used to choose a setting.
 
 Usage::
@@ -49,6 +52,7 @@ DEVELOPMENT = frozenset({"05_03"})            # settings are chosen on these fil
 def write(run, out, args, results, complete=False) -> None:
     run.write_json(out / f"{args.name}.json", {"config": {"frames": args.frames, "folds": args.folds,
                                                          "holdout_frames": args.holdout_frames, "seed": args.seed,
+                                                         "fold_rule": fold_rule(args),
                                                          "files": args.files, "development": sorted(DEVELOPMENT)},
                                               "complete": complete, "files": results})
 
@@ -75,8 +79,17 @@ def pooled(fits) -> dict:
               for f in fits if f.fitted is not None and not f.fitted.all()]
     out.update(stats(frames, "holdout_frames_"))
     t = [f.timings for f in fits]
-    out.update(stage1_s=float(np.median([x["stage1_s"] for x in t])), fps=float(np.median([x["fps"] for x in t])))
+    out.update(stage1_s=float(np.median([x["stage1_s"] for x in t])), fps=float(np.median([x["fps"] for x in t])),
+               stage1_cpu_s=float(t[0]["stage1_cpu_s"]), fps_cpu=float(np.median([x["fps_cpu"] for x in t])))
     return out
+
+
+def fold_rule(args) -> str:
+    """The held-out marker rule of the run, in words."""
+    if not args.folds:
+        return "none"
+    return (f"{args.folds}-fold over markers, seed {args.seed}, the markers of one limb dealt to different folds "
+            f"({'MarkerBody.segments' if not args.farthest else 'farthest-point rounds'}); stage I shared by the folds")
 
 
 def main(argv=None) -> int:
@@ -89,9 +102,10 @@ def main(argv=None) -> int:
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--report-frames", type=int, default=4, help="frames rendered per file")
     p.add_argument("--no-report", action="store_true", help="skip the viewer reports")
-    p.add_argument("--folds", type=int, default=3, help="K-fold over markers (0: no held-out markers)")
+    p.add_argument("--folds", type=int, default=8, help="K-fold over markers (0: no held-out markers)")
     p.add_argument("--holdout-frames", type=int, default=4, help="every N-th frame held out (0: none)")
     p.add_argument("--seed", type=int, default=0, help="seed of the marker folds")
+    p.add_argument("--farthest", action="store_true", help="folds by farthest-point rounds, not by limb")
     p.add_argument("--name", default="fitting_mocap", help="result file name (without .json)")
     args = p.parse_args(argv)
     run = Run(argv)
@@ -112,19 +126,22 @@ def main(argv=None) -> int:
         markers, layout = resolve_markers(model, seq.labels, "auto", data / "mocap" / "markers_smpl_topology.json",
                                           data / "faust" / "tr_reg_000.ply")
         fitter = MocapFitter(model, markers)
-        folds = fitter.holdout_folds(seq.labels, folds=args.folds, seed=args.seed) if args.folds else [[]]
-        fits, c0 = [], time.process_time()
-        for k, fold in enumerate(folds):
-            fit = fitter.fit(seq.points, seq.labels, frames=parse_frames(args.frames), holdout=fold,
-                             holdout_frames=args.holdout_frames)
-            fits.append(fit)
+        folds = fitter.holdout_folds(seq.labels, folds=args.folds, seed=args.seed,
+                                     by_segment=not args.farthest) if args.folds else [[]]
+        c0, w0 = time.process_time(), time.perf_counter()
+        fits = fitter.fit_folds(seq.points, seq.labels, folds, frames=parse_frames(args.frames),
+                                holdout_frames=args.holdout_frames)       # stage I once, stage II per fold
+        cpu, wall = time.process_time() - c0, time.perf_counter() - w0
+        for k, (fold, fit) in enumerate(zip(folds, fits)):
             s = fit.summary()
             print(f"{name:12s} fold {k}: {len(fold)} held out, fit RMS {s['rms_mm']:.2f} mm, held-out markers "
                   f"{s.get('holdout_rms_mm', float('nan')):.2f} mm, held-out frames "
                   f"{s.get('holdout_frames_rms_mm', float('nan')):.2f} mm, stage I {s['stage1_s']:.0f} s", flush=True)
         if args.fits:
             write_mocap_fit(Path(args.fits) / name, fits[0], model, meshes_every=50)
-        results[name] = {**pooled(fits), "cpu_s_per_fit": (time.process_time() - c0) / len(fits), "layout": layout, "markers": len(fits[0].markers), "folds": args.folds,
+        results[name] = {**pooled(fits), "cpu_s": cpu, "wall_s": wall, "layout": layout,
+                         "markers": len(fits[0].markers), "folds": args.folds, "fold_rule": fold_rule(args),
+                         "fold_markers": folds,
                          "holdout_frames_every": args.holdout_frames, "threads": args.threads,
                          "role": "development" if name in DEVELOPMENT else "evaluation",
                          "per_fold": [f.summary() for f in fits], "load_average": list(os.getloadavg())}
@@ -135,7 +152,8 @@ def main(argv=None) -> int:
         write(run, out, args, results)                 # after every file: an interrupted run keeps what it finished
         print(f"{name:12s} {layout:4s} {s['markers']:3d} markers {s['frames']:5d} frames  fit RMS {s['rms_mm']:6.2f} mm  "
               f"held-out markers RMS {s.get('holdout_rms_mm', float('nan')):6.2f} mm  held-out frames RMS "
-              f"{s.get('holdout_frames_rms_mm', float('nan')):6.2f} mm  CPU {s['cpu_s_per_fit']:.0f} s per fit", flush=True)
+              f"{s.get('holdout_frames_rms_mm', float('nan')):6.2f} mm  CPU {s['cpu_s']:.0f} s ({len(fits)} fits, one stage I)",
+              flush=True)
     write(run, out, args, results, complete=True)
     if not args.no_report:
         import viewer

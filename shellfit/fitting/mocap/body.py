@@ -20,7 +20,12 @@ from shellfit.body.rotations import axis_angle_to_matrix, matrix_to_axis_angle
 
 __all__ = ["MarkerBody", "rigid_init", "left_jacobian", "DEFAULT_FROZEN"]
 
-DEFAULT_FROZEN = ("finger", "metacarpal", "toe", "eye", "thumb", "jaw")
+DEFAULT_FROZEN = ("finger", "metacarpal", "toe", "eye", "thumb", "jaw", "upperleg02", "lowerleg02", "upperarm02",
+                  "lowerarm02")
+"""Joints folded by default: those that carry no marker motion (fingers, toes, eyes, jaw) and the second bone
+of each limb segment of Anny's rig (thigh, shin, upper arm, forearm), which the markers do not separate
+from the first (chosen on the development file 05_03: held-out marker error 34.4 -> 25.5 mm at 8 folds,
+held-out frames 24 -> 6.2 mm, fit residual 3.4 -> 4.8 mm)."""
 _TORSO = ("C7", "CLAV", "STRN", "T10", "LFWT", "RFWT", "LBWT", "RBWT", "LSHO", "RSHO", "RBAC", "LFHD", "RFHD",
           "LBHD", "RBHD")
 
@@ -33,8 +38,9 @@ class MarkerBody:
     markers : MarkerSet
         On ``model.faces``.
     frozen : tuple of str
-        Keywords of joint names to fold away (kept at zero rotation); a joint with a kept
-        descendant is always kept.
+        Keywords of joint names to fold away (kept at zero rotation): a folded joint's skinning
+        weights go to its nearest kept ancestor and its kept descendants hang from that ancestor,
+        which is exact while the folded joint does not rotate (the root is always kept).
     dtype : torch dtype
     """
 
@@ -47,13 +53,6 @@ class MarkerBody:
         parents = list(model.parents)
         keep = np.array([not any(k in n.lower() for k in frozen) for n in model.joint_names])
         keep[0] = True
-        changed = True
-        while changed:                                       # keep ancestors of kept joints
-            changed = False
-            for j in range(1, J):
-                if keep[j] and not keep[parents[j]]:
-                    keep[parents[j]] = True
-                    changed = True
         kept = np.flatnonzero(keep)
         target = np.arange(J)
         for j in range(J):                                   # nearest kept ancestor
@@ -86,7 +85,93 @@ class MarkerBody:
                 desc[a, d] = 1.0
                 a = rp[a]
         self.descendants = desc
+        self._sparse_layout()
         self.anny = is_anny_model(model)
+
+    def _sparse_layout(self) -> None:
+        """Index sets of the sparse skinning: marker ``m`` moves with the few bones ``slot_bone[m]``
+        that weigh on its triangle's corners (``K`` slots, padding weighs 0), and depends on the joints
+        of ``P`` (marker, joint) pairs: the joints whose subtree holds one of its bones."""
+        wk = self.weights[self.tri] * self.bary[:, :, None]                      # (M, 3, Jr)
+        used = (wk != 0).any(1)                                                  # (M, Jr)
+        K = max(1, int(used.sum(1).max()))
+        bone = torch.argsort((~used).to(torch.int8), dim=1, stable=True)[:, :K]  # (M, K) used bones first
+        valid = torch.gather(used, 1, bone).to(self.dtype)                        # (M, K)
+        self.slot_bone = bone
+        self.slot_corner_weights = torch.gather(wk, 2, bone[:, None].expand(-1, 3, -1)) * valid[:, None]   # (M, 3, K)
+        self.slot_weights = self.slot_corner_weights.sum(1)                     # (M, K) marker weight of the bone
+        pm, pc = torch.nonzero(used.to(self.dtype) @ self.descendants.T > 0, as_tuple=True)   # (P,) pairs
+        inside = self.descendants[pc[:, None], bone[pm]] * valid[pm]             # (P, K) bone in subtree(c)
+        self.pair_marker, self.pair_joint = pm, pc
+        self.pair_weight = (inside * self.slot_weights[pm]).sum(1)              # (P,) marker weight of subtree(c)
+        ip, ik = torch.nonzero(inside, as_tuple=True)                           # (N,) slots inside a pair's subtree
+        self._inside = (ip, pm[ip] * K + ik)                                     # pair, flat (marker, slot)
+        Jr, x = self.num_joints, torch.arange(3)
+        # flat offsets of the pairs' 3 x 3 blocks in one frame's (M, 3, Jr, 3) Jacobian
+        self._pair_dest = (pm[:, None, None] * (9 * Jr) + x[None, :, None] * (3 * Jr) + 3 * pc[:, None, None]
+                           + x[None, None, :]).reshape(-1)
+
+    def segments(self) -> np.ndarray:
+        """Body segment (limb) of every marker ``(M,) int64``: the branch of the reduced kinematic tree
+        that holds the marker's most weighted bone, named by the joint just below the branching joint
+        it hangs from (a leg, an arm, the head, the torso); the root's own markers form segment 0."""
+        parents = self.tree.parents
+        children = np.bincount(np.asarray(parents[1:], dtype=np.int64), minlength=len(parents))
+        seg = []
+        for d in self.marker_weights.argmax(1).tolist():
+            while d > 0 and children[parents[d]] < 2:        # up to the child of a branching joint
+                d = parents[d]
+            seg.append(d)
+        return np.asarray(seg, dtype=np.int64)
+
+    def joint_weights(self, keywords, factor: float) -> torch.Tensor:
+        """``(Jr,)`` multipliers: ``factor`` for the kept joints whose name contains one of ``keywords``, else 1."""
+        names = [self.model.joint_names[int(j)].lower() for j in self.kept]
+        return torch.tensor([float(factor) if any(k in n for k in keywords) else 1.0 for n in names], dtype=self.dtype)
+
+    def hinge_axes(self) -> tuple:
+        """Allowed rotation axes of the hinge and twist joints of the reduced tree, from the rest skeleton
+        (zero betas; world-aligned local frames at rest, where these axis-angles live).
+
+        Knees (``lowerleg01``) and elbows (``lowerarm01``) flex about the normal of the plane of their two
+        bones (the knee's: thigh and foot direction, the leg being straight at rest); the split bones of
+        the limbs (``upperleg02``, ``lowerleg02``, ``upperarm02``, ``lowerarm02``) only twist, about their
+        bone. Joints whose names or neighbours are absent are skipped.
+
+        Returns
+        -------
+        joints : (H,) int64 tensor
+            Indices into the reduced tree.
+        axes : (H, 3) float tensor
+            Unit axes.
+        """
+        names = list(self.model.joint_names)
+        with torch.no_grad():
+            J = self.model.rest_shape(torch.zeros(1, self.model.num_betas, dtype=self.dtype), cache=False).joints[0]
+        kept = {names[int(j)]: i for i, j in enumerate(self.kept)}
+
+        def at(n):
+            return J[names.index(n)] if n in names else None
+
+        rules = []
+        for side in ("L", "R"):
+            def nm(b):
+                return f"{b}.{side}"
+            hip, knee, foot, toe = at(nm("upperleg01")), at(nm("lowerleg01")), at(nm("foot")), at(nm("toe1-1"))
+            if None not in (hip, knee, foot, toe):
+                rules.append((nm("lowerleg01"), torch.linalg.cross(knee - hip, toe - foot, dim=-1)))
+            sh, el, wr = at(nm("upperarm01")), at(nm("lowerarm01")), at(nm("wrist"))
+            if None not in (sh, el, wr):
+                rules.append((nm("lowerarm01"), torch.linalg.cross(el - sh, wr - el, dim=-1)))
+            for bone, child in (("upperleg02", "lowerleg01"), ("lowerleg02", "foot"), ("upperarm02", "lowerarm01"),
+                                ("lowerarm02", "wrist")):
+                a, b = at(nm(bone)), at(nm(child))
+                if a is not None and b is not None:
+                    rules.append((nm(bone), b - a))
+        rules = [(kept[n], v / v.norm()) for n, v in rules if n in kept and float(v.norm()) > 0]
+        if not rules:
+            return torch.zeros(0, dtype=torch.long), torch.zeros(0, 3, dtype=self.dtype)
+        return torch.tensor([j for j, _ in rules], dtype=torch.long), torch.stack([v for _, v in rules]).to(self.dtype)
 
     @property
     def num_joints(self) -> int:
@@ -203,13 +288,14 @@ class MarkerBody:
         A = lbs.skinning_transforms(wr, wp, j, transl)[:, :, :3, :]              # (B, Jr, 3, 4)
         return A, wr, wp + transl[:, None]
 
-    def _bone_parts(self, rest_markers: torch.Tensor, A: torch.Tensor) -> torch.Tensor:
-        """Per-bone contributions ``q_d = sum_k b_k w_kd A_d v_k + w_md R_d o`` ``(B, Jr, M, 3)``."""
+    def _slot_parts(self, rest_markers: torch.Tensor, A: torch.Tensor) -> torch.Tensor:
+        """Per-slot contributions ``q_mk = R_d p_mk + w_md t_d`` ``(B, M, K, 3)`` of the bones
+        ``d = slot_bone[m, k]``, with ``p_mk = sum_c b_c w_cd v_c + w_md o_m`` in the rest frame."""
         corners, off = rest_markers[:, :3], rest_markers[:, 3]
-        wk = self.weights.to(A)[self.tri] * self.bary.to(A)[:, :, None]          # (M, 3, Jr)
-        pv = torch.einsum("bdxy,mky->bdmkx", A[..., :3], corners) + A[..., 3][:, :, None, None]   # (B, Jr, M, 3, 3)
-        q = torch.einsum("mkd,bdmkx->bdmx", wk, pv)
-        return q + self.marker_weights.to(A).T[None, :, :, None] * torch.einsum("bdxy,my->bdmx", A[..., :3], off)
+        w = self.slot_weights.to(A)                                               # (M, K)
+        p = torch.einsum("mck,mcx->mkx", self.slot_corner_weights.to(A), corners) + w[..., None] * off[:, None]
+        Ag = A[:, self.slot_bone]                                                 # (B, M, K, 3, 4)
+        return (Ag[..., :3] @ p[..., None])[..., 0] + w[..., None] * Ag[..., 3]
 
     def skin(self, rest_markers: torch.Tensor, rest_joints: torch.Tensor, rot: torch.Tensor,
              transl: torch.Tensor) -> torch.Tensor:
@@ -221,15 +307,17 @@ class MarkerBody:
         .. math:: m = \sum_k b_k \sum_d w_{kd} A_d v_k + \sum_d w_{md} R_d o_m .
         """
         A = self.transforms(rest_joints, rot, transl)[0]
-        return self._bone_parts(rest_markers, A).sum(1)
+        return self._slot_parts(rest_markers, A).sum(2)
 
     def skin_jacobian(self, rest_markers: torch.Tensor, rest_joints: torch.Tensor, rot: torch.Tensor,
-                      transl: torch.Tensor):
+                      transl: torch.Tensor, mask: torch.Tensor | None = None):
         r"""Posed markers and their exact Jacobian with respect to the local axis-angles and the translation.
 
         A rotation ``omega_c`` of the subtree of joint ``c`` about the world joint ``j_c`` moves marker
         ``m`` by ``-[y_{mc}]_\times omega_c`` with ``y_{mc} = sum_{d in subtree(c)} (q_{dm} - w_{md} j_c)``
-        (``q_d`` the bone's part of the marker, :meth:`skin`). A change ``delta`` of the local
+        (``q_d`` the bone's part of the marker, :meth:`skin`). Only the bones that weigh on the marker
+        enter (its slots) and only the joints whose subtree holds one of them (the precomputed
+        (marker, joint) pairs, about a quarter of all): the Jacobian is assembled from those blocks. A change ``delta`` of the local
         axis-angle ``theta_c`` is the world rotation ``omega_c = W_{p(c)} J_l(theta_c) delta``
         (``W_p`` the parent's world rotation, ``J_l`` the left Jacobian of SO(3)), so
 
@@ -242,6 +330,8 @@ class MarkerBody:
         rest_joints : (Jr, 3) float tensor
         rot : (B, Jr, 3) float tensor
         transl : (B, 3) float tensor
+        mask : (B, M) float tensor or None
+            Multiplies the Jacobian rows of every marker (0: a missing marker).
 
         Returns
         -------
@@ -250,18 +340,23 @@ class MarkerBody:
         d_transl : (B, M, 3, 3) float tensor
         """
         A, wr, jw = self.transforms(rest_joints, rot, transl)
-        B = A.shape[0]
-        wm = self.marker_weights.to(A)                                            # (M, Jr)
-        desc = self.descendants.to(A)                                             # (Jr c, Jr d)
-        q = self._bone_parts(rest_markers, A)                                     # (B, Jr, M, 3)
-        m = q.sum(1)
-        y = torch.einsum("cd,bdmx->bmcx", desc, q) - (wm @ desc.T)[None, :, :, None] * jw[:, None]   # (B, M, Jr, 3)
+        B, Jr, M = A.shape[0], A.shape[1], self.num_markers
+        q = self._slot_parts(rest_markers, A)                                     # (B, M, K, 3)
+        m = q.sum(2)
+        pm, pc = self.pair_marker, self.pair_joint                                # (P,) (marker, joint) pairs
+        ip, islot = self._inside
+        y = (-self.pair_weight.to(A))[None, :, None] * jw[:, pc]                 # (B, P, 3)
+        y = y.index_add_(1, ip, q.reshape(B, -1, 3)[:, islot])                    # + sum of the subtree's bones
         par = self.tree.parent_index.to(rot.device)
         Wp = torch.cat([torch.eye(3, dtype=A.dtype).expand(B, 1, 3, 3), wr[:, par[1:]]], 1)   # (B, Jr, 3, 3)
-        G = Wp @ left_jacobian(rot)                                               # (B, Jr, 3, 3)
-        d_rot = -torch.einsum("bmcxk,bckj->bmxcj", _skew(y), G)                  # (B, M, 3, Jr, 3)
-        d_tr = wm.sum(1)[None, :, None, None] * torch.eye(3, dtype=A.dtype)      # (1, M, 3, 3)
-        return m, d_rot, d_tr.expand(B, -1, 3, 3)
+        G = (Wp @ left_jacobian(rot))[:, pc]                                      # (B, P, 3, 3)
+        blk = torch.linalg.cross(G, y[..., None].expand_as(G), dim=-2)            # -[y]_x G, column by column
+        d_tr = self.marker_weights.to(A).sum(1)[None, :, None, None] * torch.eye(3, dtype=A.dtype)   # (1, M, 3, 3)
+        if mask is not None:
+            blk = blk * mask.to(A)[:, pm, None, None]
+            d_tr = d_tr * mask.to(A)[:, :, None, None]
+        d_rot = A.new_zeros(B, M * 9 * Jr).index_copy_(1, self._pair_dest, blk.reshape(B, -1))
+        return m, d_rot.view(B, M, 3, Jr, 3), d_tr.expand(B, -1, 3, 3)
 
     def markers_at(self, rest_verts, rest_joints, orient, pose, transl, normal_offsets, slide=None):
         """Posed markers ``(B, M, 3)``: :meth:`rest_markers` skinned by :meth:`skin`."""
@@ -286,13 +381,18 @@ def left_jacobian(aa: torch.Tensor) -> torch.Tensor:
 
     .. math:: J_l(a) = I + \frac{1 - \cos t}{t^2} K + \frac{t - \sin t}{t^3} K^2, \quad K = [a]_\times,\ t = |a|
 
+    The coefficients switch to their Taylor series below ``t^2 = 1e-6`` (``J_l(0) = I``).
+
     Parameters
     ----------
     aa : (..., 3) float tensor
+        Axis-angle vectors ``a = t * axis`` (radians), as :func:`~shellfit.body.rotations.axis_angle_to_matrix`.
 
     Returns
     -------
     (..., 3, 3) float tensor
+        ``J_l(a)``: maps a change ``delta`` of the axis-angle to the world-frame rotation increment it
+        causes (the rotation rate, for :meth:`MarkerBody.skin_jacobian`).
     """
     t2 = (aa * aa).sum(-1)
     small = t2 < 1e-6

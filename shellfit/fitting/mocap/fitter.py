@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass, field
 
 import numpy as np
 import torch
@@ -42,9 +41,10 @@ from shellfit.fitting.engine import SOLVER_NAME, LMConfig, Stage, Trainer, solve
 from shellfit.fitting.losses import l2_prior, marker_loss, marker_residuals
 from shellfit.fitting.mocap.body import MarkerBody, rigid_init
 from shellfit.fitting.mocap.config import MocapConfig, _as_tuple, select_frames
-from shellfit.fitting.mocap.outliers import outlier_report
+from shellfit.fitting.mocap.result import MocapFit
 from shellfit.fitting.mocap.holdout import holdout_frame_mask, interpolate_poses, marker_folds, spread_markers
 from shellfit.fitting.mocap.problems import TRANSL_SCALE, pose_problem
+from shellfit.fitting.mocap.tracking import track_poses
 
 __all__ = ["MocapConfig", "MocapFit", "MocapFitter", "fit_mocap", "select_frames"]
 
@@ -70,158 +70,6 @@ class _PoseParams(torch.nn.Module):
         self.orient = torch.nn.Parameter(torch.zeros(W, 3, dtype=dtype))
         self.transl = torch.nn.Parameter(torch.zeros(W, 3, dtype=dtype))
         self.pose = torch.nn.Parameter(torch.zeros(W, nj - 1, 3, dtype=dtype))
-
-
-@dataclass
-class MocapFit:
-    """Result of :meth:`MocapFitter.fit`.
-
-    Attributes
-    ----------
-    betas : (1, K) float64 tensor
-    shape : (P,) float64 tensor
-        The optimised shape parameters (Anny phenotype logits, or betas).
-    pose : (T, J, 3) float64 tensor
-        Axis-angle, all joints, root first.
-    transl : (T, 3) float64 tensor
-    markers : MarkerSet
-        Fitted placement (faces/bary of the layout, fitted normal offsets; the slide is in
-        ``slide``).
-    slide : (M, 2) float64 tensor
-    residuals : (T, M) float64 array
-        Marker distances (metres), NaN where missing.
-    frames : (T,) int array
-        Frame indices fitted.
-    timings : dict
-        ``stage1_s``, ``stage2_s``, ``fps`` (stage II frames per second).
-    predicted : (T, M, 3) float64 array or None
-        Fitted model markers (metres; slide included).
-    observed : (T, M, 3) float64 array or None
-        The observed markers matched to ``markers`` (NaN where missing).
-    stages : list of (stage, solver)
-    holdout : tuple of str
-        Held-out markers (stage II did not fit them).
-    fitted : (T,) bool array or None
-        False at held-out frames (pose interpolated).
-    holdout_residuals : (T, M) float64 array or None
-        Distances (metres) of the held-out markers (all frames) and of every marker in the held-out
-        frames; NaN elsewhere. ``residuals`` holds the fitted markers in the fitted frames only.
-    """
-
-    betas: torch.Tensor
-    shape: torch.Tensor
-    pose: torch.Tensor
-    transl: torch.Tensor
-    markers: MarkerSet
-    slide: torch.Tensor
-    residuals: np.ndarray
-    frames: np.ndarray
-    timings: dict = field(default_factory=dict)
-    predicted: np.ndarray | None = None
-    observed: np.ndarray | None = None
-    stages: list = field(default_factory=list)
-    holdout: tuple = ()
-    fitted: np.ndarray | None = None
-    holdout_residuals: np.ndarray | None = None
-    sigma: float = 0.1
-
-    def outliers(self, max_listed: int = 50) -> dict:
-        """Observations the robust marker term rejected (:func:`~shellfit.fitting.mocap.outliers.outlier_report`),
-        with marker names in the per-frame list."""
-        if self.predicted is None or self.observed is None:
-            raise ValueError("predicted/observed: the fit holds no marker positions (loaded without them)")
-        rep = outlier_report(self.residuals, self.predicted, self.observed, self.sigma, self.frames,
-                             max_listed=max_listed)
-        for row in rep["per_frame"]:
-            row["markers"] = [self.markers.names[i] for i in row["markers"]]
-        return rep
-
-    def save(self, path, mocap_framerate: float, gender: str = "neutral", surface_model_type: str = ""):
-        """Write the fit as an AMASS-layout ``.npz`` (:func:`shellfit.body.amass.save_amass`: ``poses``,
-        ``trans``, ``betas``, ``mocap_framerate``, ``gender``, ``surface_model_type``) plus the marker
-        placement, residuals and held-out data as extra arrays; :meth:`load` reads it back.
-
-        Returns
-        -------
-        Path
-        """
-        from shellfit.body.amass import save_amass
-
-        extras = {"shape": self.shape, "marker_names": np.asarray(self.markers.names), "marker_faces": self.markers.faces,
-                  "marker_bary": self.markers.bary, "marker_offsets": self.markers.offsets, "slide": self.slide,
-                  "residuals": self.residuals, "frames": self.frames, "holdout": np.asarray(self.holdout, dtype=str),
-                  "sigma": np.asarray(self.sigma),
-                  "stages": np.asarray([f"{a}|{b}" for a, b in self.stages], dtype=str)}
-        for k in ("fitted", "holdout_residuals", "predicted", "observed"):
-            if getattr(self, k) is not None:
-                extras[k] = getattr(self, k)
-        return save_amass(path, self.pose, self.transl, self.betas, mocap_framerate, gender, surface_model_type, extras)
-
-    @classmethod
-    def load(cls, path) -> "MocapFit":
-        """Read a fit written by :meth:`save` (an AMASS file without the extras loads with empty placement)."""
-        from shellfit.body.amass import load_amass
-
-        m = load_amass(path)
-        x = m.extras
-        d = torch.float64
-        T = m.num_frames
-        pose = torch.as_tensor(m.poses, dtype=d).reshape(T, -1, 3)
-        names = tuple(str(n) for n in x.get("marker_names", np.zeros(0, dtype=str)))
-        M = len(names)
-        markers = MarkerSet(names, torch.as_tensor(x.get("marker_faces", np.zeros((M, 3), np.int64))).long(),
-                            torch.as_tensor(x.get("marker_bary", np.zeros((M, 3))), dtype=d),
-                            torch.as_tensor(x.get("marker_offsets", np.zeros(M)), dtype=d))
-        opt = {k: np.asarray(x[k]) for k in ("fitted", "holdout_residuals", "predicted", "observed") if k in x}
-        if "fitted" in opt:
-            opt["fitted"] = opt["fitted"].astype(bool)
-        return cls(betas=torch.as_tensor(m.betas, dtype=d)[None], shape=torch.as_tensor(x.get("shape", m.betas), dtype=d),
-                   pose=pose, transl=torch.as_tensor(m.trans, dtype=d), markers=markers,
-                   slide=torch.as_tensor(x.get("slide", np.zeros((M, 2))), dtype=d),
-                   residuals=np.asarray(x.get("residuals", np.full((T, M), np.nan))),
-                   frames=np.asarray(x.get("frames", np.arange(T))),
-                   stages=[tuple(str(s).split("|", 1)) for s in x.get("stages", [])],
-                   holdout=tuple(str(n) for n in x.get("holdout", [])), sigma=float(x.get("sigma", 0.1)), **opt)
-
-    def summary(self) -> dict:
-        """``rms_mm, mean_mm, max_mm`` (the fit residual: fitted markers in fitted frames), ``frames``,
-        per-frame RMS; with held-out markers ``holdout_rms_mm, holdout_mean_mm, holdout_max_mm`` and
-        ``holdout_per_marker_mm`` (RMS per marker) over the fitted frames; with held-out frames
-        ``holdout_frames_rms_mm, holdout_frames_mean_mm`` over their fitted markers."""
-        with np.errstate(invalid="ignore"):
-            rows = self.residuals if self.fitted is None else self.residuals[self.fitted]
-            per = np.sqrt(np.nanmean(rows ** 2, axis=1)) * 1000.0 if rows.size else np.zeros(0)
-        out = {**_stats(self.residuals, ""), "median_frame_rms_mm": float(np.nanmedian(per)) if per.size else float("nan"),
-               "frames": int(len(self.frames)), **self.timings,
-               "solver": SOLVER_NAME, "stages": [list(s) for s in self.stages]}
-        if self.predicted is not None and self.observed is not None:
-            rep = self.outliers(max_listed=20)
-            out["outliers"] = {k: v for k, v in rep.items() if k != "per_frame"}
-            out["outlier_frames"] = rep["per_frame"]
-        if self.holdout_residuals is None:
-            return out
-        fitted = np.ones(len(self.frames), dtype=bool) if self.fitted is None else self.fitted
-        cols = [self.markers.names.index(n) for n in self.holdout]
-        if cols:
-            h = self.holdout_residuals[fitted][:, cols]
-            with np.errstate(invalid="ignore"):
-                per_m = np.sqrt(np.nanmean(h ** 2, axis=0)) * 1000.0
-            out.update(_stats(h, "holdout_"), holdout_markers=list(self.holdout),
-                       holdout_per_marker_mm={n: float(v) for n, v in zip(self.holdout, per_m) if np.isfinite(v)})
-        if not fitted.all():
-            keep = np.setdiff1d(np.arange(len(self.markers)), cols)
-            out.update(_stats(self.holdout_residuals[~fitted][:, keep], "holdout_frames_"),
-                       holdout_frames=int((~fitted).sum()), fitted_frames=int(fitted.sum()))
-        return out
-
-
-def _stats(res: np.ndarray, prefix: str) -> dict:
-    """``{prefix}rms_mm, {prefix}mean_mm, {prefix}max_mm`` of the finite distances (metres) in ``res``."""
-    r = res[~np.isnan(res)] * 1000.0
-    if not r.size:
-        return {f"{prefix}rms_mm": float("nan"), f"{prefix}mean_mm": float("nan"), f"{prefix}max_mm": float("nan")}
-    return {f"{prefix}rms_mm": float(np.sqrt(np.mean(r ** 2))), f"{prefix}mean_mm": float(r.mean()),
-            f"{prefix}max_mm": float(r.max())}
 
 
 class MocapFitter:
@@ -267,9 +115,11 @@ class MocapFitter:
         match = match_labels(labels, self.layout.names, report=False)
         return [self.layout.names[i] for i in match.marker_index.tolist()]
 
-    def holdout_folds(self, labels, folds: int = 0, count: int = 0, seed: int = 0) -> list:
+    def holdout_folds(self, labels, folds: int = 0, count: int = 0, seed: int = 0, by_segment: bool = True) -> list:
         """Held-out marker sets spread over the body (seeded farthest-point rule on the rest body):
-        ``count`` markers (one set), or the matched markers split into ``folds`` folds.
+        ``count`` markers (one set), or the matched markers split into ``folds`` folds (``by_segment``:
+        the markers of one limb in different folds, :func:`~shellfit.fitting.mocap.holdout.marker_folds`
+        with :meth:`MarkerBody.segments`).
 
         Returns
         -------
@@ -281,7 +131,8 @@ class MocapFitter:
             pts = self.layout.subset(names).positions(v, self.model.faces)[0].numpy()
         if count:
             return [[names[i] for i in spread_markers(pts, count, seed)]]
-        return [[names[i] for i in f] for f in marker_folds(pts, folds, seed)]
+        groups = self._body(names).segments() if by_segment else None
+        return [[names[i] for i in f] for f in marker_folds(pts, folds, seed, groups)]
 
     def fit(self, points, labels, frames=None, checkpoint=None, shape=None, holdout=(),
             holdout_frames: int = 0) -> MocapFit:
@@ -313,6 +164,25 @@ class MocapFitter:
         -------
         MocapFit
         """
+        return self._fit(points, labels, frames, checkpoint, shape, [holdout], holdout_frames)[0]
+
+    def fit_folds(self, points, labels, folds, frames=None, shape=None, holdout_frames: int = 0) -> list:
+        """Fits of one sequence with each fold of markers held out in turn (a K-fold over markers).
+
+        Stage I is run once: it places every marker, held-out ones included, on the same fitted frames
+        for every fold, so its result is the same for all of them; stage II is run per fold without
+        the fold's markers. Parameters as :meth:`fit`; ``folds`` is a sequence of held-out marker sets.
+
+        Returns
+        -------
+        list of MocapFit
+            One per fold (``timings["stage1_s"]`` is the shared stage I's).
+        """
+        if not len(folds):
+            raise ValueError("folds: expected at least one fold of held-out markers")
+        return self._fit(points, labels, frames, None, shape, [list(f) for f in folds], holdout_frames)
+
+    def _fit(self, points, labels, frames, checkpoint, shape, folds, holdout_frames) -> list:
         cfg = self.config
         pts = np.asarray(points, dtype=np.float64)
         if pts.ndim != 3 or pts.shape[2] != 3:
@@ -329,45 +199,51 @@ class MocapFitter:
             raise ValueError(f"labels: only {len(match.marker_index)} labels match the marker layout "
                              f"({list(self.layout.names)[:6]}...)")
         names = [self.layout.names[i] for i in match.marker_index.tolist()]
-        held = _holdout_columns(holdout, names)
+        helds = [_holdout_columns(h, names) for h in folds]
         fitted = ~holdout_frame_mask(len(idx), holdout_frames)                          # (T,)
         if not fitted.any():
             raise ValueError(f"holdout_frames: {holdout_frames} leaves no frame of {len(idx)} to fit")
         body = self._body(names)
         obs = torch.as_tensor(pts[idx][:, match.label_index.numpy()], dtype=self.dtype)   # (T, M, 3)
         rows = torch.as_tensor(np.flatnonzero(fitted))
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         shape, dbeta, normal, slide, first = self._stage1(body, obs[rows], names, shape)
-        t1 = time.perf_counter()
+        t1, c1 = time.perf_counter(), time.process_time()
         with torch.no_grad():
             betas = body.betas(shape[None], None if dbeta is None else dbeta[None])
             rest_v, rest_j = body.rest(betas)
-        obs2 = obs[rows].clone()
-        obs2[:, held] = float("nan")                                                  # stage II without them
-        orient, pose, transl = self._stage2(body, obs2, rest_v, rest_j, normal, slide, first, checkpoint)
-        t2 = time.perf_counter()
-        with torch.no_grad():
-            full = body.full_pose(orient, pose)
-            transl = transl.detach()
-            if not fitted.all():                                                      # held-out frames
-                full, transl = interpolate_poses(rows.numpy(), full, transl, np.arange(len(idx)))
-                orient, pose = full[:, 0], full[:, body.kept[1:]]
-            pred = body.markers_at(rest_v, rest_j, orient, pose, transl, normal, slide)
-            dist, vis = marker_residuals(pred, obs)
-            dist = torch.where(vis, dist, torch.full_like(dist, float("nan"))).numpy()
-        is_held = np.zeros(len(names), dtype=bool)
-        is_held[held] = True
-        res = np.where(fitted[:, None] & ~is_held[None], dist, np.nan)
         placed = MarkerSet(tuple(names), body.markers.faces, body.markers.bary, normal.detach().clone())
-        T = int(fitted.sum())
-        return MocapFit(betas=betas.detach(), shape=shape.detach(), pose=full, transl=transl,
-                        markers=placed, slide=slide.detach(), residuals=res, frames=idx,
-                        timings={"stage1_s": t1 - t0, "stage2_s": t2 - t1, "fps": T / max(t2 - t1, 1e-9)},
-                        predicted=pred.detach().numpy(), observed=obs.numpy(),
-                        stages=sorted(set(self.stage1_stages) | set(self.last_stages)),
-                        holdout=tuple(names[i] for i in held), fitted=fitted,
-                        holdout_residuals=np.where(is_held[None] | ~fitted[:, None], dist, np.nan),
-                        sigma=float(cfg.sigma))
+        out = []
+        for held in helds:
+            t1, c1 = time.perf_counter(), time.process_time()
+            obs2 = obs[rows].clone()
+            obs2[:, held] = float("nan")                                              # stage II without them
+            orient, pose, transl = self._stage2(body, obs2, rest_v, rest_j, normal, slide, first, checkpoint)
+            t2, c2 = time.perf_counter(), time.process_time()
+            with torch.no_grad():
+                full = body.full_pose(orient, pose)
+                transl = transl.detach()
+                if not fitted.all():                                                  # held-out frames
+                    full, transl = interpolate_poses(rows.numpy(), full, transl, np.arange(len(idx)))
+                    orient, pose = full[:, 0], full[:, body.kept[1:]]
+                pred = body.markers_at(rest_v, rest_j, orient, pose, transl, normal, slide)
+                dist, vis = marker_residuals(pred, obs)
+                dist = torch.where(vis, dist, torch.full_like(dist, float("nan"))).numpy()
+            is_held = np.zeros(len(names), dtype=bool)
+            is_held[held] = True
+            T = int(fitted.sum())
+            timings = {"stage1_s": t1 - t0 if not out else out[0].timings["stage1_s"], "stage2_s": t2 - t1,
+                       "fps": T / max(t2 - t1, 1e-9), "stage1_cpu_s": c1 - c0 if not out else
+                       out[0].timings["stage1_cpu_s"], "stage2_cpu_s": c2 - c1, "fps_cpu": T / max(c2 - c1, 1e-9)}
+            out.append(MocapFit(betas=betas.detach(), shape=shape.detach(), pose=full, transl=transl,
+                                markers=placed, slide=slide.detach(),
+                                residuals=np.where(fitted[:, None] & ~is_held[None], dist, np.nan), frames=idx,
+                                timings=timings, predicted=pred.detach().numpy(), observed=obs.numpy(),
+                                stages=sorted(set(self.stage1_stages) | set(self.last_stages)),
+                                holdout=tuple(names[i] for i in held), fitted=fitted,
+                                holdout_residuals=np.where(is_held[None] | ~fitted[:, None], dist, np.nan),
+                                sigma=float(cfg.sigma)))
+        return out
 
     # ------------------------------------------------------------------ stage I
     def _initial_shape(self):
@@ -469,13 +345,25 @@ class MocapFitter:
                 best = (hist[-1]["total"], prm)
         prm = best[1]
         log.info("stage I: %d frames, shape %s", len(sel), prm.shape.detach().numpy().round(3))
-        first = {k: getattr(prm, k)[:1].detach().clone() for k in ("orient", "pose", "transl")}   # first stage I frame
+        first = {k: getattr(prm, k).detach().clone() for k in ("orient", "pose", "transl")}   # the stage I frames
+        first["frames"] = sel.clone()
         normal, slide = (t.detach() for t in placement(prm))
         return prm.shape.detach(), prm.dbeta.detach() if prm.dbeta.numel() else None, normal, slide, first
 
     # ------------------------------------------------------------------ stage II
     def _stage2(self, body: MarkerBody, obs: torch.Tensor, rest_v, rest_j, normal, slide, first, checkpoint):
         cfg = self.config
+        if cfg.solver == "gn":                               # chains from the stage I frames (tracking.py)
+            with torch.no_grad():
+                mb = body.rest_markers(rest_v, normal, slide)
+            frames = first.get("frames", torch.zeros(1, dtype=torch.long))
+            rot0 = torch.cat([first["orient"][:, None], first["pose"]], 1)
+            rot, transl, stages = track_poses(body, mb, rest_j, obs, frames.numpy(), rot0, first["transl"], cfg,
+                                              self.callbacks, checkpoint)
+            self.last_stages = sorted(stages)
+            return rot[:, 0], rot[:, 1:], transl
+        # L-BFGS on windows, each warm-started from the window before (the first from the first stage I frame)
+        first = {k: first[k][:1] for k in ("orient", "pose", "transl")}
         T, W = obs.shape[0], max(1, int(cfg.window))
         starts = list(range(0, T, W))
         prm = _PoseParams(W, body.num_joints, self.dtype)
@@ -491,15 +379,6 @@ class MocapFitter:
 
         def vec(p, n):
             return torch.cat([p.orient[:n], p.pose[:n].reshape(n, -1), p.transl[:n] * TRANSL_SCALE], 1)
-
-        def problem(sigma):
-            def build(p, weights):
-                n = state["n"]
-                rot = torch.cat([p.orient[:n, None], p.pose[:n]], 1).detach()
-                return pose_problem(body, mb, rest_j, state["obs"], rot, p.transl[:n].detach(), scale=scale,
-                                    sigma=sigma, pose_prior=cfg.pose_prior, smooth=cfg.smooth, prev=state["prev"],
-                                    max_step=cfg.max_rotation_step)
-            return build
 
         def data(p):
             n = state["n"]
@@ -520,14 +399,8 @@ class MocapFitter:
         terms = {"data": data, "data_l2": data_l2, "pose": lambda p: l2_prior(p.pose[:state["n"]]), "smooth": smooth}
         reg = {"pose": cfg.pose_prior, "smooth": cfg.smooth}
         it, l2 = int(cfg.stage2_iters), int(cfg.stage2_l2_iters)
-        if cfg.solver == "gn":
-            lm = LMConfig(lam=cfg.lm_lambda, ftol=cfg.lm_ftol)
-            stages = ([Stage("pose-lm-l2", cfg.gn_l2_iters, {}, optimizer="lsq", problem=problem(None),
-                             write=_write_rot, lm=lm)] if cfg.gn_l2_iters else []) + \
-                [Stage("pose-lm", cfg.gn_iters, {}, optimizer="lsq", problem=problem(cfg.sigma), write=_write_rot, lm=lm)]
-        else:
-            stages = ([Stage("pose-l2", l2, {"data_l2": 1.0, **reg}, history=cfg.history)] if l2 else []) + \
-                [Stage("pose-robust", it, {"data": 1.0, **reg}, history=cfg.history)]
+        stages = ([Stage("pose-l2", l2, {"data_l2": 1.0, **reg}, history=cfg.history)] if l2 else []) + \
+            [Stage("pose-robust", it, {"data": 1.0, **reg}, history=cfg.history)]
 
         def prepare(i, p):
             state.update(obs=obs[starts[i]:starts[i] + n_of(i)], n=n_of(i))

@@ -6,10 +6,15 @@ first) and ``transl (T, 3)``. Residual blocks:
 * ``data``: ``m_t(rot_t, transl_t) - o_t`` per visible marker (3-vectors, missing markers masked),
   weight ``1 / noise^2``, Geman-McClure (``"sigma2"``) or squared; analytic Jacobian
   (:meth:`~shellfit.fitting.mocap.body.MarkerBody.skin_jacobian`);
-* ``pose``: the non-root rotations (L2 prior), weight ``pose_prior``;
+* ``pose``: the non-root rotations (L2 prior), weight ``pose_prior`` (times a per-joint multiplier);
+* ``hinge``: the rotation of hinge and twist joints off their one allowed axis, weight ``hinge_prior``;
 * ``smooth``: first differences of ``[rot, 10 transl]`` between consecutive frames (a pair
   residual: the per-frame system is block tridiagonal), weight ``smooth``;
-* ``prev``: the difference of the first frame to the frame before the window, weight ``smooth``.
+* ``prev``: the difference of the first frame to the frame before the window, or of every frame to
+  its own fixed reference (a tracked predecessor, a neighbour held fixed), weight ``smooth``;
+* ``next``: the difference of every frame to a fixed reference of its successor, weight ``smooth``
+  (with ``prev``: the two-sided smoothness of a frame whose neighbours are held, a Jacobi step of
+  the temporal coupling that keeps the frames separable).
 
 The objective is ``scale sum rho(|m - o|^2) + pose_prior |theta|^2 + smooth sum |x_t - x_{t-1}|^2``,
 the stage II / stage I pose objective of :mod:`shellfit.fitting.mocap.fitter`.
@@ -31,7 +36,10 @@ def _vec(rot: torch.Tensor, transl: torch.Tensor) -> torch.Tensor:
 
 def pose_problem(body, rest_markers, rest_joints, obs, rot, transl, *, scale: float, sigma: float | None,
                  pose_prior: float, smooth: float = 0.0, prev: torch.Tensor | None = None,
-                 max_step: float | None = None) -> Problem:
+                 max_step: float | None = None, prev_mask: torch.Tensor | None = None,
+                 next: torch.Tensor | None = None, next_mask: torch.Tensor | None = None,
+                 consecutive: bool = True, joint_prior: torch.Tensor | None = None,
+                 hinge: tuple | None = None, hinge_prior: float = 0.0) -> Problem:
     """The pose problem of a window of frames.
 
     Parameters
@@ -48,8 +56,24 @@ def pose_problem(body, rest_markers, rest_joints, obs, rot, transl, *, scale: fl
     sigma : float or None
         Geman-McClure scale (None: squared marker term).
     pose_prior, smooth : float
-    prev : (1, 3 Jr + 3) float tensor or None
-        The frame before the window as ``[rot, 10 transl]``.
+    prev : (1, 3 Jr + 3) or (T, 3 Jr + 3) float tensor or None
+        The frame before the window as ``[rot, 10 transl]`` (one row: a reference of the first frame
+        only), or a fixed reference of every frame's predecessor (``T`` rows).
+    prev_mask, next_mask : (T,) float tensor or None
+        Which frames have a reference (None: every frame with ``T`` rows).
+    next : (T, 3 Jr + 3) float tensor or None
+        Fixed references of every frame's successor.
+    joint_prior : (Jr,) float tensor or None
+        Per-joint multipliers of ``pose_prior`` (the root's is ignored; None: all 1), e.g. a stronger
+        prior on split bones that the markers do not separate from their neighbours.
+    hinge : (joints (H,) int64 tensor, axes (H, 3) float tensor) or None
+        Joints that should turn about one axis only (:meth:`MarkerBody.hinge_axes`).
+    hinge_prior : float
+        Weight of ``|theta_j - (theta_j . a_j) a_j|^2`` over the ``hinge`` joints (the rotation off the
+        allowed axis): a knee or elbow that flexes, a split limb bone that twists.
+    consecutive : bool
+        The ``T`` frames are consecutive (the ``smooth`` pair residual couples them); False: a batch
+        of separate frames (no pair residual; the problem stays frame-separable).
     max_step : float or None
         Trust radius of the rotations: no joint turns by more than this (radians) in one LM step.
 
@@ -66,15 +90,16 @@ def pose_problem(body, rest_markers, rest_joints, obs, rot, transl, *, scale: fl
         return (body.skin(rest_markers, rest_joints, p["rot"], p["transl"]) - d["obs"]) * d["vis"][..., None]
 
     def data_jac(p, d):
-        m, dr, dt = body.skin_jacobian(rest_markers, rest_joints, p["rot"], p["transl"])
-        v = d["vis"][..., None]
+        m, dr, dt = body.skin_jacobian(rest_markers, rest_joints, p["rot"], p["transl"], mask=d["vis"])
         n = m.shape[0]
-        return (m - d["obs"]) * v, {"rot": (dr * v[..., None, None]).reshape(n, -1, 3 * Jr),
-                                    "transl": (dt * v[..., None]).reshape(n, -1, 3)}
+        return (m - d["obs"]) * d["vis"][..., None], {"rot": dr.reshape(n, -1, 3 * Jr), "transl": dt.reshape(n, -1, 3)}
 
     D = 3 * Jr + 3
     dg = torch.cat([torch.ones(3 * Jr, dtype=rot.dtype), torch.full((3,), TRANSL_SCALE, dtype=rot.dtype)])   # (D,)
-    pmask = torch.cat([torch.zeros(3, dtype=rot.dtype), torch.ones(3 * Jr - 3, dtype=rot.dtype),
+    jp = torch.ones(Jr, dtype=rot.dtype) if joint_prior is None else torch.as_tensor(joint_prior, dtype=rot.dtype)
+    if jp.shape != (Jr,) or not bool((jp >= 0).all()):
+        raise ValueError(f"joint_prior: expected {Jr} non-negative multipliers, got shape {tuple(jp.shape)}")
+    pmask = torch.cat([torch.zeros(3, dtype=rot.dtype), jp[1:].sqrt().repeat_interleave(3),
                        torch.zeros(3, dtype=rot.dtype)])                       # non-root rotations
 
     def prior(p, d):
@@ -86,7 +111,7 @@ def pose_problem(body, rest_markers, rest_joints, obs, rot, transl, *, scale: fl
     res = {"data": Residual(data, "frame", loss, scale, {"obs": obs0, "vis": vis}, jacobian=data_jac)}
     if pose_prior > 0:
         res["pose"] = Residual(prior, "frame", weight=pose_prior, jacobian=prior_jac)
-    if smooth > 0 and T > 1:
+    if smooth > 0 and T > 1 and consecutive:
         def diff(c, q, d):
             return (_vec(c["rot"], c["transl"]) - _vec(q["rot"], q["transl"]))[:, :, None]    # (T - 1, D, 1)
 
@@ -94,16 +119,46 @@ def pose_problem(body, rest_markers, rest_joints, obs, rot, transl, *, scale: fl
             n = c["rot"].shape[0]
             return diff(c, q, d), {"diagonal": (dg.expand(n, D), -dg.expand(n, D))}
         res["smooth"] = Residual(diff, "pair", weight=smooth, jacobian=diff_jac)
-    if smooth > 0 and prev is not None:
-        first = torch.zeros(T, 1, dtype=rot.dtype)
-        first[0] = 1.0
-        ref = prev.to(rot).expand(T, -1)
-
-        def prev_res(p, d):
-            return ((_vec(p["rot"], p["transl"]) - d["ref"]) * d["first"])[:, :, None]
-
-        def prev_jac(p, d):
-            return prev_res(p, d), {"diagonal": dg * d["first"]}
-        res["prev"] = Residual(prev_res, "frame", weight=smooth, data={"ref": ref, "first": first}, jacobian=prev_jac)
+    if hinge_prior > 0 and hinge is not None and len(hinge[0]):
+        res["hinge"] = _hinge(hinge[0], hinge[1].to(rot.dtype), Jr, hinge_prior)
+    for name, ref, mask in (("prev", prev, prev_mask), ("next", next, next_mask)):
+        if smooth > 0 and ref is not None:
+            res[name] = _reference(name, ref, mask, T, rot.dtype, smooth, dg)
     return Problem({"rot": Block(rot.detach().clone(), per_frame=True, max_step=max_step),
                     "transl": Block(transl.detach().clone(), per_frame=True)}, res)
+
+
+def _reference(name, ref, mask, T, dtype, smooth, dg) -> Residual:
+    """The residual ``x_t - ref_t`` (``[rot, 10 transl]``) of the frames with a reference, weight ``smooth``."""
+    ref = torch.as_tensor(ref, dtype=dtype)
+    if ref.dim() != 2 or ref.shape[0] not in (1, T) or ref.shape[1] != dg.shape[0]:
+        raise ValueError(f"{name}: expected shape (1 or {T}, {dg.shape[0]}), got {tuple(ref.shape)}")
+    if mask is None:
+        mask = torch.zeros(T, dtype=dtype)
+        mask[:ref.shape[0]] = 1.0                                            # one row: the first frame
+    mask = torch.as_tensor(mask, dtype=dtype).reshape(T, 1)
+    ref = ref.expand(T, -1) if ref.shape[0] == 1 else ref
+
+    def fn(p, d):
+        return ((_vec(p["rot"], p["transl"]) - d["ref"]) * d["mask"])[:, :, None]
+
+    def jac(p, d):
+        return fn(p, d), {"diagonal": dg * d["mask"]}
+    return Residual(fn, "frame", weight=smooth, data={"ref": ref, "mask": mask}, jacobian=jac)
+
+
+def _hinge(joints, axes, Jr, weight) -> Residual:
+    """``(I - a a^T) theta_j`` of the hinge joints; the Gauss-Newton model is exact (a projector, linear)."""
+    P = torch.eye(3, dtype=axes.dtype) - axes[:, :, None] * axes[:, None, :]       # (H, 3, 3) projectors
+    n = 3 * Jr + 3
+    H = torch.zeros(n, n, dtype=axes.dtype)
+    for j, Pj in zip(joints.tolist(), P):
+        H[3 * j:3 * j + 3, 3 * j:3 * j + 3] = Pj                                  # P^T P = P
+
+    def fn(p, d):
+        return torch.einsum("hxy,thy->thx", P, p["rot"][:, joints])               # (T, H, 3)
+
+    def jac(p, d):
+        x = _vec(p["rot"], p["transl"])                                            # (T, n)
+        return fn(p, d), {"normal": (H.expand(x.shape[0], n, n), x @ H)}
+    return Residual(fn, "frame", weight=weight, jacobian=jac)

@@ -41,7 +41,10 @@ __all__ = ["DEVELOPMENT_SEEDS", "EVALUATION_SEEDS", "POSE_CLASSES", "Family", "r
 
 log = logging.getLogger(__name__)
 
-DEVELOPMENT_SEEDS = (11, 12, 13)
+# 11-13: the first development seeds (nearly solved by the time 21-30 were added); 21-30: more development
+# seeds, declared before they were looked at, to find the remaining failures (mirrored limbs). Evaluation
+# seeds are unchanged.
+DEVELOPMENT_SEEDS = (11, 12, 13) + tuple(range(21, 31))
 EVALUATION_SEEDS = (1001, 1002, 1003)
 
 # limb directions (world axes of the rest pose: x to the body's left, -y forward, z up) for the left

@@ -4,7 +4,7 @@ Collections:
   family4, family8, family16  generated families of 4 / 8 / 16 different people from the bundled body
           model (data_tools/correspondence_family.py: phenotypes of both sexes, children to adults,
           crossed arms, sitting, walking, ...; each remeshed to 3k-10k vertices, some with holes and
-          noise). --split development (seeds 11, 12, 13) or evaluation (seeds 1001, 1002, 1003); settings
+          noise). --split development (seeds 11-13 and 21-30) or evaluation (seeds 1001, 1002, 1003); settings
           were tuned on development seeds only.
   bodies  FAUST tr_reg_000 (6890 vertices) remeshed 4 ways to 4.5k-7k vertices (same pose)
   faust   FAUST low_reg poses 0-5 (502 vertices), each remeshed to ~400-550 vertices

@@ -186,6 +186,12 @@ class Family:
     classes : list of N pose class names
     holes, noise : (N,) bool arrays, which shapes got holes / noise
     symmetry : (Vs,) int array, left/right mirror vertex of each vertex of the subdivided body topology
+    rest_verts : list of N (V_i, 3) float arrays, each remeshed vertex on its body's *rest* surface
+    rest_orig : (N, Vs, 3) float array, the subdivided rest bodies
+
+    Ground truth for evaluation is located in the rest pose (:func:`anchor_vertices`): where posed parts
+    touch (hands on the thighs when sitting, crossed forearms), the posed vertex nearest to a surface point
+    can lie on the touching part, geodesically far away.
     """
 
     collection: object
@@ -196,6 +202,8 @@ class Family:
     holes: np.ndarray
     noise: np.ndarray
     symmetry: np.ndarray
+    rest_verts: list | None = None
+    rest_orig: np.ndarray | None = None
 
     def describe(self) -> list:
         """One line per shape."""
@@ -280,7 +288,7 @@ def make_family(n: int, seed: int, vertex_range=(3000, 10000), hole_fraction: fl
         sub_posed.append(np.asarray(vp))
     fs = np.asarray(fs, dtype=np.int64)
     sub_posed = np.stack(sub_posed)
-    vs, fl, lf, lb, clean = [], [], [], [], []
+    vs, fl, lf, lb, clean, rv = [], [], [], [], [], []
     for b in range(n):
         v_r, f_r = remesh(sub_rest[b], fs, int(targets[b]), subdivide=0, seed=seed * 1000 + b)
         fi, bary = locate_on_mesh(v_r, sub_rest[b], fs)
@@ -295,6 +303,7 @@ def make_family(n: int, seed: int, vertex_range=(3000, 10000), hole_fraction: fl
             remap[used] = np.arange(len(used))
             v, f, fi, bary = v[used], remap[f], fi[used], bary[used]
         clean.append(v)
+        rv.append(np.einsum("nc,ncd->nd", bary, sub_rest[b][fs[fi]]))
         if noise[b]:
             nrm = igl.per_vertex_normals(v, f)
             h = float(igl.avg_edge_length(v, f))
@@ -309,13 +318,15 @@ def make_family(n: int, seed: int, vertex_range=(3000, 10000), hole_fraction: fl
     from shellfit.correspondence import reflection_symmetry
 
     sym, _ = reflection_symmetry(sub_rest[0])  # the rest pose is mirror-symmetric
-    return Family(tc, int(seed), split, phen, classes, holes, noise, sym)
+    return Family(tc, int(seed), split, phen, classes, holes, noise, sym, rv, np.stack(sub_rest))
 
 
 def anchor_vertices(family: Family, n_anchors: int = 64, seed: int = 0):
     """Evaluation anchors: ``n_anchors`` points spread over the body (farthest-point samples of the
     subdivided body topology, on the first body) and, for each shape, the vertex nearest to each
-    anchor and to its mirror image.
+    anchor and to its mirror image, nearest **in the rest pose** (``family.rest_verts``; the posed
+    surface for families without them): in the posed shape a point of a hand resting on a thigh can
+    be nearest to a thigh vertex, a wrong truth 1 m of geodesic distance away.
 
     Returns
     -------
@@ -328,7 +339,11 @@ def anchor_vertices(family: Family, n_anchors: int = 64, seed: int = 0):
 
     tc = family.collection
     a = farthest_point_sampling(tc.orig_verts[0], n_anchors, seed=seed)
-    trees = [cKDTree(tc.clean_verts[j]) for j in range(len(tc))]
-    A = np.stack([trees[j].query(tc.orig_verts[j][a])[1] for j in range(len(tc))])
-    S = np.stack([trees[j].query(tc.orig_verts[j][family.symmetry[a]])[1] for j in range(len(tc))])
+    if family.rest_verts is not None:
+        pts, orig = family.rest_verts, family.rest_orig
+    else:
+        pts, orig = tc.clean_verts, tc.orig_verts
+    trees = [cKDTree(pts[j]) for j in range(len(tc))]
+    A = np.stack([trees[j].query(orig[j][a])[1] for j in range(len(tc))])
+    S = np.stack([trees[j].query(orig[j][family.symmetry[a]])[1] for j in range(len(tc))])
     return A.astype(np.int64), S.astype(np.int64)

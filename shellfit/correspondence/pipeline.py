@@ -60,6 +60,12 @@ class MatchConfig:
         maps between a shape and the reference exceeds ``alt_trigger`` times their median, or exceeds
         ``alt_abs``; ``0`` runs them always. Saves the second run on collections matched cleanly
     alt_abs : float, see ``alt_trigger``
+    k_select : int or None, with ``k_alternatives`` the runs are refined only up to this size, mixed shape by
+        shape there, and the mix alone is refined on to ``k_final`` (one high-frequency refinement instead of
+        one per run); None or ``>= k_final``: every run is refined to ``k_final`` and mixed at the end
+    select_orient : float, weight of the orientation check in the per-shape selection (``w_orient`` of
+        :func:`.selection.select_per_shape`: maps that reverse the orientation on part of a shape, i.e.
+        mirrored limbs, are penalised); 0 uses the Dirichlet ratio alone
     fmap, group : weights of the pairwise and groupwise energies
     """
 
@@ -84,6 +90,8 @@ class MatchConfig:
     k_alternatives: tuple = (20,)
     alt_trigger: float = 1.3
     alt_abs: float = 3.0
+    k_select: int | None = 60
+    select_orient: float = 10.0
     fmap: FMapConfig = field(default_factory=FMapConfig)
     group: GroupwiseConfig = field(default_factory=GroupwiseConfig)
 
@@ -240,7 +248,11 @@ def match_shapes(verts: list, faces: list | None = None, cfg: MatchConfig = Matc
     full = [spectral_shape(b, d, max(sizes), n_ops=cfg.n_ops) for b, d in zip(bases, descr)]
     _add(timings, "descriptors", time.perf_counter() - t0)
     diagnostics = {}
-    runs = [_run_from_size(full, ref, sizes[0], cfg, timings)]
+    k_end = cfg.k_final
+    if (cfg.refine == "zoomout" and len(sizes) > 1 and cfg.k_select is not None
+            and max(sizes) <= cfg.k_select < cfg.k_final):
+        k_end = int(cfg.k_select)  # runs stop here; the chosen mix is refined on to k_final
+    runs = [_run_from_size(full, ref, sizes[0], cfg, timings, k_end)]
     if len(sizes) > 1:
         t0 = time.perf_counter()
         scores = _reference_scores(runs[0][0], cfg.k)
@@ -250,7 +262,7 @@ def match_shapes(verts: list, faces: list | None = None, cfg: MatchConfig = Matc
         timings["alt_check"] = time.perf_counter() - t0
         diagnostics.update(reference_dirichlet_ratios=[float(x) for x in scores], alternatives_run=bool(go))
         if go:
-            runs += [_run_from_size(full, ref, k, cfg, timings) for k in sizes[1:]]
+            runs += [_run_from_size(full, ref, k, cfg, timings, k_end) for k in sizes[1:]]
         else:
             sizes = sizes[:1]
     net, initial, pairwise = runs[0]
@@ -258,14 +270,20 @@ def match_shapes(verts: list, faces: list | None = None, cfg: MatchConfig = Matc
     if len(runs) > 1:
         t0 = time.perf_counter()
         pairs = pair_graph(n, cfg.max_neighbors, ref) if cfg.max_neighbors is not None else None
-        net, pick = select_per_shape([r[0] for r in runs], n_dims=cfg.k, pairs=pairs)
+        net, pick = select_per_shape([r[0] for r in runs], n_dims=cfg.k, pairs=pairs, w_orient=cfg.select_orient)
         choice = tuple(sizes[c] for c in pick)
         timings["select"] = time.perf_counter() - t0
+    if cfg.refine == "zoomout" and net.k < cfg.k_final:  # the chosen mix refined on from k_select
+        t0 = time.perf_counter()
+        net = consistent_zoomout(net, cfg.k_final, cfg.step, cfg.subsample, cfg.max_neighbors,
+                                 latent_ratio=cfg.latent_ratio, step_high=cfg.step_high)
+        _add(timings, "refine", time.perf_counter() - t0)
     return MatchResult(net, initial, pairwise, timings, choice, meshes, diagnostics)
 
 
-def _run_from_size(full, ref, k, cfg, timings):
-    """Pairwise maps of size ``k``, groupwise solve and refinement; stage times added to ``timings``."""
+def _run_from_size(full, ref, k, cfg, timings, k_end=None):
+    """Pairwise maps of size ``k``, groupwise solve and refinement (to ``k_end``, default ``cfg.k_final``);
+    stage times added to ``timings``."""
     n = len(full)
     bases = [s.basis for s in full]
     t0 = time.perf_counter()
@@ -305,8 +323,8 @@ def _run_from_size(full, ref, k, cfg, timings):
 
     t0 = time.perf_counter()
     if cfg.refine == "zoomout":
-        net = consistent_zoomout(initial, cfg.k_final, cfg.step, cfg.subsample, cfg.max_neighbors,
-                                 k_start=cfg.k_start, latent_ratio=cfg.latent_ratio, step_high=cfg.step_high)
+        net = consistent_zoomout(initial, cfg.k_final if k_end is None else k_end, cfg.step, cfg.subsample,
+                                 cfg.max_neighbors, k_start=cfg.k_start, latent_ratio=cfg.latent_ratio, step_high=cfg.step_high)
     elif cfg.refine == "icp":
         net = groupwise_icp(initial, cfg.icp_iter, cfg.subsample, cfg.max_neighbors)
     else:

@@ -23,7 +23,7 @@ from .groupwise import FunctionalMapNetwork
 from .laplacian import LBBasis
 from .p2p import nearest_neighbors_both
 
-__all__ = ["dirichlet_ratio", "select_per_shape"]
+__all__ = ["dirichlet_ratio", "vertex_normals", "orientation_signs", "reversed_fraction", "select_per_shape"]
 
 log = logging.getLogger(__name__)
 
@@ -39,13 +39,85 @@ def dirichlet_ratio(basis_i: LBBasis, basis_j: LBBasis, p2p_ij) -> float:
     return float(np.einsum("vc,vc->", X, basis_i.stiff @ X)) / max(den, 1e-300)
 
 
-def _pair_score(bases, i, j, Ei, Ej) -> float:
+def vertex_normals(verts, faces) -> np.ndarray:
+    """Unit area-weighted vertex normals ``(V, 3)`` (the faces' winding gives the side)."""
+    v = np.asarray(verts, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])  # length = twice the area
+    n = np.zeros_like(v)
+    for c in range(3):
+        np.add.at(n, f[:, c], fn)
+    nrm = np.linalg.norm(n, axis=1, keepdims=True)
+    return n / np.where(nrm > 0, nrm, 1.0)
+
+
+def orientation_signs(basis_i: LBBasis, basis_j: LBBasis, p2p_ij, delta: float | None = None,
+                      rows=None) -> np.ndarray:
+    """Local orientation of the point map ``p2p_ij (V_i,)`` at vertices of ``M_i`` -> ``(len(rows),)`` in [-1, 1].
+
+    At a vertex ``x`` with unit normal ``n_i`` and tangent frame ``(e_1, e_2)``, ``e_1 x e_2 = n_i``, the
+    vertices ``y_a`` of ``M_i`` nearest to ``x + delta e_a`` are mapped with ``x``; the value is the sine of
+    the angle of the image triangle ``(T x, T y_1, T y_2)`` about the target normal ``n_j(T x)``:
+    ``+1`` where the map keeps the orientation (the surfaces' own, given by their winding), ``-1`` where it
+    reverses it (a mirrored limb), ~0 where the image is degenerate. ``delta`` (default ``0.03
+    sqrt(area_i)``) should exceed the map's vertex-scale jitter. Invariant to rigid motions and
+    vertex numbering of either mesh; reflecting one mesh (with its winding reversed, so that its normals stay
+    outward) flips the sign.
+    """
+    from scipy.spatial import cKDTree
+
+    p = np.asarray(p2p_ij, dtype=np.int64)
+    if p.shape != (basis_i.num_verts,):
+        raise ValueError(f"p2p_ij: expected shape ({basis_i.num_verts},), got {p.shape}")
+    if p.size and (p.min() < 0 or p.max() >= basis_j.num_verts):
+        raise ValueError(f"p2p_ij: indices must lie in [0, {basis_j.num_verts})")
+    vi, vj = basis_i.verts, basis_j.verts
+    d = 0.03 * np.sqrt(basis_i.area) if delta is None else float(delta)
+    if not d > 0:
+        raise ValueError(f"delta: expected a positive length, got {delta}")
+    rows = np.arange(len(vi)) if rows is None else np.asarray(rows, dtype=np.int64)
+    ni = vertex_normals(vi, basis_i.faces)[rows]
+    nj = vertex_normals(vj, basis_j.faces)
+    a = np.where(np.abs(ni[:, :1]) < 0.9, np.array([[1.0, 0.0, 0.0]]), np.array([[0.0, 1.0, 0.0]]))
+    e1 = np.cross(ni, a)
+    e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
+    e2 = np.cross(ni, e1)
+    x = vi[rows]
+    _, y = cKDTree(vi).query(np.concatenate([x + d * e1, x + d * e2]))
+    y1, y2 = y[: len(rows)], y[len(rows):]
+    P0, P1, P2 = vj[p[rows]], vj[p[y1]], vj[p[y2]]
+    u, w = P1 - P0, P2 - P0
+    den = np.linalg.norm(u, axis=1) * np.linalg.norm(w, axis=1)
+    s = np.einsum("vc,vc->v", np.cross(u, w), nj[p[rows]])
+    return np.where(den > 0, s / np.where(den > 0, den, 1.0), 0.0)
+
+
+def reversed_fraction(basis_i: LBBasis, basis_j: LBBasis, p2p_ij, n_smooth: int = 30,
+                      delta: float | None = None) -> float:
+    """Fraction of the area of ``M_i`` where the point map ``p2p_ij`` reverses the orientation: the
+    :func:`orientation_signs`, low-pass filtered on the first ``n_smooth`` eigenfunctions of ``M_i``
+    (removes the vertex-scale noise of nearest-neighbour maps), negative. 0 for an orientation-preserving
+    map, 1 for a mirror image, in between for a map with mirrored parts (e.g. swapped legs)."""
+    s = orientation_signs(basis_i, basis_j, p2p_ij, delta)
+    k = max(1, min(int(n_smooth), basis_i.k))
+    sm = basis_i.decode(basis_i.project(s[:, None], k))[:, 0]
+    m = basis_i.mass.diagonal() if hasattr(basis_i.mass, "diagonal") else np.full(len(s), 1.0)
+    return float(m[sm < 0].sum() / m.sum())
+
+
+def _pair_score(bases, i, j, Ei, Ej, w_orient: float = 0.0) -> float:
+    """Two-way Dirichlet ratio of the nearest-neighbour maps between embeddings ``Ei`` and ``Ej``, times
+    ``1 + w_orient * r`` with ``r`` their two-way :func:`reversed_fraction` (when ``w_orient > 0``)."""
     t_ij, t_ji = nearest_neighbors_both(Ei, Ej)
-    return 0.5 * (dirichlet_ratio(bases[i], bases[j], t_ij) + dirichlet_ratio(bases[j], bases[i], t_ji))
+    d = 0.5 * (dirichlet_ratio(bases[i], bases[j], t_ij) + dirichlet_ratio(bases[j], bases[i], t_ji))
+    if w_orient > 0:
+        r = 0.5 * (reversed_fraction(bases[i], bases[j], t_ij) + reversed_fraction(bases[j], bases[i], t_ji))
+        d *= 1.0 + w_orient * r
+    return d
 
 
 def select_per_shape(nets: list, n_dims: int | None = None, n_sweeps: int = 2, same_tol: float = 0.1,
-                     pairs: list | None = None) -> tuple:
+                     pairs: list | None = None, w_orient: float = 0.0) -> tuple:
     """Mix several networks shape by shape, minimising the Dirichlet ratio of the maps.
 
     Starts from ``nets[0]`` (the primary run); then, in up to ``n_sweeps`` sweeps over the non-reference
@@ -63,6 +135,9 @@ def select_per_shape(nets: list, n_dims: int | None = None, n_sweeps: int = 2, s
     same_tol : float
     pairs : list of unordered pairs ``(i, j)`` or None, the pairs whose maps are scored (default all pairs;
         a sparse graph such as :func:`.refine.pair_graph` keeps the cost linear in the number of shapes)
+    w_orient : float, each pair's Dirichlet ratio is multiplied by ``1 + w_orient * r``, ``r`` the two-way
+        :func:`reversed_fraction` of its maps: a map with mirrored parts (legs, arms) is continuous almost
+        everywhere, so its Dirichlet ratio hardly shows it, but it reverses the orientation there
 
     Returns
     -------
@@ -103,7 +178,7 @@ def select_per_shape(nets: list, n_dims: int | None = None, n_sweeps: int = 2, s
     def score(i, r, j, c):
         key = (i, r, j, c) if i < j else (j, c, i, r)
         if key not in cache:
-            cache[key] = _pair_score(bases, key[0], key[2], E(key[0], key[1]), E(key[2], key[3]))
+            cache[key] = _pair_score(bases, key[0], key[2], E(key[0], key[1]), E(key[2], key[3]), w_orient)
         return cache[key]
 
     for _ in range(n_sweeps):

@@ -107,8 +107,15 @@ def main(argv=None) -> int:
           f"seeds with mean > 0.015: {sum(m > 0.015 for m in means)}, worst > 0.030: {sum(w > 0.03 for w in worsts)}, "
           f"cpu {sum(r['cpu'] for r in rows):.1f}; overrides {over}; load {os.getloadavg()[0]:.1f}", flush=True)
     if args.json:
-        Path(args.json).write_text(json.dumps({"overrides": {k: repr(v) for k, v in over.items()}, "runs": rows},
-                                              indent=1, default=float))
+        import subprocess
+
+        commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "HEAD"], capture_output=True, text=True,
+                                check=False).stdout.strip()
+        prov = {"command": " ".join(["python", "experiments/correspondence_dev_seeds.py", *(argv or sys.argv[1:])]),
+                "commit": commit, "seed_role": "development", "geodesics": "heat (quick protocol), 64 anchors",
+                "load_average_end": list(os.getloadavg()), "settings": repr(cfg)}
+        Path(args.json).write_text(json.dumps({"provenance": prov, "overrides": {k: repr(v) for k, v in over.items()},
+                                               "runs": rows}, indent=1, default=float))
     return 0
 
 

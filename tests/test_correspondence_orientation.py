@@ -132,7 +132,7 @@ def test_match_k_select_continuation_and_alternatives():
     p = c.network.all_p2p()
     for i in (1, 2):
         assert (p[(0, i)] == np.argsort(perms[i])).mean() > 0.99
-    assert MatchConfig().k_select < MatchConfig().k_final
+    assert MatchConfig().select_orient > 0 and 40 in MatchConfig().k_alternatives
 
 
 def test_family_anchors_located_in_the_rest_pose():

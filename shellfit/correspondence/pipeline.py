@@ -62,7 +62,8 @@ class MatchConfig:
     alt_abs : float, see ``alt_trigger``
     k_select : int or None, with ``k_alternatives`` the runs are refined only up to this size, mixed shape by
         shape there, and the mix alone is refined on to ``k_final`` (one high-frequency refinement instead of
-        one per run); None or ``>= k_final``: every run is refined to ``k_final`` and mixed at the end
+        one per run); None or ``>= k_final``: every run is refined to ``k_final`` and mixed at the end. Off by
+        default: on development seed 13 the choice made at size 60 was worse (0.037 against 0.017)
     select_orient : float, weight of the orientation check in the per-shape selection (``w_orient`` of
         :func:`.selection.select_per_shape`: maps that reverse the orientation on part of a shape, i.e.
         mirrored limbs, are penalised); 0 uses the Dirichlet ratio alone
@@ -87,10 +88,10 @@ class MatchConfig:
     icp_iter: int = 10
     init: str = "sync"
     sync_max_shapes: int = 8
-    k_alternatives: tuple = (20,)
+    k_alternatives: tuple = (20, 40)
     alt_trigger: float = 1.3
     alt_abs: float = 3.0
-    k_select: int | None = 60
+    k_select: int | None = None
     select_orient: float = 10.0
     fmap: FMapConfig = field(default_factory=FMapConfig)
     group: GroupwiseConfig = field(default_factory=GroupwiseConfig)

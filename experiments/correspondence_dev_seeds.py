@@ -5,7 +5,7 @@ Quick protocol (heat geodesics at the 64 anchors of the evaluation protocol), sh
 one thread. Settings are overridden with ``--set name=value`` (MatchConfig fields, Python literals).
 Meshes are cached under ``--cache`` (generation is deterministic in the seed).
 
-    OPENBLAS_NUM_THREADS=1 OMP_NUM_THREADS=1 python experiments/correspondence_dev_seeds.py --seeds 21,22 \\
+    PYTHONPATH=. OPENBLAS_NUM_THREADS=1 OMP_NUM_THREADS=1 python experiments/correspondence_dev_seeds.py --seeds 21,22 \\
         [--n 4] [--set k_final=120] [--json out.json]
 """
 from __future__ import annotations
@@ -23,11 +23,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:  # run as a script from anywhere
-    sys.path.insert(0, str(ROOT))
+from shellfit.correspondence import CollectionEvaluator, MatchConfig, clear_basis_cache, match_shapes
 
-from shellfit.correspondence import CollectionEvaluator, MatchConfig, clear_basis_cache, match_shapes  # noqa: E402
+ROOT = Path(__file__).resolve().parents[1]
 
 N_ANCHORS = 64
 

@@ -3,24 +3,14 @@ import numpy as np
 import pytest
 import torch
 
-from shellfit.body import BodyModel
-from shellfit.body.markers import MarkerSet
 from shellfit.fitting import MarkerBody, MocapConfig, MocapFitter
 from shellfit.fitting.mocap import pose_problem
 from shellfit.fitting.mocap.holdout import marker_folds
 from shellfit.fitting.mocap.tracking import _refine_round, chain_plan
 
+from .test_fitting_mocap import markers, model  # noqa: F401 (the body and marker fixtures of the mocap tests)
+
 D = torch.float64
-
-
-@pytest.fixture(scope="module")
-def model():
-    return BodyModel.default(dtype=D)
-
-
-@pytest.fixture(scope="module")
-def markers():
-    return MarkerSet.default_cmu()
 
 
 def test_chain_plan_covers_every_frame_once_from_its_neighbour():

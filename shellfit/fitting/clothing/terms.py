@@ -8,8 +8,8 @@ joint shape-with-all-poses solve, the limb restarts) minimises a sum of these bl
   surface — the naked body ``T(z)``, the body plus a canonical offset ``T(z) + D``, or a fixed
   canonical surface ``C`` posed with the joints of ``T(z)`` (the clothed template). Skin points:
   Geman–McClure of ``s``; cloth points either Geman–McClure (``mode="gm"``) or the clothing term
-  (``mode="cloth"``: :func:`~shellfit.fitting.clothing.body.cloth_penalty` as the two blocks
-  ``min(s, 0)`` squared and ``max(s, 0)`` Geman–McClure). Each kind of point is weighted by
+  (``mode="cloth"``: :func:`~shellfit.fitting.clothing.body.cloth_penalty`, one block with the
+  engine's signed robust kind ``Robust("signed_gm")``, quadratic inside, Geman–McClure outside). Each kind of point is weighted by
   ``weight / count`` of its frame (engine group weights). The correspondences (closest point, face,
   barycentric coordinates, normal) are re-found at every evaluation of the objective, so the
   solver's gain ratio compares exact robust objectives; the Jacobian at the current point holds
@@ -17,8 +17,9 @@ joint shape-with-all-poses solve, the limb restarts) minimises a sum of these bl
 * the **body-to-scan term** (:class:`Reverse`): every posed vertex to its nearest scan point
   (in the clothing-aware mode only where that point is skin; skin vertices optionally to the nearest
   skin point with their own scale);
-* **priors**: ``|theta|^2`` of the estimated joints (autograd Jacobian), a temporal prior to fixed
-  target rotations ``|log(R_target^T R)|^2`` (autograd), and ``|z|^2``.
+* **priors**: ``|theta|^2`` of the estimated joints, a temporal prior to fixed target rotations
+  ``|log(R_target^T R)|^2`` (both with the closed-form Jacobian ``Jr^{-1}`` of the rotation
+  retraction), and ``|z|^2``.
 
 Blocks: ``rot (T, nc, 3)`` axis-angle local rotations of the estimated joints, updated in the
 joint's frame (:func:`~shellfit.fitting.clothing.body.retract_rotations`), ``transl (T, 3)`` and the
@@ -34,7 +35,8 @@ import torch
 from scipy.spatial import cKDTree
 
 from shellfit.body.rotations import axis_angle_to_matrix, matrix_to_axis_angle
-from shellfit.fitting.clothing.body import SkinnedBody, retract_rotations, skin_face_mask, surface_query
+from shellfit.fitting.clothing.body import (SkinnedBody, retract_rotations, right_jacobian_inverse, skin_face_mask,
+                                           surface_query)
 from shellfit.fitting.engine import Block, Problem, Residual, Robust
 
 __all__ = ["ScanFrames", "Surface", "Reverse", "PoseTerms", "SequenceProblem"]
@@ -161,6 +163,17 @@ def _pad(idx_lists):
     return out, mask
 
 
+def _rotation_jacobian(res: torch.Tensor, at: torch.Tensor, scale=None):
+    r"""``(res, {"rot": J})`` for a residual ``res (T, nc, 3)`` whose joint ``c`` changes as
+    ``scale_c Jr^{-1}(at_c)`` under the local increment ``R_c <- R_c exp(delta_c)`` (block diagonal
+    ``J (T, 3 nc, 3 nc)``): the pose prior ``scale v`` at ``v`` and the temporal prior
+    ``log(R_target^T R)`` at itself (:func:`~shellfit.fitting.clothing.body.right_jacobian_inverse`)."""
+    J = right_jacobian_inverse(at)                                                   # (T, nc, 3, 3)
+    if scale is not None:
+        J = J * scale.to(J.dtype)[None, :, None, None]
+    return res, {"rot": torch.func.vmap(lambda b: torch.block_diag(*b))(J)}
+
+
 class SequenceProblem:
     """Builds the engine :class:`~shellfit.fitting.engine.Problem` of ``T`` frames (module docstring).
 
@@ -201,10 +214,11 @@ class SequenceProblem:
         self._cache = None
         self.skin_idx = _pad([np.flatnonzero(s) for s in frames.skin])
         self.cloth_idx = _pad([np.flatnonzero(~s) for s in frames.skin])
-        self.sub_faces = {}
+        self.sub_faces, self.sub_mask = {}, {}
         for s in surfaces:
             sf = skin_face_mask(len(body.faces_np), s.skin_faces)
             self.sub_faces[s.name] = None if sf is None else np.flatnonzero(sf)
+            self.sub_mask[s.name] = sf
         rot0 = matrix_to_axis_angle(R[:, self.jidx])
         blocks = {"rot": Block(rot0, per_frame=True, retract=retract_rotations),
                   "transl": Block(transl.clone(), per_frame=True), "shape": Block(z.clone())}
@@ -253,8 +267,12 @@ class SequenceProblem:
                 continue
             q = list(surface_query(pts, verts[f], faces))
             if sub is not None and skin.any():
-                s2, f2, b2, n2 = surface_query(pts[skin], verts[f], faces[sub])
-                q[0][skin], q[1][skin], q[2][skin], q[3][skin] = s2, sub[f2], b2, n2
+                # a skin point whose closest face is a skin face has it as its closest skin face too:
+                # only the others are queried again on the skin faces
+                redo = skin & ~self.sub_mask[s.name][q[1]]
+                if redo.any():
+                    s2, f2, b2, n2 = surface_query(pts[redo], verts[f], faces[sub])
+                    q[0][redo], q[1][redo], q[2][redo], q[3][redo] = s2, sub[f2], b2, n2
             out.append(q)
         return out
 
@@ -283,11 +301,8 @@ class SequenceProblem:
             ws = torch.as_tensor(self.skin_idx[1], dtype=torch.float64) * (s.skin / ns)[:, None]
             wc = torch.as_tensor(self.cloth_idx[1], dtype=torch.float64) * (s.cloth / nc)[:, None]
             res[f"{name}.skin"] = self._point_block(name, "skin", Robust("gm", s.sigma_skin), ws)
-            if s.mode == "gm":
-                res[f"{name}.cloth"] = self._point_block(name, "cloth", Robust("gm", s.sigma_cloth), wc)
-            else:
-                res[f"{name}.cloth_in"] = self._point_block(name, "in", Robust(), wc)
-                res[f"{name}.cloth_out"] = self._point_block(name, "out", Robust("gm", s.sigma_cloth), wc)
+            kind = "gm" if s.mode == "gm" else "signed_gm"    # signed_gm: the clothing term, one block
+            res[f"{name}.cloth"] = self._point_block(name, "cloth", Robust(kind, s.sigma_cloth), wc)
         rv = self.reverse
         if rv is not None and rv.weight > 0:
             V = self.body.num_vertices
@@ -297,11 +312,15 @@ class SequenceProblem:
                 res["reverse_skin"] = self._reverse_block("skin", Robust("gm", rv.sigma_skin), wv)
         pw = self.pose.prior.to(torch.float64).sqrt()
         if len(pw) and "rot" in self.free:
-            res["pose"] = Residual(lambda p, d: p["rot"] * pw[None, :, None], kind="frame")
+            res["pose"] = Residual(lambda p, d: p["rot"] * pw[None, :, None], kind="frame",
+                                   jacobian=lambda p, d: _rotation_jacobian(p["rot"] * pw[None, :, None],
+                                                                            p["rot"], pw))
         if self.pose.targets is not None and "rot" in self.free:
-            res["temporal"] = Residual(
-                lambda p, d: matrix_to_axis_angle(d["target"].transpose(-1, -2) @ axis_angle_to_matrix(p["rot"])),
-                kind="frame", data={"target": self.pose.targets, "w": self.pose.temporal}, group_weight="w")
+            def temporal(p, d):
+                return matrix_to_axis_angle(d["target"].transpose(-1, -2) @ axis_angle_to_matrix(p["rot"]))
+            res["temporal"] = Residual(temporal, kind="frame", data={"target": self.pose.targets,
+                                                                      "w": self.pose.temporal}, group_weight="w",
+                                       jacobian=lambda p, d: (lambda r: _rotation_jacobian(r, r))(temporal(p, d)))
         if self.pose.shape_prior > 0:
             sw = float(self.pose.shape_prior) ** 0.5
             res["shape_prior"] = Residual(lambda p: (sw * p["shape"])[:, None], kind="shared")
@@ -317,25 +336,13 @@ class SequenceProblem:
             corr = self.posed(p)["surf"][surface]["corr"]
             out = np.zeros(idx.shape)
             for f, q in enumerate(corr):
-                if q is None:
-                    out[f] = np.inf
-                    continue
-                s = gather(q[0], f)
-                out[f] = s if part in ("skin", "cloth") else (np.minimum(s, 0) if part == "in" else np.maximum(s, 0))
+                out[f] = np.inf if q is None else gather(q[0], f)
             return torch.from_numpy(out)[..., None]
 
         def jacobian(p, data):
-            r = residual(p)
             J = self._point_jacobian(p, surface)
-            out = {}
-            for k, Jk in J.items():
-                rows = [gather(Jk[f], f) for f in range(len(Jk))]
-                if part == "in":
-                    rows = [a * (r[f, :, 0].numpy() < 0)[:, None] for f, a in enumerate(rows)]
-                elif part == "out":
-                    rows = [a * (r[f, :, 0].numpy() > 0)[:, None] for f, a in enumerate(rows)]
-                out[k] = torch.from_numpy(np.stack(rows))
-            return r, out
+            return residual(p), {k: torch.from_numpy(np.stack([gather(Jk[f], f) for f in range(len(Jk))]))
+                                 for k, Jk in J.items()}
 
         return Residual(residual, kind="frame", loss=loss, data={"w": gw}, group_weight="w", jacobian=jacobian)
 

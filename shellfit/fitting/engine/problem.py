@@ -338,7 +338,7 @@ class Problem:
         for name, res in self.residual_values(values).items():
             r = self.residuals[name]
             sq = _sq(res)
-            c = r.group_weights(sq) * r.loss.rho(sq)
+            c = r.group_weights(sq) * r.loss.rho(sq, _sign(r, res))
             c = c.reshape(c.shape[0], -1).sum(1) if (per_frame and r.kind == "frame") else c.sum()
             terms[name] = float(c.sum())
             total = c if total is None else total + c
@@ -369,11 +369,12 @@ class Problem:
             else:
                 res, Jf, Js = self._jac_shared(r, values, fs)
             s = _sq(res)                                                   # (..., G)
-            c = r.group_weights(s) * r.loss.rho(s)
+            sign = _sign(r, res)
+            c = r.group_weights(s) * r.loss.rho(s, sign)
             c = c.reshape(c.shape[0], -1).sum(1) if (per_frame and r.kind == "frame") else c.sum()
             terms[name] = float(c.sum())
             total = c if total is None else total + c
-            w = (r.group_weights(s) * r.loss.weight(s)).repeat_interleave(res.shape[-1], -1)   # (..., G k)
+            w = (r.group_weights(s) * r.loss.weight(s, sign)).repeat_interleave(res.shape[-1], -1)   # (..., G k)
             w = w.reshape(*res.shape[:-2], -1) if r.kind != "shared" else w.reshape(-1)
             e = res.reshape(w.shape)
             if r.kind == "frame" and isinstance(Jf, tuple) and Jf[0] == "normal":   # supplied model
@@ -557,6 +558,15 @@ class Problem:
                 return r.fn(ps), None, None
         jac, res = jacfwd(f, has_aux=True)(self._zeros(fs, values, False))
         return res, None, _flat_jac(jac, 0)
+
+
+def _sign(r: Residual, res: torch.Tensor):
+    """The signed scalar residuals ``(..., G)`` of a block with a signed loss (None otherwise)."""
+    if not r.loss.signed:
+        return None
+    if res.shape[-1] != 1:
+        raise ValueError(f"loss: a signed loss needs scalar residual groups (last dimension 1), got {tuple(res.shape)}")
+    return res[..., 0]
 
 
 def _sq(res: torch.Tensor) -> torch.Tensor:

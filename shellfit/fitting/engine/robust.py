@@ -20,7 +20,14 @@ gm, "unit"         ``s / (s + sigma^2)``                        ``sigma^2 / (s +
 gm, "barron"       ``2 x / (x + 4)``, ``x = s / sigma^2``       ``8 / (sigma^2 (x + 4)^2)``
 huber              ``s/2`` if ``sqrt(s) <= delta`` else         ``1/2`` or ``delta / (2 sqrt s)``
                    ``delta (sqrt(s) - delta/2)``
+signed_gm          ``s`` if ``r < 0``, else gm (``scale``)      ``1``, else as gm
 =================  ===========================================  =====================================
+
+``signed_gm`` is the one kind that depends on the sign of a scalar residual ``r`` (groups of size 1,
+``s = r^2``): quadratic for ``r < 0`` and Geman-McClure for ``r >= 0`` (the clothing term of shape
+under clothing: a scan point may not lie inside the body, and is not pulled in from outside). It is
+C1 at ``r = 0`` for the "sigma2" scaling (both branches ``~ s``). Its ``rho`` and ``weight`` take the
+signed residual as ``sign``; the engine passes it for this kind (:attr:`Robust.signed`).
 """
 from __future__ import annotations
 
@@ -32,7 +39,7 @@ from shellfit.fitting.losses import geman_mcclure, huber
 
 __all__ = ["Robust", "SQUARED"]
 
-_KINDS = ("squared", "gm", "huber")
+_KINDS = ("squared", "gm", "huber", "signed_gm")
 _SCALES = ("sigma2", "unit", "barron")
 
 
@@ -42,7 +49,7 @@ class Robust:
 
     Attributes
     ----------
-    kind : {"squared", "gm", "huber"}
+    kind : {"squared", "gm", "huber", "signed_gm"}
     sigma : float
         Geman-McClure scale or Huber threshold ``delta`` (> 0; unused for ``"squared"``), in the
         units of the residual.
@@ -62,20 +69,37 @@ class Robust:
         if not float(self.sigma) > 0:
             raise ValueError(f"sigma: expected a positive number, got {self.sigma!r}")
 
-    def rho(self, s: torch.Tensor) -> torch.Tensor:
-        """Loss of squared norms ``s (...)`` (non-negative)."""
+    @property
+    def signed(self) -> bool:
+        """Whether the loss depends on the sign of a scalar residual (``signed_gm``)."""
+        return self.kind == "signed_gm"
+
+    def _inside(self, s: torch.Tensor, sign):
+        if sign is None or sign.shape != s.shape:
+            raise ValueError(f"sign: expected the signed residuals of shape {tuple(s.shape)} for kind "
+                             f"'signed_gm', got {None if sign is None else tuple(sign.shape)}")
+        return sign < 0
+
+    def rho(self, s: torch.Tensor, sign: torch.Tensor | None = None) -> torch.Tensor:
+        """Loss of squared norms ``s (...)`` (non-negative); ``sign (...)``: the signed scalar
+        residuals, needed by (and only used for) ``signed_gm``."""
         if self.kind == "squared":
             return s
         r = torch.sqrt(s.clamp_min(0))
+        if self.kind == "signed_gm":
+            return torch.where(self._inside(s, sign), s, geman_mcclure(r, self.sigma, self.scale))
         if self.kind == "gm":
             return geman_mcclure(r, self.sigma, self.scale)
         return huber(r, self.sigma)
 
-    def weight(self, s: torch.Tensor) -> torch.Tensor:
-        """IRLS weight ``rho'(s)`` of squared norms ``s (...)``."""
+    def weight(self, s: torch.Tensor, sign: torch.Tensor | None = None) -> torch.Tensor:
+        """IRLS weight ``rho'(s)`` of squared norms ``s (...)`` (``sign`` as in :meth:`rho`)."""
         sg2 = float(self.sigma) ** 2
         if self.kind == "squared":
             return torch.ones_like(s)
+        if self.kind == "signed_gm":
+            inside = self._inside(s, sign)
+            return torch.where(inside, torch.ones_like(s), Robust("gm", self.sigma, self.scale).weight(s))
         if self.kind == "gm":
             if self.scale == "sigma2":
                 return sg2 * sg2 / (s + sg2) ** 2

@@ -1,0 +1,162 @@
+"""The fast paths of shape under clothing: the engine's signed robust kind (the clothing term as one
+block), the closed-form Jacobians of the rotation priors, and the closest-point queries."""
+import numpy as np
+import pytest
+import torch
+
+from shellfit.body import BodyModel
+from shellfit.body.rotations import axis_angle_to_matrix, matrix_to_axis_angle
+from shellfit.fitting.clothing.body import SkinnedBody, cloth_penalty, retract_rotations, right_jacobian_inverse, \
+    surface_query
+from shellfit.fitting.engine import Block, LMConfig, Problem, Residual, Robust, solve_least_squares
+
+D = torch.float64
+
+
+@pytest.fixture(scope="module")
+def model():
+    return BodyModel.default(dtype=D)
+
+
+# ------------------------------------------------------------------ signed robust kind
+@pytest.mark.parametrize("scale", ["sigma2", "unit", "barron"])
+def test_signed_gm_values_and_weights(scale):
+    """Quadratic for r < 0, Geman-McClure for r >= 0; the IRLS weight is d rho / d s on both sides."""
+    loss, gm = Robust("signed_gm", 0.3, scale), Robust("gm", 0.3, scale)
+    r = torch.linspace(-2.0, 2.0, 41, dtype=D)
+    r = r[r != 0]
+    s = (r * r).requires_grad_()
+    rho = loss.rho(s, r)
+    torch.testing.assert_close(rho, torch.where(r < 0, s, gm.rho(s)))
+    (d,) = torch.autograd.grad(rho.sum(), s)
+    torch.testing.assert_close(loss.weight(s.detach(), r), d)
+    assert loss.signed and not gm.signed
+    if scale == "sigma2":       # the clothing term of the pipeline, value for value
+        torch.testing.assert_close(rho.detach(), cloth_penalty(r, 0.3))
+    with pytest.raises(ValueError, match="sign"):
+        loss.rho(s.detach())
+
+
+def test_signed_gm_in_the_engine_reaches_a_stationary_point():
+    """A 1-D fit with the clothing term (points inside pull hard, outside saturate): the engine's
+    solution zeroes the finite-difference gradient of the objective sum c(y_i - x)."""
+    rng = np.random.default_rng(0)
+    y = torch.tensor(np.concatenate([rng.normal(0.0, 0.05, 30), rng.uniform(0.2, 1.0, 20)]), dtype=D)
+    sigma = 0.1
+
+    def fn(p, d):
+        return (d["y"] - p["x"])[..., None]                    # (1, G, 1): scan minus body, + outside
+
+    prob = Problem({"x": Block(torch.tensor([[0.4]], dtype=D), per_frame=True)},
+                   {"c": Residual(fn, loss=Robust("signed_gm", sigma), data={"y": y[None]})})
+    res = solve_least_squares(prob, config=LMConfig(iterations=200, ftol=0.0, gtol=1e-14))
+    x = float(res.values["x"])
+
+    def obj(v):
+        return float(cloth_penalty(y - v, sigma).sum())
+    h = 1e-7
+    assert abs((obj(x + h) - obj(x - h)) / (2 * h)) < 1e-5
+    assert obj(x) == pytest.approx(float(res.cost), rel=1e-10)
+    assert obj(x) < obj(x + 1e-3) and obj(x) < obj(x - 1e-3)
+    # the cloth points outside do not drag the body out: the minimiser sits near the skin points
+    assert x < 0.0
+
+
+def test_signed_loss_needs_scalar_groups():
+    prob = Problem({"x": Block(torch.zeros(1, 2, dtype=D), per_frame=True)},
+                   {"c": Residual(lambda p, d: p["x"][:, None, :] - 1.0, loss=Robust("signed_gm", 0.1))})
+    with pytest.raises(ValueError, match="scalar"):
+        prob.cost(prob.values())
+
+
+# ------------------------------------------------------------------ rotation priors
+def test_right_jacobian_inverse_matches_finite_differences():
+    g = torch.Generator().manual_seed(0)
+    v = torch.cat([0.9 * torch.randn(6, 3, generator=g, dtype=D), torch.tensor([[1e-5, -2e-5, 0.0], [0, 0, 0]],
+                                                                                 dtype=D)])
+    J = right_jacobian_inverse(v)
+    h = 1e-6
+    E = torch.eye(3, dtype=D)
+    fd = torch.stack([(retract_rotations(v, h * E[i].expand_as(v)) - retract_rotations(v, -h * E[i].expand_as(v)))
+                      / (2 * h) for i in range(3)], -1)
+    torch.testing.assert_close(J, fd, rtol=0, atol=1e-8)
+    torch.testing.assert_close(J[-1], torch.eye(3, dtype=D))      # identity at the identity rotation
+    # closed form: Jr^{-1}(v) v = v (the axis is fixed)
+    torch.testing.assert_close((J @ v[..., None])[..., 0], v)
+
+
+def test_prior_jacobians_equal_autograd(model):
+    """The pose and temporal prior blocks' closed-form Jacobians equal the engine's autograd ones."""
+    from shellfit.fitting.clothing.terms import PoseTerms, ScanFrames, SequenceProblem
+    body = SkinnedBody(model, frozen=("eye", "toe", "finger", "thumb", "metacarpal"))
+    from shellfit.fitting.clothing.tracking import estimated_joints
+    g = torch.Generator().manual_seed(3)
+    T = 2
+    R = axis_angle_to_matrix(0.3 * torch.randn(T, model.num_joints, 3, generator=g, dtype=D))
+    t = torch.zeros(T, 3, dtype=D)
+    z = torch.zeros(body.num_shape, dtype=D)
+    cols = estimated_joints(body, (0, 1, 2, 3))
+    nc = len(cols)
+    targets = axis_angle_to_matrix(0.3 * torch.randn(T, nc, 3, generator=g, dtype=D))
+    pose = PoseTerms(prior=torch.rand(nc, generator=g, dtype=D), targets=targets,
+                     temporal=torch.rand(T, nc, generator=g, dtype=D))
+    pts = [np.random.default_rng(f).normal(size=(20, 3)) for f in range(T)]
+    sp = SequenceProblem(body, ScanFrames(pts, [np.zeros(20)] * T), R, t, z, cols, [], None, pose)
+    prob = sp.problem
+    vals = prob.values()
+    for name in ("pose", "temporal"):
+        r = prob.residuals[name]
+        res, Jf, _ = prob._jac_frame(r, vals, ["rot"], [])
+        auto = Residual(r.fn, kind="frame", loss=r.loss, data=r.data, group_weight=r.group_weight)
+        res2, Jf2, _ = prob._jac_frame(auto, vals, ["rot"], [])
+        torch.testing.assert_close(res, res2)
+        torch.testing.assert_close(Jf, Jf2, rtol=0, atol=1e-9)
+
+
+# ------------------------------------------------------------------ closest points
+def _posed_case(model, seed=0, n=1500):
+    body = SkinnedBody(model, frozen=("eye", "toe", "finger", "thumb", "metacarpal"))
+    g = torch.Generator().manual_seed(seed)
+    rv, rj = body.rest(torch.zeros(body.num_shape, dtype=D))
+    R = axis_angle_to_matrix(0.2 * torch.randn(model.num_joints, 3, generator=g, dtype=D))
+    v = body.pose(rv, rj, R, torch.zeros(3, dtype=D))["verts"].numpy()
+    rng = np.random.default_rng(seed)
+    p = v[rng.integers(0, len(v), n)] + rng.normal(0, 0.02, (n, 3))
+    return body, v, p
+
+
+def test_surface_query_equals_igl_signed_distance(model):
+    import igl
+    body, v, p = _posed_case(model)
+    F = body.faces_np
+    s, face, bary, n = surface_query(p, v, F)
+    s_ref, f_ref, c_ref, _ = igl.signed_distance(p, v, F, sign_type=igl.SIGNED_DISTANCE_TYPE_PSEUDONORMAL)
+    np.testing.assert_allclose(s, s_ref, rtol=0, atol=1e-12)
+    c = (v[F[face]] * bary[:, :, None]).sum(1)
+    np.testing.assert_allclose(c, c_ref, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(p - c, s[:, None] * n, rtol=0, atol=1e-9)
+
+
+def test_skin_face_correspondences_equal_a_query_on_the_skin_faces(model):
+    """Skin points are matched to skin faces only: the pipeline queries again only the skin points
+    whose closest face is not a skin face; the result equals querying every skin point on the skin faces."""
+    from shellfit.fitting.clothing.terms import PoseTerms, ScanFrames, SequenceProblem, Surface
+    from shellfit.fitting.clothing.tracking import estimated_joints
+    from data_tools.synthetic import garment_regions
+    body, v, p = _posed_case(model, seed=1)
+    F = body.faces_np
+    skin_f = (garment_regions(model)[F] == 0).all(1)
+    rng = np.random.default_rng(2)
+    skin = rng.random(len(p)) < 0.5
+    cols = estimated_joints(body, (0,))
+    sp = SequenceProblem(body, ScanFrames([p], [(~skin).astype(int)]), torch.eye(3, dtype=D).repeat(
+        1, model.num_joints, 1, 1), torch.zeros(1, 3, dtype=D), torch.zeros(body.num_shape, dtype=D), cols,
+        [Surface("body", skin_faces=skin_f)], None, PoseTerms(prior=torch.ones(len(cols), dtype=D)))
+    s, face, bary, n = sp._correspond(sp.surfaces["body"], v[None])[0]
+    sub = np.flatnonzero(skin_f)
+    s2, f2, b2, _ = surface_query(p[skin], v, F[sub])
+    np.testing.assert_allclose(np.abs(s[skin]), np.abs(s2), rtol=0, atol=1e-12)
+    assert skin_f[face[skin]].all()
+    s3, f3, _, _ = surface_query(p[~skin], v, F)
+    np.testing.assert_array_equal(face[~skin], f3)
+    np.testing.assert_allclose(s[~skin], s3, rtol=0, atol=1e-12)

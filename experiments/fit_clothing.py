@@ -42,7 +42,10 @@ from experiments._record import Run
 ROOT = Path(__file__).resolve().parents[1]
 MOTIONS = {"A": dict(seed=7, pose_scale=0.2, num_keyposes=2), "B": dict(seed=11, pose_scale=0.3, num_keyposes=3),
            # other subjects and key poses with the settings of A and B (checks of settings chosen on A and B)
-           "W": dict(seed=22, pose_scale=0.2, num_keyposes=2), "V": dict(seed=21, pose_scale=0.3, num_keyposes=3)}
+           "W": dict(seed=22, pose_scale=0.2, num_keyposes=2), "V": dict(seed=21, pose_scale=0.3, num_keyposes=3),
+           # DEVELOPMENT motions: the only sequences settings may be chosen on (A, B, W, V are evaluation)
+           "D": dict(seed=3, pose_scale=0.2, num_keyposes=2), "E": dict(seed=5, pose_scale=0.3, num_keyposes=3)}
+DEVELOPMENT_MOTIONS = ("D", "E")
 
 
 def _render_row(model, scans, res, f, style, title):
@@ -100,7 +103,24 @@ def worker(spec: dict) -> dict:
            "cpu_seconds_per_frame": cpu / spec["frames"], "load_average": os.getloadavg()[0],
            "stage_seconds": {k: round(v, 2) for k, v in res["stage_seconds"].items()}}
     out["stages"] = sorted({f"{a}:{b}" for a, b in res["stages"]}) if "stages" in res else None
+    if spec.get("meshes"):      # for two-sided errors computed by the caller (any checkout)
+        out["meshes"] = {"rest_est": model.rest_shape(res["betas"]).vertices[0].tolist(),
+                         "rest_true": model.rest_shape(scans.betas[None]).vertices[0].tolist(),
+                         "posed_est": res["vertices"].tolist(), "posed_true": scans.body_vertices.tolist(),
+                         "faces": model.faces.tolist()}
     return out
+
+
+def two_sided(row: dict) -> dict:
+    """Two-sided errors (mm, :func:`shellfit.fitting.scans.surface_error`) of a worker row's meshes:
+    the rest shape (zero pose; the number that matters) and the posed bodies (RMS over frames)."""
+    from shellfit.fitting.scans import surface_error
+    m = row.pop("meshes")
+    F = np.asarray(m["faces"])
+    rest = surface_error(np.asarray(m["rest_est"]), F, np.asarray(m["rest_true"]), F)
+    posed = [surface_error(np.asarray(a), F, np.asarray(b), F).rms for a, b in zip(m["posed_est"], m["posed_true"])]
+    return {"rest_shape_rms2_mm": rest.rms * 1000, "rest_shape_mean2_mm": rest.mean * 1000,
+            "posed_rms2_mm": float(np.sqrt(np.mean(np.square(posed)))) * 1000}
 
 
 def compare(args, run) -> int:
@@ -110,11 +130,14 @@ def compare(args, run) -> int:
     from concurrent.futures import ThreadPoolExecutor
     old_root = Path(args.compare).resolve()
     specs = [{"motion": m, "subject": s, "style": st, "frames": args.frames, "subjects": args.subjects,
-              "points": args.points}
+              "points": args.points, "meshes": True}
              for m in args.motions for s in (range(args.subjects) if not args.only else
                                              [int(x) for x in args.only.split(",")])
              for st in args.styles.split(",")]
-    jobs = [(impl, root, sp) for sp in specs for impl, root in (("old", old_root), ("new", ROOT))]
+    roots = [("old", old_root)] + ([("older", Path(args.compare_older).resolve())] if args.compare_older else []) + \
+        [("new", ROOT)]
+    impls = [i for i, _ in roots]
+    jobs = [(impl, root, sp) for sp in specs for impl, root in roots]
 
     def one(job):
         impl, root, sp = job
@@ -127,8 +150,10 @@ def compare(args, run) -> int:
         if p.returncode:
             raise RuntimeError(f"{impl} worker {sp} failed:\n{p.stderr[-3000:]}")
         row = json.loads(p.stdout.strip().splitlines()[-1])
-        print(f"{impl} {sp['motion']}{sp['subject']} {sp['style']:5s}: posed {row['rms_mm']:.2f} mm, rest "
-              f"{row['rest_shape_rms_mm']:.2f} mm, {row['cpu_seconds_per_frame']:.1f} CPU s/frame", flush=True)
+        row.update(two_sided(row))
+        print(f"{impl} {sp['motion']}{sp['subject']} {sp['style']:5s}: rest (two-sided) {row['rest_shape_rms2_mm']:.2f} mm, "
+              f"posed (two-sided) {row['posed_rms2_mm']:.2f} mm, {row['cpu_seconds_per_frame']:.1f} CPU s/frame",
+              flush=True)
         return impl, row
 
     load0 = os.getloadavg()
@@ -140,20 +165,24 @@ def compare(args, run) -> int:
         key = (sp["motion"], sp["subject"], sp["style"])
         pair = {impl: r for impl, r in done if (r["motion"], r["subject"], r["style"]) == key}
         rows.append({"motion": sp["motion"], "subject": sp["subject"], "style": sp["style"], "frames": sp["frames"],
-                     "old": pair["old"], "new": pair["new"]})
+                     "role": "development" if sp["motion"] in DEVELOPMENT_MOTIONS else "evaluation",
+                     **{impl: pair[impl] for impl in impls}})
     summary = {}
     for st in sorted({r["style"] for r in rows}):
         rs = [r for r in rows if r["style"] == st]
         summary[st] = {f"{impl}_{k}": float(np.median([r[impl][k] for r in rs])) if "cpu" in k else
                        float(np.mean([r[impl][k] for r in rs]))
-                       for impl in ("old", "new") for k in ("cpu_seconds_per_frame", "rest_shape_rms_mm", "rms_mm",
-                                                            "shape_in_true_pose_rms_mm")}
+                       for impl in impls for k in ("cpu_seconds_per_frame", "rest_shape_rms2_mm", "posed_rms2_mm",
+                                                   "rest_shape_rms_mm", "rms_mm", "shape_in_true_pose_rms_mm")}
         summary[st]["sequences"] = len(rs)
     run.write_json(Path(args.out) / f"{args.name}.json", {
         "rows": rows, "summary": summary, "threads": 1, "jobs": args.jobs, "points_per_frame": args.points,
-        "old_root": str(old_root), "load_average_start_end": [load0, load1], "motions": MOTIONS,
+        "roots": {i: str(r) for i, r in roots}, "load_average_start_end": [load0, load1], "motions": MOTIONS,
+        "development_motions": list(DEVELOPMENT_MOTIONS),
         "note": "summary: mean errors (mm) and median CPU s per frame over the sequences of each style; "
-                "old = the previous hand-written LM implementation, new = the engine port"})
+                "rest_shape_rms2_mm / posed_rms2_mm: two-sided (shellfit.fitting.scans.surface_error), the rest "
+                "shape in zero pose is the number that matters; rest_shape_rms_mm / rms_mm: the former one-sided "
+                "point-to-surface RMS; roots: the checkout each implementation ran from (1 thread each)"})
     print("summary", json.dumps(summary, indent=1))
     return 0
 
@@ -167,7 +196,7 @@ def main(argv=None) -> int:
                    "are still drawn for --subjects subjects)")
     p.add_argument("--frames", type=int, default=6)
     p.add_argument("--motions", default="AB", help="motion settings to run (A: 0.2 rad, 2 keys; B: 0.3 rad, 3 keys; "
-                   "W, V: the settings of A, B with other seeds)")
+                   "W, V: the settings of A, B with other seeds; D, E: the development motions)")
     p.add_argument("--styles", default="tight,loose")
     p.add_argument("--points", type=int, default=2500, help="scan points used per frame")
     p.add_argument("--threads", type=int, default=1)
@@ -175,6 +204,8 @@ def main(argv=None) -> int:
     p.add_argument("--name", default="fitting_clothing", help="result file OUT/NAME.json and report folder OUT/NAME/")
     p.add_argument("--compare", default=None, metavar="OLD_ROOT",
                    help="run every sequence with the checkout at OLD_ROOT and with this one (one file)")
+    p.add_argument("--compare-older", default=None, metavar="OLDER_ROOT",
+                   help="with --compare: a third checkout run alike (e.g. the pre-engine code)")
     p.add_argument("--jobs", type=int, default=1, help="parallel fits with --compare (1 thread each)")
     p.add_argument("--config", default="{}", help="JSON of ClothingConfig overrides, e.g. "
                    "'{\"robust_levels\": [1], \"sigma_track\": 0.005, \"skin_weight\": 3}'")

@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from shellfit.body import BodyModel
-from shellfit.body.rotations import axis_angle_to_matrix, matrix_to_axis_angle
+from shellfit.body.rotations import axis_angle_to_matrix
 from shellfit.fitting.clothing.body import SkinnedBody, cloth_penalty, retract_rotations, right_jacobian_inverse, \
     surface_query
 from shellfit.fitting.engine import Block, LMConfig, Problem, Residual, Robust, solve_least_squares
@@ -160,3 +160,22 @@ def test_skin_face_correspondences_equal_a_query_on_the_skin_faces(model):
     s3, f3, _, _ = surface_query(p[~skin], v, F)
     np.testing.assert_array_equal(face[~skin], f3)
     np.testing.assert_allclose(s[~skin], s3, rtol=0, atol=1e-12)
+
+
+# ------------------------------------------------------------------ coarse stages' points
+def test_coarse_frames_are_a_fixed_subset_with_their_labels():
+    from shellfit.fitting.clothing.state import SequenceState, coarse_subset
+    rng = np.random.default_rng(0)
+    pts = [rng.normal(size=(50, 3)), rng.normal(size=(8, 3))]
+    skin = [rng.random(50), rng.random(8)]
+    st = SequenceState(pts, skin, torch.zeros(6, dtype=D), torch.eye(3, dtype=D).repeat(2, 4, 1, 1),
+                       torch.zeros(2, 3, dtype=D), torch.zeros(10, 3, dtype=D))
+    full, c1, c2 = st.frames(), st.frames(20), st.frames(20)
+    assert [len(p) for p in c1.points] == [20, 8]                  # at most 20, all of a smaller frame
+    for f in range(2):
+        np.testing.assert_array_equal(c1.points[f], c2.points[f])  # the same subset on every call
+        k = coarse_subset(len(pts[f]), 20)
+        np.testing.assert_array_equal(c1.points[f], pts[f][k])
+        np.testing.assert_array_equal(c1.labels[f], full.labels[f][k])
+    assert len(np.unique(coarse_subset(50, 20))) == 20 and np.all(np.diff(coarse_subset(50, 20)) > 0)
+    np.testing.assert_array_equal(coarse_subset(5, 0), np.arange(5))

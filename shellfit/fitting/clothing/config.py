@@ -11,11 +11,14 @@ import math
 from dataclasses import dataclass, field
 
 __all__ = ["SamplingConfig", "TermsConfig", "AlignConfig", "TrackConfig", "FusionConfig", "TemplateConfig",
-           "JointConfig", "RestartStageConfig", "ClothingConfig", "FLAT_NAMES"]
+           "JointConfig", "RestartStageConfig", "ClothingConfig", "FLAT_NAMES", "check_fields"]
 
 
-def _check(obj, positive=(), at_least_one=()):
-    """Finite, non-negative numbers; ``positive`` > 0; ``at_least_one`` >= 1 (ValueError naming the field)."""
+def check_fields(obj, positive=(), at_least_one=()):
+    """Validate the numeric fields of a settings dataclass ``obj``: finite and non-negative, those named
+    in ``positive`` > 0, those in ``at_least_one`` >= 1, int fields integers (ValueError naming
+    ``Class.field``). Shared by the stage sections here and the term dataclasses of the stages
+    (:class:`~shellfit.fitting.clothing.tracking.TrackTerms`, :class:`~shellfit.fitting.clothing.joint.JointTerms`)."""
     name = type(obj).__name__
     for f in dataclasses.fields(obj):
         v = getattr(obj, f.name)
@@ -38,14 +41,16 @@ def _check(obj, positive=(), at_least_one=()):
 @dataclass(frozen=True)
 class SamplingConfig:
     """Scan points per frame (seeded): ``points`` in all, up to ``skin_points`` of them skin-labelled
-    first (0: uniform)."""
+    first (0: uniform); ``coarse_points``: the alignment and the clothed-template tracking use a fixed
+    subset of at most that many of them (0: all), the shape fits and the joint solve all of them."""
 
     points: int = 2500
     skin_points: int = 1500
     seed: int = 0
+    coarse_points: int = 0
 
     def __post_init__(self):
-        _check(self, at_least_one=("points",))
+        check_fields(self, at_least_one=("points",))
 
 
 @dataclass(frozen=True)
@@ -75,7 +80,7 @@ class TermsConfig:
     frozen: tuple = ("eye", "toe", "finger", "thumb", "metacarpal")
 
     def __post_init__(self):
-        _check(self, positive=("sigma_skin", "sigma_align", "sigma_track", "sigma_shape"))
+        check_fields(self, positive=("sigma_skin", "sigma_align", "sigma_track", "sigma_shape"))
 
 
 @dataclass(frozen=True)
@@ -94,7 +99,7 @@ class AlignConfig:
     predict: bool = True
 
     def __post_init__(self):
-        _check(self, at_least_one=("iterations",))
+        check_fields(self, at_least_one=("iterations",))
         lv = self.robust_levels
         if not isinstance(lv, (tuple, list)) or not lv or not all(isinstance(k, int) and 0 <= k <= 4 for k in lv):
             raise ValueError(f"AlignConfig.robust_levels: expected a non-empty tuple of ints in [0, 4], got {lv!r}")
@@ -109,7 +114,7 @@ class TrackConfig:
     offset_laplacian: float = 2.0
 
     def __post_init__(self):
-        _check(self)
+        check_fields(self)
 
 
 @dataclass(frozen=True)
@@ -123,7 +128,7 @@ class FusionConfig:
     source: str = "points"
 
     def __post_init__(self):
-        _check(self, at_least_one=("rounds",))
+        check_fields(self, at_least_one=("rounds",))
         if self.source not in ("alignments", "points"):
             raise ValueError(f"FusionConfig.source: expected 'alignments' or 'points', got {self.source!r}")
 
@@ -152,7 +157,7 @@ class TemplateConfig:
     prior_min_scale: float = 0.25
 
     def __post_init__(self):
-        _check(self, positive=("sigma",))
+        check_fields(self, positive=("sigma",))
         if not 0 < self.prior_min_scale <= 1:
             raise ValueError(f"TemplateConfig.prior_min_scale: expected in (0, 1], got {self.prior_min_scale!r}")
 
@@ -167,7 +172,7 @@ class JointConfig:
     skin: float = 3.0
 
     def __post_init__(self):
-        _check(self)
+        check_fields(self)
 
 
 @dataclass(frozen=True)
@@ -180,7 +185,7 @@ class RestartStageConfig:
     hops: tuple = ("wrist.l", "wrist.r")
 
     def __post_init__(self):
-        _check(self)
+        check_fields(self)
 
 
 @dataclass(frozen=True)
@@ -226,6 +231,7 @@ class ClothingConfig:
 #: Former flat field name -> (section, field) of :class:`ClothingConfig`.
 FLAT_NAMES = {
     "points": ("sampling", "points"), "skin_points": ("sampling", "skin_points"), "seed": ("sampling", "seed"),
+    "coarse_points": ("sampling", "coarse_points"),
     "sigma_skin": ("terms", "sigma_skin"), "sigma_align": ("terms", "sigma_align"),
     "sigma_track": ("terms", "sigma_track"), "sigma_shape": ("terms", "sigma_shape"),
     "reverse": ("terms", "reverse"), "pose_prior": ("terms", "pose_prior"), "fine_prior": ("terms", "fine_prior"),

@@ -56,8 +56,11 @@ def freeform_offsets(verts: np.ndarray, faces: np.ndarray, points: np.ndarray, r
     Parameters
     ----------
     verts : (V, 3) float64 array
+        The posed body the offsets start from (metres).
     faces : (F, 3) int array
+        Its triangles (the Laplacian's connectivity when ``lap`` is None).
     points : (N, 3) float64 array
+        The frame's scan points, skin and cloth alike.
     rounds : int
         ICP rounds (correspondences re-found on ``verts + E``).
     sigma : float

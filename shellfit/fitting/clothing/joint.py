@@ -29,6 +29,7 @@ import torch
 
 from shellfit.body.rotations import axis_angle_to_matrix, matrix_to_axis_angle
 from shellfit.fitting.clothing.body import SkinnedBody
+from shellfit.fitting.clothing.config import check_fields
 from shellfit.fitting.clothing.terms import PoseTerms, ScanFrames, SequenceProblem, Surface
 from shellfit.fitting.clothing.tracking import estimated_joints, prior_weights, temporal_terms
 from shellfit.fitting.engine import LMConfig, solve_least_squares
@@ -68,13 +69,7 @@ class JointTerms:
     temporal: float = 1e-5
 
     def __post_init__(self):
-        for name in ("sigma_template", "sigma_skin", "sigma_cloth"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name}: expected > 0, got {getattr(self, name)}")
-        for name in ("template", "skin", "cloth", "pose_prior", "fine_prior", "stiff_factor", "shape_prior",
-                     "temporal"):
-            if not getattr(self, name) >= 0:
-                raise ValueError(f"{name}: expected >= 0, got {getattr(self, name)}")
+        check_fields(self, positive=("sigma_template", "sigma_skin", "sigma_cloth"))
 
 
 @dataclass

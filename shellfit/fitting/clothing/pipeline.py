@@ -41,7 +41,6 @@ from shellfit.fitting.clothing.joint import JointTerms, joint_sequence_fit
 from shellfit.fitting.clothing.restart import RestartConfig, restart_sequence
 from shellfit.fitting.scans.segment import ScanSegmenter
 from shellfit.fitting.clothing.state import SequenceState
-from shellfit.fitting.clothing.terms import ScanFrames
 from shellfit.fitting.clothing.template import template_offsets, track_template, vertex_labels
 from shellfit.fitting.clothing.tracking import TrackTerms, track
 from shellfit.fitting.engine import SOLVER_NAME
@@ -162,9 +161,12 @@ class ShapeUnderClothing:
         pts, skin = self._inputs(points, labels)
         T = len(pts)
         times = {}
-        frames = ScanFrames(pts, [(s < 0.5).astype(np.int64) for s in skin])
-        zs, R, t = align_sequence(self.body, self.config, frames, self.up, callbacks)
-        state = SequenceState(pts, skin, zs.mean(0), R, t, torch.zeros(self.body.num_vertices, 3, dtype=torch.float64))
+        state = SequenceState(pts, skin, torch.zeros(self.body.num_shape, dtype=torch.float64),
+                              torch.zeros(T, self.model.num_joints, 3, 3, dtype=torch.float64),
+                              torch.zeros(T, 3, dtype=torch.float64), torch.zeros(self.body.num_vertices, 3, dtype=torch.float64))
+        zs, R, t = align_sequence(self.body, self.config, state.frames(self.config.sampling.coarse_points), self.up,
+                                  callbacks)
+        state.shape, state.rotations, state.transl = zs.mean(0), R, t
         state.record("align", SOLVER_NAME)
         times["align"] = time.perf_counter() - t0
         self._segment(state, segment, "align")
@@ -235,6 +237,7 @@ class ShapeUnderClothing:
     def _template_round(self, state: SequenceState, skin, rounds, tag, pull, terms, times, callbacks):
         cfg = self.config.template
         frames = state.frames()
+        coarse = state.frames(self.config.sampling.coarse_points)
         skin_v = skin > 0.5
         skin_f = skin_v[self.body.faces_np].all(1) if cfg.skin_faces else None
         for k in range(rounds):
@@ -243,7 +246,7 @@ class ShapeUnderClothing:
             state.offsets = template_offsets(self.body, state.shape, state.offsets, state.rotations, state.transl,
                                              frames, skin=skin, lap=self.lap,
                                              laplacian=self.config.track.offset_laplacian, normal=cfg.normal)
-            R, t, _ = track_template(self.body, state.shape, state.offsets, state.rotations, state.transl, frames,
+            R, t, _ = track_template(self.body, state.shape, state.offsets, state.rotations, state.transl, coarse,
                                      terms, iterations=self.config.track.iterations, neighbours=nb,
                                      skin_vertices=skin_v if pull else None, lost=cfg.lost, skin_faces=skin_f,
                                      temporal=self.config.terms.temporal_prior)

@@ -9,7 +9,14 @@ import torch
 
 from shellfit.fitting.clothing.terms import ScanFrames
 
-__all__ = ["SequenceState"]
+__all__ = ["SequenceState", "coarse_subset"]
+
+
+def coarse_subset(n: int, k: int, seed: int = 0) -> np.ndarray:
+    """Sorted indices of a seeded subset of ``min(n, k)`` of ``n`` points (all when ``k <= 0``)."""
+    if k <= 0 or n <= k:
+        return np.arange(n)
+    return np.sort(np.random.default_rng(seed).choice(n, k, replace=False))
 
 
 @dataclass
@@ -69,9 +76,13 @@ class SequenceState:
         """Hard labels per frame (0 skin where the skin probability is >= 0.5, 1 cloth)."""
         return [(np.asarray(s) < 0.5).astype(np.int64) for s in self.skin]
 
-    def frames(self) -> ScanFrames:
-        """The scan frames with the current hard labels."""
-        return ScanFrames(self.points, self.labels)
+    def frames(self, max_points: int = 0) -> ScanFrames:
+        """The scan frames with the current hard labels; ``max_points > 0``: at most that many points
+        per frame, a fixed seeded subset (the same on every call; the coarse stages' points)."""
+        if max_points <= 0:
+            return ScanFrames(self.points, self.labels)
+        keep = [coarse_subset(len(p), max_points) for p in self.points]
+        return ScanFrames([p[k] for p, k in zip(self.points, keep)], [lab[k] for lab, k in zip(self.labels, keep)])
 
     def copy(self, **changes) -> "SequenceState":
         """A copy (tensors cloned) with ``changes`` applied."""

@@ -14,6 +14,7 @@ import numpy as np
 import torch
 
 from shellfit.fitting.clothing.body import SkinnedBody
+from shellfit.fitting.clothing.config import check_fields
 from shellfit.fitting.clothing.terms import PoseTerms, Reverse, ScanFrames, SequenceProblem, Surface
 from shellfit.fitting.engine import LMConfig, solve_least_squares
 
@@ -61,9 +62,7 @@ class TrackTerms:
     def __post_init__(self):
         if self.mode not in ("align", "track"):
             raise ValueError(f"mode: expected 'align' or 'track', got {self.mode!r}")
-        for name in ("sigma_skin", "sigma_cloth", "sigma_reverse", "sigma_reverse_skin"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name}: expected > 0, got {getattr(self, name)}")
+        check_fields(self, positive=("sigma_skin", "sigma_cloth", "sigma_reverse", "sigma_reverse_skin"))
 
 
 @dataclass

@@ -128,6 +128,7 @@ def surface_error(verts_a, faces_a, verts_b, faces_b, parts_a=None, parts_b=None
     Returns
     -------
     SurfaceError
+        RMS, mean and maximum over both sides, each side's distances and RMS, per-part values.
 
     Examples
     --------

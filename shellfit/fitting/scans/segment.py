@@ -68,7 +68,9 @@ _METHODS = ("meanfield", "graphcut", "none")
 
 @dataclass(frozen=True)
 class SegmentationConfig:
-    """Settings of :func:`segment_scan` (lengths in the scan's units, metres for shellfit's bodies).
+    """Settings of :func:`segment_scan` (lengths in the scan's units, metres for shellfit's bodies):
+    the skin / cloth mixture of the signed distance and the normal agreement, its EM re-estimation,
+    and the Potts smoothness prior over the k-NN graph.
 
     Attributes
     ----------
@@ -337,7 +339,9 @@ def knn_graph(points, k: int = 10) -> sp.csr_matrix:
     Parameters
     ----------
     points : (N, 3) float array
+        The scan points.
     k : int
+        Neighbours of every point before symmetrisation (an edge where either point picked the other).
 
     Returns
     -------
@@ -468,6 +472,8 @@ def segment_scan(points, normals, body_vertices, body_faces, config: Segmentatio
     Returns
     -------
     SegmentationResult
+        Skin probabilities with the unary log-odds, signed distances, normal agreement and the
+        configuration after EM (its estimated offsets and scales).
 
     Examples
     --------
@@ -516,14 +522,13 @@ class ScanSegmenter:
     Examples
     --------
     >>> import numpy as np, trimesh
-    >>> from shellfit.fitting.scans import ScanSegmenter
-    >>> body = trimesh.creation.icosphere(3)
-    >>> u = np.random.default_rng(0).normal(size=(2000, 3))
-    >>> u /= np.linalg.norm(u, axis=1, keepdims=True)
-    >>> pts = u * np.where(u[:, 2] < 0, 1.03, 1.0)[:, None]
-    >>> skin = ScanSegmenter()(pts, body.vertices, body.faces)
-    >>> skin.shape, float(((skin > 0.5) == (u[:, 2] >= 0)).mean()) > 0.97
-    ((2000,), True)
+    >>> from shellfit.fitting.scans import ScanSegmenter, SegmentationConfig
+    >>> x = trimesh.creation.icosphere(3).vertices              # the body: a unit sphere
+    >>> scan = np.where(x[:, 2:] < 0, 1.03 * x, x)               # a 3 cm garment below the equator
+    >>> segment = ScanSegmenter(SegmentationConfig(method="graphcut"))
+    >>> skin = segment(scan, x, trimesh.creation.icosphere(3).faces)
+    >>> bool(((skin > 0.5) == (x[:, 2] >= 0)).mean() > 0.97), segment.last.config.cloth_scale > 0
+    (True, True)
     """
 
     def __init__(self, config: SegmentationConfig = SegmentationConfig(), scans=None, normal_neighbours: int = 12):

@@ -38,7 +38,7 @@ def register(sub) -> None:
     q.add_argument("--points", type=positive_int, default=None, help="scan points sampled per frame (default 2500)")
     q.add_argument("--shape-frames", type=nonneg_int, default=None, help="frames in the fusion scan (default 0: all)")
     q.add_argument("--iterations", type=positive_int, default=None,
-                   help="LM iterations per alignment level and per tracking pass (default 8 and 8)")
+                   help="LM iterations per alignment level and per tracking pass (default 8 and 15)")
     q.add_argument("--template-rounds", type=nonneg_int, default=None,
                    help="alternations of the shared clothed template and the all-frames shape fit "
                         "(0: the paper's per-frame fusion scheme; default: the config's)")

@@ -68,7 +68,9 @@ _METHODS = ("meanfield", "graphcut", "none")
 
 @dataclass(frozen=True)
 class SegmentationConfig:
-    """Settings of :func:`segment_scan` (lengths in the scan's units, metres for shellfit's bodies).
+    """Settings of :func:`segment_scan` (lengths in the scan's units, metres for shellfit's bodies):
+    the skin / cloth mixture of the signed distance and the normal agreement, its EM re-estimation,
+    and the Potts smoothness prior over the k-NN graph.
 
     Attributes
     ----------
@@ -337,7 +339,9 @@ def knn_graph(points, k: int = 10) -> sp.csr_matrix:
     Parameters
     ----------
     points : (N, 3) float array
+        The scan points.
     k : int
+        Neighbours of every point before symmetrisation (an edge where either point picked the other).
 
     Returns
     -------

@@ -55,29 +55,20 @@ class SamplingConfig:
 
 @dataclass(frozen=True)
 class TermsConfig:
-    """Scales and weights shared by the stages.
+    """Scales (metres) and weights shared by the stages."""
 
-    ``sigma_skin``: Geman–McClure scale of skin points; ``sigma_align``: of cloth points in the
-    alignment; ``sigma_track`` / ``sigma_shape``: the outside branch of the clothing term in tracking
-    and in the shape fits; ``reverse``: weight of the body-to-scan term; ``pose_prior``,
-    ``fine_prior`` (fingers/toes), ``shape_prior``; ``stiff_factor``: pose-prior factor of pelvis,
-    spine, clavicles, neck in the template tracking and the joint solve; ``skin_weight``: skin term
-    relative to the cloth term in the clothing-aware tracking; ``temporal_prior``: weight of the
-    temporal prior; ``frozen``: keywords of joint names not estimated.
-    """
-
-    sigma_skin: float = 0.01
-    sigma_align: float = 0.02
-    sigma_track: float = 0.03
-    sigma_shape: float = 0.0015
-    reverse: float = 0.3
-    pose_prior: float = 4e-6
-    fine_prior: float = 1e-5
-    shape_prior: float = 1e-7
-    stiff_factor: float = 10.0
-    skin_weight: float = 1.0
-    temporal_prior: float = 1e-5
-    frozen: tuple = ("eye", "toe", "finger", "thumb", "metacarpal")
+    sigma_skin: float = 0.01  # Geman–McClure scale of the skin points
+    sigma_align: float = 0.02  # Geman–McClure scale of the cloth points in the alignment
+    sigma_track: float = 0.03  # outside branch of the clothing term in the tracking
+    sigma_shape: float = 0.0015  # outside branch of the clothing term in the shape fits
+    reverse: float = 0.3  # weight of the body-to-scan term
+    pose_prior: float = 4e-6  # weight of |theta|^2 of the body joints
+    fine_prior: float = 1e-5  # weight of |theta|^2 of fingers and toes
+    shape_prior: float = 1e-7  # weight of |z|^2
+    stiff_factor: float = 10.0  # pose-prior factor of pelvis, spine, clavicles, neck (template tracking, joint solve)
+    skin_weight: float = 1.0  # skin term relative to the cloth term in the clothing-aware tracking
+    temporal_prior: float = 1e-5  # weight of the temporal prior
+    frozen: tuple = ("eye", "toe", "finger", "thumb", "metacarpal")  # keywords of joint names not estimated
 
     def __post_init__(self):
         check_fields(self, positive=("sigma_skin", "sigma_align", "sigma_track", "sigma_shape"))
@@ -107,11 +98,10 @@ class AlignConfig:
 
 @dataclass(frozen=True)
 class TrackConfig:
-    """Pose tracking: engine ``iterations`` per frame and pass; ``offset_laplacian``: Laplacian weight of
-    the free-form offsets."""
+    """Pose tracking."""
 
-    iterations: int = 15
-    offset_laplacian: float = 2.0
+    iterations: int = 15  # engine iterations per frame and pass
+    offset_laplacian: float = 2.0  # Laplacian weight of the free-form offsets
 
     def __post_init__(self):
         check_fields(self)
@@ -164,12 +154,11 @@ class TemplateConfig:
 
 @dataclass(frozen=True)
 class JointConfig:
-    """Joint solve of the shape with all poses (after the template stage): engine ``iterations``
-    (0: none), weights of the clothed-template term (``template``) and of the skin term (``skin``)."""
+    """Joint solve of the shape with all poses (after the template stage)."""
 
-    iterations: int = 60
-    template: float = 0.3
-    skin: float = 3.0
+    iterations: int = 60  # engine iterations (0: no joint solve)
+    template: float = 0.3  # weight of the clothed-template term
+    skin: float = 3.0  # weight of the skin term
 
     def __post_init__(self):
         check_fields(self)

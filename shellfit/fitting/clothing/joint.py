@@ -39,34 +39,19 @@ __all__ = ["JointTerms", "JointResult", "joint_problem", "joint_sequence_fit", "
 
 @dataclass(frozen=True)
 class JointTerms:
-    """Weights and scales of the joint objective (metres).
+    """Weights and scales (metres) of the joint objective; 0 disables a weighted term."""
 
-    Attributes
-    ----------
-    template : float
-        Weight ``lambda_t`` of the scan-to-clothed-template term (0 disables it).
-    sigma_template : float
-    skin, cloth : float
-        Weights ``lambda_s``, ``lambda_c`` of the naked-body skin and cloth terms.
-    sigma_skin, sigma_cloth : float
-    pose_prior, fine_prior, stiff_factor : float
-    shape_prior : float
-        ``lambda_z`` (per frame).
-    temporal : float
-        ``tau``.
-    """
-
-    template: float = 1.0
-    sigma_template: float = 0.01
-    skin: float = 1.0
-    cloth: float = 1.0
-    sigma_skin: float = 0.01
-    sigma_cloth: float = 0.0015
-    pose_prior: float = 4e-6
-    fine_prior: float = 1e-5
-    stiff_factor: float = 10.0
-    shape_prior: float = 1e-7
-    temporal: float = 1e-5
+    template: float = 1.0  # lambda_t, the scan-to-clothed-template term
+    sigma_template: float = 0.01  # its Geman–McClure scale
+    skin: float = 1.0  # lambda_s, the naked body's skin term
+    cloth: float = 1.0  # lambda_c, the naked body's clothing term
+    sigma_skin: float = 0.01  # Geman–McClure scale of the skin points
+    sigma_cloth: float = 0.0015  # outside branch of the clothing term
+    pose_prior: float = 4e-6  # |theta|^2 of the body joints
+    fine_prior: float = 1e-5  # |theta|^2 of fingers and toes
+    stiff_factor: float = 10.0  # pose-prior factor of the joints with a small range of motion
+    shape_prior: float = 1e-7  # lambda_z, |z|^2 per frame
+    temporal: float = 1e-5  # tau, the temporal prior
 
     def __post_init__(self):
         check_fields(self, positive=("sigma_template", "sigma_skin", "sigma_cloth"))

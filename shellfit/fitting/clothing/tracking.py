@@ -23,41 +23,26 @@ __all__ = ["TrackTerms", "TrackResult", "track", "prior_weights", "estimated_joi
 
 @dataclass(frozen=True)
 class TrackTerms:
-    """Weights and scales of :func:`track` (metres).
+    """Weights and scales (metres) of :func:`track`.
 
-    Attributes
-    ----------
-    mode : {"align", "track"}
-        ``align``: every scan point is a target of the body surface (Geman–McClure ``sigma_cloth``
-        on cloth points); ``track``: cloth points by the clothing term (``sigma_cloth``).
-    sigma_skin, sigma_cloth : float
-    skin, cloth : float
-        Weights of the mean skin and cloth terms.
-    reverse : float
-        Weight of the mean body-to-scan term (each vertex to its nearest scan point, Geman–McClure
-        ``sigma_reverse``; in ``track`` mode only vertices whose nearest scan point is skin); 0
-        disables it.
-    sigma_reverse, sigma_reverse_skin : float
-        Scales of the body-to-scan term and of its skin-vertex-to-skin-point pairs.
-    pose_prior, fine_prior, shape_prior : float
-        Weights of ``|theta|^2`` for body joints, for fingers/toes, and of ``|z|^2``.
-    stiff_factor : float
-        Pose-prior factor of the joints with a small range of motion (pelvis, spine, clavicle,
-        shoulder girdle, neck).
+    ``mode="align"``: every scan point is a target of the body surface (Geman–McClure ``sigma_cloth``
+    on cloth points); ``mode="track"``: cloth points by the clothing term (outside branch
+    ``sigma_cloth``). The body-to-scan term takes each vertex to its nearest scan point (in ``track``
+    mode only vertices whose nearest scan point is skin).
     """
 
-    mode: str = "align"
-    sigma_skin: float = 0.01
-    sigma_cloth: float = 0.02
-    skin: float = 1.0
-    cloth: float = 1.0
-    reverse: float = 0.0
-    sigma_reverse: float = 0.03
-    sigma_reverse_skin: float = 0.03
-    pose_prior: float = 1e-7
-    fine_prior: float = 1e-5
-    shape_prior: float = 1e-7
-    stiff_factor: float = 1.0
+    mode: str = "align"  # "align" or "track"
+    sigma_skin: float = 0.01  # Geman–McClure scale of the skin points
+    sigma_cloth: float = 0.02  # scale of the cloth points (see mode)
+    skin: float = 1.0  # weight of the mean skin term
+    cloth: float = 1.0  # weight of the mean cloth term
+    reverse: float = 0.0  # weight of the mean body-to-scan term (0: off)
+    sigma_reverse: float = 0.03  # Geman–McClure scale of the body-to-scan term
+    sigma_reverse_skin: float = 0.03  # same, for its skin-vertex-to-skin-point pairs
+    pose_prior: float = 1e-7  # |theta|^2 of the body joints
+    fine_prior: float = 1e-5  # |theta|^2 of fingers and toes
+    shape_prior: float = 1e-7  # |z|^2
+    stiff_factor: float = 1.0  # pose-prior factor of pelvis, spine, clavicles, shoulder girdle, neck
 
     def __post_init__(self):
         if self.mode not in ("align", "track"):

@@ -220,15 +220,16 @@ def test_unknown_shape_is_not_biased_by_missing_markers(model, markers, truth):
 
 @pytest.mark.slow
 def test_restarts_keep_the_lowest_objective_and_escape_the_contorted_minimum(model, markers, truth):
-    """A weak pose prior from the start (the former schedule) lands in the contorted minimum; with
-    both starts (in either order) the strong start's solution is kept."""
+    """A weak pose prior from the start (the former schedule) lands in a contorted minimum (with the
+    limb segments' second bones folded it is less contorted than on the full rig, but still several
+    times worse); with both starts the strong start's solution is kept."""
     base = dict(shape_frames=4, window=5)
     weak = MocapFitter(model, markers, MocapConfig(**base, pose_prior_start=(0.05,))).fit(truth["obs"], markers.names)
     both = MocapFitter(model, markers, MocapConfig(**base, pose_prior_start=(0.05, 1000.0))).fit(truth["obs"],
                                                                                                 markers.names)
     e_weak = float(_rest_shape_error(model, weak, truth["seq"].betas[:1]).mean())
     e_both = float(_rest_shape_error(model, both, truth["seq"].betas[:1]).mean())
-    assert e_both < 8e-3 < 3 * 8e-3 < e_weak, (e_both, e_weak)
+    assert e_both < 8e-3 and e_weak > 3 * e_both and e_weak > 1e-2, (e_both, e_weak)
 
 
 def test_select_frames_prefers_complete_frames():

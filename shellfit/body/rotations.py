@@ -19,6 +19,9 @@ __all__ = [
     "quaternion_multiply",
     "special_procrustes",
     "to_rotation_matrix",
+    "skew",
+    "left_jacobian",
+    "right_jacobian_inverse",
 ]
 
 _SMALL = 1e-6
@@ -56,11 +59,64 @@ def axis_angle_to_matrix(aa: torch.Tensor) -> torch.Tensor:
     t = t2_safe.sqrt()
     a = torch.where(small, 1.0 - t2 / 6.0 + t2 * t2 / 120.0, torch.sin(t) / t)
     b = torch.where(small, 0.5 - t2 / 24.0 + t2 * t2 / 720.0, (1.0 - torch.cos(t)) / t2_safe)
-    x, y, z = aa.unbind(-1)
-    zero = torch.zeros_like(x)
-    K = torch.stack([zero, -z, y, z, zero, -x, -y, x, zero], -1).reshape(aa.shape[:-1] + (3, 3))
+    K = skew(aa)
     eye = torch.eye(3, dtype=aa.dtype, device=aa.device)
     return eye + a[..., None, None] * K + b[..., None, None] * (K @ K)
+
+
+def skew(v: torch.Tensor) -> torch.Tensor:
+    """The cross-product matrices ``[v]_x (..., 3, 3)`` of vectors ``v (..., 3)``: ``[v]_x w = v x w``."""
+    x, y, z = v.unbind(-1)
+    o = torch.zeros_like(x)
+    return torch.stack([o, -z, y, z, o, -x, -y, x, o], -1).reshape(v.shape + (3,))
+
+
+def left_jacobian(aa: torch.Tensor) -> torch.Tensor:
+    r"""Left Jacobian of SO(3), ``exp(a + delta) ~ exp([J_l(a) delta]_x) exp(a)``.
+
+    .. math:: J_l(a) = I + \frac{1 - \cos t}{t^2} K + \frac{t - \sin t}{t^3} K^2, \quad K = [a]_\times,\ t = |a|
+
+    The coefficients switch to their Taylor series below ``t^2 = 1e-6`` (``J_l(0) = I``).
+
+    Parameters
+    ----------
+    aa : (..., 3) float tensor
+        Axis-angle vectors ``a = t * axis`` (radians), as :func:`~shellfit.body.rotations.axis_angle_to_matrix`.
+
+    Returns
+    -------
+    (..., 3, 3) float tensor
+        ``J_l(a)``: maps a change ``delta`` of the axis-angle to the world-frame rotation increment it
+        causes (the rotation rate, as the marker body's skinning Jacobian uses it).
+    """
+    t2 = (aa * aa).sum(-1)
+    small = t2 < 1e-6
+    t2s = torch.where(small, torch.ones_like(t2), t2)
+    t = t2s.sqrt()
+    a = torch.where(small, 0.5 - t2 / 24.0, (1.0 - torch.cos(t)) / t2s)
+    b = torch.where(small, 1.0 / 6.0 - t2 / 120.0, (t - torch.sin(t)) / (t2s * t))
+    K = skew(aa)
+    return torch.eye(3, dtype=aa.dtype, device=aa.device) + a[..., None, None] * K + b[..., None, None] * (K @ K)
+
+
+def right_jacobian_inverse(v: torch.Tensor) -> torch.Tensor:
+    r"""Inverse right Jacobian of SO(3) at axis-angle vectors ``v (..., 3)``: the derivative of
+    the local retraction ``log(exp(v) exp(d)) = v + Jr^{-1}(v) d + O(|d|^2)``,
+
+    .. math::
+        J_r^{-1}(v) = I + \tfrac12 [v]_\times + \Big(\frac{1}{\theta^2} - \frac{1 + \cos\theta}
+        {2 \theta \sin\theta}\Big) [v]_\times^2, \qquad \theta = |v| < \pi
+
+    (the bracket ``-> 1/12`` as ``theta -> 0``, series below ``1e-3``). Returns ``(..., 3, 3)``.
+    """
+    th = v.norm(dim=-1)
+    small = th < 1e-3
+    ts = torch.where(small, torch.ones_like(th), th)
+    c = torch.where(small, 1.0 / 12.0 + th * th / 720.0,
+                    1.0 / (ts * ts) - (1.0 + torch.cos(ts)) / (2.0 * ts * torch.sin(ts)))
+    K = skew(v)
+    eye = torch.eye(3, dtype=v.dtype, device=v.device).expand(K.shape)
+    return eye + 0.5 * K + c[..., None, None] * (K @ K)
 
 
 def matrix_to_quaternion(R: torch.Tensor) -> torch.Tensor:

@@ -25,7 +25,7 @@ import torch
 
 from shellfit.body import lbs
 from shellfit.body.anny import is_anny_model, phenotype_to_betas
-from shellfit.body.rotations import axis_angle_to_matrix, matrix_to_axis_angle
+from shellfit.body.rotations import axis_angle_to_matrix, matrix_to_axis_angle, right_jacobian_inverse
 from shellfit.fitting.losses import geman_mcclure
 
 __all__ = ["SkinnedBody", "Posed", "cloth_penalty", "pose_points", "unpose_points", "surface_query",
@@ -121,28 +121,6 @@ def skin_face_mask(num_faces: int, skin_faces):
 def retract_rotations(value: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:
     """Axis-angle local rotations after a local increment: ``log(exp(value) exp(delta))``."""
     return matrix_to_axis_angle(axis_angle_to_matrix(value) @ axis_angle_to_matrix(delta))
-
-
-def right_jacobian_inverse(v: torch.Tensor) -> torch.Tensor:
-    r"""Inverse right Jacobian of SO(3) at axis-angle vectors ``v (..., 3)``: the derivative of
-    :func:`retract_rotations`, ``log(exp(v) exp(d)) = v + Jr^{-1}(v) d + O(|d|^2)``,
-
-    .. math::
-        J_r^{-1}(v) = I + \tfrac12 [v]_\times + \Big(\frac{1}{\theta^2} - \frac{1 + \cos\theta}
-        {2 \theta \sin\theta}\Big) [v]_\times^2, \qquad \theta = |v| < \pi
-
-    (the bracket ``-> 1/12`` as ``theta -> 0``, series below ``1e-3``). Returns ``(..., 3, 3)``.
-    """
-    th = v.norm(dim=-1)
-    small = th < 1e-3
-    ts = torch.where(small, torch.ones_like(th), th)
-    c = torch.where(small, 1.0 / 12.0 + th * th / 720.0,
-                    1.0 / (ts * ts) - (1.0 + torch.cos(ts)) / (2.0 * ts * torch.sin(ts)))
-    z = torch.zeros_like(th)
-    K = torch.stack([z, -v[..., 2], v[..., 1], v[..., 2], z, -v[..., 0], -v[..., 1], v[..., 0], z],
-                    -1).reshape(v.shape + (3,))
-    eye = torch.eye(3, dtype=v.dtype).expand(K.shape)
-    return eye + 0.5 * K + c[..., None, None] * (K @ K)
 
 
 class Posed:

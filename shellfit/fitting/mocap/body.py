@@ -16,7 +16,7 @@ import torch
 from shellfit.body import lbs
 from shellfit.body.anny import is_anny_model, phenotype_to_betas
 from shellfit.body.markers import MarkerSet, vertex_normals
-from shellfit.body.rotations import axis_angle_to_matrix, matrix_to_axis_angle
+from shellfit.body.rotations import axis_angle_to_matrix, left_jacobian, matrix_to_axis_angle
 
 __all__ = ["MarkerBody", "rigid_init", "left_jacobian", "DEFAULT_FROZEN"]
 
@@ -376,34 +376,6 @@ class MarkerBody:
         return full
 
 
-def left_jacobian(aa: torch.Tensor) -> torch.Tensor:
-    r"""Left Jacobian of SO(3), ``exp(a + delta) ~ exp([J_l(a) delta]_x) exp(a)``.
-
-    .. math:: J_l(a) = I + \frac{1 - \cos t}{t^2} K + \frac{t - \sin t}{t^3} K^2, \quad K = [a]_\times,\ t = |a|
-
-    The coefficients switch to their Taylor series below ``t^2 = 1e-6`` (``J_l(0) = I``).
-
-    Parameters
-    ----------
-    aa : (..., 3) float tensor
-        Axis-angle vectors ``a = t * axis`` (radians), as :func:`~shellfit.body.rotations.axis_angle_to_matrix`.
-
-    Returns
-    -------
-    (..., 3, 3) float tensor
-        ``J_l(a)``: maps a change ``delta`` of the axis-angle to the world-frame rotation increment it
-        causes (the rotation rate, for :meth:`MarkerBody.skin_jacobian`).
-    """
-    t2 = (aa * aa).sum(-1)
-    small = t2 < 1e-6
-    t2s = torch.where(small, torch.ones_like(t2), t2)
-    t = t2s.sqrt()
-    a = torch.where(small, 0.5 - t2 / 24.0, (1.0 - torch.cos(t)) / t2s)
-    b = torch.where(small, 1.0 / 6.0 - t2 / 120.0, (t - torch.sin(t)) / (t2s * t))
-    K = _skew(aa)
-    return torch.eye(3, dtype=aa.dtype) + a[..., None, None] * K + b[..., None, None] * (K @ K)
-
-
 def rigid_init(body: MarkerBody, rest_markers: torch.Tensor, rest_joints: torch.Tensor, obs: torch.Tensor,
                names=None):
     """Root rotation and translation of each frame by Procrustes of the rest markers onto the
@@ -441,8 +413,3 @@ def rigid_init(body: MarkerBody, rest_markers: torch.Tensor, rest_joints: torch.
         transl[t] = tr + R @ j0 - j0
     return orient, transl
 
-
-def _skew(v: torch.Tensor) -> torch.Tensor:
-    x, y, z = v.unbind(-1)
-    o = torch.zeros_like(x)
-    return torch.stack([o, -z, y, z, o, -x, -y, x, o], -1).reshape(v.shape + (3,))

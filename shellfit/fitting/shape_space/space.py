@@ -31,7 +31,7 @@ import torch
 
 from shellfit.body.rotations import axis_angle_to_matrix
 from shellfit.fitting.engine import Block, LMConfig, Problem, Residual, solve_least_squares
-from shellfit.fitting.mocap.body import _skew, left_jacobian
+from shellfit.body.rotations import left_jacobian, skew
 from shellfit.mesh import procrustes
 
 __all__ = ["SubmanifoldSpace", "project_simplex", "FIT_STAGE", "PROJECT_STAGE"]
@@ -237,7 +237,7 @@ class SubmanifoldSpace:
             Rx = xw[hi] @ R.T                                                              # (h, 3)
             jac = {"weights": torch.einsum("ij,hjn->hin", R, Jh).reshape(-1, n)}
             if use_rot:
-                jac["rotation"] = (-_skew(Rx) @ left_jacobian(p["rotation"])).reshape(-1, 3)
+                jac["rotation"] = (-skew(Rx) @ left_jacobian(p["rotation"])).reshape(-1, 3)
             if rigid:
                 jac["translation"] = torch.eye(3, dtype=torch.float64).expand(hi.numel(), 3, 3).reshape(-1, 3)
             return Rx + p["translation"] - y, jac

@@ -145,6 +145,22 @@ def test_anchor_solve_recovers_a_rigid_copy_of_the_prior(pga):
     assert res.energy < 1e-12
 
 
+def test_anchor_solve_stops_at_the_round_off_floor(pga):
+    # a gradient tolerance below the round-off of E cannot be met: the solve stops there (not at
+    # max_iter, with line searches that cannot change E) and reports it; same minimiser
+    prior = pga.log_shells[1]
+    idx = torch.tensor([0, 7, 20, 33, 47])
+    target = apply_rigid(prior, _rot(0.2, 0.1), torch.tensor([0.1, 0.0, 0.0], dtype=torch.float64))[idx]
+    target = target + 0.05 * torch.tensor([[1.0, 0, 0], [0, -1, 0], [0, 0, 1], [-1, 0, 0], [0, 1, 1]], dtype=torch.float64)
+    coef = torch.full((5,), 50.0, dtype=torch.float64)  # markers not on a rigid copy of the prior: E > 0
+    ref = shell_anchor_solve(pga.shell, prior, pga.mean, idx, target, coef, tol=1e-9, max_iter=60)
+    res = shell_anchor_solve(pga.shell, prior, pga.mean, idx, target, coef, tol=1e-300, max_iter=60)
+    assert ref.converged and not ref.roundoff and res.energy > 1e-6
+    assert res.roundoff and res.converged and res.iterations <= ref.iterations + 3
+    assert float((res.x - ref.x).abs().max()) < 1e-8
+    assert res.energy <= ref.energy + 1e-14 * ref.energy
+
+
 def test_submanifold_jacobian_matches_finite_differences(pga):
     space, w, x = _model_shape(pga)
     space.settings = type(space.settings)(tol=1e-12, max_iter=50)

@@ -37,19 +37,24 @@ NEWTON_SOLVER = "shape_space.shell_anchor_solve (Newton, exact sparse Hessian)"
 
 log = logging.getLogger(__name__)
 
+ROUNDOFF = 1e-14  # Newton decrement, relative to |E|, below which a step cannot change E measurably
+
 _SYMBOLIC: dict = {}  # symbolic Cholesky analyses shared by all solves (keyed by the exact pattern)
 
 
 @dataclass
 class AnchorSolveResult:
     """Outcome of :func:`shell_anchor_solve`: ``x (V, 3)``, final energy, gradient norm (free
-    dofs), iterations and whether the gradient tolerance was met."""
+    dofs), iterations, whether it converged (the gradient tolerance met, or the round-off floor
+    reached: ``roundoff``)."""
 
     x: torch.Tensor
     energy: float
     grad_norm: float
     iterations: int
     converged: bool
+    roundoff: bool = False  # stopped because the Newton decrement fell below the energy's round-off
+
 
 
 def _validate_order(order: str) -> str:
@@ -160,7 +165,10 @@ def shell_anchor_solve(shell, prior, x0, idx=None, targets=None, coef=None, orde
     idx, targets, coef, weights : see :func:`anchor_energy` (optional: no anchors)
     order : {"frame", "model"}
     fixed : (V,) bool tensor, optional, vertices held at ``x0`` (hard constraints)
-    tol : float, stop when the gradient norm over the free unknowns is below ``tol``
+    tol : float, stop when the gradient norm over the free unknowns is below ``tol``, or when the
+        Newton decrement ``-g.d / 2`` falls below the round-off of the energy
+        (``ROUNDOFF * |E|``): a gradient tolerance under the round-off floor of ``E`` cannot be met,
+        and the steps there do not change ``E`` (``roundoff=True`` in the result)
     max_iter : int
     preconditioner : dict, optional
         A store kept by the caller across solves of similar systems (consecutive mocap frames):
@@ -194,7 +202,7 @@ def shell_anchor_solve(shell, prior, x0, idx=None, targets=None, coef=None, orde
 
     energy, g = energy_grad(x)
     gn = float(np.linalg.norm(free(g.reshape(-1).numpy())))
-    tau, it, symbolic = 0.0, 0, _SYMBOLIC
+    tau, it, symbolic, roundoff = 0.0, 0, _SYMBOLIC, False
     n_free = 3 * nv if fi is None else fi.size
     while gn > tol and it < max_iter and n_free:
         it += 1
@@ -213,7 +221,13 @@ def shell_anchor_solve(shell, prior, x0, idx=None, targets=None, coef=None, orde
         full = d if fi is None else np.zeros(3 * nv)
         if fi is not None:
             full[fi] = d
-        step = _line_search(energy_grad, x, torch.as_tensor(full.reshape(nv, 3)), energy, float(gf @ d), gn, free)
+        slope = float(gf @ d)
+        if -0.5 * slope <= ROUNDOFF * abs(energy):
+            roundoff = True
+            log.debug("shell_anchor_solve: round-off floor at iteration %d (|g| %.3g, decrement %.3g)", it, gn,
+                      -0.5 * slope)
+            break
+        step = _line_search(energy_grad, x, torch.as_tensor(full.reshape(nv, 3)), energy, slope, gn, free)
         if step is None:
             log.debug("shell_anchor_solve: line search failed at iteration %d (|g| %.3g)", it, gn)
             break
@@ -221,7 +235,8 @@ def shell_anchor_solve(shell, prior, x0, idx=None, targets=None, coef=None, orde
         gn = float(np.linalg.norm(free(g.reshape(-1).numpy())))
         if a == 1.0 and tau > 0:
             tau = 0.0 if tau <= reg_init else tau / 100
-    return AnchorSolveResult(x=x, energy=energy, grad_norm=gn, iterations=it, converged=gn <= tol)
+    return AnchorSolveResult(x=x, energy=energy, grad_norm=gn, iterations=it, converged=gn <= tol or roundoff,
+                             roundoff=roundoff)
 
 
 def _preconditioned_step(Hf, gf, store: dict, gn: float):

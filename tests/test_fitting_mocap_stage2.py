@@ -172,3 +172,113 @@ def test_fit_folds_shares_stage_one_and_equals_separate_fits(model, markers):
     assert ("pose-track", "engine.levenberg_marquardt") in both[0].stages
     with pytest.raises(ValueError, match="folds"):
         fitter.fit_folds(obs, markers.names, [])
+
+
+def test_seam_windows_surround_the_chain_seams():
+    from shellfit.fitting.mocap.tracking import seam_windows
+    # anchors 0, 10, 30 in 40 frames: forward chains end at 5 and 20, the next backward chains start at 6 and 21
+    assert seam_windows([0, 10, 30], 40, 2).tolist() == [4, 5, 6, 7, 19, 20, 21, 22]
+    assert seam_windows([0, 3], 6, 4).tolist() == [0, 1, 2, 3, 4, 5]          # clipped and merged
+    assert seam_windows([5], 20, 3).size == 0                                   # one anchor: no seam
+    for T, a in ((40, [0, 10, 30]), (17, [2, 3, 9, 16])):
+        plan = chain_plan(a, T)
+        row = np.empty(T, dtype=np.int64)
+        for frames, rows in plan:
+            row[frames] = rows
+        K = len(a)
+        ends = [t for t in range(T - 1) if row[t] % K != row[t + 1] % K]     # the chains of anchor k meet k + 1
+        assert ends == ((np.asarray(a[:-1]) + np.asarray(a[1:])) // 2).tolist()
+        assert set(ends) <= set(seam_windows(a, T, 1).tolist())
+    with pytest.raises(ValueError, match="width"):
+        seam_windows([0, 10], 20, 0)
+
+
+def test_cut_pairs_split_the_joint_problem_into_independent_windows(model, markers):
+    """A pair mask of 0 between two runs of frames gives exactly the sum of the two windows' problems:
+    the same objective, gradient and diagonal blocks, and a zero off-diagonal block at the cut."""
+    body = MarkerBody(model, markers.subset(markers.names[:10]))
+    rv, rj = body.rest(torch.zeros(1, model.num_betas, dtype=D))
+    mb = body.rest_markers(rv, torch.full((10,), 0.0095, dtype=D))
+    g = torch.Generator().manual_seed(8)
+    T = 5
+    rot = 0.3 * torch.randn(T, body.num_joints, 3, generator=g, dtype=D)
+    tr = 0.1 * torch.randn(T, 3, generator=g, dtype=D)
+    obs = body.skin(mb, rj, rot + 0.05, tr + 0.01)
+    cfg = dict(scale=4e4, sigma=0.05, pose_prior=0.3, smooth=2.0)
+    cut = pose_problem(body, mb, rj, obs, rot, tr, pair_mask=torch.tensor([1.0, 0, 1, 1], dtype=D), **cfg)
+    a = cut.linearize(cut.values())
+    parts = [pose_problem(body, mb, rj, obs[s], rot[s], tr[s], **cfg) for s in (slice(0, 2), slice(2, 5))]
+    lins = [p.linearize(p.values()) for p in parts]
+    assert float(a.cost) == pytest.approx(sum(float(x.cost) for x in lins), rel=1e-12)
+    torch.testing.assert_close(a.gf, torch.cat([x.gf for x in lins]))
+    torch.testing.assert_close(a.Hff, torch.cat([x.Hff for x in lins]))
+    assert float(a.Hoff[1].abs().max()) == 0.0 and float(a.Hoff[0].abs().max()) > 0
+    torch.testing.assert_close(a.Hoff[2:], lins[1].Hoff)
+    full = pose_problem(body, mb, rj, obs, rot, tr, **cfg)             # no mask: all pairs couple
+    assert float(full.linearize(full.values()).Hoff[1].abs().max()) > 0
+
+
+def test_seam_solve_lowers_the_coupled_objective_and_keeps_the_frames_outside(model, markers):
+    """Two chains that meet with a jump in a joint the markers do not see (a folded-away direction of the
+    spine): the joint solve of the seam window lowers the coupled objective (data + prior + smoothness over
+    all frames) and leaves the frames outside the windows as they were."""
+    from shellfit.fitting.mocap.tracking import _reconcile_seams, seam_windows
+    from shellfit.fitting.engine import LMConfig
+    body = MarkerBody(model, markers)
+    rv, rj = body.rest(torch.zeros(1, model.num_betas, dtype=D))
+    mb = body.rest_markers(rv, markers.offsets.to(D))
+    g = torch.Generator().manual_seed(9)
+    T, anchors = 12, np.array([0, 11])
+    base = 0.1 * torch.randn(1, body.num_joints, 3, generator=g, dtype=D)
+    steps = torch.linspace(0, 1, T, dtype=D)[:, None, None]
+    rot = base + 0.2 * steps * torch.randn(1, body.num_joints, 3, generator=g, dtype=D)
+    tr = 0.02 * steps[:, :, 0] * torch.ones(1, 3, dtype=D)
+    obs = body.skin(mb, rj, rot, tr) + 0.002 * torch.randn(T, len(markers), 3, generator=g, dtype=D)
+    start = rot.clone()
+    start[6:] += 0.4 * torch.randn(1, body.num_joints, 3, generator=g, dtype=D)   # the second chain's own split
+    cfg = dict(scale=1 / 0.005 ** 2, sigma=0.1, pose_prior=0.05, smooth=2.0)
+
+    def problem(o, r, t, consecutive=False, **refs):
+        return pose_problem(body, mb, rj, o, r, t, consecutive=consecutive, max_step=0.5, **cfg, **refs)
+
+    def coupled(r, t):
+        p = pose_problem(body, mb, rj, obs, r, t, **cfg)
+        return float(p.cost(p.values())[0])
+
+    r2, t2 = _reconcile_seams(problem, obs, start, tr, anchors, 3, 10, LMConfig())
+    inside = seam_windows(anchors, T, 3)
+    assert inside.tolist() == [3, 4, 5, 6, 7, 8]
+    outside = np.setdiff1d(np.arange(T), inside)
+    torch.testing.assert_close(r2[outside], start[outside], rtol=0, atol=0)
+    assert coupled(r2, t2) < 0.5 * coupled(start, tr)
+
+
+def test_consistent_interpolation_is_slerp_between_consistent_poses_and_avoids_contortions():
+    from shellfit.body.rotations import axis_angle_to_matrix
+    from shellfit.fitting.mocap.holdout import consistent_interpolation, interpolate_poses
+    pts = torch.tensor([[0.0, 1, 0], [0, 0.5, 0.2]], dtype=D)
+
+    def predict(pose, transl):                                       # two joints in a chain: R0 R1 p + t
+        R = axis_angle_to_matrix(pose)
+        return torch.einsum("qij,qjk,mk->qmi", R[:, 0], R[:, 1], pts) + transl[:, None]
+
+    tr = torch.tensor([[0.0, 0, 0], [0.1, 0, 0], [0.2, 0, 0]], dtype=D)
+    smooth = torch.tensor([[[0.0, 0, 0.1], [0.1, 0, 0]], [[0, 0, 0.2], [0.2, 0, 0]],
+                           [[0, 0, 0.3], [0.3, 0, 0]]], dtype=D)          # one motion: slerp is right
+    q, t, c = consistent_interpolation([0, 2, 4], smooth, tr, [1, 3], predict)
+    q0, t0 = interpolate_poses([0, 2, 4], smooth, tr, [1, 3])
+    assert c.tolist() == [0, 0]
+    torch.testing.assert_close(q, q0)
+    torch.testing.assert_close(t, t0)
+    # the same marker with two splits of the chain: identity, and 3 rad about z then 3 rad about x
+    # (R_z(pi) R_x(pi) = R_y(pi) leaves (0, 1, 0) in place); slerp half-way bends the chain by 1.5 rad each
+    split = torch.tensor([[[0.0, 0, 0], [0, 0, 0]], [[0, 0, 3.0], [3.0, 0, 0]]], dtype=D)
+    pts[1] = torch.tensor([0.0, 1.0, 0.0], dtype=D)
+    two = tr[:2]
+    q, t, c = consistent_interpolation([0, 2], split, two, [1], predict)
+    s, _ = interpolate_poses([0, 2], split, two, [1])
+    target = 0.5 * (predict(split[:1], two[:1]) + predict(split[1:], two[1:]))
+    assert c[0] in (1, 2)
+    bad = float((predict(s, t) - target).norm(dim=-1).max())
+    good = float((predict(q, t) - target).norm(dim=-1).max())
+    assert bad > 1.0 and good < 0.2

@@ -86,9 +86,14 @@ class MocapConfig:
     track_iters: int = 3
     """Robust Levenberg–Marquardt iterations of every chain step (each frame from its predecessor, with the
     smoothness to it); the relative-decrease stop ``lm_ftol`` ends them early."""
-    refine: int = 2
-    """Jacobi refinement rounds after the chains: one step of every frame with the two-sided smoothness to its
-    neighbours held at their current values."""
+    refine: int = 0
+    """Jacobi refinement rounds after the seams: one step of every frame with the two-sided smoothness to its
+    neighbours held at their current values (0: none; on 05_03 the seam solve below does more for less)."""
+    seam_iters: int = 5
+    """Levenberg–Marquardt iterations of the joint (block-tridiagonal) solve of the frames around the chain seams,
+    where chains from different anchors meet (:func:`~shellfit.fitting.mocap.tracking.track_poses`; 0: none)."""
+    seam_window: int = 4
+    """Frames on each side of a chain seam in that solve."""
     max_rotation_step: float | None = 0.5
     """Trust radius: no joint turns by more than this in one Levenberg–Marquardt step (None: no limit; joints
     few markers pin down otherwise drift by whole turns)."""

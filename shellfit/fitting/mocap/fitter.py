@@ -42,7 +42,7 @@ from shellfit.fitting.losses import l2_prior, marker_loss, marker_residuals
 from shellfit.fitting.mocap.body import MarkerBody, rigid_init
 from shellfit.fitting.mocap.config import MocapConfig, _as_tuple, select_frames
 from shellfit.fitting.mocap.result import MocapFit
-from shellfit.fitting.mocap.holdout import holdout_frame_mask, interpolate_poses, marker_folds, spread_markers
+from shellfit.fitting.mocap.holdout import consistent_interpolation, holdout_frame_mask, marker_folds, spread_markers
 from shellfit.fitting.mocap.problems import TRANSL_SCALE, pose_problem
 from shellfit.fitting.mocap.tracking import track_poses
 
@@ -224,7 +224,13 @@ class MocapFitter:
                 full = body.full_pose(orient, pose)
                 transl = transl.detach()
                 if not fitted.all():                                                  # held-out frames
-                    full, transl = interpolate_poses(rows.numpy(), full, transl, np.arange(len(idx)))
+                    def predict(f, t):
+                        return body.markers_at(rest_v, rest_j, f[:, 0], f[:, body.kept[1:]], t, normal, slide)
+                    held_t = np.flatnonzero(~fitted)
+                    hp, ht, _ = consistent_interpolation(rows.numpy(), full, transl, held_t, predict)
+                    full = torch.zeros(len(idx), *full.shape[1:], dtype=full.dtype).index_copy(0, rows, full)
+                    transl = torch.zeros(len(idx), 3, dtype=transl.dtype).index_copy(0, rows, transl)
+                    full[torch.as_tensor(held_t)], transl[torch.as_tensor(held_t)] = hp, ht
                     orient, pose = full[:, 0], full[:, body.kept[1:]]
                 pred = body.markers_at(rest_v, rest_j, orient, pose, transl, normal, slide)
                 dist, vis = marker_residuals(pred, obs)

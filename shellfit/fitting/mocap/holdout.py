@@ -19,7 +19,7 @@ import torch
 
 from shellfit.body.rotations import axis_angle_to_matrix, matrix_to_axis_angle
 
-__all__ = ["spread_markers", "marker_folds", "holdout_frame_mask", "interpolate_poses"]
+__all__ = ["spread_markers", "marker_folds", "holdout_frame_mask", "interpolate_poses", "consistent_interpolation"]
 
 
 def _validate_points(points) -> np.ndarray:
@@ -201,14 +201,54 @@ def interpolate_poses(times, pose: torch.Tensor, transl: torch.Tensor, query) ->
         raise ValueError(f"transl: expected shape ({len(ts)}, 3), got {tuple(transl.shape)}")
     if qs.ndim != 1:
         raise ValueError(f"query: expected a 1-D array, got shape {qs.shape}")
-    b = np.clip(np.searchsorted(ts, qs, side="left"), 1, max(len(ts) - 1, 1))
-    a = b - 1 if len(ts) > 1 else b * 0
-    b = np.minimum(b, len(ts) - 1)
-    span = np.where(ts[b] > ts[a], ts[b] - ts[a], 1.0)
-    u = torch.as_tensor(np.clip((qs - ts[a]) / span, 0.0, 1.0), dtype=pose.dtype)            # (Q,)
-    ia, ib = torch.as_tensor(a), torch.as_tensor(b)
+    ia, ib, u = _neighbours(ts, qs, pose.dtype)
     Ra, Rb = axis_angle_to_matrix(pose[ia]), axis_angle_to_matrix(pose[ib])                 # (Q, J, 3, 3)
     rel = matrix_to_axis_angle(Ra.transpose(-1, -2) @ Rb)                                   # (Q, J, 3)
     R = Ra @ axis_angle_to_matrix(u[:, None, None] * rel)
     tr = (1 - u)[:, None] * transl[ia] + u[:, None] * transl[ib]
     return matrix_to_axis_angle(R), tr
+
+
+def _neighbours(ts: np.ndarray, qs: np.ndarray, dtype):
+    """Known neighbours ``a <= q <= b`` of every query (indices into ``ts``) and ``u = (q - t_a) / (t_b - t_a)``."""
+    b = np.clip(np.searchsorted(ts, qs, side="left"), 1, max(len(ts) - 1, 1))
+    a = b - 1 if len(ts) > 1 else b * 0
+    b = np.minimum(b, len(ts) - 1)
+    span = np.where(ts[b] > ts[a], ts[b] - ts[a], 1.0)
+    u = torch.as_tensor(np.clip((qs - ts[a]) / span, 0.0, 1.0), dtype=dtype)                # (Q,)
+    return torch.as_tensor(a), torch.as_tensor(b), u
+
+
+def consistent_interpolation(times, pose: torch.Tensor, transl: torch.Tensor, query, predict) -> tuple:
+    r"""Poses at ``query`` times that agree with the interpolated *predicted* markers of the neighbours.
+
+    Slerp (:func:`interpolate_poses`) is right between two poses of one motion, but two fitted
+    neighbours can fit their markers with different splits of a redundant chain (where two tracking
+    chains meet); every joint interpolated between them then contorts the body. So three candidates
+    are scored against the linear interpolation ``(1 - u) m_a + u m_b`` of the markers *predicted*
+    at the fitted neighbours (model output only, no observation of the query frame): the slerp, and
+    each neighbour's pose with the interpolated translation. The candidate whose predicted markers
+    lie closest (mean squared distance) wins; between consistent neighbours that is the slerp.
+
+    Parameters
+    ----------
+    times, pose, transl, query
+        As :func:`interpolate_poses`.
+    predict : callable(pose (Q, J, 3), transl (Q, 3)) -> (Q, M, 3)
+        Predicted markers of poses.
+
+    Returns
+    -------
+    (pose (Q, J, 3), transl (Q, 3), choice (Q,) int64 array)
+        ``choice``: 0 slerp, 1 the earlier neighbour's pose, 2 the later one's.
+    """
+    ts = np.asarray(times, dtype=np.float64)
+    qs = np.asarray(query, dtype=np.float64)
+    slerp, tr = interpolate_poses(ts, pose, transl, qs)
+    ia, ib, u = _neighbours(ts, qs, pose.dtype)
+    cands = [slerp, pose[ia], pose[ib]]
+    target = (1 - u)[:, None, None] * predict(pose[ia], transl[ia]) + u[:, None, None] * predict(pose[ib], transl[ib])
+    err = torch.stack([((predict(c, tr) - target) ** 2).sum(-1).mean(-1) for c in cands])   # (3, Q)
+    choice = err.argmin(0)
+    out = torch.stack(cands)[choice, torch.arange(len(qs))]
+    return out, tr, choice.numpy()

@@ -39,7 +39,8 @@ def pose_problem(body, rest_markers, rest_joints, obs, rot, transl, *, scale: fl
                  max_step: float | None = None, prev_mask: torch.Tensor | None = None,
                  next: torch.Tensor | None = None, next_mask: torch.Tensor | None = None,
                  consecutive: bool = True, joint_prior: torch.Tensor | None = None,
-                 hinge: tuple | None = None, hinge_prior: float = 0.0) -> Problem:
+                 hinge: tuple | None = None, hinge_prior: float = 0.0,
+                 pair_mask: torch.Tensor | None = None) -> Problem:
     """The pose problem of a window of frames.
 
     Parameters
@@ -74,6 +75,9 @@ def pose_problem(body, rest_markers, rest_joints, obs, rot, transl, *, scale: fl
     consecutive : bool
         The ``T`` frames are consecutive (the ``smooth`` pair residual couples them); False: a batch
         of separate frames (no pair residual; the problem stays frame-separable).
+    pair_mask : (T - 1,) float tensor or None
+        ``consecutive``: 1 where frames ``t`` and ``t + 1`` are consecutive, 0 between two runs of frames
+        (separate windows solved together; None: all 1).
     max_step : float or None
         Trust radius of the rotations: no joint turns by more than this (radians) in one LM step.
 
@@ -112,13 +116,15 @@ def pose_problem(body, rest_markers, rest_joints, obs, rot, transl, *, scale: fl
     if pose_prior > 0:
         res["pose"] = Residual(prior, "frame", weight=pose_prior, jacobian=prior_jac)
     if smooth > 0 and T > 1 and consecutive:
+        cut = torch.ones(T - 1, 1, dtype=rot.dtype) if pair_mask is None else \
+            torch.as_tensor(pair_mask, dtype=rot.dtype).reshape(T - 1, 1)
+
         def diff(c, q, d):
-            return (_vec(c["rot"], c["transl"]) - _vec(q["rot"], q["transl"]))[:, :, None]    # (T - 1, D, 1)
+            return ((_vec(c["rot"], c["transl"]) - _vec(q["rot"], q["transl"])) * d["cut"])[:, :, None]  # (T - 1, D, 1)
 
         def diff_jac(c, q, d):
-            n = c["rot"].shape[0]
-            return diff(c, q, d), {"diagonal": (dg.expand(n, D), -dg.expand(n, D))}
-        res["smooth"] = Residual(diff, "pair", weight=smooth, jacobian=diff_jac)
+            return diff(c, q, d), {"diagonal": (dg * d["cut"], -dg * d["cut"])}
+        res["smooth"] = Residual(diff, "pair", weight=smooth, data={"cut": cut}, jacobian=diff_jac)
     if hinge_prior > 0 and hinge is not None and len(hinge[0]):
         res["hinge"] = _hinge(hinge[0], hinge[1].to(rot.dtype), Jr, hinge_prior)
     for name, ref, mask in (("prev", prev, prev_mask), ("next", next, next_mask)):

@@ -11,14 +11,21 @@ predecessor: one batched, frame-separable Levenberg–Marquardt solve (every fra
 and acceptance) per step instead of one per frame. A sequence of ``T`` frames with ``K`` anchors
 takes about ``T / (2 K)`` steps.
 
-Then ``refine`` rounds of a *Jacobi* refinement fit all frames at once with the two-sided temporal
-smoothness to their neighbours held at the current values,
+Where a forward chain meets the next backward one (a *seam*), the two sides come from different
+anchors and can fit the markers with different splits of a redundant chain (the five spine bones, the
+neck): jumps of several radians in a few joints between consecutive frames. The frames within
+``seam_window`` of every seam are then solved jointly (:func:`_reconcile_seams`): the temporal
+smoothness as a pair residual (block-tridiagonal normal equations, cut between windows), the frames
+just outside held as references, ``seam_iters`` Levenberg–Marquardt iterations of the coupled objective
+
+.. math:: \sum_t D_t(x_t) + s \sum_t |x_t - x_{t-1}|^2 .
+
+Optionally ``refine`` rounds of a *Jacobi* refinement then fit all frames at once with the two-sided
+temporal smoothness to their neighbours held at the current values,
 
 .. math:: \min_{x_t}\ D_t(x_t) + s\,|x_t - \bar x_{t-1}|^2 + s\,|x_t - \bar x_{t+1}|^2,
 
-whose fixed point is a stationary point of the joint objective
-``sum_t D_t(x_t) + s sum_t |x_t - x_{t-1}|^2`` (the gradients agree), without the sequential
-block-tridiagonal factorisation of a joint solve; it smooths the seams where chains meet.
+whose fixed point is a stationary point of the same joint objective (the gradients agree).
 """
 from __future__ import annotations
 
@@ -28,7 +35,7 @@ import torch
 from shellfit.fitting.engine import SOLVER_NAME, LMConfig, Stage, Trainer, solve_least_squares
 from shellfit.fitting.mocap.problems import TRANSL_SCALE, pose_problem
 
-__all__ = ["chain_plan", "track_poses"]
+__all__ = ["chain_plan", "seam_windows", "track_poses"]
 
 _REFINE_BATCH = 256            # frames per refinement solve (bounds the Jacobian's memory)
 
@@ -101,7 +108,8 @@ def track_poses(body, rest_markers, rest_joints, obs, anchors, rot0, transl0, cf
     cfg : MocapConfig
         ``sigma, noise, pose_prior, secondary, secondary_prior, hinge_prior, smooth, max_rotation_step,
         gn_iters`` (anchor iterations),
-        ``track_iters`` (per chain step), ``refine`` (Jacobi rounds), ``lm_lambda, lm_ftol``.
+        ``track_iters`` (per chain step), ``seam_iters, seam_window`` (seam solve), ``refine`` (Jacobi rounds),
+        ``lm_lambda, lm_ftol``.
     callbacks : sequence of Callback
     checkpoint : path or None
         The chain steps are checkpointed (:meth:`Trainer.fit_sequence`).
@@ -119,10 +127,10 @@ def track_poses(body, rest_markers, rest_joints, obs, anchors, rot0, transl0, cf
     jp = body.joint_weights(cfg.secondary, cfg.secondary_prior)
     hinge = body.hinge_axes() if cfg.hinge_prior > 0 else None
 
-    def problem(o, rot, transl, **refs):
+    def problem(o, rot, transl, consecutive=False, **refs):
         return pose_problem(body, rest_markers, rest_joints, o, rot, transl, scale=scale, sigma=cfg.sigma,
                             pose_prior=cfg.pose_prior, smooth=cfg.smooth, max_step=cfg.max_rotation_step,
-                            consecutive=False, joint_prior=jp, hinge=hinge,
+                            consecutive=consecutive, joint_prior=jp, hinge=hinge,
                             hinge_prior=cfg.hinge_prior, **refs)
 
     # anchors: refitted alone from their stage I poses with stage II's markers; only outlier-free ones start
@@ -173,6 +181,10 @@ def track_poses(body, rest_markers, rest_joints, obs, anchors, rot0, transl0, cf
         for o in out:
             rot[o["frames"]], transl[o["frames"]] = o["rot"], o["transl"]
         stages.add(("pose-track", SOLVER_NAME))
+    if int(cfg.seam_iters) and K > 1:
+        rot, transl = _reconcile_seams(problem, obs, rot, transl, anchors, int(cfg.seam_window), int(cfg.seam_iters),
+                                       lm)
+        stages.add(("pose-seams", SOLVER_NAME))
     for _ in range(int(cfg.refine) if T > 1 else 0):
         rot, transl = _refine_round(problem, obs, rot, transl)
         stages.add(("pose-refine", SOLVER_NAME))
@@ -196,3 +208,60 @@ def _refine_round(problem, obs, rot, transl):
                                   config=LMConfig(iterations=1)).values
         new_r[a:b], new_t[a:b] = sol["rot"], sol["transl"]
     return new_r, new_t
+
+
+def seam_windows(anchors, num_frames: int, width: int) -> np.ndarray:
+    """Frames around the seams of :func:`chain_plan` (where a forward chain meets the next backward one).
+
+    Parameters
+    ----------
+    anchors : (K,) sorted distinct int array
+    num_frames : int
+    width : int
+        Frames on each side of a seam (>= 1).
+
+    Returns
+    -------
+    (n,) int64 array
+        Sorted distinct frames: ``e - width + 1 .. e + width`` for every last frame ``e`` of a forward
+        chain that is followed by a backward chain, clipped to the sequence (overlapping windows merge).
+    """
+    a = np.asarray(anchors, dtype=np.int64).reshape(-1)
+    if int(width) < 1:
+        raise ValueError(f"width: expected >= 1, got {width}")
+    ends = (a[:-1] + a[1:]) // 2                                           # last frames of the forward chains
+    win = (ends[:, None] + np.arange(1 - int(width), int(width) + 1)[None]).reshape(-1)
+    return np.unique(win[(win >= 0) & (win < int(num_frames))])
+
+
+def _reconcile_seams(problem, obs, rot, transl, anchors, width, iters, lm):
+    r"""Joint Levenberg–Marquardt solve of the frames around every seam, the frames beyond held.
+
+    Where a forward and a backward chain (from different anchors) meet, the two sides can fit the markers
+    with different splits of a redundant chain (spine, neck): a jump of several radians in a few joints
+    between consecutive frames. The windows (:func:`seam_windows`) are solved together with the temporal
+    smoothness as a pair residual (a block-tridiagonal system per window, cut between windows) and the
+    frames just outside each window as fixed references, so the jump is spread over the window's frames
+    as the coupled objective ``sum_t D_t + s sum_t |x_t - x_{t-1}|^2`` prefers.
+    """
+    T = obs.shape[0]
+    idx = seam_windows(anchors, T, width)
+    if idx.size == 0:
+        return rot, transl
+    x = _vec(rot, transl)
+    start = np.ones(idx.size, dtype=bool)
+    start[1:] = idx[1:] != idx[:-1] + 1                                     # first frame of a window
+    end = np.ones(idx.size, dtype=bool)
+    end[:-1] = start[1:]
+    t = torch.as_tensor(idx)
+    pm = torch.as_tensor(~start[1:], dtype=rot.dtype)                        # (n - 1,) consecutive pairs
+    has_prev = torch.as_tensor(start & (idx > 0), dtype=rot.dtype)
+    has_next = torch.as_tensor(end & (idx < T - 1), dtype=rot.dtype)
+    prev = x[(t - 1).clamp(min=0)]
+    nxt = x[(t + 1).clamp(max=T - 1)]
+    sol = solve_least_squares(problem(obs[t], rot[t], transl[t], consecutive=True, pair_mask=pm, prev=prev,
+                                      prev_mask=has_prev, next=nxt, next_mask=has_next),
+                              config=LMConfig(iterations=iters, lam=lm.lam, ftol=lm.ftol)).values
+    rot, transl = rot.clone(), transl.clone()
+    rot[t], transl[t] = sol["rot"], sol["transl"]
+    return rot, transl

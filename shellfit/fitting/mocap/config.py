@@ -47,15 +47,20 @@ class MocapConfig:
     final stage I weight (a strong start makes the shape explain the marker distances before the poses may
     bend); the restart with the lowest final stage I objective is kept (with a known shape only the first is
     run)."""
-    secondary: tuple = ()
-    """Joint-name keywords of *secondary* joints: split bones the markers hardly separate from their neighbour
-    (Anny's second thigh, shin, upper-arm and forearm bones, inner spine and neck bones, the shoulder and
-    pelvis bones); their pose prior is ``secondary_prior`` times stronger (a soft fold)."""
-    secondary_prior: float = 1.0
-    """Multiplier of the pose prior on the ``secondary`` joints (1: none)."""
-    hinge_prior: float = 0.0
+    secondary: tuple = ("wrist",)
+    """Joint-name keywords of *secondary* joints, whose stage II pose prior is ``secondary_prior`` times stronger (a
+    soft fold): by default the wrists, which only the hand's three markers turn (with one of WRA, WRB, FIN held
+    out, the hand's rotation is otherwise free); split bones (Anny's inner spine and neck bones, the shoulder and
+    pelvis bones) are other candidates."""
+    secondary_prior: float = 20.0
+    """Multiplier of the pose prior on the ``secondary`` joints (1: none). Chosen on 05_03 with ``hinge_prior``
+    (8-fold held-out markers 25.4 -> 23.4 mm, see ``hinge_prior``)."""
+    hinge_prior: float = 5.0
     """Stage II weight of the rotation of the knees and elbows off their flexion axis and of the split limb bones
-    off their twist axis (:meth:`~shellfit.fitting.mocap.body.MarkerBody.hinge_axes`; 0: none)."""
+    off their twist axis (:meth:`~shellfit.fitting.mocap.body.MarkerBody.hinge_axes`; 0: none). Chosen on 05_03
+    (8 folds by limb, every 4th frame held out): held-out markers 25.4 mm without either prior, 23.9 with this
+    one, 23.4 with the wrist prior too (hinge 1 / 20: 24.9 / 24.0); the thigh marker is the one it helps most (a
+    knee that cannot twist carries the thigh's twist to the shin markers)."""
     stage1_pose_prior: float | None = 0.5
     """Final pose prior weight of stage I (None: ``pose_prior``); stronger than stage II's so that the shape and
     placement, shared by all frames, are not fitted to contorted poses of a few frames."""

@@ -4,7 +4,8 @@ For each of ``mocap/05_03.c3d`` (CMU, 41 matched markers), ``mocap/55_01.c3d`` (
 ``mocap/50002_hips.c3d`` (MPI layout carried from the SMPL topology, ~87 matched markers):
 stage I (shape + marker placement on 12 frames) and stage II (every frame's pose and translation,
 tracked along chains from the stage I frames by the engine's Levenberg–Marquardt with a Geman–McClure
-marker term, :mod:`shellfit.fitting.mocap.tracking`). Writes ``NAME.json`` (``--name``; summary per
+marker term, then a joint solve of the frames around the seams where chains from different anchors meet,
+:mod:`shellfit.fitting.mocap.tracking`). Writes ``NAME.json`` (``--name``; summary per
 file: RMS/mean/max marker residuals in mm, stage timings in CPU and wall seconds, stage II frames per
 second) to ``--out``, and an HTML report per file through the viewer (offscreen pyrender: a few frames
 with the fitted body, the model and observed markers and the residual lines, per-frame and per-marker
@@ -17,7 +18,8 @@ to different folds, so a fold removes at most one marker of a limb with at most 
 ``--farthest`` for the former farthest-point rounds): stage I places every marker, held-out ones
 included, once per file (:meth:`~shellfit.fitting.mocap.MocapFitter.fit_folds`: it sees the same frames
 and markers for every fold), stage II fits the poses without the fold; in the same fits every
-``--holdout-frames``-th frame (default 4) is fitted by neither stage and its pose is interpolated. Per
+``--holdout-frames``-th frame (default 4) is fitted by neither stage and its pose is interpolated
+(:func:`~shellfit.fitting.mocap.holdout.consistent_interpolation`). Per
 file the JSON reports, pooled over the folds: the fit residual (fitted markers in fitted frames), the
 held-out marker error (every marker held out once; RMS, mean and per marker) and the held-out frame
 error (fitted markers of the interpolated frames). ``--folds 0`` fits every marker and frame once (fit

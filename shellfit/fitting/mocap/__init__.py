@@ -4,10 +4,11 @@ from shellfit.fitting.mocap.problems import pose_problem
 from shellfit.fitting.mocap.config import MocapConfig, select_frames
 from shellfit.fitting.mocap.fitter import MocapFitter, fit_mocap
 from shellfit.fitting.mocap.result import MocapFit
-from shellfit.fitting.mocap.holdout import holdout_frame_mask, interpolate_poses, marker_folds, spread_markers
+from shellfit.fitting.mocap.holdout import (consistent_interpolation, holdout_frame_mask, interpolate_poses,
+                                            marker_folds, spread_markers)
 from shellfit.fitting.mocap.outliers import outlier_report
 from shellfit.fitting.mocap.report import render_mocap_report
-from shellfit.fitting.mocap.tracking import chain_plan, track_poses
+from shellfit.fitting.mocap.tracking import chain_plan, seam_windows, track_poses
 
 __all__ = [
     "DEFAULT_FROZEN",
@@ -22,6 +23,8 @@ __all__ = [
     "select_frames",
     "render_mocap_report",
     "holdout_frame_mask",
+    "consistent_interpolation",
+    "seam_windows",
     "interpolate_poses",
     "marker_folds",
     "spread_markers",

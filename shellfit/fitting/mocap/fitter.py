@@ -157,8 +157,8 @@ class MocapFitter:
             poses without them; ``MocapFit.holdout_residuals`` holds their errors.
         holdout_frames : int
             ``N >= 2``: every ``N``-th frame (:func:`~shellfit.fitting.mocap.holdout.holdout_frame_mask`)
-            is fitted by neither stage; its pose is interpolated (slerp, linear translation) and its
-            markers are scored (``MocapFit.fitted`` is False there). 0: every frame is fitted.
+            is fitted by neither stage; its pose is interpolated (:func:`~shellfit.fitting.mocap.holdout.
+            consistent_interpolation`) and its markers scored (``MocapFit.fitted`` False). 0: none.
 
         Returns
         -------
@@ -224,13 +224,12 @@ class MocapFitter:
                 full = body.full_pose(orient, pose)
                 transl = transl.detach()
                 if not fitted.all():                                                  # held-out frames
-                    def predict(f, t):
-                        return body.markers_at(rest_v, rest_j, f[:, 0], f[:, body.kept[1:]], t, normal, slide)
-                    held_t = np.flatnonzero(~fitted)
-                    hp, ht, _ = consistent_interpolation(rows.numpy(), full, transl, held_t, predict)
-                    full = torch.zeros(len(idx), *full.shape[1:], dtype=full.dtype).index_copy(0, rows, full)
-                    transl = torch.zeros(len(idx), 3, dtype=transl.dtype).index_copy(0, rows, transl)
-                    full[torch.as_tensor(held_t)], transl[torch.as_tensor(held_t)] = hp, ht
+                    held_t = torch.as_tensor(np.flatnonzero(~fitted))
+                    hp, ht, _ = consistent_interpolation(rows.numpy(), full, transl, held_t.numpy(), lambda f, t:
+                                                         body.markers_at(rest_v, rest_j, f[:, 0], f[:, body.kept[1:]],
+                                                                         t, normal, slide))
+                    full = full.new_zeros(len(idx), *full.shape[1:]).index_copy(0, rows, full).index_copy(0, held_t, hp)
+                    transl = transl.new_zeros(len(idx), 3).index_copy(0, rows, transl).index_copy(0, held_t, ht)
                     orient, pose = full[:, 0], full[:, body.kept[1:]]
                 pred = body.markers_at(rest_v, rest_j, orient, pose, transl, normal, slide)
                 dist, vis = marker_residuals(pred, obs)

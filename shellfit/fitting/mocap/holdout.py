@@ -6,8 +6,9 @@ Two kinds of data the poses were not fitted to:
   shape frames, held-out ones included; stage II fits the poses without the held-out markers, whose
   predicted latent positions are then compared with their observations;
 * **held-out frames**: every ``N``-th frame is not fitted; its pose is interpolated from the fitted
-  neighbours (geodesic interpolation of every joint rotation, i.e. slerp, and linear translation)
-  and its markers are scored.
+  neighbours (geodesic interpolation of every joint rotation, i.e. slerp, and linear translation;
+  :func:`consistent_interpolation` keeps a neighbour's pose instead where the two neighbours split a
+  redundant chain differently) and its markers are scored.
 
 :func:`spread_markers` chooses markers spread over the body by a seeded farthest-point rule;
 :func:`marker_folds` splits a layout into folds of such markers (rotating K-fold over markers).

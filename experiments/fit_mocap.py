@@ -38,6 +38,8 @@ Timings come from a shared 2-core machine (noisy).
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import json
 import logging
 import os
 import time
@@ -55,7 +57,8 @@ def write(run, out, args, results, complete=False) -> None:
     run.write_json(out / f"{args.name}.json", {"config": {"frames": args.frames, "folds": args.folds,
                                                          "holdout_frames": args.holdout_frames, "seed": args.seed,
                                                          "fold_rule": fold_rule(args),
-                                                         "files": args.files, "development": sorted(DEVELOPMENT)},
+                                                         "files": args.files, "development": sorted(DEVELOPMENT),
+                                                         "mocap_config": overrides(args)},
                                               "complete": complete, "files": results})
 
 
@@ -86,6 +89,14 @@ def pooled(fits) -> dict:
     return out
 
 
+def overrides(args) -> dict:
+    """The ``--config`` overrides of the MocapConfig defaults (lists become tuples)."""
+    cfg = json.loads(args.config)
+    if not isinstance(cfg, dict):
+        raise ValueError(f"--config: expected a JSON object, got {args.config!r}")
+    return {k: tuple(v) if isinstance(v, list) else v for k, v in cfg.items()}
+
+
 def fold_rule(args) -> str:
     """The held-out marker rule of the run, in words."""
     if not args.folds:
@@ -109,6 +120,7 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=0, help="seed of the marker folds")
     p.add_argument("--farthest", action="store_true", help="folds by farthest-point rounds, not by limb")
     p.add_argument("--name", default="fitting_mocap", help="result file name (without .json)")
+    p.add_argument("--config", default="{}", help="MocapConfig fields to override, as JSON (development runs on 05_03)")
     args = p.parse_args(argv)
     run = Run(argv)
     logging.basicConfig(level=logging.WARNING)
@@ -116,7 +128,7 @@ def main(argv=None) -> int:
     from shellfit.io.c3d import read_c3d
     from shellfit.body import BodyModel
     from shellfit.cli import parse_frames, resolve_markers, write_mocap_fit
-    from shellfit.fitting.mocap import MocapFitter, render_mocap_report
+    from shellfit.fitting.mocap import MocapConfig, MocapFitter, render_mocap_report
     data = Path(args.data)
     model = BodyModel.default(dtype=torch.float64)
     results = {}
@@ -127,7 +139,7 @@ def main(argv=None) -> int:
         seq = read_c3d(path)
         markers, layout = resolve_markers(model, seq.labels, "auto", data / "mocap" / "markers_smpl_topology.json",
                                           data / "faust" / "tr_reg_000.ply")
-        fitter = MocapFitter(model, markers)
+        fitter = MocapFitter(model, markers, dataclasses.replace(MocapConfig(), **overrides(args)))
         folds = fitter.holdout_folds(seq.labels, folds=args.folds, seed=args.seed,
                                      by_segment=not args.farthest) if args.folds else [[]]
         c0, w0 = time.process_time(), time.perf_counter()

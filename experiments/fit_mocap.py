@@ -4,7 +4,8 @@ For each of ``mocap/05_03.c3d`` (CMU, 41 matched markers), ``mocap/55_01.c3d`` (
 ``mocap/50002_hips.c3d`` (MPI layout carried from the SMPL topology, ~87 matched markers):
 stage I (shape + marker placement on 12 frames) and stage II (every frame's pose and translation,
 tracked along chains from the stage I frames by the engine's Levenberg–Marquardt with a Geman–McClure
-marker term, :mod:`shellfit.fitting.mocap.tracking`). Writes ``NAME.json`` (``--name``; summary per
+marker term, then a joint solve of the frames around the seams where chains from different anchors meet,
+:mod:`shellfit.fitting.mocap.tracking`). Writes ``NAME.json`` (``--name``; summary per
 file: RMS/mean/max marker residuals in mm, stage timings in CPU and wall seconds, stage II frames per
 second) to ``--out``, and an HTML report per file through the viewer (offscreen pyrender: a few frames
 with the fitted body, the model and observed markers and the residual lines, per-frame and per-marker
@@ -17,7 +18,8 @@ to different folds, so a fold removes at most one marker of a limb with at most 
 ``--farthest`` for the former farthest-point rounds): stage I places every marker, held-out ones
 included, once per file (:meth:`~shellfit.fitting.mocap.MocapFitter.fit_folds`: it sees the same frames
 and markers for every fold), stage II fits the poses without the fold; in the same fits every
-``--holdout-frames``-th frame (default 4) is fitted by neither stage and its pose is interpolated. Per
+``--holdout-frames``-th frame (default 4) is fitted by neither stage and its pose is interpolated
+(:func:`~shellfit.fitting.mocap.holdout.consistent_interpolation`). Per
 file the JSON reports, pooled over the folds: the fit residual (fitted markers in fitted frames), the
 held-out marker error (every marker held out once; RMS, mean and per marker) and the held-out frame
 error (fitted markers of the interpolated frames). ``--folds 0`` fits every marker and frame once (fit
@@ -36,6 +38,8 @@ Timings come from a shared 2-core machine (noisy).
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import json
 import logging
 import os
 import time
@@ -53,7 +57,8 @@ def write(run, out, args, results, complete=False) -> None:
     run.write_json(out / f"{args.name}.json", {"config": {"frames": args.frames, "folds": args.folds,
                                                          "holdout_frames": args.holdout_frames, "seed": args.seed,
                                                          "fold_rule": fold_rule(args),
-                                                         "files": args.files, "development": sorted(DEVELOPMENT)},
+                                                         "files": args.files, "development": sorted(DEVELOPMENT),
+                                                         "mocap_config": overrides(args)},
                                               "complete": complete, "files": results})
 
 
@@ -84,6 +89,14 @@ def pooled(fits) -> dict:
     return out
 
 
+def overrides(args) -> dict:
+    """The ``--config`` overrides of the MocapConfig defaults (lists become tuples)."""
+    cfg = json.loads(args.config)
+    if not isinstance(cfg, dict):
+        raise ValueError(f"--config: expected a JSON object, got {args.config!r}")
+    return {k: tuple(v) if isinstance(v, list) else v for k, v in cfg.items()}
+
+
 def fold_rule(args) -> str:
     """The held-out marker rule of the run, in words."""
     if not args.folds:
@@ -107,6 +120,7 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=0, help="seed of the marker folds")
     p.add_argument("--farthest", action="store_true", help="folds by farthest-point rounds, not by limb")
     p.add_argument("--name", default="fitting_mocap", help="result file name (without .json)")
+    p.add_argument("--config", default="{}", help="MocapConfig fields to override, as JSON (development runs on 05_03)")
     args = p.parse_args(argv)
     run = Run(argv)
     logging.basicConfig(level=logging.WARNING)
@@ -114,7 +128,7 @@ def main(argv=None) -> int:
     from shellfit.io.c3d import read_c3d
     from shellfit.body import BodyModel
     from shellfit.cli import parse_frames, resolve_markers, write_mocap_fit
-    from shellfit.fitting.mocap import MocapFitter, render_mocap_report
+    from shellfit.fitting.mocap import MocapConfig, MocapFitter, render_mocap_report
     data = Path(args.data)
     model = BodyModel.default(dtype=torch.float64)
     results = {}
@@ -125,7 +139,7 @@ def main(argv=None) -> int:
         seq = read_c3d(path)
         markers, layout = resolve_markers(model, seq.labels, "auto", data / "mocap" / "markers_smpl_topology.json",
                                           data / "faust" / "tr_reg_000.ply")
-        fitter = MocapFitter(model, markers)
+        fitter = MocapFitter(model, markers, dataclasses.replace(MocapConfig(), **overrides(args)))
         folds = fitter.holdout_folds(seq.labels, folds=args.folds, seed=args.seed,
                                      by_segment=not args.farthest) if args.folds else [[]]
         c0, w0 = time.process_time(), time.perf_counter()

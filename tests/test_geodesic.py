@@ -44,7 +44,7 @@ def test_geodesic_to_itself_is_constant(tube):
 def test_geodesic_converges_quadratically_and_monotonically(tube):
     v, f, sh = tube
     b = bend_cylinder(v, 1.2)
-    g = geodesic(sh, v, b, 4)
+    g = geodesic(sh, v, b, 4, init="linear")  # far start: several Newton steps to watch
     assert g.converged and g.grad_norm <= 1e-8
     energies = [h[0] for h in g.history]
     assert all(e1 <= e0 + 1e-15 for e0, e1 in zip(energies, energies[1:]))
@@ -56,6 +56,9 @@ def test_geodesic_converges_quadratically_and_monotonically(tube):
     assert float(grad.norm()) < 1e-8
     gh = geodesic(sh, v, b, 4, init="hierarchical")
     assert gh.energy == pytest.approx(g.energy, rel=1e-9)
+    gm = geodesic(sh, v, b, 4)  # default: multilevel from the NRIC midpoint
+    assert gm.converged and gm.energy == pytest.approx(g.energy, rel=1e-9)
+    assert gm.iterations < g.iterations
 
 
 def test_geodesic_of_rigidly_moved_copy_is_rigid(tube):

@@ -11,6 +11,9 @@ over the ``K - 1`` inner shapes; its Hessian is block tridiagonal. The discrete 
 from __future__ import annotations
 
 import logging
+import math
+import operator
+import time
 from dataclasses import dataclass, replace
 
 import torch
@@ -19,6 +22,7 @@ from ..shell import DiscreteShell
 from .network import ShellNetwork
 from ._step import NewtonSettings, SolveRecord, SolverResult
 from .newton import newton
+from .nric import nric_path
 
 log = logging.getLogger(__name__)
 
@@ -31,13 +35,14 @@ class GeodesicResult(SolveRecord):
     """A discrete geodesic ``path (K + 1, V, 3)`` with ``path[0] = start``, ``path[K] = end``."""
 
     path: torch.Tensor
+    init_iterations: int = 0  # Newton iterations spent on the initial path (coarse levels, midpoints)
 
     @property
     def steps(self) -> int:
         return self.path.shape[0] - 1
 
     def summary(self) -> dict:
-        return {"steps": self.steps, **super().summary()}
+        return {"steps": self.steps, **super().summary(), "init_iterations": self.init_iterations}
 
 
 def _check_pair(shell: DiscreteShell, a: torch.Tensor, b: torch.Tensor):
@@ -218,18 +223,24 @@ def refine_path(shell: DiscreteShell, path: torch.Tensor, settings: NewtonSettin
     >>> tuple(fine.shape)
     (3, 42, 3)
     """
+    return _refine(shell, path, settings, executor, factor, init)[0]
+
+
+def _refine(shell, path, settings, executor, factor, init):
+    """:func:`refine_path` and the Newton iterations of its segment solves."""
     K, r = path.shape[0] - 1, int(factor)
     if r < 1:
         raise ValueError(f"factor: expected a positive integer, got {factor!r}")
     if init not in ("blend", "linear"):
         raise ValueError(f"init: expected 'blend' or 'linear', got {init!r}")
     if r == 1:
-        return path.clone()
+        return path.clone(), 0
     ts = [j / r for j in range(1, r)]
     blends = [torch.cat([path[k][None], rotation_blend(shell.topology.edges, path[k], path[k + 1], ts),
                          path[k + 1][None]]) for k in range(K)] if init == "blend" else [None] * K
     starts = [["linear"] if b is None else [b, "linear"] for b in blends]
     segs = [None] * K
+    its = 0
     for attempt in range(2):
         todo = [k for k in range(K) if (segs[k] is None or not segs[k].converged) and attempt < len(starts[k])]
         if not todo:
@@ -237,6 +248,7 @@ def refine_path(shell: DiscreteShell, path: torch.Tensor, settings: NewtonSettin
         jobs = [(shell, path[k], path[k + 1], r, starts[k][attempt], settings) for k in todo]
         res = [geodesic(*j) for j in jobs] if executor is None else list(executor.map(_geodesic_job, jobs))
         for k, g in zip(todo, res):
+            its += g.iterations + g.init_iterations
             if attempt > 0:
                 log.info("refine_path: segment %d retried from the linear interpolation: converged %s (|g| = %.3g)",
                          k, g.converged, g.grad_norm)
@@ -255,7 +267,7 @@ def refine_path(shell: DiscreteShell, path: torch.Tensor, settings: NewtonSettin
                 t = torch.tensor(ts, dtype=path.dtype)[:, None, None]
                 out += list((1 - t) * path[k] + t * path[k + 1])
         out.append(path[k + 1])
-    return torch.stack(out)
+    return torch.stack(out), its
 
 
 def _geodesic_job(args):
@@ -263,7 +275,7 @@ def _geodesic_job(args):
 
 
 def geodesic(shell: DiscreteShell, start: torch.Tensor, end: torch.Tensor, steps: int,
-             init: str | torch.Tensor = "linear", settings: NewtonSettings | None = None) -> GeodesicResult:
+             init: str | torch.Tensor = "multilevel", settings: NewtonSettings | None = None) -> GeodesicResult:
     """Discrete geodesic between two shells.
 
     Parameters
@@ -272,15 +284,32 @@ def geodesic(shell: DiscreteShell, start: torch.Tensor, end: torch.Tensor, steps
     start, end : (V, 3) float tensors
     steps : int
         ``K >= 1``; ``K - 1`` inner shapes are optimised.
-    init : {"linear", "hierarchical"} or (K + 1, V, 3) tensor
-        Linear interpolation of the end points; "hierarchical" solves the ``K // 2`` geodesic
-        first (recursively) and refines it by geodesic midpoints (:func:`refine_path`; linear
-        resampling for odd ``K``); or a given initial path.
+    init : {"multilevel", "nric", "hierarchical", "linear"} or (K + 1, V, 3) tensor
+        The initial path of the Newton solve.
+
+        * "multilevel" (default): cascadic in time. ``K = 2``: the midpoint of the NRIC blend
+          (:func:`shellfit.geodesic.nric.nric_path`, edge lengths and dihedral angles blended
+          linearly and reconstructed); even ``K``: the ``K / 2`` geodesic ("multilevel",
+          tolerance ``max(tol, 1e-6)``) refined by 2-step geodesic midpoints
+          (:func:`refine_path`, tolerance ``max(tol, 1e-4)``); odd ``K > 1``: the NRIC path.
+          Rigid-motion invariant, follows articulations (no limb shortening), and the fine
+          level starts next to its minimiser: on FAUST 502-vertex bodies K = 4 takes 3-4 final
+          Newton iterations instead of 22-86 from the linear path
+          (``experiments/results/bench_core.json``).
+        * "nric": the NRIC path at ``t = k / K``.
+        * "hierarchical": the ``K // 2`` geodesic (recursively, from the rotation blend at
+          ``K = 2``) refined by geodesic midpoints (linear resampling for odd ``K``).
+        * "linear": ``(1 - t) S_A + t S_B``.
+
+        Any generated path whose energy is not finite (inverted triangles) is replaced by the
+        linear one.
     settings : NewtonSettings
 
     Returns
     -------
     GeodesicResult
+        ``iterations`` counts the Newton iterations of the final solve, ``init_iterations``
+        those spent on the initial path (coarse levels and midpoint solves).
 
     Examples
     --------
@@ -295,35 +324,62 @@ def geodesic(shell: DiscreteShell, start: torch.Tensor, end: torch.Tensor, steps
     True
     """
     _check_pair(shell, start, end)
+    try:
+        steps = operator.index(steps)
+    except TypeError:
+        raise ValueError(f"steps: expected an integer K >= 1, got {steps!r}") from None
     if steps < 1:
         raise ValueError(f"steps: expected K >= 1, got {steps}")
+    if not isinstance(init, torch.Tensor) and init not in ("multilevel", "nric", "hierarchical", "linear"):
+        raise ValueError(f"init: expected 'multilevel', 'nric', 'hierarchical', 'linear' or a tensor, got {init!r}")
     start, end = start.to(torch.float64), end.to(torch.float64)
     K = steps
     if K == 1:
         e = float(shell(start, end))
         return GeodesicResult(path=torch.stack([start, end]), energy=e, iterations=0, grad_norm=0.0, converged=True,
                               seconds=0.0)
+    st = settings or NewtonSettings()
+    t0 = time.perf_counter()
+    its0 = 0
     if isinstance(init, torch.Tensor):
         if init.shape != (K + 1, shell.num_verts, 3):
             raise ValueError(f"init: expected shape {(K + 1, shell.num_verts, 3)}, got {tuple(init.shape)}")
         p0 = init.to(torch.float64)
     elif init == "linear":
-        t = torch.linspace(0, 1, K + 1, dtype=torch.float64)[:, None, None]
-        p0 = (1 - t) * start + t * end
-    elif init == "hierarchical":
+        p0 = _linear(start, end, K)
+    elif init == "nric" or (init == "multilevel" and K % 2 == 1):
+        p0 = nric_path(shell, start, end, K)
+    elif init == "multilevel" and K == 2:
+        p0 = torch.cat([start[None], nric_path(shell, start, end, 2, times=[0.5]), end[None]])
+    elif init == "multilevel":
+        coarse = geodesic(shell, start, end, K // 2, init="multilevel",
+                          settings=replace(st, tol=max(st.tol, 1e-6), raise_on_failure=False))
+        p0, its = _refine(shell, coarse.path, replace(st, tol=max(st.tol, 1e-4), raise_on_failure=False),
+                          None, 2, "blend")
+        its0 = coarse.iterations + coarse.init_iterations + its
+    else:  # hierarchical
         coarse = geodesic(shell, start, end, max(K // 2, 1), init="hierarchical", settings=settings)
+        its0 = coarse.iterations + coarse.init_iterations
         if K == 2 * coarse.steps:  # insert 2-step geodesic midpoints (small independent solves)
-            st = settings or NewtonSettings()
-            p0 = refine_path(shell, coarse.path, replace(st, tol=max(st.tol, 1e-4), raise_on_failure=False))
+            p0, its = _refine(shell, coarse.path, replace(st, tol=max(st.tol, 1e-4), raise_on_failure=False), None, 2,
+                              "blend")
+            its0 += its
         else:
             p0 = resample_path(coarse.path, K)
-    else:
-        raise ValueError(f"init: expected 'linear', 'hierarchical' or a tensor, got {init!r}")
     net = path_network(shell, start, end, K)
+    if not isinstance(init, torch.Tensor) and init != "linear" and not math.isfinite(net.energy(p0[1:-1])):
+        log.info("geodesic: the %s initial path has a non-finite energy; starting from the linear path", init)
+        p0 = _linear(start, end, K)
     res: SolverResult = newton(net, p0[1:-1], settings)
     path = torch.cat([start[None], res.x, end[None]])
     return GeodesicResult(path=path, energy=res.energy, iterations=res.iterations, grad_norm=res.grad_norm,
-                          converged=res.converged, seconds=res.seconds, history=res.history)
+                          converged=res.converged, seconds=time.perf_counter() - t0, history=res.history,
+                          init_iterations=its0)
+
+
+def _linear(start, end, K):
+    t = torch.linspace(0, 1, K + 1, dtype=torch.float64)[:, None, None]
+    return (1 - t) * start + t * end
 
 
 def log_map(shell: DiscreteShell, base: torch.Tensor, target: torch.Tensor, steps: int,

@@ -164,6 +164,10 @@ def test_multilevel_geodesic_same_minimum_fewer_iterations(tube):
     assert g3.converged and g3.init_iterations == 0
     gn = geodesic(sh, v, b, 4, init="nric")
     assert gn.converged and gn.energy == pytest.approx(g.energy, rel=1e-9)
+    small = bend_cylinder(v, 0.05)  # nearly rigid: the multilevel start is the linear path itself
+    g_small, g_small_lin = geodesic(sh, v, small, 4), geodesic(sh, v, small, 4, init="linear")
+    assert g_small.init_iterations == 0 and g_small.iterations == g_small_lin.iterations
+    assert g_small.energy == pytest.approx(g_small_lin.energy, rel=1e-12)
     with pytest.raises(ValueError, match="init"):
         geodesic(sh, v, b, 4, init="spline")
     with pytest.raises(ValueError, match="steps"):

@@ -10,7 +10,9 @@ Rows (default path, no flags: ``DiscreteShell(faces)`` eager kernels, ``NewtonSe
 * geodesics -- FAUST (502 vertices, eta 1e-4, K = 4): Shell PGA mean -> low_reg_003,
   low_reg_000 -> low_reg_003, low_reg_000 -> low_reg_007; cactus0 -> cactus1 (5261 vertices,
   eta 1e-3, K = 4) and one exponential step on the cactus: CPU s and wall s (median of
-  ``--repeats``), Newton iterations, final energy, gradient norm;
+  ``--repeats``), Newton iterations of the final solve (``iterations``) and of the initial path
+  (``init_iterations``: coarse levels and midpoint solves of the default ``init``), final energy,
+  gradient norm;
 * models -- FAUST 9-shape Shell PGA (wall), optionally (``--cactus-pga``) the cactus 10-pose
   Shell PGA on 2 worker processes.
 
@@ -147,7 +149,9 @@ def geodesic_row(name, shell, a, b, repeats, K=4):
 
     wall, cpu, r = _timed(lambda: geodesic(shell, a, b, K, settings=NewtonSettings()), repeats)
     row = {"group": "geodesic", "problem": name, "vertices": int(a.shape[0]), "wall_s": wall, "cpu_s": cpu,
-           "iterations": r.iterations, "energy": r.energy, "grad_norm": r.grad_norm, "converged": r.converged,
+           "iterations": r.iterations, "init_iterations": getattr(r, "init_iterations", 0),
+           "total_iterations": r.iterations + getattr(r, "init_iterations", 0), "energy": r.energy,
+           "grad_norm": r.grad_norm, "converged": r.converged,
            "target_s": TARGETS.get(name), "target_iterations": TARGET_ITERS.get(name), "load": _load()}
     if name in GOAST_S:
         row.update(goast_s_recorded=GOAST_S[name], ratio_cpu=cpu / GOAST_S[name])
@@ -182,6 +186,7 @@ def main(argv=None):
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
+    load_start = list(os.getloadavg())
     from shellfit.geodesic import NewtonSettings, exp_step, geodesic
     from shellfit.mesh import load_meshes
     from shellfit.shell import DiscreteShell
@@ -221,6 +226,7 @@ def main(argv=None):
                   f"  load {r['load']:.1f}")
         elif r["group"] == "geodesic":
             print(f"{r['problem']:<42} cpu {r['cpu_s']:7.2f} s  wall {r['wall_s']:7.2f} s  it {r['iterations']:3d}"
+                  f" (+{r.get('init_iterations', 0)} init)"
                   f"  E {_fmt(r['energy'], '{:.11f}')}  |g| {r['grad_norm']:.1e}  target {_fmt(r['target_s'])} s"
                   f"  GOAST {_fmt(r.get('goast_s_recorded'))} s  load {r['load']:.1f}")
         else:
@@ -232,7 +238,8 @@ def main(argv=None):
         except OSError:
             commit = None
         meta = {"command": " ".join([os.path.basename(sys.executable)] + sys.argv), "commit": commit,
-                "threads": torch.get_num_threads(), "load_avg_at_end": list(os.getloadavg()), "cpu_count": os.cpu_count(),
+                "threads": torch.get_num_threads(), "load_avg_at_start": load_start,
+                "load_avg_at_end": list(os.getloadavg()), "process_cpu_s": time.process_time(), "cpu_count": os.cpu_count(),
                 "goast": "recorded, not measured here (README, bench_shell_eager.json, bench_geodesic.json)"}
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps({"meta": meta, "rows": rows}, indent=1))

@@ -214,7 +214,7 @@ def geodesic_mean(shell: DiscreteShell, shapes: torch.Tensor, steps: int, weight
     def solve_paths(m, previous, tol):
         # first sweep: coarse-to-fine initialisation; later sweeps: warm start from the last paths.
         # Inexact inner solves: paths are solved to a tolerance tied to the current spider gradient.
-        inits = ["hierarchical"] * N if previous is None else [torch.cat([m[None], previous[i, 1:]]) for i in range(N)]
+        inits = ["multilevel"] * N if previous is None else [torch.cat([m[None], previous[i, 1:]]) for i in range(N)]
         st = replace(sub, tol=tol)
         jobs = [(shell, m, shapes[i], K, inits[i], st) for i in range(N)]
         geos = [geodesic(*j) for j in jobs] if executor is None else list(executor.map(_geodesic_job, jobs))
@@ -255,7 +255,7 @@ def geodesic_mean(shell: DiscreteShell, shapes: torch.Tensor, steps: int, weight
 
 def _initial_paths(shell, mean, shapes, K, settings, executor):
     """Independent geodesics ``(N, K + 1, V, 3)`` from ``mean`` (coarse-to-fine initialised)."""
-    jobs = [(shell, mean, shapes[i], K, "hierarchical", settings) for i in range(shapes.shape[0])]
+    jobs = [(shell, mean, shapes[i], K, "multilevel", settings) for i in range(shapes.shape[0])]
     geos = [geodesic(*j) for j in jobs] if executor is None else list(executor.map(_geodesic_job, jobs))
     return torch.stack([g.path for g in geos])
 

@@ -287,7 +287,10 @@ def geodesic(shell: DiscreteShell, start: torch.Tensor, end: torch.Tensor, steps
     init : {"multilevel", "nric", "hierarchical", "linear"} or (K + 1, V, 3) tensor
         The initial path of the Newton solve.
 
-        * "multilevel" (default): cascadic in time. ``K = 2``: the midpoint of the NRIC blend
+        * "multilevel" (default): the linear path when it is already close (the vertex average
+          of the end points keeps the blended edge lengths ``(l_A + l_B) / 2`` to 2% on 99% of the
+          edges: small, non-articulated deformations such as the cactus pair), else cascadic in
+          time. ``K = 2``: the midpoint of the NRIC blend
           (:func:`shellfit.geodesic.nric.nric_path`, edge lengths and dihedral angles blended
           linearly and reconstructed); even ``K``: the ``K / 2`` geodesic ("multilevel",
           tolerance ``max(tol, 1e-6)``) refined by 2-step geodesic midpoints
@@ -345,7 +348,7 @@ def geodesic(shell: DiscreteShell, start: torch.Tensor, end: torch.Tensor, steps
         if init.shape != (K + 1, shell.num_verts, 3):
             raise ValueError(f"init: expected shape {(K + 1, shell.num_verts, 3)}, got {tuple(init.shape)}")
         p0 = init.to(torch.float64)
-    elif init == "linear":
+    elif init == "linear" or (init == "multilevel" and _linear_is_close(shell, start, end)):
         p0 = _linear(start, end, K)
     elif init == "nric" or (init == "multilevel" and K % 2 == 1):
         p0 = nric_path(shell, start, end, K)
@@ -375,6 +378,20 @@ def geodesic(shell: DiscreteShell, start: torch.Tensor, end: torch.Tensor, steps
     return GeodesicResult(path=path, energy=res.energy, iterations=res.iterations, grad_norm=res.grad_norm,
                           converged=res.converged, seconds=time.perf_counter() - t0, history=res.history,
                           init_iterations=its0)
+
+
+_LINEAR_STRAIN = 0.02  # "multilevel" keeps the linear path below this 99th-percentile midpoint strain
+
+
+def _linear_is_close(shell, start, end) -> bool:
+    """Whether the vertex average ``(S_A + S_B) / 2`` keeps the blended edge lengths
+    ``(l_A + l_B) / 2`` to 2% on 99% of the edges (no articulation it would shorten)."""
+    e = shell.topology.edges.to(start.device)
+    la = (start[e[:, 1]] - start[e[:, 0]]).norm(dim=-1)
+    lb = (end[e[:, 1]] - end[e[:, 0]]).norm(dim=-1)
+    lm = (0.5 * (start[e[:, 1]] + end[e[:, 1]] - start[e[:, 0]] - end[e[:, 0]])).norm(dim=-1)
+    strain = (lm / (0.5 * (la + lb)) - 1).abs()
+    return bool(torch.quantile(strain, 0.99) < _LINEAR_STRAIN)
 
 
 def _linear(start, end, K):

@@ -291,7 +291,7 @@ def _align(x, target):
 
 
 def nric_path(shell, start: torch.Tensor, end: torch.Tensor, steps: int, substeps: int | None = None,
-              max_iter: int = 8, times=None) -> torch.Tensor:
+              max_iter: int = 8, times=None, angle_weight: float = 0.1) -> torch.Tensor:
     """Initial path ``(K + 1, V, 3)`` for the ``K``-step geodesic: NRIC blend, reconstructed.
 
     The blends :func:`nric_blend` at ``t = j / (K substeps)`` are reconstructed by
@@ -313,6 +313,11 @@ def nric_path(shell, start: torch.Tensor, end: torch.Tensor, steps: int, substep
         Continuation steps per path step; default ``ceil(4 / K)`` (at least four in all).
     max_iter : int
         Levenberg-Marquardt iterations per reconstruction.
+    angle_weight : float
+        The reconstruction weights the angle residuals by ``angle_weight * shell.eta`` (see
+        :func:`nric_reconstruct`). 0.1 was chosen on the FAUST pairs of ``bench_core`` (K = 2
+        midpoint solves of 6-10 Newton iterations; 1: 9-17; 1e-3: another, higher local minimum
+        on low_reg_000 -> 003) and checked on held-out FAUST pairs (``notes``/README).
     times : sequence of floats in (0, 1], optional
         Return the reconstructions at these ``t`` instead (``(T, V, 3)``, aligned the same way;
         e.g. ``[0.5]`` for a geodesic midpoint guess); the continuation runs up to ``max(times)``
@@ -337,6 +342,8 @@ def nric_path(shell, start: torch.Tensor, end: torch.Tensor, steps: int, substep
     faces = shell.faces.cpu().numpy()
     a = _validate_verts(start, topo, "start")
     b = _validate_verts(end, topo, "end")
+    if not (math.isfinite(angle_weight) and angle_weight >= 0):
+        raise ValueError(f"angle_weight: expected a finite number >= 0, got {angle_weight!r}")
     ns = max(1, math.ceil(4 / K)) if substeps is None else int(substeps)
     if ns < 1:
         raise ValueError(f"substeps: expected a positive integer, got {substeps!r}")
@@ -357,7 +364,8 @@ def nric_path(shell, start: torch.Tensor, end: torch.Tensor, steps: int, substep
         cache: dict = {}
         x = a
         for j, t in enumerate(grid):
-            x = nric_reconstruct(topo, faces, L[j], Th[j], x, eta=float(shell.eta), areas=(1 - t) * ar_a + t * ar_b,
+            x = nric_reconstruct(topo, faces, L[j], Th[j], x, eta=angle_weight * float(shell.eta),
+                                 areas=(1 - t) * ar_a + t * ar_b,
                                  max_iter=max_iter, symbolic_cache=cache)
             out[round(t, 12)] = x
     shapes = [_align(out[round(t, 12)], (1 - t) * a + t * b) for t in keep]

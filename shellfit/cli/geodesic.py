@@ -24,7 +24,8 @@ def register(sub) -> None:
     p.add_argument("b", help="end mesh (same vertex order and faces)")
     p.add_argument("--steps", "-K", type=positive_int, default=4, help="number of steps K >= 1 (default 4)")
     p.add_argument("--eta", type=nonneg, default=1e-3, help="bending weight, >= 0 (default 1e-3)")
-    p.add_argument("--init", choices=["linear", "hierarchical"], default="linear")
+    p.add_argument("--init", choices=["multilevel", "nric", "hierarchical", "linear"], default="multilevel",
+                   help="initial path (default multilevel: the library default of shellfit.geodesic.geodesic)")
     p.add_argument("--tol", type=positive, default=1e-8, help="gradient-norm tolerance (default 1e-8)")
     p.add_argument("--max-iter", type=positive_int, default=100)
     p.add_argument("--out", default=None,

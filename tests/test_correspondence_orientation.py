@@ -160,3 +160,80 @@ def test_family_anchors_located_in_the_rest_pose():
     assert np.array_equal((A >= len(f)).astype(int), np.stack([side, side]))
     A_posed, _ = anchor_vertices(Family(*fields), n_anchors=20)  # without rest positions: the old behaviour
     assert ((A_posed[0] >= len(f)).astype(int) != side).any()
+
+
+def test_nearest_neighbor_chunking_gives_the_same_maps():
+    """The default chunk (about 2M distances per product) and any explicit one give the exact nearest
+    neighbours of a naive loop; a non-positive chunk is refused by name."""
+    from shellfit.correspondence.p2p import _chunk_rows, nearest_neighbors, nearest_neighbors_both
+
+    rng = np.random.default_rng(0)
+    a, b = rng.standard_normal((700, 12)), rng.standard_normal((500, 12))
+    naive_ab = np.array([np.argmin(((b - x) ** 2).sum(1)) for x in a])
+    naive_ba = np.array([np.argmin(((a - y) ** 2).sum(1)) for y in b])
+    for chunk in (None, 1, 37, 10_000):
+        ab, ba = nearest_neighbors_both(a, b, chunk=chunk)
+        assert np.array_equal(ab, naive_ab) and np.array_equal(ba, naive_ba)
+        assert np.array_equal(nearest_neighbors(a, b, method="brute", chunk=chunk), naive_ab)
+    assert _chunk_rows(None, 10_000) == 209 and _chunk_rows(None, 10) == 4096 and _chunk_rows(None, 10**7) == 64
+    for bad in (0, -3):
+        with pytest.raises(ValueError, match="chunk"):
+            nearest_neighbors_both(a, b, chunk=bad)
+
+
+def test_pair_score_with_cached_frames_is_unchanged():
+    """The orientation check with the per-shape frames cached (as in the selection) gives the value of
+    the uncached :func:`reversed_fraction` formula, call after call."""
+    from shellfit.correspondence.selection import _pair_score, dirichlet_ratio
+
+    v, f = icosphere(2)
+    v = v.numpy() * np.array([1.0, 0.8, 0.6])
+    f = f.numpy()
+    b = _basis(v, f, k=12)
+    M = np.diag([-1.0, 1.0, 1.0])
+    bm = _basis(v @ M, f[:, ::-1], k=12)  # the mirror image, outward normals
+    bases = [b, bm]
+    rng = np.random.default_rng(1)
+    Ei, Ej = b.evecs[:, :6], bm.evecs[:, :6] * rng.choice([-1.0, 1.0], 6)
+    from shellfit.correspondence.p2p import nearest_neighbors_both
+
+    t_ij, t_ji = nearest_neighbors_both(Ei, Ej)
+    dr = 0.5 * (dirichlet_ratio(b, bm, t_ij) + dirichlet_ratio(bm, b, t_ji))
+    r = 0.5 * (reversed_fraction(b, bm, t_ij) + reversed_fraction(bm, b, t_ji))
+    frames = {}
+    for _ in range(2):
+        assert _pair_score(bases, 0, 1, Ei, Ej, 10.0, frames) == pytest.approx(dr * (1 + 10.0 * r), rel=1e-12)
+    assert set(frames) == {0, 1}
+    assert _pair_score(bases, 0, 1, Ei, Ej, 0.0) == pytest.approx(dr, rel=1e-12)
+
+
+def test_runs_agree_and_third_size_skipped():
+    """`_runs_agree`: identical networks agree, one shape's block changed by a sign flip of a column does not;
+    in match_shapes the third initial size is run only while the first two disagree somewhere."""
+    from shellfit.correspondence.groupwise import FunctionalMapNetwork
+    from shellfit.correspondence.pipeline import _runs_agree
+    from tests.test_correspondence import SMALL, bumpy_sphere, shuffled
+
+    rng = np.random.default_rng(0)
+    Y = np.stack([np.eye(6)] + [np.linalg.qr(rng.standard_normal((6, 6)))[0] for _ in range(2)])
+    a = FunctionalMapNetwork([None] * 3, Y, 0)
+    Y2 = Y.copy()
+    Y2[2][:, 3] *= -1  # one latent function flipped on one shape: block differs by 2/sqrt(6) relative
+    assert _runs_agree([a, FunctionalMapNetwork([None] * 3, Y.copy(), 0)], 6, 1e-9)
+    assert not _runs_agree([a, FunctionalMapNetwork([None] * 3, Y2, 0)], 6, 0.5)
+    assert _runs_agree([a, FunctionalMapNetwork([None] * 3, Y2, 0)], 6, 2 / np.sqrt(6) + 1e-9)
+    assert _runs_agree([a, FunctionalMapNetwork([None] * 3, Y2, 0)], 3, 1e-9)  # leading 3 x 3 only
+
+    v, f = bumpy_sphere(2)
+    meshes = [(v, f)] + [shuffled(v, f, seed=s)[:2] for s in (3, 4)]
+    V, F = [m[0] for m in meshes], [m[1] for m in meshes]
+    cfg = replace(SMALL, k_start=10, step=4, k_final=26, k_alternatives=(8, 14), alt_trigger=0)
+    # a clean collection: sizes 12 and 8 fall into the same basin, so 14 is skipped at any usual tolerance
+    skip = match_shapes(V, F, replace(cfg, agree_tol=0.5))
+    assert skip.diagnostics["alternatives_skipped"] == [14] and set(skip.choice) <= {8, 12}
+    full = match_shapes(V, F, replace(cfg, agree_tol=0.0))
+    assert "alternatives_skipped" not in full.diagnostics
+    two = match_shapes(V, F, replace(cfg, k_alternatives=(8,)))  # the same runs without the third size
+    assert np.abs(skip.network.Y - two.network.Y).max() < 1e-10 and skip.choice == two.choice
+    with pytest.raises(ValueError, match="agree_tol"):
+        match_shapes(V, F, replace(cfg, agree_tol=-1.0))

@@ -17,13 +17,26 @@ from .laplacian import LBBasis
 __all__ = ["nearest_neighbors", "nearest_neighbors_both", "p2p_from_fmap", "fmap_from_p2p", "transfer_functions", "transfer_colors"]
 
 
-def nearest_neighbors(query, ref, method: str = "auto", chunk: int = 4096) -> np.ndarray:
+_CHUNK_ENTRIES = 1 << 21  # distance entries per chunk (8 MB of float32): the chunk stays in cache
+
+
+def _chunk_rows(chunk: int | None, n: int) -> int:
+    """Rows per chunk of a ``(rows, n)`` distance block: ``chunk``, or by default about 2M entries (an 80 MB
+    block of 2048 x 10k entries spills the caches and makes the reduction ~3x slower)."""
+    if chunk is None:
+        return int(np.clip(_CHUNK_ENTRIES // max(n, 1), 64, 4096))
+    if int(chunk) < 1:
+        raise ValueError(f"chunk: expected a positive number of rows, got {chunk}")
+    return int(chunk)
+
+
+def nearest_neighbors(query, ref, method: str = "auto", chunk: int | None = None) -> np.ndarray:
     """Index of the nearest row of ``ref (n, d)`` for each row of ``query (m, d)`` -> ``(m,) int64``.
 
     ``method='kdtree'`` uses :class:`scipy.spatial.cKDTree` (exact, fast in low dimension);
     ``method='brute'`` uses chunked float32 matrix products (exact up to float32 rounding of the
     distances; much faster than a KD-tree above roughly 10 dimensions, where trees degenerate);
-    ``'auto'`` picks by dimension.
+    ``'auto'`` picks by dimension. ``chunk``: query rows per product (default: about 2M distances per chunk).
     """
     q = np.ascontiguousarray(query, dtype=np.float64)
     r = np.ascontiguousarray(ref, dtype=np.float64)
@@ -40,16 +53,18 @@ def nearest_neighbors(query, ref, method: str = "auto", chunk: int = 4096) -> np
     q32, r32 = q.astype(np.float32), r.astype(np.float32)
     rn = np.einsum("nd,nd->n", r32, r32)
     out = np.empty(q.shape[0], dtype=np.int64)
+    chunk = _chunk_rows(chunk, r.shape[0])
     for s in range(0, q.shape[0], chunk):
         out[s:s + chunk] = (rn[None, :] - 2.0 * (q32[s:s + chunk] @ r32.T)).argmin(1)
     return out
 
 
-def nearest_neighbors_both(a, b, chunk: int = 2048) -> tuple:
+def nearest_neighbors_both(a, b, chunk: int | None = None) -> tuple:
     """Nearest neighbours in both directions, ``(a -> b (m,), b -> a (n,))`` for ``a (m, d)``, ``b (n, d)``.
 
     Brute force in float32: for each direction one chunked product of the points with one appended
-    column (``[a, 1] [b, -|b|^2/2]^T``), maximised along its rows.
+    column (``[a, 1] [b, -|b|^2/2]^T``), maximised along its rows. ``chunk``: rows per product (default:
+    about 2M distances per chunk, see :func:`nearest_neighbors`).
     """
     a = np.ascontiguousarray(a, dtype=np.float32)
     b = np.ascontiguousarray(b, dtype=np.float32)
@@ -66,10 +81,11 @@ def nearest_neighbors_both(a, b, chunk: int = 2048) -> tuple:
     b2 = np.hstack([b, ones_b])
     ab = np.empty(a.shape[0], dtype=np.int64)
     ba = np.empty(b.shape[0], dtype=np.int64)
-    for s in range(0, a.shape[0], chunk):
-        ab[s:s + chunk] = (a1[s:s + chunk] @ b1.T).argmax(1)
-    for s in range(0, b.shape[0], chunk):
-        ba[s:s + chunk] = (b2[s:s + chunk] @ a2.T).argmax(1)
+    ca, cb = _chunk_rows(chunk, b.shape[0]), _chunk_rows(chunk, a.shape[0])
+    for s in range(0, a.shape[0], ca):
+        ab[s:s + ca] = (a1[s:s + ca] @ b1.T).argmax(1)
+    for s in range(0, b.shape[0], cb):
+        ba[s:s + cb] = (b2[s:s + cb] @ a2.T).argmax(1)
     return ab, ba
 
 

@@ -67,6 +67,11 @@ class MatchConfig:
     select_orient : float, weight of the orientation check in the per-shape selection (``w_orient`` of
         :func:`.selection.select_per_shape`: maps that reverse the orientation on part of a shape, i.e.
         mirrored limbs, are penalised); 0 uses the Dirichlet ratio alone
+    agree_tol : float, the third and later sizes of ``k_alternatives`` are run only when the runs made so far
+        disagree on some shape, i.e. when the leading ``k x k`` blocks of that shape's refined ``Y_i`` differ by
+        more than ``agree_tol`` in relative Frobenius norm (:func:`_runs_agree`; the block of an orthogonal
+        matrix has norm ``sqrt(k)``): two initial sizes that fall into the same basin on every shape leave
+        nothing for the selection to repair. 0 runs every size
     fmap, group : weights of the pairwise and groupwise energies
     """
 
@@ -93,6 +98,7 @@ class MatchConfig:
     alt_abs: float = 3.0  # stage: per-shape selection
     k_select: int | None = None  # stage: per-shape selection
     select_orient: float = 10.0  # stage: per-shape selection
+    agree_tol: float = 0.15  # stage: per-shape selection
     fmap: FMapConfig = field(default_factory=FMapConfig)  # stage: pairwise maps
     group: GroupwiseConfig = field(default_factory=GroupwiseConfig)  # stage: groupwise maps
 
@@ -176,6 +182,8 @@ def _validate_config(cfg: MatchConfig, n_verts: list) -> None:
         raise ValueError(f"k_alternatives: expected a tuple of integers, got {cfg.k_alternatives!r}") from None
     if any(a < 2 for a in alts):
         raise ValueError(f"k_alternatives: expected sizes >= 2, got {tuple(alts)}")
+    if not cfg.agree_tol >= 0:
+        raise ValueError(f"agree_tol: expected a tolerance >= 0, got {cfg.agree_tol}")
     if cfg.refine == "zoomout" and cfg.k_final < cfg.k:
         raise ValueError(f"k_final: expected >= k = {cfg.k}, got {cfg.k_final}")
     need = max(cfg.k, cfg.k_final if cfg.refine == "zoomout" else cfg.k)
@@ -263,7 +271,13 @@ def match_shapes(verts: list, faces: list | None = None, cfg: MatchConfig = Matc
         timings["alt_check"] = time.perf_counter() - t0
         diagnostics.update(reference_dirichlet_ratios=[float(x) for x in scores], alternatives_run=bool(go))
         if go:
-            runs += [_run_from_size(full, ref, k, cfg, timings, k_end) for k in sizes[1:]]
+            for r, k in enumerate(sizes[1:], start=1):
+                if r >= 2 and cfg.agree_tol > 0 and _runs_agree([run[0] for run in runs], cfg.k, cfg.agree_tol):
+                    log.info("runs from sizes %s agree on every shape: sizes %s skipped", sizes[:r], sizes[r:])
+                    diagnostics.update(alternatives_skipped=[int(a) for a in sizes[r:]])
+                    sizes = sizes[:r]
+                    break
+                runs.append(_run_from_size(full, ref, k, cfg, timings, k_end))
         else:
             sizes = sizes[:1]
     net, initial, pairwise = runs[0]
@@ -332,6 +346,14 @@ def _run_from_size(full, ref, k, cfg, timings, k_end=None):
         net = initial
     _add(timings, "refine", time.perf_counter() - t0)
     return net, initial, pairwise
+
+
+def _runs_agree(nets: list, n_dims: int, tol: float) -> bool:
+    """Whether every network agrees with the first on every shape: ``||Y_i^a[:d, :d] - Y_i^0[:d, :d]||_F
+    < tol sqrt(d)`` for all shapes ``i``, ``d = min(n_dims, K)``."""
+    d = max(1, min(int(n_dims), nets[0].k))
+    return all(np.linalg.norm(m.Y[i][:d, :d] - nets[0].Y[i][:d, :d]) < tol * np.sqrt(d)
+               for m in nets[1:] for i in range(nets[0].n))
 
 
 def _reference_scores(net: FunctionalMapNetwork, n_dims: int) -> list:

@@ -64,27 +64,37 @@ def orientation_signs(basis_i: LBBasis, basis_j: LBBasis, p2p_ij, delta: float |
     vertex numbering of either mesh; reflecting one mesh (with its winding reversed, so that its normals stay
     outward) flips the sign.
     """
-    from scipy.spatial import cKDTree
-
     p = np.asarray(p2p_ij, dtype=np.int64)
     if p.shape != (basis_i.num_verts,):
         raise ValueError(f"p2p_ij: expected shape ({basis_i.num_verts},), got {p.shape}")
     if p.size and (p.min() < 0 or p.max() >= basis_j.num_verts):
         raise ValueError(f"p2p_ij: indices must lie in [0, {basis_j.num_verts})")
-    vi, vj = basis_i.verts, basis_j.verts
+    rows, y1, y2 = _frame(basis_i, delta, rows)
+    return _signs(basis_j.verts, vertex_normals(basis_j.verts, basis_j.faces), p, rows, y1, y2)
+
+
+def _frame(basis_i: LBBasis, delta, rows=None) -> tuple:
+    """The map-independent part of :func:`orientation_signs` on ``M_i``: ``(rows, y1, y2)``, the vertices
+    nearest to ``x + delta e_1`` and ``x + delta e_2`` for the vertices ``x`` in ``rows``."""
+    from scipy.spatial import cKDTree
+
+    vi = basis_i.verts
     d = 0.03 * np.sqrt(basis_i.area) if delta is None else float(delta)
     if not d > 0:
         raise ValueError(f"delta: expected a positive length, got {delta}")
     rows = np.arange(len(vi)) if rows is None else np.asarray(rows, dtype=np.int64)
     ni = vertex_normals(vi, basis_i.faces)[rows]
-    nj = vertex_normals(vj, basis_j.faces)
     a = np.where(np.abs(ni[:, :1]) < 0.9, np.array([[1.0, 0.0, 0.0]]), np.array([[0.0, 1.0, 0.0]]))
     e1 = np.cross(ni, a)
     e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
     e2 = np.cross(ni, e1)
     x = vi[rows]
     _, y = cKDTree(vi).query(np.concatenate([x + d * e1, x + d * e2]))
-    y1, y2 = y[: len(rows)], y[len(rows):]
+    return rows, y[: len(rows)], y[len(rows):]
+
+
+def _signs(vj, nj, p, rows, y1, y2) -> np.ndarray:
+    """Sine of the image triangle's angle about the target normal (see :func:`orientation_signs`)."""
     P0, P1, P2 = vj[p[rows]], vj[p[y1]], vj[p[y2]]
     u, w = P1 - P0, P2 - P0
     den = np.linalg.norm(u, axis=1) * np.linalg.norm(w, axis=1)
@@ -98,20 +108,32 @@ def reversed_fraction(basis_i: LBBasis, basis_j: LBBasis, p2p_ij, n_smooth: int 
     :func:`orientation_signs`, low-pass filtered on the first ``n_smooth`` eigenfunctions of ``M_i``
     (removes the vertex-scale noise of nearest-neighbour maps), negative. 0 for an orientation-preserving
     map, 1 for a mirror image, in between for a map with mirrored parts (e.g. swapped legs)."""
-    s = orientation_signs(basis_i, basis_j, p2p_ij, delta)
+    return _smoothed_negative_area(basis_i, orientation_signs(basis_i, basis_j, p2p_ij, delta), n_smooth)
+
+
+def _smoothed_negative_area(basis_i: LBBasis, s: np.ndarray, n_smooth: int) -> float:
     k = max(1, min(int(n_smooth), basis_i.k))
     sm = basis_i.decode(basis_i.project(s[:, None], k))[:, 0]
     m = basis_i.mass.diagonal() if hasattr(basis_i.mass, "diagonal") else np.full(len(s), 1.0)
     return float(m[sm < 0].sum() / m.sum())
 
 
-def _pair_score(bases, i, j, Ei, Ej, w_orient: float = 0.0) -> float:
+def _pair_score(bases, i, j, Ei, Ej, w_orient: float = 0.0, frames: dict | None = None) -> float:
     """Two-way Dirichlet ratio of the nearest-neighbour maps between embeddings ``Ei`` and ``Ej``, times
-    ``1 + w_orient * r`` with ``r`` their two-way :func:`reversed_fraction` (when ``w_orient > 0``)."""
+    ``1 + w_orient * r`` with ``r`` their two-way :func:`reversed_fraction` (when ``w_orient > 0``).
+    ``frames``: a dict filled with the map-independent parts of the orientation check per shape (reused
+    by later calls; same values)."""
     t_ij, t_ji = nearest_neighbors_both(Ei, Ej)
     d = 0.5 * (dirichlet_ratio(bases[i], bases[j], t_ij) + dirichlet_ratio(bases[j], bases[i], t_ji))
     if w_orient > 0:
-        r = 0.5 * (reversed_fraction(bases[i], bases[j], t_ij) + reversed_fraction(bases[j], bases[i], t_ji))
+        frames = {} if frames is None else frames
+        for a in (i, j):
+            if a not in frames:
+                frames[a] = (_frame(bases[a], None), vertex_normals(bases[a].verts, bases[a].faces))
+        r = 0.0
+        for a, b, t in ((i, j, t_ij), (j, i, t_ji)):
+            s = _signs(bases[b].verts, frames[b][1], t, *frames[a][0])
+            r += 0.5 * _smoothed_negative_area(bases[a], s, 30)
         d *= 1.0 + w_orient * r
     return d
 
@@ -173,12 +195,12 @@ def select_per_shape(nets: list, n_dims: int | None = None, n_sweeps: int = 2, s
             emb[(i, r)] = bases[i].evecs[:, :K] @ nets[r].Y[i][:, :d]
         return emb[(i, r)]
 
-    cache = {}
+    cache, frames = {}, {}
 
     def score(i, r, j, c):
         key = (i, r, j, c) if i < j else (j, c, i, r)
         if key not in cache:
-            cache[key] = _pair_score(bases, key[0], key[2], E(key[0], key[1]), E(key[2], key[3]), w_orient)
+            cache[key] = _pair_score(bases, key[0], key[2], E(key[0], key[1]), E(key[2], key[3]), w_orient, frames)
         return cache[key]
 
     for _ in range(n_sweeps):

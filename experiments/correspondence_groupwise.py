@@ -150,6 +150,7 @@ def run_ours(tc, cfg: MatchConfig):
     timings["total"] = total.wall
     timings["total_cpu"] = total.cpu
     timings["choice"] = list(res.choice)  # initial size each shape's final map comes from
+    timings["diagnostics"] = res.diagnostics  # Dirichlet ratios of the trigger, alternatives run / skipped
     return p2p, timings, fmap_cycle_residual(res.network.fmaps())
 
 

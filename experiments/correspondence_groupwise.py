@@ -315,7 +315,7 @@ def run_collection(name: str, data: Path, cfg: MatchConfig, pyfm: bool = True, s
             entry["cycle_residual"][meth] = cyc
         print(f"{name:9s} {meth:26s} mean {r['mean']:.4f} worst {r['worst']:.4f} flipped {r['flipped']:2d}/"
               f"{len(r['pairs'])} compute {tm['total']:6.1f} s (cpu {tm['total_cpu']:6.1f} s)  "
-              + ", ".join(f"{k} {v:.1f}" if not isinstance(v, list) else f"{k} {v}" for k, v in tm.items()
+              + ", ".join(f"{k} {v:.1f}" if not isinstance(v, (list, dict)) else f"{k} {v}" for k, v in tm.items()
                            if not k.startswith("total")), flush=True)
     if pyfm:
         entry["lb_stage"] = time_lb_stage(tc)

@@ -162,6 +162,73 @@ def test_skin_face_correspondences_equal_a_query_on_the_skin_faces(model):
     np.testing.assert_allclose(s[~skin], s3, rtol=0, atol=1e-12)
 
 
+def test_point_jacobian_equals_the_einsum_form_and_finite_differences(model):
+    """The scan-to-surface Jacobian (barycentric interpolation of the moment arms and shape tangents)
+    equals the former einsum construction, and its pose and shape columns equal central differences
+    of ``n . (c(x) - p)`` with the correspondences (face, barycentric, normal) held fixed."""
+    from shellfit.fitting.clothing.body import retract_rotations
+    from shellfit.fitting.clothing.terms import PoseTerms, ScanFrames, SequenceProblem, Surface
+    from shellfit.fitting.clothing.tracking import estimated_joints
+    body, v, p = _posed_case(model, seed=4, n=300)
+    g = torch.Generator().manual_seed(5)
+    T = 1
+    R = axis_angle_to_matrix(0.2 * torch.randn(T, model.num_joints, 3, generator=g, dtype=D))
+    t = 0.01 * torch.randn(T, 3, generator=g, dtype=D)
+    z = 0.3 * torch.randn(body.num_shape, generator=g, dtype=D)
+    cols = estimated_joints(body, (0, 1, 2))
+    sp = SequenceProblem(body, ScanFrames([p], [np.zeros(len(p))]), R, t, z, cols, [Surface("body")], None,
+                         PoseTerms(prior=torch.ones(len(cols), dtype=D)), free=("rot", "transl", "shape"))
+    vals = sp.problem.values()
+    J = sp._point_jacobian(vals, "body")
+    c = sp.posed(vals)
+    s, face, bary, n = c["surf"]["body"]["corr"][0]
+    tri = body.faces_np[face]
+    y = sp._moment_arms(c, "body").numpy()[0]
+    G = c["posed"].world_rot[0, sp.jidx].numpy()
+    yb = np.einsum("nk,nkcx->ncx", bary, y[tri])
+    ref = -np.einsum("cab,nca->ncb", G, np.cross(yb, n[:, None, :])).reshape(len(s), -1)
+    np.testing.assert_allclose(J["rot"][0], ref, rtol=0, atol=1e-13)
+    Jz = sp._shape_vertex_jacobian(vals, "body", c)[0]
+    np.testing.assert_allclose(J["shape"][0], -np.einsum("nap,na->np", np.einsum("nk,nkap->nap", bary, Jz[tri]), n),
+                               rtol=0, atol=1e-13)
+
+    def signed(rot, zz):
+        rv, rj = body.rest(zz)
+        verts = body.pose_frames(rj, sp.rotations(rot), t).apply(rv)[0].numpy()
+        cp = (verts[tri] * bary[:, :, None]).sum(1)
+        return ((p - cp) * n).sum(1)
+    h = 1e-6
+    for k in (0, 5, 3 * len(cols) - 1):
+        d = torch.zeros(T, len(cols) * 3, dtype=D)
+        d[0, k] = 1.0
+        up = signed(retract_rotations(vals["rot"], h * d.reshape(T, -1, 3)), z)
+        dn = signed(retract_rotations(vals["rot"], -h * d.reshape(T, -1, 3)), z)
+        np.testing.assert_allclose(J["rot"][0][:, k], (up - dn) / (2 * h), rtol=0, atol=1e-6)
+    for k in (0, body.num_shape - 1):
+        e = torch.zeros(body.num_shape, dtype=D)
+        e[k] = h
+        fd = (signed(vals["rot"], z + e) - signed(vals["rot"], z - e)) / (2 * h)
+        np.testing.assert_allclose(J["shape"][0][:, k], fd, rtol=0, atol=1e-6)
+
+
+def test_vertex_jacobian_equals_the_skew_matrix_form(model):
+    """The cross-product columns of the pose Jacobian equal ``-[y]_x G`` (the former construction)."""
+    body = SkinnedBody(model)
+    g = torch.Generator().manual_seed(4)
+    rv, rj = body.rest(torch.zeros(body.num_shape, dtype=D))
+    R = axis_angle_to_matrix(0.3 * torch.randn(2, model.num_joints, 3, generator=g, dtype=D))
+    posed = body.pose_frames(rj, R, torch.randn(2, 3, generator=g, dtype=D))
+    cols = torch.arange(0, body.num_active, 3)
+    y = body.moment_arms(rv, posed, cols)                                       # (T, V, nc, 3)
+    G = posed.world_rot[:, body.active[cols]]
+    sk = torch.zeros(y.shape + (3,), dtype=D)
+    sk[..., 0, 1], sk[..., 0, 2] = -y[..., 2], y[..., 1]
+    sk[..., 1, 0], sk[..., 1, 2] = y[..., 2], -y[..., 0]
+    sk[..., 2, 0], sk[..., 2, 1] = -y[..., 1], y[..., 0]
+    ref = (-(sk @ G[:, None])).permute(0, 1, 3, 2, 4).reshape(2, y.shape[1], 3, -1)
+    torch.testing.assert_close(body.vertex_jacobian(rv, posed, cols, arms=y), ref, rtol=0, atol=1e-15)
+
+
 # ------------------------------------------------------------------ coarse stages' points
 def test_coarse_frames_are_a_fixed_subset_with_their_labels():
     from shellfit.fitting.clothing.state import SequenceState, coarse_subset

@@ -299,10 +299,12 @@ class SkinnedBody:
         joints ``cols`` (closed form, module docstring); ``arms``: precomputed :meth:`moment_arms`."""
         y = self.moment_arms(x, posed, cols) if arms is None else arms            # (T, V, nc, 3)
         G = posed.world_rot[:, self.active[cols]]                                 # (T, nc, 3, 3)
-        # d v = (G d) x y = -[y]_x G d
-        sk = torch.zeros(y.shape + (3,), dtype=y.dtype)
-        sk[..., 0, 1], sk[..., 0, 2] = -y[..., 2], y[..., 1]
-        sk[..., 1, 0], sk[..., 1, 2] = y[..., 2], -y[..., 0]
-        sk[..., 2, 0], sk[..., 2, 1] = -y[..., 1], y[..., 0]
-        Jc = -(sk @ G[:, None])                                                  # (T, V, nc, 3, 3)
-        return Jc.permute(0, 1, 3, 2, 4).reshape(y.shape[0], y.shape[1], 3, -1)
+        # d v = (G d) x y: column b of joint c is g = G_c e_b, (g x y)_a = g_{a+1} y_{a+2} - g_{a+2} y_{a+1}
+        g = G.transpose(-1, -2)[:, None]                                           # (T, 1, nc, 3b, 3)
+        yy = y[:, :, :, None, :]                                                   # (T, V, nc, 1, 3)
+        T, V, nc = y.shape[:3]
+        out = torch.empty(T, V, 3, nc, 3, dtype=y.dtype)
+        for a in range(3):
+            b, c = (a + 1) % 3, (a + 2) % 3
+            torch.sub(g[..., b] * yy[..., c], g[..., c] * yy[..., b], out=out[:, :, a])
+        return out.reshape(T, V, 3, -1)                                            # (T, V, 3, 3 nc)

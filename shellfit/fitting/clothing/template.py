@@ -11,6 +11,7 @@ over the frames), and the two steps alternate.
 """
 from __future__ import annotations
 
+import logging
 from dataclasses import replace
 
 import numpy as np
@@ -23,6 +24,8 @@ from shellfit.fitting.clothing.terms import ScanFrames
 from shellfit.fitting.clothing.tracking import TrackTerms, track
 
 __all__ = ["vertex_labels", "template_offsets", "track_template"]
+
+log = logging.getLogger(__name__)
 
 
 def _posed_template(body, z, D, R, transl):
@@ -122,6 +125,8 @@ def track_template(body: SkinnedBody, z: torch.Tensor, D: torch.Tensor, R: torch
             r = track(body, frames.subset([f]), R1[prev][None], (t1[prev] + shift)[None], z, terms,
                       targets=None if targets is None else [targets[f]], **kw)
             if r.cost[0] < cost[f]:
+                log.debug("track_template: frame %d takes the %s neighbour's pose (%.4g < %.4g)", f, neighbours,
+                          r.cost[0], cost[f])
                 R1[f], t1[f], cost[f] = r.R[0], r.transl[0], r.cost[0]
     if skin_vertices is not None:
         gaps = skin_gaps(body, z, D, R1, t1, frames, skin_vertices)
@@ -136,6 +141,8 @@ def track_template(body: SkinnedBody, z: torch.Tensor, D: torch.Tensor, R: torch
                 Rp, tp = r.R, r.transl
             r = track(body, sub, Rp, tp, z, terms, targets=tg, **kw)
             for i, f in enumerate(todo):
+                log.debug("track_template: frame %d skin gap %.4g m, pulled start %s (%.4g vs %.4g)", f, gaps[f],
+                          "taken" if r.cost[i] < cost[f] else "rejected", r.cost[i], cost[f])
                 if r.cost[i] < cost[f]:
                     R1[f], t1[f], cost[f] = r.R[i], r.transl[i], r.cost[i]
     return R1, t1, cost

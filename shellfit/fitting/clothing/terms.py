@@ -163,6 +163,13 @@ def _pad(idx_lists):
     return out, mask
 
 
+def _interpolate(values: np.ndarray, tri: np.ndarray, bary: np.ndarray) -> np.ndarray:
+    """Barycentric interpolation ``sum_k bary[:, k] values[tri[:, k]]`` of per-vertex rows ``values (V, d)``
+    at ``N`` surface points (``tri (N, 3)`` vertex indices, ``bary (N, 3)``); ``(N, d)``."""
+    return (bary[:, 0, None] * values[tri[:, 0]] + bary[:, 1, None] * values[tri[:, 1]]
+            + bary[:, 2, None] * values[tri[:, 2]])
+
+
 def _rotation_jacobian(res: torch.Tensor, at: torch.Tensor, scale=None):
     r"""``(res, {"rot": J})`` for a residual ``res (T, nc, 3)`` whose joint ``c`` changes as
     ``scale_c Jr^{-1}(at_c)`` under the local increment ``R_c <- R_c exp(delta_c)`` (block diagonal
@@ -362,12 +369,15 @@ class SequenceProblem:
         for f, (s, face, bary, n) in enumerate(sc["corr"]):
             tri = faces[face]
             if rot:
-                yb = np.einsum("nk,nkcx->ncx", bary, y[f][tri])                      # (N, nc, 3)
-                out["rot"].append(-np.einsum("cab,nca->ncb", G[f], np.cross(yb, n[:, None, :])).reshape(len(s), -1))
+                yb = _interpolate(y[f].reshape(len(y[f]), -1), tri, bary).reshape(len(s), -1, 3)   # (N, nc, 3)
+                # ds/d delta_c = -G_c^T (yb_c x n)
+                out["rot"].append(-np.einsum("nca,cab->ncb", np.cross(yb, n[:, None, :]), G[f],
+                                             optimize=True).reshape(len(s), -1))
             if "transl" in out:
                 out["transl"].append(-n)
             if Jz is not None:
-                out["shape"].append(-np.einsum("nap,na->np", np.einsum("nk,nkap->nap", bary, Jz[f][tri]), n))
+                Jb = _interpolate(Jz[f].reshape(len(Jz[f]), -1), tri, bary).reshape(len(s), 3, -1)    # (N, 3, P)
+                out["shape"].append(-(Jb * n[:, :, None]).sum(1))
         out = {k: v for k, v in out.items() if len(v)}
         c["jac"][surface] = out
         return out

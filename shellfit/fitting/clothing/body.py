@@ -225,11 +225,16 @@ class SkinnedBody:
     def rest_tangents(self, z: torch.Tensor):
         """Tangents ``(P, V, 3)`` and ``(P, J, 3)`` of the rest vertices and joints along each shape
         parameter: both are affine in the betas, so their tangents are the linear part applied to
-        the columns of :meth:`betas_jacobian`."""
+        the columns of :meth:`betas_jacobian` (cached per value of ``z``)."""
+        z = z.detach()
+        c = getattr(self, "_tangents", None)
+        if c is not None and torch.equal(c[0], z):
+            return c[1], c[2]
         Jb = self.betas_jacobian(z)
         lin = self.model.rest_shape(Jb.T.contiguous(), cache=False)
         zero = self.model.rest_shape(torch.zeros_like(Jb.T[:1]), cache=False)
-        return lin.vertices - zero.vertices, lin.joints - zero.joints
+        self._tangents = (z.clone(), lin.vertices - zero.vertices, lin.joints - zero.joints)
+        return self._tangents[1], self._tangents[2]
 
     def rest_jacobian(self, z: torch.Tensor) -> torch.Tensor:
         """Jacobian ``(V, 3, P)`` of the rest vertices w.r.t. ``z``."""

@@ -244,7 +244,7 @@ class SequenceProblem:
         c = self._cache
         if c is not None and all(a is b for a, b in zip(c["key"], key)):
             return c
-        rv, rj = self.body.rest(p["shape"])
+        rv, rj = self._rest(p["shape"])
         posed = self.body.pose_frames(rj, self.rotations(p["rot"]), p["transl"])
         c = {"key": key, "rv": rv, "rj": rj, "posed": posed, "surf": {}, "rev": None, "jac": {}}
         for name, s in self.surfaces.items():
@@ -255,6 +255,14 @@ class SequenceProblem:
             c["rev"] = self._nearest(c["surf"][self.reverse.surface or next(iter(self.surfaces))]["v"].numpy())
         self._cache = c
         return c
+
+    def _rest(self, z: torch.Tensor):
+        """Rest vertices and joints of ``z`` (cached per value: the shape is fixed in most stages)."""
+        c = getattr(self, "_rest_cache", None)
+        if c is None or not (c[0] is z or torch.equal(c[0], z)):
+            c = (z.detach().clone(),) + tuple(self.body.rest(z))
+            self._rest_cache = c
+        return c[1], c[2]
 
     def _canonical(self, s: Surface, rv):
         if s.canonical == "naked":

@@ -229,6 +229,32 @@ def test_vertex_jacobian_equals_the_skew_matrix_form(model):
     torch.testing.assert_close(body.vertex_jacobian(rv, posed, cols, arms=y), ref, rtol=0, atol=1e-15)
 
 
+def test_rest_shape_and_tangent_caches_follow_the_shape(model):
+    """The per-value caches of the rest shape (SequenceProblem) and the shape tangents (SkinnedBody)
+    return the values of the current shape, also after the shape changes in place or back."""
+    from shellfit.fitting.clothing.terms import PoseTerms, ScanFrames, SequenceProblem, Surface
+    from shellfit.fitting.clothing.tracking import estimated_joints
+    body, v, p = _posed_case(model, seed=6, n=50)
+    cols = estimated_joints(body, (0,))
+    z1 = torch.zeros(body.num_shape, dtype=D)
+    sp = SequenceProblem(body, ScanFrames([p], [np.zeros(len(p))]), torch.eye(3, dtype=D).repeat(
+        1, model.num_joints, 1, 1), torch.zeros(1, 3, dtype=D), z1, cols, [Surface("body")], None,
+        PoseTerms(prior=torch.ones(len(cols), dtype=D)))
+    z2 = 0.5 * torch.ones(body.num_shape, dtype=D)
+    for z in (z1, z2, z1.clone(), z2):
+        rv, rj = sp._rest(z)
+        rv0, rj0 = body.rest(z)
+        assert torch.equal(rv, rv0) and torch.equal(rj, rj0)
+        tv, tj = body.rest_tangents(z)
+        body._tangents = None
+        tv0, tj0 = body.rest_tangents(z)
+        assert torch.equal(tv, tv0) and torch.equal(tj, tj0)
+    z3 = z2.clone()
+    sp._rest(z3)
+    z3 += 0.1                                   # changed in place: the cache holds a copy
+    assert torch.equal(sp._rest(z3)[0], body.rest(z3)[0])
+
+
 # ------------------------------------------------------------------ coarse stages' points
 def test_coarse_frames_are_a_fixed_subset_with_their_labels():
     from shellfit.fitting.clothing.state import SequenceState, coarse_subset

@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from shellfit.body import BodyModel
-from shellfit.body.rotations import axis_angle_to_matrix
+from shellfit.body.rotations import axis_angle_to_matrix, matrix_to_axis_angle
 from shellfit.fitting.clothing.body import SkinnedBody, cloth_penalty, retract_rotations, right_jacobian_inverse, \
     surface_query
 from shellfit.fitting.engine import Block, LMConfig, Problem, Residual, Robust, solve_least_squares
@@ -253,6 +253,37 @@ def test_rest_shape_and_tangent_caches_follow_the_shape(model):
     sp._rest(z3)
     z3 += 0.1                                   # changed in place: the cache holds a copy
     assert torch.equal(sp._rest(z3)[0], body.rest(z3)[0])
+
+
+def test_track_trust_radii(model):
+    """``TrackTerms.max_rotation_step`` / ``max_translation_step`` (engine ``Block.max_step``): inactive on a
+    small perturbation (same result as without), and a step never moves a joint or the translation farther."""
+    from shellfit.fitting.clothing import ClothingConfig
+    from shellfit.fitting.clothing.align import stage_terms
+    from shellfit.fitting.clothing.terms import ScanFrames
+    from shellfit.fitting.clothing.tracking import TrackTerms, track
+    body, v, p = _posed_case(model, seed=7, n=800)
+    frames = ScanFrames([p], [np.zeros(len(p))])
+    z = torch.zeros(body.num_shape, dtype=D)
+    R0 = torch.eye(3, dtype=D).repeat(1, model.num_joints, 1, 1)
+    t0 = torch.tensor([[0.03, -0.02, 0.01]], dtype=D)
+    free = track(body, frames, R0, t0, z, TrackTerms("align", sigma_skin=0.05), iterations=4)
+    wide = track(body, frames, R0, t0, z, TrackTerms("align", sigma_skin=0.05, max_rotation_step=3.0,
+                                                     max_translation_step=1.0), iterations=4)
+    torch.testing.assert_close(wide.R, free.R, rtol=0, atol=1e-12)
+    cap_r, cap_t = 0.01, 0.004
+    one = track(body, frames, R0, t0, z, TrackTerms("align", sigma_skin=0.05, max_rotation_step=cap_r,
+                                                    max_translation_step=cap_t), iterations=1)
+    ang = matrix_to_axis_angle(R0.transpose(-1, -2) @ one.R).norm(dim=-1)
+    assert float(ang.max()) <= cap_r + 1e-12 and float(ang.max()) > 0.5 * cap_r      # capped and active
+    assert float((one.transl - t0).norm()) <= cap_t + 1e-12
+    assert one.cost[0] < track(body, frames, R0, t0, z, TrackTerms("align", sigma_skin=0.05), iterations=0).cost[0]
+    cfg = ClothingConfig.from_flat(step_rotation=0.3, step_translation=0.1)
+    for mode in ("align", "shape"):
+        tt = stage_terms(cfg, mode)
+        assert (tt.max_rotation_step, tt.max_translation_step) == (0.3, 0.1)
+    with pytest.raises(ValueError, match="max_rotation_step"):
+        TrackTerms("align", max_rotation_step=-1.0)
 
 
 # ------------------------------------------------------------------ coarse stages' points

@@ -26,12 +26,13 @@ def stage_terms(cfg: ClothingConfig, mode: str) -> TrackTerms:
     """Tracking terms of the alignment (``"align"``), the clothing-aware levels (``"shape"``) and the
     per-frame scheme's tracking (``"track"``)."""
     t = cfg.terms
+    caps = dict(max_rotation_step=t.step_rotation, max_translation_step=t.step_translation)
     if mode == "align":
         return TrackTerms("align", sigma_skin=t.sigma_skin, sigma_cloth=t.sigma_align, reverse=t.reverse,
-                          pose_prior=t.pose_prior, fine_prior=t.fine_prior, shape_prior=t.shape_prior)
+                          pose_prior=t.pose_prior, fine_prior=t.fine_prior, shape_prior=t.shape_prior, **caps)
     return TrackTerms("track", sigma_skin=t.sigma_skin, reverse=t.reverse, skin=t.skin_weight,
                       sigma_cloth=t.sigma_shape if mode == "shape" else t.sigma_track,
-                      pose_prior=t.pose_prior, fine_prior=t.fine_prior, shape_prior=t.shape_prior)
+                      pose_prior=t.pose_prior, fine_prior=t.fine_prior, shape_prior=t.shape_prior, **caps)
 
 
 def _init_rigid(body: SkinnedBody, cfg: ClothingConfig, z, frame: ScanFrames, up: int):

@@ -69,6 +69,8 @@ class TermsConfig:
     skin_weight: float = 1.0  # skin term relative to the cloth term in the clothing-aware tracking
     temporal_prior: float = 1e-5  # weight of the temporal prior
     frozen: tuple = ("eye", "toe", "finger", "thumb", "metacarpal")  # keywords of joint names not estimated
+    step_rotation: float = 0.0  # alignment and template tracking: trust radius (rad per joint) of a rotation step (0: none)
+    step_translation: float = 0.0  # same for the translation step (metres; 0: none)
 
     def __post_init__(self):
         check_fields(self, positive=("sigma_skin", "sigma_align", "sigma_track", "sigma_shape"))
@@ -230,6 +232,7 @@ FLAT_NAMES = {
     "sigma_track": ("terms", "sigma_track"), "sigma_shape": ("terms", "sigma_shape"),
     "reverse": ("terms", "reverse"), "pose_prior": ("terms", "pose_prior"), "fine_prior": ("terms", "fine_prior"),
     "shape_prior": ("terms", "shape_prior"), "stiff_factor": ("terms", "stiff_factor"),
+    "step_rotation": ("terms", "step_rotation"), "step_translation": ("terms", "step_translation"),
     "skin_weight": ("terms", "skin_weight"), "temporal_prior": ("terms", "temporal_prior"),
     "frozen": ("terms", "frozen"),
     "iterations": ("align", "iterations"), "first_frame_factor": ("align", "first_frame_factor"),

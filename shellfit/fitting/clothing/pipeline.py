@@ -261,7 +261,8 @@ class ShapeUnderClothing:
         cfg = self.config
         tc = cfg.terms
         terms = TrackTerms("align", sigma_skin=cfg.template.sigma, sigma_cloth=cfg.template.sigma, reverse=tc.reverse,
-                           pose_prior=tc.pose_prior, fine_prior=tc.fine_prior, stiff_factor=tc.stiff_factor)
+                           pose_prior=tc.pose_prior, fine_prior=tc.fine_prior, stiff_factor=tc.stiff_factor,
+                           max_rotation_step=tc.step_rotation, max_translation_step=tc.step_translation)
         skin = vertex_labels(self.body, state.shape, state.offsets, state.rotations, state.transl, state.frames())
         self._template_round(state, skin, cfg.template.rounds, "template", cfg.template.skin_pull, terms, times,
                              callbacks)

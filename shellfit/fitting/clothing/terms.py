@@ -199,10 +199,12 @@ class SequenceProblem:
     pose : PoseTerms
     free : sequence of str
         The optimised blocks (of ``rot``, ``transl``, ``shape``; only their Jacobians are formed).
+    max_step : (float or None, float or None)
+        Trust radii of a step (engine ``Block.max_step``): radians per joint of ``rot``, metres of ``transl``.
     """
 
     def __init__(self, body: SkinnedBody, frames: ScanFrames, R, transl, z, cols, surfaces, reverse, pose: PoseTerms,
-                 free=("rot", "transl")):
+                 free=("rot", "transl"), max_step=(None, None)):
         T = len(frames)
         if R.shape != (T, body.model.num_joints, 3, 3) or transl.shape != (T, 3):
             raise ValueError(f"R/transl: expected ({T}, {body.model.num_joints}, 3, 3) and ({T}, 3), got "
@@ -227,8 +229,8 @@ class SequenceProblem:
             self.sub_faces[s.name] = None if sf is None else np.flatnonzero(sf)
             self.sub_mask[s.name] = sf
         rot0 = matrix_to_axis_angle(R[:, self.jidx])
-        blocks = {"rot": Block(rot0, per_frame=True, retract=retract_rotations),
-                  "transl": Block(transl.clone(), per_frame=True), "shape": Block(z.clone())}
+        blocks = {"rot": Block(rot0, per_frame=True, retract=retract_rotations, max_step=max_step[0]),
+                  "transl": Block(transl.clone(), per_frame=True, max_step=max_step[1]), "shape": Block(z.clone())}
         self.problem = Problem(blocks, self._residuals())
 
     # ------------------------------------------------------------------ evaluation

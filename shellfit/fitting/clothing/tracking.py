@@ -43,6 +43,8 @@ class TrackTerms:
     fine_prior: float = 1e-5  # |theta|^2 of fingers and toes
     shape_prior: float = 1e-7  # |z|^2
     stiff_factor: float = 1.0  # pose-prior factor of pelvis, spine, clavicles, shoulder girdle, neck
+    max_rotation_step: float = 0.0  # trust radius (rad per joint) of a step of the rotations (0: none)
+    max_translation_step: float = 0.0  # trust radius (metres) of a step of the translation (0: none)
 
     def __post_init__(self):
         if self.mode not in ("align", "track"):
@@ -148,7 +150,8 @@ def track(body: SkinnedBody, frames: ScanFrames, R: torch.Tensor, transl: torch.
     pose = PoseTerms(prior_weights(body, cols, terms.pose_prior, terms.fine_prior, terms.stiff_factor), tg, tw,
                      terms.shape_prior if free_shape else 0.0)
     free = ["rot", "transl"] + (["shape"] if free_shape else [])
-    sp = SequenceProblem(body, frames, R, transl, z, cols, [surf], rev, pose, free)
+    sp = SequenceProblem(body, frames, R, transl, z, cols, [surf], rev, pose, free,
+                         max_step=(terms.max_rotation_step or None, terms.max_translation_step or None))
     res = solve_least_squares(sp.problem, free, LMConfig(iterations=iterations, lam=lam, ftol=ftol))
     R1, t1, z1 = sp.unpack(res.values)
     cost, _ = sp.problem.cost(res.values, per_frame=not free_shape)

@@ -53,9 +53,10 @@ class Block:
     retract : callable(value, delta) -> value or None
         Update rule for a step ``delta`` (same shape as ``value``); None: ``value + delta``.
     max_step : float or None
-        Trust radius of an additive per-frame block: a frame's step is scaled down so that no row
-        (last dimension) of it is longer than ``max_step`` (e.g. radians per joint for axis-angle
-        rotations); a projection like the bounds, so the gain ratio uses the step taken.
+        Trust radius of a per-frame block: a frame's step is scaled down so that no row (last
+        dimension) of it is longer than ``max_step`` (e.g. radians per joint for axis-angle
+        rotations); a projection like the bounds, so the gain ratio uses the step taken. On a
+        retracted block the tangent step ``delta`` is scaled before the retraction.
     """
 
     value: torch.Tensor
@@ -72,9 +73,8 @@ class Block:
             raise ValueError("value: a per-frame block needs a leading frame dimension")
         if self.retract is not None and (self.lower is not None or self.upper is not None):
             raise ValueError("lower/upper: bounds need an additive block (retract None)")
-        if self.max_step is not None and (not self.per_frame or self.retract is not None or self.value.dim() < 2
-                                          or not float(self.max_step) > 0):
-            raise ValueError(f"max_step: expected a positive number on an additive per-frame block of shape "
+        if self.max_step is not None and (not self.per_frame or self.value.dim() < 2 or not float(self.max_step) > 0):
+            raise ValueError(f"max_step: expected a positive number on a per-frame block of shape "
                              f"(T, ..., k), got {self.max_step!r} on shape {tuple(self.value.shape)}")
 
     @property
@@ -87,13 +87,18 @@ class Block:
         so that an unknown at its bound keeps its derivative."""
         return value + delta if self.retract is None else self.retract(value, delta)
 
+    def scale_step(self, delta: torch.Tensor) -> torch.Tensor:
+        """``delta`` with every frame's step scaled so that no row is longer than ``max_step`` (unchanged
+        without ``max_step``)."""
+        if self.max_step is None:
+            return delta
+        longest = delta.norm(dim=-1).reshape(delta.shape[0], -1).amax(-1)                  # (T,)
+        f = torch.clamp(float(self.max_step) / longest.clamp_min(1e-300), max=1.0)
+        return delta * f.reshape(-1, *[1] * (delta.dim() - 1))
+
     def apply(self, value: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:
         """``retract(value, delta)`` projected onto the box (``delta`` first scaled to ``max_step``)."""
-        if self.max_step is not None:
-            longest = delta.norm(dim=-1).reshape(delta.shape[0], -1).amax(-1)              # (T,)
-            f = torch.clamp(float(self.max_step) / longest.clamp_min(1e-300), max=1.0)
-            delta = delta * f.reshape(-1, *[1] * (delta.dim() - 1))
-        out = self.update(value, delta)
+        out = self.update(value, self.scale_step(delta))
         if self.lower is not None or self.upper is not None:
             lo = None if self.lower is None else torch.as_tensor(self.lower, dtype=out.dtype)
             hi = None if self.upper is None else torch.as_tensor(self.upper, dtype=out.dtype)
@@ -269,6 +274,9 @@ class Problem:
                 n = b.size
                 if b.retract is None:
                     parts.append((new[k] - old[k]).reshape(*new[k].shape[:lead], -1))
+                elif b.max_step is not None:          # the scaled tangent step (per-frame blocks only)
+                    d = dx[..., o:o + n].reshape(old[k].shape)
+                    parts.append(b.scale_step(d).reshape(*new[k].shape[:lead], -1))
                 else:
                     parts.append(dx[..., o:o + n])
                 o += n

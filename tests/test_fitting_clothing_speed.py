@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from shellfit.body import BodyModel
-from shellfit.body.rotations import axis_angle_to_matrix
+from shellfit.body.rotations import axis_angle_to_matrix, matrix_to_axis_angle
 from shellfit.fitting.clothing.body import SkinnedBody, cloth_penalty, retract_rotations, right_jacobian_inverse, \
     surface_query
 from shellfit.fitting.engine import Block, LMConfig, Problem, Residual, Robust, solve_least_squares
@@ -160,6 +160,130 @@ def test_skin_face_correspondences_equal_a_query_on_the_skin_faces(model):
     s3, f3, _, _ = surface_query(p[~skin], v, F)
     np.testing.assert_array_equal(face[~skin], f3)
     np.testing.assert_allclose(s[~skin], s3, rtol=0, atol=1e-12)
+
+
+def test_point_jacobian_equals_the_einsum_form_and_finite_differences(model):
+    """The scan-to-surface Jacobian (barycentric interpolation of the moment arms and shape tangents)
+    equals the former einsum construction, and its pose and shape columns equal central differences
+    of ``n . (c(x) - p)`` with the correspondences (face, barycentric, normal) held fixed."""
+    from shellfit.fitting.clothing.body import retract_rotations
+    from shellfit.fitting.clothing.terms import PoseTerms, ScanFrames, SequenceProblem, Surface
+    from shellfit.fitting.clothing.tracking import estimated_joints
+    body, v, p = _posed_case(model, seed=4, n=300)
+    g = torch.Generator().manual_seed(5)
+    T = 1
+    R = axis_angle_to_matrix(0.2 * torch.randn(T, model.num_joints, 3, generator=g, dtype=D))
+    t = 0.01 * torch.randn(T, 3, generator=g, dtype=D)
+    z = 0.3 * torch.randn(body.num_shape, generator=g, dtype=D)
+    cols = estimated_joints(body, (0, 1, 2))
+    sp = SequenceProblem(body, ScanFrames([p], [np.zeros(len(p))]), R, t, z, cols, [Surface("body")], None,
+                         PoseTerms(prior=torch.ones(len(cols), dtype=D)), free=("rot", "transl", "shape"))
+    vals = sp.problem.values()
+    J = sp._point_jacobian(vals, "body")
+    c = sp.posed(vals)
+    s, face, bary, n = c["surf"]["body"]["corr"][0]
+    tri = body.faces_np[face]
+    y = sp._moment_arms(c, "body").numpy()[0]
+    G = c["posed"].world_rot[0, sp.jidx].numpy()
+    yb = np.einsum("nk,nkcx->ncx", bary, y[tri])
+    ref = -np.einsum("cab,nca->ncb", G, np.cross(yb, n[:, None, :])).reshape(len(s), -1)
+    np.testing.assert_allclose(J["rot"][0], ref, rtol=0, atol=1e-13)
+    Jz = sp._shape_vertex_jacobian(vals, "body", c)[0]
+    np.testing.assert_allclose(J["shape"][0], -np.einsum("nap,na->np", np.einsum("nk,nkap->nap", bary, Jz[tri]), n),
+                               rtol=0, atol=1e-13)
+
+    def signed(rot, zz):
+        rv, rj = body.rest(zz)
+        verts = body.pose_frames(rj, sp.rotations(rot), t).apply(rv)[0].numpy()
+        cp = (verts[tri] * bary[:, :, None]).sum(1)
+        return ((p - cp) * n).sum(1)
+    h = 1e-6
+    for k in (0, 5, 3 * len(cols) - 1):
+        d = torch.zeros(T, len(cols) * 3, dtype=D)
+        d[0, k] = 1.0
+        up = signed(retract_rotations(vals["rot"], h * d.reshape(T, -1, 3)), z)
+        dn = signed(retract_rotations(vals["rot"], -h * d.reshape(T, -1, 3)), z)
+        np.testing.assert_allclose(J["rot"][0][:, k], (up - dn) / (2 * h), rtol=0, atol=1e-6)
+    for k in (0, body.num_shape - 1):
+        e = torch.zeros(body.num_shape, dtype=D)
+        e[k] = h
+        fd = (signed(vals["rot"], z + e) - signed(vals["rot"], z - e)) / (2 * h)
+        np.testing.assert_allclose(J["shape"][0][:, k], fd, rtol=0, atol=1e-6)
+
+
+def test_vertex_jacobian_equals_the_skew_matrix_form(model):
+    """The cross-product columns of the pose Jacobian equal ``-[y]_x G`` (the former construction)."""
+    body = SkinnedBody(model)
+    g = torch.Generator().manual_seed(4)
+    rv, rj = body.rest(torch.zeros(body.num_shape, dtype=D))
+    R = axis_angle_to_matrix(0.3 * torch.randn(2, model.num_joints, 3, generator=g, dtype=D))
+    posed = body.pose_frames(rj, R, torch.randn(2, 3, generator=g, dtype=D))
+    cols = torch.arange(0, body.num_active, 3)
+    y = body.moment_arms(rv, posed, cols)                                       # (T, V, nc, 3)
+    G = posed.world_rot[:, body.active[cols]]
+    sk = torch.zeros(y.shape + (3,), dtype=D)
+    sk[..., 0, 1], sk[..., 0, 2] = -y[..., 2], y[..., 1]
+    sk[..., 1, 0], sk[..., 1, 2] = y[..., 2], -y[..., 0]
+    sk[..., 2, 0], sk[..., 2, 1] = -y[..., 1], y[..., 0]
+    ref = (-(sk @ G[:, None])).permute(0, 1, 3, 2, 4).reshape(2, y.shape[1], 3, -1)
+    torch.testing.assert_close(body.vertex_jacobian(rv, posed, cols, arms=y), ref, rtol=0, atol=1e-15)
+
+
+def test_rest_shape_and_tangent_caches_follow_the_shape(model):
+    """The per-value caches of the rest shape (SequenceProblem) and the shape tangents (SkinnedBody)
+    return the values of the current shape, also after the shape changes in place or back."""
+    from shellfit.fitting.clothing.terms import PoseTerms, ScanFrames, SequenceProblem, Surface
+    from shellfit.fitting.clothing.tracking import estimated_joints
+    body, v, p = _posed_case(model, seed=6, n=50)
+    cols = estimated_joints(body, (0,))
+    z1 = torch.zeros(body.num_shape, dtype=D)
+    sp = SequenceProblem(body, ScanFrames([p], [np.zeros(len(p))]), torch.eye(3, dtype=D).repeat(
+        1, model.num_joints, 1, 1), torch.zeros(1, 3, dtype=D), z1, cols, [Surface("body")], None,
+        PoseTerms(prior=torch.ones(len(cols), dtype=D)))
+    z2 = 0.5 * torch.ones(body.num_shape, dtype=D)
+    for z in (z1, z2, z1.clone(), z2):
+        rv, rj = sp._rest(z)
+        rv0, rj0 = body.rest(z)
+        assert torch.equal(rv, rv0) and torch.equal(rj, rj0)
+        tv, tj = body.rest_tangents(z)
+        body._tangents = None
+        tv0, tj0 = body.rest_tangents(z)
+        assert torch.equal(tv, tv0) and torch.equal(tj, tj0)
+    z3 = z2.clone()
+    sp._rest(z3)
+    z3 += 0.1                                   # changed in place: the cache holds a copy
+    assert torch.equal(sp._rest(z3)[0], body.rest(z3)[0])
+
+
+def test_track_trust_radii(model):
+    """``TrackTerms.max_rotation_step`` / ``max_translation_step`` (engine ``Block.max_step``): inactive on a
+    small perturbation (same result as without), and a step never moves a joint or the translation farther."""
+    from shellfit.fitting.clothing import ClothingConfig
+    from shellfit.fitting.clothing.align import stage_terms
+    from shellfit.fitting.clothing.terms import ScanFrames
+    from shellfit.fitting.clothing.tracking import TrackTerms, track
+    body, v, p = _posed_case(model, seed=7, n=800)
+    frames = ScanFrames([p], [np.zeros(len(p))])
+    z = torch.zeros(body.num_shape, dtype=D)
+    R0 = torch.eye(3, dtype=D).repeat(1, model.num_joints, 1, 1)
+    t0 = torch.tensor([[0.03, -0.02, 0.01]], dtype=D)
+    free = track(body, frames, R0, t0, z, TrackTerms("align", sigma_skin=0.05), iterations=4)
+    wide = track(body, frames, R0, t0, z, TrackTerms("align", sigma_skin=0.05, max_rotation_step=3.0,
+                                                     max_translation_step=1.0), iterations=4)
+    torch.testing.assert_close(wide.R, free.R, rtol=0, atol=1e-12)
+    cap_r, cap_t = 0.01, 0.004
+    one = track(body, frames, R0, t0, z, TrackTerms("align", sigma_skin=0.05, max_rotation_step=cap_r,
+                                                    max_translation_step=cap_t), iterations=1)
+    ang = matrix_to_axis_angle(R0.transpose(-1, -2) @ one.R).norm(dim=-1)
+    assert float(ang.max()) <= cap_r + 1e-12 and float(ang.max()) > 0.5 * cap_r      # capped and active
+    assert float((one.transl - t0).norm()) <= cap_t + 1e-12
+    assert one.cost[0] < track(body, frames, R0, t0, z, TrackTerms("align", sigma_skin=0.05), iterations=0).cost[0]
+    cfg = ClothingConfig.from_flat(step_rotation=0.3, step_translation=0.1)
+    for mode in ("align", "shape"):
+        tt = stage_terms(cfg, mode)
+        assert (tt.max_rotation_step, tt.max_translation_step) == (0.3, 0.1)
+    with pytest.raises(ValueError, match="max_rotation_step"):
+        TrackTerms("align", max_rotation_step=-1.0)
 
 
 # ------------------------------------------------------------------ coarse stages' points

@@ -163,6 +163,13 @@ def _pad(idx_lists):
     return out, mask
 
 
+def _interpolate(values: np.ndarray, tri: np.ndarray, bary: np.ndarray) -> np.ndarray:
+    """Barycentric interpolation ``sum_k bary[:, k] values[tri[:, k]]`` of per-vertex rows ``values (V, d)``
+    at ``N`` surface points (``tri (N, 3)`` vertex indices, ``bary (N, 3)``); ``(N, d)``."""
+    return (bary[:, 0, None] * values[tri[:, 0]] + bary[:, 1, None] * values[tri[:, 1]]
+            + bary[:, 2, None] * values[tri[:, 2]])
+
+
 def _rotation_jacobian(res: torch.Tensor, at: torch.Tensor, scale=None):
     r"""``(res, {"rot": J})`` for a residual ``res (T, nc, 3)`` whose joint ``c`` changes as
     ``scale_c Jr^{-1}(at_c)`` under the local increment ``R_c <- R_c exp(delta_c)`` (block diagonal
@@ -192,10 +199,12 @@ class SequenceProblem:
     pose : PoseTerms
     free : sequence of str
         The optimised blocks (of ``rot``, ``transl``, ``shape``; only their Jacobians are formed).
+    max_step : (float or None, float or None)
+        Trust radii of a step (engine ``Block.max_step``): radians per joint of ``rot``, metres of ``transl``.
     """
 
     def __init__(self, body: SkinnedBody, frames: ScanFrames, R, transl, z, cols, surfaces, reverse, pose: PoseTerms,
-                 free=("rot", "transl")):
+                 free=("rot", "transl"), max_step=(None, None)):
         T = len(frames)
         if R.shape != (T, body.model.num_joints, 3, 3) or transl.shape != (T, 3):
             raise ValueError(f"R/transl: expected ({T}, {body.model.num_joints}, 3, 3) and ({T}, 3), got "
@@ -220,8 +229,8 @@ class SequenceProblem:
             self.sub_faces[s.name] = None if sf is None else np.flatnonzero(sf)
             self.sub_mask[s.name] = sf
         rot0 = matrix_to_axis_angle(R[:, self.jidx])
-        blocks = {"rot": Block(rot0, per_frame=True, retract=retract_rotations),
-                  "transl": Block(transl.clone(), per_frame=True), "shape": Block(z.clone())}
+        blocks = {"rot": Block(rot0, per_frame=True, retract=retract_rotations, max_step=max_step[0]),
+                  "transl": Block(transl.clone(), per_frame=True, max_step=max_step[1]), "shape": Block(z.clone())}
         self.problem = Problem(blocks, self._residuals())
 
     # ------------------------------------------------------------------ evaluation
@@ -237,7 +246,7 @@ class SequenceProblem:
         c = self._cache
         if c is not None and all(a is b for a, b in zip(c["key"], key)):
             return c
-        rv, rj = self.body.rest(p["shape"])
+        rv, rj = self._rest(p["shape"])
         posed = self.body.pose_frames(rj, self.rotations(p["rot"]), p["transl"])
         c = {"key": key, "rv": rv, "rj": rj, "posed": posed, "surf": {}, "rev": None, "jac": {}}
         for name, s in self.surfaces.items():
@@ -248,6 +257,14 @@ class SequenceProblem:
             c["rev"] = self._nearest(c["surf"][self.reverse.surface or next(iter(self.surfaces))]["v"].numpy())
         self._cache = c
         return c
+
+    def _rest(self, z: torch.Tensor):
+        """Rest vertices and joints of ``z`` (cached per value: the shape is fixed in most stages)."""
+        c = getattr(self, "_rest_cache", None)
+        if c is None or not (c[0] is z or torch.equal(c[0], z)):
+            c = (z.detach().clone(),) + tuple(self.body.rest(z))
+            self._rest_cache = c
+        return c[1], c[2]
 
     def _canonical(self, s: Surface, rv):
         if s.canonical == "naked":
@@ -362,12 +379,15 @@ class SequenceProblem:
         for f, (s, face, bary, n) in enumerate(sc["corr"]):
             tri = faces[face]
             if rot:
-                yb = np.einsum("nk,nkcx->ncx", bary, y[f][tri])                      # (N, nc, 3)
-                out["rot"].append(-np.einsum("cab,nca->ncb", G[f], np.cross(yb, n[:, None, :])).reshape(len(s), -1))
+                yb = _interpolate(y[f].reshape(len(y[f]), -1), tri, bary).reshape(len(s), -1, 3)   # (N, nc, 3)
+                # ds/d delta_c = -G_c^T (yb_c x n)
+                out["rot"].append(-np.einsum("nca,cab->ncb", np.cross(yb, n[:, None, :]), G[f],
+                                             optimize=True).reshape(len(s), -1))
             if "transl" in out:
                 out["transl"].append(-n)
             if Jz is not None:
-                out["shape"].append(-np.einsum("nap,na->np", np.einsum("nk,nkap->nap", bary, Jz[f][tri]), n))
+                Jb = _interpolate(Jz[f].reshape(len(Jz[f]), -1), tri, bary).reshape(len(s), 3, -1)    # (N, 3, P)
+                out["shape"].append(-(Jb * n[:, :, None]).sum(1))
         out = {k: v for k, v in out.items() if len(v)}
         c["jac"][surface] = out
         return out

@@ -92,16 +92,22 @@ def test_skin_jacobian_equals_autograd(model, markers):
     torch.testing.assert_close(dt, torch.stack([J[1][i, :, :, i] for i in range(2)]))
 
 
+def pose_case(model, markers, num_markers: int, frames: int, seed: int):
+    """A marker body of the first ``num_markers`` markers (9.5 mm offsets, zero shape), random poses
+    ``rot (T, J, 3)`` / ``tr (T, 3)`` and the markers ``obs`` of slightly different poses; returns
+    ``(body, rj, mb, rot, tr, obs, generator)``."""
+    body = MarkerBody(model, markers.subset(markers.names[:num_markers]))
+    rv, rj = body.rest(torch.zeros(1, model.num_betas, dtype=D))
+    mb = body.rest_markers(rv, torch.full((num_markers,), 0.0095, dtype=D))
+    g = torch.Generator().manual_seed(seed)
+    rot = 0.3 * torch.randn(frames, body.num_joints, 3, generator=g, dtype=D)
+    tr = 0.1 * torch.randn(frames, 3, generator=g, dtype=D)
+    return body, rj, mb, rot, tr, body.skin(mb, rj, rot + 0.05, tr + 0.01), g
+
+
 def test_pose_problem_analytic_linearization_equals_autograd(model, markers):
     """The supplied Jacobians (closed-form marker Jacobian, diagonal prior / temporal ones) = autograd."""
-    body = MarkerBody(model, markers.subset(markers.names[:12]))
-    rv, rj = body.rest(torch.zeros(1, model.num_betas, dtype=D))
-    mb = body.rest_markers(rv, torch.full((12,), 0.0095, dtype=D))
-    g = torch.Generator().manual_seed(4)
-    T = 3
-    rot = 0.3 * torch.randn(T, body.num_joints, 3, generator=g, dtype=D)
-    tr = 0.1 * torch.randn(T, 3, generator=g, dtype=D)
-    obs = body.skin(mb, rj, rot + 0.05, tr + 0.01)
+    body, rj, mb, rot, tr, obs, g = pose_case(model, markers, 12, 3, 4)
     obs[1, 2] = float("nan")
     prev = torch.randn(1, 3 * body.num_joints + 3, generator=g, dtype=D)
     prob = pose_problem(body, mb, rj, obs, rot, tr, scale=4e4, sigma=0.05, pose_prior=0.3, smooth=2.0, prev=prev)

@@ -8,7 +8,7 @@ from shellfit.fitting.mocap import pose_problem
 from shellfit.fitting.mocap.holdout import marker_folds
 from shellfit.fitting.mocap.tracking import _refine_round, chain_plan
 
-from .test_fitting_mocap import markers, model  # noqa: F401 (the body and marker fixtures of the mocap tests)
+from .test_fitting_mocap import markers, model, pose_case  # noqa: F401 (the body and marker fixtures of the mocap tests)
 
 D = torch.float64
 
@@ -196,14 +196,8 @@ def test_seam_windows_surround_the_chain_seams():
 def test_cut_pairs_split_the_joint_problem_into_independent_windows(model, markers):
     """A pair mask of 0 between two runs of frames gives exactly the sum of the two windows' problems:
     the same objective, gradient and diagonal blocks, and a zero off-diagonal block at the cut."""
-    body = MarkerBody(model, markers.subset(markers.names[:10]))
-    rv, rj = body.rest(torch.zeros(1, model.num_betas, dtype=D))
-    mb = body.rest_markers(rv, torch.full((10,), 0.0095, dtype=D))
-    g = torch.Generator().manual_seed(8)
     T = 5
-    rot = 0.3 * torch.randn(T, body.num_joints, 3, generator=g, dtype=D)
-    tr = 0.1 * torch.randn(T, 3, generator=g, dtype=D)
-    obs = body.skin(mb, rj, rot + 0.05, tr + 0.01)
+    body, rj, mb, rot, tr, obs, _ = pose_case(model, markers, 10, T, 8)
     cfg = dict(scale=4e4, sigma=0.05, pose_prior=0.3, smooth=2.0)
     cut = pose_problem(body, mb, rj, obs, rot, tr, pair_mask=torch.tensor([1.0, 0, 1, 1], dtype=D), **cfg)
     a = cut.linearize(cut.values())

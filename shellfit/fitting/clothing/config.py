@@ -224,29 +224,24 @@ class ClothingConfig:
         return {k: getattr(getattr(self, s), n) for k, (s, n) in FLAT_NAMES.items()}
 
 
-#: Former flat field name -> (section, field) of :class:`ClothingConfig`.
-FLAT_NAMES = {
-    "points": ("sampling", "points"), "skin_points": ("sampling", "skin_points"), "seed": ("sampling", "seed"),
-    "coarse_points": ("sampling", "coarse_points"),
-    "sigma_skin": ("terms", "sigma_skin"), "sigma_align": ("terms", "sigma_align"),
-    "sigma_track": ("terms", "sigma_track"), "sigma_shape": ("terms", "sigma_shape"),
-    "reverse": ("terms", "reverse"), "pose_prior": ("terms", "pose_prior"), "fine_prior": ("terms", "fine_prior"),
-    "shape_prior": ("terms", "shape_prior"), "stiff_factor": ("terms", "stiff_factor"),
-    "step_rotation": ("terms", "step_rotation"), "step_translation": ("terms", "step_translation"),
-    "skin_weight": ("terms", "skin_weight"), "temporal_prior": ("terms", "temporal_prior"),
-    "frozen": ("terms", "frozen"),
-    "iterations": ("align", "iterations"), "first_frame_factor": ("align", "first_frame_factor"),
-    "yaw_candidates": ("align", "yaw_candidates"), "robust_levels": ("align", "robust_levels"),
-    "align_free_shape": ("align", "free_shape"), "predict": ("align", "predict"),
-    "track_iterations": ("track", "iterations"), "offset_laplacian": ("track", "offset_laplacian"),
-    "rounds": ("fusion", "rounds"), "shape_frames": ("fusion", "shape_frames"), "fusion": ("fusion", "source"),
-    "template_rounds": ("template", "rounds"), "shape_rounds": ("template", "shape_rounds"),
-    "template_inner": ("template", "inner"), "template_sigma": ("template", "sigma"),
-    "template_normal": ("template", "normal"), "template_neighbours": ("template", "neighbours"),
-    "template_skin_pull": ("template", "skin_pull"), "template_lost": ("template", "lost"),
-    "template_skin_faces": ("template", "skin_faces"), "prior_thickness": ("template", "prior_thickness"),
-    "prior_min_scale": ("template", "prior_min_scale"),
-    "joint_iterations": ("joint", "iterations"), "joint_template": ("joint", "template"),
-    "joint_skin": ("joint", "skin"),
-    "restart_gate": ("restart", "gate"), "restart_refine": ("restart", "refine"), "restart_hops": ("restart", "hops"),
+#: Flat field name (the names of the former flat configuration) -> (section, field) of :class:`ClothingConfig`:
+#: the field's own name, ``SECTION_FIELD`` in the prefixed sections, and three other names.
+_SAME_NAME = {
+    "sampling": ("points", "skin_points", "seed", "coarse_points"),
+    "terms": ("sigma_skin", "sigma_align", "sigma_track", "sigma_shape", "reverse", "pose_prior", "fine_prior",
+              "shape_prior", "stiff_factor", "step_rotation", "step_translation", "skin_weight", "temporal_prior",
+              "frozen"),
+    "align": ("iterations", "first_frame_factor", "yaw_candidates", "robust_levels", "predict"),
+    "track": ("offset_laplacian",),
+    "fusion": ("rounds", "shape_frames"),
+    "template": ("shape_rounds", "prior_thickness", "prior_min_scale"),
 }
+_PREFIXED = {
+    "template": ("rounds", "inner", "sigma", "normal", "neighbours", "skin_pull", "lost", "skin_faces"),
+    "joint": ("iterations", "template", "skin"),
+    "restart": ("gate", "refine", "hops"),
+}
+FLAT_NAMES = {**{n: (sec, n) for sec, names in _SAME_NAME.items() for n in names},
+              **{f"{sec}_{n}": (sec, n) for sec, names in _PREFIXED.items() for n in names},
+              "align_free_shape": ("align", "free_shape"), "track_iterations": ("track", "iterations"),
+              "fusion": ("fusion", "source")}

@@ -150,19 +150,12 @@ def _jacobian(x, topology):
 
 
 def _edge_areas(x, topology, faces):
-    """``|T1_e| + |T2_e|`` per edge (one face on the boundary)."""
-    e = topology.edges.numpy()
+    """``|T1_e| + |T2_e|`` per edge (one face on the boundary); ``faces`` are ``topology.faces``, whose
+    edges ``topology.face_edges`` lists."""
     f = faces
     fa = 0.5 * np.linalg.norm(np.cross(x[f[:, 1]] - x[f[:, 0]], x[f[:, 2]] - x[f[:, 0]]), axis=1)
-    nV = x.shape[0]
-    key = np.minimum(e[:, 0], e[:, 1]) * nV + np.maximum(e[:, 0], e[:, 1])
-    order = np.argsort(key)
-    out = np.zeros(e.shape[0])
-    for a, b in ((0, 1), (1, 2), (2, 0)):
-        k = np.minimum(f[:, a], f[:, b]) * nV + np.maximum(f[:, a], f[:, b])
-        idx = order[np.searchsorted(key, k, sorter=order)]
-        np.add.at(out, idx, fa)
-    return out
+    return np.bincount(topology.face_edges.numpy().reshape(-1), weights=np.repeat(fa, 3),
+                       minlength=topology.num_edges)
 
 
 def nric_blend(topology: MeshTopology, start, end, t):

@@ -63,8 +63,8 @@ def chain_plan(anchors, num_frames: int) -> list:
     if a.size == 0 or np.any(np.diff(a) <= 0) or a[0] < 0 or a[-1] >= T:
         raise ValueError(f"anchors: expected sorted distinct frames in [0, {T}), got {a.tolist()}")
     K = a.size
-    fwd_end = np.append((a[:-1] + a[1:]) // 2, T - 1)                   # (K,) last frame of each forward chain
-    bwd_end = np.insert((a[:-1] + a[1:]) // 2 + 1, 0, 0)                # (K,) last frame of each backward chain
+    fwd_end = np.append(_seams(a), T - 1)                               # (K,) last frame of each forward chain
+    bwd_end = np.insert(_seams(a) + 1, 0, 0)                            # (K,) last frame of each backward chain
     steps = [(a.copy(), np.arange(K))]
     k = np.arange(K)
     for s in range(1, T):
@@ -74,6 +74,11 @@ def chain_plan(anchors, num_frames: int) -> list:
             break
         steps.append((np.concatenate([f[af], b[ab]]), np.concatenate([k[af], K + k[ab]])))
     return steps
+
+
+def _seams(a: np.ndarray) -> np.ndarray:
+    """``(K - 1,)`` last frames of the forward chains that meet a backward chain: half-way between anchors."""
+    return (a[:-1] + a[1:]) // 2
 
 
 class _Heads(torch.nn.Module):
@@ -229,8 +234,7 @@ def seam_windows(anchors, num_frames: int, width: int) -> np.ndarray:
     a = np.asarray(anchors, dtype=np.int64).reshape(-1)
     if int(width) < 1:
         raise ValueError(f"width: expected >= 1, got {width}")
-    ends = (a[:-1] + a[1:]) // 2                                           # last frames of the forward chains
-    win = (ends[:, None] + np.arange(1 - int(width), int(width) + 1)[None]).reshape(-1)
+    win = (_seams(a)[:, None] + np.arange(1 - int(width), int(width) + 1)[None]).reshape(-1)
     return np.unique(win[(win >= 0) & (win < int(num_frames))])
 
 

@@ -217,3 +217,93 @@ def test_preconditioned_anchor_solve_equals_direct(pga):
     ref = shell_anchor_solve(pga.shell, prior, pga.mean, idx, target + 1e-3, coef, tol=1e-8, max_iter=60)
     assert direct.converged and again.converged and store.get("cg_steps", 0) > 0
     assert float((again.x - ref.x).abs().max()) < 1e-7
+
+
+# ----------------------------------------------------------------- submanifold points by chord steps
+
+
+def _interior(space):
+    w = np.zeros(space.num_weights)
+    w[0], w[1], w[2] = 0.6, 0.25, 0.15
+    return w
+
+
+def test_chord_corrected_point_is_the_elastic_average(pga):
+    """x(w) from the first-order prediction by chord steps with the Jacobian's KKT factor is the
+    full Newton solve's average to the tolerance, a stationary point of sum_a w_a W[A_a, x]; a
+    prediction too far for the stale matrix falls back to the full solve (same point)."""
+    space = SubmanifoldSpace(pga, n_modes=1, tol=1e-10)
+    w0 = _interior(space)
+    x0 = space.point(w0)
+    J, F = space.linearisation(w0, x0)
+    assert F is space.submanifold.last_factor and np.allclose(J, space.jacobian(w0, x0))
+    for dw, chord in ((np.array([0.0, 0.0, 0.0]), True), (np.array([-0.03, 0.02, 0.01]), True),
+                      (np.array([-0.55, -0.25, 0.8]), False)):
+        w1 = w0 + dw
+        pred = space.predict(x0, J, dw)
+        before = space.corrections
+        x_chord = space.point(w1, pred, factor=F)
+        assert (space.corrections == before + 1) is chord
+        x_full = space.submanifold.point(w1, pred)
+        assert _gauge_gap(x_chord, x_full) < 1e-8  # the same average up to its rigid gauge
+        A = space.anchors
+        g = (torch.as_tensor(w1)[:, None, None] * pga.shell.grad_deformed(A, x_chord.expand_as(A))).sum(0)
+        assert float(g.norm()) <= 1e-10
+    space.correct_steps = 0  # disabled: the full solve
+    before = space.corrections
+    x_off = space.point(w1, space.predict(x0, J, w1 - w0), factor=F)
+    assert space.corrections == before and _gauge_gap(x_off, x_chord) < 1e-8
+
+
+def _gauge_gap(x, y):
+    """Largest vertex distance between ``x`` and ``y`` after the best rigid alignment."""
+    from shellfit.mesh import procrustes
+
+    R, t, _ = procrustes(x, y)
+    return float((apply_rigid(x, R.to(DT), t.to(DT)) - y).norm(dim=-1).max())
+
+
+def _moving_markers(pga, frames=5):
+    """Markers of model shapes x(w_k) moving inside the simplex, under a rigid motion."""
+    space = SubmanifoldSpace(pga, tol=1e-10)
+    vid = np.arange(0, pga.mean.shape[0], 2)
+    seq = []
+    for k in range(frames):
+        w = np.zeros(space.num_weights)
+        w[0], w[1], w[3] = 0.7 - 0.05 * k, 0.2 + 0.03 * k, 0.1 + 0.02 * k
+        x = space.point(w)
+        seq.append(apply_rigid(x, _rot(0.2 + 0.03 * k), torch.tensor([0.1 * k, 0.0, 0.3], dtype=DT))[vid])
+    return [f"M{i}" for i in range(len(vid))], vid, torch.stack(seq).numpy()
+
+
+def test_mocap_fit_with_chord_points_equals_full_solves(pga):
+    """The default (submanifold points by chord steps) gives the previous path's fit: the same
+    meshes and weights to the solver tolerance, and the chord steps are used."""
+    names, vid, pts = _moving_markers(pga)
+    fits, fitters = [], []
+    for steps in (10, 0):
+        f = PGAMocapFitter(pga, names, vid, PGAMocapConfig(gamma=1e3, newton_tol=1e-9, correction_steps=steps))
+        fits.append(f.fit(pts, names))
+        fitters.append(f)
+    assert fitters[0].space.corrections > 0 and fitters[1].space.corrections == 0
+    assert fitters[0].space.evaluations < fitters[1].space.evaluations
+    assert float((fits[0].verts - fits[1].verts).abs().max()) < 1e-6
+    # the averages agree to their Newton tolerance (1e-7 in the gradient), the weights to ~1e-6
+    np.testing.assert_allclose(fits[0].weights, fits[1].weights, atol=1e-5)
+    np.testing.assert_allclose(fits[0].residuals, fits[1].residuals, atol=1e-7)
+    assert (fits[0].weights > 0).sum(1).max() > 1  # the projections left the simplex vertex
+    with pytest.raises(ValueError, match="correction_steps"):
+        PGAMocapConfig(correction_steps=-1)
+
+
+def test_mocap_fit_is_invariant_to_a_rigid_motion_of_the_markers(pga):
+    """Markers moved by (R, t): the fitted meshes move by (R, t), weights and residuals unchanged."""
+    names, vid, pts = _moving_markers(pga, frames=3)
+    R, t = _rot(0.7) @ torch.tensor([[1.0, 0, 0], [0, 0, -1.0], [0, 1.0, 0]], dtype=DT), torch.tensor([0.5, -1.0, 2.0], dtype=DT)
+    moved = (torch.as_tensor(pts) @ R.T + t).numpy()
+    cfg = PGAMocapConfig(gamma=1e3, newton_tol=1e-9)
+    a = PGAMocapFitter(pga, names, vid, cfg).fit(pts, names)
+    b = PGAMocapFitter(pga, names, vid, cfg).fit(moved, names)
+    assert float((a.verts @ R.T + t - b.verts).abs().max()) < 1e-6
+    np.testing.assert_allclose(a.weights, b.weights, atol=1e-6)
+    np.testing.assert_allclose(a.residuals, b.residuals, atol=1e-7)

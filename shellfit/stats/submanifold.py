@@ -63,7 +63,8 @@ class Submanifold:
         self.anchors = anchors.detach()
         self.settings = NewtonSettings(tol=1e-7, max_iter=30) if settings is None else settings
         self.evaluations = 0
-        self._vertex_jacobians: dict = {}  # simplex vertex a -> dx/dw (3V, N) at x = anchor a
+        self._vertex_jacobians: dict = {}  # simplex vertex a -> (dx/dw (3V, N), KKT factor) at x = anchor a
+        self.last_factor = None  # the KKT factorisation of the last jacobian() (see there)
 
     @property
     def num_weights(self) -> int:
@@ -105,14 +106,17 @@ class Submanifold:
         """``dx/dw (3V, N)`` at ``x = x(w)`` (rigid-free gauge), one sparse KKT factorisation.
 
         At a vertex of the simplex (``x`` is that anchor) the result depends on the model only and
-        is cached: every fit started from the mean reuses it."""
+        is cached: every fit started from the mean reuses it. The factorised KKT system (the
+        averages' Newton matrix at ``x``, a :class:`~shellfit.linalg.KKTSolver`) is kept as
+        ``last_factor`` for callers that correct nearby points with it."""
         w = np.asarray(w, dtype=np.float64)
         active = np.flatnonzero(w > 0)
         if active.size == 1:
             a = int(active[0])
             if a not in self._vertex_jacobians:
-                self._vertex_jacobians[a] = self._jacobian(w, self.anchors[a])
-            return self._vertex_jacobians[a]
+                self._vertex_jacobians[a] = (self._jacobian(w, self.anchors[a]), self.last_factor)
+            J, self.last_factor = self._vertex_jacobians[a]
+            return J
         return self._jacobian(w, x)
 
     def _jacobian(self, w: np.ndarray, x: torch.Tensor) -> np.ndarray:
@@ -127,5 +131,6 @@ class Submanifold:
         xs = x.numpy()
         C = rigid_constraints(xs, vertex_areas(x, self.shell.faces).numpy())
         kkt = KKTSolver(H, C, rigid_pivots(xs))
+        self.last_factor = kkt
         B = self.shell.grad_deformed(self.anchors, x.expand_as(self.anchors)).reshape(self.num_weights, -1)
         return np.stack([kkt.solve(-B[a].numpy())[0] for a in range(self.num_weights)], 1)

@@ -40,6 +40,11 @@ class PGAMocapConfig:
         The projection's Gauss-Newton model reuses the weight Jacobian of an earlier frame whose
         weights are within this max-norm distance (0: a new Jacobian whenever the weights moved);
         every step is still measured on the exact objective.
+    correction_steps : int
+        Each point ``x(w)`` of ``M_J`` the projection evaluates is first sought by at most this
+        many chord steps from its first-order prediction, with the KKT factorisation of the
+        weight Jacobian's solve (:meth:`SubmanifoldSpace.point`; the same average to the Newton
+        tolerance), a full Newton solve only where they do not converge; 0: always the full solve.
     extrapolate : bool
         Start each frame's Newton solve from the linear extrapolation ``2 s_{f-1} - s_{f-2}`` of
         the last two fitted shapes (False: from ``s_{f-1}``); the same minimiser to the Newton
@@ -63,6 +68,7 @@ class PGAMocapConfig:
     jacobian_reuse: float = 0.02  # max-norm weight distance that reuses a Jacobian
     newton_preconditioner: bool = True  # CG with the last frame's Cholesky factor
     extrapolate: bool = True  # start from 2 s_{f-1} - s_{f-2}
+    correction_steps: int = 10  # chord steps per submanifold point before a full Newton solve
 
     def __post_init__(self):
         if not (np.isfinite(self.gamma) and self.gamma > 0):
@@ -71,7 +77,7 @@ class PGAMocapConfig:
             raise ValueError(f"bending_scale: expected a positive factor, got {self.bending_scale}")
         if self.order not in ("frame", "model"):
             raise ValueError(f"order: expected 'frame' or 'model', got {self.order!r}")
-        for name in ("projection_iters", "first_rounds", "newton_iters", "first_newton_iters"):
+        for name in ("projection_iters", "first_rounds", "newton_iters", "first_newton_iters", "correction_steps"):
             if int(getattr(self, name)) < 0:
                 raise ValueError(f"{name}: expected a non-negative integer, got {getattr(self, name)}")
         if not (np.isfinite(self.jacobian_reuse) and self.jacobian_reuse >= 0):

@@ -161,6 +161,7 @@ class PGAMocapFitter:
         self.vertices, self.weights = v, wt.numpy()
         self.space = SubmanifoldSpace(model, config.n_modes)
         self.space.reuse_radius = float(config.jacobian_reuse)
+        self.space.correct_steps = int(config.correction_steps)
         self.frame_shell = self.space.shell
         self._factor: dict = {}  # Cholesky factor of the last frame's Newton system (preconditioner)
         if config.bending_scale != 1.0:

@@ -38,6 +38,7 @@ __all__ = ["SubmanifoldSpace", "project_simplex", "FIT_STAGE", "PROJECT_STAGE"]
 
 FIT_STAGE = "submanifold-handles"
 PROJECT_STAGE = "submanifold-projection"
+CORRECT_STEPS = 10  # chord steps of SubmanifoldSpace.point before a full Newton solve
 
 
 def project_simplex(v: np.ndarray) -> np.ndarray:
@@ -55,23 +56,23 @@ class _Points:
     def __init__(self, space: "SubmanifoldSpace", w: np.ndarray, x: torch.Tensor):
         self.space = space
         self.points = {w.tobytes(): x}
-        self.last = (w, x, None)  # last linearisation point (w, x, J)
+        self.last = (w, x, None, None)  # last linearisation point (w, x, J, KKT factor)
 
     def point(self, w: np.ndarray):
         """``x(w)`` or None where it cannot be evaluated (no positive weight, failed solve)."""
         key = w.tobytes()
         if key not in self.points:
-            wl, xl, Jl = self.last
+            wl, xl, Jl, Fl = self.last
             init = xl if Jl is None else self.space.predict(xl, Jl, w - wl)
             try:
-                self.points[key] = self.space.point(w, init)
+                self.points[key] = self.space.point(w, init, factor=Fl)
             except RuntimeError:
                 self.points[key] = None
         return self.points[key]
 
     def jacobian(self, w: np.ndarray, x: torch.Tensor) -> np.ndarray:
-        J = self.space.jacobian(w, x)
-        self.last = (w, x, J)
+        J, F = self.space.linearisation(w, x)
+        self.last = (w, x, J, F)
         return J
 
 
@@ -99,9 +100,11 @@ class SubmanifoldSpace:
         self.submanifold = model.submanifold(n_modes, NewtonSettings(tol=tol, max_iter=30))
         self.anchors = self.submanifold.anchors  # (N, V, 3)
         self.num_weights = self.submanifold.num_weights
-        self._jacobians: dict = {}  # last few (weights bytes) -> dx/dw
+        self._jacobians: dict = {}  # last few (weights bytes) -> (dx/dw, KKT factor at that point)
         self.last_result = None  # LMResult of the last fit
         self.reuse_radius = 0.0  # see jacobian()
+        self.correct_steps = CORRECT_STEPS  # see point(); 0: every point by a full Newton solve
+        self.corrections = 0  # points found by the factor-reusing correction
 
     @property
     def evaluations(self) -> int:
@@ -124,25 +127,66 @@ class SubmanifoldSpace:
     def validate_weights(self, w, name: str = "weights") -> np.ndarray:
         return self.submanifold.validate(w, name)
 
-    def point(self, w, init: torch.Tensor | None = None) -> torch.Tensor:
-        """``x(w) (V, 3)`` (:meth:`shellfit.stats.Submanifold.point`)."""
+    def point(self, w, init: torch.Tensor | None = None, factor=None) -> torch.Tensor:
+        """``x(w) (V, 3)``, the elastic average of the anchors (:meth:`shellfit.stats.Submanifold.point`).
+
+        With ``factor``, the factorised KKT system of the averages' Newton matrix at a nearby point
+        (what :meth:`linearisation` returns beside the Jacobian), the average is first sought by
+        at most ``correct_steps`` stale-matrix Newton (chord) steps from ``init`` (the first-order
+        prediction ``x + J dw``, whose gradient is ``O(|dw|^2)``): ``x <- x - F^{-1} g(x)`` with
+        ``g = sum_a w_a d_2 W[A_a, x]`` under the rigid-gauge constraints, accepted when
+        ``|g| <= settings.tol``, the stopping rule of the full Newton solve, so the same average to
+        its tolerance. When ``|g|`` grows above its start (the prediction was too far: the stale
+        matrix does not contract) or is not finite (an inverted triangle), or after
+        ``correct_steps`` steps, the full Newton solve takes over from the best iterate."""
+        w = np.asarray(w, dtype=np.float64)
+        if factor is not None and self.correct_steps > 0 and init is not None and int((w > 0).sum()) > 1:
+            x, done = self._correct(w, init, factor)
+            if done:
+                self.corrections += 1
+                return x
+            init = x
         return self.submanifold.point(w, init)
+
+    def _correct(self, w: np.ndarray, x: torch.Tensor, factor):
+        """Chord steps towards ``x(w)`` from ``x`` with the KKT ``factor``; ``(x, converged)``."""
+        act = np.flatnonzero(w > 0)
+        A = self.anchors[act]                                                       # (k, V, 3)
+        wa = torch.as_tensor(w[act])[:, None, None]
+        tol, best, first = float(self.settings.tol), (math.inf, x), None
+        for _ in range(int(self.correct_steps) + 1):
+            g = (wa * self.shell.grad_deformed(A, x.expand_as(A))).sum(0).reshape(-1).numpy()  # (3V,)
+            gn = float(np.linalg.norm(g))
+            first = gn if first is None else first
+            if not math.isfinite(gn) or gn > first:
+                break
+            if gn <= tol:
+                return x, True
+            best = min(best, (gn, x), key=lambda b: b[0])
+            x = x - torch.as_tensor(factor.solve(g)[0].reshape(x.shape))
+        return best[1], False
 
     def jacobian(self, w, x: torch.Tensor) -> np.ndarray:
         """``dx/dw (3V, N)`` at ``x = x(w)`` (:meth:`shellfit.stats.Submanifold.jacobian`), the last
         few cached by weights. With ``reuse_radius > 0`` a cached Jacobian at weights within that
         max-norm distance is returned instead (a Gauss-Newton model with a slightly stale
         Jacobian; the engine's gain ratio still measures every step on the exact objective)."""
+        return self.linearisation(w, x)[0]
+
+    def linearisation(self, w, x: torch.Tensor):
+        """``(dx/dw (3V, N), F)``: :meth:`jacobian` and the factorised KKT system ``F`` of the
+        averages' Newton matrix it was solved with (:attr:`shellfit.stats.Submanifold.last_factor`)."""
         w = np.asarray(w, dtype=np.float64)
         key = w.tobytes()
         if key not in self._jacobians and self.reuse_radius > 0:
-            for k, J in reversed(list(self._jacobians.items())):
+            for k, JF in reversed(list(self._jacobians.items())):
                 if np.abs(np.frombuffer(k) - w).max() <= self.reuse_radius:
-                    return J
+                    return JF
         if key not in self._jacobians:
             while len(self._jacobians) >= 4:
                 self._jacobians.pop(next(iter(self._jacobians)))
-            self._jacobians[key] = self.submanifold.jacobian(w, x)
+            J = self.submanifold.jacobian(w, x)
+            self._jacobians[key] = (J, self.submanifold.last_factor)
         return self._jacobians[key]
 
     def predict(self, x: torch.Tensor, J: np.ndarray, dw: np.ndarray) -> torch.Tensor:

@@ -173,9 +173,11 @@ def shell_anchor_solve(shell, prior, x0, idx=None, targets=None, coef=None, orde
     preconditioner : dict, optional
         A store kept by the caller across solves of similar systems (consecutive mocap frames):
         each Newton system is first solved by conjugate gradients preconditioned with the last
-        Cholesky factor kept there (inexact Newton, relative residual ``min(0.1, sqrt |g|)``); a
-        fresh factorisation is made (and kept) only when that fails to converge in 25 iterations
-        or gives no descent direction.
+        Cholesky factor kept there (inexact Newton, relative residual ``min(0.1, |g|)``, the
+        forcing term of quadratic convergence); a fresh factorisation is made (and kept) when that
+        fails to converge in 25 iterations or gives no descent direction, and, with
+        ``store["refresh"] = True``, at the first iteration of every solve (one factorisation per
+        solve, then preconditioned steps with a current factor).
 
     Returns
     -------
@@ -190,6 +192,8 @@ def shell_anchor_solve(shell, prior, x0, idx=None, targets=None, coef=None, orde
         coef = torch.zeros(0, dtype=torch.float64)
     idx, weights = anchor_weights(idx, weights)
     Hm = _marker_hessian(idx, weights, coef, nv)  # constant over the iterations
+    if preconditioner is not None and preconditioner.get("refresh", False):
+        preconditioner.pop("factor", None)  # the first iteration factorises the current system
     fi = None  # free unknowns (None: all)
     if fixed is not None:
         fi = np.flatnonzero(~np.repeat(torch.as_tensor(fixed, dtype=torch.bool).numpy(), 3))
@@ -247,7 +251,7 @@ def _preconditioned_step(Hf, gf, store: dict, gn: float):
     if fac is None or fac.n != gf.shape[0]:
         return None
     M = LinearOperator(Hf.shape, matvec=fac.solve, dtype=np.float64)
-    d, info = cg(Hf, -gf, rtol=min(0.1, math.sqrt(gn)), maxiter=25, M=M)
+    d, info = cg(Hf, -gf, rtol=min(0.1, gn), maxiter=25, M=M)
     if info != 0 or not np.all(np.isfinite(d)) or float(gf @ d) >= 0:
         return None
     store["cg_steps"] = store.get("cg_steps", 0) + 1

@@ -50,9 +50,10 @@ class PGAMocapConfig:
         the last two fitted shapes (False: from ``s_{f-1}``); the same minimiser to the Newton
         tolerance, fewer iterations.
     newton_preconditioner : bool
-        Solve each frame's Newton systems by conjugate gradients preconditioned with the last
-        frame's Cholesky factor (a new factorisation only when that fails); False: a sparse
-        Cholesky per Newton iteration.
+        One sparse Cholesky factorisation per frame (its first Newton system), the frame's later
+        Newton systems by conjugate gradients preconditioned with it (inexact Newton, forcing
+        term ``min(0.1, |g|)``; a new factorisation only when CG fails); False: a sparse Cholesky
+        per Newton iteration.
     """
 
     gamma: float = 10.0  # marker weight, per squared model unit
@@ -66,7 +67,7 @@ class PGAMocapConfig:
     first_newton_iters: int = 60  # on frame 0
     bending_scale: float = 10.0  # factor on eta in the frame energy only
     jacobian_reuse: float = 0.02  # max-norm weight distance that reuses a Jacobian
-    newton_preconditioner: bool = True  # CG with the last frame's Cholesky factor
+    newton_preconditioner: bool = True  # one Cholesky per frame, then CG preconditioned with it
     extrapolate: bool = True  # start from 2 s_{f-1} - s_{f-2}
     correction_steps: int = 10  # chord steps per submanifold point before a full Newton solve
 

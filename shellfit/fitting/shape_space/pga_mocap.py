@@ -14,8 +14,8 @@ are mapped back to the capture frame (metres; residuals reported in mm). Then, f
           + \gamma \sum_l m_{fl} \, \| X_l(s) - x'_{fl} \|^2
 
 (``m_fl = 0`` for a missing marker) by Newton's method with the exact shell Hessian plus the
-marker term (:func:`~shellfit.fitting.shape_space.anchors.shell_anchor_solve`; each Newton system
-solved by conjugate gradients preconditioned with the previous frame's Cholesky factor), started
+marker term (:func:`~shellfit.fitting.shape_space.anchors.shell_anchor_solve`; one sparse Cholesky
+factorisation per frame, the frame's later Newton systems by conjugate gradients preconditioned with it), started
 from the extrapolation ``2 s_{f-1} - s_{f-2}``. ``W`` is invariant to rigid motions of ``s``, so the body moves freely; the markers
 fix its placement. ``P(s) = x(w*)``, ``w* = argmin_w W[s, x(w)]``, is the point of the model's
 submanifold ``M_J`` (weighted elastic averages of the mean and the principal variations) nearest
@@ -163,7 +163,7 @@ class PGAMocapFitter:
         self.space.reuse_radius = float(config.jacobian_reuse)
         self.space.correct_steps = int(config.correction_steps)
         self.frame_shell = self.space.shell
-        self._factor: dict = {}  # Cholesky factor of the last frame's Newton system (preconditioner)
+        self._factor: dict = {}  # Cholesky factor of the frame's first Newton system (preconditioner)
         if config.bending_scale != 1.0:
             from shellfit.shell import DiscreteShell
 
@@ -232,7 +232,7 @@ class PGAMocapFitter:
         """
         fr, obs_all, idx, wts, names = self._select(points, labels, frames)
         c = self.config
-        self._factor = {}  # each fit starts without a preconditioner: fits are reproducible
+        self._factor = {"refresh": True}  # a factor per frame; each fit starts afresh: fits are reproducible
         t0 = time.perf_counter()
         R, t, sc = self._similarity(obs_all[0], idx, wts, int(fr[0]))
         mean = self.model.mean

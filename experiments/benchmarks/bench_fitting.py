@@ -16,7 +16,8 @@ default ``../main``; new: this checkout) with ``--threads`` threads, alternating
   residual and ``W[model, edit]`` of every edit. Anchor: 0.2 s per edit.
 * **Shell PGA mocap** (``--cases pga``): ``mocap/05_03.c3d`` frames ``0:84:4``, markers
   ``spread=0.5``; CPU s per frame after the first = (fit of 21 frames - fit of the first) / 20,
-  median of ``--repeats`` runs; marker fit residual RMS. Anchor: 5x the old per-frame time.
+  median of ``--repeats`` runs; marker fit residual RMS; the largest vertex distance between the
+  old and new fitted meshes (mm, all 21 frames: the same fit?). Anchor: 5x the old per-frame time.
 
 Residual RMS is a fit residual over every visible marker (all of them fitted), not an accuracy.
 
@@ -32,6 +33,7 @@ import os
 import statistics
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -71,8 +73,9 @@ def _edit_case(data: Path) -> dict:
     return {"cpu_s": float(np.median(cpu)), "wall_s": float(np.median(wall)), "edits": rows}
 
 
-def _mocap_case(data: Path) -> dict:
-    """Shell PGA mocap on 05_03 frames 0:84:4: CPU / wall s per frame after the first, residual RMS."""
+def _mocap_case(data: Path, save_verts: str | None = None) -> dict:
+    """Shell PGA mocap on 05_03 frames 0:84:4: CPU / wall s per frame after the first, residual RMS
+    (the fitted meshes saved to ``save_verts``, a .npy path, when given)."""
     from experiments.fit_mocap_pga import _carry
     from shellfit.body.markers import load_marker_layout
     from shellfit.fitting.pga_mocap import PGAMocapConfig, PGAMocapFitter
@@ -94,6 +97,9 @@ def _mocap_case(data: Path) -> dict:
     c2, w2 = time.process_time(), time.perf_counter()
     n = len(fit.frames) - 1
     s = fit.summary()
+    if save_verts:
+        import numpy as np
+        np.save(save_verts, fit.verts.numpy())
     return {"frames": len(fit.frames), "markers": s["markers"], "cpu_s_per_frame": ((c2 - c1) - (c1 - c0)) / n,
             "wall_s_per_frame": ((w2 - w1) - (w1 - w0)) / n, "rms_mm": s["rms_mm"],
             "max_edge_stretch": s["max_edge_stretch"], "stages": s.get("stages")}
@@ -104,7 +110,7 @@ def shape_space_worker(args, out: dict) -> None:
     if "edit" in args.cases:
         out["edit"] = [_edit_case(Path(args.data)) for _ in range(args.repeats)]
     if "pga" in args.cases:
-        out["pga"] = [_mocap_case(Path(args.data)) for _ in range(args.repeats)]
+        out["pga"] = [_mocap_case(Path(args.data), args.save_verts if r == 0 else None) for r in range(args.repeats)]
 
 
 def shape_space_rows(res) -> list:
@@ -122,7 +128,9 @@ def shape_space_rows(res) -> list:
                      "old_wall_s": statistics.median(r[wall] for r in res["old"][case]),
                      "new_wall_s": statistics.median(r[wall] for r in res["new"][case]),
                      "old_rms_mm": res["old"][case][0].get("rms_mm", float("nan")),
-                     "new_rms_mm": res["new"][case][0].get("rms_mm", float("nan"))})
+                     "new_rms_mm": res["new"][case][0].get("rms_mm", float("nan")),
+                     **({"max_vertex_diff_mm": res["pga_max_vertex_diff_mm"]}
+                        if case == "pga" and "pga_max_vertex_diff_mm" in res else {})})
     return rows
 
 
@@ -176,10 +184,19 @@ def worker(args) -> dict:
     return out
 
 
-def _run(root: Path, args, cases) -> dict:
+def _commit(root: Path) -> dict:
+    """``{"sha": HEAD, "dirty": uncommitted changes to tracked files?}`` of the checkout at ``root``."""
+    def git(*a):
+        return subprocess.run(["git", "-C", str(root), *a], capture_output=True, text=True).stdout.strip()
+    return {"sha": git("rev-parse", "HEAD"), "dirty": bool(git("status", "--porcelain", "--untracked-files=no"))}
+
+
+def _run(root: Path, args, cases, save_verts: str | None = None) -> dict:
     env = dict(os.environ, PYTHONPATH=str(root), OMP_NUM_THREADS=str(args.threads), MKL_NUM_THREADS=str(args.threads))
     cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", "--threads", str(args.threads), "--data", args.data,
            "--frames", str(args.frames), "--repeats", str(args.repeats), "--cases", *cases]
+    if save_verts:
+        cmd += ["--save-verts", save_verts]
     p = subprocess.run(cmd, env=env, cwd=str(root), capture_output=True, text=True)
     if p.returncode:
         raise RuntimeError(f"worker at {root} failed:\n{p.stderr[-3000:]}")
@@ -195,6 +212,7 @@ def main(argv=None) -> int:
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--cases", nargs="+", default=["stage2", "e2e"])
     p.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
+    p.add_argument("--save-verts", default=None, help=argparse.SUPPRESS)
     p.add_argument("--out", default=None)
     args = p.parse_args(argv)
     if args.worker:
@@ -204,10 +222,15 @@ def main(argv=None) -> int:
         p.error("--old-root is required")
     load0 = os.getloadavg()
     res = {"old": {}, "new": {}}
+    tmp = tempfile.mkdtemp(prefix="bench_fitting_")
     for case in args.cases:                                   # alternate old / new per case
         for impl, root in (("old", Path(args.old_root)), ("new", ROOT)):
-            res[impl].update(_run(root, args, [case]))
+            res[impl].update(_run(root, args, [case], os.path.join(tmp, f"{impl}.npy") if case == "pga" else None))
     load1 = os.getloadavg()
+    if "pga" in args.cases:  # the same fit? largest vertex distance between old and new meshes (capture units: m)
+        import numpy as np
+        vo, vn = (np.load(os.path.join(tmp, f"{i}.npy")) for i in ("old", "new"))
+        res["pga_max_vertex_diff_mm"] = float(np.linalg.norm(vo - vn, axis=-1).max() * 1000.0)
     rows = []
     if "stage2" in args.cases:
         o, n = res["old"]["stage2"], res["new"]["stage2"]
@@ -233,7 +256,9 @@ def main(argv=None) -> int:
         from shellfit.io.files import atomic_path
         with atomic_path(Path(args.out)) as tmp:
             Path(tmp).write_text(json.dumps({"threads": args.threads, "load_average": [load0, load1], "rows": rows,
-                                             "raw": res, "command": sys.argv}, indent=2))
+                                             "raw": res, "command": sys.argv,
+                                             "commits": {"old": _commit(Path(args.old_root)), "new": _commit(ROOT)},
+                                             "cpu_count": os.cpu_count()}, indent=2))
     return 0
 
 

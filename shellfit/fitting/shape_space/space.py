@@ -18,9 +18,11 @@ KKT step). ``x(c w) = x(w)``, so the residuals see the normalised weights.
   energy, ``min_w W[s, x(w)]``: an energy, entered as the residual ``sqrt(W)`` with the
   Gauss--Newton model ``J^T d_2^2 W J`` (the engine's ``"normal"`` Jacobian form).
 
-Every evaluation of ``x(w)`` is warm started from the first-order prediction ``x + J dw`` of the
-last linearisation; Jacobians are cached per weight vector (the next frame's projection starts
-where the last one ended and reuses it).
+Every evaluation of ``x(w)`` starts from the first-order prediction ``x + J dw`` of the last
+linearisation (the tangent space of ``M_J`` there) and is corrected by chord steps with that
+linearisation's KKT factorisation (:meth:`SubmanifoldSpace.point`: the same elastic average to the
+Newton tolerance, a full Newton solve only where the chord steps do not converge); Jacobians are
+cached per weight vector (the next frame's projection starts where the last one ended and reuses it).
 """
 from __future__ import annotations
 

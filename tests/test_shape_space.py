@@ -307,3 +307,23 @@ def test_mocap_fit_is_invariant_to_a_rigid_motion_of_the_markers(pga):
     assert float((a.verts @ R.T + t - b.verts).abs().max()) < 1e-6
     np.testing.assert_allclose(a.weights, b.weights, atol=1e-6)
     np.testing.assert_allclose(a.residuals, b.residuals, atol=1e-7)
+
+
+def test_refreshed_preconditioner_factorises_once_per_solve_and_equals_direct(pga):
+    """store["refresh"]: each solve factorises its first Newton system (one factorisation per solve
+    when CG then converges), later systems by CG with that factor; the same minimiser as Newton with
+    a Cholesky per iteration."""
+    prior = pga.log_shells[1]
+    idx = torch.tensor([0, 7, 20, 33, 47])
+    target = apply_rigid(prior, _rot(0.2), torch.tensor([0.1, 0.0, 0.0], dtype=DT))[idx] + 0.01
+    coef = torch.full((5,), 50.0, dtype=DT)
+    store: dict = {"refresh": True}
+    cg = 0
+    for k, shift in enumerate((0.0, 1e-3, 2e-3)):
+        res = shell_anchor_solve(pga.shell, prior, pga.mean, idx, target + shift, coef, tol=1e-8, max_iter=60,
+                                 preconditioner=store)
+        ref = shell_anchor_solve(pga.shell, prior, pga.mean, idx, target + shift, coef, tol=1e-8, max_iter=60)
+        assert res.converged and float((res.x - ref.x).abs().max()) < 1e-7
+        cg += res.iterations - 1
+        assert store["factorisations"] == k + 1 and store["cg_steps"] == cg  # one factorisation, then CG
+    assert cg > 0

@@ -25,6 +25,11 @@ held-out marker error (every marker held out once; RMS, mean and per marker) and
 error (fitted markers of the interpolated frames). ``--folds 0`` fits every marker and frame once (fit
 residual only).
 
+Pose prior (``--pose-prior others``, default): stage II of every file adds a Gaussian pose prior learned
+from full fits (every marker and frame, the same settings, no learned prior) of the *other* real files
+(:func:`~shellfit.fitting.mocap.learn_pose_prior`; ``MocapConfig.learned_prior``), never of the file being
+evaluated; ``--pose-prior none`` for none.
+
 Development and evaluation files are fixed: ``05_03`` is the development file (the stage II scheme,
 its priors, the fold count and rule were chosen on it); ``55_01`` and ``50002_hips`` are evaluation
 files, never used to choose a setting.
@@ -51,6 +56,7 @@ from experiments._record import Run
 
 ROOT = Path(__file__).resolve().parents[1]
 DEVELOPMENT = frozenset({"05_03"})            # settings are chosen on these files only; the others evaluate
+ALL_FILES = ("05_03", "55_01", "50002_hips")   # the real files; a file's pose prior is learned from the others
 
 
 def write(run, out, args, results, complete=False) -> None:
@@ -58,7 +64,7 @@ def write(run, out, args, results, complete=False) -> None:
                                                          "holdout_frames": args.holdout_frames, "seed": args.seed,
                                                          "fold_rule": fold_rule(args),
                                                          "files": args.files, "development": sorted(DEVELOPMENT),
-                                                         "mocap_config": overrides(args)},
+                                                         "mocap_config": overrides(args), "pose_prior": args.pose_prior},
                                               "complete": complete, "files": results})
 
 
@@ -121,6 +127,8 @@ def main(argv=None) -> int:
     p.add_argument("--farthest", action="store_true", help="folds by farthest-point rounds, not by limb")
     p.add_argument("--name", default="fitting_mocap", help="result file name (without .json)")
     p.add_argument("--config", default="{}", help="MocapConfig fields to override, as JSON (development runs on 05_03)")
+    p.add_argument("--pose-prior", choices=("others", "none"), default="others",
+                   help="stage II pose prior learned from full fits of the other real files (never the evaluated one)")
     args = p.parse_args(argv)
     run = Run(argv)
     logging.basicConfig(level=logging.WARNING)
@@ -128,18 +136,34 @@ def main(argv=None) -> int:
     from shellfit.io.c3d import read_c3d
     from shellfit.body import BodyModel
     from shellfit.cli import parse_frames, resolve_markers, write_mocap_fit
-    from shellfit.fitting.mocap import MocapConfig, MocapFitter, render_mocap_report
+    from shellfit.fitting.mocap import MocapConfig, MocapFitter, learn_pose_prior, render_mocap_report
     data = Path(args.data)
     model = BodyModel.default(dtype=torch.float64)
     results = {}
     out = Path(args.out)
     reports = out / "fitting_mocap"
-    for name in args.files:
-        path = data / "mocap" / f"{name}.c3d"
-        seq = read_c3d(path)
+    config = dataclasses.replace(MocapConfig(), **overrides(args))
+
+    def load(name):
+        seq = read_c3d(data / "mocap" / f"{name}.c3d")
         markers, layout = resolve_markers(model, seq.labels, "auto", data / "mocap" / "markers_smpl_topology.json",
                                           data / "faust" / "tr_reg_000.ply")
-        fitter = MocapFitter(model, markers, dataclasses.replace(MocapConfig(), **overrides(args)))
+        return seq, markers, layout
+
+    training, training_cpu = {}, {}
+    if args.pose_prior == "others":                 # full fits of the other files: the pose prior's frames
+        for name in [n for n in ALL_FILES if any(n != f for f in args.files)]:
+            seq, markers, _ = load(name)
+            c0 = time.process_time()
+            fit = MocapFitter(model, markers, config).fit(seq.points, seq.labels, frames=parse_frames(args.frames))
+            training[name], training_cpu[name] = fit.pose, time.process_time() - c0
+            print(f"{name:12s} full fit for the pose prior: fit RMS {fit.summary()['rms_mm']:.2f} mm, "
+                  f"CPU {training_cpu[name]:.0f} s", flush=True)
+    for name in args.files:
+        seq, markers, layout = load(name)
+        others = [n for n in ALL_FILES if n != name and n in training]
+        prior = learn_pose_prior([training[n] for n in others], model.joint_names) if others else None
+        fitter = MocapFitter(model, markers, config, pose_prior=prior)
         folds = fitter.holdout_folds(seq.labels, folds=args.folds, seed=args.seed,
                                      by_segment=not args.farthest) if args.folds else [[]]
         c0, w0 = time.process_time(), time.perf_counter()
@@ -158,6 +182,8 @@ def main(argv=None) -> int:
                          "fold_markers": folds,
                          "holdout_frames_every": args.holdout_frames, "threads": args.threads,
                          "role": "development" if name in DEVELOPMENT else "evaluation",
+                         "pose_prior_from": others, "pose_prior_frames": 0 if prior is None else prior.frames,
+                         "pose_prior_fit_cpu_s": {n: training_cpu[n] for n in others},
                          "per_fold": [f.summary() for f in fits], "load_average": list(os.getloadavg())}
         s = results[name]
         if not args.no_report:

@@ -129,7 +129,7 @@ class MarkerBody:
         names = [self.model.joint_names[int(j)].lower() for j in self.kept]
         return torch.tensor([float(factor) if any(k in n for k in keywords) else 1.0 for n in names], dtype=self.dtype)
 
-    def hinge_axes(self) -> tuple:
+    def hinge_axes(self, twist=()) -> tuple:
         """Allowed rotation axes of the hinge and twist joints of the reduced tree, from the rest skeleton
         (zero betas; world-aligned local frames at rest, where these axis-angles live).
 
@@ -138,12 +138,21 @@ class MarkerBody:
         the limbs (``upperleg02``, ``lowerleg02``, ``upperarm02``, ``lowerarm02``) only twist, about their
         bone. Joints whose names or neighbours are absent are skipped.
 
+        Parameters
+        ----------
+        twist : tuple of str
+            Keywords of hinge joints that may also twist about their distal bone (an elbow that pronates the
+            forearm: ``("lowerarm01",)``); their second allowed axis is that bone's direction made orthogonal
+            to the flexion axis.
+
         Returns
         -------
         joints : (H,) int64 tensor
             Indices into the reduced tree.
         axes : (H, 3) float tensor
             Unit axes.
+        twist_axes : (H, 3) float tensor
+            Second allowed unit axes (orthogonal to ``axes``), zero rows where there is none.
         """
         names = list(self.model.joint_names)
         with torch.no_grad():
@@ -159,19 +168,30 @@ class MarkerBody:
                 return f"{b}.{side}"
             hip, knee, foot, toe = at(nm("upperleg01")), at(nm("lowerleg01")), at(nm("foot")), at(nm("toe1-1"))
             if None not in (hip, knee, foot, toe):
-                rules.append((nm("lowerleg01"), torch.linalg.cross(knee - hip, toe - foot, dim=-1)))
+                rules.append((nm("lowerleg01"), torch.linalg.cross(knee - hip, toe - foot, dim=-1), foot - knee))
             sh, el, wr = at(nm("upperarm01")), at(nm("lowerarm01")), at(nm("wrist"))
             if None not in (sh, el, wr):
-                rules.append((nm("lowerarm01"), torch.linalg.cross(el - sh, wr - el, dim=-1)))
+                rules.append((nm("lowerarm01"), torch.linalg.cross(el - sh, wr - el, dim=-1), wr - el))
             for bone, child in (("upperleg02", "lowerleg01"), ("lowerleg02", "foot"), ("upperarm02", "lowerarm01"),
                                 ("lowerarm02", "wrist")):
                 a, b = at(nm(bone)), at(nm(child))
                 if a is not None and b is not None:
-                    rules.append((nm(bone), b - a))
-        rules = [(kept[n], v / v.norm()) for n, v in rules if n in kept and float(v.norm()) > 0]
-        if not rules:
-            return torch.zeros(0, dtype=torch.long), torch.zeros(0, 3, dtype=self.dtype)
-        return torch.tensor([j for j, _ in rules], dtype=torch.long), torch.stack([v for _, v in rules]).to(self.dtype)
+                    rules.append((nm(bone), b - a, None))
+        out = []
+        for n, v, bone in rules:
+            if n not in kept or not float(v.norm()) > 0:
+                continue
+            a = v / v.norm()
+            t = torch.zeros_like(a)
+            if bone is not None and any(k in n.lower() for k in twist):
+                t = bone - (bone @ a) * a
+                t = t / t.norm() if float(t.norm()) > 0 else torch.zeros_like(a)
+            out.append((kept[n], a, t))
+        if not out:
+            z = torch.zeros(0, 3, dtype=self.dtype)
+            return torch.zeros(0, dtype=torch.long), z, z.clone()
+        return (torch.tensor([j for j, _, _ in out], dtype=torch.long), torch.stack([a for _, a, _ in out]).to(self.dtype),
+                torch.stack([t for _, _, t in out]).to(self.dtype))
 
     @property
     def num_joints(self) -> int:

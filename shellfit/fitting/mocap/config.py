@@ -47,20 +47,39 @@ class MocapConfig:
     final stage I weight (a strong start makes the shape explain the marker distances before the poses may
     bend); the restart with the lowest final stage I objective is kept (with a known shape only the first is
     run)."""
-    secondary: tuple = ("wrist",)
-    """Joint-name keywords of *secondary* joints, whose stage II pose prior is ``secondary_prior`` times stronger (a
-    soft fold): by default the wrists, which only the hand's three markers turn (with one of WRA, WRB, FIN held
-    out, the hand's rotation is otherwise free); split bones (Anny's inner spine and neck bones, the shoulder and
-    pelvis bones) are other candidates."""
-    secondary_prior: float = 20.0
-    """Multiplier of the pose prior on the ``secondary`` joints (1: none). Chosen on 05_03 with ``hinge_prior``
-    (8-fold held-out markers 25.4 -> 23.4 mm, see ``hinge_prior``)."""
+    secondary: tuple = ("wrist", "pelvis", "spine05")
+    """Joint-name keywords of *secondary* joints, whose pose prior is ``secondary_prior`` times stronger (a soft
+    fold): the wrists, which only the hand's three markers turn (with one of WRA, WRB, FIN held out, the hand's
+    rotation is otherwise free), and the bones between the root and the pelvis markers (Anny's ``pelvis.L/R``,
+    root to hip joint, and ``spine05``): no marker sits on the root, so a root rotation undone by ``spine05`` and
+    both ``pelvis`` bones moves the hip joints under fixed pelvis markers (in stage I fits without this prior the
+    ``pelvis.L`` bone turned by up to 90 degrees)."""
+    secondary_prior: float = 100.0
+    """Multiplier of the pose prior on the ``secondary`` joints (1: none). Chosen on 05_03 (8 folds by limb, every
+    4th frame held out, with ``stage1_joint_priors``): held-out markers 23.4 mm with the wrists x20 only, 21.3
+    with the pelvis bones and spine05 x20, 20.3 x100 (x50 / x300 / x1000: 20.2 / 21.1 / 22.2)."""
     hinge_prior: float = 5.0
     """Stage II weight of the rotation of the knees and elbows off their flexion axis and of the split limb bones
     off their twist axis (:meth:`~shellfit.fitting.mocap.body.MarkerBody.hinge_axes`; 0: none). Chosen on 05_03
     (8 folds by limb, every 4th frame held out): held-out markers 25.4 mm without either prior, 23.9 with this
     one, 23.4 with the wrist prior too (hinge 1 / 20: 24.9 / 24.0); the thigh marker is the one it helps most (a
     knee that cannot twist carries the thigh's twist to the shin markers)."""
+    hinge_twist: tuple = ()
+    """Keywords of hinge joints that may also twist about their distal bone under ``hinge_prior`` (e.g.
+    ``("lowerarm01",)``: the elbow pronates the forearm, the second limb bone being folded; :meth:`~shellfit.
+    fitting.mocap.body.MarkerBody.hinge_axes`). Tried on 05_03 for the elbows: held-out markers 23.4 -> 24.2 mm
+    (the wrist markers worse), so none by default."""
+    stage1_joint_priors: bool = True
+    """Stage I uses stage II's per-joint priors too (the ``secondary`` multipliers and the ``hinge_prior``), so
+    that the marker placement is estimated with the poses split over redundant joints as stage II splits them
+    (05_03, 8 folds: held-out markers 23.4 -> 22.1 mm with the previous priors)."""
+    learned_prior: float = 0.012
+    """Stage II weight of a Gaussian pose prior learned from fits of other sequences, when one is given
+    (``MocapFitter(..., pose_prior=)``, :mod:`shellfit.fitting.mocap.prior`; 0: not used). Chosen on 05_03 with
+    the prior learned from the full fits of 55_01 and 50002_hips: held-out markers 20.3 mm without it, 19.8 /
+    19.3 / 19.1 / 18.8 / 19.0 at 0.001 / 0.003 / 0.006 / 0.012 / 0.025."""
+    learned_min_std: float = 0.05
+    """Floor of the learned prior's spread in every direction (radians, added as ``s^2 I`` to its covariance)."""
     stage1_pose_prior: float | None = 0.5
     """Final pose prior weight of stage I (None: ``pose_prior``); stronger than stage II's so that the shape and
     placement, shared by all frames, are not fitted to contorted poses of a few frames."""

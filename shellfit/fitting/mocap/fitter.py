@@ -83,9 +83,12 @@ class MocapFitter:
     config : MocapConfig
     callbacks : sequence of Callback
         Passed to the stage II :class:`~shellfit.fitting.trainer.Trainer`.
+    pose_prior : GaussianPosePrior or None
+        A pose prior learned from fits of *other* sequences (:func:`~shellfit.fitting.mocap.prior.learn_pose_prior`),
+        used by stage II with weight ``config.learned_prior``.
     """
 
-    def __init__(self, model, markers: MarkerSet, config: MocapConfig = MocapConfig(), callbacks=()):
+    def __init__(self, model, markers: MarkerSet, config: MocapConfig = MocapConfig(), callbacks=(), pose_prior=None):
         if config.solver not in ("gn", "lbfgs"):
             raise ValueError(f"config.solver: expected 'gn' or 'lbfgs', got {config.solver!r}")
         if config.window < 1 or config.shape_frames < 1:
@@ -101,7 +104,11 @@ class MocapFitter:
         starts = _as_tuple(config.pose_prior_start)
         if not starts or not all(float(v) >= 0 for v in starts):
             raise ValueError(f"config.pose_prior_start: expected non-negative numbers, got {config.pose_prior_start!r}")
+        if not config.learned_prior >= 0 or not config.learned_min_std > 0:
+            raise ValueError(f"config: learned_prior must be >= 0 and learned_min_std > 0, got "
+                             f"{config.learned_prior!r}, {config.learned_min_std!r}")
         self.model, self.config, self.callbacks = model, config, list(callbacks)
+        self.pose_prior = pose_prior
         self.layout = markers
         self.stage1_stages, self.last_stages = [], []
         self.dtype = torch.float64
@@ -286,12 +293,25 @@ class MocapFitter:
         def data_term(sigma):
             return lambda p: scale * marker_loss(predict(p), sub, "gm", sigma)
 
+        # stage II's per-joint priors in stage I too (``stage1_joint_priors``): the placement is then estimated
+        # with the poses split over redundant joints as stage II will split them
+        jp = body.joint_weights(cfg.secondary, cfg.secondary_prior) if cfg.stage1_joint_priors else None
+        hinge = body.hinge_axes(cfg.hinge_twist) if cfg.stage1_joint_priors and cfg.hinge_prior > 0 else None
+        pose_std = None if jp is None else jp[1:, None].rsqrt()                 # (Jr - 1, 1)
+
+        def hinge_energy(p):
+            th = p.pose[:, hinge[0] - 1]                                        # (K, H, 3) non-root joints
+            off = th - (th * hinge[1]).sum(-1, keepdim=True) * hinge[1] - (th * hinge[2]).sum(-1, keepdim=True) * hinge[2]
+            return (off ** 2).sum()
+
         terms = {
             "data": data_term(cfg.sigma),
-            "pose": lambda p: l2_prior(p.pose),
+            "pose": (lambda p: l2_prior(p.pose)) if jp is None else (lambda p: l2_prior(p.pose, 0.0, pose_std)),
             "shape": lambda p: l2_prior(p.shape) + (l2_prior(p.dbeta, 0.0, bstd) if p.dbeta.numel() else 0.0),
             "offset": lambda p: l2_prior(p.u) + l2_prior(p.w),
         }
+        if hinge is not None and len(hinge[0]):
+            terms["hinge"] = hinge_energy
         for r in range(R):
             terms[f"data-{r}"] = data_term(sig[r])
         terms["data-rigid"] = data_term(max(sig[0], cfg.sigma))
@@ -307,8 +327,11 @@ class MocapFitter:
                     mb = body.rest_markers(rv, *placement(p))
                 rot = torch.cat([p.orient[:, None], p.pose], 1).detach()
                 return pose_problem(body, mb, rj, sub, rot, p.transl.detach(), scale=scale, sigma=sig[r],
-                                    pose_prior=pose_prior)
+                                    pose_prior=pose_prior, joint_prior=jp, hinge=hinge,
+                                    hinge_prior=cfg.hinge_prior if hinge is not None else 0.0)
             return problem
+
+        hw = {"hinge": float(cfg.hinge_prior)} if "hinge" in terms else {}
 
         def schedule(pp_start):
             ppw = [pp_start ** (1 - a) * pp1 ** a for a in np.linspace(0, 1, R)] if R > 1 else [pp1]
@@ -316,7 +339,7 @@ class MocapFitter:
             # 1) joint shape + poses (L-BFGS), annealed: the coupled problem, where alternating blocks
             #    stall (poses bent to make up for a wrong body height)
             for r in range(R):
-                w = {f"data-{r}": 1.0, "pose": ppw[r]}
+                w = {f"data-{r}": 1.0, "pose": ppw[r], **hw}
                 stages.append(Stage(f"poses-a{r}", cfg.gn_iters, w, optimizer="lsq", problem=lsq_poses(r, ppw[r]),
                                     write=_write_rot))
                 free = shape_keys + (place if 2 * r >= R - 1 else ())
@@ -324,7 +347,7 @@ class MocapFitter:
                     stages.append(Stage(f"joint-{r}", it, {**w, "shape": cfg.shape_prior, "offset": 1.0},
                                         free=("orient", "transl", "pose") + free))
             # 2) refinement at the final weights: poses by Levenberg–Marquardt, then shape + placement
-            final = {"data": 1.0, "pose": pp1}
+            final = {"data": 1.0, "pose": pp1, **hw}
             for r in range(int(cfg.stage1_refine)):
                 stages.append(Stage(f"poses-{r}", cfg.gn_iters, final, optimizer="lsq",
                                     problem=lsq_poses(R - 1, pp1), write=_write_rot))
@@ -364,7 +387,7 @@ class MocapFitter:
             frames = first.get("frames", torch.zeros(1, dtype=torch.long))
             rot0 = torch.cat([first["orient"][:, None], first["pose"]], 1)
             rot, transl, stages = track_poses(body, mb, rest_j, obs, frames.numpy(), rot0, first["transl"], cfg,
-                                              self.callbacks, checkpoint)
+                                              self.callbacks, checkpoint, learned=self.pose_prior)
             self.last_stages = sorted(stages)
             return rot[:, 0], rot[:, 1:], transl
         # L-BFGS on windows, each warm-started from the window before (the first from the first stage I frame)

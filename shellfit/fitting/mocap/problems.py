@@ -7,7 +7,9 @@ first) and ``transl (T, 3)``. Residual blocks:
   weight ``1 / noise^2``, Geman-McClure (``"sigma2"``) or squared; analytic Jacobian
   (:meth:`~shellfit.fitting.mocap.body.MarkerBody.skin_jacobian`);
 * ``pose``: the non-root rotations (L2 prior), weight ``pose_prior`` (times a per-joint multiplier);
-* ``hinge``: the rotation of hinge and twist joints off their one allowed axis, weight ``hinge_prior``;
+* ``hinge``: the rotation of hinge and twist joints off their allowed axis (or two), weight ``hinge_prior``;
+* ``learned``: ``W (theta - mu)`` of the non-root rotations, a Gaussian pose prior learned from other fits
+  (:mod:`shellfit.fitting.mocap.prior`), weight ``learned_prior``;
 * ``smooth``: first differences of ``[rot, 10 transl]`` between consecutive frames (a pair
   residual: the per-frame system is block tridiagonal), weight ``smooth``;
 * ``prev``: the difference of the first frame to the frame before the window, or of every frame to
@@ -40,7 +42,8 @@ def pose_problem(body, rest_markers, rest_joints, obs, rot, transl, *, scale: fl
                  next: torch.Tensor | None = None, next_mask: torch.Tensor | None = None,
                  consecutive: bool = True, joint_prior: torch.Tensor | None = None,
                  hinge: tuple | None = None, hinge_prior: float = 0.0,
-                 pair_mask: torch.Tensor | None = None) -> Problem:
+                 pair_mask: torch.Tensor | None = None, learned: tuple | None = None,
+                 learned_prior: float = 0.0) -> Problem:
     """The pose problem of a window of frames.
 
     Parameters
@@ -67,10 +70,11 @@ def pose_problem(body, rest_markers, rest_joints, obs, rot, transl, *, scale: fl
     joint_prior : (Jr,) float tensor or None
         Per-joint multipliers of ``pose_prior`` (the root's is ignored; None: all 1), e.g. a stronger
         prior on split bones that the markers do not separate from their neighbours.
-    hinge : (joints (H,) int64 tensor, axes (H, 3) float tensor) or None
-        Joints that should turn about one axis only (:meth:`MarkerBody.hinge_axes`).
+    hinge : (joints (H,) int64 tensor, axes (H, 3) float tensor[, twist_axes (H, 3) float tensor]) or None
+        Joints that should turn about one axis only, or about two orthogonal ones where a ``twist_axes`` row is
+        non-zero (:meth:`MarkerBody.hinge_axes`).
     hinge_prior : float
-        Weight of ``|theta_j - (theta_j . a_j) a_j|^2`` over the ``hinge`` joints (the rotation off the
+        Weight of ``|theta_j - (theta_j . a_j) a_j - (theta_j . b_j) b_j|^2`` over the ``hinge`` joints (the rotation off the
         allowed axis): a knee or elbow that flexes, a split limb bone that twists.
     consecutive : bool
         The ``T`` frames are consecutive (the ``smooth`` pair residual couples them); False: a batch
@@ -80,6 +84,10 @@ def pose_problem(body, rest_markers, rest_joints, obs, rot, transl, *, scale: fl
         (separate windows solved together; None: all 1).
     max_step : float or None
         Trust radius of the rotations: no joint turns by more than this (radians) in one LM step.
+    learned : (mean (3 (Jr - 1),) float tensor, factor (3 (Jr - 1), 3 (Jr - 1)) float tensor) or None
+        A Gaussian prior of the non-root rotations (:meth:`GaussianPosePrior.restrict`).
+    learned_prior : float
+        Weight of ``|W (theta - mu)|^2`` (0: none).
 
     Returns
     -------
@@ -126,7 +134,10 @@ def pose_problem(body, rest_markers, rest_joints, obs, rot, transl, *, scale: fl
             return diff(c, q, d), {"diagonal": (dg * d["cut"], -dg * d["cut"])}
         res["smooth"] = Residual(diff, "pair", weight=smooth, data={"cut": cut}, jacobian=diff_jac)
     if hinge_prior > 0 and hinge is not None and len(hinge[0]):
-        res["hinge"] = _hinge(hinge[0], hinge[1].to(rot.dtype), Jr, hinge_prior)
+        res["hinge"] = _hinge(hinge[0], hinge[1].to(rot.dtype), Jr, hinge_prior,
+                              hinge[2].to(rot.dtype) if len(hinge) > 2 else None)
+    if learned_prior > 0 and learned is not None:
+        res["learned"] = _learned(learned[0].to(rot.dtype), learned[1].to(rot.dtype), Jr, learned_prior)
     for name, ref, mask in (("prev", prev, prev_mask), ("next", next, next_mask)):
         if smooth > 0 and ref is not None:
             res[name] = _reference(name, ref, mask, T, rot.dtype, smooth, dg)
@@ -153,9 +164,12 @@ def _reference(name, ref, mask, T, dtype, smooth, dg) -> Residual:
     return Residual(fn, "frame", weight=smooth, data={"ref": ref, "mask": mask}, jacobian=jac)
 
 
-def _hinge(joints, axes, Jr, weight) -> Residual:
-    """``(I - a a^T) theta_j`` of the hinge joints; the Gauss-Newton model is exact (a projector, linear)."""
+def _hinge(joints, axes, Jr, weight, twist=None) -> Residual:
+    """``(I - a a^T - b b^T) theta_j`` of the hinge joints (``b`` = 0 or a second allowed axis orthogonal to
+    ``a``); the Gauss-Newton model is exact (a projector, linear)."""
     P = torch.eye(3, dtype=axes.dtype) - axes[:, :, None] * axes[:, None, :]       # (H, 3, 3) projectors
+    if twist is not None:
+        P = P - twist[:, :, None] * twist[:, None, :]
     n = 3 * Jr + 3
     H = torch.zeros(n, n, dtype=axes.dtype)
     for j, Pj in zip(joints.tolist(), P):
@@ -167,4 +181,25 @@ def _hinge(joints, axes, Jr, weight) -> Residual:
     def jac(p, d):
         x = _vec(p["rot"], p["transl"])                                            # (T, n)
         return fn(p, d), {"normal": (H.expand(x.shape[0], n, n), x @ H)}
+    return Residual(fn, "frame", weight=weight, jacobian=jac)
+
+
+def _learned(mean, W, Jr, weight) -> Residual:
+    """``W (theta_{1:} - mu)`` (flattened non-root rotations); linear, so the Gauss-Newton model is exact."""
+    k = 3 * (Jr - 1)
+    if mean.shape != (k,) or W.shape != (k, k):
+        raise ValueError(f"learned: expected a mean ({k},) and a factor ({k}, {k}), got {tuple(mean.shape)} and "
+                         f"{tuple(W.shape)}")
+    n = 3 * Jr + 3
+    H = torch.zeros(n, n, dtype=W.dtype)
+    H[3:3 + k, 3:3 + k] = W.T @ W                                                  # J^T J, J = [0 W 0]
+    shift = torch.zeros(n, dtype=W.dtype)
+    shift[3:3 + k] = H[3:3 + k, 3:3 + k] @ mean
+
+    def fn(p, d):
+        return ((p["rot"][:, 1:].reshape(p["rot"].shape[0], k) - mean) @ W.T)[:, :, None]   # (T, k, 1)
+
+    def jac(p, d):
+        x = _vec(p["rot"], p["transl"])                                            # (T, n)
+        return fn(p, d), {"normal": (H.expand(x.shape[0], n, n), x @ H - shift)}
     return Residual(fn, "frame", weight=weight, jacobian=jac)

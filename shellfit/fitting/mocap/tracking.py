@@ -95,7 +95,7 @@ def _vec(rot, transl):
 
 
 def track_poses(body, rest_markers, rest_joints, obs, anchors, rot0, transl0, cfg, callbacks=(),
-                checkpoint=None):
+                checkpoint=None, learned=None):
     """Stage II poses of every frame (see the module docstring).
 
     Parameters
@@ -118,6 +118,9 @@ def track_poses(body, rest_markers, rest_joints, obs, anchors, rot0, transl0, cf
     callbacks : sequence of Callback
     checkpoint : path or None
         The chain steps are checkpointed (:meth:`Trainer.fit_sequence`).
+    learned : GaussianPosePrior or None
+        A pose prior learned from other fits, weight ``cfg.learned_prior``, on the non-root joints of ``body``
+        (``cfg.learned_min_std``; :mod:`shellfit.fitting.mocap.prior`).
 
     Returns
     -------
@@ -130,13 +133,17 @@ def track_poses(body, rest_markers, rest_joints, obs, anchors, rot0, transl0, cf
     lm = LMConfig(lam=cfg.lm_lambda, ftol=cfg.lm_ftol)
 
     jp = body.joint_weights(cfg.secondary, cfg.secondary_prior)
-    hinge = body.hinge_axes() if cfg.hinge_prior > 0 else None
+    hinge = body.hinge_axes(cfg.hinge_twist) if cfg.hinge_prior > 0 else None
+    gauss = None
+    if learned is not None and cfg.learned_prior > 0:
+        gauss = learned.restrict([body.model.joint_names[int(j)] for j in body.kept[1:]], cfg.learned_min_std,
+                                 rest_joints.dtype)
 
     def problem(o, rot, transl, consecutive=False, **refs):
         return pose_problem(body, rest_markers, rest_joints, o, rot, transl, scale=scale, sigma=cfg.sigma,
                             pose_prior=cfg.pose_prior, smooth=cfg.smooth, max_step=cfg.max_rotation_step,
                             consecutive=consecutive, joint_prior=jp, hinge=hinge,
-                            hinge_prior=cfg.hinge_prior, **refs)
+                            hinge_prior=cfg.hinge_prior, learned=gauss, learned_prior=cfg.learned_prior, **refs)
 
     # anchors: refitted alone from their stage I poses with stage II's markers; only outlier-free ones start
     # chains (stage I's wide robust scale may have half followed a swapped label pair there)

@@ -323,6 +323,22 @@ def test_cli_fit_mocap(tmp_path, model, markers, truth):
     assert main(["fit-mocap", str(path), "--out", str(tmp_path / "bad"), "--holdout-markers", "NOPE"]) == 2
     assert main(["fit-mocap", str(path), "--out", str(tmp_path / "bad"), "--holdout", "2",
                  "--holdout-markers", "LKNE"]) == 2
+    # --pose-prior: learned from an earlier fit's params.npz, or read from a saved prior file
+    from shellfit.fitting.mocap import learn_pose_prior
+    common = ["--frames", "0:8:2", "--json", "--shape-frames", "2", "--stage1-rounds", "1", "--meshes-every", "0"]
+    assert main(["fit-mocap", str(path), "--out", str(tmp_path / "pp"), "--pose-prior", str(out / "params.npz"),
+                 *common]) == 0
+    with np.load(out / "params.npz") as z, np.load(tmp_path / "pp" / "params.npz") as zp:
+        assert not np.allclose(z["pose"], zp["pose"], atol=1e-9)    # the prior entered the fit
+        learn_pose_prior(z["pose"], model.joint_names).save(tmp_path / "prior.npz")
+    assert main(["fit-mocap", str(path), "--out", str(tmp_path / "pf"), "--pose-prior", str(tmp_path / "prior.npz"),
+                 *common]) == 0
+    with np.load(tmp_path / "pp" / "params.npz") as zp, np.load(tmp_path / "pf" / "params.npz") as zf:
+        np.testing.assert_allclose(zp["pose"], zf["pose"], atol=1e-8)   # the same prior either way
+    for bad in (str(tmp_path / "none.npz"), str(out / "markers.npz"),
+                f"{tmp_path / 'prior.npz'},{out / 'params.npz'}"):
+        assert main(["fit-mocap", str(path), "--out", str(tmp_path / "bp"), "--pose-prior", bad, *common]) == 2
+        assert not (tmp_path / "bp").exists()                          # refused before any work or write
 
 
 @pytest.mark.data

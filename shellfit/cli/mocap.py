@@ -74,6 +74,9 @@ def register(sub) -> None:
     p.add_argument("--holdout-frames", type=nonneg_int, default=0, metavar="N",
                    help="every N-th frame (N >= 2) is not fitted: its pose is interpolated (slerp) and its "
                         "markers scored (holdout_frames_rms_mm)")
+    p.add_argument("--pose-prior", default=None, metavar="FILE[,FILE...]",
+                   help="stage II Gaussian pose prior: a prior file (GaussianPosePrior.save) or the params.npz "
+                        "of earlier fit-mocap runs of OTHER sequences, from whose poses it is learned")
     p.add_argument("--checkpoint", action="store_true",
                    help=f"checkpoint stage II in OUT/{CHECKPOINT}; run again after an interrupt to resume")
     p.add_argument("--report", action="store_true",
@@ -286,6 +289,54 @@ def check_mocap_frames(seq, frames, path) -> list:
     return idx
 
 
+def read_pose_prior_files(text: str) -> list:
+    """``--pose-prior`` files, read and checked before any work: a list of
+    :class:`~shellfit.fitting.mocap.GaussianPosePrior` (one prior file) or of pose arrays ``(N, J, 3)``
+    (``params.npz`` of earlier fits)."""
+    import numpy as np
+
+    from shellfit.fitting.mocap import GaussianPosePrior
+
+    paths = [Path(t.strip()) for t in text.split(",") if t.strip()]
+    if not paths:
+        raise CLIError("--pose-prior: expected FILE[,FILE...]")
+    parts = []
+    for p in paths:
+        if not p.is_file():
+            raise FileNotFoundError(f"--pose-prior: file not found: {p}")
+        try:
+            with np.load(p) as z:
+                keys = set(z.files)
+                pose = z["pose"] if "pose" in keys else None
+        except (OSError, ValueError) as e:
+            raise CLIError(f"--pose-prior: {p}: not an .npz file ({e})")
+        if {"joint_names", "mean", "cov"} <= keys:
+            parts.append(GaussianPosePrior.load(p))
+        elif pose is not None and pose.ndim == 3 and pose.shape[-1] == 3 and np.isfinite(pose).all():
+            parts.append(np.asarray(pose, dtype=np.float64))
+        else:
+            raise CLIError(f"--pose-prior: {p}: neither a pose prior file nor a fit's params.npz "
+                           f"(finite 'pose' of shape (N, J, 3))")
+    if any(isinstance(x, GaussianPosePrior) for x in parts) and len(parts) > 1:
+        raise CLIError("--pose-prior: give one prior file, or any number of params.npz files")
+    return parts
+
+
+def pose_prior_from_files(parts, model):
+    """The prior of :func:`read_pose_prior_files`' result for ``model`` (poses learned with its joints)."""
+    from shellfit.fitting.mocap import GaussianPosePrior, learn_pose_prior
+
+    if len(parts) == 1 and isinstance(parts[0], GaussianPosePrior):
+        return parts[0]
+    J = len(model.joint_names)
+    for x in parts:
+        if x.shape[1] != J:
+            raise CLIError(f"--pose-prior: a params.npz has poses of {x.shape[1]} joints, the model has {J}")
+    if sum(x.shape[0] for x in parts) < 2:
+        raise CLIError("--pose-prior: the params.npz files hold fewer than 2 frames")
+    return learn_pose_prior(parts, model.joint_names)
+
+
 def _fit_mocap(args) -> int:
     from shellfit.io.c3d import check_c3d_file
 
@@ -293,6 +344,7 @@ def _fit_mocap(args) -> int:
     path = Path(args.file)
     check_c3d_file(path)
     frames = parse_frames(args.frames)
+    args.pose_prior_parts = read_pose_prior_files(args.pose_prior) if args.pose_prior is not None else None
     if args.attach is not None:
         parse_attach(args.attach)
     ready(args)
@@ -302,7 +354,8 @@ def _fit_mocap(args) -> int:
         from shellfit.fitting.shape_space import is_stats_model_file
 
         if is_stats_model_file(args.model):
-            for opt, off in (("holdout_markers", None), ("holdout", None), ("holdout_frames", 0)):
+            for opt, off in (("holdout_markers", None), ("holdout", None), ("holdout_frames", 0),
+                             ("pose_prior", None)):
                 if getattr(args, opt) != off:
                     raise CLIError(f"--{opt.replace('_', '-')}: only for the body model fit, not a Shell PGA --model")
             return _fit_mocap_pga(args, dest, frames)
@@ -344,7 +397,8 @@ def _fit_body(args, seq, model, markers, layout, dest, frames, path, t0) -> int:
         raise CLIError("--holdout-markers and --holdout: give one of them")
     if args.holdout_frames == 1:
         raise CLIError("--holdout-frames: expected 0 or N >= 2 (N = 1 would fit no frame)")
-    fitter = MocapFitter(model, markers, cfg)
+    prior = pose_prior_from_files(args.pose_prior_parts, model) if args.pose_prior_parts is not None else None
+    fitter = MocapFitter(model, markers, cfg, pose_prior=prior)
     holdout = []
     if args.holdout_markers is not None:
         holdout = [n.strip() for n in args.holdout_markers.split(",") if n.strip()]

@@ -210,7 +210,18 @@ def main(argv=None):
                  "cpu_s": cpu, "iterations": r.iterations, "energy": None, "grad_norm": r.grad_norm,
                  "converged": r.converged, "target_s": TARGETS["cactus exp step"],
                  "goast_s_recorded": GOAST_S["cactus exp step"], "ratio_cpu": cpu / GOAST_S["cactus exp step"],
-                 "load": _load()})
+                 "linear_iterations": getattr(r, "linear_iterations", None), "load": _load()})
+    try:  # newer code: the step's preconditioner built once per base shape and reused (e.g. reflections)
+        from shellfit.geodesic import ExpPreconditioner
+    except ImportError:
+        ExpPreconditioner = None
+    if ExpPreconditioner is not None:
+        P = ExpPreconditioner(cshell, g.path[1])
+        wall, cpu, r = _timed(lambda: exp_step(cshell, g.path[0], g.path[1], preconditioner=P), args.repeats)
+        rows.append({"group": "geodesic", "problem": "cactus exp step, preconditioner reused", "vertices": int(cv.shape[1]),
+                     "wall_s": wall, "cpu_s": cpu, "iterations": r.iterations, "energy": None,
+                     "grad_norm": r.grad_norm, "converged": r.converged, "target_s": None,
+                     "linear_iterations": r.linear_iterations, "load": _load()})
     if not args.skip_models:
         rows.append(model_row("FAUST Shell PGA (9 shapes)", verts[:9], faces, 1e-4, 1))
         if args.cactus_pga:

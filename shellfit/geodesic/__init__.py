@@ -1,6 +1,6 @@
 """Geodesic calculus in shell space: Newton solvers, discrete geodesics, exponential and
 logarithm maps, elastic average, geodesic (Fréchet) mean, implicit derivatives."""
-from .exp import exp_map, exp_step, exponential, reflect
+from .exp import ExpPreconditioner, exp_map, exp_step, exponential, reflect
 from .implicit import adjoint_solve, elastic_average_diff, geodesic_diff
 from ._step import ConvergenceError, NewtonSettings, SolverResult
 from .means import MeanResult, elastic_average, geodesic_mean
@@ -28,6 +28,7 @@ __all__ = [
     "rotation_blend",
     "spider_newton",
     "log_map",
+    "ExpPreconditioner",
     "exp_step",
     "exp_map",
     "exponential",

@@ -14,9 +14,17 @@ solves them with the bordered Jacobian
 where ``J`` is the mixed Hessian (``d2W/dS dS~`` or its transpose), ``N_k`` the infinitesimal rigid
 motions of ``s_k`` (the left null space of ``J``) and ``C`` the rigid constraints of the unknown.
 It is solved in the equivalent form ``(J + N_k C) d = -F`` by preconditioned GMRES: for nearby
-shapes ``J ~ -d2W/dS~2[s_k, s_k]``, so one sparse Cholesky factorisation of that (regularised)
-matrix per step preconditions all Newton iterations; a sparse LU of the bordered matrix is the
-fallback. ``Exp^K_{s_0}(v)`` shoots ``K`` steps from ``s_1 = s_0 + v / K``.
+shapes ``J ~ -H_k`` with ``H_k = d2W/dS~2[s_k, s_k]``, so one factorisation of ``H_k`` per step
+(:class:`ExpPreconditioner`) preconditions all Newton iterations; a sparse LU of the bordered
+matrix is the fallback. The preconditioner inverts ``-H_k + N_k C`` exactly in the rigid
+directions: ``J`` and ``H_k`` share the left null space ``N_k``, so ``(-H_k + N_k C) d = v`` splits
+into ``C d = (N_k^T N_k)^{-1} N_k^T v`` and ``H_k d = -(I - P_k) v`` (``P_k`` the projection onto
+``N_k``), one saddle-point solve (:class:`~shellfit.linalg.KKTSolver`). The GMRES tolerance
+is the inexact-Newton forcing term ``min(1e-3, 0.1 |F|)``, relaxed on the last step to what
+reaches ``tol`` (``0.3 tol / |F|``): no iteration is spent beyond the requested accuracy. A full
+step that took ``|F|`` below 1 % of its previous value and below ``100 tol`` keeps its Jacobian for
+the (last) next step (chord step).
+``Exp^K_{s_0}(v)`` shoots ``K`` steps from ``s_1 = s_0 + v / K``.
 """
 from __future__ import annotations
 
@@ -28,13 +36,13 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 import torch
 
-from ..linalg import NotPositiveDefiniteError, SparseSPDSolver
+from ..linalg import KKTSolver, NotPositiveDefiniteError
 from ..mesh.geometry import vertex_areas
-from ..mesh.rigid import rigid_constraints, rigid_nullspace
+from ..mesh.rigid import rigid_constraints, rigid_nullspace, rigid_pivots
 from ..shell import DiscreteShell
-from ._step import ConvergenceError, NewtonSettings, SolverResult
+from ._step import SYMBOLIC, ConvergenceError, NewtonSettings, SolverResult
 
-__all__ = ["exp_step", "exp_map", "exponential", "reflect"]
+__all__ = ["ExpPreconditioner", "exp_step", "exp_map", "exponential", "reflect"]
 
 log = logging.getLogger(__name__)
 
@@ -46,8 +54,65 @@ def _residual(shell, prev, cur, x, direction):
     return shell.grad_deformed(x, cur) + shell.grad_ref(cur, prev)
 
 
+class ExpPreconditioner:
+    """Factorised preconditioner of the exponential step at the base shape ``s_k``.
+
+    Approximates ``(J + N_k C)^{-1}`` (the bordered Jacobian of :func:`exp_step`) by
+    ``(-H_k + N_k C)^{-1}`` with ``H_k = d2W/dS~2[s_k, s_k] + eps M`` (``eps`` = 1e-6 of the
+    Hessian/mass scale, ``M`` the lumped mass): the rigid part exactly (``C d = (N_k^T N_k)^{-1}
+    N_k^T v``), the rest by one saddle-point solve with ``H_k`` under the rigid constraints at
+    ``s_k`` (:class:`~shellfit.linalg.KKTSolver`). Build it once per base shape and pass it to
+    every step from that base (e.g. reflections through one mean); it depends only on ``s_k``.
+
+    Parameters
+    ----------
+    shell : DiscreteShell
+    cur : (V, 3) float tensor
+        The base shape ``s_k``.
+    backend : see :class:`~shellfit.linalg.SparseSPDSolver`.
+
+    Raises
+    ------
+    NotPositiveDefiniteError
+        When ``H_k`` is not positive definite off the rigid motions.
+
+    Examples
+    --------
+    >>> from shellfit.geodesic import ExpPreconditioner
+    >>> from shellfit.shell import sphere_shell
+    >>> shell, verts, end = sphere_shell()
+    >>> P = ExpPreconditioner(shell, verts)
+    >>> P.apply(np.zeros(3 * verts.shape[0])).shape
+    (126,)
+    """
+
+    def __init__(self, shell: DiscreteShell, cur: torch.Tensor, backend: str = "auto"):
+        cur = cur.detach().to(torch.float64)
+        self._base = cur.clone()
+        xs = cur.cpu().numpy()
+        h0 = shell.hessian_deformed(cur, cur)
+        areas = vertex_areas(cur, shell.faces.to(cur.device)).cpu().numpy()
+        mass = np.repeat(areas, 3)
+        eps = 1e-6 * float(np.abs(h0.diagonal()).mean() / mass.mean())
+        self.nullspace = rigid_nullspace(xs)  # (n, 6)
+        self._ntn_inv = np.linalg.inv(self.nullspace.T @ self.nullspace)
+        self._kkt = KKTSolver((h0 + sp.diags(eps * mass)).tocsr(), rigid_constraints(xs, areas), rigid_pivots(xs),
+                              backend=backend, symbolic_cache=SYMBOLIC)
+
+    def matches(self, cur: torch.Tensor) -> bool:
+        """Whether this preconditioner was built at ``cur``."""
+        c = cur.detach().to(torch.float64)
+        return c.shape == self._base.shape and bool(torch.equal(c.to(self._base.device), self._base))
+
+    def apply(self, v: np.ndarray) -> np.ndarray:
+        """``(-H_k + N_k C)^{-1} v`` for ``v`` of shape ``(3V,)``."""
+        c = self._ntn_inv @ (self.nullspace.T @ v)  # (6,) rigid part
+        return self._kkt.solve(self.nullspace @ c - v, c)[0]
+
+
 def exp_step(shell: DiscreteShell, prev: torch.Tensor, cur: torch.Tensor, direction: str = "forward",
-             init: torch.Tensor | None = None, settings: NewtonSettings | None = None) -> SolverResult:
+             init: torch.Tensor | None = None, settings: NewtonSettings | None = None,
+             preconditioner: ExpPreconditioner | None = None) -> SolverResult:
     """One step of the discrete exponential map.
 
     Parameters
@@ -61,10 +126,13 @@ def exp_step(shell: DiscreteShell, prev: torch.Tensor, cur: torch.Tensor, direct
         Initial guess (default the linear extrapolation ``2 s_k - prev``).
     settings : NewtonSettings
         ``tol`` applies to the norm of the Euler--Lagrange residual.
+    preconditioner : ExpPreconditioner, optional
+        Built at ``cur`` (default: built here); pass one to reuse it across steps from one base.
 
     Returns
     -------
-    SolverResult with ``x (V, 3)``; ``energy`` is ``|F|^2 / 2``.
+    SolverResult with ``x (V, 3)``; ``energy`` is ``|F|^2 / 2``; ``linear_iterations`` counts
+    the GMRES iterations (one preconditioner solve each).
 
     Examples
     --------
@@ -82,40 +150,44 @@ def exp_step(shell: DiscreteShell, prev: torch.Tensor, cur: torch.Tensor, direct
     s = settings or NewtonSettings()
     t0 = time.perf_counter()
     prev, cur = prev.to(torch.float64), cur.to(torch.float64)
+    if preconditioner is not None and not preconditioner.matches(cur):
+        raise ValueError("preconditioner: built for another base shape than cur")
     x = (2 * cur - prev) if init is None else init.to(torch.float64).clone()
     n = x.numel()
-    nk = rigid_nullspace(cur.cpu().numpy())  # (n, 6)
     faces = shell.faces.to(x.device)
-    prec = None
-    try:  # preconditioner: -(d2W/dS~2[s_k, s_k] + eps M)^{-1}, factorised once per step
-        h0 = shell.hessian_deformed(cur, cur)
-        mass = np.repeat(vertex_areas(cur, faces).cpu().numpy(), 3)
-        eps = 1e-6 * float(np.abs(h0.diagonal()).mean() / mass.mean())
-        chol = SparseSPDSolver(h0 + sp.diags(eps * mass), backend=s.backend)
-        prec = spla.LinearOperator((n, n), matvec=lambda v: -chol.solve(v), dtype=np.float64)
-    except NotPositiveDefiniteError:
-        log.debug("exp_step: no Cholesky preconditioner, using sparse LU")
+    prec = preconditioner
+    if prec is None:
+        try:
+            prec = ExpPreconditioner(shell, cur, backend=s.backend)
+        except NotPositiveDefiniteError:
+            log.debug("exp_step: no Cholesky preconditioner, using sparse LU")
+    nk = prec.nullspace if prec is not None else rigid_nullspace(cur.cpu().numpy())  # (n, 6)
+    M = None if prec is None else spla.LinearOperator((n, n), matvec=prec.apply, dtype=np.float64)
     F = _residual(shell, prev, cur, x, direction).reshape(-1).cpu().numpy()
     fn = float(np.linalg.norm(F))
     hist = [(0.5 * fn * fn, fn)]
-    it = 0
+    it, linear_it, J, keep_jacobian = 0, 0, None, False
     while fn > s.tol and it < s.max_iter:
         it += 1
-        if direction == "forward":
-            J = shell.hessian_mixed(cur, x)  # [i, j] = d2W/dcur_i dx_j = dF_i/dx_j
-        else:
-            J = shell.hessian_mixed(x, cur).T.tocsr()  # dF_i/dx_j = d2W/dx_j dcur_i
-        C = rigid_constraints(x.cpu().numpy(), vertex_areas(x, faces).cpu().numpy())
+        if J is None or not keep_jacobian:
+            if direction == "forward":
+                J = shell.hessian_mixed(cur, x)  # [i, j] = d2W/dcur_i dx_j = dF_i/dx_j
+            else:
+                J = shell.hessian_mixed(x, cur).T.tocsr()  # dF_i/dx_j = d2W/dx_j dcur_i
+            Cd = rigid_constraints(x.cpu().numpy(), vertex_areas(x, faces).cpu().numpy()).toarray()
         sol = None
-        if prec is not None:
-            Cd = C.toarray()
+        if M is not None:
             op = spla.LinearOperator((n, n), matvec=lambda v: J @ v + nk @ (Cd @ v), dtype=np.float64)
-            rtol = max(1e-10, min(1e-3, 0.1 * fn))  # inexact Newton forcing term, keeps quadratic convergence
-            dv, info = spla.gmres(op, -F, M=prec, rtol=rtol, atol=0.0, restart=80, maxiter=5)
+            # inexact Newton forcing term (keeps quadratic convergence), relaxed to what reaches tol
+            rtol = max(1e-10, min(1e-3, 0.1 * fn), min(0.5, 0.3 * s.tol / fn))
+            count = [0]
+            dv, info = spla.gmres(op, -F, M=M, rtol=rtol, atol=0.0, restart=80, maxiter=5,
+                                  callback=lambda _: count.__setitem__(0, count[0] + 1), callback_type="pr_norm")
+            linear_it += count[0]
             if info == 0 and np.all(np.isfinite(dv)):
                 sol = dv
         if sol is None:
-            A = sp.bmat([[J, sp.csr_matrix(nk)], [C, None]], format="csc")
+            A = sp.bmat([[J, sp.csr_matrix(nk)], [sp.csr_matrix(Cd), None]], format="csc")
             try:
                 sol = spla.splu(A, permc_spec="COLAMD").solve(np.concatenate([-F, np.zeros(6)]))[:n]
             except RuntimeError as exc:  # exactly singular
@@ -133,15 +205,22 @@ def exp_step(shell: DiscreteShell, prev: torch.Tensor, cur: torch.Tensor, direct
                 break
             step *= 0.5
         if not ok:
+            if keep_jacobian:  # the lagged Jacobian failed: retry with the exact one
+                keep_jacobian, it = False, it - 1
+                continue
             log.warning("exp_step: line search failed at iteration %d (|F| = %.3e)", it, fn)
             break
+        # chord step next when the next step should be the last (J barely changes over it)
+        keep_jacobian = step == 1.0 and fnn < 1e-2 * fn and fnn < 100 * s.tol
         x, F, fn = xn, Fn, fnn
         hist.append((0.5 * fn * fn, fn))
     converged = fn <= s.tol
     if not converged and s.raise_on_failure:
         raise ConvergenceError(f"exp_step did not converge: |F| = {fn:.3e} after {it} iterations")
-    return SolverResult(x=x, energy=0.5 * fn * fn, grad_norm=fn, iterations=it, converged=converged,
-                        seconds=time.perf_counter() - t0, history=hist)
+    res = SolverResult(x=x, energy=0.5 * fn * fn, grad_norm=fn, iterations=it, converged=converged,
+                       seconds=time.perf_counter() - t0, history=hist)
+    res.linear_iterations = linear_it
+    return res
 
 
 def exp_map(shell: DiscreteShell, s0: torch.Tensor, s1: torch.Tensor, steps: int,

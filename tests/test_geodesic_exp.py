@@ -1,0 +1,80 @@
+"""Exponential step: the rigid-exact preconditioner, its reuse, and the inexact-Newton stopping rule."""
+import numpy as np
+import pytest
+import torch
+
+from shellfit.geodesic import ExpPreconditioner, NewtonSettings, exp_step, geodesic
+from shellfit.mesh import bend_cylinder, cylinder, rigid_constraints
+from shellfit.mesh.geometry import vertex_areas
+from shellfit.shell import DiscreteShell
+
+from .test_geodesic import rigid_dist
+from .test_mesh import random_rotation
+
+
+@pytest.fixture(scope="module")
+def bent_path():
+    v, f = cylinder(8, 6, radius=0.3, length=1.5)
+    sh = DiscreteShell(f, eta=1e-2)
+    g = geodesic(sh, v, bend_cylinder(v, 1.0), 4, settings=NewtonSettings(tol=1e-11))
+    return sh, g.path
+
+
+def _bordered_jacobian_at_base(sh, cur):
+    """``J + N C`` at ``x = cur``, where ``J = d2W/dS dS~[cur, cur] = -d2W/dS~2[cur, cur]``."""
+    J = sh.hessian_mixed(cur, cur)
+    C = rigid_constraints(cur.numpy(), vertex_areas(cur, sh.faces).numpy()).toarray()
+    return J, C
+
+
+def test_preconditioner_inverts_the_bordered_jacobian_at_the_base(bent_path):
+    sh, path = bent_path
+    cur = path[1]
+    P = ExpPreconditioner(sh, cur)
+    J, C = _bordered_jacobian_at_base(sh, cur)
+    rng = np.random.default_rng(0)
+    for x in (rng.standard_normal(cur.numel()), P.nullspace @ rng.standard_normal(6)):  # generic, pure rigid
+        w = J @ x + P.nullspace @ (C @ x)
+        y = P.apply(w)
+        # exact up to the 1e-6 mass shift; a plain Cholesky of H + eps M would amplify the rigid part by 1/eps
+        assert np.linalg.norm(y - x) < 1e-4 * np.linalg.norm(x)
+    assert np.allclose(J.toarray(), -sh.hessian_deformed(cur, cur).toarray(), atol=1e-9)  # the closed form used
+
+
+def test_preconditioner_is_rigidly_equivariant(bent_path):
+    sh, path = bent_path
+    cur = path[1]
+    R = random_rotation(3)
+    Rn = R.numpy()
+    t = torch.tensor([0.2, -0.1, 0.5], dtype=torch.float64)
+    P, Pr = ExpPreconditioner(sh, cur), ExpPreconditioner(sh, cur @ R.T + t)
+    v = np.random.default_rng(1).standard_normal(cur.shape)
+    a = P.apply(v.reshape(-1)).reshape(-1, 3)
+    b = Pr.apply((v @ Rn.T).reshape(-1)).reshape(-1, 3)
+    assert np.abs(b - a @ Rn.T).max() < 1e-8 * np.abs(a).max()
+
+
+@pytest.mark.parametrize("direction", ["forward", "backward"])
+def test_exp_step_same_solution_few_iterations(bent_path, direction):
+    sh, path = bent_path
+    prev, want = (path[0], path[2]) if direction == "forward" else (path[2], path[0])
+    tight = exp_step(sh, prev, path[1], direction=direction, settings=NewtonSettings(tol=1e-12))
+    r = exp_step(sh, prev, path[1], direction=direction)
+    assert r.converged and r.grad_norm <= 1e-8 and tight.grad_norm <= 1e-12
+    assert rigid_dist(r.x, tight.x) < 1e-8  # the same shape to the solver tolerance
+    assert rigid_dist(tight.x, want) < 1e-9  # and it is the geodesic's next shape
+    # counted on this bent tube: 3 Newton steps and 12 / 13 GMRES iterations (one preconditioner solve each)
+    assert r.iterations <= 3 and r.linear_iterations <= 16
+    assert tight.iterations >= r.iterations  # the stopping rule spends nothing beyond tol
+
+
+def test_exp_step_reuses_a_given_preconditioner(bent_path):
+    sh, path = bent_path
+    P = ExpPreconditioner(sh, path[1])
+    a = exp_step(sh, path[0], path[1])
+    b = exp_step(sh, path[0], path[1], preconditioner=P)
+    c = exp_step(sh, path[2], path[1], direction="backward", preconditioner=P)  # one base, both directions
+    assert torch.equal(a.x, b.x) and a.linear_iterations == b.linear_iterations
+    assert c.converged and rigid_dist(c.x, path[0]) < 1e-7
+    with pytest.raises(ValueError, match="preconditioner"):
+        exp_step(sh, path[1], path[2], preconditioner=P)

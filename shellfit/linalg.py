@@ -71,11 +71,19 @@ def cholmod_warning_count() -> int:
     return _warnings_seen
 
 
+@functools.cache
+def _libc():
+    """The process's C library (loaded once: ``ctypes.CDLL`` costs ~1 ms per call), or ``None``."""
+    try:
+        return ctypes.CDLL(None)
+    except OSError:  # pragma: no cover - platforms without a global libc
+        return None
+
+
 def _libc_fflush():
     try:
-        libc = ctypes.CDLL(None)
-        libc.fflush(None)  # C stdio buffers of every stream (printf output not yet written)
-    except (OSError, AttributeError):  # pragma: no cover - platforms without a global libc
+        _libc().fflush(None)  # C stdio buffers of every stream (printf output not yet written)
+    except AttributeError:  # pragma: no cover - platforms without a global libc / fflush
         pass
 
 

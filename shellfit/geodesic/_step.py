@@ -20,7 +20,7 @@ from ..mesh.geometry import vertex_areas
 from ..mesh.rigid import rigid_constraints, rigid_pivots
 
 __all__ = ["NewtonSettings", "SolverResult", "ConvergenceError", "SYMBOLIC", "lumped_mass", "rigid_system",
-           "regularised_solver", "descent_direction", "validate_weights"]
+           "regularised_solver", "descent_direction", "lagged_direction", "validate_weights"]
 
 log = logging.getLogger(__name__)
 
@@ -85,6 +85,10 @@ class NewtonSettings:
     linear_solver : {"direct", "cg"}
         "direct" (default): sparse Cholesky (:mod:`shellfit.linalg`, CPU). "cg": matrix-free
         Newton-CG on the device of the shapes (:func:`shellfit.geodesic.newton_cg.newton_cg`).
+    lagged : bool
+        Direct solver, exact Hessian: in the quadratic phase (no shift, last step full and the
+        gradient at least halved) solve the next Newton system by CG preconditioned with the
+        last factorisation instead of factorising again (:func:`lagged_direction`). Default True.
     """
 
     tol: float = 1e-8
@@ -100,6 +104,7 @@ class NewtonSettings:
     hessian: str = "exact"
     damping: str = "legacy"
     linear_solver: str = "direct"
+    lagged: bool = True
 
     def __post_init__(self):
         def bad(name, want):
@@ -114,6 +119,8 @@ class NewtonSettings:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < low:
                 bad(name, f"an integer >= {low}")
+        if not isinstance(self.lagged, bool):
+            bad("lagged", "True or False")
         for name, allowed in (("constraint", ("rigid", "fixed")), ("hessian", ("exact", "auto", "clamp", "abs")),
                               ("damping", ("legacy", "gain")), ("linear_solver", ("direct", "cg"))):
             if getattr(self, name) not in allowed:
@@ -226,3 +233,42 @@ def descent_direction(H, g: np.ndarray, mass: np.ndarray, tau: float, settings: 
     _, d, tau = regularised_solver(H, g, mass, tau, settings, C=C, pivots=pivots, free=free,
                                    symbolic_cache=symbolic_cache)
     return d, tau
+
+
+def lagged_direction(H, g: np.ndarray, solver, rtol: float, max_iter: int = 40):
+    """Newton direction ``-H^{-1} g`` by conjugate gradients preconditioned with the
+    factorisation of an earlier Hessian (``solver`` from :func:`regularised_solver`).
+
+    The iterates stay in the space the solver maps to (``ker C`` of its rigid constraints, or the
+    free unknowns), on which the constrained Newton step is unique: the gauge of each shape (its
+    rigid motion) is the earlier one, which leaves the energy and the gradient unchanged. Stops
+    when the preconditioned residual norm ``sqrt(r . z)`` has fallen by ``rtol``.
+
+    Returns ``(d, iterations)``, or ``(None, iterations)`` when ``H`` shows non-positive curvature
+    on the solver's space or CG does not reach ``rtol`` in ``max_iter`` iterations (refactorise).
+    """
+    r = -np.asarray(g, dtype=np.float64)
+    d = np.zeros_like(r)
+    z = solver.solve(r)[0]
+    rz = float(r @ z)
+    if not (np.isfinite(rz) and rz > 0):
+        return None, 0
+    stop = (rtol * rtol) * rz
+    p = z
+    for it in range(1, max_iter + 1):
+        q = H @ p
+        pq = float(p @ q)
+        if not (np.isfinite(pq) and pq > 0):
+            return None, it
+        a = rz / pq
+        d += a * p
+        r -= a * q
+        z = solver.solve(r)[0]
+        rz_new = float(r @ z)
+        if not np.isfinite(rz_new):
+            return None, it
+        if rz_new <= stop:
+            return d, it
+        p = z + (rz_new / rz) * p
+        rz = rz_new
+    return None, max_iter

@@ -148,6 +148,17 @@ class ShellNetwork:
             if projection not in ("clamp", "abs"):
                 raise ValueError(f"projection: expected None, 'clamp' or 'abs', got {projection!r}")
             return mp.assemble(self._projected_contributions(y, plan, projection), dtype=y.dtype, device=y.device)
+        if y.device.type == "cpu":
+            # one fused assembly per term and block type (the native kernels write CSR values
+            # directly), summed per block instance: no (3, 3, k, k, E, N) element tensors
+            tperm = mp.transpose_perm.numpy()
+            vals = np.zeros((mp.num_instances, mp.pattern.nnz))
+            for blk, (ks, inst) in plan.items():
+                for k, i in zip(ks.tolist(), inst.tolist()):
+                    e = self.edges[k]
+                    v = self.shell.hessian(y[e.ref], y[e.deformed], "rd" if blk == "dr" else blk).data
+                    vals[i] += e.weight * (v[tperm] if blk == "dr" else v)  # "dr": transpose of the (b, a) coupling
+            return mp.matrix(vals)
         w = self._w.to(device=y.device, dtype=y.dtype)
         contrib = []
         for blk, (ks, inst) in plan.items():

@@ -15,6 +15,13 @@ until it is; Armijo backtracking line search; ``tau`` is relaxed again (divided 
 steps, so the iteration is quadratically convergent near a minimiser. Stops when the Euclidean
 norm of the gradient is below ``tol``. The symbolic Cholesky analysis (fill-reducing ordering) is
 computed once per sparsity pattern and shared by all solves of the process.
+
+Lagged factorisations: in the quadratic phase (no shift, last step full and the gradient at
+least halved) the next Newton system is solved by conjugate gradients preconditioned with the
+previous factorisation (:func:`~shellfit.geodesic._step.lagged_direction`) instead of a new one,
+to the inexact-Newton tolerance ``max(min(1e-2, |g|), 0.1 tol / |g|)`` (quadratic convergence,
+nothing beyond ``tol``); a curvature failure or slow CG falls back to a new factorisation. On a
+5261-vertex path system one factorisation costs as much as 20-30 preconditioned CG iterations.
 """
 from __future__ import annotations
 
@@ -25,8 +32,8 @@ import time
 import numpy as np
 import torch
 
-from ._step import (SYMBOLIC, armijo_backtracking, ConvergenceError, NewtonSettings, SolverResult, lumped_mass, regularised_solver,
-                    rigid_system)
+from ._step import (SYMBOLIC, armijo_backtracking, ConvergenceError, NewtonSettings, SolverResult, lagged_direction,
+                    lumped_mass, regularised_solver, rigid_system)
 from .local import relax_concentrated
 from .network import ShellNetwork
 from .newton_cg import newton_cg
@@ -103,6 +110,7 @@ def newton(net: ShellNetwork, x0: torch.Tensor, settings: NewtonSettings | None 
     skip = fails = 0
     tau_mem = 0.0
     H = None
+    lagged, lag_ok = None, False  # last unshifted factorisation; whether the last step allows its reuse
     symbolic = SYMBOLIC  # symbolic analyses shared by all solves (keyed by the exact pattern)
     bar = None
     if s.progress:
@@ -125,10 +133,18 @@ def newton(net: ShellNetwork, x0: torch.Tensor, settings: NewtonSettings | None 
             C, piv = rigid_system(x, m)
         if s.hessian == "exact":
             H = net.hessian(x)
-            _, d, tau = regularised_solver(H, gflat, m, tau, s, C=C, pivots=piv, free=free, symbolic_cache=symbolic,
-                                           restart=tau_mem / 10 if s.damping == "gain" else 0.0)
-            if tau > 0:
-                tau_mem = tau
+            d = None
+            if s.lagged and lagged is not None and tau == 0 and lag_ok:  # quadratic phase: reuse the last factorisation
+                d, cg_it = lagged_direction(H, gflat, lagged, max(min(1e-2, gn), 0.1 * s.tol / gn))
+                log.debug("newton it %d: lagged factorisation, %d CG iterations (%s)", it, cg_it,
+                          "used" if d is not None else "refactorising")
+            if d is None:
+                lagged, d, tau = regularised_solver(H, gflat, m, tau, s, C=C, pivots=piv, free=free,
+                                                    symbolic_cache=symbolic,
+                                                    restart=tau_mem / 10 if s.damping == "gain" else 0.0)
+                if tau > 0:
+                    tau_mem = tau
+                    lagged = None  # only an unshifted factorisation preconditions later systems
         else:
             d = None
             if s.hessian == "auto" and skip == 0:  # the exact Hessian, if it is positive definite as it is
@@ -151,10 +167,14 @@ def newton(net: ShellNetwork, x0: torch.Tensor, settings: NewtonSettings | None 
             break
         # Armijo backtracking; NaN/inf energies (inverted triangles) count as rejections
         dt = torch.as_tensor(d.reshape(shape), dtype=x.dtype, device=x.device)
-        xn, en, step, accepted = armijo_backtracking(net, x, dt, energy, slope, s)
-        if not accepted and abs(slope) <= 1e-12 * max(abs(energy), 1e-300):
-            # round-off regime: energy differences are below machine precision, so Armijo cannot
-            # decide; take the full Newton step if it reduces the gradient norm
+        roundoff = abs(slope) <= 1e-12 * max(abs(energy), 1e-300)
+        accepted = False
+        if not roundoff:
+            xn, en, step, accepted = armijo_backtracking(net, x, dt, energy, slope, s)
+        if roundoff:
+            # round-off regime: energy differences are below machine precision, so Armijo decides
+            # by rounding (it accepts some short step by chance and the iteration creeps); take
+            # the full Newton step if it reduces the gradient norm, else backtrack as usual
             xn = x + dt
             en, gnew = net.energy_grad(xn)
             gnew_flat = gnew.reshape(-1).cpu().numpy()
@@ -162,6 +182,7 @@ def newton(net: ShellNetwork, x0: torch.Tensor, settings: NewtonSettings | None 
                 x, energy, gflat, gn = xn, en, gnew_flat, gnorm(gnew_flat)
                 history.append((energy, gn))
                 continue
+            xn, en, step, accepted = armijo_backtracking(net, x, dt, energy, slope, s)
         if not accepted:
             log.warning("newton: line search failed at iteration %d (energy %.6g, |g| %.3g)", it, energy, gn)
             break
@@ -169,7 +190,8 @@ def newton(net: ShellNetwork, x0: torch.Tensor, settings: NewtonSettings | None 
         energy_prev = energy
         energy, g = net.energy_grad(x)
         gflat = g.reshape(-1).cpu().numpy()
-        gn = gnorm(gflat)
+        gn_prev, gn = gn, gnorm(gflat)
+        lag_ok = step == 1.0 and gn <= 0.5 * gn_prev
         history.append((energy, gn))
         if s.damping == "gain" and H is not None and s.hessian == "exact":
             # gain ratio of the step against the exact quadratic model (Levenberg-Marquardt control)

@@ -269,20 +269,20 @@ def spider_newton(shell, shapes: torch.Tensor, weights: torch.Tensor, steps: int
         dmt = torch.as_tensor(dm.reshape(nv, 3), dtype=mean.dtype)
         dPt = torch.as_tensor(dP.reshape(N, K - 1, nv, 3), dtype=mean.dtype)
         step, accepted = 1.0, False
-        for _ in range(settings.max_backtracks):
+        if abs(slope) <= 1e-12 * max(abs(energy), 1e-300):
+            # round-off regime: energy differences below machine precision, so Armijo decides by
+            # rounding (a lucky or unlucky backtrack); the full step is taken if it reduces the
+            # gradient norm (as newton() does), else the line search below decides
+            cm, cP = mean + dmt, inner + dPt
+            ce, cg = net.energy_grad(pack(cm, cP))
+            accepted = math.isfinite(ce) and float(cg.norm()) < gn
+        for _ in range(0 if accepted else settings.max_backtracks):
             cm, cP = mean + step * dmt, inner + step * dPt
             ce = net.energy(pack(cm, cP))
             if math.isfinite(ce) and ce <= energy + settings.armijo * step * slope:
                 accepted = True
                 break
             step *= 0.5
-        if not accepted and abs(slope) <= 1e-12 * max(abs(energy), 1e-300):
-            # round-off regime: energy differences below machine precision, Armijo cannot decide;
-            # take the full step if it reduces the gradient norm (as newton() does)
-            cm, cP = mean + dmt, inner + dPt
-            ce, cg = net.energy_grad(pack(cm, cP))
-            if math.isfinite(ce) and float(cg.norm()) < gn:
-                accepted, step = True, 1.0
         if not accepted:
             log.warning("spider: line search failed at iteration %d (E=%.6g, |g|=%.3g)", it, energy, gn)
             break

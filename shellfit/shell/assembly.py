@@ -241,13 +241,23 @@ class MultiBlockPattern:
             data.index_add_(1, idx, hh)
         if P.perm.device != data.device:
             P.perm = P.perm.to(data.device)
-        vals = data.reshape(9, T, nb).transpose(0, 1).reshape(T, 9 * nb)[:, P.perm]  # (T, nnz) CSR order
+        return self.matrix(data.reshape(9, T, nb).transpose(0, 1).reshape(T, 9 * nb)[:, P.perm])  # (T, nnz) CSR order
+
+    def matrix(self, vals) -> sp.csr_matrix:
+        """The global matrix from per-instance values ``vals (num_instances, nnz)`` (tensor or
+        array), each row in the CSR order of :attr:`pattern` (the ``.data`` of a one-block
+        ``scipy`` matrix of that pattern, e.g. :meth:`DiscreteShell.hessian`)."""
         nd = self.num_blocks
-        if len(self.couplings):
-            vals = torch.cat([vals, vals[nd:][:, self.transpose_perm.to(vals.device)]])
-        out = vals.reshape(-1)[self.gperm.to(vals.device)]
+        if isinstance(vals, np.ndarray):
+            if len(self.couplings):
+                vals = np.concatenate([vals, vals[nd:][:, self.transpose_perm.numpy()]])
+            out = vals.reshape(-1)[self.gperm.numpy()]
+        else:
+            if len(self.couplings):
+                vals = torch.cat([vals, vals[nd:][:, self.transpose_perm.to(vals.device)]])
+            out = vals.reshape(-1)[self.gperm.to(vals.device)].detach().cpu().numpy()
         m = sp.csr_matrix(self.shape, dtype=np.float64)
-        m.data = out.detach().cpu().numpy()
+        m.data = np.ascontiguousarray(out, dtype=np.float64)
         m.indices = self.indices
         m.indptr = self.indptr
         return m

@@ -364,6 +364,7 @@ class KKTSolver:
         Hfp = Hcols.copy()
         Hfp[p] = 0.0
         Hpp = Hcols[p]
+        self._Hcols = Hcols  # H[:, p]: what x = 0 off the pivots and the multipliers need (no full H x)
         self.fact_matrix = H0  # the sparse matrix that is factorised
         self.fact = SparseSPDSolver(H0, backend, symbolic_cache)
         self.L = np.hstack([Hfp, self.Cf.T])  # (n, 2m), zero rows at the pivots
@@ -389,12 +390,12 @@ class KKTSolver:
         rhs = g
         if r is not None and np.any(r):
             x[self.p] = self.K @ np.asarray(r, dtype=np.float64)
-            rhs = g - self.H @ x
+            rhs = g - self._Hcols @ x[self.p]  # = g - H x (x vanishes off the pivots)
         zt = rhs - self.Cf.T @ (self.K.T @ rhs[self.p])
         zt[self.p] = 0.0
         xf = self._reduced_solve(zt)
         xf[self.p] = 0.0
         x = xf
         x[self.p] = self.K @ ((0 if r is None else r) - self.Cf @ xf)
-        lam = self.K.T @ (g[self.p] - (self.H @ x)[self.p])
+        lam = self.K.T @ (g[self.p] - self._Hcols.T @ x)  # (H x)[p] by symmetry of H: m rows, not a full product
         return x, lam

@@ -8,6 +8,10 @@ the others were not used for any choice (held out).
 
     OPENBLAS_NUM_THREADS=1 python -m experiments.benchmarks.bench_geodesic_init --data ../shared/data \\
         --json experiments/results/bench_geodesic_init.json
+
+``--log-paths``: instead, the ten Shell PGA log paths (the FAUST PGA mean -> low_reg_000..009, as
+``ShellPGA.project`` solves them) with ``init="hierarchical"`` (what the projection asks for) against
+the default.
 """
 from __future__ import annotations
 
@@ -31,6 +35,7 @@ def main(argv=None):
     ap.add_argument("--data", default=str(ROOT.parent / "shared" / "data"))
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--json", default=None)
+    ap.add_argument("--log-paths", action="store_true", help="mean -> low_reg_000..009, hierarchical vs default")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     load_start = list(os.getloadavg())
@@ -40,23 +45,26 @@ def main(argv=None):
     verts, faces, mean, shell = faust(args.data)
     geodesic(shell, verts[0], verts[3], 2, settings=NewtonSettings(max_iter=2))  # warm-up
     rows = []
-    for group, pairs in (("development", DEV), ("held out", HELD_OUT)):
+    base = "hierarchical" if args.log_paths else "linear"
+    groups = [("log paths", [("mean", j) for j in range(10)])] if args.log_paths else \
+        [("development", DEV), ("held out", HELD_OUT)]
+    for group, pairs in groups:
         for i, j in pairs:
             if i == "mean" and mean is None:
                 continue
             a = mean if i == "mean" else verts[i]
             row = {"pair": f"{'mean' if i == 'mean' else f'low_reg_{i:03d}'} -> low_reg_{j:03d}", "group": group}
-            for init in ("linear", "multilevel"):
+            for init in (base, "multilevel"):
                 c0, t0 = time.process_time(), time.perf_counter()
                 r = geodesic(shell, a, verts[j], 4, init=init)
                 row[init] = {"cpu_s": time.process_time() - c0, "wall_s": time.perf_counter() - t0,
                              "iterations": r.iterations, "init_iterations": r.init_iterations, "energy": r.energy,
                              "grad_norm": r.grad_norm, "converged": r.converged, "load": os.getloadavg()[0]}
-            lin, ml = row["linear"], row["multilevel"]
+            lin, ml = row[base], row["multilevel"]
             row["energy_rel_diff"] = (ml["energy"] - lin["energy"]) / lin["energy"]
             row["cpu_ratio"] = lin["cpu_s"] / ml["cpu_s"]
             rows.append(row)
-            print(f"{row['pair']:<32} {group:<11} linear {lin['cpu_s']:6.2f} s {lin['iterations']:3d} it  "
+            print(f"{row['pair']:<32} {group:<11} {base} {lin['cpu_s']:6.2f} s {lin['iterations']:3d} it  "
                   f"default {ml['cpu_s']:6.2f} s {ml['iterations']:3d} (+{ml['init_iterations']}) it  "
                   f"E {ml['energy']:.11f} rel {row['energy_rel_diff']:+.1e}  x{row['cpu_ratio']:.1f}", flush=True)
     if args.json:

@@ -19,8 +19,10 @@ computed once per sparsity pattern and shared by all solves of the process.
 Lagged factorisations: in the quadratic phase (no shift, last step full and the gradient at
 least halved) the next Newton system is solved by conjugate gradients preconditioned with the
 previous factorisation (:func:`~shellfit.geodesic._step.lagged_direction`) instead of a new one,
-to the inexact-Newton tolerance ``max(min(1e-2, |g|), 0.1 tol / |g|)`` (quadratic convergence,
-nothing beyond ``tol``); a curvature failure or slow CG falls back to a new factorisation. On a
+to the relative tolerance ``min(1e-2, |g|)`` (inexact Newton with quadratic convergence: the
+iterates end as close to the minimiser as exact Newton's, which implicit derivatives such as
+``J w = 0`` of the shape space rely on); a curvature failure or slow CG falls back to a new
+factorisation. On a
 5261-vertex path system one factorisation costs as much as 20-30 preconditioned CG iterations.
 """
 from __future__ import annotations
@@ -135,7 +137,7 @@ def newton(net: ShellNetwork, x0: torch.Tensor, settings: NewtonSettings | None 
             H = net.hessian(x)
             d = None
             if s.lagged and lagged is not None and tau == 0 and lag_ok:  # quadratic phase: reuse the last factorisation
-                d, cg_it = lagged_direction(H, gflat, lagged, max(min(1e-2, gn), 0.1 * s.tol / gn))
+                d, cg_it = lagged_direction(H, gflat, lagged, max(1e-12, min(1e-2, gn)))
                 log.debug("newton it %d: lagged factorisation, %d CG iterations (%s)", it, cg_it,
                           "used" if d is not None else "refactorising")
             if d is None:

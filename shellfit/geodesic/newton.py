@@ -22,8 +22,7 @@ previous factorisation (:func:`~shellfit.geodesic._step.lagged_direction`) inste
 to the relative tolerance ``min(1e-2, |g|)`` (inexact Newton with quadratic convergence: the
 iterates end as close to the minimiser as exact Newton's, which implicit derivatives such as
 ``J w = 0`` of the shape space rely on); a curvature failure or slow CG falls back to a new
-factorisation. On a
-5261-vertex path system one factorisation costs as much as 20-30 preconditioned CG iterations.
+factorisation. ``NewtonSettings(lagged=False)`` factorises every iteration.
 """
 from __future__ import annotations
 

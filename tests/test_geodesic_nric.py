@@ -172,3 +172,34 @@ def test_multilevel_geodesic_same_minimum_fewer_iterations(tube):
         geodesic(sh, v, b, 4, init="spline")
     with pytest.raises(ValueError, match="steps"):
         geodesic(sh, v, b, 2.5)
+
+
+def test_multilevel_midpoint_rule_blend_or_nric(tube, monkeypatch):
+    """K = 2 "multilevel" starts at the rotation blend's midpoint where it keeps the blended edge
+    lengths (strain below ``_BLEND_STRAIN``), else at the NRIC midpoint; both reach the same minimum."""
+    import shellfit.geodesic.paths as paths
+    from shellfit.geodesic.paths import _midpoint_strain, rotation_blend
+
+    v, f, sh = tube
+    R = random_rotation(7)
+    t = torch.tensor([0.3, -0.2, 0.1], dtype=v.dtype)
+    moved = apply_rigid(v, R, t)
+    el = sh.topology.edges
+    assert _midpoint_strain(sh, v, v, v) == 0.0
+    assert _midpoint_strain(sh, v, moved, rotation_blend(el, v, moved, 0.5)) < 1e-6   # a rigid motion: kept rigid
+    assert _midpoint_strain(sh, v, moved, 0.5 * (v + moved)) > 0.1                    # the vertex average shrinks it
+    calls = []
+    real = paths.nric_path
+    monkeypatch.setattr(paths, "nric_path", lambda *a, **k: calls.append(1) or real(*a, **k))
+    b = bend_cylinder(v, 2.6)
+    s_blend = _midpoint_strain(sh, v, b, rotation_blend(el, v, b, 0.5))
+    energies = {}
+    for rule in (0.0, s_blend + 1e-6):             # NRIC forced, then the blend admitted
+        monkeypatch.setattr(paths, "_BLEND_STRAIN", rule)
+        calls.clear()
+        g = geodesic(sh, v, b, 2)
+        energies[rule] = g.energy
+        assert g.converged and g.grad_norm <= 1e-8
+        assert len(calls) == (1 if rule == 0.0 else 0)
+    a, c = energies.values()
+    assert c == pytest.approx(a, rel=1e-9)

@@ -12,6 +12,10 @@ the others were not used for any choice (held out).
 ``--log-paths``: instead, the ten Shell PGA log paths (the FAUST PGA mean -> low_reg_000..009, as
 ``ShellPGA.project`` solves them) with ``init="hierarchical"`` (what the projection asks for) against
 the default.
+
+``--midpoint``: the default against the same start with the NRIC midpoint at K = 2 forced (the
+rule before the rotation-blend test ``paths._BLEND_STRAIN``), on the development pairs, the held-out
+pairs and the other nine log paths (held out too).
 """
 from __future__ import annotations
 
@@ -36,6 +40,7 @@ def main(argv=None):
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--json", default=None)
     ap.add_argument("--log-paths", action="store_true", help="mean -> low_reg_000..009, hierarchical vs default")
+    ap.add_argument("--midpoint", action="store_true", help="default vs the NRIC midpoint forced at K = 2")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     load_start = list(os.getloadavg())
@@ -45,9 +50,14 @@ def main(argv=None):
     verts, faces, mean, shell = faust(args.data)
     geodesic(shell, verts[0], verts[3], 2, settings=NewtonSettings(max_iter=2))  # warm-up
     rows = []
-    base = "hierarchical" if args.log_paths else "linear"
+    import shellfit.geodesic.paths as paths
+
+    base = "hierarchical" if args.log_paths else "nric_midpoint" if args.midpoint else "linear"
     groups = [("log paths", [("mean", j) for j in range(10)])] if args.log_paths else \
         [("development", DEV), ("held out", HELD_OUT)]
+    if args.midpoint:
+        groups.append(("held out", [("mean", j) for j in range(10) if j != 3]))
+    rule = paths._BLEND_STRAIN
     for group, pairs in groups:
         for i, j in pairs:
             if i == "mean" and mean is None:
@@ -55,8 +65,9 @@ def main(argv=None):
             a = mean if i == "mean" else verts[i]
             row = {"pair": f"{'mean' if i == 'mean' else f'low_reg_{i:03d}'} -> low_reg_{j:03d}", "group": group}
             for init in (base, "multilevel"):
+                paths._BLEND_STRAIN = 0.0 if init == "nric_midpoint" else rule
                 c0, t0 = time.process_time(), time.perf_counter()
-                r = geodesic(shell, a, verts[j], 4, init=init)
+                r = geodesic(shell, a, verts[j], 4, init="multilevel" if init == "nric_midpoint" else init)
                 row[init] = {"cpu_s": time.process_time() - c0, "wall_s": time.perf_counter() - t0,
                              "iterations": r.iterations, "init_iterations": r.init_iterations, "energy": r.energy,
                              "grad_norm": r.grad_norm, "converged": r.converged, "load": os.getloadavg()[0]}

@@ -290,9 +290,11 @@ def geodesic(shell: DiscreteShell, start: torch.Tensor, end: torch.Tensor, steps
         * "multilevel" (default): the linear path when it is already close (the vertex average
           of the end points keeps the blended edge lengths ``(l_A + l_B) / 2`` to 2% on 99% of the
           edges: small, non-articulated deformations such as the cactus pair), else cascadic in
-          time. ``K = 2``: the midpoint of the NRIC blend
+          time. ``K = 2``: the midpoint of the rotation blend (:func:`rotation_blend`) where it keeps
+          the blended edge lengths to 20% on 99% of the edges, else the midpoint of the NRIC blend
           (:func:`shellfit.geodesic.nric.nric_path`, edge lengths and dihedral angles blended
-          linearly and reconstructed); even ``K``: the ``K / 2`` geodesic ("multilevel",
+          linearly and reconstructed; it follows large articulations the rotation blend folds, at the
+          cost of a reconstruction); even ``K``: the ``K / 2`` geodesic ("multilevel",
           tolerance ``max(tol, 1e-6)``) refined by 2-step geodesic midpoints
           (:func:`refine_path`, tolerance ``max(tol, 1e-4)``); odd ``K > 1``: the NRIC path.
           Rigid-motion invariant, follows articulations (no limb shortening), and the fine
@@ -353,7 +355,10 @@ def geodesic(shell: DiscreteShell, start: torch.Tensor, end: torch.Tensor, steps
     elif init == "nric" or (init == "multilevel" and K % 2 == 1):
         p0 = nric_path(shell, start, end, K)
     elif init == "multilevel" and K == 2:
-        p0 = torch.cat([start[None], nric_path(shell, start, end, 2, times=[0.5]), end[None]])
+        mid = rotation_blend(shell.topology.edges.to(start.device), start, end, 0.5)
+        if _midpoint_strain(shell, start, end, mid) >= _BLEND_STRAIN:   # the blend bends limbs: NRIC
+            mid = nric_path(shell, start, end, 2, times=[0.5])[0]
+        p0 = torch.stack([start, mid, end])
     elif init == "multilevel":
         coarse = geodesic(shell, start, end, K // 2, init="multilevel",
                           settings=replace(st, tol=max(st.tol, 1e-6), raise_on_failure=False))
@@ -381,17 +386,25 @@ def geodesic(shell: DiscreteShell, start: torch.Tensor, end: torch.Tensor, steps
 
 
 _LINEAR_STRAIN = 0.02  # "multilevel" keeps the linear path below this 99th-percentile midpoint strain
+_BLEND_STRAIN = 0.2    # "multilevel", K = 2: the rotation blend's midpoint below it, else the NRIC midpoint
+
+
+def _midpoint_strain(shell, start, end, mid) -> float:
+    """The 99th percentile over the edges of ``|l_mid / ((l_A + l_B) / 2) - 1|``: how far a candidate
+    midpoint is from keeping the blended edge lengths."""
+    e = shell.topology.edges.to(start.device)
+
+    def lengths(x):
+        return (x[e[:, 1]] - x[e[:, 0]]).norm(dim=-1)
+
+    strain = (lengths(mid) / (0.5 * (lengths(start) + lengths(end))) - 1).abs()
+    return float(torch.quantile(strain, 0.99))
 
 
 def _linear_is_close(shell, start, end) -> bool:
     """Whether the vertex average ``(S_A + S_B) / 2`` keeps the blended edge lengths
     ``(l_A + l_B) / 2`` to 2% on 99% of the edges (no articulation it would shorten)."""
-    e = shell.topology.edges.to(start.device)
-    la = (start[e[:, 1]] - start[e[:, 0]]).norm(dim=-1)
-    lb = (end[e[:, 1]] - end[e[:, 0]]).norm(dim=-1)
-    lm = (0.5 * (start[e[:, 1]] + end[e[:, 1]] - start[e[:, 0]] - end[e[:, 0]])).norm(dim=-1)
-    strain = (lm / (0.5 * (la + lb)) - 1).abs()
-    return bool(torch.quantile(strain, 0.99) < _LINEAR_STRAIN)
+    return _midpoint_strain(shell, start, end, 0.5 * (start + end)) < _LINEAR_STRAIN
 
 
 def _linear(start, end, K):

@@ -35,6 +35,7 @@ Usage::
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import time
 from pathlib import Path
@@ -112,6 +113,12 @@ def evaluate_sequence(folder, fitter, segment_factory, seg_only: bool = False) -
         row["posed"] = {"rms_mm": 1000 * float(np.sqrt(np.mean([e.rms ** 2 for e in per]))),
                         "mean_mm": 1000 * float(np.mean([e.mean for e in per])),
                         "per_frame_rms_mm": [1000 * e.rms for e in per]}
+    if est.get("posed_vertices_before_joint") is not None:
+        row["posed_before_joint_per_frame_rms_mm"] = [
+            1000 * surface_error(np.asarray(v), Fe, gt["body_vertices"][t], Fb).rms
+            for t, v in enumerate(est["posed_vertices_before_joint"])]
+    if est.get("stage_seconds") is not None:
+        row["stage_wall_seconds"] = {k: float(v) for k, v in est["stage_seconds"].items()}
     if est.get("skin") is not None:
         row["segmentation_accuracy"] = float(np.mean([segmentation_accuracy(p, gt["labels"][t]).accuracy
                                                       for t, p in enumerate(est["skin"])]))
@@ -141,8 +148,11 @@ def engine_fitter(model, config=None):
         rest = suc.body.rest(res["shape"])[0].detach().numpy()
         posed = res["vertices"].detach().numpy()
         skin = [segment(p, posed[t], F) for t, p in enumerate(pts)]
-        return {"rest_vertices": rest, "faces": F, "posed_vertices": posed, "skin": skin,
-                "stages": res["stages"]}
+        out = {"rest_vertices": rest, "faces": F, "posed_vertices": posed, "skin": skin,
+               "stages": res["stages"], "stage_seconds": res["stage_seconds"]}
+        if res.get("before_joint") is not None:
+            out["posed_vertices_before_joint"] = res["before_joint"]["vertices"].detach().numpy()
+        return out
     return fit
 
 
@@ -178,6 +188,8 @@ def main(argv=None) -> int:
     p.add_argument("--styles", default="tight,loose")
     p.add_argument("--fitter", choices=["engine", "template"], default="engine")
     p.add_argument("--segmentation-only", action="store_true")
+    p.add_argument("--methods", default="ours,naive", help="comma list of ours, naive")
+    p.add_argument("--config", default=None, help="JSON of ClothingConfig settings by their flat names")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--out", default=None, help="results JSON (default: print only)")
     args = p.parse_args(argv)
@@ -190,9 +202,14 @@ def main(argv=None) -> int:
     data = Path(args.data or f"/tmp/clothed_scans_{args.role}")
     folders = generate(data, args.role, args.subjects, args.motions, args.frames, args.styles.split(","), args.model)
     model = BodyModel.default(dtype=torch.float64)
-    fit = engine_fitter(model) if args.fitter == "engine" else template_fitter(model)
-    methods = {"ours": lambda scans: ScanSegmenter(scans=scans)}
-    if not args.segmentation_only:
+    from shellfit.fitting.clothing import ClothingConfig
+    config = ClothingConfig.from_flat(**json.loads(args.config)) if args.config else ClothingConfig()
+    fit = engine_fitter(model, config) if args.fitter == "engine" else template_fitter(model)
+    wanted = args.methods.split(",")
+    methods = {}
+    if "ours" in wanted or args.segmentation_only:
+        methods["ours"] = lambda scans: ScanSegmenter(scans=scans)
+    if "naive" in wanted and not args.segmentation_only:
         methods["naive"] = lambda scans: naive_segment
     rows = []
     for folder in folders:
@@ -202,6 +219,7 @@ def main(argv=None) -> int:
             rows.append(row)
             log.info("%s %s: %s", row["sequence"], name, {k: v for k, v in row.items() if k not in ("sequence",)})
     payload = {"role": args.role, "fitter": args.fitter, "segmentation_only": args.segmentation_only,
+               "config": config.flat(),
                "what": ("segmentation against the TRUE posed body (upper bound of that step)" if args.segmentation_only
                         else "errors against the independent generator's ground truth"),
                "targets": {"rest_shape_rms_mm": {"tight": 5, "loose": 8}, "posed_rms_mm": {"tight": 3, "loose": 6},

@@ -1,6 +1,8 @@
 """Initial per-frame alignment of shape under clothing (stage 1), on the engine.
 
-Frame 0 starts from the best of ``yaw_candidates`` rotations about the up axis (centroids matched;
+Frame 0 starts from the coverage-scored pose search (:mod:`~shellfit.fitting.clothing.initialise`,
+``initialise = "search"``, default; every later frame is also searched and the lower coverage score
+kept, see :func:`align_sequence`) or (``"yaw"``) from the best of ``yaw_candidates`` rotations about the up axis (centroids matched;
 all candidates tracked in one batched engine solve), later frames from the previous frame and
 (``predict``) its constant-velocity prediction and the prior mean pose; each start is aligned
 coarse-to-fine over the kinematic tree (root; torso and proximal limbs; distal limbs; fingers and
@@ -8,16 +10,21 @@ toes) with a per-frame shape, and the start with the lowest final objective is k
 """
 from __future__ import annotations
 
+import logging
+
 import numpy as np
 import torch
 
 from shellfit.body.rotations import axis_angle_to_matrix, special_procrustes
 from shellfit.fitting.clothing.body import SkinnedBody
 from shellfit.fitting.clothing.config import ClothingConfig
+from shellfit.fitting.clothing.initialise import CoverageScore, PoseSearch
 from shellfit.fitting.clothing.terms import ScanFrames
 from shellfit.fitting.clothing.tracking import TrackTerms, track
 
 __all__ = ["stage_terms", "align_sequence"]
+
+log = logging.getLogger(__name__)
 
 LEVELS = ((0,), (0, 1), (0, 1, 2), (0, 1, 2, 3))
 
@@ -87,16 +94,55 @@ def _starts(cfg: ClothingConfig, Rs, ts, frames: ScanFrames, f: int):
     return out
 
 
+def _searched(body, cfg: ClothingConfig, z, frame: ScanFrames, up: int, warm=None):
+    """The frame aligned from the coverage-scored pose search (:mod:`~shellfit.fitting.clothing.initialise`):
+    the search from the zero pose (and, ``warm = (z, R, t)``, from the warm-started alignment with its
+    orientation kept), its ``init_refine`` best candidates refined by :func:`_align`; the result of
+    lowest coverage score (``warm`` included) as ``(z, R, t, score)``."""
+    search = PoseSearch(body, frame.points[0], up, cfg.align, seed=cfg.sampling.seed)
+    cands = search.search(z)
+    if warm is not None:
+        cands = sorted(cands + search.search(warm[0], warm[1], warm[2], orientation=False), key=lambda r: r.score)
+    out = [] if warm is None else [tuple(warm) + (search.score_pose(*warm),)]
+    for c in cands[: cfg.align.init_refine]:
+        z1, R1, t1, _ = _align(body, cfg, z, c.R, c.transl, frame, first=False)
+        out.append((z1, R1, t1, search.score_pose(z1, R1, t1)))
+    log.debug("searched frame: scores %s", [round(o[3], 4) for o in out])
+    return min(out, key=lambda o: o[3])
+
+
+def _score(body, cfg: ClothingConfig, frame: ScanFrames, z, R, t) -> float:
+    """Coverage score of a frame's pose (the settings of the search)."""
+    a = cfg.align
+    with torch.no_grad():
+        rv, rj = body.rest(z)
+        v = body.pose_frames(rj, R[None], t[None]).apply(rv)[0].numpy()
+    return float(CoverageScore(frame.points[0], a.init_tau, a.init_reverse, a.init_points, cfg.sampling.seed)(v)[0])
+
+
 def align_sequence(body: SkinnedBody, cfg: ClothingConfig, frames: ScanFrames, up: int, callbacks=()):
-    """Stage 1 over all frames, warm-started. Returns per-frame shapes ``(T, P)``, rotations
-    ``(T, J, 3, 3)`` and translations ``(T, 3)``."""
+    """Stage 1 over all frames, warm-started; with ``align.initialise == "search"`` frame 0 is aligned
+    from the pose search, and every later frame also (the lower coverage score kept) unless
+    ``align.lost_ratio > 0`` and its warm-started score is at most ``lost_ratio`` times the previous
+    frame's. Returns per-frame shapes ``(T, P)``, rotations ``(T, J, 3, 3)`` and translations ``(T, 3)``."""
     z = torch.zeros(body.num_shape, dtype=torch.float64)
     zs, Rs, ts = [], [], []
+    search = cfg.align.initialise == "search"
+    prev = None
     for f in range(len(frames)):
         frame = frames.subset([f])
-        starts = [_init_rigid(body, cfg, z, frame, up)] if f == 0 else _starts(cfg, Rs, ts, frames, f)
         z0 = z
-        z, R, t, _ = min((_align(body, cfg, z0, R, t, frame, first=f == 0) for R, t in starts), key=lambda x: x[3])
+        if f == 0 and search:
+            z, R, t, prev = _searched(body, cfg, z0, frame, up)
+        else:
+            starts = [_init_rigid(body, cfg, z, frame, up)] if f == 0 else _starts(cfg, Rs, ts, frames, f)
+            z, R, t, _ = min((_align(body, cfg, z0, R, t, frame, first=f == 0) for R, t in starts),
+                             key=lambda x: x[3])
+            if search:
+                sc = _score(body, cfg, frame, z, R, t) if cfg.align.lost_ratio > 0 else None
+                if sc is None or sc > cfg.align.lost_ratio * prev:
+                    z, R, t, sc = _searched(body, cfg, z0, frame, up, warm=(z, R, t))
+                prev = sc
         zs.append(z)
         Rs.append(R)
         ts.append(t)

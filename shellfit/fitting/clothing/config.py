@@ -90,9 +90,28 @@ class AlignConfig:
     robust_levels: tuple = (4,)
     free_shape: bool = True
     predict: bool = True
+    initialise: str = "search"  # "search": coverage-scored pose search (initialise.py) for frame 0 and lost frames; "yaw"
+    init_tau: float = 0.08  # truncation distance (m) of the coverage score
+    init_reverse: float = 0.5  # weight of its body-to-scan mean
+    init_points: int = 500  # scan subsample of its scan-to-body mean
+    init_yaws: int = 8  # orientation candidates about the up axis
+    init_beams: int = 2  # best orientations searched further
+    init_angles: tuple = (0.7, 1.4, 2.1)  # coarse rotation angles (rad) per searched joint
+    init_steps: tuple = (0.35, 0.175, 0.09)  # refinement steps (rad)
+    init_joints: tuple = ("spine03", "upperarm01", "lowerarm01", "upperleg01", "lowerleg01")  # searched, in order
+    init_screen: tuple = ("upperarm01", "upperleg01")  # joints searched (coarse angles) for every orientation
+    init_refine: int = 2  # search results refined by the alignment (the lowest score is kept)
+    lost_ratio: float = 0.0  # a warm-started frame is searched too when its coverage score exceeds lost_ratio x the previous frame's (0: every frame)
 
     def __post_init__(self):
-        check_fields(self, at_least_one=("iterations",))
+        check_fields(self, at_least_one=("iterations", "init_yaws", "init_beams", "init_refine"),
+                     positive=("init_tau",))
+        if self.initialise not in ("search", "yaw"):
+            raise ValueError(f"AlignConfig.initialise: expected 'search' or 'yaw', got {self.initialise!r}")
+        for name in ("init_angles", "init_steps"):
+            v = getattr(self, name)
+            if not isinstance(v, (tuple, list)) or not all(isinstance(a, (int, float)) and a > 0 for a in v):
+                raise ValueError(f"AlignConfig.{name}: expected a tuple of positive angles, got {v!r}")
         lv = self.robust_levels
         if not isinstance(lv, (tuple, list)) or not lv or not all(isinstance(k, int) and 0 <= k <= 4 for k in lv):
             raise ValueError(f"AlignConfig.robust_levels: expected a non-empty tuple of ints in [0, 4], got {lv!r}")
@@ -231,7 +250,9 @@ _SAME_NAME = {
     "terms": ("sigma_skin", "sigma_align", "sigma_track", "sigma_shape", "reverse", "pose_prior", "fine_prior",
               "shape_prior", "stiff_factor", "step_rotation", "step_translation", "skin_weight", "temporal_prior",
               "frozen"),
-    "align": ("iterations", "first_frame_factor", "yaw_candidates", "robust_levels", "predict"),
+    "align": ("iterations", "first_frame_factor", "yaw_candidates", "robust_levels", "predict", "initialise",
+              "init_tau", "init_reverse", "init_points", "init_yaws", "init_beams", "init_angles", "init_steps",
+              "init_joints", "init_screen", "init_refine", "lost_ratio"),
     "track": ("offset_laplacian",),
     "fusion": ("rounds", "shape_frames"),
     "template": ("shape_rounds", "prior_thickness", "prior_min_scale"),

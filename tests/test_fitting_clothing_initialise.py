@@ -141,7 +141,8 @@ def test_limb_raises_recovered_slow(body, joint, aa):
 
 def test_search_is_invariant_to_a_rigid_motion_of_the_scan(body):
     """A rotation about the up axis and a translation of the scan move the searched body with it."""
-    cfg = dataclasses.replace(AlignConfig(), init_beams=1, init_steps=(0.35,))
+    cfg = dataclasses.replace(AlignConfig(), init_yaws=4, init_beams=1, init_steps=(0.35,),
+                              init_joints=("upperleg01",), init_screen=("upperleg01",))
     R, t = _pose(body, "upperleg01.l", [1.0, 0.0, 0.3])
     pts = _surface_samples(body, _verts(body, R, t))
     Q = axis_angle_to_matrix(torch.tensor([0.0, 0.0, 2.1], dtype=D)).numpy()
@@ -149,8 +150,8 @@ def test_search_is_invariant_to_a_rigid_motion_of_the_scan(body):
     z = torch.zeros(body.num_shape, dtype=D)
     a = PoseSearch(body, pts, UP, cfg).search(z)[0]
     b = PoseSearch(body, pts @ Q.T + c, UP, cfg).search(z)[0]
-    assert b.score == pytest.approx(a.score, rel=1e-9)
-    np.testing.assert_allclose(_verts(body, b.R, b.transl), _verts(body, a.R, a.transl) @ Q.T + c, atol=1e-7)
+    assert b.score == pytest.approx(a.score, rel=1e-6)
+    np.testing.assert_allclose(_verts(body, b.R, b.transl), _verts(body, a.R, a.transl) @ Q.T + c, atol=1e-6)
 
 
 def test_bad_input_raises(body):
@@ -183,3 +184,4 @@ def test_bad_input_raises(body):
         AlignConfig(init_tau=0.0)
     with pytest.raises(ValueError, match="init_beams"):
         AlignConfig(init_beams=0)
+

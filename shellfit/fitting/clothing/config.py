@@ -101,6 +101,7 @@ class AlignConfig:
     init_joints: tuple = ("spine03", "upperarm01", "lowerarm01", "upperleg01", "lowerleg01")  # searched, in order
     init_screen: tuple = ("upperarm01", "upperleg01")  # joints searched (coarse angles) for every orientation
     init_refine: int = 2  # search results refined by the alignment (the lowest score is kept)
+    segment_after: bool = True  # labels None: segment against the aligned body (False: every point cloth until the template stage)
     lost_ratio: float = 0.0  # a warm-started frame is searched too when its coverage score exceeds lost_ratio x the previous frame's (0: every frame)
 
     def __post_init__(self):
@@ -252,7 +253,8 @@ _SAME_NAME = {
               "frozen"),
     "align": ("iterations", "first_frame_factor", "yaw_candidates", "robust_levels", "predict", "initialise",
               "init_tau", "init_reverse", "init_points", "init_yaws", "init_beams", "init_angles", "init_steps",
-              "init_joints", "init_screen", "init_refine", "lost_ratio"),
+              "init_joints", "init_screen", "init_refine", "lost_ratio",
+              "segment_after"),
     "track": ("offset_laplacian",),
     "fusion": ("rounds", "shape_frames"),
     "template": ("shape_rounds", "prior_thickness", "prior_min_scale"),

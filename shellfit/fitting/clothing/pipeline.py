@@ -169,7 +169,8 @@ class ShapeUnderClothing:
         state.shape, state.rotations, state.transl = zs.mean(0), R, t
         state.record("align", SOLVER_NAME)
         times["align"] = time.perf_counter() - t0
-        self._segment(state, segment, "align")
+        if self.config.align.segment_after or labels is not None:
+            self._segment(state, segment, "align")
         if self.config.template.rounds > 0:
             out = self._fit_template(state, zs, times, callbacks, segment)
         else:

@@ -10,6 +10,7 @@ module             contents
 ``body``           :class:`SkinnedBody` (batched posing, closed-form pose / autograd shape Jacobians)
 ``terms``          the residual blocks (scan-to-surface, body-to-scan, priors) as engine problems
 ``tracking``       :func:`track` (per-frame ICP, batched over frames)
+``initialise``     coverage-scored pose search (a start without temporal continuity)
 ``align``          stage 1, the initial alignment
 ``fusion``         free-form offsets, fusion scan, shape fits
 ``template``       the clothed template ``T(z) + D`` and its tracking

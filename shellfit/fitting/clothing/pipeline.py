@@ -7,7 +7,8 @@ by :func:`shellfit.fitting.engine.solve_least_squares`; the stages pass one
 offsets, per-frame skin labels) and record ``(stage, solver)`` in it.
 
 1. **Alignment** (:mod:`~shellfit.fitting.clothing.align`): per frame, coarse-to-fine over the
-   kinematic tree with a per-frame shape, warm-started.
+   kinematic tree with a per-frame shape, warm-started and (default) also started from the
+   coverage-scored pose search (:mod:`~shellfit.fitting.clothing.initialise`).
 2. **Clothed template** (default, ``template.rounds > 0``; :mod:`~shellfit.fitting.clothing.template`):
    a canonical garment displacement ``D`` shared by the sequence, alternated with re-tracking all
    poses against ``T(z) + D``; the shape fitted to all frames at once in their posed spaces

@@ -249,7 +249,7 @@ def test_chord_corrected_point_is_the_elastic_average(pga):
         A = space.anchors
         g = (torch.as_tensor(w1)[:, None, None] * pga.shell.grad_deformed(A, x_chord.expand_as(A))).sum(0)
         assert float(g.norm()) <= 1e-10
-    space.correct_steps = 0  # disabled: the full solve
+    space.correction_steps = 0  # disabled: the full solve
     before = space.corrections
     x_off = space.point(w1, space.predict(x0, J, w1 - w0), factor=F)
     assert space.corrections == before and _gauge_gap(x_off, x_chord) < 1e-8

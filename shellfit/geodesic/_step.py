@@ -146,9 +146,12 @@ class SolveRecord:
 
 @dataclass(kw_only=True)
 class SolverResult(SolveRecord):
-    """Outcome of a solve: the free shapes ``x (num_free, V, 3)`` and the convergence record."""
+    """Outcome of a solve: the free shapes ``x (num_free, V, 3)`` and the convergence record;
+    ``linear_iterations``: the inner iterative solver's iterations where a solver counts them
+    (:func:`~shellfit.geodesic.exp.exp_step`: GMRES), else ``None``."""
 
     x: torch.Tensor
+    linear_iterations: int | None = None
 
 
 def armijo_backtracking(net, x: torch.Tensor, direction: torch.Tensor, energy: float, slope: float,

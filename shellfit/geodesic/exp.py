@@ -217,10 +217,8 @@ def exp_step(shell: DiscreteShell, prev: torch.Tensor, cur: torch.Tensor, direct
     converged = fn <= s.tol
     if not converged and s.raise_on_failure:
         raise ConvergenceError(f"exp_step did not converge: |F| = {fn:.3e} after {it} iterations")
-    res = SolverResult(x=x, energy=0.5 * fn * fn, grad_norm=fn, iterations=it, converged=converged,
-                       seconds=time.perf_counter() - t0, history=hist)
-    res.linear_iterations = linear_it
-    return res
+    return SolverResult(x=x, energy=0.5 * fn * fn, grad_norm=fn, iterations=it, converged=converged,
+                        seconds=time.perf_counter() - t0, history=hist, linear_iterations=linear_it)
 
 
 def exp_map(shell: DiscreteShell, s0: torch.Tensor, s1: torch.Tensor, steps: int,

@@ -18,7 +18,7 @@ import torch
 from shellfit.body.rotations import axis_angle_to_matrix, special_procrustes
 from shellfit.fitting.clothing.body import SkinnedBody
 from shellfit.fitting.clothing.config import ClothingConfig
-from shellfit.fitting.clothing.initialise import CoverageScore, PoseSearch
+from shellfit.fitting.clothing.initialise import PoseSearch
 from shellfit.fitting.clothing.terms import ScanFrames
 from shellfit.fitting.clothing.tracking import TrackTerms, track
 
@@ -94,12 +94,13 @@ def _starts(cfg: ClothingConfig, Rs, ts, frames: ScanFrames, f: int):
     return out
 
 
-def _searched(body, cfg: ClothingConfig, z, frame: ScanFrames, up: int, warm=None):
-    """The frame aligned from the coverage-scored pose search (:mod:`~shellfit.fitting.clothing.initialise`):
-    the search from the zero pose (and, ``warm = (z, R, t)``, from the warm-started alignment with its
-    orientation kept), its ``init_refine`` best candidates refined by :func:`_align`; the result of
-    lowest coverage score (``warm`` included) as ``(z, R, t, score)``."""
-    search = PoseSearch(body, frame.points[0], up, cfg.align, seed=cfg.sampling.seed)
+def _searched(body, cfg: ClothingConfig, z, frame: ScanFrames, up: int, warm=None, search: PoseSearch | None = None):
+    """The frame aligned from the coverage-scored pose search (:mod:`~shellfit.fitting.clothing.initialise`;
+    ``search``: one already set up for this scan): the search from the zero pose (and, ``warm = (z, R, t)``,
+    from the warm-started alignment with its orientation kept), its ``init_refine`` best candidates refined by
+    :func:`_align`; the result of lowest coverage score (``warm`` included) as ``(z, R, t, score)``."""
+    if search is None:
+        search = PoseSearch(body, frame.points[0], up, cfg.align, seed=cfg.sampling.seed)
     cands = search.search(z)
     if warm is not None:
         cands = sorted(cands + search.search(warm[0], warm[1], warm[2], orientation=False), key=lambda r: r.score)
@@ -109,15 +110,6 @@ def _searched(body, cfg: ClothingConfig, z, frame: ScanFrames, up: int, warm=Non
         out.append((z1, R1, t1, search.score_pose(z1, R1, t1)))
     log.debug("searched frame: scores %s", [round(o[3], 4) for o in out])
     return min(out, key=lambda o: o[3])
-
-
-def _score(body, cfg: ClothingConfig, frame: ScanFrames, z, R, t) -> float:
-    """Coverage score of a frame's pose (the settings of the search)."""
-    a = cfg.align
-    with torch.no_grad():
-        rv, rj = body.rest(z)
-        v = body.pose_frames(rj, R[None], t[None]).apply(rv)[0].numpy()
-    return float(CoverageScore(frame.points[0], a.init_tau, a.init_reverse, a.init_points, cfg.sampling.seed)(v)[0])
 
 
 def align_sequence(body: SkinnedBody, cfg: ClothingConfig, frames: ScanFrames, up: int, callbacks=()):
@@ -132,16 +124,17 @@ def align_sequence(body: SkinnedBody, cfg: ClothingConfig, frames: ScanFrames, u
     for f in range(len(frames)):
         frame = frames.subset([f])
         z0 = z
+        ps = PoseSearch(body, frame.points[0], up, cfg.align, seed=cfg.sampling.seed) if search else None
         if f == 0 and search:
-            z, R, t, prev = _searched(body, cfg, z0, frame, up)
+            z, R, t, prev = _searched(body, cfg, z0, frame, up, search=ps)
         else:
             starts = [_init_rigid(body, cfg, z, frame, up)] if f == 0 else _starts(cfg, Rs, ts, frames, f)
             z, R, t, _ = min((_align(body, cfg, z0, R, t, frame, first=f == 0) for R, t in starts),
                              key=lambda x: x[3])
             if search:
-                sc = _score(body, cfg, frame, z, R, t) if cfg.align.lost_ratio > 0 else None
+                sc = ps.score_pose(z, R, t) if cfg.align.lost_ratio > 0 else None
                 if sc is None or sc > cfg.align.lost_ratio * prev:
-                    z, R, t, sc = _searched(body, cfg, z0, frame, up, warm=(z, R, t))
+                    z, R, t, sc = _searched(body, cfg, z0, frame, up, warm=(z, R, t), search=ps)
                 prev = sc
         zs.append(z)
         Rs.append(R)

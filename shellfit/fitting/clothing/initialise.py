@@ -104,39 +104,37 @@ class CoverageScore:
         self.centroid = self.tree.data.mean(0)
 
     def _sq(self, d: np.ndarray) -> np.ndarray:
+        """``min(d, tau)^2 / tau^2`` (``d = inf`` beyond the query bound)."""
         return np.minimum(d, self.tau) ** 2 / self.tau ** 2
+
+    def _to_bodies(self, verts: np.ndarray) -> np.ndarray:
+        """Distances ``(B, M)`` of the subsampled scan points to each body's nearest vertex (inf
+        beyond ``tau``), ``verts (B, V, 3)``."""
+        return np.stack([cKDTree(v).query(self.points, distance_upper_bound=self.tau)[0] for v in verts])
 
     def forward_terms(self, verts: np.ndarray) -> np.ndarray:
         """``min(d(v, P), tau)^2 / tau^2`` per vertex, ``(B, V)``, of ``verts (B, V, 3)``."""
         B, V = verts.shape[:2]
         d, _ = self.tree.query(verts.reshape(-1, 3), distance_upper_bound=self.tau)
-        return self._sq(np.minimum(d, self.tau)).reshape(B, V)
+        return self._sq(d).reshape(B, V)
 
     def scan_terms(self, verts: np.ndarray) -> np.ndarray:
         """``min(d(p, V), tau)^2 / tau^2`` per subsampled scan point, ``(B, M)``."""
-        out = np.empty((len(verts), len(self.points)))
-        for b, v in enumerate(verts):
-            d, _ = cKDTree(v).query(self.points, distance_upper_bound=self.tau)
-            out[b] = self._sq(np.minimum(d, self.tau))
-        return out
+        return self._sq(self._to_bodies(verts))
 
     def split(self, static: np.ndarray, num_vertices: int):
         """A scorer of bodies of which only some vertices move: ``static (Vs, 3)`` are fixed, the
         returned function maps the other ``moving (B, Vm, 3)`` (``Vs + Vm = num_vertices``) to the
         scores ``(B,)``, equal to :meth:`__call__` of the whole bodies."""
-        ds = np.full(len(self.points), self.tau)
+        ds = np.full(len(self.points), np.inf)
         fs = 0.0
         if len(static):
-            ds = np.minimum(cKDTree(static).query(self.points, distance_upper_bound=self.tau)[0], self.tau)
+            ds = self._to_bodies(static[None])[0]
             fs = float(self.forward_terms(static[None]).sum())
 
         def score(moving: np.ndarray) -> np.ndarray:
-            out = np.empty(len(moving))
             fwd = self.forward_terms(moving).sum(1)
-            for b, v in enumerate(moving):
-                d, _ = cKDTree(v).query(self.points, distance_upper_bound=self.tau)
-                out[b] = self._sq(np.minimum(d, ds)).mean()
-            return out + self.reverse * (fs + fwd) / num_vertices
+            return self._sq(np.minimum(self._to_bodies(moving), ds)).mean(1) + self.reverse * (fs + fwd) / num_vertices
         return score
 
     def __call__(self, verts) -> np.ndarray:

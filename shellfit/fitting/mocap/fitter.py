@@ -43,7 +43,7 @@ from shellfit.fitting.mocap.body import MarkerBody, rigid_init
 from shellfit.fitting.mocap.config import MocapConfig, _as_tuple, select_frames
 from shellfit.fitting.mocap.result import MocapFit
 from shellfit.fitting.mocap.holdout import consistent_interpolation, holdout_frame_mask, marker_folds, spread_markers
-from shellfit.fitting.mocap.problems import TRANSL_SCALE, pose_problem
+from shellfit.fitting.mocap.problems import TRANSL_SCALE, hinge_projectors, pose_problem
 from shellfit.fitting.mocap.tracking import track_poses
 
 __all__ = ["MocapConfig", "MocapFit", "MocapFitter", "fit_mocap", "select_frames"]
@@ -299,10 +299,11 @@ class MocapFitter:
         hinge = body.hinge_axes(cfg.hinge_twist) if cfg.stage1_joint_priors and cfg.hinge_prior > 0 else None
         pose_std = None if jp is None else jp[1:, None].rsqrt()                 # (Jr - 1, 1)
 
+        hinge_P = None if hinge is None else hinge_projectors(hinge[1], hinge[2])   # (H, 3, 3)
+
         def hinge_energy(p):
             th = p.pose[:, hinge[0] - 1]                                        # (K, H, 3) non-root joints
-            off = th - (th * hinge[1]).sum(-1, keepdim=True) * hinge[1] - (th * hinge[2]).sum(-1, keepdim=True) * hinge[2]
-            return (off ** 2).sum()
+            return (torch.einsum("hxy,khy->khx", hinge_P, th) ** 2).sum()
 
         terms = {
             "data": data_term(cfg.sigma),

@@ -164,12 +164,19 @@ def _reference(name, ref, mask, T, dtype, smooth, dg) -> Residual:
     return Residual(fn, "frame", weight=smooth, data={"ref": ref, "mask": mask}, jacobian=jac)
 
 
-def _hinge(joints, axes, Jr, weight, twist=None) -> Residual:
-    """``(I - a a^T - b b^T) theta_j`` of the hinge joints (``b`` = 0 or a second allowed axis orthogonal to
-    ``a``); the Gauss-Newton model is exact (a projector, linear)."""
-    P = torch.eye(3, dtype=axes.dtype) - axes[:, :, None] * axes[:, None, :]       # (H, 3, 3) projectors
+def hinge_projectors(axes, twist=None) -> torch.Tensor:
+    """``(H, 3, 3)`` projectors ``I - a a^T - b b^T`` off the allowed axes ``a`` (and ``b``, a second axis
+    orthogonal to ``a`` or zero) of the hinge joints (:meth:`MarkerBody.hinge_axes`)."""
+    P = torch.eye(3, dtype=axes.dtype) - axes[:, :, None] * axes[:, None, :]
     if twist is not None:
         P = P - twist[:, :, None] * twist[:, None, :]
+    return P
+
+
+def _hinge(joints, axes, Jr, weight, twist=None) -> Residual:
+    """``(I - a a^T - b b^T) theta_j`` of the hinge joints (:func:`hinge_projectors`); the Gauss-Newton
+    model is exact (a projector, linear)."""
+    P = hinge_projectors(axes, twist)                                             # (H, 3, 3)
     n = 3 * Jr + 3
     H = torch.zeros(n, n, dtype=axes.dtype)
     for j, Pj in zip(joints.tolist(), P):

@@ -5,6 +5,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from shellfit.fitting.shape_space.space import CORRECT_STEPS
+
 __all__ = ["PGAMocapConfig"]
 
 
@@ -69,7 +71,7 @@ class PGAMocapConfig:
     jacobian_reuse: float = 0.02  # max-norm weight distance that reuses a Jacobian
     newton_preconditioner: bool = True  # one Cholesky per frame, then CG preconditioned with it
     extrapolate: bool = True  # start from 2 s_{f-1} - s_{f-2}
-    correction_steps: int = 10  # chord steps per submanifold point before a full Newton solve
+    correction_steps: int = CORRECT_STEPS  # chord steps per submanifold point before a full Newton solve
 
     def __post_init__(self):
         if not (np.isfinite(self.gamma) and self.gamma > 0):

@@ -161,7 +161,7 @@ class PGAMocapFitter:
         self.vertices, self.weights = v, wt.numpy()
         self.space = SubmanifoldSpace(model, config.n_modes)
         self.space.reuse_radius = float(config.jacobian_reuse)
-        self.space.correct_steps = int(config.correction_steps)
+        self.space.correction_steps = int(config.correction_steps)
         self.frame_shell = self.space.shell
         self._factor: dict = {}  # Cholesky factor of the frame's first Newton system (preconditioner)
         if config.bending_scale != 1.0:

@@ -31,9 +31,8 @@ import math
 import numpy as np
 import torch
 
-from shellfit.body.rotations import axis_angle_to_matrix
+from shellfit.body.rotations import axis_angle_to_matrix, left_jacobian, skew
 from shellfit.fitting.engine import Block, LMConfig, Problem, Residual, solve_least_squares
-from shellfit.body.rotations import left_jacobian, skew
 from shellfit.mesh import procrustes
 
 __all__ = ["SubmanifoldSpace", "project_simplex", "FIT_STAGE", "PROJECT_STAGE"]
@@ -105,7 +104,7 @@ class SubmanifoldSpace:
         self._jacobians: dict = {}  # last few (weights bytes) -> (dx/dw, KKT factor at that point)
         self.last_result = None  # LMResult of the last fit
         self.reuse_radius = 0.0  # see jacobian()
-        self.correct_steps = CORRECT_STEPS  # see point(); 0: every point by a full Newton solve
+        self.correction_steps = CORRECT_STEPS  # see point(); 0: every point by a full Newton solve
         self.corrections = 0  # points found by the factor-reusing correction
 
     @property
@@ -134,15 +133,15 @@ class SubmanifoldSpace:
 
         With ``factor``, the factorised KKT system of the averages' Newton matrix at a nearby point
         (what :meth:`linearisation` returns beside the Jacobian), the average is first sought by
-        at most ``correct_steps`` stale-matrix Newton (chord) steps from ``init`` (the first-order
+        at most ``correction_steps`` stale-matrix Newton (chord) steps from ``init`` (the first-order
         prediction ``x + J dw``, whose gradient is ``O(|dw|^2)``): ``x <- x - F^{-1} g(x)`` with
         ``g = sum_a w_a d_2 W[A_a, x]`` under the rigid-gauge constraints, accepted when
         ``|g| <= settings.tol``, the stopping rule of the full Newton solve, so the same average to
         its tolerance. When ``|g|`` grows above its start (the prediction was too far: the stale
         matrix does not contract) or is not finite (an inverted triangle), or after
-        ``correct_steps`` steps, the full Newton solve takes over from the best iterate."""
+        ``correction_steps`` steps, the full Newton solve takes over from the best iterate."""
         w = np.asarray(w, dtype=np.float64)
-        if factor is not None and self.correct_steps > 0 and init is not None and int((w > 0).sum()) > 1:
+        if factor is not None and self.correction_steps > 0 and init is not None and int((w > 0).sum()) > 1:
             x, done = self._correct(w, init, factor)
             if done:
                 self.corrections += 1
@@ -156,7 +155,7 @@ class SubmanifoldSpace:
         A = self.anchors[act]                                                       # (k, V, 3)
         wa = torch.as_tensor(w[act])[:, None, None]
         tol, best, first = float(self.settings.tol), (math.inf, x), None
-        for _ in range(int(self.correct_steps) + 1):
+        for _ in range(int(self.correction_steps) + 1):
             g = (wa * self.shell.grad_deformed(A, x.expand_as(A))).sum(0).reshape(-1).numpy()  # (3V,)
             gn = float(np.linalg.norm(g))
             first = gn if first is None else first

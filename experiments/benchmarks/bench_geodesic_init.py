@@ -64,6 +64,10 @@ def main(argv=None):
                 continue
             a = mean if i == "mean" else verts[i]
             row = {"pair": f"{'mean' if i == 'mean' else f'low_reg_{i:03d}'} -> low_reg_{j:03d}", "group": group}
+            if args.midpoint:  # what the K = 2 rule tests: the rotation blend's midpoint strain
+                mid = paths.rotation_blend(shell.topology.edges, a, verts[j], 0.5)
+                row["blend_strain"] = paths._midpoint_strain(shell, a, verts[j], mid)
+                row["blend_rule"] = rule
             for init in (base, "multilevel"):
                 paths._BLEND_STRAIN = 0.0 if init == "nric_midpoint" else rule
                 c0, t0 = time.process_time(), time.perf_counter()

@@ -20,7 +20,7 @@ from ..mesh.geometry import vertex_areas
 from ..mesh.rigid import rigid_constraints, rigid_pivots
 
 __all__ = ["NewtonSettings", "SolverResult", "ConvergenceError", "SYMBOLIC", "lumped_mass", "rigid_system",
-           "regularised_solver", "descent_direction", "lagged_direction", "validate_weights"]
+           "regularised_solver", "descent_direction", "lagged_direction", "BlockJacobiSolver", "validate_weights"]
 
 log = logging.getLogger(__name__)
 
@@ -89,6 +89,16 @@ class NewtonSettings:
         Direct solver, exact Hessian: in the quadratic phase (no shift, last step full and the
         gradient at least halved) solve the next Newton system by CG preconditioned with the
         last factorisation instead of factorising again (:func:`lagged_direction`). Default True.
+    block_jacobi : int
+        Direct solver, exact Hessian, rigid constraints: Newton systems of at least this many
+        unknowns and two or more free shapes are first solved, while unshifted, by CG
+        preconditioned with the factorisations of their per-shape diagonal blocks
+        (:class:`BlockJacobiSolver`; :func:`lagged_direction`, tolerance ``min(1e-2, |g|)``)
+        instead of one factorisation of the coupled system, whose fill grows with the square of
+        the number of coupled shapes; non-positive curvature or slow CG falls back to the coupled
+        factorisation for the rest of the solve. 0 disables it. Default 20000 (the cactus K = 4
+        path, 47k unknowns, uses it; the 4.5k-unknown FAUST paths, whose coupled factorisation
+        costs ~0.07 s, do not).
     """
 
     tol: float = 1e-8
@@ -105,6 +115,7 @@ class NewtonSettings:
     damping: str = "legacy"
     linear_solver: str = "direct"
     lagged: bool = True
+    block_jacobi: int = 20000
 
     def __post_init__(self):
         def bad(name, want):
@@ -115,7 +126,7 @@ class NewtonSettings:
             bad("armijo", "a number in (0, 1)")
         if not (math.isfinite(self.reg_init) and self.reg_init > 0):
             bad("reg_init", "a finite number > 0")
-        for name, low in (("max_iter", 0), ("max_backtracks", 1), ("relax_rounds", 0)):
+        for name, low in (("max_iter", 0), ("max_backtracks", 1), ("relax_rounds", 0), ("block_jacobi", 0)):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < low:
                 bad(name, f"an integer >= {low}")
@@ -275,3 +286,49 @@ def lagged_direction(H, g: np.ndarray, solver, rtol: float, max_iter: int = 40):
         p = z + (rz_new / rz) * p
         rz = rz_new
     return None, max_iter
+
+
+class BlockJacobiSolver:
+    """The block-diagonal part of a multi-shape Newton system, factorised per free shape.
+
+    Every free shape ``i`` gets the rigid-KKT factorisation (:class:`~shellfit.linalg.KKTSolver`)
+    of its diagonal Hessian block ``H_ii`` under its own six rigid constraints at ``x_i``, the
+    same constraints :func:`rigid_system` puts into the coupled system. ``solve`` applies
+    ``blockdiag(Z_i (Z_i^T H_ii Z_i)^{-1} Z_i^T)`` (``Z_i`` a basis of ``ker C_i``): a symmetric
+    positive semi-definite preconditioner with range ``ker C`` for :func:`lagged_direction`. The
+    blocks share one sparsity pattern, hence one symbolic analysis; their fill is that of one
+    shape each, while the coupled system's (shapes interleaved per vertex by the ordering) grows
+    with the square of the number of shapes along a path.
+
+    Parameters
+    ----------
+    H : (3 V nf, 3 V nf) scipy sparse, the Newton matrix (dof order: shape, vertex, coordinate)
+    x : (nf, V, 3) float tensor, the free shapes
+    mass : (3 V nf,) array, the lumped mass (:func:`lumped_mass`)
+    backend : str
+    symbolic_cache : dict, optional
+
+    Raises
+    ------
+    NotPositiveDefiniteError
+        When a diagonal block is not positive definite on its constraint space.
+    """
+
+    def __init__(self, H, x: torch.Tensor, mass: np.ndarray, backend: str = "auto", symbolic_cache=None):
+        nf, nv = x.shape[0], x.shape[1]
+        nb = 3 * nv
+        if H.shape != (nf * nb, nf * nb):
+            raise ValueError(f"H: expected shape {(nf * nb, nf * nb)}, got {H.shape}")
+        H = sp.csr_matrix(H)
+        xs = x.detach().cpu().numpy()
+        mm = np.asarray(mass).reshape(nf, nv, 3)[:, :, 0]
+        self.nb, self.n = nb, nf * nb
+        self.blocks = [KKTSolver(H[i * nb:(i + 1) * nb, i * nb:(i + 1) * nb], rigid_constraints(xs[i], mm[i]),
+                                 rigid_pivots(xs[i]), backend=backend, symbolic_cache=symbolic_cache)
+                       for i in range(nf)]
+
+    def solve(self, rhs: np.ndarray):
+        """``(x, None)``: the block solves of ``rhs (3 V nf,)``, ``x`` in ``ker C``."""
+        r = np.asarray(rhs, dtype=np.float64)
+        nb = self.nb
+        return np.concatenate([b.solve(r[i * nb:(i + 1) * nb])[0] for i, b in enumerate(self.blocks)]), None

@@ -23,6 +23,15 @@ to the relative tolerance ``min(1e-2, |g|)`` (inexact Newton with quadratic conv
 iterates end as close to the minimiser as exact Newton's, which implicit derivatives such as
 ``J w = 0`` of the shape space rely on); a curvature failure or slow CG falls back to a new
 factorisation. ``NewtonSettings(lagged=False)`` factorises every iteration.
+
+Block-Jacobi CG: a large system (``NewtonSettings.block_jacobi`` unknowns, default 20000) of two
+or more free shapes, while unshifted, is solved by the same CG preconditioned with the
+factorisations of its per-shape diagonal blocks (:class:`~shellfit.geodesic._step.BlockJacobiSolver`)
+instead of one factorisation of the coupled system: along a path the coupled factor holds about
+``(K - 1)^2`` times one shape's fill, the blocks ``K - 1`` times. For the path energy the
+preconditioned matrix is close to ``I`` plus the time-Laplacian coupling, whose few distinct
+eigenvalues CG resolves in a few iterations (cactus K = 4, 47k unknowns: 5). Non-positive
+curvature or slow CG switches to the coupled factorisation for the rest of the solve.
 """
 from __future__ import annotations
 
@@ -33,8 +42,9 @@ import time
 import numpy as np
 import torch
 
-from ._step import (SYMBOLIC, armijo_backtracking, ConvergenceError, NewtonSettings, SolverResult, lagged_direction,
-                    lumped_mass, regularised_solver, rigid_system)
+from ..linalg import NotPositiveDefiniteError
+from ._step import (SYMBOLIC, armijo_backtracking, BlockJacobiSolver, ConvergenceError, NewtonSettings, SolverResult,
+                    lagged_direction, lumped_mass, regularised_solver, rigid_system)
 from .local import relax_concentrated
 from .network import ShellNetwork
 from .newton_cg import newton_cg
@@ -112,6 +122,9 @@ def newton(net: ShellNetwork, x0: torch.Tensor, settings: NewtonSettings | None 
     tau_mem = 0.0
     H = None
     lagged, lag_ok = None, False  # last unshifted factorisation; whether the last step allows its reuse
+    # per-shape (block-Jacobi) factorisations instead of the coupled one, until that fails once
+    blocks_ok = (s.block_jacobi > 0 and free is None and s.hessian == "exact" and net.num_free >= 2
+                 and n >= s.block_jacobi)
     symbolic = SYMBOLIC  # symbolic analyses shared by all solves (keyed by the exact pattern)
     bar = None
     if s.progress:
@@ -139,6 +152,18 @@ def newton(net: ShellNetwork, x0: torch.Tensor, settings: NewtonSettings | None 
                 d, cg_it = lagged_direction(H, gflat, lagged, max(1e-12, min(1e-2, gn)))
                 log.debug("newton it %d: lagged factorisation, %d CG iterations (%s)", it, cg_it,
                           "used" if d is not None else "refactorising")
+            if d is None and blocks_ok and tau == 0:  # large multi-shape system: per-shape factorisations + CG
+                try:
+                    bj = BlockJacobiSolver(H, x, m, backend=s.backend, symbolic_cache=symbolic)
+                    d, cg_it = lagged_direction(H, gflat, bj, max(1e-12, min(1e-2, gn)))
+                except NotPositiveDefiniteError:
+                    bj, d, cg_it = None, None, 0
+                log.debug("newton it %d: block-Jacobi CG, %d iterations (%s)", it, cg_it,
+                          "used" if d is not None else "coupled factorisation from now on")
+                if d is None:
+                    blocks_ok = False
+                else:
+                    lagged = bj
             if d is None:
                 lagged, d, tau = regularised_solver(H, gflat, m, tau, s, C=C, pivots=piv, free=free,
                                                     symbolic_cache=symbolic,

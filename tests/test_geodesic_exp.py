@@ -78,3 +78,45 @@ def test_exp_step_reuses_a_given_preconditioner(bent_path):
     assert c.converged and rigid_dist(c.x, path[0]) < 1e-7
     with pytest.raises(ValueError, match="preconditioner"):
         exp_step(sh, path[1], path[2], preconditioner=P)
+
+
+def test_right_preconditioned_gmres_closed_forms_and_true_residual_stop():
+    from shellfit.geodesic.exp import _right_gmres
+
+    rng = np.random.default_rng(3)
+    n = 40
+    A = np.eye(n) * 4 + rng.standard_normal((n, n))  # non-symmetric, well conditioned
+    b = rng.standard_normal(n)
+    Ainv = np.linalg.inv(A)
+    d, k, ok = _right_gmres(A, lambda v: Ainv @ v, b, 1e-12)
+    assert ok and k == 1  # the exact inverse as preconditioner: one iteration
+    assert np.linalg.norm(d - Ainv @ b) <= 1e-10 * np.linalg.norm(Ainv @ b)
+    for rtol in (1e-2, 1e-8):
+        d, k, ok = _right_gmres(A, lambda v: v, b, rtol)
+        assert ok and 1 < k <= n
+        assert np.linalg.norm(b - A @ d) <= rtol * np.linalg.norm(b) * (1 + 1e-6)  # the true residual
+    # a diagonal preconditioner of a matrix with 3 distinct eigenvalues after scaling: 3 iterations
+    Q = np.linalg.qr(rng.standard_normal((n, n)))[0]
+    S = np.diag(rng.uniform(1, 2, n))
+    B = S @ (Q @ np.diag(np.repeat([1.0, 2.0, 5.0], [10, 10, 20])) @ Q.T)
+    d, k, ok = _right_gmres(B, lambda v: np.linalg.solve(S, v), b, 1e-10)
+    assert ok and k == 3 and np.allclose(B @ d, b, atol=1e-8)
+    d, k, ok = _right_gmres(A, lambda v: v, np.zeros(n), 1e-8)
+    assert ok and k == 0 and not d.any()
+    d, k, ok = _right_gmres(A, lambda v: v, b, 1e-12, max_iter=3)
+    assert not ok and k == 3  # not converged within the cap
+
+
+def test_preconditioner_solves_stay_in_the_constraint_space(bent_path):
+    sh, path = bent_path
+    cur = path[1]
+    P = ExpPreconditioner(sh, cur)
+    C = rigid_constraints(cur.numpy(), vertex_areas(cur, sh.faces).numpy()).toarray()
+    rng = np.random.default_rng(4)
+    v = rng.standard_normal(cur.numel())
+    v -= P.nullspace @ np.linalg.lstsq(P.nullspace, v, rcond=None)[0]  # no rigid part
+    y = P.apply(v)
+    assert np.abs(C @ y).max() <= 1e-10 * np.abs(y).max()
+    # and it solves H_k y = -v there (H_k + eps M, eps = 1e-6 of the scale)
+    H = sh.hessian_deformed(cur, cur)
+    assert np.linalg.norm(H @ y + v) <= 1e-4 * np.linalg.norm(v)

@@ -13,13 +13,15 @@ solves them with the bordered Jacobian
 
 where ``J`` is the mixed Hessian (``d2W/dS dS~`` or its transpose), ``N_k`` the infinitesimal rigid
 motions of ``s_k`` (the left null space of ``J``) and ``C`` the rigid constraints of the unknown.
-It is solved in the equivalent form ``(J + N_k C) d = -F`` by preconditioned GMRES: for nearby
+It is solved in the equivalent form ``(J + N_k C) d = -F`` by right-preconditioned GMRES (one
+preconditioner solve per iteration, stopping on the true residual): for nearby
 shapes ``J ~ -H_k`` with ``H_k = d2W/dS~2[s_k, s_k]``, so one factorisation of ``H_k`` per step
 (:class:`ExpPreconditioner`) preconditions all Newton iterations; a sparse LU of the bordered
 matrix is the fallback. The preconditioner inverts ``-H_k + N_k C`` exactly in the rigid
 directions: ``J`` and ``H_k`` share the left null space ``N_k``, so ``(-H_k + N_k C) d = v`` splits
 into ``C d = (N_k^T N_k)^{-1} N_k^T v`` and ``H_k d = -(I - P_k) v`` (``P_k`` the projection onto
-``N_k``), one saddle-point solve (:class:`~shellfit.linalg.KKTSolver`). The GMRES tolerance
+``N_k``), one sparse Cholesky solve with ``H_k`` (whose null space is ``N_k``, so the solve stays
+in ``ker C`` without constraint elimination). The GMRES tolerance
 is the inexact-Newton forcing term ``min(1e-3, 0.1 |F|)``, relaxed on the last step to what
 reaches ``tol`` (``0.3 tol / |F|``): no iteration is spent beyond the requested accuracy. A full
 step that took ``|F|`` below 1 % of its previous value and below ``100 tol`` keeps its Jacobian for
@@ -36,9 +38,9 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 import torch
 
-from ..linalg import KKTSolver, NotPositiveDefiniteError
+from ..linalg import NotPositiveDefiniteError, SparseSPDSolver
 from ..mesh.geometry import vertex_areas
-from ..mesh.rigid import rigid_constraints, rigid_nullspace, rigid_pivots
+from ..mesh.rigid import rigid_constraints, rigid_nullspace
 from ..shell import DiscreteShell
 from ._step import SYMBOLIC, ConvergenceError, NewtonSettings, SolverResult
 
@@ -61,8 +63,14 @@ class ExpPreconditioner:
     ``(-H_k + N_k C)^{-1}`` with ``H_k = d2W/dS~2[s_k, s_k] + eps M`` (``eps`` = 1e-6 of the
     Hessian/mass scale, ``M`` the lumped mass): the rigid part exactly (``C d = (N_k^T N_k)^{-1}
     N_k^T v``), the rest by one saddle-point solve with ``H_k`` under the rigid constraints at
-    ``s_k`` (:class:`~shellfit.linalg.KKTSolver`). Build it once per base shape and pass it to
-    every step from that base (e.g. reflections through one mean); it depends only on ``s_k``.
+    ``s_k``. That saddle-point solve needs no constraint elimination: ``H_k`` annihilates the
+    rigid motions ``N_k`` of its own base (``W[s_k, .]`` is rigid-invariant and stationary at
+    ``s_k``), so for a right-hand side ``u`` orthogonal to ``N_k`` the solution ``y`` of
+    ``H_k y = u`` has ``eps N_k^T M y = N_k^T u = 0``, i.e. ``C y = 0``: one plain sparse
+    Cholesky of ``H_k`` (:class:`~shellfit.linalg.SparseSPDSolver`) gives the constrained solve
+    exactly (the rigid round-off of ``y`` is projected out). Build it once per base shape and
+    pass it to every step from that base (e.g. reflections through one mean); it depends only
+    on ``s_k``.
 
     Parameters
     ----------
@@ -94,10 +102,12 @@ class ExpPreconditioner:
         areas = vertex_areas(cur, shell.faces.to(cur.device)).cpu().numpy()
         mass = np.repeat(areas, 3)
         eps = 1e-6 * float(np.abs(h0.diagonal()).mean() / mass.mean())
-        self.nullspace = rigid_nullspace(xs)  # (n, 6)
-        self._ntn_inv = np.linalg.inv(self.nullspace.T @ self.nullspace)
-        self._kkt = KKTSolver((h0 + sp.diags(eps * mass)).tocsr(), rigid_constraints(xs, areas), rigid_pivots(xs),
-                              backend=backend, symbolic_cache=SYMBOLIC)
+        self.nullspace = N = rigid_nullspace(xs)  # (n, 6)
+        self._ntn_inv = np.linalg.inv(N.T @ N)
+        C = rigid_constraints(xs, areas).toarray()  # (6, n)
+        self._C = C
+        self._cn_inv = np.linalg.inv(C @ N)  # (6, 6): N (C N)^{-1} c has C d = c
+        self._fact = SparseSPDSolver((h0 + sp.diags(eps * mass)).tocsr(), backend=backend, symbolic_cache=SYMBOLIC)
 
     def matches(self, cur: torch.Tensor) -> bool:
         """Whether this preconditioner was built at ``cur``."""
@@ -106,8 +116,58 @@ class ExpPreconditioner:
 
     def apply(self, v: np.ndarray) -> np.ndarray:
         """``(-H_k + N_k C)^{-1} v`` for ``v`` of shape ``(3V,)``."""
-        c = self._ntn_inv @ (self.nullspace.T @ v)  # (6,) rigid part
-        return self._kkt.solve(self.nullspace @ c - v, c)[0]
+        N = self.nullspace
+        c = self._ntn_inv @ (N.T @ v)  # (6,) rigid part: C d = c
+        y = self._fact.solve(N @ c - v)  # H_k y = N c - v, orthogonal to N: y in ker C (see class docstring)
+        y -= N @ (self._cn_inv @ (self._C @ y))  # remove the round-off rigid part
+        return y + N @ (self._cn_inv @ c)
+
+
+def _right_gmres(A, prec, b: np.ndarray, rtol: float, max_iter: int = 200):
+    """GMRES with right preconditioning for ``A d = b``: the Krylov space of ``A P`` (``P = prec``)
+    with the preconditioned basis kept (flexible form), so every iteration costs one ``A`` and one
+    ``prec`` application and the solution ``d = Z y`` none more. Stops when the residual norm
+    ``|b - A d|`` (the Hessenberg least-squares estimate, exact in exact arithmetic) is at most
+    ``rtol |b|``. Returns ``(d, iterations, converged)``."""
+    n = b.shape[0]
+    beta = float(np.linalg.norm(b))
+    if beta == 0.0:
+        return np.zeros(n), 0, True
+    V = np.empty((max_iter + 1, n))
+    Z = np.empty((max_iter, n))
+    Hh = np.zeros((max_iter + 1, max_iter))
+    cs, sn = np.zeros(max_iter), np.zeros(max_iter)
+    e = np.zeros(max_iter + 1)
+    e[0] = beta
+    V[0] = b / beta
+    k, res = 0, beta
+    while k < max_iter and res > rtol * beta:
+        Z[k] = prec(V[k])
+        w = A @ Z[k]
+        for i in range(k + 1):  # modified Gram-Schmidt
+            Hh[i, k] = float(w @ V[i])
+            w -= Hh[i, k] * V[i]
+        Hh[k + 1, k] = float(np.linalg.norm(w))
+        if Hh[k + 1, k] > 0:
+            V[k + 1] = w / Hh[k + 1, k]
+        for i in range(k):  # earlier Givens rotations on the new column
+            t = cs[i] * Hh[i, k] + sn[i] * Hh[i + 1, k]
+            Hh[i + 1, k] = -sn[i] * Hh[i, k] + cs[i] * Hh[i + 1, k]
+            Hh[i, k] = t
+        r = float(np.hypot(Hh[k, k], Hh[k + 1, k]))
+        cs[k], sn[k] = (1.0, 0.0) if r == 0 else (Hh[k, k] / r, Hh[k + 1, k] / r)
+        Hh[k, k], Hh[k + 1, k] = r, 0.0
+        e[k + 1] = -sn[k] * e[k]
+        e[k] = cs[k] * e[k]
+        res = abs(e[k + 1])
+        k += 1
+        if Hh[k, k - 1] == 0 and res > rtol * beta and r == 0:  # breakdown without progress
+            break
+    if k == 0:
+        return np.zeros(n), 0, False
+    y = np.linalg.solve(np.triu(Hh[:k, :k]), e[:k]) if np.all(np.diag(Hh[:k, :k]) != 0) else \
+        np.linalg.lstsq(np.triu(Hh[:k, :k]), e[:k], rcond=None)[0]
+    return Z[:k].T @ y, k, bool(res <= rtol * beta)
 
 
 def exp_step(shell: DiscreteShell, prev: torch.Tensor, cur: torch.Tensor, direction: str = "forward",
@@ -162,7 +222,6 @@ def exp_step(shell: DiscreteShell, prev: torch.Tensor, cur: torch.Tensor, direct
         except NotPositiveDefiniteError:
             log.debug("exp_step: no Cholesky preconditioner, using sparse LU")
     nk = prec.nullspace if prec is not None else rigid_nullspace(cur.cpu().numpy())  # (n, 6)
-    M = None if prec is None else spla.LinearOperator((n, n), matvec=prec.apply, dtype=np.float64)
     F = _residual(shell, prev, cur, x, direction).reshape(-1).cpu().numpy()
     fn = float(np.linalg.norm(F))
     hist = [(0.5 * fn * fn, fn)]
@@ -176,15 +235,13 @@ def exp_step(shell: DiscreteShell, prev: torch.Tensor, cur: torch.Tensor, direct
                 J = shell.hessian_mixed(x, cur).T.tocsr()  # dF_i/dx_j = d2W/dx_j dcur_i
             Cd = rigid_constraints(x.cpu().numpy(), vertex_areas(x, faces).cpu().numpy()).toarray()
         sol = None
-        if M is not None:
+        if prec is not None:
             op = spla.LinearOperator((n, n), matvec=lambda v: J @ v + nk @ (Cd @ v), dtype=np.float64)
             # inexact Newton forcing term (keeps quadratic convergence), relaxed to what reaches tol
             rtol = max(1e-10, min(1e-3, 0.1 * fn), min(0.5, 0.3 * s.tol / fn))
-            count = [0]
-            dv, info = spla.gmres(op, -F, M=M, rtol=rtol, atol=0.0, restart=80, maxiter=5,
-                                  callback=lambda _: count.__setitem__(0, count[0] + 1), callback_type="pr_norm")
-            linear_it += count[0]
-            if info == 0 and np.all(np.isfinite(dv)):
+            dv, k, ok = _right_gmres(op, prec.apply, -F, rtol, max_iter=200)
+            linear_it += k
+            if ok and np.all(np.isfinite(dv)):
                 sol = dv
         if sol is None:
             A = sp.bmat([[J, sp.csr_matrix(nk)], [sp.csr_matrix(Cd), None]], format="csc")

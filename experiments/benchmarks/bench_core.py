@@ -9,7 +9,8 @@ Rows (default path, no flags: ``DiscreteShell(faces)`` eager kernels, ``NewtonSe
   positive definite), per backend of :mod:`shellfit.linalg`;
 * geodesics -- FAUST (502 vertices, eta 1e-4, K = 4): Shell PGA mean -> low_reg_003,
   low_reg_000 -> low_reg_003, low_reg_000 -> low_reg_007; cactus0 -> cactus1 (5261 vertices,
-  eta 1e-3, K = 4) and one exponential step on the cactus: CPU s and wall s (median of
+  eta 1e-3, K = 4; also with ``NewtonSettings(block_jacobi=0)``, the coupled factorisation, where
+  the code has that setting) and one exponential step on the cactus: CPU s and wall s (median of
   ``--repeats``), Newton iterations of the final solve (``iterations``) and of the initial path
   (``init_iterations``: coarse levels and midpoint solves of the default ``init``), final energy,
   gradient norm;
@@ -22,7 +23,7 @@ Ratios are ours / GOAST (CPU s where we have them). The machine is shared: every
 1-minute load average; CPU seconds (``time.process_time``, one torch/BLAS thread) are the
 load-robust figure.
 
-    OPENBLAS_NUM_THREADS=1 python experiments/benchmarks/bench_core.py [--data ../shared/data] \
+    OPENBLAS_NUM_THREADS=1 OMP_NUM_THREADS=1 python experiments/benchmarks/bench_core.py [--data ../shared/data] \
         [--repeats 3] [--skip-kernels] [--cactus-pga] [--json experiments/results/bench_core.json]
 """
 from __future__ import annotations
@@ -144,10 +145,11 @@ def factorisation_rows(shell, mean, target, repeats):
     return rows
 
 
-def geodesic_row(name, shell, a, b, repeats, K=4):
+def geodesic_row(name, shell, a, b, repeats, K=4, settings=None):
     from shellfit.geodesic import NewtonSettings, geodesic
 
-    wall, cpu, r = _timed(lambda: geodesic(shell, a, b, K, settings=NewtonSettings()), repeats)
+    st = settings or NewtonSettings()
+    wall, cpu, r = _timed(lambda: geodesic(shell, a, b, K, settings=st), repeats)
     row = {"group": "geodesic", "problem": name, "vertices": int(a.shape[0]), "wall_s": wall, "cpu_s": cpu,
            "iterations": r.iterations, "init_iterations": getattr(r, "init_iterations", 0),
            "total_iterations": r.iterations + getattr(r, "init_iterations", 0), "energy": r.energy,
@@ -205,6 +207,13 @@ def main(argv=None):
     cshell = DiscreteShell(cf, eta=1e-3, num_verts=cv.shape[1])
     row, g = geodesic_row("cactus geodesic K=4", cshell, cv[0], cv[1], 1)
     rows.append(row)
+    if "block_jacobi" in NewtonSettings.__dataclass_fields__:  # newer code: the same path, coupled factorisation
+        from dataclasses import replace
+
+        row2, _ = geodesic_row("cactus geodesic K=4, coupled factorisation (block_jacobi=0)", cshell, cv[0], cv[1],
+                               1, settings=replace(NewtonSettings(), block_jacobi=0))
+        row2["target_s"] = None
+        rows.append(row2)
     wall, cpu, r = _timed(lambda: exp_step(cshell, g.path[0], g.path[1]), args.repeats)
     rows.append({"group": "geodesic", "problem": "cactus exp step", "vertices": int(cv.shape[1]), "wall_s": wall,
                  "cpu_s": cpu, "iterations": r.iterations, "energy": None, "grad_norm": r.grad_norm,
@@ -251,6 +260,8 @@ def main(argv=None):
         meta = {"command": " ".join([os.path.basename(sys.executable)] + sys.argv), "commit": commit,
                 "threads": torch.get_num_threads(), "load_avg_at_start": load_start,
                 "load_avg_at_end": list(os.getloadavg()), "process_cpu_s": time.process_time(), "cpu_count": os.cpu_count(),
+                "env": {k: os.environ.get(k) for k in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")},
+                "library": str(Path(__import__("shellfit").__file__).resolve().parent),
                 "goast": "recorded, not measured here (README, bench_shell_eager.json, bench_geodesic.json)"}
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps({"meta": meta, "rows": rows}, indent=1))

@@ -17,6 +17,10 @@ Rows (default path, no flags: ``DiscreteShell(faces)`` eager kernels, ``NewtonSe
 * models -- FAUST 9-shape Shell PGA (wall), optionally (``--cactus-pga``) the cactus 10-pose
   Shell PGA on 2 worker processes.
 
+The script measures the ``shellfit`` it imports: run it with ``PYTHONPATH=OTHER_CHECKOUT`` to time
+another commit's library with the same script (``meta.library`` / ``meta.library_commit`` record it;
+``meta.commit`` is the script's own checkout).
+
 GOAST figures are the recorded single-thread C++ timings quoted in the README and in
 ``experiments/results/bench_shell_*.json`` / ``bench_geodesic*.json``: recorded, not measured here.
 Ratios are ours / GOAST (CPU s where we have them). The machine is shared: every row records the
@@ -55,6 +59,15 @@ TARGETS = {  # issue 20 (seconds; kernels as ratio to GOAST)
 TARGET_ITERS = {"FAUST mean -> low_reg_003 K=4": 8, "FAUST low_reg_000 -> 003 K=4": 10,
                 "FAUST low_reg_000 -> 007 K=4": 10}
 RECORDED_ENERGY = {"FAUST low_reg_000 -> 003 K=4": 0.18631760686, "FAUST low_reg_000 -> 007 K=4": 0.35758601905}
+
+
+def _git_head(path):
+    """The commit checked out at ``path`` (``None`` outside git)."""
+    try:
+        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=path, capture_output=True, text=True).stdout.strip()
+    except OSError:
+        return None
+    return out or None
 
 
 def _load():
@@ -214,23 +227,24 @@ def main(argv=None):
                                1, settings=replace(NewtonSettings(), block_jacobi=0))
         row2["target_s"] = None
         rows.append(row2)
-    wall, cpu, r = _timed(lambda: exp_step(cshell, g.path[0], g.path[1]), args.repeats)
+    exp_repeats = max(args.repeats, 5)  # sub-second rows: a median of at least 5
+    wall, cpu, r = _timed(lambda: exp_step(cshell, g.path[0], g.path[1]), exp_repeats)
     rows.append({"group": "geodesic", "problem": "cactus exp step", "vertices": int(cv.shape[1]), "wall_s": wall,
                  "cpu_s": cpu, "iterations": r.iterations, "energy": None, "grad_norm": r.grad_norm,
                  "converged": r.converged, "target_s": TARGETS["cactus exp step"],
                  "goast_s_recorded": GOAST_S["cactus exp step"], "ratio_cpu": cpu / GOAST_S["cactus exp step"],
-                 "linear_iterations": getattr(r, "linear_iterations", None), "load": _load()})
+                 "linear_iterations": getattr(r, "linear_iterations", None), "repeats": exp_repeats, "load": _load()})
     try:  # newer code: the step's preconditioner built once per base shape and reused (e.g. reflections)
         from shellfit.geodesic import ExpPreconditioner
     except ImportError:
         ExpPreconditioner = None
     if ExpPreconditioner is not None:
         P = ExpPreconditioner(cshell, g.path[1])
-        wall, cpu, r = _timed(lambda: exp_step(cshell, g.path[0], g.path[1], preconditioner=P), args.repeats)
+        wall, cpu, r = _timed(lambda: exp_step(cshell, g.path[0], g.path[1], preconditioner=P), exp_repeats)
         rows.append({"group": "geodesic", "problem": "cactus exp step, preconditioner reused", "vertices": int(cv.shape[1]),
                      "wall_s": wall, "cpu_s": cpu, "iterations": r.iterations, "energy": None,
                      "grad_norm": r.grad_norm, "converged": r.converged, "target_s": None,
-                     "linear_iterations": r.linear_iterations, "load": _load()})
+                     "linear_iterations": r.linear_iterations, "repeats": exp_repeats, "load": _load()})
     if not args.skip_models:
         rows.append(model_row("FAUST Shell PGA (9 shapes)", verts[:9], faces, 1e-4, 1))
         if args.cactus_pga:
@@ -253,15 +267,13 @@ def main(argv=None):
             print(f"{r['problem']:<42} wall {r['wall_s']:7.2f} s  cpu(this process) {r['cpu_s_this_process']:7.2f} s"
                   f"  target {_fmt(r['target_s'])} s  load {r['load']:.1f}")
     if args.json:
-        try:
-            commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout.strip()
-        except OSError:
-            commit = None
+        commit = _git_head(ROOT)
+        LIB = Path(__import__("shellfit").__file__).resolve().parent  # the library measured (PYTHONPATH)
         meta = {"command": " ".join([os.path.basename(sys.executable)] + sys.argv), "commit": commit,
                 "threads": torch.get_num_threads(), "load_avg_at_start": load_start,
                 "load_avg_at_end": list(os.getloadavg()), "process_cpu_s": time.process_time(), "cpu_count": os.cpu_count(),
                 "env": {k: os.environ.get(k) for k in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")},
-                "library": str(Path(__import__("shellfit").__file__).resolve().parent),
+                "library": str(LIB), "library_commit": _git_head(LIB),
                 "goast": "recorded, not measured here (README, bench_shell_eager.json, bench_geodesic.json)"}
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps({"meta": meta, "rows": rows}, indent=1))

@@ -133,23 +133,20 @@ def _right_gmres(A, prec, b: np.ndarray, rtol: float, max_iter: int = 200):
     beta = float(np.linalg.norm(b))
     if beta == 0.0:
         return np.zeros(n), 0, True
-    V = np.empty((max_iter + 1, n))
-    Z = np.empty((max_iter, n))
+    V, Z = [b / beta], []  # Krylov basis and its preconditioned images, grown as needed
     Hh = np.zeros((max_iter + 1, max_iter))
     cs, sn = np.zeros(max_iter), np.zeros(max_iter)
     e = np.zeros(max_iter + 1)
     e[0] = beta
-    V[0] = b / beta
     k, res = 0, beta
     while k < max_iter and res > rtol * beta:
-        Z[k] = prec(V[k])
+        Z.append(prec(V[k]))
         w = A @ Z[k]
         for i in range(k + 1):  # modified Gram-Schmidt
             Hh[i, k] = float(w @ V[i])
             w -= Hh[i, k] * V[i]
         Hh[k + 1, k] = float(np.linalg.norm(w))
-        if Hh[k + 1, k] > 0:
-            V[k + 1] = w / Hh[k + 1, k]
+        V.append(w / Hh[k + 1, k] if Hh[k + 1, k] > 0 else w)
         for i in range(k):  # earlier Givens rotations on the new column
             t = cs[i] * Hh[i, k] + sn[i] * Hh[i + 1, k]
             Hh[i + 1, k] = -sn[i] * Hh[i, k] + cs[i] * Hh[i + 1, k]
@@ -161,13 +158,13 @@ def _right_gmres(A, prec, b: np.ndarray, rtol: float, max_iter: int = 200):
         e[k] = cs[k] * e[k]
         res = abs(e[k + 1])
         k += 1
-        if Hh[k, k - 1] == 0 and res > rtol * beta and r == 0:  # breakdown without progress
+        if r == 0:  # A P v_k = 0: breakdown without progress (singular operator)
             break
     if k == 0:
         return np.zeros(n), 0, False
     y = np.linalg.solve(np.triu(Hh[:k, :k]), e[:k]) if np.all(np.diag(Hh[:k, :k]) != 0) else \
         np.linalg.lstsq(np.triu(Hh[:k, :k]), e[:k], rcond=None)[0]
-    return Z[:k].T @ y, k, bool(res <= rtol * beta)
+    return np.asarray(Z).T @ y, k, bool(res <= rtol * beta)
 
 
 def exp_step(shell: DiscreteShell, prev: torch.Tensor, cur: torch.Tensor, direction: str = "forward",

@@ -49,11 +49,12 @@ __all__ = ["ExpPreconditioner", "exp_step", "exp_map", "exponential", "reflect"]
 log = logging.getLogger(__name__)
 
 
-def _residual(shell, prev, cur, x, direction):
+def _residual(shell, prev, cur, x, direction, fixed=None):
+    """Euler--Lagrange residual; ``fixed`` is its ``x``-independent term if already evaluated."""
     if direction == "forward":  # F(x) = d2 W[prev, cur] + d1 W[cur, x]
-        return shell.grad_deformed(prev, cur) + shell.grad_ref(cur, x)
+        return (shell.grad_deformed(prev, cur) if fixed is None else fixed) + shell.grad_ref(cur, x)
     # backward: F(x) = d2 W[x, cur] + d1 W[cur, nxt]  (here ``prev`` is s_{k+1})
-    return shell.grad_deformed(x, cur) + shell.grad_ref(cur, prev)
+    return shell.grad_deformed(x, cur) + (shell.grad_ref(cur, prev) if fixed is None else fixed)
 
 
 class ExpPreconditioner:
@@ -107,7 +108,16 @@ class ExpPreconditioner:
         C = rigid_constraints(xs, areas).toarray()  # (6, n)
         self._C = C
         self._cn_inv = np.linalg.inv(C @ N)  # (6, 6): N (C N)^{-1} c has C d = c
-        self._fact = SparseSPDSolver((h0 + sp.diags(eps * mass)).tocsr(), backend=backend, symbolic_cache=SYMBOLIC)
+        h0 = h0.tocsr()  # the native pattern stores every diagonal entry: add eps M in place
+        rows = np.repeat(np.arange(h0.shape[0]), np.diff(h0.indptr))
+        on_diag = h0.indices == rows
+        if int(on_diag.sum()) == h0.shape[0]:
+            h0.data[on_diag] += eps * mass[rows[on_diag]]
+        else:  # a pattern without some diagonal entry
+            h0 = (h0 + sp.diags(eps * mass)).tocsr()
+        # the transpose's CSC arrays are the CSR arrays (no conversion): H_k is symmetric to rounding,
+        # and the factor is only a preconditioner
+        self._fact = SparseSPDSolver(h0.T, backend=backend, symbolic_cache=SYMBOLIC)
 
     def matches(self, cur: torch.Tensor) -> bool:
         """Whether this preconditioner was built at ``cur``."""
@@ -126,10 +136,12 @@ class ExpPreconditioner:
 def _right_gmres(A, prec, b: np.ndarray, rtol: float, max_iter: int = 200):
     """GMRES with right preconditioning for ``A d = b``: the Krylov space of ``A P`` (``P = prec``)
     with the preconditioned basis kept (flexible form), so every iteration costs one ``A`` and one
-    ``prec`` application and the solution ``d = Z y`` none more. Stops when the residual norm
+    ``prec`` application and the solution ``d = Z y`` none more. ``A`` is a matrix or a callable
+    ``v -> A v``. Stops when the residual norm
     ``|b - A d|`` (the Hessenberg least-squares estimate, exact in exact arithmetic) is at most
     ``rtol |b|``. Returns ``(d, iterations, converged)``."""
     n = b.shape[0]
+    matvec = A if callable(A) else A.__matmul__
     beta = float(np.linalg.norm(b))
     if beta == 0.0:
         return np.zeros(n), 0, True
@@ -141,7 +153,7 @@ def _right_gmres(A, prec, b: np.ndarray, rtol: float, max_iter: int = 200):
     k, res = 0, beta
     while k < max_iter and res > rtol * beta:
         Z.append(prec(V[k]))
-        w = A @ Z[k]
+        w = matvec(Z[k])
         for i in range(k + 1):  # modified Gram-Schmidt
             Hh[i, k] = float(w @ V[i])
             w -= Hh[i, k] * V[i]
@@ -219,7 +231,9 @@ def exp_step(shell: DiscreteShell, prev: torch.Tensor, cur: torch.Tensor, direct
         except NotPositiveDefiniteError:
             log.debug("exp_step: no Cholesky preconditioner, using sparse LU")
     nk = prec.nullspace if prec is not None else rigid_nullspace(cur.cpu().numpy())  # (n, 6)
-    F = _residual(shell, prev, cur, x, direction).reshape(-1).cpu().numpy()
+    # the part of F that does not depend on x, evaluated once
+    fixed = shell.grad_deformed(prev, cur) if direction == "forward" else shell.grad_ref(cur, prev)
+    F = _residual(shell, prev, cur, x, direction, fixed).reshape(-1).cpu().numpy()
     fn = float(np.linalg.norm(F))
     hist = [(0.5 * fn * fn, fn)]
     it, linear_it, J, keep_jacobian = 0, 0, None, False
@@ -229,11 +243,13 @@ def exp_step(shell: DiscreteShell, prev: torch.Tensor, cur: torch.Tensor, direct
             if direction == "forward":
                 J = shell.hessian_mixed(cur, x)  # [i, j] = d2W/dcur_i dx_j = dF_i/dx_j
             else:
-                J = shell.hessian_mixed(x, cur).T.tocsr()  # dF_i/dx_j = d2W/dx_j dcur_i
+                J = shell.hessian_mixed(x, cur).T  # dF_i/dx_j = d2W/dx_j dcur_i (CSC view, no conversion)
             Cd = rigid_constraints(x.cpu().numpy(), vertex_areas(x, faces).cpu().numpy()).toarray()
         sol = None
         if prec is not None:
-            op = spla.LinearOperator((n, n), matvec=lambda v: J @ v + nk @ (Cd @ v), dtype=np.float64)
+            def op(v, J=J, Cd=Cd):  # (J + N_k C) v, no LinearOperator overhead
+                return J @ v + nk @ (Cd @ v)
+
             # inexact Newton forcing term (keeps quadratic convergence), relaxed to what reaches tol
             rtol = max(1e-10, min(1e-3, 0.1 * fn), min(0.5, 0.3 * s.tol / fn))
             dv, k, ok = _right_gmres(op, prec.apply, -F, rtol, max_iter=200)
@@ -252,7 +268,7 @@ def exp_step(shell: DiscreteShell, prev: torch.Tensor, cur: torch.Tensor, direct
         step, ok = 1.0, False
         for _ in range(s.max_backtracks):
             xn = x + step * d
-            Fn = _residual(shell, prev, cur, xn, direction).reshape(-1).cpu().numpy()
+            Fn = _residual(shell, prev, cur, xn, direction, fixed).reshape(-1).cpu().numpy()
             fnn = float(np.linalg.norm(Fn))
             if np.isfinite(fnn) and fnn < (1 - 1e-4 * step) * fn:
                 ok = True

@@ -105,6 +105,10 @@ def test_right_preconditioned_gmres_closed_forms_and_true_residual_stop():
     assert ok and k == 0 and not d.any()
     d, k, ok = _right_gmres(A, lambda v: v, b, 1e-12, max_iter=3)
     assert not ok and k == 3  # not converged within the cap
+    # A given as a callable (what exp_step passes): the same iterates as the matrix
+    d1, k1, _ = _right_gmres(A, lambda v: 0.5 * v, b, 1e-8)
+    d2, k2, _ = _right_gmres(lambda v: A @ v, lambda v: 0.5 * v, b, 1e-8)
+    assert k1 == k2 and np.array_equal(d1, d2)
 
 
 def test_preconditioner_solves_stay_in_the_constraint_space(bent_path):
@@ -120,3 +124,29 @@ def test_preconditioner_solves_stay_in_the_constraint_space(bent_path):
     # and it solves H_k y = -v there (H_k + eps M, eps = 1e-6 of the scale)
     H = sh.hessian_deformed(cur, cur)
     assert np.linalg.norm(H @ y + v) <= 1e-4 * np.linalg.norm(v)
+
+
+@pytest.mark.parametrize("direction", ["forward", "backward"])
+def test_exp_step_evaluates_the_fixed_residual_term_once(bent_path, direction, monkeypatch):
+    """The x-independent half of F (d2 W[prev, cur] forward, d1 W[cur, next] backward) is evaluated
+    once per step, not once per residual; the step is the same as with the full residual."""
+    import shellfit.geodesic.exp as E
+
+    sh, path = bent_path
+    prev = path[0] if direction == "forward" else path[2]
+    fixed_name = "grad_deformed" if direction == "forward" else "grad_ref"
+    calls = []
+    real = getattr(DiscreteShell, fixed_name)
+
+    def counting(self, a, b):
+        if torch.equal(a, prev if direction == "forward" else path[1]) and \
+                torch.equal(b, path[1] if direction == "forward" else prev):
+            calls.append(1)
+        return real(self, a, b)
+
+    monkeypatch.setattr(DiscreteShell, fixed_name, counting)
+    r = exp_step(sh, prev, path[1], direction=direction)
+    assert r.converged and r.iterations >= 2 and len(calls) == 1
+    # against the full residual (evaluated as the old code did) at the returned shape
+    F = E._residual(sh, prev, path[1], r.x, direction).reshape(-1)
+    assert abs(float(F.norm()) - r.grad_norm) <= 1e-12 * max(1.0, r.grad_norm) + 1e-14

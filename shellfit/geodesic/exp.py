@@ -129,8 +129,8 @@ class ExpPreconditioner:
         N = self.nullspace
         c = self._ntn_inv @ (N.T @ v)  # (6,) rigid part: C d = c
         y = self._fact.solve(N @ c - v)  # H_k y = N c - v, orthogonal to N: y in ker C (see class docstring)
-        y -= N @ (self._cn_inv @ (self._C @ y))  # remove the round-off rigid part
-        return y + N @ (self._cn_inv @ c)
+        # remove the round-off rigid part of y and add the rigid part with C d = c, in one product
+        return y + N @ (self._cn_inv @ (c - self._C @ y))
 
 
 def _right_gmres(A, prec, b: np.ndarray, rtol: float, max_iter: int = 200):

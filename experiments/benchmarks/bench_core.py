@@ -28,7 +28,7 @@ Ratios are ours / GOAST (CPU s where we have them). The machine is shared: every
 load-robust figure.
 
     OPENBLAS_NUM_THREADS=1 OMP_NUM_THREADS=1 python experiments/benchmarks/bench_core.py [--data ../shared/data] \
-        [--repeats 3] [--skip-kernels] [--cactus-pga] [--json experiments/results/bench_core.json]
+        [--repeats 3] [--skip-kernels] [--cactus-pga] [--exp-only] [--json experiments/results/bench_core.json]
 """
 from __future__ import annotations
 
@@ -198,6 +198,8 @@ def main(argv=None):
     ap.add_argument("--skip-kernels", action="store_true")
     ap.add_argument("--skip-models", action="store_true")
     ap.add_argument("--cactus-pga", action="store_true", help="also the cactus 10-pose model (2 workers, minutes)")
+    ap.add_argument("--exp-only", action="store_true",
+                    help="only the cactus exponential-step rows (the cactus K=4 path is solved untimed first)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -207,20 +209,26 @@ def main(argv=None):
     from shellfit.shell import DiscreteShell
 
     rows = []
+    if args.exp_only:
+        args.skip_kernels = args.skip_models = True
     if not args.skip_kernels:
         rows += kernel_rows(max(args.repeats, 5))
     verts, faces, mean, shell = faust(args.data)
     geodesic(shell, verts[0], verts[3], 2, settings=NewtonSettings(max_iter=2))  # warm-up
-    if mean is not None:
+    if args.exp_only:
+        pass
+    elif mean is not None:
         rows += factorisation_rows(shell, mean, verts[3], max(args.repeats, 5))
         rows.append(geodesic_row("FAUST mean -> low_reg_003 K=4", shell, mean, verts[3], args.repeats)[0])
-    rows.append(geodesic_row("FAUST low_reg_000 -> 003 K=4", shell, verts[0], verts[3], args.repeats)[0])
-    rows.append(geodesic_row("FAUST low_reg_000 -> 007 K=4", shell, verts[0], verts[7], args.repeats)[0])
+    if not args.exp_only:
+        rows.append(geodesic_row("FAUST low_reg_000 -> 003 K=4", shell, verts[0], verts[3], args.repeats)[0])
+        rows.append(geodesic_row("FAUST low_reg_000 -> 007 K=4", shell, verts[0], verts[7], args.repeats)[0])
     cv, cf = load_meshes([Path(args.data) / "cactus" / f"cactus{i}.ply" for i in range(10)])
     cshell = DiscreteShell(cf, eta=1e-3, num_verts=cv.shape[1])
     row, g = geodesic_row("cactus geodesic K=4", cshell, cv[0], cv[1], 1)
-    rows.append(row)
-    if "block_jacobi" in NewtonSettings.__dataclass_fields__:  # newer code: the same path, coupled factorisation
+    if not args.exp_only:
+        rows.append(row)
+    if "block_jacobi" in NewtonSettings.__dataclass_fields__ and not args.exp_only:  # newer code: the same path, coupled factorisation
         from dataclasses import replace
 
         row2, _ = geodesic_row("cactus geodesic K=4, coupled factorisation (block_jacobi=0)", cshell, cv[0], cv[1],

@@ -63,8 +63,9 @@ def test_exp_step_same_solution_few_iterations(bent_path, direction):
     assert r.converged and r.grad_norm <= 1e-8 and tight.grad_norm <= 1e-12
     assert rigid_dist(r.x, tight.x) < 1e-8  # the same shape to the solver tolerance
     assert rigid_dist(tight.x, want) < 1e-9  # and it is the geodesic's next shape
-    # counted on this bent tube: 3 Newton steps and 12 / 13 GMRES iterations (one preconditioner solve each)
-    assert r.iterations <= 3 and r.linear_iterations <= 16
+    # counted on this bent tube: 3 Newton steps and 12 / 12 GMRES iterations (one preconditioner solve each;
+    # 12 / 13 with the last-step tolerance 0.3 tol / |F| instead of 0.6 tol / |F|)
+    assert r.iterations <= 3 and r.linear_iterations <= 12
     assert tight.iterations >= r.iterations  # the stopping rule spends nothing beyond tol
 
 

@@ -23,7 +23,8 @@ into ``C d = (N_k^T N_k)^{-1} N_k^T v`` and ``H_k d = -(I - P_k) v`` (``P_k`` th
 ``N_k``), one sparse Cholesky solve with ``H_k`` (whose null space is ``N_k``, so the solve stays
 in ``ker C`` without constraint elimination). The GMRES tolerance
 is the inexact-Newton forcing term ``min(1e-3, 0.1 |F|)``, relaxed on the last step to what
-reaches ``tol`` (``0.3 tol / |F|``): no iteration is spent beyond the requested accuracy. A full
+reaches ``tol`` (``0.6 tol / |F|``, leaving ``0.4 tol`` for the nonlinear and chord remainder):
+no iteration is spent beyond the requested accuracy. A full
 step that took ``|F|`` below 1 % of its previous value and below ``100 tol`` keeps its Jacobian for
 the (last) next step (chord step).
 ``Exp^K_{s_0}(v)`` shoots ``K`` steps from ``s_1 = s_0 + v / K``.
@@ -251,7 +252,7 @@ def exp_step(shell: DiscreteShell, prev: torch.Tensor, cur: torch.Tensor, direct
                 return J @ v + nk @ (Cd @ v)
 
             # inexact Newton forcing term (keeps quadratic convergence), relaxed to what reaches tol
-            rtol = max(1e-10, min(1e-3, 0.1 * fn), min(0.5, 0.3 * s.tol / fn))
+            rtol = max(1e-10, min(1e-3, 0.1 * fn), min(0.5, 0.6 * s.tol / fn))
             dv, k, ok = _right_gmres(op, prec.apply, -F, rtol, max_iter=200)
             linear_it += k
             if ok and np.all(np.isfinite(dv)):

@@ -228,7 +228,8 @@ def main(argv=None):
     row, g = geodesic_row("cactus geodesic K=4", cshell, cv[0], cv[1], 1)
     if not args.exp_only:
         rows.append(row)
-    if "block_jacobi" in NewtonSettings.__dataclass_fields__ and not args.exp_only:  # newer code: the same path, coupled factorisation
+    # newer code: the same path with the coupled factorisation
+    if "block_jacobi" in NewtonSettings.__dataclass_fields__ and not args.exp_only:
         from dataclasses import replace
 
         row2, _ = geodesic_row("cactus geodesic K=4, coupled factorisation (block_jacobi=0)", cshell, cv[0], cv[1],

@@ -42,12 +42,21 @@ class MarkerBody:
         weights go to its nearest kept ancestor and its kept descendants hang from that ancestor,
         which is exact while the folded joint does not rotate (the root is always kept).
     dtype : torch dtype
+    rigid_root : tuple of str
+        Keywords of joint names: a marker whose most weighted bone (by the model's skinning weights) matches
+        one is skinned *rigidly with the root*, every weight of its triangle's corners moved to the root
+        (its rest point moves by the root's rigid transform, :meth:`skin`), e.g. ``("spine05", "spine04")``
+        for Anny's pelvis skin (:attr:`~shellfit.fitting.mocap.config.MocapConfig.rigid_root`); ``()``: the
+        model's weights.
+        :attr:`rigid` flags those markers; :meth:`segments` uses the model's weights.
     """
 
-    def __init__(self, model, markers: MarkerSet, frozen=DEFAULT_FROZEN, dtype=torch.float64):
+    def __init__(self, model, markers: MarkerSet, frozen=DEFAULT_FROZEN, dtype=torch.float64, rigid_root=()):
         if int(markers.faces.max()) >= model.faces.shape[0]:
             raise ValueError(f"markers: refer to face {int(markers.faces.max())} but the model has "
                              f"{model.faces.shape[0]} faces")
+        if isinstance(rigid_root, str) or not all(isinstance(k, str) for k in rigid_root):
+            raise ValueError(f"rigid_root: expected a tuple of joint-name keywords, got {rigid_root!r}")
         self.model, self.markers, self.dtype = model, markers, dtype
         J = model.num_joints
         parents = list(model.parents)
@@ -75,8 +84,18 @@ class MarkerBody:
         self.bary = markers.bary.to(dtype)                   # (M, 3)
         fold = torch.zeros(J, len(kept), dtype=dtype)
         fold[torch.arange(J), torch.as_tensor([pos[int(t)] for t in target])] = 1.0
-        self.weights = model.weights.to(dtype)[sub] @ fold   # (S, Jr)
-        self.marker_weights = (self.weights[self.tri] * self.bary[:, :, None]).sum(1)   # (M, Jr)
+        self.weights = model.weights.to(dtype)[sub] @ fold   # (S, Jr) the model's (folded) skinning weights
+        corner = self.weights[self.tri] * self.bary[:, :, None]                  # (M, 3, Jr) b_c w_cd
+        self.skin_weights = corner.sum(1)                                        # (M, Jr) before rigid_root
+        kept_names = [model.joint_names[int(j)].lower() for j in kept]
+        top = self.skin_weights.argmax(1).tolist()
+        self.rigid = torch.tensor([any(k.lower() in kept_names[d] for k in rigid_root) for d in top], dtype=torch.bool)
+        if bool(self.rigid.any()):                           # a rigid marker: corner c weighs b_c, on the root
+            corner = corner.clone()
+            corner[self.rigid] = 0.0
+            corner[self.rigid, :, 0] = self.bary[self.rigid]
+        self.corner_weights = corner                                             # (M, 3, Jr)
+        self.marker_weights = corner.sum(1)                                      # (M, Jr)
         rp = self.tree.parents
         desc = torch.eye(len(kept), dtype=dtype)            # desc[c, d] = 1 if d is in the subtree of c
         for d in range(1, len(kept)):
@@ -92,7 +111,7 @@ class MarkerBody:
         """Index sets of the sparse skinning: marker ``m`` moves with the few bones ``slot_bone[m]``
         that weigh on its triangle's corners (``K`` slots, padding weighs 0), and depends on the joints
         of ``P`` (marker, joint) pairs: the joints whose subtree holds one of its bones."""
-        wk = self.weights[self.tri] * self.bary[:, :, None]                      # (M, 3, Jr)
+        wk = self.corner_weights                                                  # (M, 3, Jr)
         used = (wk != 0).any(1)                                                  # (M, Jr)
         K = max(1, int(used.sum(1).max()))
         bone = torch.argsort((~used).to(torch.int8), dim=1, stable=True)[:, :K]  # (M, K) used bones first
@@ -114,11 +133,13 @@ class MarkerBody:
     def segments(self) -> np.ndarray:
         """Body segment (limb) of every marker ``(M,) int64``: the branch of the reduced kinematic tree
         that holds the marker's most weighted bone, named by the joint just below the branching joint
-        it hangs from (a leg, an arm, the head, the torso); the root's own markers form segment 0."""
+        it hangs from (a leg, an arm, the head, the torso); the root's own markers form segment 0. The bone is
+        the most weighted by the model's skinning weights (:attr:`skin_weights`, before ``rigid_root``), so the
+        segments, and the held-out folds made from them, do not depend on that binding."""
         parents = self.tree.parents
         children = np.bincount(np.asarray(parents[1:], dtype=np.int64), minlength=len(parents))
         seg = []
-        for d in self.marker_weights.argmax(1).tolist():
+        for d in self.skin_weights.argmax(1).tolist():
             while d > 0 and children[parents[d]] < 2:        # up to the child of a branching joint
                 d = parents[d]
             seg.append(d)

@@ -138,7 +138,9 @@ def test_engine_recovers_perturbed_poses(model, markers, truth):
     assert res.solver == "engine.levenberg_marquardt"
 
 
-_FAST = dict(shape_frames=4, window=5, stage1_rounds=3, stage1_iters=30)
+# the synthetic markers follow Anny's own skinning (its pelvis skin bends with the lumbar bones): the in-model
+# recovery tests fit with those weights, not with the pelvis markers bound to the root (MocapConfig.rigid)
+_FAST = dict(shape_frames=4, window=5, stage1_rounds=3, stage1_iters=30, rigid=())
 # nearly no priors: the exact-model regime (stage II's sequential warm start keeps every frame within reach of the
 # robust term, so a swapped knee pair is not followed: test_label_swap_is_not_followed)
 _TIGHT = dict(_FAST, pose_prior=1e-6, stage1_pose_prior=None, sigma=0.05, smooth=1e-6, slide_std=0.0,
@@ -185,7 +187,8 @@ def _rest_shape_error(model, fit, betas):
     return (got @ R.T + t - want).norm(dim=-1)
 
 
-_UNKNOWN = dict(shape_frames=4, window=5, pose_prior_start=(1000.0,))   # the strong-start restart only (time)
+_UNKNOWN = dict(shape_frames=4, window=5, pose_prior_start=(1000.0,),   # the strong-start restart only (time)
+                rigid=())                                       # in-model (Anny's weights), as _FAST
 
 
 def test_unknown_shape_fits_markers_and_label_swaps_are_robust(model, markers, truth):

@@ -1,4 +1,4 @@
-"""Markers skinned rigidly with the root (MarkerBody ``rigid_root``, MocapConfig.rigid_root)."""
+"""Markers skinned rigidly with one bone (MarkerBody ``rigid``, MocapConfig.rigid): the pelvis and thorax."""
 import pytest
 import torch
 
@@ -9,13 +9,15 @@ from shellfit.body.rotations import axis_angle_to_matrix
 from .test_fitting_mocap import markers, model  # noqa: F401 (the body and marker fixtures of the mocap tests)
 
 D = torch.float64
-PELVIS = ("spine05", "spine04")
+RIGID = ((("spine05", "spine04"), "root"), (("spine02", "spine01"), "spine01"))
+PELVIS = ["LBWT", "LFWT", "RBWT", "RFWT"]
+THORAX = ["C7", "CLAV", "RBAC", "RBAC-1", "STRN", "T10"]   # the default CMU set has a second RBAC
 
 
 def _case(model, markers, seed=0, frames=3):
     g = torch.Generator().manual_seed(seed)
     betas = 0.1 * torch.randn(1, model.num_betas, generator=g, dtype=D)
-    body = MarkerBody(model, markers, rigid_root=PELVIS)
+    body = MarkerBody(model, markers, rigid=RIGID)
     plain = MarkerBody(model, markers)
     rv, rj = body.rest(betas)
     mb = body.rest_markers(rv, markers.offsets.to(D))
@@ -24,26 +26,30 @@ def _case(model, markers, seed=0, frames=3):
     return body, plain, rj, mb, rot, tr, g
 
 
-def test_rigid_markers_are_the_pelvis_markers_and_move_with_the_root_only(model, markers):
-    """Closed form: a rigid marker is ``R_0 (p - j_0) + j_0 + t`` of its rest point ``p`` (surface point plus
-    offset), whatever the other joints do; the other markers are skinned exactly as without the binding."""
+def test_rigid_markers_are_the_pelvis_and_thorax_markers_and_move_with_their_bone_only(model, markers):
+    """Closed form: a marker bound to bone ``d`` is ``W_d (p - j_d) + x_d`` of its rest point ``p`` (surface point plus
+    offset), ``W_d``, ``x_d`` the bone's world rotation and joint; the other markers are skinned as without binding."""
     body, plain, rj, mb, rot, tr, g = _case(model, markers)
     names = list(markers.names)
-    assert sorted(names[i] for i in torch.nonzero(body.rigid).flatten().tolist()) == ["LBWT", "LFWT", "RBWT", "RFWT"]
-    assert not bool(plain.rigid.any())
-    # a rigid marker's corner c weighs its barycentric coordinate b_c, all on the root (an exact rigid motion);
+    jn = [model.joint_names[int(j)] for j in body.kept]
+    bound = {names[i]: jn[int(body.rigid_bone[i])] for i in range(len(names)) if int(body.rigid_bone[i]) >= 0}
+    assert bound == {**{n: "root" for n in PELVIS}, **{n: "spine01" for n in THORAX}}
+    assert bool((plain.rigid_bone < 0).all())
+    # a rigid marker's corner c weighs its barycentric coordinate b_c, all on its bone (an exact rigid motion);
     # the model's corner weights sum to b_c up to its float32 weights
-    r = body.rigid
-    assert torch.equal(body.marker_weights[r, 1:], torch.zeros_like(body.marker_weights[r, 1:]))
-    assert torch.equal(body.corner_weights[r, :, 0], body.bary[r])
+    r = body.rigid_bone >= 0
+    ri = torch.nonzero(r).flatten()
+    assert torch.equal(body.corner_weights[ri, :, body.rigid_bone[ri]], body.bary[ri])
+    assert torch.equal((body.marker_weights[r] > 0).sum(1), torch.ones(int(r.sum()), dtype=torch.long))
     torch.testing.assert_close(plain.corner_weights.sum(-1), body.bary, rtol=0, atol=1e-6)
     torch.testing.assert_close(body.corner_weights[~r], plain.corner_weights[~r], rtol=0, atol=0)
     torch.testing.assert_close(body.skin_weights, plain.marker_weights, rtol=0, atol=0)
     got = body.skin(mb, rj, rot, tr)
+    _, wr, wp = body.transforms(rj, rot, tr)                                         # world rotations / joints
     rest = (mb[:, :3] * body.bary[:, :, None]).sum(1) + mb[:, 3]                    # (M, 3) rest points
-    R0 = axis_angle_to_matrix(rot[:, 0])                                            # (T, 3, 3)
-    want = torch.einsum("txy,my->tmx", R0, rest - rj[0]) + rj[0] + tr[:, None]
-    torch.testing.assert_close(got[:, r], want[:, r], rtol=0, atol=1e-12)
+    d = body.rigid_bone[ri]
+    want = torch.einsum("tmxy,my->tmx", wr[:, d], rest[ri] - rj[d]) + wp[:, d]
+    torch.testing.assert_close(got[:, ri], want, rtol=0, atol=1e-12)
     torch.testing.assert_close(got[:, ~r], plain.skin(mb, rj, rot, tr)[:, ~r], rtol=0, atol=1e-12)
     # at rest the binding changes nothing (up to the model's float32 weights: 1e-7 of the rest positions)
     zero = torch.zeros_like(rot)
@@ -52,25 +58,35 @@ def test_rigid_markers_are_the_pelvis_markers_and_move_with_the_root_only(model,
 
 def test_rigid_markers_are_invariant_to_the_other_joints_and_keep_their_distances(model, markers):
     body, plain, rj, mb, rot, tr, g = _case(model, markers, seed=1)
-    r = body.rigid
-    other = rot.clone()
-    other[:, 1:] = 0.7 * torch.randn(other[:, 1:].shape, generator=g, dtype=D)      # every non-root joint changed
-    a, b = body.skin(mb, rj, rot, tr)[:, r], body.skin(mb, rj, other, tr)[:, r]
-    torch.testing.assert_close(a, b, rtol=0, atol=1e-12)
-    # a rigid body: the pairwise distances of the rigid markers are those at rest, in every pose
-    rest = body.skin(mb, rj, torch.zeros_like(rot), torch.zeros_like(tr))[:1, r]
-    torch.testing.assert_close(torch.cdist(a, a), torch.cdist(rest, rest).expand(a.shape[0], -1, -1),
-                               rtol=0, atol=1e-12)
-    # without the binding they are not (the lumbar bones bend Anny's pelvis skin)
-    c = plain.skin(mb, rj, other, tr)[:, r]
-    assert float((torch.cdist(c, c) - torch.cdist(rest, rest)).abs().max()) > 1e-3
+    names = list(markers.names)
+    jn = [model.joint_names[int(j)] for j in body.kept]
+    for group, bone in ((PELVIS, "root"), (THORAX, "spine01")):
+        r = torch.tensor([names.index(n) for n in group])
+        b = jn.index(bone)
+        chain = set()
+        while b >= 0:                                                                # the bone and its ancestors
+            chain.add(b)
+            b = int(body.tree.parents[b])
+        other = rot.clone()
+        free = [j for j in range(body.num_joints) if j not in chain]
+        other[:, free] = 0.7 * torch.randn(other[:, free].shape, generator=g, dtype=D)   # every other joint changed
+        a = body.skin(mb, rj, rot, tr)[:, r]
+        torch.testing.assert_close(a, body.skin(mb, rj, other, tr)[:, r], rtol=0, atol=1e-12)
+        # a rigid body: the pairwise distances of the group are those at rest, in every pose
+        rest = body.skin(mb, rj, torch.zeros_like(rot), torch.zeros_like(tr))[:1, r]
+        torch.testing.assert_close(torch.cdist(a, a), torch.cdist(rest, rest).expand(a.shape[0], -1, -1),
+                                   rtol=0, atol=1e-12)
+        # without the binding they are not (Anny's pelvis skin bends with the lumbar bones, the thorax's with
+        # the arms and neck)
+        c = plain.skin(mb, rj, rot, tr)[:, r]
+        assert float((torch.cdist(c, c) - torch.cdist(rest, rest)).abs().max()) > 1e-3
 
 
 def test_rigid_binding_jacobian_equals_autograd_and_finite_differences(model, markers):
     body, plain, rj, mb, rot, tr, g = _case(model, markers, seed=2, frames=2)
     rot[0, 3] = 0.0                                                                  # the small-angle branch of J_l
     mask = torch.ones(2, len(markers), dtype=D)
-    mask[1, int(torch.nonzero(body.rigid).flatten()[0])] = 0.0                             # a missing rigid marker
+    mask[1, int(torch.nonzero(body.rigid_bone >= 0).flatten()[0])] = 0.0                  # a missing rigid marker
     m, dr, dt = body.skin_jacobian(mb, rj, rot, tr, mask=mask)
     J = torch.autograd.functional.jacobian(lambda q, t: body.skin(mb, rj, q, t), (rot, tr))
     torch.testing.assert_close(m, body.skin(mb, rj, rot, tr))
@@ -93,18 +109,21 @@ def test_rigid_binding_jacobian_equals_autograd_and_finite_differences(model, ma
         torch.testing.assert_close(getattr(a, k), getattr(b, k), rtol=1e-9, atol=1e-9)
 
 
-def test_rigid_root_keeps_the_folds_defaults_on_and_validates(model, markers):
-    body, plain = MarkerBody(model, markers, rigid_root=PELVIS), MarkerBody(model, markers)
+def test_rigid_binding_keeps_the_folds_defaults_on_and_validates(model, markers):
+    body, plain = MarkerBody(model, markers, rigid=RIGID), MarkerBody(model, markers)
     assert body.segments().tolist() == plain.segments().tolist()                    # the folds do not change
-    assert MocapConfig().rigid_root == PELVIS
+    assert MocapConfig().rigid == RIGID
     fitter = MocapFitter(model, markers)
-    assert bool(fitter._body(list(markers.names)).rigid.any())
-    off = MocapFitter(model, markers, MocapConfig(rigid_root=()))
-    assert not bool(off._body(list(markers.names)).rigid.any())
+    assert int((fitter._body(list(markers.names)).rigid_bone >= 0).sum()) == len(PELVIS) + len(THORAX)
+    off = MocapFitter(model, markers, MocapConfig(rigid=()))
+    assert bool((off._body(list(markers.names)).rigid_bone < 0).all())
     assert fitter.holdout_folds(markers.names, folds=8) == off.holdout_folds(markers.names, folds=8)
-    # keywords that match no marker's bone: the model's weights
-    none = MarkerBody(model, markers, rigid_root=("no-such-joint",))
-    torch.testing.assert_close(none.marker_weights, plain.marker_weights, rtol=0, atol=0)
-    for bad in ("spine04", (3,)):
-        with pytest.raises(ValueError, match="rigid_root"):
-            MarkerBody(model, markers, rigid_root=bad)
+    # the first matching binding wins; keywords that match no bone, or a bone the tree lacks, bind nothing
+    first = MarkerBody(model, markers, rigid=((("spine0",), "root"), (("spine01",), "spine01")))
+    assert bool((first.rigid_bone[first.rigid_bone >= 0] == 0).all()) and int((first.rigid_bone == 0).sum()) == len(PELVIS) + len(THORAX)
+    for none in (((("no-such-joint",), "root"),), ((("spine04",), "no-such-bone"),)):
+        torch.testing.assert_close(MarkerBody(model, markers, rigid=none).marker_weights, plain.marker_weights,
+                                   rtol=0, atol=0)
+    for bad in ("spine04", (("spine04", "root"),), ((("spine04",), 3),), (((1,), "root"),)):
+        with pytest.raises(ValueError, match="rigid"):
+            MarkerBody(model, markers, rigid=bad)

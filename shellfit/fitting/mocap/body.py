@@ -42,21 +42,21 @@ class MarkerBody:
         weights go to its nearest kept ancestor and its kept descendants hang from that ancestor,
         which is exact while the folded joint does not rotate (the root is always kept).
     dtype : torch dtype
-    rigid_root : tuple of str
-        Keywords of joint names: a marker whose most weighted bone (by the model's skinning weights) matches
-        one is skinned *rigidly with the root*, every weight of its triangle's corners moved to the root
-        (its rest point moves by the root's rigid transform, :meth:`skin`), e.g. ``("spine05", "spine04")``
-        for Anny's pelvis skin (:attr:`~shellfit.fitting.mocap.config.MocapConfig.rigid_root`); ``()``: the
-        model's weights.
-        :attr:`rigid` flags those markers; :meth:`segments` uses the model's weights.
+    rigid : tuple of (tuple of str, str)
+        Rigid bindings ``(keywords, bone)``: a marker whose most weighted bone (by the model's skinning weights)
+        has a name containing one of ``keywords`` is skinned *rigidly with* the kept joint named ``bone``, every
+        weight of its triangle's corners moved to that bone (its rest point moves by the bone's rigid transform,
+        :meth:`skin`); the first matching binding wins, a ``bone`` the reduced tree lacks binds nothing. E.g.
+        ``((("spine05", "spine04"), "root"), (("spine02", "spine01"), "spine01"))`` for Anny's pelvis and thorax
+        skin (:attr:`~shellfit.fitting.mocap.config.MocapConfig.rigid`); ``()``: the model's weights.
+        :attr:`rigid_bone` holds each marker's bone (-1: none); :meth:`segments` uses the model's weights.
     """
 
-    def __init__(self, model, markers: MarkerSet, frozen=DEFAULT_FROZEN, dtype=torch.float64, rigid_root=()):
+    def __init__(self, model, markers: MarkerSet, frozen=DEFAULT_FROZEN, dtype=torch.float64, rigid=()):
         if int(markers.faces.max()) >= model.faces.shape[0]:
             raise ValueError(f"markers: refer to face {int(markers.faces.max())} but the model has "
                              f"{model.faces.shape[0]} faces")
-        if isinstance(rigid_root, str) or not all(isinstance(k, str) for k in rigid_root):
-            raise ValueError(f"rigid_root: expected a tuple of joint-name keywords, got {rigid_root!r}")
+        _validate_rigid(rigid)
         self.model, self.markers, self.dtype = model, markers, dtype
         J = model.num_joints
         parents = list(model.parents)
@@ -86,14 +86,21 @@ class MarkerBody:
         fold[torch.arange(J), torch.as_tensor([pos[int(t)] for t in target])] = 1.0
         self.weights = model.weights.to(dtype)[sub] @ fold   # (S, Jr) the model's (folded) skinning weights
         corner = self.weights[self.tri] * self.bary[:, :, None]                  # (M, 3, Jr) b_c w_cd
-        self.skin_weights = corner.sum(1)                                        # (M, Jr) before rigid_root
+        self.skin_weights = corner.sum(1)                                        # (M, Jr) before ``rigid``
         kept_names = [model.joint_names[int(j)].lower() for j in kept]
         top = self.skin_weights.argmax(1).tolist()
-        self.rigid = torch.tensor([any(k.lower() in kept_names[d] for k in rigid_root) for d in top], dtype=torch.bool)
-        if bool(self.rigid.any()):                           # a rigid marker: corner c weighs b_c, on the root
+        bone = torch.full((len(top),), -1, dtype=torch.long)
+        for keys, target in rigid:                           # the first matching binding wins
+            if target.lower() not in kept_names:
+                continue
+            hit = torch.tensor([any(k.lower() in kept_names[d] for k in keys) for d in top], dtype=torch.bool)
+            bone[hit & (bone < 0)] = kept_names.index(target.lower())
+        self.rigid_bone = bone                                                   # (M,) -1: skinned as the model
+        r = torch.nonzero(bone >= 0).flatten()
+        if r.numel():                                        # a rigid marker: corner c weighs b_c, on its bone
             corner = corner.clone()
-            corner[self.rigid] = 0.0
-            corner[self.rigid, :, 0] = self.bary[self.rigid]
+            corner[r] = 0.0
+            corner[r[:, None], torch.arange(3)[None], bone[r][:, None]] = self.bary[r]
         self.corner_weights = corner                                             # (M, 3, Jr)
         self.marker_weights = corner.sum(1)                                      # (M, Jr)
         rp = self.tree.parents
@@ -134,7 +141,7 @@ class MarkerBody:
         """Body segment (limb) of every marker ``(M,) int64``: the branch of the reduced kinematic tree
         that holds the marker's most weighted bone, named by the joint just below the branching joint
         it hangs from (a leg, an arm, the head, the torso); the root's own markers form segment 0. The bone is
-        the most weighted by the model's skinning weights (:attr:`skin_weights`, before ``rigid_root``), so the
+        the most weighted by the model's skinning weights (:attr:`skin_weights`, before ``rigid``), so the
         segments, and the held-out folds made from them, do not depend on that binding."""
         parents = self.tree.parents
         children = np.bincount(np.asarray(parents[1:], dtype=np.int64), minlength=len(parents))
@@ -454,3 +461,11 @@ def rigid_init(body: MarkerBody, rest_markers: torch.Tensor, rest_joints: torch.
         transl[t] = tr + R @ j0 - j0
     return orient, transl
 
+
+def _validate_rigid(rigid) -> None:
+    """``rigid``: a tuple of ``(keywords, bone)`` pairs, ``keywords`` a tuple of strings and ``bone`` a string."""
+    ok = isinstance(rigid, (tuple, list)) and all(
+        isinstance(g, (tuple, list)) and len(g) == 2 and isinstance(g[1], str) and isinstance(g[0], (tuple, list))
+        and all(isinstance(k, str) for k in g[0]) for g in rigid)
+    if not ok:
+        raise ValueError(f"rigid: expected a tuple of (joint-name keywords, bone name) pairs, got {rigid!r}")

@@ -69,15 +69,19 @@ class MocapConfig:
     ``("lowerarm01",)``: the elbow pronates the forearm, the second limb bone being folded; :meth:`~shellfit.
     fitting.mocap.body.MarkerBody.hinge_axes`). Tried on 05_03 for the elbows: held-out markers 23.4 -> 24.2 mm
     (the wrist markers worse), so none by default."""
-    rigid_root: tuple = ("spine05", "spine04")
-    """Joint-name keywords: the markers whose most weighted bone (the model's skinning weights) matches one are
-    skinned rigidly with the root (:class:`~shellfit.fitting.mocap.body.MarkerBody`; (): the model's weights). Anny
-    weights the skin of the pelvis (iliac crests, sacrum: the CMU and MPI ``*FWT``/``*BWT`` markers) to the lower
-    spine bones ``spine05``/``spine04`` (and some to ``spine03``/``spine02``), which bend with the lumbar spine, while
-    the hip joints hang from the root through ``pelvis.L/R``; the pelvis markers then do not hold the hip joints
-    (with a thigh and a waist marker held out the hip joint moved by 35 mm). Chosen on 05_03 (8 folds by limb, every
-    4th frame held out): held-out markers 20.2 -> 18.5 mm (only the ``spine05``/``spine04`` weights moved: 20.7; 70 %
-    of every weight moved: 19.1); binding the shoulder markers rigidly to ``shoulder01`` as well: 18.8 (not kept)."""
+    rigid: tuple = ((("spine05", "spine04"), "root"), (("spine02", "spine01"), "spine01"))
+    """Rigid marker bindings ``(keywords, bone)``: a marker whose most weighted bone (the model's skinning weights)
+    matches one of ``keywords`` is skinned rigidly with ``bone`` (:class:`~shellfit.fitting.mocap.body.MarkerBody`;
+    (): the model's weights). Anny weights the skin of the pelvis (iliac crests, sacrum: the CMU and MPI
+    ``*FWT``/``*BWT`` markers) to the lower spine bones ``spine05``/``spine04`` (and some to ``spine03``/``spine02``),
+    which bend with the lumbar spine, while the hip joints hang from the root through ``pelvis.L/R``: the pelvis
+    markers then do not hold the hip joints (with a thigh and a waist marker held out the hip joint moved by 35 mm).
+    The thorax markers (C7, CLAV, STRN, T10, RBAC: ``spine01``/``spine02`` skin) are bound to ``spine01``, a rigid
+    rib cage. Chosen on 05_03 (8 folds by limb, every 4th frame held out): held-out markers 20.2 mm with Anny's
+    weights, 18.5 with the pelvis bound to the root, 17.2 with the thorax to ``spine01`` as well (to ``spine02``:
+    17.5; only C7, CLAV, STRN and T10: 17.9). Pelvis: only the ``spine05``/``spine04`` weights moved 20.7, 70 % of
+    every weight 19.1. Tried on top, not kept: the shoulder markers on ``shoulder01`` 18.8 (pelvis binding only), the
+    knee markers on the thigh 17.5, the elbow markers on the upper arm 19.4, the ankle markers on the shank 17.3."""
     stage1_joint_priors: bool = True
     """Stage I uses stage II's per-joint priors too (the ``secondary`` multipliers and the ``hinge_prior``), so
     that the marker placement is estimated with the poses split over redundant joints as stage II splits them

@@ -115,7 +115,7 @@ class MocapFitter:
 
     def _body(self, names):
         ms = self.layout.subset(names)
-        return MarkerBody(self.model, ms, self.config.frozen, self.dtype, self.config.rigid_root)
+        return MarkerBody(self.model, ms, self.config.frozen, self.dtype, self.config.rigid)
 
     def matched_names(self, labels) -> list:
         """The layout markers that ``labels`` match (the markers a fit uses), silently."""

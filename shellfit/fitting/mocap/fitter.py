@@ -7,7 +7,9 @@ is pushed out along the interpolated normal by ``d_m`` (default 9.5 mm, skin plu
 .. math:: \bar m_m(\beta) = \sum_k b_{mk} \bar v_{f_{mk}}(\beta) + s_{m1} u_{m1} + s_{m2} u_{m2} + d_m n_m(\beta),
 
 and follows the body by linear blend skinning with the barycentric blend of its triangle's vertex
-weights, ``m_m = (\sum_c w_{mc} A_c(\theta, \beta)) \bar m_m``. Only the markers are skinned (not
+weights, ``m_m = (\sum_c w_{mc} A_c(\theta, \beta)) \bar m_m``; the pelvis and thorax markers are skinned rigidly
+with the root and ``spine01`` instead (:attr:`MocapConfig.rigid`: Anny's pelvis skin bends with the lumbar bones,
+while the hip joints hang from the root). Only the markers are skinned (not
 the mesh), and joints that carry no marker motion (fingers, toes, eyes by default) are folded
 into their nearest kept ancestor, which is exact while their rotations are zero; so a frame costs a
 forward-kinematics pass over a few dozen joints and ``M`` skinned points.

@@ -61,6 +61,8 @@ from .refine import (
     consistent_zoomout,
     farthest_point_sampling,
     groupwise_icp,
+    linear_latent_solve,
+    linear_refinement,
     pair_graph,
     synchronize,
 )
@@ -81,6 +83,7 @@ __all__ = [
     "optimize_groupwise",
     "choose_reference",
     "farthest_point_sampling", "synchronize", "consistent_zoomout", "groupwise_icp",
+    "linear_latent_solve", "linear_refinement",
     "pair_graph", "dirichlet_ratio", "select_per_shape",
     "nearest_neighbors", "nearest_neighbors_both", "p2p_from_fmap", "fmap_from_p2p", "transfer_functions", "transfer_colors",
     "edge_graph", "geodesic_distances", "GeodesicErrors", "CollectionEvaluator", "geodesic_errors", "cumulative_curve",

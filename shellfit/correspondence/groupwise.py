@@ -50,18 +50,21 @@ class GroupwiseConfig:
 
 @dataclass(frozen=True)
 class FunctionalMapNetwork:
-    """Cycle-consistent maps of a collection: ``C_ij = Y_j Y_i^T``.
+    """Cycle-consistent maps of a collection: ``C_ij = Y_j Y_i^{-1}`` (``= Y_j Y_i^T`` for orthogonal ``Y_i``).
 
     Attributes
     ----------
     bases : list of N LBBasis
-    Y : (N, K, K) float array, orthogonal, ``Y[reference] = I``
+    Y : (N, K, K) float array, invertible, ``Y[reference] = I``
     reference : int
+    orthogonal : bool, whether the ``Y_i`` are orthogonal (the groupwise solve, the consistent ZoomOut);
+        False after :func:`.refine.linear_refinement`, whose maps need not preserve area
     """
 
     bases: list
     Y: np.ndarray
     reference: int
+    orthogonal: bool = True
 
     @property
     def n(self) -> int:
@@ -73,7 +76,9 @@ class FunctionalMapNetwork:
 
     def fmap(self, i: int, j: int) -> np.ndarray:
         """Functional map ``C_ij (K, K)`` taking coefficients on shape ``i`` to shape ``j``."""
-        return self.Y[j] @ self.Y[i].T
+        if self.orthogonal:
+            return self.Y[j] @ self.Y[i].T
+        return np.linalg.solve(self.Y[i].T, self.Y[j].T).T  # Y_j Y_i^{-1}
 
     def fmaps(self) -> dict:
         """All ordered-pair maps ``{(i, j): C_ij}``."""

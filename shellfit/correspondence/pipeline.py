@@ -12,7 +12,7 @@ from .descriptors import heat_kernel_signature, normalize_functions, wave_kernel
 from .fmap import FMapConfig, fit_fmap, spectral_shape
 from .groupwise import FunctionalMapNetwork, GroupwiseConfig, choose_reference, optimize_groupwise
 from .laplacian import laplace_beltrami_basis
-from .refine import consistent_zoomout, groupwise_icp, pair_graph, synchronize
+from .refine import consistent_zoomout, groupwise_icp, linear_refinement, pair_graph, synchronize
 from .repair import RepairedMesh, as_mesh_arrays, repair_mesh
 from .selection import select_per_shape
 
@@ -72,6 +72,9 @@ class MatchConfig:
         more than ``agree_tol`` in relative Frobenius norm (:func:`_runs_agree`; the block of an orthogonal
         matrix has norm ``sqrt(k)``): two initial sizes that fall into the same basin on every shape leave
         nothing for the selection to repair. 0 runs every size
+    linear_iter : int, iterations of :func:`.refine.linear_refinement` after the consistent ZoomOut (``refine=
+        'zoomout'`` only): the same objective at size ``k_final`` without the orthogonality of the ``Y_i``, so that
+        maps between bodies of different proportions need not preserve area; 0 turns it off (orthogonal ``Y_i``)
     fmap, group : weights of the pairwise and groupwise energies
     """
 
@@ -99,6 +102,7 @@ class MatchConfig:
     k_select: int | None = None  # stage: per-shape selection
     select_orient: float = 10.0  # stage: per-shape selection
     agree_tol: float = 0.15  # stage: per-shape selection
+    linear_iter: int = 12  # stage: refinement (linear, after the consistent ZoomOut)
     fmap: FMapConfig = field(default_factory=FMapConfig)  # stage: pairwise maps
     group: GroupwiseConfig = field(default_factory=GroupwiseConfig)  # stage: groupwise maps
 
@@ -182,6 +186,8 @@ def _validate_config(cfg: MatchConfig, n_verts: list) -> None:
         raise ValueError(f"k_alternatives: expected a tuple of integers, got {cfg.k_alternatives!r}") from None
     if any(a < 2 for a in alts):
         raise ValueError(f"k_alternatives: expected sizes >= 2, got {tuple(alts)}")
+    if isinstance(cfg.linear_iter, bool) or int(cfg.linear_iter) != cfg.linear_iter or cfg.linear_iter < 0:
+        raise ValueError(f"linear_iter: expected an integer >= 0, got {cfg.linear_iter!r}")
     if not cfg.agree_tol >= 0:
         raise ValueError(f"agree_tol: expected a tolerance >= 0, got {cfg.agree_tol}")
     if cfg.refine == "zoomout" and cfg.k_final < cfg.k:
@@ -293,6 +299,10 @@ def match_shapes(verts: list, faces: list | None = None, cfg: MatchConfig = Matc
         net = consistent_zoomout(net, cfg.k_final, cfg.step, cfg.subsample, cfg.max_neighbors,
                                  latent_ratio=cfg.latent_ratio, step_high=cfg.step_high)
         _add(timings, "refine", time.perf_counter() - t0)
+    if cfg.refine == "zoomout" and cfg.linear_iter > 0:
+        t0 = time.perf_counter()
+        net = linear_refinement(net, int(cfg.linear_iter), cfg.subsample, cfg.max_neighbors)
+        timings["linear"] = time.perf_counter() - t0
     return MatchResult(net, initial, pairwise, timings, choice, meshes, diagnostics)
 
 

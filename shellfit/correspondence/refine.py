@@ -33,7 +33,8 @@ from .groupwise import FunctionalMapNetwork
 from .laplacian import LBBasis
 from .p2p import nearest_neighbors, nearest_neighbors_both
 
-__all__ = ["farthest_point_sampling", "synchronize", "consistent_zoomout", "groupwise_icp", "pair_graph"]
+__all__ = ["farthest_point_sampling", "synchronize", "consistent_zoomout", "groupwise_icp", "pair_graph",
+           "linear_latent_solve", "linear_refinement"]
 
 log = logging.getLogger(__name__)
 
@@ -115,6 +116,28 @@ def synchronize(K: dict, Y0: np.ndarray, reference: int = 0, n_iter: int = 10, t
     return Y @ g[None]
 
 
+def _pair_blocks(P: list, E: list, pairs: list, gram: bool = False) -> tuple:
+    """Point maps between the samples of every pair by nearest neighbours of the embeddings ``E[i] (S_i, m)``,
+    and the blocks of the refinement objective in the sampled basis functions ``P[i] (S_i, k)``: for each pair
+    ``K_ij = (P_i^T P_j[t_ij] + P_i[t_ji]^T P_j) / (S_i + S_j)`` and, with ``gram``, the Gram blocks
+    ``G_ij = (P_i^T P_i + P_i[t_ji]^T P_i[t_ji]) / (S_i + S_j)`` (of ``i``) and
+    ``G_ji = (P_j[t_ij]^T P_j[t_ij] + P_j^T P_j) / (S_i + S_j)`` (of ``j``) -> ``(K, G)`` dicts over the pairs."""
+    K, G = {}, {}
+    for i, j in pairs:
+        Pi, Pj = P[i], P[j]
+        if E[i].shape[1] > 8:
+            t_ij, t_ji = nearest_neighbors_both(E[i], E[j])  # sample of i -> sample of j, and back
+        else:
+            t_ij, t_ji = nearest_neighbors(E[i], E[j]), nearest_neighbors(E[j], E[i])
+        w = len(Pi) + len(Pj)
+        K[(i, j)] = (Pi.T @ Pj[t_ij] + Pi[t_ji].T @ Pj) / w
+        if gram:
+            Pit, Pjt = Pi[t_ji], Pj[t_ij]
+            G[(i, j)] = (Pi.T @ Pi + Pit.T @ Pit) / w
+            G[(j, i)] = (Pjt.T @ Pjt + Pj.T @ Pj) / w
+    return K, G
+
+
 def _groupwise(net: FunctionalMapNetwork, sizes: list, subsample: int, max_neighbors, n_sync: int,
                seed: int, latent_ratio: float = 1.0) -> FunctionalMapNetwork:
     if not 0.0 < latent_ratio <= 1.0:
@@ -131,15 +154,7 @@ def _groupwise(net: FunctionalMapNetwork, sizes: list, subsample: int, max_neigh
         k = Y.shape[-1]
         m = max(1, int(np.ceil(latent_ratio * k)))  # leading latent functions used for the point maps
         E = [bases[i].evecs[subs[i], :k] @ Y[i][:, :m] for i in range(n)]
-        K = {}
-        for i, j in pairs:
-            Pi = bases[i].evecs[subs[i], :k_new]
-            Pj = bases[j].evecs[subs[j], :k_new]
-            if m > 8:
-                t_ij, t_ji = nearest_neighbors_both(E[i], E[j])  # sample of i -> sample of j, and back
-            else:
-                t_ij, t_ji = nearest_neighbors(E[i], E[j]), nearest_neighbors(E[j], E[i])
-            K[(i, j)] = (Pi.T @ Pj[t_ij] + Pi[t_ji].T @ Pj) / (len(subs[i]) + len(subs[j]))
+        K = _pair_blocks([bases[i].evecs[subs[i], :k_new] for i in range(n)], E, pairs)[0]
         Yp = np.tile(np.eye(k_new), (n, 1, 1))
         Yp[:, :k, :k] = Y
         Y = synchronize(K, Yp, net.reference, n_iter=n_sync)
@@ -197,3 +212,105 @@ def groupwise_icp(net: FunctionalMapNetwork, n_iter: int = 10, subsample: int = 
                   max_neighbors: int | None = None, n_sync: int = 5, seed: int = 0) -> FunctionalMapNetwork:
     """Groupwise spectral ICP at fixed size ``net.k`` (``n_iter`` alternations)."""
     return _groupwise(net, [net.k] * n_iter, subsample, max_neighbors, n_sync, seed)
+
+
+def linear_latent_solve(K: dict, G: dict, n: int, reference: int = 0) -> np.ndarray:
+    """Minimiser of the refinement objective over unconstrained latent maps, ``Y_ref = I`` fixed.
+
+    .. math::  \\min_{Y_i,\\, i \\ne r} \\sum_{(i, j)} \\operatorname{tr}(Y_i^\\top G_{ij} Y_i)
+               - 2 \\operatorname{tr}(Y_i^\\top K_{ij} Y_j) + \\operatorname{tr}(Y_j^\\top G_{ji} Y_j),
+               \\qquad Y_r = I
+
+    i.e. :math:`\\sum \\|\\Phi_i Y_i - \\Pi_{ij} \\Phi_j Y_j\\|^2` over the sampled point maps of both directions
+    (:func:`_pair_blocks`), a linear least-squares problem: the block normal equations ``H_FF Y_F = -H_Fr``
+    (``F`` the shapes other than the reference; ``H`` has ``sum_j G_ij`` on its diagonal blocks and ``-K_ij``
+    off the diagonal, non-zero only for the pairs, so sparse) are solved by one sparse Cholesky
+    factorisation (:func:`shellfit.linalg.solve_spd`) with ``k`` right-hand sides.
+
+    Parameters
+    ----------
+    K : dict ``{(i, j): (k, k) array}`` over unordered pairs ``i < j``
+    G : dict ``{(i, j): (k, k) array}``, the Gram block of ``i`` in pair ``{i, j}``, for both orders
+    n : int, number of shapes; the pairs must connect them all (else ``H_FF`` is singular)
+    reference : int
+
+    Returns
+    -------
+    Y : (n, k, k) float array, ``Y[reference] = I``
+    """
+    import scipy.sparse as sp
+
+    from shellfit.linalg import NotPositiveDefiniteError, solve_spd
+
+    if not K:
+        raise ValueError("K: expected at least one pair")
+    k = next(iter(K.values())).shape[0]
+    free = [i for i in range(n) if i != reference]
+    pos = {i: a for a, i in enumerate(free)}
+    blocks = [[None] * len(free) for _ in free]
+    rhs = np.zeros((len(free) * k, k))
+    for (i, j), Kij in K.items():
+        for a, b, Kab in ((i, j, Kij), (j, i, Kij.T)):
+            if a == reference:
+                continue
+            pa = pos[a]
+            blocks[pa][pa] = G[(a, b)] if blocks[pa][pa] is None else blocks[pa][pa] + G[(a, b)]
+            if b == reference:
+                rhs[pa * k:(pa + 1) * k] += Kab  # -H_ar Y_r with Y_r = I
+            else:
+                blocks[pa][pos[b]] = -Kab if blocks[pa][pos[b]] is None else blocks[pa][pos[b]] - Kab
+    if any(blocks[a][a] is None for a in range(len(free))):
+        raise ValueError("K: every shape needs at least one pair")
+    H = sp.bmat([[None if B is None else sp.coo_matrix(B) for B in row] for row in blocks], format="csc")
+    H = 0.5 * (H + H.T)  # exact symmetry for the Cholesky backends
+    try:
+        sol = solve_spd(H, rhs)
+    except NotPositiveDefiniteError as exc:
+        raise ValueError(f"K: the pairs do not determine the maps (singular normal equations: {exc})") from None
+    Y = np.tile(np.eye(k), (n, 1, 1))
+    for a, i in enumerate(free):
+        Y[i] = sol[a * k:(a + 1) * k]
+    return Y
+
+
+def linear_refinement(net: FunctionalMapNetwork, n_iter: int = 12, subsample: int = 2000,
+                      max_neighbors: int | None = None, seed: int = 0) -> FunctionalMapNetwork:
+    """Refinement of a consistent network without the orthogonality constraint, at fixed size ``net.k``.
+
+    Alternates (``n_iter`` times) point maps between the samples of every pair (nearest neighbours of the
+    embeddings ``Phi_i Y_i``) with the exact minimiser of the same objective as the consistent ZoomOut,
+    :math:`\\sum_{(i,j)} \\|\\Phi_i Y_i - \\Pi_{ij} \\Phi_j Y_j\\|^2` (both directions, sampled), over invertible
+    rather than orthogonal ``Y_i`` (:func:`linear_latent_solve`, ``Y_ref = I``). An orthogonal ``Y_i`` makes
+    the map area-preserving in the spectral sense (``C^T C = I`` for area-normalised bases); between bodies of
+    different proportions (a child's head and an adult's) the true map is not, and the orthogonal optimum
+    slides along the surface to preserve area. The maps stay exactly cycle-consistent,
+    ``C_ij = Y_j Y_i^{-1}`` (``FunctionalMapNetwork(orthogonal=False)``). The latent least squares of
+    Consistent ZoomOut (Huang, Ren & Ovsjanikov 2020) also leaves the per-shape maps unconstrained; it fixes
+    the scale by ``sum_i Y_i^T Y_i = I`` where this fixes the reference's gauge.
+
+    Parameters
+    ----------
+    net : FunctionalMapNetwork, e.g. the result of :func:`consistent_zoomout`
+    n_iter : int >= 0, alternations
+    subsample : int, farthest-point samples per shape
+    max_neighbors : int, optional, limit the pairs (see :func:`pair_graph`)
+    seed : int, seeds the sampling and the pair graph
+
+    Returns
+    -------
+    FunctionalMapNetwork with ``orthogonal=False`` (``net`` itself when ``n_iter == 0``)
+    """
+    if int(n_iter) != n_iter or n_iter < 0:
+        raise ValueError(f"n_iter: expected an integer >= 0, got {n_iter}")
+    if n_iter == 0:
+        return net
+    bases, n, k = net.bases, net.n, net.k
+    subs = [farthest_point_sampling(b.verts, subsample, seed=seed + i) for i, b in enumerate(bases)]
+    pairs = pair_graph(n, max_neighbors, net.reference, seed)
+    P = [bases[i].evecs[subs[i], :k] for i in range(n)]  # (S_i, k)
+    Y = np.array(net.Y, dtype=np.float64)
+    for it in range(int(n_iter)):
+        K, G = _pair_blocks(P, [P[i] @ Y[i] for i in range(n)], pairs, gram=True)
+        Y = linear_latent_solve(K, G, n, net.reference)
+        log.debug("linear refinement iteration %d", it)
+    return FunctionalMapNetwork(bases, Y, net.reference, orthogonal=False)

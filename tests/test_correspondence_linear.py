@@ -1,0 +1,149 @@
+"""Linear (non-orthogonal) refinement of a consistent network: :func:`linear_latent_solve` against a naive
+least-squares solve, a known non-orthogonal map recovered, rigid-motion invariance, and on a non-isometric
+pair (a stretched bumpy sphere, known map) a lower error than the orthogonal network it starts from."""
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from shellfit.correspondence import (
+    FunctionalMapNetwork,
+    MatchConfig,
+    fmap_cycle_residual,
+    geodesic_errors,
+    laplace_beltrami_basis,
+    linear_latent_solve,
+    linear_refinement,
+    match_shapes,
+)
+from shellfit.correspondence.refine import _pair_blocks, pair_graph
+from .test_correspondence import SMALL, bumpy_sphere, shuffled
+
+
+def _random_problem(n=3, k=4, s=(40, 50, 45), seed=0):
+    rng = np.random.default_rng(seed)
+    P = [rng.standard_normal((m, k)) for m in s[:n]]
+    Y = np.stack([np.eye(k)] + [rng.standard_normal((k, k)) for _ in range(n - 1)])
+    return P, Y
+
+
+def _naive_solve(P, t, pairs, reference, k):
+    """Dense least squares of sum_(i,j) (|P_i Y_i - P_j[t_ij] Y_j|^2 + |P_i[t_ji] Y_i - P_j Y_j|^2) / (S_i + S_j)
+    with Y_ref = I, one column of the Y_i at a time (the columns decouple)."""
+    n = len(P)
+    free = [i for i in range(n) if i != reference]
+    col = {i: a * k for a, i in enumerate(free)}
+    rows_A, rows_b = [], []
+    for i, j in pairs:
+        w = 1.0 / np.sqrt(len(P[i]) + len(P[j]))
+        for Li, Lj in ((P[i], P[j][t[(i, j)]]), (P[i][t[(j, i)]], P[j])):
+            A = np.zeros((len(Li), len(free) * k))
+            b = np.zeros((len(Li), k))
+            for a, L, sgn in ((i, Li, 1.0), (j, Lj, -1.0)):
+                if a == reference:
+                    b -= sgn * w * L  # the known term moves to the right-hand side
+                else:
+                    A[:, col[a]:col[a] + k] += sgn * w * L
+            rows_A.append(A)
+            rows_b.append(b)
+    sol = np.linalg.lstsq(np.vstack(rows_A), np.vstack(rows_b), rcond=None)[0]
+    Y = np.tile(np.eye(k), (n, 1, 1))
+    for i in free:
+        Y[i] = sol[col[i]:col[i] + k]
+    return Y
+
+
+def test_linear_latent_solve_matches_naive_least_squares():
+    for reference in (0, 2):
+        P, Y = _random_problem()
+        pairs = pair_graph(3)
+        E = [P[i] @ Y[i] for i in range(3)]
+        K, G = _pair_blocks(P, E, pairs, gram=True)
+        # the point maps _pair_blocks used, recomputed naively (nearest neighbours of the embeddings)
+        t = {}
+        for i, j in pairs:
+            t[(i, j)] = ((E[i][:, None] - E[j][None]) ** 2).sum(-1).argmin(1)
+            t[(j, i)] = ((E[j][:, None] - E[i][None]) ** 2).sum(-1).argmin(1)
+        Ys = linear_latent_solve(K, G, 3, reference)
+        np.testing.assert_allclose(Ys, _naive_solve(P, t, pairs, reference, 4), atol=1e-9)
+        assert np.abs(Ys[reference] - np.eye(4)).max() == 0.0
+        # the K blocks are the ones the orthogonal synchronisation uses (unchanged by the gram option)
+        K0 = _pair_blocks(P, E, pairs)[0]
+        assert all(np.array_equal(K0[p], K[p]) for p in pairs)
+
+
+def test_linear_latent_solve_recovers_a_known_non_orthogonal_map():
+    """Shape 1's samples are a permutation of shape 0's with the functions mixed by an invertible, non-orthogonal
+    A (P_1 A = P_0[perm]): the objective is zero at Y_1 = A, and that is its unique minimiser."""
+    rng = np.random.default_rng(1)
+    k, m = 5, 60
+    P0 = rng.standard_normal((m, k))
+    A = np.eye(k) + 0.4 * rng.standard_normal((k, k))
+    assert np.abs(A.T @ A - np.eye(k)).max() > 0.1
+    perm = rng.permutation(m)
+    P1 = P0[perm] @ np.linalg.inv(A)
+    Y_start = A + 1e-3 * rng.standard_normal((k, k))  # close enough for the nearest neighbours to be exact
+    K, G = _pair_blocks([P0, P1], [P0, P1 @ Y_start], [(0, 1)], gram=True)
+    Y = linear_latent_solve(K, G, 2, 0)
+    np.testing.assert_allclose(Y[1], A, atol=1e-10)
+    np.testing.assert_allclose(Y[0], np.eye(k))
+
+
+def test_linear_latent_solve_validation():
+    P, Y = _random_problem()
+    K, G = _pair_blocks(P, [P[i] @ Y[i] for i in range(3)], [(0, 1)], gram=True)
+    with pytest.raises(ValueError, match="K: every shape"):
+        linear_latent_solve(K, G, 3, 0)  # shape 2 in no pair
+    with pytest.raises(ValueError, match="K: expected"):
+        linear_latent_solve({}, {}, 3, 0)
+
+
+def test_linear_refinement_rigid_motion_invariance_and_validation():
+    v, f = bumpy_sphere(3)
+    w = v * np.array([1.0, 1.0, 1.15])
+    net = match_shapes([v, w], [f, f], replace(SMALL, linear_iter=0)).network
+    out = linear_refinement(net, 3, subsample=300)
+    assert not out.orthogonal and out.k == net.k
+    assert np.abs(out.Y[net.reference] - np.eye(net.k)).max() == 0.0
+    # a rigid motion of the meshes changes neither the bases' functions nor the farthest-point samples
+    th = 0.7
+    R = np.array([[np.cos(th), -np.sin(th), 0.0], [np.sin(th), np.cos(th), 0.0], [0.0, 0.0, 1.0]])
+    moved = [replace(b, verts=b.verts @ R.T + np.array([0.3, -1.0, 2.0])) for b in net.bases]
+    out2 = linear_refinement(FunctionalMapNetwork(moved, net.Y, net.reference), 3, subsample=300)
+    np.testing.assert_allclose(out2.Y, out.Y, atol=1e-10)
+    assert linear_refinement(net, 0) is net
+    for bad in (-1, 1.5):
+        with pytest.raises(ValueError, match="n_iter"):
+            linear_refinement(net, bad)
+    with pytest.raises(ValueError, match="linear_iter"):
+        match_shapes([v, w], [f, f], replace(SMALL, linear_iter=-2))
+
+
+def test_linear_refinement_lowers_the_error_of_a_non_isometric_pair():
+    """A bumpy sphere against a copy whose upper half is stretched along z (not an isometry: the true map does
+    not preserve area), shuffled; the known map is the vertex permutation. The orthogonal network slides to
+    preserve area; the linear refinement reduces the geodesic error in both directions, and its maps stay
+    cycle-consistent (``C_ij = Y_j Y_i^{-1}``)."""
+    v, f = bumpy_sphere(3)
+    w = v.copy()
+    z = w[:, 2]
+    w[:, 2] = z * (1 + 0.3 * (z > 0) * z / z.max())
+    w2, f2, perm = shuffled(w, f, seed=3)
+    inv = np.argsort(perm)
+    errs = {}
+    for li in (0, 12):
+        net = match_shapes([v, w2], [f, f2], replace(SMALL, linear_iter=li)).network
+        errs[li] = (geodesic_errors(net.p2p(0, 1), inv, w2, f2).mean(), geodesic_errors(net.p2p(1, 0), perm, v, f).mean())
+        assert net.orthogonal == (li == 0)
+    assert errs[12][0] < 0.85 * errs[0][0] and errs[12][1] < 0.85 * errs[0][1], errs
+    # three shapes: exact cycle consistency of the non-orthogonal maps
+    w3, f3, _ = shuffled(w, f, seed=4)
+    net = match_shapes([v, w2, w3], [f, f2, f3], replace(SMALL, linear_iter=4)).network
+    assert not net.orthogonal and net.orthonormality_error() > 1e-6
+    assert fmap_cycle_residual(net.fmaps()) < 1e-10
+    C01, C12, C02 = net.fmap(0, 1), net.fmap(1, 2), net.fmap(0, 2)
+    np.testing.assert_allclose(C12 @ C01, C02, atol=1e-10)
+    np.testing.assert_allclose(net.fmap(1, 0) @ C01, np.eye(net.k), atol=1e-10)
+    assert MatchConfig().linear_iter > 0

@@ -11,6 +11,7 @@ import pytest
 from shellfit.correspondence import (
     FunctionalMapNetwork,
     MatchConfig,
+    consistent_zoomout,
     fmap_cycle_residual,
     geodesic_errors,
     laplace_beltrami_basis,
@@ -133,17 +134,39 @@ def test_linear_refinement_lowers_the_error_of_a_non_isometric_pair():
     w2, f2, perm = shuffled(w, f, seed=3)
     inv = np.argsort(perm)
     errs = {}
-    for li in (0, 12):
-        net = match_shapes([v, w2], [f, f2], replace(SMALL, linear_iter=li)).network
-        errs[li] = (geodesic_errors(net.p2p(0, 1), inv, w2, f2).mean(), geodesic_errors(net.p2p(1, 0), perm, v, f).mean())
-        assert net.orthogonal == (li == 0)
-    assert errs[12][0] < 0.85 * errs[0][0] and errs[12][1] < 0.85 * errs[0][1], errs
+    for rp, li in ((None, 0), (None, 12), (10, 12)):
+        net = match_shapes([v, w2], [f, f2], replace(SMALL, repass_k=rp, linear_iter=li)).network
+        errs[(rp, li)] = np.array([geodesic_errors(net.p2p(0, 1), inv, w2, f2).mean(),
+                                   geodesic_errors(net.p2p(1, 0), perm, v, f).mean()])
+        assert net.orthogonal == (li == 0 and rp is None)
+    # the linear refinement alone, then with the non-orthogonal second ZoomOut pass before it
+    assert (errs[(None, 12)] < 0.85 * errs[(None, 0)]).all(), errs
+    assert (errs[(10, 12)] < 0.85 * errs[(None, 12)]).all(), errs
     # three shapes: exact cycle consistency of the non-orthogonal maps
     w3, f3, _ = shuffled(w, f, seed=4)
-    net = match_shapes([v, w2, w3], [f, f2, f3], replace(SMALL, linear_iter=4)).network
+    net = match_shapes([v, w2, w3], [f, f2, f3], replace(SMALL, repass_k=10, linear_iter=4)).network
     assert not net.orthogonal and net.orthonormality_error() > 1e-6
     assert fmap_cycle_residual(net.fmaps()) < 1e-10
     C01, C12, C02 = net.fmap(0, 1), net.fmap(1, 2), net.fmap(0, 2)
     np.testing.assert_allclose(C12 @ C01, C02, atol=1e-10)
     np.testing.assert_allclose(net.fmap(1, 0) @ C01, np.eye(net.k), atol=1e-10)
-    assert MatchConfig().linear_iter > 0
+    assert MatchConfig().linear_iter > 0 and MatchConfig().repass_k is not None
+
+
+def test_non_orthogonal_zoomout_recovers_a_permutation_and_validation():
+    """The non-orthogonal consistent ZoomOut on a shuffled copy (an isometry): the known permutation is recovered,
+    the maps stay exactly cycle-consistent; ``repass_k`` is validated."""
+    v, f = bumpy_sphere(3)
+    v2, f2, perm = shuffled(v, f, seed=5)
+    inv = np.argsort(perm)
+    res = match_shapes([v, v2], [f, f2], replace(SMALL, refine="none"))
+    net = consistent_zoomout(res.network, 24, step=4, k_start=8, latent_ratio=0.8, orthogonal=False)
+    assert net.k == 24 and not net.orthogonal
+    assert np.abs(net.Y[net.reference] - np.eye(24)).max() == 0.0
+    assert (net.p2p(0, 1) == inv).mean() > 0.99 and (net.p2p(1, 0) == perm).mean() > 0.99
+    np.testing.assert_allclose(net.fmap(1, 0) @ net.fmap(0, 1), np.eye(24), atol=1e-10)
+    orth = consistent_zoomout(res.network, 24, step=4, k_start=8, latent_ratio=0.8)
+    assert orth.orthogonal and orth.orthonormality_error() < 1e-10
+    for bad in (1, 2.5, True):
+        with pytest.raises(ValueError, match="repass_k"):
+            match_shapes([v, v2], [f, f2], replace(SMALL, repass_k=bad))

@@ -72,6 +72,11 @@ class MatchConfig:
         more than ``agree_tol`` in relative Frobenius norm (:func:`_runs_agree`; the block of an orthogonal
         matrix has norm ``sqrt(k)``): two initial sizes that fall into the same basin on every shape leave
         nothing for the selection to repair. 0 runs every size
+    repass_k : int or None, after the per-shape selection, a second consistent ZoomOut to ``k_final`` from the
+        leading ``repass_k x repass_k`` blocks of the selected maps, with unconstrained (non-orthogonal) ``Y_i``
+        (``consistent_zoomout(orthogonal=False)``): the selected mix's low frequencies are a better start than the
+        groupwise maps, and without orthogonality the maps between bodies of different proportions need not
+        preserve area; None (or a size >= ``k_final``) turns it off (``refine='zoomout'`` only)
     linear_iter : int, iterations of :func:`.refine.linear_refinement` after the consistent ZoomOut (``refine=
         'zoomout'`` only): the same objective at size ``k_final`` without the orthogonality of the ``Y_i``, so that
         maps between bodies of different proportions need not preserve area; 0 turns it off (orthogonal ``Y_i``)
@@ -102,6 +107,7 @@ class MatchConfig:
     k_select: int | None = None  # stage: per-shape selection
     select_orient: float = 10.0  # stage: per-shape selection
     agree_tol: float = 0.15  # stage: per-shape selection
+    repass_k: int | None = 20  # stage: refinement (second pass, non-orthogonal)
     linear_iter: int = 12  # stage: refinement (linear, after the consistent ZoomOut)
     fmap: FMapConfig = field(default_factory=FMapConfig)  # stage: pairwise maps
     group: GroupwiseConfig = field(default_factory=GroupwiseConfig)  # stage: groupwise maps
@@ -188,6 +194,9 @@ def _validate_config(cfg: MatchConfig, n_verts: list) -> None:
         raise ValueError(f"k_alternatives: expected sizes >= 2, got {tuple(alts)}")
     if isinstance(cfg.linear_iter, bool) or int(cfg.linear_iter) != cfg.linear_iter or cfg.linear_iter < 0:
         raise ValueError(f"linear_iter: expected an integer >= 0, got {cfg.linear_iter!r}")
+    if cfg.repass_k is not None and (isinstance(cfg.repass_k, bool) or int(cfg.repass_k) != cfg.repass_k
+                                     or cfg.repass_k < 2):
+        raise ValueError(f"repass_k: expected None or an integer >= 2, got {cfg.repass_k!r}")
     if not cfg.agree_tol >= 0:
         raise ValueError(f"agree_tol: expected a tolerance >= 0, got {cfg.agree_tol}")
     if cfg.refine == "zoomout" and cfg.k_final < cfg.k:
@@ -299,6 +308,11 @@ def match_shapes(verts: list, faces: list | None = None, cfg: MatchConfig = Matc
         net = consistent_zoomout(net, cfg.k_final, cfg.step, cfg.subsample, cfg.max_neighbors,
                                  latent_ratio=cfg.latent_ratio, step_high=cfg.step_high)
         _add(timings, "refine", time.perf_counter() - t0)
+    if cfg.refine == "zoomout" and cfg.repass_k is not None and cfg.repass_k < net.k:
+        t0 = time.perf_counter()
+        net = consistent_zoomout(net, cfg.k_final, cfg.step, cfg.subsample, cfg.max_neighbors, k_start=int(cfg.repass_k),
+                                 latent_ratio=cfg.latent_ratio, step_high=cfg.step_high, orthogonal=False)
+        timings["repass"] = time.perf_counter() - t0
     if cfg.refine == "zoomout" and cfg.linear_iter > 0:
         t0 = time.perf_counter()
         net = linear_refinement(net, int(cfg.linear_iter), cfg.subsample, cfg.max_neighbors)

@@ -139,7 +139,7 @@ def _pair_blocks(P: list, E: list, pairs: list, gram: bool = False) -> tuple:
 
 
 def _groupwise(net: FunctionalMapNetwork, sizes: list, subsample: int, max_neighbors, n_sync: int,
-               seed: int, latent_ratio: float = 1.0) -> FunctionalMapNetwork:
+               seed: int, latent_ratio: float = 1.0, orthogonal: bool = True) -> FunctionalMapNetwork:
     if not 0.0 < latent_ratio <= 1.0:
         raise ValueError(f"latent_ratio: expected a value in (0, 1], got {latent_ratio}")
     bases = net.bases
@@ -154,18 +154,21 @@ def _groupwise(net: FunctionalMapNetwork, sizes: list, subsample: int, max_neigh
         k = Y.shape[-1]
         m = max(1, int(np.ceil(latent_ratio * k)))  # leading latent functions used for the point maps
         E = [bases[i].evecs[subs[i], :k] @ Y[i][:, :m] for i in range(n)]
-        K = _pair_blocks([bases[i].evecs[subs[i], :k_new] for i in range(n)], E, pairs)[0]
-        Yp = np.tile(np.eye(k_new), (n, 1, 1))
-        Yp[:, :k, :k] = Y
-        Y = synchronize(K, Yp, net.reference, n_iter=n_sync)
+        K, G = _pair_blocks([bases[i].evecs[subs[i], :k_new] for i in range(n)], E, pairs, gram=not orthogonal)
+        if orthogonal:
+            Yp = np.tile(np.eye(k_new), (n, 1, 1))
+            Yp[:, :k, :k] = Y
+            Y = synchronize(K, Yp, net.reference, n_iter=n_sync)
+        else:
+            Y = linear_latent_solve(K, G, n, net.reference)
         log.debug("groupwise refinement at k=%d", k_new)
-    return FunctionalMapNetwork(bases, Y, net.reference)
+    return FunctionalMapNetwork(bases, Y, net.reference, orthogonal=orthogonal)
 
 
 def consistent_zoomout(net: FunctionalMapNetwork, k_final: int, step: int = 5, subsample: int = 1000,
                        max_neighbors: int | None = None, n_sync: int = 5, seed: int = 0,
                        k_start: int | None = None, latent_ratio: float = 1.0,
-                       step_high: tuple | None = None) -> FunctionalMapNetwork:
+                       step_high: tuple | None = None, orthogonal: bool = True) -> FunctionalMapNetwork:
     """Consistent groupwise ZoomOut from ``net.k`` to ``k_final`` in steps of ``step`` (see module docstring).
 
     Parameters
@@ -184,6 +187,9 @@ def consistent_zoomout(net: FunctionalMapNetwork, k_final: int, step: int = 5, s
         more reliable than the newest ones (as the truncated canonical latent basis of Huang et al. 2020)
     step_high : ``(k_switch, step2)`` or None, steps of ``step2`` instead of ``step`` once the size exceeds
         ``k_switch`` (the high frequencies move little per step, so larger steps there save time)
+    orthogonal : bool, False: each size's ``Y_i`` is the unconstrained least-squares minimiser of the same
+        objective (:func:`linear_latent_solve`, as in :func:`linear_refinement`) instead of the orthogonal
+        synchronisation; the result has ``orthogonal=False``
     """
     if k_start is not None and k_start < net.k:
         Yt = np.stack([_polar(y[:k_start, :k_start]) for y in net.Y])
@@ -200,7 +206,7 @@ def consistent_zoomout(net: FunctionalMapNetwork, k_final: int, step: int = 5, s
             raise ValueError(f"step_high: expected a step >= 1, got {step_high[1]}")
         k = min(k + (int(step_high[1]) if big else step), k_final)
         sizes.append(k)
-    return _groupwise(net, sizes, subsample, max_neighbors, n_sync, seed, latent_ratio)
+    return _groupwise(net, sizes, subsample, max_neighbors, n_sync, seed, latent_ratio, orthogonal)
 
 
 def _polar(A: np.ndarray) -> np.ndarray:
@@ -304,13 +310,4 @@ def linear_refinement(net: FunctionalMapNetwork, n_iter: int = 12, subsample: in
         raise ValueError(f"n_iter: expected an integer >= 0, got {n_iter}")
     if n_iter == 0:
         return net
-    bases, n, k = net.bases, net.n, net.k
-    subs = [farthest_point_sampling(b.verts, subsample, seed=seed + i) for i, b in enumerate(bases)]
-    pairs = pair_graph(n, max_neighbors, net.reference, seed)
-    P = [bases[i].evecs[subs[i], :k] for i in range(n)]  # (S_i, k)
-    Y = np.array(net.Y, dtype=np.float64)
-    for it in range(int(n_iter)):
-        K, G = _pair_blocks(P, [P[i] @ Y[i] for i in range(n)], pairs, gram=True)
-        Y = linear_latent_solve(K, G, n, net.reference)
-        log.debug("linear refinement iteration %d", it)
-    return FunctionalMapNetwork(bases, Y, net.reference, orthogonal=False)
+    return _groupwise(net, [net.k] * int(n_iter), subsample, max_neighbors, 0, seed, 1.0, orthogonal=False)

@@ -7,7 +7,8 @@ matrices ``Y_i (k, k)`` (``Y_r = I``) and define every map by composition,
 .. math::  C_{ij} = Y_j Y_i^\\top \\quad (\\text{functions on } i \\to \\text{functions on } j),
 
 so ``C_ji = C_ij^T = C_ij^{-1}`` and ``C_jk C_ij = C_ik``: every cycle is consistent by
-construction. Because the ``Y_i`` are orthogonal, each term of the pairwise energy summed over
+construction (the refinement can relax the orthogonality afterwards, :func:`.refine.linear_refinement`:
+then ``C_ij = Y_j Y_i^{-1}``, still consistent). Because the ``Y_i`` are orthogonal, each term of the pairwise energy summed over
 all ordered pairs becomes a comparison of "latent" quantities,
 
 .. math::

@@ -20,7 +20,13 @@ The groupwise versions alternate
    (each update cannot decrease the objective), then re-gauged so that ``Y_ref = I``,
 
 with ``k' = k`` (ICP) or ``k' = k + step`` (consistent ZoomOut, new columns initialised with the
-identity). All maps stay exactly cycle-consistent throughout. This plays the role of Consistent
+identity). All maps stay exactly cycle-consistent throughout.
+
+Orthogonal ``Y_i`` make every map area-preserving (``C^T C = I`` for area-normalised bases). With
+``orthogonal=False`` (:func:`consistent_zoomout`, :func:`linear_refinement`) step 2 is instead the exact
+least-squares minimiser of the same objective over unconstrained ``Y_i`` with ``Y_ref = I``
+(:func:`linear_latent_solve`), and ``C_ij = Y_j Y_i^{-1}``: maps between shapes of different proportions
+need not preserve area. This plays the role of Consistent
 ZoomOut (Huang, Ren & Ovsjanikov 2020) without the latent-basis eigenproblem.
 """
 from __future__ import annotations

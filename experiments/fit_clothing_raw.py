@@ -117,6 +117,12 @@ def evaluate_sequence(folder, fitter, segment_factory, seg_only: bool = False) -
         row["posed_before_joint_per_frame_rms_mm"] = [
             1000 * surface_error(np.asarray(v), Fe, gt["body_vertices"][t], Fb).rms
             for t, v in enumerate(est["posed_vertices_before_joint"])]
+    if est.get("posed_vertices_stages"):
+        row["posed_per_stage_per_frame_rms_mm"] = {
+            k: [1000 * surface_error(np.asarray(v), Fe, gt["body_vertices"][t], Fb).rms for t, v in enumerate(vs)]
+            for k, vs in est["posed_vertices_stages"].items()}
+    if est.get("joint_info") is not None:
+        row["joint_info"] = est["joint_info"]
     if est.get("stage_seconds") is not None:
         row["stage_wall_seconds"] = {k: float(v) for k, v in est["stage_seconds"].items()}
     if est.get("skin") is not None:
@@ -152,8 +158,22 @@ def engine_fitter(model, config=None):
                "stages": res["stages"], "stage_seconds": res["stage_seconds"]}
         if res.get("before_joint") is not None:
             out["posed_vertices_before_joint"] = res["before_joint"]["vertices"].detach().numpy()
+            out["posed_vertices_stages"] = {k: v["vertices"].detach().numpy()
+                                            for k, v in res.get("joint_snapshots", {}).items()}
+            out["joint_info"] = _plain(res.get("joint_info", {}))
         return out
     return fit
+
+
+def _plain(x):
+    """JSON-ready copy of nested dicts / lists / tuples of numbers and strings."""
+    if isinstance(x, dict):
+        return {str(k): _plain(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_plain(v) for v in x]
+    if isinstance(x, (np.integer, np.floating)):
+        return x.item()
+    return x
 
 
 def summarise(rows) -> dict:

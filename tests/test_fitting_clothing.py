@@ -1,6 +1,7 @@
 """Body shape under clothing (shellfit.fitting.clothing, Zhang et al. CVPR 2017) on tiny synthetic cases;
 every stage runs through the fitting engine."""
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -12,6 +13,7 @@ from shellfit.fitting.clothing import (ClothingConfig, JointTerms, RestartConfig
                                        ShapeUnderClothing, SkinnedBody, TrackTerms, chain_skin_gaps, cloth_penalty,
                                        fit_canonical_shape, fit_shape, freeform_offsets, joint_cost,
                                        joint_sequence_fit, limb_chains, limb_restarts, point_to_surface_rms,
+                                       frame_costs, keep_lower_frames,
                                        pose_points, template_offsets, track, unpose_points)
 from shellfit.fitting.clothing.fusion import uniform_laplacian
 from shellfit.fitting.engine import SOLVER_NAME
@@ -446,6 +448,78 @@ def test_limb_restart_recovers_a_lost_arm(model, body):
         chain_skin_gaps(body, z, R0, ts, frames, skin_v[:10], chains)
 
 
+def _unrelated_arm_case(model, body):
+    """Three frames at their true poses; the middle frame's right arm is 1.0 rad away from its
+    neighbours' (unrelated key poses), so the temporal prior pulls it towards theirs."""
+    z, C, Rs, R0, ts, pts, labs, skin_v, skin_f = _fast_arm_case(model, body)
+    names = [nm.lower() for nm in model.joint_names]
+    arm = names.index("upperarm01.r")
+    Rs = torch.stack(Rs)
+    Rs[0, arm] = Rs[2, arm]
+    rj = body.rest(z)[1]
+    pts = list(pts)
+    from data_tools.synthetic import garment_regions
+    reg = garment_regions(model)
+    for f in (0,):
+        p, fi = _surface_samples(body.pose(C, rj, Rs[f], ts[f])["verts"].numpy(), body.faces_np, 600, 30 + f)
+        pts[f], labs[f] = p, ((reg[body.faces_np[fi]] > 0).sum(1) >= 2).astype(int)
+    skin = [(lab == 0).astype(float) for lab in labs]
+    state = SequenceState(pts, skin, z, Rs.clone(), torch.stack(ts), torch.zeros(model.num_vertices, 3, dtype=D),
+                          template=C, skin_vertices=skin_v, skin_faces=skin_f)
+    return state, arm
+
+
+def test_a_restart_that_worsens_its_frame_is_not_kept(model, body):
+    """With a strong temporal prior, a neighbour's arm lowers the joint objective (the temporal term)
+    but raises the restarted frame's own data terms: without ``own`` such a restart is accepted and the
+    arm moves away from the truth; with ``own`` (default) it is rejected, that frame is unchanged and
+    no frame's own objective rises."""
+    state, arm = _unrelated_arm_case(model, body)
+    terms = JointTerms(temporal=0.05)
+    cfg = RestartConfig(refine=3, hop_keep=0, sweeps=1)
+    frames = state.frames()
+
+    def own(s):
+        return frame_costs(body, frames, s.shape, s.template, s.rotations, s.transl, terms, s.skin_faces)
+
+    loose, info0 = limb_restarts(body, state, terms, replace(cfg, own=False))
+    worse = [f for f, c, _ in info0["accepted"] if own(loose)[f] > own(state)[f]]
+    assert worse, info0["accepted"]                                    # the temporal term alone takes it ...
+    f = worse[0]
+    ang = float(matrix_to_axis_angle(state.rotations[f, arm].T @ loose.rotations[f, arm]).norm())
+    assert ang > 0.3                                                    # ... and moves the arm off the truth
+    kept, info1 = limb_restarts(body, state, terms, cfg)
+    assert any(g == f for g, _, _ in info1["rejected_own"])
+    assert torch.equal(kept.rotations[f], state.rotations[f])
+    assert np.all(own(kept) <= own(state))
+    assert info1["cost_after"] <= info1["cost_before"]
+
+
+def test_keep_lower_frames_undoes_only_the_frames_an_update_worsened(model, body):
+    """Frame 0 improved by the update (kept), frame 1 worsened (put back); ties are kept; the costs are
+    the frames' own objectives (temporal prior excluded: invariant to its weight)."""
+    z, C, Rs, R0, ts, pts, labs, skin_v, skin_f = _fast_arm_case(model, body)
+    Rs, R0, ts = torch.stack(Rs), torch.stack(R0), torch.stack(ts)
+    frames = _frames(pts, labs)
+    prev, new = Rs.clone(), Rs.clone()
+    prev[0] = R0[1].clone()                                           # frame 0 starts off (wrong arm) ...
+    new[1] = R0[1].clone()                                            # ... frame 1 is moved off by the update
+    terms = JointTerms()
+    R, t, undone, costs = keep_lower_frames(body, frames, z, C, new, ts, prev, ts, terms, skin_f)
+    assert undone.tolist() == [False, True, False]
+    assert torch.equal(R, Rs) and torch.equal(t, ts)
+    assert costs[0, 0] < costs[0, 1] and costs[1, 0] > costs[1, 1] and costs[2, 0] == costs[2, 1]
+    own = frame_costs(body, frames, z, C, new, ts, terms, skin_f)
+    np.testing.assert_allclose(costs[:, 0], own)
+    np.testing.assert_allclose(frame_costs(body, frames, z, C, new, ts, replace(terms, temporal=1.0), skin_f), own)
+    _, _, same, _ = keep_lower_frames(body, frames, z, C, Rs, ts, Rs, ts, terms, skin_f)
+    assert not same.any()
+    with pytest.raises(ValueError, match="R_prev"):
+        keep_lower_frames(body, frames, z, C, new, ts, prev[:2], ts, terms, skin_f)
+    with pytest.raises(ValueError, match="transl"):
+        keep_lower_frames(body, frames, z, C, new, ts[:2], prev, ts, terms, skin_f)
+
+
 # ------------------------------------------------------------------ the pipeline
 def test_tiny_tight_sequence_recovers_body_on_the_engine(model, case, tiny_fit):
     seq, scans = case
@@ -462,6 +536,13 @@ def test_tiny_tight_sequence_recovers_body_on_the_engine(model, case, tiny_fit):
         assert stage in names, names
     assert {solver for _, solver in res["stages"]} == {SOLVER_NAME}
     assert "joint" in res["stage_seconds"] and res["before_joint"]["vertices"].shape == res["vertices"].shape
+    # the guard (default on) records the frames it put back; the snapshots after each joint step
+    assert set(res["joint_snapshots"]) == {"after_restart0", "after_joint", "after_restart1"}
+    info = res["joint_info"]
+    assert set(info["joint"]["undone"]) <= {0, 1} and "rejected_own" in info["restart0"]
+    own = np.asarray(info["joint"]["own_after_before"])
+    kept = [f for f in range(2) if f not in info["joint"]["undone"]]
+    assert all(own[f, 0] <= own[f, 1] for f in kept)
     # given labels: the state holds them (1 skin, 0 cloth) and no segmentation ran
     assert all(set(np.unique(s)) <= {0.0, 1.0} for s in res["skin_probability"])
 

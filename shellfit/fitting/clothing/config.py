@@ -181,6 +181,8 @@ class JointConfig:
     iterations: int = 60  # engine iterations (0: no joint solve)
     template: float = 0.3  # weight of the clothed-template term
     skin: float = 3.0  # weight of the skin term
+    guard: bool = True  # never worsen a frame: a limb restart must not raise its frame's own objective, and a
+    # frame whose own objective the joint solve raised gets its previous pose back (joint.keep_lower_frames)
 
     def __post_init__(self):
         check_fields(self)
@@ -261,7 +263,7 @@ _SAME_NAME = {
 }
 _PREFIXED = {
     "template": ("rounds", "inner", "sigma", "normal", "neighbours", "skin_pull", "lost", "skin_faces"),
-    "joint": ("iterations", "template", "skin"),
+    "joint": ("iterations", "template", "skin", "guard"),
     "restart": ("gate", "refine", "hops"),
 }
 FLAT_NAMES = {**{n: (sec, n) for sec, names in _SAME_NAME.items() for n in names},

@@ -22,7 +22,7 @@ complement of the frame blocks (:func:`shellfit.fitting.engine.solve_block_arrow
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
@@ -34,7 +34,8 @@ from shellfit.fitting.clothing.terms import PoseTerms, ScanFrames, SequenceProbl
 from shellfit.fitting.clothing.tracking import estimated_joints, prior_weights, temporal_terms
 from shellfit.fitting.engine import LMConfig, solve_least_squares
 
-__all__ = ["JointTerms", "JointResult", "joint_problem", "joint_sequence_fit", "joint_cost", "temporal_targets"]
+__all__ = ["JointTerms", "JointResult", "joint_problem", "joint_sequence_fit", "joint_cost", "temporal_targets",
+           "frame_costs", "keep_lower_frames"]
 
 
 @dataclass(frozen=True)
@@ -143,3 +144,59 @@ def joint_sequence_fit(body: SkinnedBody, frames: ScanFrames, z, C, R, transl, t
     res = solve_least_squares(sp.problem, list(free), LMConfig(iterations=iterations, lam=lam, ftol=1e-6))
     R1, t1, z1 = sp.unpack(res.values)
     return JointResult(z1, R1, t1, float(res.cost), res)
+
+
+def frame_costs(body: SkinnedBody, frames: ScanFrames, z, C, R, transl, terms: JointTerms = JointTerms(),
+                skin_faces=None) -> np.ndarray:
+    """``(T,)`` own objective of each frame: its data terms and pose prior at the shape ``z``, without the
+    temporal prior (which couples a frame to its neighbours' poses) and the shape prior."""
+    return joint_cost(body, frames, z, C, R, transl, replace(terms, temporal=0.0), skin_faces=skin_faces,
+                      per_frame=True)
+
+
+def keep_lower_frames(body: SkinnedBody, frames: ScanFrames, z, C, R, transl, R_prev, transl_prev,
+                      terms: JointTerms = JointTerms(), skin_faces=None):
+    """Undo the update of every frame whose own objective it increased.
+
+    Per frame ``f`` the pose ``(R_f, t_f)`` (after an update) is kept when
+    ``E_f(z, R_f, t_f) <= E_f(z, R^prev_f, t^prev_f)`` (:func:`frame_costs`, both at the same shape
+    ``z``, the temporal prior left out), otherwise the previous pose is put back. Nothing here uses
+    the ground truth.
+
+    Parameters
+    ----------
+    body : SkinnedBody
+    frames : ScanFrames
+    z : (P,) tensor
+        The shape after the update (shared by both evaluations).
+    C : (V, 3) tensor or None
+        Clothed template (see :func:`joint_problem`).
+    R, R_prev : (T, J, 3, 3) tensors
+        Local rotations after and before the update.
+    transl, transl_prev : (T, 3) tensors
+    terms : JointTerms
+    skin_faces : (F,) bool array or None
+
+    Returns
+    -------
+    R : (T, J, 3, 3) tensor
+    transl : (T, 3) tensor
+    undone : (T,) bool array
+        Frames put back to their previous pose.
+    costs : (T, 2) float array
+        Own objective after (column 0) and before (column 1) the update.
+    """
+    T = len(frames)
+    for name, a in (("R", R), ("R_prev", R_prev)):
+        if a.shape != (T, body.model.num_joints, 3, 3):
+            raise ValueError(f"{name}: expected shape ({T}, {body.model.num_joints}, 3, 3), got {tuple(a.shape)}")
+    for name, a in (("transl", transl), ("transl_prev", transl_prev)):
+        if a.shape != (T, 3):
+            raise ValueError(f"{name}: expected shape ({T}, 3), got {tuple(a.shape)}")
+    new = frame_costs(body, frames, z, C, R, transl, terms, skin_faces)
+    old = frame_costs(body, frames, z, C, R_prev, transl_prev, terms, skin_faces)
+    undone = ~(new <= old)
+    R, transl = R.clone(), transl.clone()
+    m = torch.as_tensor(undone)
+    R[m], transl[m] = R_prev[m], transl_prev[m]
+    return R, transl, undone, np.stack([new, old], 1)

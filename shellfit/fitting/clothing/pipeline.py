@@ -38,7 +38,7 @@ import torch
 from shellfit.fitting.clothing.align import align_sequence, stage_terms
 from shellfit.fitting.clothing.config import ClothingConfig
 from shellfit.fitting.clothing.fusion import fit_canonical_shape, fit_shape, freeform_offsets, fusion_points, uniform_laplacian
-from shellfit.fitting.clothing.joint import JointTerms, joint_sequence_fit
+from shellfit.fitting.clothing.joint import JointTerms, joint_sequence_fit, keep_lower_frames
 from shellfit.fitting.clothing.restart import RestartConfig, restart_sequence
 from shellfit.fitting.scans.segment import ScanSegmenter
 from shellfit.fitting.clothing.state import SequenceState
@@ -152,7 +152,9 @@ class ShapeUnderClothing:
             ``skin_probability`` (list of per-point arrays of the subsampled points) and ``points``,
             ``stages`` (list of ``(stage, solver)``), ``state`` (the final :class:`SequenceState`),
             ``seconds``, ``stage_seconds``; with the template also ``garment_offsets``,
-            ``pose_prior_scale`` and (joint solve) ``before_joint``.
+            ``pose_prior_scale`` and (joint solve) ``before_joint``, ``joint_snapshots`` (the same after
+            ``restart0``, ``joint``, ``restart1``) and ``joint_info`` (accepted / rejected restarts, frames
+            put back by the guard).
         """
         t0 = time.perf_counter()
         if labels is None and segment is None:
@@ -287,7 +289,9 @@ class ShapeUnderClothing:
         out = {"garment_offsets": None, "pose_prior_scale": prior_scale}
         if cfg.joint.iterations > 0:
             out["before_joint"] = self._snapshot(state)
-            state = self._joint(state, skin, tc.pose_prior * prior_scale, keep, times)
+            out["joint_snapshots"], out["joint_info"] = {}, {}
+            state = self._joint(state, skin, tc.pose_prior * prior_scale, keep, times, out["joint_snapshots"],
+                                out["joint_info"])
         out["garment_offsets"] = state.offsets
         out["state"] = state
         return out
@@ -300,8 +304,10 @@ class ShapeUnderClothing:
         return {"shape": state.shape.clone(), "transl": state.transl.clone(),
                 "pose": matrix_to_axis_angle(state.rotations), "vertices": v}
 
-    def _joint(self, state: SequenceState, skin, pose_prior, keep, times) -> SequenceState:
-        """Limb restarts, joint solve of the shape with all poses, limb restarts."""
+    def _joint(self, state: SequenceState, skin, pose_prior, keep, times, snapshots, info) -> SequenceState:
+        """Limb restarts, joint solve of the shape with all poses, limb restarts (``joint.guard``: none of
+        them may raise a frame's own objective); ``snapshots`` / ``info`` (dicts) receive the state after
+        each step and the restarts' and guard's records."""
         cfg, tc = self.config, self.config.terms
         ta = time.perf_counter()
         jt = JointTerms(template=cfg.joint.template, skin=cfg.joint.skin, sigma_template=cfg.template.sigma,
@@ -313,19 +319,34 @@ class ShapeUnderClothing:
         state.template = C if cfg.joint.template > 0 else None
         state.skin_vertices = skin_v
         state.skin_faces = skin_v[self.body.faces_np].all(1) if cfg.template.skin_faces else None
-        rc = RestartConfig(gate=cfg.restart.gate, refine=cfg.restart.refine, hop_chains=tuple(cfg.restart.hops))
+        guard = cfg.joint.guard
+        rc = RestartConfig(gate=cfg.restart.gate, refine=cfg.restart.refine, hop_chains=tuple(cfg.restart.hops),
+                           own=guard)
         if cfg.restart.refine > 0:
             tb = time.perf_counter()
-            state = restart_sequence(self.body, state, jt, rc, 0, "restart0")
+            info["restart0"] = {}
+            state = restart_sequence(self.body, state, jt, rc, 0, "restart0", guard, info["restart0"])
             times["restart0"] = time.perf_counter() - tb
-        r = joint_sequence_fit(self.body, state.frames(), state.shape, state.template, state.rotations, state.transl,
+            snapshots["after_restart0"] = self._snapshot(state)
+        frames = state.frames()
+        r = joint_sequence_fit(self.body, frames, state.shape, state.template, state.rotations, state.transl,
                                jt, iterations=cfg.joint.iterations, skin_faces=state.skin_faces)
-        state.shape, state.rotations, state.transl = r.z, r.R, r.transl
+        R, t = r.R, r.transl
+        if guard:
+            R, t, undone, costs = keep_lower_frames(self.body, frames, r.z, state.template, R, t, state.rotations,
+                                                    state.transl, jt, state.skin_faces)
+            info["joint"] = {"undone": np.flatnonzero(undone).tolist(), "own_after_before": costs.tolist()}
+            log.info("joint: frames put back (own objective rose) %s", info["joint"]["undone"])
+        state.shape, state.rotations, state.transl = r.z, R, t
         state.record("joint", r.result.solver)
+        snapshots["after_joint"] = self._snapshot(state)
         if cfg.restart.refine > 0:
             tb = time.perf_counter()
-            state = restart_sequence(self.body, state, jt, rc, cfg.joint.iterations, "restart1")
+            info["restart1"] = {}
+            state = restart_sequence(self.body, state, jt, rc, cfg.joint.iterations, "restart1", guard,
+                                     info["restart1"])
             times["restart1"] = time.perf_counter() - tb
+            snapshots["after_restart1"] = self._snapshot(state)
         state.offsets = (C - self.body.rest(state.shape)[0]) * keep
         times["joint"] = time.perf_counter() - ta
         return state

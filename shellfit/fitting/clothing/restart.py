@@ -15,7 +15,9 @@ The hands (``hop_chains``) are also offered *hops* of the wrist rotation ``R_w e
 refined by ``refine`` engine iterations of the joint objective with the shape fixed (all
 candidates of a chain in one batched solve) and kept only if the exact joint objective (temporal
 targets recomputed from the candidate poses) drops below that of the same refinement started from
-the current pose. Frames are swept forward then backward. The objective of a candidate is the
+the current pose and (``own``, default) the candidate frame's own terms (data terms and pose prior,
+without the temporal prior) do not increase: the temporal prior alone cannot pull a limb towards its
+neighbours' pose against the frame's own scan. Frames are swept forward then backward. The objective of a candidate is the
 cached objective of the other frames plus the candidate frame's own terms and the temporal terms
 of all frames (no other frame is re-evaluated). Nothing here uses the ground truth.
 """
@@ -29,7 +31,7 @@ import torch
 
 from shellfit.body.rotations import axis_angle_to_matrix, matrix_to_axis_angle
 from shellfit.fitting.clothing.body import SkinnedBody
-from shellfit.fitting.clothing.joint import JointTerms, joint_cost, joint_sequence_fit, temporal_targets
+from shellfit.fitting.clothing.joint import JointTerms, joint_cost, joint_sequence_fit, keep_lower_frames, temporal_targets
 from shellfit.fitting.clothing.state import SequenceState
 from shellfit.fitting.clothing.terms import ScanFrames
 
@@ -65,6 +67,9 @@ class RestartConfig:
         Hop angles (rad, in (0, pi]).
     hop_keep : int
         Hop candidates refined per frame (the best by the unrefined frame objective).
+    own : bool
+        Also require that the candidate frame's own objective (data terms and pose prior) does not
+        increase (a restart that worsens its frame is never kept).
     """
 
     gate: float = 0.01
@@ -75,6 +80,7 @@ class RestartConfig:
     hop_chains: tuple = ("wrist.l", "wrist.r")
     hop_angles: tuple = (np.pi / 4, np.pi / 2, np.pi)
     hop_keep: int = 2
+    own: bool = True
 
     def __post_init__(self):
         if not self.gate >= 0:
@@ -243,7 +249,8 @@ def limb_restarts(body: SkinnedBody, state: SequenceState, terms: JointTerms = J
     SequenceState
         A copy with the new poses.
     info : dict
-        ``cost_before``, ``cost_after``, ``tried`` and ``accepted`` (``(frame, chain, candidate)``).
+        ``cost_before``, ``cost_after``, ``tried``, ``accepted`` and ``rejected_own`` (candidates of
+        lower joint objective that raised their frame's own objective), each ``(frame, chain, candidate)``.
     """
     frames = state.frames()
     chains = limb_chains(body) if chains is None else list(chains)
@@ -255,7 +262,7 @@ def limb_restarts(body: SkinnedBody, state: SequenceState, terms: JointTerms = J
     obj = _Objective(body, frames, out.shape, out.template, terms, out.skin_faces)
     own = np.array([obj.frame_costs(f, R[f][None], t[f][None])[0] for f in range(T)])
     cost = float(own.sum()) + obj.temporal(R) + obj.shape
-    info = {"cost_before": cost, "tried": [], "accepted": []}
+    info = {"cost_before": cost, "tried": [], "accepted": [], "rejected_own": []}
     if T < 2 or not (chains or hop):
         info["cost_after"] = cost
         return out, info
@@ -305,7 +312,10 @@ def limb_restarts(body: SkinnedBody, state: SequenceState, terms: JointTerms = J
                 for k in range(len(cands)):
                     c1 = total(f, Rc[k], oc[k])
                     info["tried"].append((f, name, k))
-                    if np.isfinite(c1) and c1 < base and (best is None or c1 < best[0]):
+                    worse = config.own and not oc[k] <= own[f]
+                    if worse:
+                        info["rejected_own"].append((f, name, k))
+                    if np.isfinite(c1) and c1 < base and not worse and (best is None or c1 < best[0]):
                         best = (c1, k)
                 if best is not None:
                     k = best[1]
@@ -326,16 +336,29 @@ def _with(R, j, Rj):
 
 
 def restart_sequence(body: SkinnedBody, state: SequenceState, terms: JointTerms, config: RestartConfig = RestartConfig(),
-                     joint: int = 0, tag: str = "restart") -> SequenceState:
+                     joint: int = 0, tag: str = "restart", guard: bool = False, info: dict = None) -> SequenceState:
     """:func:`limb_restarts`, then (``joint > 0``, only where a restart was accepted) that many
-    iterations of :func:`~shellfit.fitting.clothing.joint.joint_sequence_fit`; recorded as ``tag``."""
-    out, info = limb_restarts(body, state, terms, config)
-    log.info("%s: accepted %s, objective %.6g -> %.6g (%d tried)", tag, info["accepted"], info["cost_before"],
-             info["cost_after"], len(info["tried"]))
+    iterations of :func:`~shellfit.fitting.clothing.joint.joint_sequence_fit`; recorded as ``tag``.
+    ``guard``: after those iterations the frames whose own objective rose are put back
+    (:func:`~shellfit.fitting.clothing.joint.keep_lower_frames`). ``info`` (a dict) receives
+    :func:`limb_restarts`' info and ``undone`` (frames put back)."""
+    out, inf = limb_restarts(body, state, terms, config)
+    log.info("%s: accepted %s, objective %.6g -> %.6g (%d tried, %d rejected by their frame's own objective)", tag,
+             inf["accepted"], inf["cost_before"], inf["cost_after"], len(inf["tried"]), len(inf["rejected_own"]))
     out.record(tag, "engine.levenberg_marquardt")
-    if joint > 0 and info["accepted"]:
-        r = joint_sequence_fit(body, out.frames(), out.shape, out.template, out.rotations, out.transl, terms,
+    inf["undone"] = []
+    if joint > 0 and inf["accepted"]:
+        frames = out.frames()
+        r = joint_sequence_fit(body, frames, out.shape, out.template, out.rotations, out.transl, terms,
                                iterations=joint, skin_faces=out.skin_faces)
-        out.shape, out.rotations, out.transl = r.z, r.R, r.transl
+        R, t = r.R, r.transl
+        if guard:
+            R, t, undone, _ = keep_lower_frames(body, frames, r.z, out.template, R, t, out.rotations, out.transl,
+                                                terms, out.skin_faces)
+            inf["undone"] = np.flatnonzero(undone).tolist()
+            log.info("%s-joint: frames put back (own objective rose) %s", tag, inf["undone"])
+        out.shape, out.rotations, out.transl = r.z, R, t
         out.record(f"{tag}-joint", r.result.solver)
+    if info is not None:
+        info.update(inf)
     return out

@@ -225,6 +225,9 @@ def main(argv=None) -> int:
     from shellfit.fitting.clothing import ClothingConfig
     config = ClothingConfig.from_flat(**json.loads(args.config)) if args.config else ClothingConfig()
     fit = engine_fitter(model, config) if args.fitter == "engine" else template_fitter(model)
+    # the naive baseline has no cloth term: never the cloth-only start
+    naive_fit = engine_fitter(model, config.replace_flat(segment_inside=False)) \
+        if args.fitter == "engine" and config.align.segment_inside else fit
     wanted = args.methods.split(",")
     methods = {}
     if "ours" in wanted or args.segmentation_only:
@@ -234,7 +237,7 @@ def main(argv=None) -> int:
     rows = []
     for folder in folders:
         for name, factory in methods.items():
-            row = evaluate_sequence(folder, fit, factory, args.segmentation_only)
+            row = evaluate_sequence(folder, naive_fit if name == "naive" else fit, factory, args.segmentation_only)
             row["method"] = name
             rows.append(row)
             log.info("%s %s: %s", row["sequence"], name, {k: v for k, v in row.items() if k not in ("sequence",)})

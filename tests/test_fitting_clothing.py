@@ -440,6 +440,8 @@ def test_limb_restart_recovers_a_lost_arm(model, body):
     assert {(f, c) for f, c, _ in info["accepted"]} == {(1, "upperarm01.r")}
     assert torch.equal(out.rotations[0], R0[0]) and torch.equal(out.rotations[2], R0[2])
     assert torch.equal(state.rotations, R0)                                      # the input state is not changed
+    out3, _ = limb_restarts(body, state, JointTerms(), RestartConfig(refine=3, hop_keep=0, coverage=0.08))
+    assert err(out3.rotations[1], out3.transl[1]) < 3e-3                      # a true recovery passes the coverage check
     out2, info2 = limb_restarts(body, state.copy(rotations=Rs.clone()), JointTerms(), RestartConfig(hop_keep=0))
     assert info2["accepted"] == [] and torch.equal(out2.rotations, Rs)
     with pytest.raises(ValueError, match="gate"):
@@ -493,6 +495,11 @@ def test_a_restart_that_worsens_its_frame_is_not_kept(model, body):
     assert torch.equal(kept.rotations[f], state.rotations[f])
     assert np.all(own(kept) <= own(state))
     assert info1["cost_after"] <= info1["cost_before"]
+    # the coverage check alone (own objective off) rejects it too
+    cov, info2 = limb_restarts(body, state, terms, replace(cfg, own=False, coverage=0.08))
+    assert all(g != f for g, _, _ in info2["accepted"]) and torch.equal(cov.rotations[f], state.rotations[f])
+    with pytest.raises(ValueError, match="coverage"):
+        RestartConfig(coverage=-0.1)
 
 
 def test_keep_lower_frames_undoes_only_the_frames_an_update_worsened(model, body):
@@ -595,6 +602,30 @@ def test_default_segment_hook_recovers_a_known_labelling(model, body):
     p = ScanSegmenter()(pts, rv.numpy(), body.faces_np)
     acc = ((p >= 0.5) == ~cloth).mean()
     assert acc > 0.95, acc
+
+
+def test_inside_start_segments_a_known_labelling(model, body):
+    """A 2 cm garment over the true body: the shape fitted to every point as a surface target lies on
+    the cloth and its segmentation calls cloth skin; the conservative start (``segment_inside``: the
+    shape fitted with every point cloth) lies under the cloth and its segmentation recovers the labels."""
+    z_true, C, Rs, ts, pts, labs, _, _ = _joint_case(model, body, frames=2, n=1500)
+    R, t = torch.stack(Rs), torch.stack(ts)
+    z0 = torch.zeros(body.num_shape, dtype=D)
+    on = fit_shape(body, _frames(pts, [np.zeros(len(p), dtype=np.int64) for p in pts]), z0, R, t)
+    suc = ShapeUnderClothing(model, _CFG.replace_flat(segment_inside=True))
+    state = SequenceState(pts, [np.zeros(len(p)) for p in pts], on.clone(), R, t,
+                          torch.zeros(model.num_vertices, 3, dtype=D))
+    inside = suc._inside_shape(state)
+
+    def accuracy(z):
+        rv, rj = body.rest(z)
+        v = body.pose_frames(rj, R, t).apply(rv).numpy()
+        return np.mean([((ScanSegmenter()(p, v[f], body.faces_np) >= 0.5) == (lab == 0)).mean()
+                        for f, (p, lab) in enumerate(zip(pts, labs))])
+
+    a_on, a_in = accuracy(on), accuracy(inside)
+    assert a_in > 0.9 and a_in > a_on + 0.1, (a_on, a_in)
+    assert state.stages[-1][0] == "shape-inside"
 
 
 def test_config_is_nested_and_takes_the_flat_names():

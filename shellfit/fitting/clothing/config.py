@@ -102,6 +102,8 @@ class AlignConfig:
     init_screen: tuple = ("upperarm01", "upperleg01")  # joints searched (coarse angles) for every orientation
     init_refine: int = 2  # search results refined by the alignment (the lowest score is kept)
     segment_after: bool = True  # labels None: segment against the aligned body (False: every point cloth until the template stage)
+    segment_inside: bool = False  # labels None: before the first segmentation fit the shape with every point cloth (the
+    # conservative start of BUFF: the body inside the scan instead of on the cloth)
     lost_ratio: float = 0.0  # a warm-started frame is searched too when its coverage score exceeds lost_ratio x the previous frame's (0: every frame)
 
     def __post_init__(self):
@@ -196,6 +198,7 @@ class RestartStageConfig:
     gate: float = 0.01
     refine: int = 10
     hops: tuple = ("wrist.l", "wrist.r")
+    coverage: float = 0.0  # > 0: a restart must not raise its frame's coverage score (truncation, metres; 0: off)
 
     def __post_init__(self):
         check_fields(self)
@@ -256,7 +259,7 @@ _SAME_NAME = {
     "align": ("iterations", "first_frame_factor", "yaw_candidates", "robust_levels", "predict", "initialise",
               "init_tau", "init_reverse", "init_points", "init_yaws", "init_beams", "init_angles", "init_steps",
               "init_joints", "init_screen", "init_refine", "lost_ratio",
-              "segment_after"),
+              "segment_after", "segment_inside"),
     "track": ("offset_laplacian",),
     "fusion": ("rounds", "shape_frames"),
     "template": ("shape_rounds", "prior_thickness", "prior_min_scale"),
@@ -264,7 +267,7 @@ _SAME_NAME = {
 _PREFIXED = {
     "template": ("rounds", "inner", "sigma", "normal", "neighbours", "skin_pull", "lost", "skin_faces"),
     "joint": ("iterations", "template", "skin", "guard"),
-    "restart": ("gate", "refine", "hops"),
+    "restart": ("gate", "refine", "hops", "coverage"),
 }
 FLAT_NAMES = {**{n: (sec, n) for sec, names in _SAME_NAME.items() for n in names},
               **{f"{sec}_{n}": (sec, n) for sec, names in _PREFIXED.items() for n in names},

@@ -16,7 +16,10 @@ offsets, per-frame skin labels) and record ``(stage, solver)`` in it.
    garment thickness (:func:`garment_prior_scale`).
 3. **Joint solve** (``joint.iterations > 0``; :mod:`~shellfit.fitting.clothing.joint`): the shared
    shape with all poses (Schur complement of the shape block), with limb restarts
-   (:mod:`~shellfit.fitting.clothing.restart`) before and after it.
+   (:mod:`~shellfit.fitting.clothing.restart`) before and after it. ``joint.guard`` (default): no
+   restart may raise its frame's own objective (data terms and pose prior), and a frame whose own
+   objective the joint solve raised gets its previous pose back
+   (:func:`~shellfit.fitting.clothing.joint.keep_lower_frames`).
 
 ``template.rounds = 0`` runs the paper's per-frame scheme instead: fusion scan of the unposed
 alignments, canonical shape fit, clothing-aware tracking, ``fusion.rounds`` alternations.
@@ -24,7 +27,8 @@ alignments, canonical shape fit, clothing-aware tracking, ``fusion.rounds`` alte
 Labels: with ``labels`` given they are the per-point skin/cloth labels (0 skin); with
 ``labels=None`` a ``segment`` hook (see :mod:`~shellfit.fitting.scans.segment`; default
 :class:`~shellfit.fitting.scans.ScanSegmenter`) estimates them after the alignment and
-after every round. Units are metres.
+after every round (``align.segment_inside``: the first segmentation against the shape fitted with
+every point cloth, BUFF's conservative start, instead of the alignment body). Units are metres.
 """
 from __future__ import annotations
 
@@ -43,6 +47,7 @@ from shellfit.fitting.clothing.restart import RestartConfig, restart_sequence
 from shellfit.fitting.scans.segment import ScanSegmenter
 from shellfit.fitting.clothing.state import SequenceState
 from shellfit.fitting.clothing.template import template_offsets, track_template, vertex_labels
+from shellfit.fitting.clothing.terms import ScanFrames
 from shellfit.fitting.clothing.tracking import TrackTerms, track
 from shellfit.fitting.engine import SOLVER_NAME
 
@@ -172,6 +177,10 @@ class ShapeUnderClothing:
         state.shape, state.rotations, state.transl = zs.mean(0), R, t
         state.record("align", SOLVER_NAME)
         times["align"] = time.perf_counter() - t0
+        if labels is None and self.config.align.segment_inside:
+            ta = time.perf_counter()
+            state.shape = self._inside_shape(state)
+            times["shape-inside"] = time.perf_counter() - ta
         if self.config.align.segment_after or labels is not None:
             self._segment(state, segment, "align")
         if self.config.template.rounds > 0:
@@ -179,6 +188,18 @@ class ShapeUnderClothing:
         else:
             out = self._fit_fusion(state, zs, times, callbacks, segment)
         return self._result(out, times, t0)
+
+    def _inside_shape(self, state: SequenceState) -> torch.Tensor:
+        """The conservative start of BUFF: the shape fitted (:func:`fit_shape`, poses fixed) with every scan
+        point cloth, i.e. only the clothing term, which keeps the body inside the scan and pulls it
+        weakly towards it; the first segmentation is then made against a body under the cloth, not
+        on it."""
+        tc = self.config.terms
+        cloth = ScanFrames(state.points, [np.ones(len(p), dtype=np.int64) for p in state.points])
+        z = fit_shape(self.body, cloth, state.shape, state.rotations, state.transl, sigma_skin=tc.sigma_skin,
+                      sigma_cloth=tc.sigma_shape, shape_prior=tc.shape_prior, seed=self.config.sampling.seed)
+        state.record("shape-inside", SOLVER_NAME)
+        return z
 
     def _result(self, out: dict, times: dict, t0: float) -> dict:
         from shellfit.body.rotations import matrix_to_axis_angle
@@ -321,7 +342,7 @@ class ShapeUnderClothing:
         state.skin_faces = skin_v[self.body.faces_np].all(1) if cfg.template.skin_faces else None
         guard = cfg.joint.guard
         rc = RestartConfig(gate=cfg.restart.gate, refine=cfg.restart.refine, hop_chains=tuple(cfg.restart.hops),
-                           own=guard)
+                           own=guard, coverage=cfg.restart.coverage)
         if cfg.restart.refine > 0:
             tb = time.perf_counter()
             info["restart0"] = {}

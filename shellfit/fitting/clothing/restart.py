@@ -70,6 +70,12 @@ class RestartConfig:
     own : bool
         Also require that the candidate frame's own objective (data terms and pose prior) does not
         increase (a restart that worsens its frame is never kept).
+    coverage : float
+        > 0: also require that the frame's coverage score
+        (:class:`~shellfit.fitting.clothing.initialise.CoverageScore`, truncation ``coverage`` metres) of
+        the posed clothed template (the naked body without one) does not increase: the robust
+        objective saturates and can prefer a limb in the wrong basin, the two-sided truncated
+        distance sees scan points no body part explains. 0: off.
     """
 
     gate: float = 0.01
@@ -81,10 +87,13 @@ class RestartConfig:
     hop_angles: tuple = (np.pi / 4, np.pi / 2, np.pi)
     hop_keep: int = 2
     own: bool = True
+    coverage: float = 0.0
 
     def __post_init__(self):
         if not self.gate >= 0:
             raise ValueError(f"gate: expected >= 0, got {self.gate}")
+        if not (np.isfinite(self.coverage) and self.coverage >= 0):
+            raise ValueError(f"coverage: expected a truncation distance >= 0, got {self.coverage}")
         if not self.relative >= 0:
             raise ValueError(f"relative: expected >= 0, got {self.relative}")
         if not all(0 < a <= np.pi for a in self.hop_angles):
@@ -250,7 +259,8 @@ def limb_restarts(body: SkinnedBody, state: SequenceState, terms: JointTerms = J
         A copy with the new poses.
     info : dict
         ``cost_before``, ``cost_after``, ``tried``, ``accepted`` and ``rejected_own`` (candidates of
-        lower joint objective that raised their frame's own objective), each ``(frame, chain, candidate)``.
+        lower joint objective that raised their frame's own objective or coverage score), each
+        ``(frame, chain, candidate)``.
     """
     frames = state.frames()
     chains = limb_chains(body) if chains is None else list(chains)
@@ -266,6 +276,19 @@ def limb_restarts(body: SkinnedBody, state: SequenceState, terms: JointTerms = J
     if T < 2 or not (chains or hop):
         info["cost_after"] = cost
         return out, info
+
+    scorers = {}
+
+    def coverage(f, Rn, tn) -> np.ndarray:
+        """Coverage scores ``(n,)`` of frame ``f`` at the poses ``Rn (n, J, 3, 3)``, ``tn (n, 3)``."""
+        from shellfit.fitting.clothing.initialise import CoverageScore
+        if f not in scorers:
+            scorers[f] = CoverageScore(frames.points[f], tau=config.coverage, reverse=0.5, num_points=0)
+        rv, rj = body.rest(out.shape)
+        x = rv if out.template is None else out.template
+        with torch.no_grad():
+            v = body.pose_frames(rj, Rn, tn).apply(x).numpy()
+        return scorers[f](v)
 
     def total(f, Rf, own_f):
         Rn = R.clone()
@@ -308,11 +331,16 @@ def limb_restarts(body: SkinnedBody, state: SequenceState, terms: JointTerms = J
                     base = min(cost, total(f, Rb[0], obj.frame_costs(f, Rb, tb)[0]))
                 Rc, tc = obj.refine(f, torch.stack(cands), t[f].expand(len(cands), 3).clone(), tg, config.refine)
                 oc = obj.frame_costs(f, Rc, tc)
+                cov = None
+                if config.coverage > 0:
+                    cov = coverage(f, torch.cat([R[f][None], Rc]), torch.cat([t[f][None], tc]))
                 best = None
                 for k in range(len(cands)):
                     c1 = total(f, Rc[k], oc[k])
                     info["tried"].append((f, name, k))
                     worse = config.own and not oc[k] <= own[f]
+                    if cov is not None and not cov[k + 1] <= cov[0]:
+                        worse = True
                     if worse:
                         info["rejected_own"].append((f, name, k))
                     if np.isfinite(c1) and c1 < base and not worse and (best is None or c1 < best[0]):

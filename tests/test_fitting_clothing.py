@@ -21,7 +21,8 @@ from shellfit.fitting.scans import ScanSegmenter
 
 D = torch.float64
 _CFG = ClothingConfig.from_flat(points=800, iterations=5, track_iterations=6, rounds=1, yaw_candidates=4, initialise="yaw",
-                                template_rounds=1, shape_rounds=1, template_inner=1, joint_iterations=5)
+                                template_rounds=1, shape_rounds=1, template_inner=1, joint_iterations=5,
+                                restart_refine=10)
 
 
 @pytest.fixture(scope="module")

@@ -102,8 +102,9 @@ class AlignConfig:
     init_screen: tuple = ("upperarm01", "upperleg01")  # joints searched (coarse angles) for every orientation
     init_refine: int = 2  # search results refined by the alignment (the lowest score is kept)
     segment_after: bool = True  # labels None: segment against the aligned body (False: every point cloth until the template stage)
-    segment_inside: bool = False  # labels None: before the first segmentation fit the shape with every point cloth (the
-    # conservative start of BUFF: the body inside the scan instead of on the cloth)
+    segment_inside: bool = True  # labels None: before the first segmentation fit the shape with every point cloth (the
+    # conservative start of BUFF: the body inside the scan instead of on the cloth). Default chosen on the development
+    # seed 11 (fitting_clothing_raw_dev_s11_norestart{,_inside}.json): loose rest 22.2 -> 16.6 mm, tight 7.4 -> 8.0 mm
     lost_ratio: float = 0.0  # a warm-started frame is searched too when its coverage score exceeds lost_ratio x the previous frame's (0: every frame)
 
     def __post_init__(self):
@@ -193,10 +194,15 @@ class JointConfig:
 @dataclass(frozen=True)
 class RestartStageConfig:
     """Limb restarts before and after the joint solve: ``gate`` (metres), ``refine`` engine iterations
-    per candidate (0: off), ``hops`` (chain roots offered rotation hops)."""
+    per candidate (0: off), ``hops`` (chain roots offered rotation hops).
+
+    Off by default: on the development seed 11 of the raw-scan generator (tight and loose, 4 frames;
+    ``experiments/results/fitting_clothing_raw_dev_s11_{guard,norestart}.json``) the restarts accepted
+    limb moves that lowered the fit objective and made frames worse, and took about half of the time;
+    without them the rest shape and the poses were as good or better at half the CPU time."""
 
     gate: float = 0.01
-    refine: int = 10
+    refine: int = 0
     hops: tuple = ("wrist.l", "wrist.r")
     coverage: float = 0.0  # > 0: a restart must not raise its frame's coverage score (truncation, metres; 0: off)
 

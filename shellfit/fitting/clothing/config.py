@@ -102,6 +102,9 @@ class AlignConfig:
     init_screen: tuple = ("upperarm01", "upperleg01")  # joints searched (coarse angles) for every orientation
     init_refine: int = 2  # search results refined by the alignment (the lowest score is kept)
     segment_after: bool = True  # labels None: segment against the aligned body (False: every point cloth until the template stage)
+    segment_inside: bool = True  # labels None: before the first segmentation fit the shape with every point cloth (the
+    # conservative start of BUFF: the body inside the scan instead of on the cloth). Default chosen on the development
+    # seed 11 (fitting_clothing_raw_dev_s11_norestart{,_inside}.json): loose rest 22.2 -> 16.6 mm, tight 7.4 -> 8.0 mm
     lost_ratio: float = 0.0  # a warm-started frame is searched too when its coverage score exceeds lost_ratio x the previous frame's (0: every frame)
 
     def __post_init__(self):
@@ -181,6 +184,8 @@ class JointConfig:
     iterations: int = 60  # engine iterations (0: no joint solve)
     template: float = 0.3  # weight of the clothed-template term
     skin: float = 3.0  # weight of the skin term
+    guard: bool = True  # never worsen a frame: a limb restart must not raise its frame's own objective, and a
+    # frame whose own objective the joint solve raised gets its previous pose back (joint.keep_lower_frames)
 
     def __post_init__(self):
         check_fields(self)
@@ -189,11 +194,17 @@ class JointConfig:
 @dataclass(frozen=True)
 class RestartStageConfig:
     """Limb restarts before and after the joint solve: ``gate`` (metres), ``refine`` engine iterations
-    per candidate (0: off), ``hops`` (chain roots offered rotation hops)."""
+    per candidate (0: off), ``hops`` (chain roots offered rotation hops).
+
+    Off by default: on the development seed 11 of the raw-scan generator (tight and loose, 4 frames;
+    ``experiments/results/fitting_clothing_raw_dev_s11_{guard,norestart}.json``) the restarts accepted
+    limb moves that lowered the fit objective and made frames worse, and took about half of the time;
+    without them the rest shape and the poses were as good or better at half the CPU time."""
 
     gate: float = 0.01
-    refine: int = 10
+    refine: int = 0
     hops: tuple = ("wrist.l", "wrist.r")
+    coverage: float = 0.0  # > 0: a restart must not raise its frame's coverage score (truncation, metres; 0: off)
 
     def __post_init__(self):
         check_fields(self)
@@ -254,15 +265,15 @@ _SAME_NAME = {
     "align": ("iterations", "first_frame_factor", "yaw_candidates", "robust_levels", "predict", "initialise",
               "init_tau", "init_reverse", "init_points", "init_yaws", "init_beams", "init_angles", "init_steps",
               "init_joints", "init_screen", "init_refine", "lost_ratio",
-              "segment_after"),
+              "segment_after", "segment_inside"),
     "track": ("offset_laplacian",),
     "fusion": ("rounds", "shape_frames"),
     "template": ("shape_rounds", "prior_thickness", "prior_min_scale"),
 }
 _PREFIXED = {
     "template": ("rounds", "inner", "sigma", "normal", "neighbours", "skin_pull", "lost", "skin_faces"),
-    "joint": ("iterations", "template", "skin"),
-    "restart": ("gate", "refine", "hops"),
+    "joint": ("iterations", "template", "skin", "guard"),
+    "restart": ("gate", "refine", "hops", "coverage"),
 }
 FLAT_NAMES = {**{n: (sec, n) for sec, names in _SAME_NAME.items() for n in names},
               **{f"{sec}_{n}": (sec, n) for sec, names in _PREFIXED.items() for n in names},

@@ -105,6 +105,7 @@ class Run:
         self.command = command_line(argv)
         self.started = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
         self.load_start = load_average()
+        code_version()  # the commit at the start: a commit made while the run goes on is not what it runs
         self._t0, self._c0 = time.perf_counter(), time.process_time()
 
     def provenance(self) -> dict:

@@ -72,3 +72,20 @@ def test_run_records_command_commit_load_and_clocks(tmp_path, monkeypatch):
     with pytest.raises(ValueError, match="payload"):
         run.write_json(tmp_path / "bad.json", [1, 2])
     assert Run(["--other"]).command.endswith(" --other")
+
+
+def test_run_reads_the_commit_when_it_starts(monkeypatch):
+    """The commit is read when the run starts, not when it writes: a commit made while a long run goes on is
+    not the code that run loaded."""
+    from experiments import _record
+
+    _record.code_version.cache_clear()
+    calls = []
+    real = _record.subprocess.run
+    monkeypatch.setattr(_record.subprocess, "run", lambda *a, **k: calls.append(a[0]) or real(*a, **k))
+    run = _record.Run([])
+    assert any(c[:2] == ["git", "rev-parse"] for c in calls)  # read at the start
+    calls.clear()
+    run.provenance()
+    assert calls == []  # the provenance reuses it
+    _record.code_version.cache_clear()

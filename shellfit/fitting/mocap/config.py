@@ -77,7 +77,8 @@ class MocapConfig:
     which bend with the lumbar spine, while the hip joints hang from the root through ``pelvis.L/R``: the pelvis
     markers then do not hold the hip joints (with a thigh and a waist marker held out the hip joint moved by 35 mm).
     The thorax markers (C7, CLAV, STRN, T10, RBAC: ``spine01``/``spine02`` skin) are bound to ``spine01``, a rigid
-    rib cage. Chosen on 05_03 (8 folds by limb, every 4th frame held out): held-out markers 20.2 mm with Anny's
+    rib cage. Chosen on 05_03 (8 folds by limb, every 4th frame held out; development runs, not recorded except the
+    chosen setting, ``experiments/results/fitting_mocap_heldout_8fold_s11.json``): held-out markers 20.2 mm with Anny's
     weights, 18.5 with the pelvis bound to the root, 17.2 with the thorax to ``spine01`` as well (to ``spine02``:
     17.5; only C7, CLAV, STRN and T10: 17.9). Pelvis: only the ``spine05``/``spine04`` weights moved 20.7, 70 % of
     every weight 19.1. Tried on top, not kept: the shoulder markers on ``shoulder01`` 18.8 (pelvis binding only), the

@@ -21,8 +21,10 @@ and markers for every fold), stage II fits the poses without the fold; in the sa
 ``--holdout-frames``-th frame (default 4) is fitted by neither stage and its pose is interpolated
 (:func:`~shellfit.fitting.mocap.holdout.consistent_interpolation`). Per
 file the JSON reports, pooled over the folds: the fit residual (fitted markers in fitted frames), the
-held-out marker error (every marker held out once; RMS, mean and per marker) and the held-out frame
-error (fitted markers of the interpolated frames). ``--folds 0`` fits every marker and frame once (fit
+held-out marker error (every marker held out once; RMS, mean and per marker; also without the stage I frames,
+``holdout_off_stage1_*``, and without the frames within ``STAGE1_MARGIN`` of them, ``holdout_far_stage1_*``: stage I
+fitted those frames' poses with every marker) and the held-out frame error (fitted markers of the interpolated
+frames). ``--folds 0`` fits every marker and frame once (fit
 residual only).
 
 Pose prior (``--pose-prior others``, default): stage II of every file adds a Gaussian pose prior learned
@@ -57,6 +59,7 @@ from experiments._record import Run
 ROOT = Path(__file__).resolve().parents[1]
 DEVELOPMENT = frozenset({"05_03"})            # settings are chosen on these files only; the others evaluate
 ALL_FILES = ("05_03", "55_01", "50002_hips")   # the real files; a file's pose prior is learned from the others
+STAGE1_MARGIN = 5                               # frames: "far from the stage I frames" in the held-out scores
 
 
 def write(run, out, args, results, complete=False) -> None:
@@ -84,6 +87,15 @@ def pooled(fits) -> dict:
         out.setdefault("frames", s["frames"])
     held = [f.holdout_residuals[f.fitted][:, [f.markers.names.index(n) for n in f.holdout]] for f in fits if f.holdout]
     out.update(stats(held, "holdout_"))
+    for width, prefix in ((0, "holdout_off_stage1_"), (STAGE1_MARGIN, "holdout_far_stage1_")):
+        # the held-out markers away from the stage I frames (stage I fitted those frames' poses with every marker)
+        parts = []
+        for f in fits:
+            if not f.holdout or f.shape_frames is None:
+                continue
+            near = (np.abs(np.arange(len(f.frames))[:, None] - np.asarray(f.shape_frames)[None]) <= width).any(1)
+            parts.append(f.holdout_residuals[f.fitted & ~near][:, [f.markers.names.index(n) for n in f.holdout]])
+        out.update(stats(parts, prefix))
     if per_marker:
         out["holdout_per_marker_mm"] = per_marker
     frames = [f.holdout_residuals[~f.fitted][:, [i for i, n in enumerate(f.markers.names) if n not in f.holdout]]

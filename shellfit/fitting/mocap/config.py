@@ -94,6 +94,25 @@ class MocapConfig:
     19.3 / 19.1 / 18.8 / 19.0 at 0.001 / 0.003 / 0.006 / 0.012 / 0.025."""
     learned_min_std: float = 0.05
     """Floor of the learned prior's spread in every direction (radians, added as ``s^2 I`` to its covariance)."""
+    subject_prior: float = 0.2
+    """Stage II weight of a Gaussian pose prior of the sequence's *own* poses (0: none): the mean and covariance
+    (:func:`~shellfit.fitting.mocap.prior.learn_pose_prior`) of the non-root local rotations at the stage I frames
+    (``subject_prior_from``), spread floored by ``subject_min_std``; with ``K`` stage I frames it holds the poses
+    near the affine span of those ``K`` poses (``weight / subject_min_std^2`` per squared radian off it). A joint that
+    stage II's markers hold only loosely (the hand's flexion with a hand marker held out) is then pulled to where
+    this subject's motion puts it given the other joints, rather than to the rest pose. Added to a learned prior's
+    energy (:func:`~shellfit.fitting.mocap.prior.combine_gaussians`); needs at least two stage I frames. Chosen on
+    05_03 (8 folds by limb, every 4th frame held out; development runs, not recorded): held-out markers 17.4 mm
+    without it; off-span stiffness ``weight / min_std^2`` 1.2 / 5 / 20 / 40 / **80** / 200 / 500: 16.4 / 15.0 / 13.4 /
+    12.7 / **12.2** / 11.8 / 11.8 mm, fit residual 5.5 / 5.6 / 5.7 / 5.9 / **6.1** / 6.4 / 7.0 mm (the knee of the curve
+    kept); at a given stiffness the floor hardly matters (80 with ``min_std`` 0.05 / 0.025: 12.17 / 12.17 mm). Its gain
+    comes from the held-out markers seen by stage I: with ``subject_prior_from="anchors"`` it is 17.1 mm."""
+    subject_min_std: float = 0.05
+    """Floor of the subject prior's spread in every direction (radians, ``s^2 I`` added to its covariance)."""
+    subject_prior_from: str = "stage1"
+    """Poses of the subject prior: ``"stage1"``, stage I's poses of its frames (fitted with every marker, held-out ones
+    included, as stage I places them), or ``"anchors"``, stage II's refits of the chain anchors (the same frames,
+    the held-out markers masked, outlier anchors dropped)."""
     stage1_pose_prior: float | None = 0.5
     """Final pose prior weight of stage I (None: ``pose_prior``); stronger than stage II's so that the shape and
     placement, shared by all frames, are not fitted to contorted poses of a few frames."""

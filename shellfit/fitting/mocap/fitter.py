@@ -106,6 +106,12 @@ class MocapFitter:
         starts = _as_tuple(config.pose_prior_start)
         if not starts or not all(float(v) >= 0 for v in starts):
             raise ValueError(f"config.pose_prior_start: expected non-negative numbers, got {config.pose_prior_start!r}")
+        if not config.subject_prior >= 0 or not config.subject_min_std > 0:
+            raise ValueError(f"config: subject_prior must be >= 0 and subject_min_std > 0, got "
+                             f"{config.subject_prior!r}, {config.subject_min_std!r}")
+        if config.subject_prior_from not in ("stage1", "anchors"):
+            raise ValueError(f"config.subject_prior_from: expected 'stage1' or 'anchors', got "
+                             f"{config.subject_prior_from!r}")
         if not config.learned_prior >= 0 or not config.learned_min_std > 0:
             raise ValueError(f"config: learned_prior must be >= 0 and learned_min_std > 0, got "
                              f"{config.learned_prior!r}, {config.learned_min_std!r}")
@@ -256,7 +262,7 @@ class MocapFitter:
                                 stages=sorted(set(self.stage1_stages) | set(self.last_stages)),
                                 holdout=tuple(names[i] for i in held), fitted=fitted,
                                 holdout_residuals=np.where(is_held[None] | ~fitted[:, None], dist, np.nan),
-                                sigma=float(cfg.sigma)))
+                                sigma=float(cfg.sigma), shape_frames=rows.numpy()[first["frames"].numpy()]))
         return out
 
     # ------------------------------------------------------------------ stage I

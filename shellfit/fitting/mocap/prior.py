@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-__all__ = ["GaussianPosePrior", "learn_pose_prior"]
+__all__ = ["GaussianPosePrior", "combine_gaussians", "learn_pose_prior"]
 
 
 @dataclass(frozen=True)
@@ -121,3 +121,40 @@ def learn_pose_prior(poses, joint_names) -> GaussianPosePrior:
     mean = flat.mean(0)
     cov = np.cov(flat, rowvar=False)
     return GaussianPosePrior(names, mean.reshape(-1, 3), 0.5 * (cov + cov.T), int(x.shape[0]))
+
+
+def combine_gaussians(parts) -> tuple | None:
+    r"""One Gaussian energy for a weighted sum of them (a product of Gaussians):
+
+    .. math:: \sum_i w_i |W_i (\theta - \mu_i)|^2 = |W (\theta - \mu)|^2 + c, \qquad
+              W^\top W = H = \sum_i w_i W_i^\top W_i, \quad \mu = H^{-1} \sum_i w_i W_i^\top W_i \mu_i .
+
+    Parameters
+    ----------
+    parts : sequence of (mean (n,) float tensor, factor (n, n) float tensor, weight float)
+        Terms ``w_i |W_i (theta - mu_i)|^2`` (:meth:`GaussianPosePrior.restrict`); terms of weight 0 are dropped.
+
+    Returns
+    -------
+    (mean (n,) float tensor, factor (n, n) float tensor) or None
+        ``mu`` and an upper-triangular ``W`` (the constant ``c`` is dropped); None when no term has a positive
+        weight. ValueError (naming ``parts``) for mismatched shapes or a negative weight.
+    """
+    parts = [(torch.as_tensor(m), torch.as_tensor(W), float(w)) for m, W, w in parts]
+    if any(not w >= 0 for _, _, w in parts):
+        raise ValueError(f"parts: expected non-negative weights, got {[w for _, _, w in parts]}")
+    parts = [p for p in parts if p[2] > 0]
+    if not parts:
+        return None
+    n = parts[0][0].shape[0]
+    if any(m.shape != (n,) or W.shape != (n, n) for m, W, _ in parts):
+        raise ValueError(f"parts: expected means ({n},) and factors ({n}, {n}), got "
+                         f"{[(tuple(m.shape), tuple(W.shape)) for m, W, _ in parts]}")
+    if len(parts) == 1:
+        m, W, w = parts[0]
+        return m, W * w ** 0.5
+    H = sum(w * W.T @ W for _, W, w in parts)
+    b = sum(w * W.T @ (W @ m) for m, W, w in parts)
+    L = torch.linalg.cholesky(0.5 * (H + H.T))
+    mean = torch.cholesky_solve(b[:, None], L)[:, 0]
+    return mean, L.T.contiguous()

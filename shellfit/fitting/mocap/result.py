@@ -48,6 +48,10 @@ class MocapFit:
     holdout_residuals : (T, M) float64 array or None
         Distances (metres) of the held-out markers (all frames) and of every marker in the held-out
         frames; NaN elsewhere. ``residuals`` holds the fitted markers in the fitted frames only.
+    shape_frames : (K,) int array or None
+        Rows (into ``frames``) of the stage I frames, where stage I fitted the poses with every marker, held-out
+        ones included (the chain anchors; with ``MocapConfig.subject_prior`` their poses make stage II's subject
+        prior).
     """
 
     betas: torch.Tensor
@@ -66,6 +70,7 @@ class MocapFit:
     fitted: np.ndarray | None = None
     holdout_residuals: np.ndarray | None = None
     sigma: float = 0.1
+    shape_frames: np.ndarray | None = None
 
     def outliers(self, max_listed: int = 50) -> dict:
         """Observations the robust marker term rejected (:func:`~shellfit.fitting.mocap.outliers.outlier_report`),
@@ -94,7 +99,7 @@ class MocapFit:
                   "residuals": self.residuals, "frames": self.frames, "holdout": np.asarray(self.holdout, dtype=str),
                   "sigma": np.asarray(self.sigma),
                   "stages": np.asarray([f"{a}|{b}" for a, b in self.stages], dtype=str)}
-        for k in ("fitted", "holdout_residuals", "predicted", "observed"):
+        for k in ("fitted", "holdout_residuals", "predicted", "observed", "shape_frames"):
             if getattr(self, k) is not None:
                 extras[k] = getattr(self, k)
         return save_amass(path, self.pose, self.transl, self.betas, mocap_framerate, gender, surface_model_type, extras)
@@ -114,7 +119,8 @@ class MocapFit:
         markers = MarkerSet(names, torch.as_tensor(x.get("marker_faces", np.zeros((M, 3), np.int64))).long(),
                             torch.as_tensor(x.get("marker_bary", np.zeros((M, 3))), dtype=d),
                             torch.as_tensor(x.get("marker_offsets", np.zeros(M)), dtype=d))
-        opt = {k: np.asarray(x[k]) for k in ("fitted", "holdout_residuals", "predicted", "observed") if k in x}
+        opt = {k: np.asarray(x[k]) for k in ("fitted", "holdout_residuals", "predicted", "observed", "shape_frames")
+               if k in x}
         if "fitted" in opt:
             opt["fitted"] = opt["fitted"].astype(bool)
         return cls(betas=torch.as_tensor(m.betas, dtype=d)[None], shape=torch.as_tensor(x.get("shape", m.betas), dtype=d),

@@ -33,6 +33,7 @@ import numpy as np
 import torch
 
 from shellfit.fitting.engine import SOLVER_NAME, LMConfig, Stage, Trainer, solve_least_squares
+from shellfit.fitting.mocap.prior import combine_gaussians, learn_pose_prior
 from shellfit.fitting.mocap.problems import TRANSL_SCALE, pose_problem
 
 __all__ = ["chain_plan", "seam_windows", "track_poses"]
@@ -134,16 +135,26 @@ def track_poses(body, rest_markers, rest_joints, obs, anchors, rot0, transl0, cf
 
     jp = body.joint_weights(cfg.secondary, cfg.secondary_prior)
     hinge = body.hinge_axes(cfg.hinge_twist) if cfg.hinge_prior > 0 else None
-    gauss = None
+    kept = [body.model.joint_names[int(j)] for j in body.kept[1:]]
+    others = []                                          # (mean, factor, weight) of the learned prior
     if learned is not None and cfg.learned_prior > 0:
-        gauss = learned.restrict([body.model.joint_names[int(j)] for j in body.kept[1:]], cfg.learned_min_std,
-                                 rest_joints.dtype)
+        others.append((*learned.restrict(kept, cfg.learned_min_std, rest_joints.dtype), cfg.learned_prior))
+    use_subject = cfg.subject_prior > 0 and rot0.shape[0] >= 2
+    gauss = {"prior": combine_gaussians(others)}
+
+    def set_subject(rot):                                # the sequence's own poses at the anchors (rot (K, Jr, 3))
+        sub = learn_pose_prior(rot[:, 1:].detach(), kept).restrict(kept, cfg.subject_min_std, rest_joints.dtype)
+        gauss["prior"] = combine_gaussians(others + [(*sub, cfg.subject_prior)])
 
     def problem(o, rot, transl, consecutive=False, **refs):
+        g = gauss["prior"]
         return pose_problem(body, rest_markers, rest_joints, o, rot, transl, scale=scale, sigma=cfg.sigma,
                             pose_prior=cfg.pose_prior, smooth=cfg.smooth, max_step=cfg.max_rotation_step,
                             consecutive=consecutive, joint_prior=jp, hinge=hinge,
-                            hinge_prior=cfg.hinge_prior, learned=gauss, learned_prior=cfg.learned_prior, **refs)
+                            hinge_prior=cfg.hinge_prior, learned=g, learned_prior=0.0 if g is None else 1.0, **refs)
+
+    if use_subject and cfg.subject_prior_from == "stage1":
+        set_subject(rot0)
 
     # anchors: refitted alone from their stage I poses with stage II's markers; only outlier-free ones start
     # chains (stage I's wide robust scale may have half followed a swapped label pair there)
@@ -158,6 +169,8 @@ def track_poses(body, rest_markers, rest_joints, obs, anchors, rot0, transl0, cf
         clean = worst == worst.min()
     anchors = anchors[clean.numpy()]
     sol = {k: v[clean] for k, v in sol.items()}
+    if use_subject and cfg.subject_prior_from == "anchors" and len(anchors) >= 2:
+        set_subject(sol["rot"])
     K = len(anchors)
     plan = chain_plan(anchors, T)
     heads = _Heads(torch.cat([sol["rot"], sol["rot"]]), torch.cat([sol["transl"], sol["transl"]]))

@@ -7,7 +7,7 @@ from shellfit.fitting.mocap.result import MocapFit
 from shellfit.fitting.mocap.holdout import (consistent_interpolation, holdout_frame_mask, interpolate_poses,
                                             marker_folds, spread_markers)
 from shellfit.fitting.mocap.outliers import outlier_report
-from shellfit.fitting.mocap.prior import GaussianPosePrior, learn_pose_prior
+from shellfit.fitting.mocap.prior import GaussianPosePrior, combine_gaussians, learn_pose_prior
 from shellfit.fitting.mocap.report import render_mocap_report
 from shellfit.fitting.mocap.tracking import chain_plan, seam_windows, track_poses
 
@@ -31,6 +31,7 @@ __all__ = [
     "spread_markers",
     "outlier_report",
     "GaussianPosePrior",
+    "combine_gaussians",
     "learn_pose_prior",
     "chain_plan",
     "track_poses",

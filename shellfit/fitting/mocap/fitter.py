@@ -27,7 +27,12 @@ keep the lowest final objective. Stage II (every frame, in short windows
 warm-started from the previous window): pose and translation with the shape and markers fixed,
 temporal smoothness to the previous frames, a robust Geman–McClure marker term (``sigma^2 r^2 /
 (r^2 + sigma^2)``, label swaps and outliers stop pulling beyond ``sigma``) and missing (NaN)
-markers masked.
+markers masked. Stage II's pose prior is the zero-mean per-joint prior plus a *subject prior*
+(:attr:`MocapConfig.subject_prior`): a Gaussian of the sequence's own poses in the stage I frames, so a joint
+the markers of a frame do not hold (a hand with one of its markers missing) follows this subject's motion
+rather than returning to the rest pose. Stage I fitted those poses with every marker, so in a held-out
+evaluation the held-out markers' stage I frames inform it (``subject_prior_from="anchors"`` learns it from
+stage II's own refits of those frames instead).
 """
 from __future__ import annotations
 

@@ -89,8 +89,8 @@ def test_subject_prior_recovers_a_joint_stage_two_cannot_see_from_the_stage_one_
     the wrist: the gain comes from stage I having seen the hand."""
     body, mb, rj, obs, rot, tr, anc, w = _sequence(model, markers)
     a0 = torch.as_tensor(anc)
-    cfg = MocapConfig()
-    assert cfg.subject_prior > 0 and cfg.subject_prior_from == "stage1"        # on by default
+    assert MocapConfig().subject_prior > 0 and MocapConfig().subject_prior_from == "anchors"   # the clean default
+    cfg = dataclasses.replace(MocapConfig(), subject_prior_from="stage1")
 
     def wrist_error(c):
         out, _, _ = track_poses(body, mb, rj, obs, anc, rot[a0], tr[a0], c)
@@ -99,7 +99,7 @@ def test_subject_prior_recovers_a_joint_stage_two_cannot_see_from_the_stage_one_
 
     zero = wrist_error(dataclasses.replace(cfg, subject_prior=0.0))
     subject = wrist_error(cfg)
-    masked = wrist_error(dataclasses.replace(cfg, subject_prior_from="anchors"))
+    masked = wrist_error(MocapConfig())
     assert zero > 0.2                                                         # radians: the wrist stays near rest
     assert subject < 0.3 * zero                                               # 0.07 against 0.39 rad
     assert masked > 0.7 * zero
@@ -117,7 +117,8 @@ def test_subject_prior_from_zero_stage_one_poses_is_a_stronger_zero_mean_prior(m
     mean, W = learn_pose_prior(rot0[:, 1:], names).restrict(names, 0.05)
     assert torch.equal(mean, torch.zeros_like(mean))
     torch.testing.assert_close(W, torch.eye(len(mean), dtype=D) / 0.05, rtol=1e-12, atol=0)
-    base = dataclasses.replace(MocapConfig(), secondary=(), hinge_prior=0.0, pose_prior=0.05, subject_prior=0.0)
+    base = dataclasses.replace(MocapConfig(), secondary=(), hinge_prior=0.0, pose_prior=0.05, subject_prior=0.0,
+                               subject_prior_from="stage1")                 # the poses given here, not refits
     with_subject = dataclasses.replace(base, subject_prior=0.2, subject_min_std=0.05)
     stronger = dataclasses.replace(base, pose_prior=0.05 + 0.2 / 0.05 ** 2)
     ra, ta, _ = track_poses(body, mb, rj, obs, anc, rot0, tr[torch.as_tensor(anc)], with_subject)

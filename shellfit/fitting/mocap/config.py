@@ -105,14 +105,16 @@ class MocapConfig:
     05_03 (8 folds by limb, every 4th frame held out; development runs, not recorded): held-out markers 17.4 mm
     without it; off-span stiffness ``weight / min_std^2`` 1.2 / 5 / 20 / 40 / **80** / 200 / 500: 16.4 / 15.0 / 13.4 /
     12.7 / **12.2** / 11.8 / 11.8 mm, fit residual 5.5 / 5.6 / 5.7 / 5.9 / **6.1** / 6.4 / 7.0 mm (the knee of the curve
-    kept); at a given stiffness the floor hardly matters (80 with ``min_std`` 0.05 / 0.025: 12.17 / 12.17 mm). Its gain
-    comes from the held-out markers seen by stage I: with ``subject_prior_from="anchors"`` it is 17.1 mm."""
+    kept, with the poses of ``"stage1"``); at a given stiffness the floor hardly matters. That gain came from the
+    held-out markers seen by stage I: learned from the masked anchors (``"anchors"``, the default) the same setting
+    gives 17.1 mm on 05_03 (recorded, ``fitting_mocap_heldout_8fold_s12_anchors.json``)."""
     subject_min_std: float = 0.05
     """Floor of the subject prior's spread in every direction (radians, ``s^2 I`` added to its covariance)."""
-    subject_prior_from: str = "stage1"
-    """Poses of the subject prior: ``"stage1"``, stage I's poses of its frames (fitted with every marker, held-out ones
-    included, as stage I places them), or ``"anchors"``, stage II's refits of the chain anchors (the same frames,
-    the held-out markers masked, outlier anchors dropped)."""
+    subject_prior_from: str = "anchors"
+    """Poses of the subject prior: ``"anchors"``, stage II's refits of the chain anchors (the stage I frames, with
+    stage II's markers: held-out markers masked, outlier anchors dropped), or ``"stage1"``, stage I's poses of those
+    frames (fitted with every marker). Without held-out markers the two see the same data; in a held-out evaluation
+    ``"stage1"`` lets the held-out markers inform stage II's poses through the prior, so it is not the default."""
     stage1_pose_prior: float | None = 0.5
     """Final pose prior weight of stage I (None: ``pose_prior``); stronger than stage II's so that the shape and
     placement, shared by all frames, are not fitted to contorted poses of a few frames."""

@@ -30,9 +30,9 @@ temporal smoothness to the previous frames, a robust Geman–McClure marker term
 markers masked. Stage II's pose prior is the zero-mean per-joint prior plus a *subject prior*
 (:attr:`MocapConfig.subject_prior`): a Gaussian of the sequence's own poses in the stage I frames, so a joint
 the markers of a frame do not hold (a hand with one of its markers missing) follows this subject's motion
-rather than returning to the rest pose. Stage I fitted those poses with every marker, so in a held-out
-evaluation the held-out markers' stage I frames inform it (``subject_prior_from="anchors"`` learns it from
-stage II's own refits of those frames instead).
+rather than returning to the rest pose. It is learned from stage II's own refits of those frames
+(``subject_prior_from="anchors"``), so in a held-out evaluation the held-out markers never inform it;
+``"stage1"`` learns it from stage I's poses, which saw every marker.
 """
 from __future__ import annotations
 

@@ -10,7 +10,8 @@
   be singular (it is, along rigid motions) as long as it is positive definite on ``ker C``.
 
 Backends, chosen at run time by what they can do (``backend="auto"`` takes the first usable one):
-``"cholmod"`` (scikit-sparse: supernodal CHOLMOD with a reusable symbolic analysis; a
+``"cholmod"`` (scikit-sparse: CHOLMOD with a reusable symbolic analysis, supernodal or simplicial
+by the factor's flops per entry; a
 scikit-sparse without ``analyze``/``Factor.cholesky`` is not used), ``"cholespy"`` (CPU/GPU
 sparse Cholesky wheel; analysis and factorisation in one call) and ``"scipy"`` (SuperLU, always
 available; does not detect indefiniteness). All give the same results up to rounding.
@@ -226,6 +227,21 @@ def _ordering(n: int) -> str:
 
 _NESDIS_MIN = 20000
 
+# Supernodal CHOLMOD pays off through dense (BLAS-3) kernels when the factor has many flops per
+# stored entry; below this ratio (sum of squared column counts of L over nnz(L)) the simplicial
+# factorisation is faster on one thread. Measured on the FAUST (502 vertices) path systems: ratio
+# 70 (one shape, n = 1506) simplicial 2.7 against supernodal 3.8 ms, ratio 133 (two shapes)
+# 17.6 against 29 ms, ratio 203 (three shapes) 56 against 39 ms; cactus one shape (ratio 245)
+# 256 against 116 ms.
+_SIMPLICIAL_MAX_RATIO = 160.0
+
+
+def _flops_per_entry(factor) -> float:
+    """``sum_j c_j^2 / nnz(L)`` for the column counts ``c_j`` of the factor's ``L`` (a copy of it)."""
+    L = factor.copy().L()
+    counts = np.diff(L.indptr).astype(np.float64)
+    return float(counts @ counts) / max(L.nnz, 1)
+
 
 def _as_csc(A):
     """``A`` as a float64 CSC matrix (CHOLMOD and cholespy take CSC).
@@ -249,7 +265,10 @@ class SparseSPDSolver:
     symbolic_cache : dict, optional
         Reuse the symbolic analysis (fill-reducing ordering) between matrices of the same
         sparsity pattern, e.g. across Newton iterations and solves (cholmod backend). Keyed by
-        the exact pattern; the few most recently used analyses are kept.
+        the exact pattern; the few most recently used analyses are kept. The first matrix of a
+        pattern is factorised supernodally; the analysis kept for the pattern is simplicial when
+        that factor has few flops per stored entry (below ``_SIMPLICIAL_MAX_RATIO``: small,
+        thin factors such as one 500-vertex shape, where the simplicial factorisation is faster).
 
     Raises
     ------
@@ -272,11 +291,20 @@ class SparseSPDSolver:
                         key = (A.shape[0], A.nnz, hash(A.indptr.tobytes()), hash(A.indices.tobytes()))
                         sym = symbolic_cache.pop(key, None)
                         if sym is None:
+                            # new pattern: supernodal, or simplicial when that factor has few flops
+                            # per entry (_SIMPLICIAL_MAX_RATIO); refactorised then, so that every
+                            # factor of a pattern has the same mode whatever the cache held before
+                            # (identical iterates in worker processes)
                             sym = analyze(A, mode="supernodal", ordering_method=_ordering(A.shape[0]))
+                            self._f = sym.cholesky(A)
+                            if _flops_per_entry(self._f) < _SIMPLICIAL_MAX_RATIO:
+                                sym = analyze(A, mode="simplicial", ordering_method=_ordering(A.shape[0]))
+                                self._f = sym.cholesky(A)
                             while len(symbolic_cache) >= _SYMBOLIC_CACHE_SIZE:  # least recently used out
                                 symbolic_cache.pop(next(iter(symbolic_cache)))
+                        else:
+                            self._f = sym.cholesky(A)
                         symbolic_cache[key] = sym  # (re)inserted last: most recently used
-                        self._f = sym.cholesky(A)
                     else:
                         self._f = cholesky(A, mode="supernodal", ordering_method=_ordering(A.shape[0]))
             except CholmodNotPositiveDefiniteError as exc:

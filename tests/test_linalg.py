@@ -92,6 +92,49 @@ def test_symbolic_cache_reuses_analysis_and_keys_on_the_exact_pattern():
     assert len(cache) == 2
 
 
+
+def test_symbolic_cache_mode_follows_flops_per_entry(monkeypatch):
+    """The analysis cached for a pattern is simplicial for thin factors (few flops per entry),
+    supernodal for dense ones; every solve is exact either way."""
+    cholmod = pytest.importorskip("sksparse.cholmod")
+    import shellfit.linalg as la
+
+    modes = []
+    real = cholmod.analyze
+
+    def spy(A, mode="auto", ordering_method="default", **kw):
+        modes.append(mode)
+        return real(A, mode=mode, ordering_method=ordering_method, **kw)
+
+    monkeypatch.setattr(cholmod, "analyze", spy)
+    rng = np.random.default_rng(3)
+    n = 400
+    thin = (sp.diags(np.full(n, 4.0)) - sp.diags(np.ones(n - 1), 1) - sp.diags(np.ones(n - 1), -1)).tocsc()
+    B = rng.standard_normal((n, n))
+    dense = sp.csc_matrix(B @ B.T + n * np.eye(n))
+    b = rng.standard_normal(n)
+    cache: dict = {}
+    for A, expect in ((thin, ["supernodal", "simplicial"]), (dense, ["supernodal"])):
+        modes.clear()
+        f = SparseSPDSolver(A, "cholmod", symbolic_cache=cache)
+        assert modes == expect
+        np.testing.assert_allclose(A @ f.solve(b), b, atol=1e-9)
+        # the first factor of a pattern is the one later calls give (bit for bit): no cache history
+        np.testing.assert_array_equal(f.solve(b), SparseSPDSolver(A, "cholmod", symbolic_cache=cache).solve(b))
+        modes.clear()
+        A2 = (sp.diags(1.0 + rng.random(n)) @ A @ sp.diags(1.0 + rng.random(n))).tocsc()
+        A2 = ((A2 + A2.T) / 2).tocsc()  # same pattern, other values: the cached analysis, no new one
+        f2 = SparseSPDSolver(A2, "cholmod", symbolic_cache=cache)
+        assert modes == []
+        np.testing.assert_allclose(A2 @ f2.solve(b), b, atol=1e-9)
+    thin_ratio = la._flops_per_entry(real(thin, mode="supernodal").cholesky(thin))
+    dense_ratio = la._flops_per_entry(real(dense, mode="supernodal").cholesky(dense))
+    assert thin_ratio < la._SIMPLICIAL_MAX_RATIO < dense_ratio
+    # closed form: a tridiagonal matrix has a fill-free factor with columns of 2 entries (the last
+    # of 1), so (4 (n - 1) + 1) / (2 n - 1) flops per entry (the supernodal one stores some zeros)
+    simplicial = la._flops_per_entry(real(thin, mode="simplicial", ordering_method="amd").cholesky(thin))
+    assert simplicial == pytest.approx((4 * (n - 1) + 1) / (2 * n - 1), rel=1e-12)
+
 # ---------------------------------------------------------------- C-level output, capabilities
 _NPD_SCRIPT = """
 import logging, sys

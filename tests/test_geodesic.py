@@ -14,6 +14,7 @@ from shellfit.geodesic import (
     geodesic_diff,
     geodesic_mean,
     log_map,
+    path_energy,
     path_network,
     reflect,
 )
@@ -278,6 +279,53 @@ def test_spider_path_blocks_in_worker_processes_give_identical_iterates(tube):
     with pytest.raises(ValueError, match="workers"):
         geodesic_mean(sh, shapes, 2, workers=0)
 
+
+
+def test_settle_selection_picks_the_paths_that_stand_out():
+    from shellfit.geodesic.means import _settle_selection
+
+    # the cactus refined paths: the path to the tangled input has ~800 times the others' gradient
+    assert _settle_selection([0.030, 0.030, 0.052, 0.030, 22.9, 0.031]) == [4]
+    assert _settle_selection([0.0139, 0.0023, 0.0102, 0.0475, 0.0469, 0.0072]) == []  # FAUST-like spread
+    assert _settle_selection([1.0, 10.0]) == [1] and _settle_selection([1.0, 9.9]) == []
+    assert _settle_selection([1.0, 9.9], outlier=0.0) == [0, 1]  # outlier 0: every path (the old rule)
+    assert _settle_selection([3.0]) == [0] and _settle_selection([0.0, 0.0, 1e-3]) == [2]
+
+
+def test_settle_paths_solves_only_the_outlier_and_keeps_the_others(tube, monkeypatch):
+    import shellfit.geodesic.means as means
+
+    v, f, sh = tube
+    st = NewtonSettings(tol=1e-9)
+    ends = [bend_cylinder(v, 0.8), bend_cylinder(v, -0.5), bend_cylinder(v, 0.3)]
+    fine = torch.stack([geodesic(sh, v, e, 4, settings=NewtonSettings(tol=1e-4)).path for e in ends])
+    g = torch.Generator().manual_seed(0)
+    fine[1, 1:-1] += 0.02 * torch.randn(fine[1, 1:-1].shape, generator=g, dtype=torch.float64)  # knocked off
+    calls = []
+    real = means.geodesic
+    monkeypatch.setattr(means, "geodesic", lambda *a, **k: calls.append(a[0]) or real(*a, **k))
+    out = means._settle_paths(sh, fine, 4, st, None)
+    assert len(calls) == 1  # only path 1 was solved
+    assert torch.equal(out[0], fine[0]) and torch.equal(out[2], fine[2])
+    _, grad = path_network(sh, v, ends[1], 4).energy_grad(out[1, 1:-1])
+    assert float(grad.norm()) < 1e-8 and float(path_energy(sh, out[1])) < float(path_energy(sh, fine[1]))
+    calls.clear()
+    means._settle_paths(sh, fine, 4, st, None, outlier=0.0)  # the old rule: every path
+    assert len(calls) == 3
+
+
+def test_spider_mean_is_the_same_with_every_path_settled(tube, monkeypatch):
+    import shellfit.geodesic.means as means
+
+    v, f, sh = tube
+    shapes = torch.stack([v, bend_cylinder(v, 0.8), bend_cylinder(v, -0.5), bend_cylinder(v, 0.3)])
+    st = NewtonSettings(tol=1e-9)
+    a = geodesic_mean(sh, shapes, 4, settings=st)
+    monkeypatch.setattr(means, "_SETTLE_OUTLIER", 0.0)
+    b = geodesic_mean(sh, shapes, 4, settings=st)
+    assert a.converged and b.converged
+    assert a.energy == pytest.approx(b.energy, rel=1e-10)
+    assert rigid_dist(a.mean, b.mean) < 1e-7
 
 def test_spider_zero_weight_path_is_a_geodesic_from_the_mean(tube):
     v, f, sh = tube

@@ -28,7 +28,7 @@ Ratios are ours / GOAST (CPU s where we have them). The machine is shared: every
 load-robust figure.
 
     OPENBLAS_NUM_THREADS=1 OMP_NUM_THREADS=1 python experiments/benchmarks/bench_core.py [--data ../shared/data] \
-        [--repeats 3] [--skip-kernels] [--cactus-pga] [--exp-only] [--json experiments/results/bench_core.json]
+        [--repeats 3] [--skip-kernels] [--cactus-pga] [--exp-only | --models-only] [--json experiments/results/bench_core.json]
 """
 from __future__ import annotations
 
@@ -200,20 +200,42 @@ def main(argv=None):
     ap.add_argument("--cactus-pga", action="store_true", help="also the cactus 10-pose model (2 workers, minutes)")
     ap.add_argument("--exp-only", action="store_true",
                     help="only the cactus exponential-step rows (the cactus K=4 path is solved untimed first)")
+    ap.add_argument("--models-only", action="store_true",
+                    help="only the model rows (FAUST Shell PGA; with --cactus-pga also the cactus model)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     load_start = list(os.getloadavg())
+    from shellfit.geodesic import NewtonSettings, geodesic
+    from shellfit.mesh import load_meshes
+
+    rows = []
+    if args.exp_only:
+        args.skip_kernels = args.skip_models = True
+    if args.models_only:
+        verts, faces, mean, shell = faust(args.data)
+        geodesic(shell, verts[0], verts[3], 2, settings=NewtonSettings(max_iter=2))  # warm-up
+        rows.append(model_row("FAUST Shell PGA (9 shapes)", verts[:9], faces, 1e-4, args.repeats))
+        if args.cactus_pga:
+            cv, cf = load_meshes([Path(args.data) / "cactus" / f"cactus{i}.ply" for i in range(10)])
+            rows.append(model_row("cactus Shell PGA (10 poses, 2 workers)", cv, cf, 1e-3, 1, "process", 2))
+        args.skip_kernels = True
+    if not args.skip_kernels:
+        rows += kernel_rows(max(args.repeats, 5))
+    if not args.models_only:
+        rows += _path_rows(args, verts_faces=faust(args.data))
+    _report(args, rows, load_start)
+    return 0
+
+
+def _path_rows(args, verts_faces):
+    """The factorisation, geodesic, exponential-step and (unless skipped) model rows."""
     from shellfit.geodesic import NewtonSettings, exp_step, geodesic
     from shellfit.mesh import load_meshes
     from shellfit.shell import DiscreteShell
 
     rows = []
-    if args.exp_only:
-        args.skip_kernels = args.skip_models = True
-    if not args.skip_kernels:
-        rows += kernel_rows(max(args.repeats, 5))
-    verts, faces, mean, shell = faust(args.data)
+    verts, faces, mean, shell = verts_faces
     geodesic(shell, verts[0], verts[3], 2, settings=NewtonSettings(max_iter=2))  # warm-up
     if args.exp_only:
         pass
@@ -258,7 +280,10 @@ def main(argv=None):
         rows.append(model_row("FAUST Shell PGA (9 shapes)", verts[:9], faces, 1e-4, 1))
         if args.cactus_pga:
             rows.append(model_row("cactus Shell PGA (10 poses, 2 workers)", cv, cf, 1e-3, 1, "process", 2))
+    return rows
 
+
+def _report(args, rows, load_start):
     print(f"threads={torch.get_num_threads()}  (GOAST: recorded, not measured here)")
     for r in rows:
         if r["group"] == "kernels":
@@ -286,7 +311,6 @@ def main(argv=None):
                 "goast": "recorded, not measured here (README, bench_shell_eager.json, bench_geodesic.json)"}
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps({"meta": meta, "rows": rows}, indent=1))
-    return 0
 
 
 if __name__ == "__main__":

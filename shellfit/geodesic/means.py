@@ -14,6 +14,7 @@ import logging
 import time
 from dataclasses import dataclass, replace
 
+import numpy as np
 import torch
 
 from ..shell import DiscreteShell
@@ -21,7 +22,7 @@ from ._blocks import path_blocks
 from ._step import NewtonSettings, SolveRecord, SolverResult, descent_direction, lumped_mass, rigid_system, validate_weights
 from .network import ShellNetwork
 from .newton import newton
-from .paths import geodesic, path_energy, refine_path, resample_path
+from .paths import geodesic, path_energy, path_network, refine_path, resample_path
 from .spider import spider_network, spider_newton
 
 __all__ = ["elastic_average", "geodesic_mean", "MeanResult", "spider_network", "validate_weights"]
@@ -131,9 +132,10 @@ def geodesic_mean(shell: DiscreteShell, shapes: torch.Tensor, steps: int, weight
     :func:`shellfit.geodesic.spider.spider_newton` (block elimination, at most one factorisation
     per path and iteration, lagged for the paths that converge anyway), the finer level started from the coarse paths refined by 2-step
     geodesic midpoints (:func:`~shellfit.geodesic.paths.refine_path`, each midpoint solve started
-    from the rotation-aware blend of its neighbours) and then settled as independent ``K``-step
-    geodesics between their ends (cheap single-path solves, see :func:`_settle_paths`) before the
-    joint step.
+    from the rotation-aware blend of its neighbours); the refined paths whose gradient stands out
+    (at least 10 times the others' median: a path to a tangled input) are first settled as
+    independent ``K``-step geodesics between their ends (cheap single-path solves, see
+    :func:`_settle_paths`) before the joint step.
 
     ``method="alternating"``: each sweep solves the ``N`` paths from the current mean (independent geodesics, warm started,
     optionally in parallel) and then moves the mean by a Newton step of the reduced energy
@@ -295,19 +297,44 @@ def _newton_levels(shell, shapes, K, w, s, mean, executor, t0, max_iter, blocks)
                       converged=r.grad_norm <= s.tol, seconds=time.perf_counter() - t0, history=history)
 
 
-def _settle_paths(shell, fine, K, settings, executor):
-    """Solve every refined path ``(N, K + 1, V, 3)`` as an independent ``K``-step geodesic between
-    its fixed ends, warm started from the refinement (independent, ``executor.map`` when given).
+_SETTLE_OUTLIER = 10.0  # settle a refined path whose gradient is this many times the others' median
 
-    A path that is already close to a geodesic takes a few cheap single-path Newton iterations;
-    one that is not (a refined midpoint far from the finer geodesic, e.g. where an input has
-    folded-over triangles to unfold) would otherwise hold back every step of the joint solve, in
-    which each iteration factorises all ``N`` paths. The result replaces the refined path when its
-    energy is lower."""
-    jobs = [(shell, p[0], p[-1], K, p, settings) for p in fine]
+
+def _settle_selection(grad_norms, outlier: float | None = None):
+    """Indices of the refined paths to settle: those with a non-zero gradient norm at least
+    ``outlier`` (default ``_SETTLE_OUTLIER``) times the median of the other paths' (every path
+    with a non-zero gradient when there is no other path)."""
+    outlier = _SETTLE_OUTLIER if outlier is None else float(outlier)
+    g = [float(a) for a in grad_norms]
+    if len(g) < 2:
+        return [i for i in range(len(g)) if g[i] > 0]
+    return [i for i in range(len(g)) if g[i] > 0 and g[i] >= outlier * float(np.median(g[:i] + g[i + 1:]))]
+
+
+def _settle_paths(shell, fine, K, settings, executor, outlier: float | None = None):
+    """Solve the refined paths ``(N, K + 1, V, 3)`` that stand out (:func:`_settle_selection`:
+    gradient norm at least ``outlier`` times the median of the others') as independent
+    ``K``-step geodesics between their fixed ends, warm started from the refinement
+    (independent, ``executor.map`` when given).
+
+    A refined midpoint far from the finer geodesic (e.g. where an input has folded-over
+    triangles to unfold: the cactus path to its tangled input, whose refined gradient is ~800
+    times the others') would otherwise hold back every step of the joint solve, in which each
+    iteration factorises all ``N`` paths; alone it takes many cheap single-path Newton
+    iterations. The paths that are already close to geodesics (gradient norms within a few
+    times of each other: all nine FAUST paths, the other nine cactus paths) go to the joint
+    solve as they are: settling them would cost one factorisation each for a change the joint
+    step makes anyway. A settled path replaces the refined one when its energy is lower."""
+    grads = []
+    for p in fine:
+        _, g = path_network(shell, p[0], p[-1], K).energy_grad(p[1:-1])
+        grads.append(float(g.norm()))
+    todo = _settle_selection(grads, outlier)
+    log.info("spider level K=%d: settling paths %s (gradient norms %s)", K, todo, [f"{a:.2e}" for a in grads])
+    jobs = [(shell, fine[i][0], fine[i][-1], K, fine[i], settings) for i in todo]
     geos = [geodesic(*j) for j in jobs] if executor is None else list(executor.map(_geodesic_job, jobs))
     out = fine.clone()
-    for i, g in enumerate(geos):
+    for i, g in zip(todo, geos):
         e0 = float(path_energy(shell, fine[i]))
         log.info("spider level K=%d: path %d settled in %d iterations: E %.6g -> %.6g, converged %s", K, i,
                  g.iterations, e0, g.energy, g.converged)

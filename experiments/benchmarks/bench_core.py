@@ -15,7 +15,9 @@ Rows (default path, no flags: ``DiscreteShell(faces)`` eager kernels, ``NewtonSe
   (``init_iterations``: coarse levels and midpoint solves of the default ``init``), final energy,
   gradient norm;
 * models -- FAUST 9-shape Shell PGA (wall), optionally (``--cactus-pga``) the cactus 10-pose
-  Shell PGA on 2 worker processes.
+  Shell PGA on 2 worker processes; with the mean's energy, the spider iterations and, as a
+  load-independent measure of the work, the sparse factorisations (by matrix size) and assembled
+  Hessian blocks made in this process (summed over ``--repeats``; worker processes not counted).
 
 The script measures the ``shellfit`` it imports: run it with ``PYTHONPATH=OTHER_CHECKOUT`` to time
 another commit's library with the same script (``meta.library`` / ``meta.library_commit`` record it;
@@ -176,13 +178,51 @@ def geodesic_row(name, shell, a, b, repeats, K=4, settings=None):
     return row, r
 
 
+class _WorkCounter:
+    """Counts the sparse factorisations (by matrix size) and assembled Hessian blocks made in this
+    process while active: a load-independent measure of the work of a fit (any library version)."""
+
+    def __init__(self):
+        self.factorisations, self.hessians = {}, 0
+
+    def __enter__(self):
+        from shellfit.linalg import SparseSPDSolver
+        from shellfit.shell import DiscreteShell
+
+        self._saved = (SparseSPDSolver.__init__, DiscreteShell.hessian)
+        init, hess = self._saved
+
+        def counted_init(solver, A, *a, **k):
+            n = int(A.shape[0])
+            self.factorisations[n] = self.factorisations.get(n, 0) + 1
+            return init(solver, A, *a, **k)
+
+        def counted_hessian(shell, *a, **k):
+            self.hessians += 1
+            return hess(shell, *a, **k)
+
+        SparseSPDSolver.__init__, DiscreteShell.hessian = counted_init, counted_hessian
+        return self
+
+    def __exit__(self, *exc):
+        from shellfit.linalg import SparseSPDSolver
+        from shellfit.shell import DiscreteShell
+
+        SparseSPDSolver.__init__, DiscreteShell.hessian = self._saved
+
+
 def model_row(name, verts, faces, eta, repeats, executor="serial", workers=None):
     from shellfit.stats import ShellPGA
 
-    wall, cpu, m = _timed(lambda: ShellPGA(eta=eta, steps=4, variance=0.99, executor=executor,
-                                           max_workers=workers).fit(verts, faces), repeats)
+    with _WorkCounter() as work:
+        wall, cpu, m = _timed(lambda: ShellPGA(eta=eta, steps=4, variance=0.99, executor=executor,
+                                               max_workers=workers).fit(verts, faces), repeats)
+    timings = getattr(m, "timings", {}) or {}
     return {"group": "model", "problem": name, "shapes": int(verts.shape[0]), "vertices": int(verts.shape[1]),
             "wall_s": wall, "cpu_s_this_process": cpu, "modes": int(m.n_modes),
+            "mean_energy": float(m.mean_energy), "spider_iterations": timings.get("spider_iterations"),
+            "factorisations_this_process_by_size": {str(k): v for k, v in sorted(work.factorisations.items())},
+            "hessian_blocks_this_process": work.hessians, "repeats": repeats,
             "target_s": TARGETS.get(name), "load": _load()}
 
 
@@ -299,7 +339,9 @@ def _report(args, rows, load_start):
                   f"  GOAST {_fmt(r.get('goast_s_recorded'))} s  load {r['load']:.1f}")
         else:
             print(f"{r['problem']:<42} wall {r['wall_s']:7.2f} s  cpu(this process) {r['cpu_s_this_process']:7.2f} s"
-                  f"  target {_fmt(r['target_s'])} s  load {r['load']:.1f}")
+                  f"  target {_fmt(r['target_s'])} s  load {r['load']:.1f}  E {r['mean_energy']:.13f}"
+                  f"  spider it {r['spider_iterations']}  factorisations {r['factorisations_this_process_by_size']}"
+                  f"  Hessian blocks {r['hessian_blocks_this_process']}")
     if args.json:
         commit = _git_head(ROOT)
         LIB = Path(__import__("shellfit").__file__).resolve().parent  # the library measured (PYTHONPATH)

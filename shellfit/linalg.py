@@ -10,8 +10,8 @@
   be singular (it is, along rigid motions) as long as it is positive definite on ``ker C``.
 
 Backends, chosen at run time by what they can do (``backend="auto"`` takes the first usable one):
-``"cholmod"`` (scikit-sparse: CHOLMOD with a reusable symbolic analysis, supernodal or simplicial
-by the factor's flops per entry; a
+``"cholmod"`` (scikit-sparse: supernodal CHOLMOD, or with ``mode="auto"`` supernodal or simplicial
+by the factor's flops per entry, with a reusable symbolic analysis; a
 scikit-sparse without ``analyze``/``Factor.cholesky`` is not used), ``"cholespy"`` (CPU/GPU
 sparse Cholesky wheel; analysis and factorisation in one call) and ``"scipy"`` (SuperLU, always
 available; does not detect indefiniteness). All give the same results up to rounding.
@@ -265,10 +265,14 @@ class SparseSPDSolver:
     symbolic_cache : dict, optional
         Reuse the symbolic analysis (fill-reducing ordering) between matrices of the same
         sparsity pattern, e.g. across Newton iterations and solves (cholmod backend). Keyed by
-        the exact pattern; the few most recently used analyses are kept. The first matrix of a
-        pattern is factorised supernodally; the analysis kept for the pattern is simplicial when
-        that factor has few flops per stored entry (below ``_SIMPLICIAL_MAX_RATIO``: small,
-        thin factors such as one 500-vertex shape, where the simplicial factorisation is faster).
+        the exact pattern; the few most recently used analyses are kept.
+    mode : {"supernodal", "auto"}
+        CHOLMOD factorisation (cholmod backend): supernodal (default), or, with a
+        ``symbolic_cache``, chosen per pattern: the first matrix of a pattern is factorised
+        supernodally and, when that factor has few flops per stored entry (below
+        ``_SIMPLICIAL_MAX_RATIO``: small, thin factors such as one 500-vertex shape, where the
+        simplicial factorisation is faster), again simplicially, and the simplicial analysis is
+        the one kept for the pattern (so every factor of a pattern has the same mode).
 
     Raises
     ------
@@ -276,9 +280,11 @@ class SparseSPDSolver:
         When the Cholesky backend finds a non-positive pivot (cholmod, cholespy).
     """
 
-    def __init__(self, A, backend: str = "auto", symbolic_cache: dict | None = None):
+    def __init__(self, A, backend: str = "auto", symbolic_cache: dict | None = None, mode: str = "supernodal"):
         if A.shape[0] != A.shape[1]:
             raise ValueError(f"A: expected a square matrix, got shape {A.shape}")
+        if mode not in ("supernodal", "auto"):
+            raise ValueError(f"mode: expected 'supernodal' or 'auto', got {mode!r}")
         self.n = A.shape[0]
         self.backend = _resolve(backend)
         A = _as_csc(A)
@@ -288,7 +294,7 @@ class SparseSPDSolver:
             try:
                 with capture_c_stdout():
                     if symbolic_cache is not None:
-                        key = (A.shape[0], A.nnz, hash(A.indptr.tobytes()), hash(A.indices.tobytes()))
+                        key = (A.shape[0], A.nnz, hash(A.indptr.tobytes()), hash(A.indices.tobytes()), mode)
                         sym = symbolic_cache.pop(key, None)
                         if sym is None:
                             # new pattern: supernodal, or simplicial when that factor has few flops
@@ -297,7 +303,7 @@ class SparseSPDSolver:
                             # (identical iterates in worker processes)
                             sym = analyze(A, mode="supernodal", ordering_method=_ordering(A.shape[0]))
                             self._f = sym.cholesky(A)
-                            if _flops_per_entry(self._f) < _SIMPLICIAL_MAX_RATIO:
+                            if mode == "auto" and _flops_per_entry(self._f) < _SIMPLICIAL_MAX_RATIO:
                                 sym = analyze(A, mode="simplicial", ordering_method=_ordering(A.shape[0]))
                                 self._f = sym.cholesky(A)
                             while len(symbolic_cache) >= _SYMBOLIC_CACHE_SIZE:  # least recently used out
@@ -357,10 +363,11 @@ class KKTSolver:
     pivots : (m,) int array
         Unknowns eliminated through the constraints; ``C[:, pivots]`` must be invertible. For rigid
         constraints use :func:`shellfit.mesh.rigid.rigid_pivots`.
-    backend : see :class:`SparseSPDSolver`.
+    backend, mode : see :class:`SparseSPDSolver`.
     """
 
-    def __init__(self, H, C, pivots, backend: str = "auto", symbolic_cache: dict | None = None):
+    def __init__(self, H, C, pivots, backend: str = "auto", symbolic_cache: dict | None = None,
+                 mode: str = "supernodal"):
         n = H.shape[0]
         C = C.toarray() if sp.issparse(C) else np.asarray(C, dtype=np.float64)
         m = C.shape[0]
@@ -394,7 +401,7 @@ class KKTSolver:
         Hpp = Hcols[p]
         self._Hcols = Hcols  # H[:, p]: what x = 0 off the pivots and the multipliers need (no full H x)
         self.fact_matrix = H0  # the sparse matrix that is factorised
-        self.fact = SparseSPDSolver(H0, backend, symbolic_cache)
+        self.fact = SparseSPDSolver(H0, backend, symbolic_cache, mode)
         self.L = np.hstack([Hfp, self.Cf.T])  # (n, 2m), zero rows at the pivots
         S = np.zeros((2 * m, 2 * m))
         S[:m, m:] = -self.K

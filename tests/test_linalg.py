@@ -116,17 +116,23 @@ def test_symbolic_cache_mode_follows_flops_per_entry(monkeypatch):
     cache: dict = {}
     for A, expect in ((thin, ["supernodal", "simplicial"]), (dense, ["supernodal"])):
         modes.clear()
-        f = SparseSPDSolver(A, "cholmod", symbolic_cache=cache)
+        f = SparseSPDSolver(A, "cholmod", symbolic_cache=cache, mode="auto")
         assert modes == expect
         np.testing.assert_allclose(A @ f.solve(b), b, atol=1e-9)
         # the first factor of a pattern is the one later calls give (bit for bit): no cache history
-        np.testing.assert_array_equal(f.solve(b), SparseSPDSolver(A, "cholmod", symbolic_cache=cache).solve(b))
+        np.testing.assert_array_equal(f.solve(b),
+                                      SparseSPDSolver(A, "cholmod", symbolic_cache=cache, mode="auto").solve(b))
         modes.clear()
         A2 = (sp.diags(1.0 + rng.random(n)) @ A @ sp.diags(1.0 + rng.random(n))).tocsc()
         A2 = ((A2 + A2.T) / 2).tocsc()  # same pattern, other values: the cached analysis, no new one
-        f2 = SparseSPDSolver(A2, "cholmod", symbolic_cache=cache)
+        f2 = SparseSPDSolver(A2, "cholmod", symbolic_cache=cache, mode="auto")
         assert modes == []
         np.testing.assert_allclose(A2 @ f2.solve(b), b, atol=1e-9)
+    modes.clear()  # the default mode stays supernodal (own cache entry), and a bad mode is refused
+    SparseSPDSolver(thin, "cholmod", symbolic_cache=cache)
+    assert modes == ["supernodal"]
+    with pytest.raises(ValueError, match="mode"):
+        SparseSPDSolver(thin, "cholmod", mode="simplicial")
     thin_ratio = la._flops_per_entry(real(thin, mode="supernodal").cholesky(thin))
     dense_ratio = la._flops_per_entry(real(dense, mode="supernodal").cholesky(dense))
     assert thin_ratio < la._SIMPLICIAL_MAX_RATIO < dense_ratio

@@ -30,7 +30,8 @@ Ratios are ours / GOAST (CPU s where we have them). The machine is shared: every
 load-robust figure.
 
     OPENBLAS_NUM_THREADS=1 OMP_NUM_THREADS=1 python experiments/benchmarks/bench_core.py [--data ../shared/data] \
-        [--repeats 3] [--skip-kernels] [--cactus-pga] [--exp-only | --models-only] [--json experiments/results/bench_core.json]
+        [--repeats 3] [--skip-kernels] [--cactus-pga] [--exp-only | --models-only] \
+        [--json experiments/results/bench_core.json]
 """
 from __future__ import annotations
 

@@ -202,7 +202,8 @@ def regularised_solver(H, g: np.ndarray, mass: np.ndarray, tau: float, settings:
                        C=None, pivots=None, free=None, symbolic_cache=None, max_tries: int = 30,
                        restart: float = 0.0):
     """Factorise ``H + tau M`` (``M`` the lumped mass, scaled to the Hessian) under rigid
-    constraints (``C``, ``pivots``: a :class:`~shellfit.linalg.KKTSolver`) or on the ``free``
+    constraints (``C``, ``pivots``: a :class:`~shellfit.linalg.KKTSolver`, CHOLMOD mode chosen per
+    pattern, ``mode="auto"``, when a ``symbolic_cache`` is given) or on the ``free``
     unknowns, raising ``tau`` (10x from ``settings.reg_init``) until the factorisation succeeds and
     ``-(H + tau M)^{-1} g`` descends. Returns ``(solver or None, direction or None, tau)``; the
     solver's ``solve(rhs)`` returns ``(x, multipliers)`` (multipliers ``None`` with ``free``)."""
@@ -213,7 +214,8 @@ def regularised_solver(H, g: np.ndarray, mass: np.ndarray, tau: float, settings:
         Hr = H if tau == 0 else (H + sp.diags(tau * scale * mass)).tocsr()
         try:
             if free is None:
-                solver = KKTSolver(Hr, C, pivots, backend=settings.backend, symbolic_cache=symbolic_cache)
+                solver = KKTSolver(Hr, C, pivots, backend=settings.backend, symbolic_cache=symbolic_cache,
+                                   mode="auto")
             else:
                 solver = _FreeSolver(Hr, free, settings.backend)
             d = -solver.solve(g)[0]
@@ -324,7 +326,7 @@ class BlockJacobiSolver:
         mm = np.asarray(mass).reshape(nf, nv, 3)[:, :, 0]
         self.nb, self.n = nb, nf * nb
         self.blocks = [KKTSolver(H[i * nb:(i + 1) * nb, i * nb:(i + 1) * nb], rigid_constraints(xs[i], mm[i]),
-                                 rigid_pivots(xs[i]), backend=backend, symbolic_cache=symbolic_cache)
+                                 rigid_pivots(xs[i]), backend=backend, symbolic_cache=symbolic_cache, mode="auto")
                        for i in range(nf)]
 
     def solve(self, rhs: np.ndarray):

@@ -117,8 +117,8 @@ class ExpPreconditioner:
         else:  # a pattern without some diagonal entry
             h0 = (h0 + sp.diags(eps * mass)).tocsr()
         # the transpose's CSC arrays are the CSR arrays (no conversion): H_k is symmetric to rounding,
-        # and the factor is only a preconditioner
-        self._fact = SparseSPDSolver(h0.T, backend=backend, symbolic_cache=SYMBOLIC)
+        # and the factor is only a preconditioner; CHOLMOD mode chosen per pattern (simplicial for thin factors)
+        self._fact = SparseSPDSolver(h0.T, backend=backend, symbolic_cache=SYMBOLIC, mode="auto")
 
     def matches(self, cur: torch.Tensor) -> bool:
         """Whether this preconditioner was built at ``cur``."""

@@ -251,7 +251,7 @@ def nric_reconstruct(topology: MeshTopology, faces, lengths, angles, init, eta: 
         for _ in range(12):
             try:
                 dx = -SparseSPDSolver(JtJ + sp.identity(JtJ.shape[0], format="csr") * (mu * scale), backend,
-                                      cache).solve(gr)
+                                      cache, mode="auto").solve(gr)
             except NotPositiveDefiniteError:
                 mu *= 10
                 continue

@@ -234,6 +234,9 @@ _NESDIS_MIN = 20000
 # 17.6 against 29 ms, ratio 203 (three shapes) 56 against 39 ms; cactus one shape (ratio 245)
 # 256 against 116 ms.
 _SIMPLICIAL_MAX_RATIO = 160.0
+# Above this size the check is skipped (supernodal): every larger system measured had a ratio above
+# 200, and the check copies the factor (~0.1-0.3 s for the 47k-unknown cactus path factor).
+_AUTO_MODE_MAX_N = 10000
 
 
 def _flops_per_entry(factor) -> float:
@@ -269,10 +272,11 @@ class SparseSPDSolver:
     mode : {"supernodal", "auto"}
         CHOLMOD factorisation (cholmod backend): supernodal (default), or, with a
         ``symbolic_cache``, chosen per pattern: the first matrix of a pattern is factorised
-        supernodally and, when that factor has few flops per stored entry (below
-        ``_SIMPLICIAL_MAX_RATIO``: small, thin factors such as one 500-vertex shape, where the
-        simplicial factorisation is faster), again simplicially, and the simplicial analysis is
-        the one kept for the pattern (so every factor of a pattern has the same mode).
+        supernodally and, when it has at most ``_AUTO_MODE_MAX_N`` rows and that factor has few
+        flops per stored entry (below ``_SIMPLICIAL_MAX_RATIO``: thin factors such as one
+        500-vertex shape, where the simplicial factorisation is faster), again simplicially, and
+        the simplicial analysis is the one kept for the pattern (so every factor of a pattern has
+        the same mode).
 
     Raises
     ------
@@ -303,7 +307,8 @@ class SparseSPDSolver:
                             # (identical iterates in worker processes)
                             sym = analyze(A, mode="supernodal", ordering_method=_ordering(A.shape[0]))
                             self._f = sym.cholesky(A)
-                            if mode == "auto" and _flops_per_entry(self._f) < _SIMPLICIAL_MAX_RATIO:
+                            if (mode == "auto" and A.shape[0] <= _AUTO_MODE_MAX_N
+                                    and _flops_per_entry(self._f) < _SIMPLICIAL_MAX_RATIO):
                                 sym = analyze(A, mode="simplicial", ordering_method=_ordering(A.shape[0]))
                                 self._f = sym.cholesky(A)
                             while len(symbolic_cache) >= _SYMBOLIC_CACHE_SIZE:  # least recently used out

@@ -128,6 +128,10 @@ def test_symbolic_cache_mode_follows_flops_per_entry(monkeypatch):
         f2 = SparseSPDSolver(A2, "cholmod", symbolic_cache=cache, mode="auto")
         assert modes == []
         np.testing.assert_allclose(A2 @ f2.solve(b), b, atol=1e-9)
+    modes.clear()  # above _AUTO_MODE_MAX_N rows no check: supernodal, however thin
+    monkeypatch.setattr(la, "_AUTO_MODE_MAX_N", n - 1)
+    SparseSPDSolver(thin + sp.eye(n, format="csc"), "cholmod", symbolic_cache={}, mode="auto")
+    assert modes == ["supernodal"]
     modes.clear()  # the default mode stays supernodal (own cache entry), and a bad mode is refused
     SparseSPDSolver(thin, "cholmod", symbolic_cache=cache)
     assert modes == ["supernodal"]

@@ -327,6 +327,22 @@ def test_spider_mean_is_the_same_with_every_path_settled(tube, monkeypatch):
     assert a.energy == pytest.approx(b.energy, rel=1e-10)
     assert rigid_dist(a.mean, b.mean) < 1e-7
 
+
+def test_spider_trust_radius_growth_changes_the_path_not_the_mean(tube, monkeypatch):
+    import shellfit.geodesic.spider as spider
+
+    v, f, sh = tube
+    shapes = torch.stack([v, bend_cylinder(v, 1.2), bend_cylinder(v, -0.9), bend_cylinder(v, 0.5)])
+    st = NewtonSettings(tol=1e-9)
+    assert spider._TR_EXPAND == 4.0
+    a = geodesic_mean(sh, shapes, 4, settings=st)
+    monkeypatch.setattr(spider, "_TR_EXPAND", 2.0)  # the previous growth
+    b = geodesic_mean(sh, shapes, 4, settings=st)
+    assert a.converged and b.converged
+    assert a.energy == pytest.approx(b.energy, rel=1e-10)
+    assert rigid_dist(a.mean, b.mean) < 1e-7
+    assert a.iterations <= b.iterations + 1
+
 def test_spider_zero_weight_path_is_a_geodesic_from_the_mean(tube):
     v, f, sh = tube
     shapes = torch.stack([v, bend_cylinder(v, 0.8), bend_cylinder(v, -0.5)])

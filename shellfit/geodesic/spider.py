@@ -25,7 +25,9 @@ The mean step is a truncated (Steihaug--Toint) CG step in a trust region measure
 the metric norm ``|dm|_N^2 = dm^T N dm`` with ``N`` the preconditioner: negative curvature of
 ``S`` or an iterate leaving the region stops CG on its boundary; the radius starts at
 ``sqrt(E)`` (about the distance of the mean to the inputs), shrinks to the accepted step after a
-backtracked line search and doubles after a full step that was truncated. Every CG iterate
+backtracked line search and grows 4x after a full step that was truncated (accepted in full:
+the model held up to the boundary; with 2x, FAUST's K = 2 level spent 7 of its 15 iterations
+growing the radius back after its first backtracked steps). Every CG iterate
 (and boundary point) ``dm`` has ``b . dm > 0``, so ``(dm, dP(dm))`` descends:
 ``g . d = -b . dm - sum_i g_i A_i^+ g_i``. Armijo backtracking on the spider energy.
 
@@ -61,6 +63,7 @@ __all__ = ["spider_newton", "spider_network", "SpiderState"]
 log = logging.getLogger(__name__)
 
 _DAMP_MIN = 1e-4  # path regularisation (relative to the Hessian/mass scale) after a short step
+_TR_EXPAND = 4.0  # trust-radius growth after a full step that CG truncated on the boundary
 
 
 @dataclass
@@ -294,7 +297,7 @@ def spider_newton(shell, shapes: torch.Tensor, weights: torch.Tensor, steps: int
         if step < 1.0:
             radius = max(step * dm_norm, 1e-12 * radius)
         elif cg_status in ("boundary", "negative curvature"):
-            radius *= 2
+            radius *= _TR_EXPAND
         if step == 1.0:
             for i in act:
                 taus[i] = 0.0 if taus[i] <= settings.reg_init else taus[i] / 10

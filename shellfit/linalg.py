@@ -10,7 +10,8 @@
   be singular (it is, along rigid motions) as long as it is positive definite on ``ker C``.
 
 Backends, chosen at run time by what they can do (``backend="auto"`` takes the first usable one):
-``"cholmod"`` (scikit-sparse: supernodal CHOLMOD with a reusable symbolic analysis; a
+``"cholmod"`` (scikit-sparse: supernodal CHOLMOD, or with ``mode="auto"`` supernodal or simplicial
+by the factor's flops per entry, with a reusable symbolic analysis; a
 scikit-sparse without ``analyze``/``Factor.cholesky`` is not used), ``"cholespy"`` (CPU/GPU
 sparse Cholesky wheel; analysis and factorisation in one call) and ``"scipy"`` (SuperLU, always
 available; does not detect indefiniteness). All give the same results up to rounding.
@@ -226,6 +227,24 @@ def _ordering(n: int) -> str:
 
 _NESDIS_MIN = 20000
 
+# Supernodal CHOLMOD pays off through dense (BLAS-3) kernels when the factor has many flops per
+# stored entry; below this ratio (sum of squared column counts of L over nnz(L)) the simplicial
+# factorisation is faster on one thread. Measured on the FAUST (502 vertices) path systems: ratio
+# 70 (one shape, n = 1506) simplicial 2.7 against supernodal 3.8 ms, ratio 133 (two shapes)
+# 17.6 against 29 ms, ratio 203 (three shapes) 56 against 39 ms; cactus one shape (ratio 245)
+# 256 against 116 ms.
+_SIMPLICIAL_MAX_RATIO = 160.0
+# Above this size the check is skipped (supernodal): every larger system measured had a ratio above
+# 200, and the check copies the factor (~0.1-0.3 s for the 47k-unknown cactus path factor).
+_AUTO_MODE_MAX_N = 10000
+
+
+def _flops_per_entry(factor) -> float:
+    """``sum_j c_j^2 / nnz(L)`` for the column counts ``c_j`` of the factor's ``L`` (a copy of it)."""
+    L = factor.copy().L()
+    counts = np.diff(L.indptr).astype(np.float64)
+    return float(counts @ counts) / max(L.nnz, 1)
+
 
 def _as_csc(A):
     """``A`` as a float64 CSC matrix (CHOLMOD and cholespy take CSC).
@@ -250,6 +269,14 @@ class SparseSPDSolver:
         Reuse the symbolic analysis (fill-reducing ordering) between matrices of the same
         sparsity pattern, e.g. across Newton iterations and solves (cholmod backend). Keyed by
         the exact pattern; the few most recently used analyses are kept.
+    mode : {"supernodal", "auto"}
+        CHOLMOD factorisation (cholmod backend): supernodal (default), or, with a
+        ``symbolic_cache``, chosen per pattern: the first matrix of a pattern is factorised
+        supernodally and, when it has at most ``_AUTO_MODE_MAX_N`` rows and that factor has few
+        flops per stored entry (below ``_SIMPLICIAL_MAX_RATIO``: thin factors such as one
+        500-vertex shape, where the simplicial factorisation is faster), again simplicially, and
+        the simplicial analysis is the one kept for the pattern (so every factor of a pattern has
+        the same mode).
 
     Raises
     ------
@@ -257,9 +284,11 @@ class SparseSPDSolver:
         When the Cholesky backend finds a non-positive pivot (cholmod, cholespy).
     """
 
-    def __init__(self, A, backend: str = "auto", symbolic_cache: dict | None = None):
+    def __init__(self, A, backend: str = "auto", symbolic_cache: dict | None = None, mode: str = "supernodal"):
         if A.shape[0] != A.shape[1]:
             raise ValueError(f"A: expected a square matrix, got shape {A.shape}")
+        if mode not in ("supernodal", "auto"):
+            raise ValueError(f"mode: expected 'supernodal' or 'auto', got {mode!r}")
         self.n = A.shape[0]
         self.backend = _resolve(backend)
         A = _as_csc(A)
@@ -269,14 +298,24 @@ class SparseSPDSolver:
             try:
                 with capture_c_stdout():
                     if symbolic_cache is not None:
-                        key = (A.shape[0], A.nnz, hash(A.indptr.tobytes()), hash(A.indices.tobytes()))
+                        key = (A.shape[0], A.nnz, hash(A.indptr.tobytes()), hash(A.indices.tobytes()), mode)
                         sym = symbolic_cache.pop(key, None)
                         if sym is None:
+                            # new pattern: supernodal, or simplicial when that factor has few flops
+                            # per entry (_SIMPLICIAL_MAX_RATIO); refactorised then, so that every
+                            # factor of a pattern has the same mode whatever the cache held before
+                            # (identical iterates in worker processes)
                             sym = analyze(A, mode="supernodal", ordering_method=_ordering(A.shape[0]))
+                            self._f = sym.cholesky(A)
+                            if (mode == "auto" and A.shape[0] <= _AUTO_MODE_MAX_N
+                                    and _flops_per_entry(self._f) < _SIMPLICIAL_MAX_RATIO):
+                                sym = analyze(A, mode="simplicial", ordering_method=_ordering(A.shape[0]))
+                                self._f = sym.cholesky(A)
                             while len(symbolic_cache) >= _SYMBOLIC_CACHE_SIZE:  # least recently used out
                                 symbolic_cache.pop(next(iter(symbolic_cache)))
+                        else:
+                            self._f = sym.cholesky(A)
                         symbolic_cache[key] = sym  # (re)inserted last: most recently used
-                        self._f = sym.cholesky(A)
                     else:
                         self._f = cholesky(A, mode="supernodal", ordering_method=_ordering(A.shape[0]))
             except CholmodNotPositiveDefiniteError as exc:
@@ -329,10 +368,11 @@ class KKTSolver:
     pivots : (m,) int array
         Unknowns eliminated through the constraints; ``C[:, pivots]`` must be invertible. For rigid
         constraints use :func:`shellfit.mesh.rigid.rigid_pivots`.
-    backend : see :class:`SparseSPDSolver`.
+    backend, mode : see :class:`SparseSPDSolver`.
     """
 
-    def __init__(self, H, C, pivots, backend: str = "auto", symbolic_cache: dict | None = None):
+    def __init__(self, H, C, pivots, backend: str = "auto", symbolic_cache: dict | None = None,
+                 mode: str = "supernodal"):
         n = H.shape[0]
         C = C.toarray() if sp.issparse(C) else np.asarray(C, dtype=np.float64)
         m = C.shape[0]
@@ -366,7 +406,7 @@ class KKTSolver:
         Hpp = Hcols[p]
         self._Hcols = Hcols  # H[:, p]: what x = 0 off the pivots and the multipliers need (no full H x)
         self.fact_matrix = H0  # the sparse matrix that is factorised
-        self.fact = SparseSPDSolver(H0, backend, symbolic_cache)
+        self.fact = SparseSPDSolver(H0, backend, symbolic_cache, mode)
         self.L = np.hstack([Hfp, self.Cf.T])  # (n, 2m), zero rows at the pivots
         S = np.zeros((2 * m, 2 * m))
         S[:m, m:] = -self.K

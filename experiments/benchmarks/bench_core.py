@@ -15,7 +15,9 @@ Rows (default path, no flags: ``DiscreteShell(faces)`` eager kernels, ``NewtonSe
   (``init_iterations``: coarse levels and midpoint solves of the default ``init``), final energy,
   gradient norm;
 * models -- FAUST 9-shape Shell PGA (wall), optionally (``--cactus-pga``) the cactus 10-pose
-  Shell PGA on 2 worker processes.
+  Shell PGA on 2 worker processes; with the mean's energy, the spider iterations and, as a
+  load-independent measure of the work, the sparse factorisations (by matrix size) and assembled
+  Hessian blocks made in this process (summed over ``--repeats``; worker processes not counted).
 
 The script measures the ``shellfit`` it imports: run it with ``PYTHONPATH=OTHER_CHECKOUT`` to time
 another commit's library with the same script (``meta.library`` / ``meta.library_commit`` record it;
@@ -28,7 +30,8 @@ Ratios are ours / GOAST (CPU s where we have them). The machine is shared: every
 load-robust figure.
 
     OPENBLAS_NUM_THREADS=1 OMP_NUM_THREADS=1 python experiments/benchmarks/bench_core.py [--data ../shared/data] \
-        [--repeats 3] [--skip-kernels] [--cactus-pga] [--exp-only] [--json experiments/results/bench_core.json]
+        [--repeats 3] [--skip-kernels] [--cactus-pga] [--exp-only | --models-only] \
+        [--json experiments/results/bench_core.json]
 """
 from __future__ import annotations
 
@@ -176,13 +179,51 @@ def geodesic_row(name, shell, a, b, repeats, K=4, settings=None):
     return row, r
 
 
+class _WorkCounter:
+    """Counts the sparse factorisations (by matrix size) and assembled Hessian blocks made in this
+    process while active: a load-independent measure of the work of a fit (any library version)."""
+
+    def __init__(self):
+        self.factorisations, self.hessians = {}, 0
+
+    def __enter__(self):
+        from shellfit.linalg import SparseSPDSolver
+        from shellfit.shell import DiscreteShell
+
+        self._saved = (SparseSPDSolver.__init__, DiscreteShell.hessian)
+        init, hess = self._saved
+
+        def counted_init(solver, A, *a, **k):
+            n = int(A.shape[0])
+            self.factorisations[n] = self.factorisations.get(n, 0) + 1
+            return init(solver, A, *a, **k)
+
+        def counted_hessian(shell, *a, **k):
+            self.hessians += 1
+            return hess(shell, *a, **k)
+
+        SparseSPDSolver.__init__, DiscreteShell.hessian = counted_init, counted_hessian
+        return self
+
+    def __exit__(self, *exc):
+        from shellfit.linalg import SparseSPDSolver
+        from shellfit.shell import DiscreteShell
+
+        SparseSPDSolver.__init__, DiscreteShell.hessian = self._saved
+
+
 def model_row(name, verts, faces, eta, repeats, executor="serial", workers=None):
     from shellfit.stats import ShellPGA
 
-    wall, cpu, m = _timed(lambda: ShellPGA(eta=eta, steps=4, variance=0.99, executor=executor,
-                                           max_workers=workers).fit(verts, faces), repeats)
+    with _WorkCounter() as work:
+        wall, cpu, m = _timed(lambda: ShellPGA(eta=eta, steps=4, variance=0.99, executor=executor,
+                                               max_workers=workers).fit(verts, faces), repeats)
+    timings = getattr(m, "timings", {}) or {}
     return {"group": "model", "problem": name, "shapes": int(verts.shape[0]), "vertices": int(verts.shape[1]),
             "wall_s": wall, "cpu_s_this_process": cpu, "modes": int(m.n_modes),
+            "mean_energy": float(m.mean_energy), "spider_iterations": timings.get("spider_iterations"),
+            "factorisations_this_process_by_size": {str(k): v for k, v in sorted(work.factorisations.items())},
+            "hessian_blocks_this_process": work.hessians, "repeats": repeats,
             "target_s": TARGETS.get(name), "load": _load()}
 
 
@@ -200,20 +241,42 @@ def main(argv=None):
     ap.add_argument("--cactus-pga", action="store_true", help="also the cactus 10-pose model (2 workers, minutes)")
     ap.add_argument("--exp-only", action="store_true",
                     help="only the cactus exponential-step rows (the cactus K=4 path is solved untimed first)")
+    ap.add_argument("--models-only", action="store_true",
+                    help="only the model rows (FAUST Shell PGA; with --cactus-pga also the cactus model)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     load_start = list(os.getloadavg())
+    from shellfit.geodesic import NewtonSettings, geodesic
+    from shellfit.mesh import load_meshes
+
+    rows = []
+    if args.exp_only:
+        args.skip_kernels = args.skip_models = True
+    if args.models_only:
+        verts, faces, mean, shell = faust(args.data)
+        geodesic(shell, verts[0], verts[3], 2, settings=NewtonSettings(max_iter=2))  # warm-up
+        rows.append(model_row("FAUST Shell PGA (9 shapes)", verts[:9], faces, 1e-4, args.repeats))
+        if args.cactus_pga:
+            cv, cf = load_meshes([Path(args.data) / "cactus" / f"cactus{i}.ply" for i in range(10)])
+            rows.append(model_row("cactus Shell PGA (10 poses, 2 workers)", cv, cf, 1e-3, 1, "process", 2))
+        args.skip_kernels = True
+    if not args.skip_kernels:
+        rows += kernel_rows(max(args.repeats, 5))
+    if not args.models_only:
+        rows += _path_rows(args, verts_faces=faust(args.data))
+    _report(args, rows, load_start)
+    return 0
+
+
+def _path_rows(args, verts_faces):
+    """The factorisation, geodesic, exponential-step and (unless skipped) model rows."""
     from shellfit.geodesic import NewtonSettings, exp_step, geodesic
     from shellfit.mesh import load_meshes
     from shellfit.shell import DiscreteShell
 
     rows = []
-    if args.exp_only:
-        args.skip_kernels = args.skip_models = True
-    if not args.skip_kernels:
-        rows += kernel_rows(max(args.repeats, 5))
-    verts, faces, mean, shell = faust(args.data)
+    verts, faces, mean, shell = verts_faces
     geodesic(shell, verts[0], verts[3], 2, settings=NewtonSettings(max_iter=2))  # warm-up
     if args.exp_only:
         pass
@@ -258,7 +321,10 @@ def main(argv=None):
         rows.append(model_row("FAUST Shell PGA (9 shapes)", verts[:9], faces, 1e-4, 1))
         if args.cactus_pga:
             rows.append(model_row("cactus Shell PGA (10 poses, 2 workers)", cv, cf, 1e-3, 1, "process", 2))
+    return rows
 
+
+def _report(args, rows, load_start):
     print(f"threads={torch.get_num_threads()}  (GOAST: recorded, not measured here)")
     for r in rows:
         if r["group"] == "kernels":
@@ -274,7 +340,9 @@ def main(argv=None):
                   f"  GOAST {_fmt(r.get('goast_s_recorded'))} s  load {r['load']:.1f}")
         else:
             print(f"{r['problem']:<42} wall {r['wall_s']:7.2f} s  cpu(this process) {r['cpu_s_this_process']:7.2f} s"
-                  f"  target {_fmt(r['target_s'])} s  load {r['load']:.1f}")
+                  f"  target {_fmt(r['target_s'])} s  load {r['load']:.1f}  E {r['mean_energy']:.13f}"
+                  f"  spider it {r['spider_iterations']}  factorisations {r['factorisations_this_process_by_size']}"
+                  f"  Hessian blocks {r['hessian_blocks_this_process']}")
     if args.json:
         commit = _git_head(ROOT)
         LIB = Path(__import__("shellfit").__file__).resolve().parent  # the library measured (PYTHONPATH)
@@ -286,7 +354,6 @@ def main(argv=None):
                 "goast": "recorded, not measured here (README, bench_shell_eager.json, bench_geodesic.json)"}
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps({"meta": meta, "rows": rows}, indent=1))
-    return 0
 
 
 if __name__ == "__main__":

@@ -507,6 +507,12 @@ def test_fit_mocap_wrong_topology_model_mesh_named(tmp_path, tubes, capsys):
     assert "--model-mesh" in line and "other.ply" in line and "60 vertices" in line and "48" in line
     rc = main(["fit-mocap", str(c3d), "--model", str(model), "--window", "3", "--out", str(tmp_path / "o")])
     assert rc == 2 and "only for the body model" in one_line_error(capsys.readouterr().err)
+    rc = main(["fit-mocap", str(c3d), "--model", str(model), "--subject-prior", "0.1", "--out", str(tmp_path / "o")])
+    line = one_line_error(capsys.readouterr().err)
+    assert rc == 2 and "--subject-prior" in line and "only for the body model" in line
+    rc = main(["fit-mocap", str(c3d), "--subject-prior", "-1", "--out", str(tmp_path / "o")])  # negative weight
+    assert rc == 2 and "--subject-prior" in one_line_error(capsys.readouterr().err)
+    assert not (tmp_path / "o").exists()
 
 
 def test_truncated_model_files_named(tmp_path, tubes, capsys):

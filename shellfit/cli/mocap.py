@@ -77,6 +77,9 @@ def register(sub) -> None:
     p.add_argument("--pose-prior", default=None, metavar="FILE[,FILE...]",
                    help="stage II Gaussian pose prior: a prior file (GaussianPosePrior.save) or the params.npz "
                         "of earlier fit-mocap runs of OTHER sequences, from whose poses it is learned")
+    p.add_argument("--subject-prior", type=nonneg, default=None, metavar="W",
+                   help="stage II weight of the Gaussian prior of the sequence's own anchor poses "
+                        "(MocapConfig.subject_prior, default 0.2; 0: off)")
     p.add_argument("--checkpoint", action="store_true",
                    help=f"checkpoint stage II in OUT/{CHECKPOINT}; run again after an interrupt to resume")
     p.add_argument("--report", action="store_true",
@@ -391,7 +394,8 @@ def _fit_body(args, seq, model, markers, layout, dest, frames, path, t0) -> int:
     from .common import emit
 
     over = {k: v for k, v in (("window", args.window), ("shape_frames", args.shape_frames),
-                              ("stage1_rounds", args.stage1_rounds)) if v is not None}
+                              ("stage1_rounds", args.stage1_rounds), ("subject_prior", args.subject_prior))
+            if v is not None}
     cfg = MocapConfig(**over)
     if args.holdout_markers is not None and args.holdout is not None:
         raise CLIError("--holdout-markers and --holdout: give one of them")
@@ -456,7 +460,7 @@ def _fit_mocap_pga(args, dest: Path, frames) -> int:
 
     if args.checkpoint:
         raise CLIError("--checkpoint: only for the body model fit (the Shell PGA fit has no checkpoints)")
-    for opt in ("window", "shape_frames", "stage1_rounds"):
+    for opt in ("window", "shape_frames", "stage1_rounds", "subject_prior"):
         if getattr(args, opt) is not None:
             raise CLIError(f"--{opt.replace('_', '-')}: only for the body model fit, not a Shell PGA --model")
     from .common import naming

@@ -75,6 +75,28 @@ def test_linear_latent_solve_matches_naive_least_squares():
         assert all(np.array_equal(K0[p], K[p]) for p in pairs)
 
 
+def test_cached_self_gram_gives_the_same_blocks():
+    """The Gram blocks from a cached P_i^T P_i (of a larger size; its leading block is used) and from the counts of
+    the nearest-neighbour indices equal the naive gathered products P_i^T P_i + P_i[t]^T P_i[t]."""
+    P, Y = _random_problem()
+    pairs = pair_graph(3)
+    E = [P[i] @ Y[i] for i in range(3)]
+    K, G = _pair_blocks(P, E, pairs, gram=True)
+    rng = np.random.default_rng(5)
+    big = [np.hstack([p, rng.standard_normal((len(p), 3))]) for p in P]  # k' = k + 3: only the leading block counts
+    Kc, Gc = _pair_blocks(P, E, pairs, gram=True, self_gram=[b.T @ b for b in big])
+    for i, j in pairs:
+        t_ij = ((E[i][:, None] - E[j][None]) ** 2).sum(-1).argmin(1)
+        t_ji = ((E[j][:, None] - E[i][None]) ** 2).sum(-1).argmin(1)
+        w = len(P[i]) + len(P[j])
+        naive_i = (P[i].T @ P[i] + P[i][t_ji].T @ P[i][t_ji]) / w
+        naive_j = (P[j][t_ij].T @ P[j][t_ij] + P[j].T @ P[j]) / w
+        for GG in (G, Gc):
+            np.testing.assert_allclose(GG[(i, j)], naive_i, rtol=1e-12, atol=1e-14)
+            np.testing.assert_allclose(GG[(j, i)], naive_j, rtol=1e-12, atol=1e-14)
+        assert np.array_equal(K[(i, j)], Kc[(i, j)])
+
+
 def test_linear_latent_solve_recovers_a_known_non_orthogonal_map():
     """Shape 1's samples are a permutation of shape 0's with the functions mixed by an invertible, non-orthogonal
     A (P_1 A = P_0[perm]): the objective is zero at Y_1 = A, and that is its unique minimiser."""
@@ -170,3 +192,26 @@ def test_non_orthogonal_zoomout_recovers_a_permutation_and_validation():
     for bad in (1, 2.5, True):
         with pytest.raises(ValueError, match="repass_k"):
             match_shapes([v, v2], [f, f2], replace(SMALL, repass_k=bad))
+
+
+def test_second_pass_after_selection_at_k_select_skips_the_orthogonal_continuation():
+    """With ``k_select`` and the second pass, the runs stop at ``k_select`` and the selected mix goes straight into the
+    non-orthogonal ZoomOut from its leading ``repass_k`` block: the result equals that ZoomOut applied to the mix of a
+    collection matched to ``k_final = k_select`` (the same runs and choice), and recovers the permutations."""
+    from tests.test_correspondence import shuffled
+
+    v, f = bumpy_sphere(2)
+    meshes = [(v, f)] + [shuffled(v, f, seed=s) for s in (3, 4)]
+    V, F = [m[0] for m in meshes], [m[1] for m in meshes]
+    cfg = replace(SMALL, k_start=10, step=4, k_final=26, k_alternatives=(8,), alt_trigger=0, repass_k=10,
+                  linear_iter=0, k_select=18)
+    a = match_shapes(V, F, cfg)
+    b = match_shapes(V, F, replace(cfg, k_final=18, k_select=None, repass_k=None))
+    assert a.diagnostics["alternatives_run"] and a.choice == b.choice and b.network.k == 18
+    ref = consistent_zoomout(b.network, 26, cfg.step, cfg.subsample, cfg.max_neighbors, k_start=10,
+                             latent_ratio=cfg.latent_ratio, step_high=cfg.step_high, orthogonal=False)
+    assert a.network.k == 26 and not a.network.orthogonal and "repass" in a.timings
+    np.testing.assert_allclose(a.network.Y, ref.Y, atol=1e-10)
+    p = a.network.all_p2p()
+    for i in (1, 2):
+        assert (p[(0, i)] == np.argsort(meshes[i][2])).mean() > 0.99

@@ -62,8 +62,11 @@ class MatchConfig:
     alt_abs : float, see ``alt_trigger``
     k_select : int or None, with ``k_alternatives`` the runs are refined only up to this size, mixed shape by
         shape there, and the mix alone is refined on to ``k_final`` (one high-frequency refinement instead of
-        one per run); None or ``>= k_final``: every run is refined to ``k_final`` and mixed at the end. Off by
-        default: on development seed 13 the choice made at size 60 was worse (0.037 against 0.017)
+        one per run); None or ``>= k_final``: every run is refined to ``k_final`` and mixed at the end. With the
+        second pass (``repass_k <= k_select``) the mix is not refined on orthogonally: the second pass takes it from
+        its leading block to ``k_final``. Off by default: on development seed 13 the choice made at size 60 was worse
+        (0.037 against 0.017), and with the second pass sizes 40 / 60 were worse on the 13 development seeds (mean
+        0.0177 / 0.0178 against 0.0167 from size 150; scratch harness, not recorded)
     select_orient : float, weight of the orientation check in the per-shape selection (``w_orient`` of
         :func:`.selection.select_per_shape`: maps that reverse the orientation on part of a shape, i.e.
         mirrored limbs, are penalised); 0 uses the Dirichlet ratio alone
@@ -79,7 +82,9 @@ class MatchConfig:
         preserve area; None (or a size >= ``k_final``) turns it off (``refine='zoomout'`` only)
     linear_iter : int, iterations of :func:`.refine.linear_refinement` after the consistent ZoomOut (``refine=
         'zoomout'`` only): the same objective at size ``k_final`` without the orthogonality of the ``Y_i``, so that
-        maps between bodies of different proportions need not preserve area; 0 turns it off (orthogonal ``Y_i``)
+        maps between bodies of different proportions need not preserve area; 0 turns it off (orthogonal ``Y_i``
+        unless the second pass ran). After the second pass the iterations change little (13 development seeds,
+        scratch harness: mean 0.0168 / 0.0167 / 0.0167 after 0 / 1 / 3 iterations, 0.0166 after 12), so 3
     fmap, group : weights of the pairwise and groupwise energies
     """
 
@@ -108,7 +113,7 @@ class MatchConfig:
     select_orient: float = 10.0  # stage: per-shape selection
     agree_tol: float = 0.15  # stage: per-shape selection
     repass_k: int | None = 20  # stage: refinement (second pass, non-orthogonal)
-    linear_iter: int = 12  # stage: refinement (linear, after the consistent ZoomOut)
+    linear_iter: int = 3  # stage: refinement (linear, after the consistent ZoomOut)
     fmap: FMapConfig = field(default_factory=FMapConfig)  # stage: pairwise maps
     group: GroupwiseConfig = field(default_factory=GroupwiseConfig)  # stage: groupwise maps
 
@@ -303,12 +308,14 @@ def match_shapes(verts: list, faces: list | None = None, cfg: MatchConfig = Matc
         net, pick = select_per_shape([r[0] for r in runs], n_dims=cfg.k, pairs=pairs, w_orient=cfg.select_orient)
         choice = tuple(sizes[c] for c in pick)
         timings["select"] = time.perf_counter() - t0
-    if cfg.refine == "zoomout" and net.k < cfg.k_final:  # the chosen mix refined on from k_select
+    repass = cfg.refine == "zoomout" and cfg.repass_k is not None and cfg.repass_k < cfg.k_final
+    # the chosen mix refined on from k_select, unless the second pass redoes that from its leading block
+    if cfg.refine == "zoomout" and net.k < cfg.k_final and not (repass and cfg.repass_k <= net.k):
         t0 = time.perf_counter()
         net = consistent_zoomout(net, cfg.k_final, cfg.step, cfg.subsample, cfg.max_neighbors,
                                  latent_ratio=cfg.latent_ratio, step_high=cfg.step_high)
         _add(timings, "refine", time.perf_counter() - t0)
-    if cfg.refine == "zoomout" and cfg.repass_k is not None and cfg.repass_k < net.k:
+    if repass:  # from the leading repass_k block to k_final (the orthogonal continuation from k_select is skipped)
         t0 = time.perf_counter()
         net = consistent_zoomout(net, cfg.k_final, cfg.step, cfg.subsample, cfg.max_neighbors, k_start=int(cfg.repass_k),
                                  latent_ratio=cfg.latent_ratio, step_high=cfg.step_high, orthogonal=False)

@@ -122,12 +122,16 @@ def synchronize(K: dict, Y0: np.ndarray, reference: int = 0, n_iter: int = 10, t
     return Y @ g[None]
 
 
-def _pair_blocks(P: list, E: list, pairs: list, gram: bool = False) -> tuple:
+def _pair_blocks(P: list, E: list, pairs: list, gram: bool = False, self_gram: list | None = None) -> tuple:
     """Point maps between the samples of every pair by nearest neighbours of the embeddings ``E[i] (S_i, m)``,
     and the blocks of the refinement objective in the sampled basis functions ``P[i] (S_i, k)``: for each pair
     ``K_ij = (P_i^T P_j[t_ij] + P_i[t_ji]^T P_j) / (S_i + S_j)`` and, with ``gram``, the Gram blocks
     ``G_ij = (P_i^T P_i + P_i[t_ji]^T P_i[t_ji]) / (S_i + S_j)`` (of ``i``) and
-    ``G_ji = (P_j[t_ij]^T P_j[t_ij] + P_j^T P_j) / (S_i + S_j)`` (of ``j``) -> ``(K, G)`` dicts over the pairs."""
+    ``G_ji = (P_j[t_ij]^T P_j[t_ij] + P_j^T P_j) / (S_i + S_j)`` (of ``j``) -> ``(K, G)`` dicts over the pairs.
+
+    ``self_gram``: optional list of the map-independent ``P_i^T P_i`` (``(k', k')`` with ``k' >= k``, the
+    leading ``k x k`` block is used), computed once per shape by the caller instead of once per pair and step;
+    ``P_i[t]^T P_i[t] = P_i^T diag(c) P_i`` with ``c`` the counts of the indices ``t``."""
     K, G = {}, {}
     for i, j in pairs:
         Pi, Pj = P[i], P[j]
@@ -138,9 +142,13 @@ def _pair_blocks(P: list, E: list, pairs: list, gram: bool = False) -> tuple:
         w = len(Pi) + len(Pj)
         K[(i, j)] = (Pi.T @ Pj[t_ij] + Pi[t_ji].T @ Pj) / w
         if gram:
-            Pit, Pjt = Pi[t_ji], Pj[t_ij]
-            G[(i, j)] = (Pi.T @ Pi + Pit.T @ Pit) / w
-            G[(j, i)] = (Pjt.T @ Pjt + Pj.T @ Pj) / w
+            k = Pi.shape[1]
+            Gi = Pi.T @ Pi if self_gram is None else self_gram[i][:k, :k]
+            Gj = Pj.T @ Pj if self_gram is None else self_gram[j][:k, :k]
+            ci = np.bincount(t_ji, minlength=len(Pi)).astype(Pi.dtype)
+            cj = np.bincount(t_ij, minlength=len(Pj)).astype(Pj.dtype)
+            G[(i, j)] = (Gi + (Pi * ci[:, None]).T @ Pi) / w
+            G[(j, i)] = ((Pj * cj[:, None]).T @ Pj + Gj) / w
     return K, G
 
 
@@ -156,11 +164,16 @@ def _groupwise(net: FunctionalMapNetwork, sizes: list, subsample: int, max_neigh
     subs = [farthest_point_sampling(b.verts, subsample, seed=seed + i) for i, b in enumerate(bases)]
     pairs = pair_graph(n, max_neighbors, net.reference, seed)
     Y = net.Y.copy()
+    self_gram = None
+    if not orthogonal:  # P_i^T P_i does not depend on the maps: once per shape at the largest size
+        kg = max(sizes)
+        self_gram = [bases[i].evecs[subs[i], :kg].T @ bases[i].evecs[subs[i], :kg] for i in range(n)]
     for k_new in sizes:
         k = Y.shape[-1]
         m = max(1, int(np.ceil(latent_ratio * k)))  # leading latent functions used for the point maps
         E = [bases[i].evecs[subs[i], :k] @ Y[i][:, :m] for i in range(n)]
-        K, G = _pair_blocks([bases[i].evecs[subs[i], :k_new] for i in range(n)], E, pairs, gram=not orthogonal)
+        K, G = _pair_blocks([bases[i].evecs[subs[i], :k_new] for i in range(n)], E, pairs, gram=not orthogonal,
+                            self_gram=self_gram)
         if orthogonal:
             Yp = np.tile(np.eye(k_new), (n, 1, 1))
             Yp[:, :k, :k] = Y

@@ -362,6 +362,8 @@ def main(argv=None) -> int:
     ap.add_argument("--no-pyfm-zoomout", action="store_true",
                     help="skip pyFM's pairwise ZoomOut (its Consistent ZoomOut still runs)")
     ap.add_argument("--czo-repeats", type=int, default=1, help="pyFM Consistent ZoomOut runs (unseeded sampling)")
+    ap.add_argument("--suffix", default="", help="appended to each result file's tag (e.g. _s12: a session's rerun "
+                                                 "kept beside the previous files)")
     args = ap.parse_args(argv)
     import data_tools.correspondence_family as cf
 
@@ -378,6 +380,7 @@ def main(argv=None) -> int:
         runs = [(seed, f"{name}_{args.split}_seed{seed}") for seed in seeds] if name.startswith("family") \
             else [(None, name)]
         for seed, tag in runs:
+            tag += args.suffix
             entry = run_collection(name, Path(args.data), cfg, pyfm=not args.no_pyfm, seed=seed,
                                    czo_repeats=args.czo_repeats, geodesics=args.geodesics,
                                    pyfm_zoomout=not args.no_pyfm_zoomout)

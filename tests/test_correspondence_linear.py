@@ -215,3 +215,52 @@ def test_second_pass_after_selection_at_k_select_skips_the_orthogonal_continuati
     p = a.network.all_p2p()
     for i in (1, 2):
         assert (p[(0, i)] == np.argsort(meshes[i][2])).mean() > 0.99
+
+
+def _permuted_basis(b, perm):
+    """The basis of the same mesh with its vertices renumbered: new vertex ``a`` is old vertex ``perm[a]``."""
+    from shellfit.correspondence import LBBasis
+
+    inv = np.argsort(perm)
+    P = np.eye(len(perm))[perm]  # (P x)[a] = x[perm[a]]
+    import scipy.sparse as sp
+
+    Ps = sp.csr_matrix(P)
+    return LBBasis(b.verts[perm], inv[b.faces], b.evals, b.evecs[perm], Ps @ b.mass @ Ps.T, Ps @ b.stiff @ Ps.T,
+                   b.scale)
+
+
+def test_repass_select_keeps_the_orthogonal_maps_on_isometric_copies_and_is_numbering_invariant():
+    """``repass_select`` on shuffled copies (an isometry, both networks recover the permutation): every shape keeps its
+    orthogonal map, so the result equals the pipeline without the second pass. The per-shape choice between an
+    orthogonal and a non-orthogonal network does not depend on the vertex numbering of a mesh."""
+    from shellfit.correspondence.groupwise import FunctionalMapNetwork
+    from shellfit.correspondence.selection import select_per_shape
+
+    v, f = bumpy_sphere(3)
+    meshes = [(v, f)] + [shuffled(v, f, seed=s) for s in (3, 4)]
+    V, F = [m[0] for m in meshes], [m[1] for m in meshes]
+    a = match_shapes(V, F, replace(SMALL, repass_k=10, linear_iter=2, repass_select=True))
+    b = match_shapes(V, F, replace(SMALL, repass_k=None, linear_iter=0))
+    assert a.diagnostics["repass_choice"] == ["orthogonal"] * 3 and "repass_select" in a.timings
+    assert a.network.orthogonal and np.array_equal(a.network.Y, b.network.Y)
+    # a stretched shape: orthogonal and non-orthogonal networks differ; renumber the vertices of shape 1
+    w = v.copy()
+    z = w[:, 2]
+    w[:, 2] = z * (1 + 0.3 * (z > 0) * z / z.max())
+    w2, f2, _ = shuffled(w, f, seed=3)
+    V2, F2 = [v, w2, meshes[2][0]], [f, f2, meshes[2][1]]
+    O = match_shapes(V2, F2, replace(SMALL, repass_k=None, linear_iter=0)).network
+    L = match_shapes(V2, F2, replace(SMALL, repass_k=10, linear_iter=2)).network
+    assert not L.orthogonal and np.abs(L.Y - O.Y).max() > 1e-3
+    net, pick = select_per_shape([O, L], w_orient=10.0, same_tol=0.0)
+    assert net.orthogonal == (pick.tolist().count(1) == 0)
+    perm = np.random.default_rng(7).permutation(len(w2))
+    bases = list(O.bases)
+    bases[1] = _permuted_basis(bases[1], perm)
+    Op, Lp = (FunctionalMapNetwork(bases, m.Y, m.reference, orthogonal=m.orthogonal) for m in (O, L))
+    net_p, pick_p = select_per_shape([Op, Lp], w_orient=10.0, same_tol=0.0)
+    assert pick.tolist() == [0, 1, 0] or pick.tolist() == [0, 1, 1]  # the stretched shape takes the non-orthogonal map
+    assert np.array_equal(pick, pick_p) and np.array_equal(net.Y, net_p.Y)
+    with pytest.raises(ValueError, match="repass_select"):
+        match_shapes(V, F, replace(SMALL, repass_select=2))

@@ -85,6 +85,11 @@ class MatchConfig:
         maps between bodies of different proportions need not preserve area; 0 turns it off (orthogonal ``Y_i``
         unless the second pass ran). After the second pass the iterations change little (13 development seeds,
         scratch harness: mean 0.0168 / 0.0167 / 0.0167 after 0 / 1 / 3 iterations, 0.0166 after 12), so 3
+    repass_select : bool, after the second pass (and ``linear_iter``), keep for each shape either its orthogonal map
+        (before the second pass) or its non-orthogonal one, whichever has the lower Dirichlet / orientation score of the
+        full-size point maps to its neighbours (:func:`.selection.select_per_shape` on the two networks; both share
+        ``Y_ref = I``, so any mix is cycle-consistent, ``C_ij = Y_j Y_i^{-1}``); ties keep the orthogonal map.
+        Only when the orthogonal maps have size ``k_final`` (``k_select`` off)
     fmap, group : weights of the pairwise and groupwise energies
     """
 
@@ -114,6 +119,7 @@ class MatchConfig:
     agree_tol: float = 0.15  # stage: per-shape selection
     repass_k: int | None = 20  # stage: refinement (second pass, non-orthogonal)
     linear_iter: int = 3  # stage: refinement (linear, after the consistent ZoomOut)
+    repass_select: bool = False  # stage: refinement (orthogonal or second-pass maps, per shape)
     fmap: FMapConfig = field(default_factory=FMapConfig)  # stage: pairwise maps
     group: GroupwiseConfig = field(default_factory=GroupwiseConfig)  # stage: groupwise maps
 
@@ -202,6 +208,8 @@ def _validate_config(cfg: MatchConfig, n_verts: list) -> None:
     if cfg.repass_k is not None and (isinstance(cfg.repass_k, bool) or int(cfg.repass_k) != cfg.repass_k
                                      or cfg.repass_k < 2):
         raise ValueError(f"repass_k: expected None or an integer >= 2, got {cfg.repass_k!r}")
+    if not isinstance(cfg.repass_select, (bool, np.bool_)):
+        raise ValueError(f"repass_select: expected True or False, got {cfg.repass_select!r}")
     if not cfg.agree_tol >= 0:
         raise ValueError(f"agree_tol: expected a tolerance >= 0, got {cfg.agree_tol}")
     if cfg.refine == "zoomout" and cfg.k_final < cfg.k:
@@ -315,6 +323,7 @@ def match_shapes(verts: list, faces: list | None = None, cfg: MatchConfig = Matc
         net = consistent_zoomout(net, cfg.k_final, cfg.step, cfg.subsample, cfg.max_neighbors,
                                  latent_ratio=cfg.latent_ratio, step_high=cfg.step_high)
         _add(timings, "refine", time.perf_counter() - t0)
+    orth = net
     if repass:  # from the leading repass_k block to k_final (the orthogonal continuation from k_select is skipped)
         t0 = time.perf_counter()
         net = consistent_zoomout(net, cfg.k_final, cfg.step, cfg.subsample, cfg.max_neighbors, k_start=int(cfg.repass_k),
@@ -324,6 +333,14 @@ def match_shapes(verts: list, faces: list | None = None, cfg: MatchConfig = Matc
         t0 = time.perf_counter()
         net = linear_refinement(net, int(cfg.linear_iter), cfg.subsample, cfg.max_neighbors)
         timings["linear"] = time.perf_counter() - t0
+    if repass and cfg.repass_select and orth.k == net.k:
+        # shape by shape, the orthogonal maps (before the second pass) or the non-orthogonal ones, by the
+        # Dirichlet / orientation score of the full-size point maps; ties keep the orthogonal map
+        t0 = time.perf_counter()
+        pairs = pair_graph(n, cfg.max_neighbors, ref) if cfg.max_neighbors is not None else None
+        net, pick = select_per_shape([orth, net], pairs=pairs, w_orient=cfg.select_orient, same_tol=0.0)
+        diagnostics.update(repass_choice=["orthogonal" if c == 0 else "non-orthogonal" for c in pick.tolist()])
+        timings["repass_select"] = time.perf_counter() - t0
     return MatchResult(net, initial, pairwise, timings, choice, meshes, diagnostics)
 
 

@@ -150,7 +150,8 @@ def select_per_shape(nets: list, n_dims: int | None = None, n_sweeps: int = 2, s
 
     Parameters
     ----------
-    nets : list of FunctionalMapNetwork, same bases, reference and size ``K``
+    nets : list of FunctionalMapNetwork, same bases, reference and size ``K`` (orthogonal or not: the mix is
+        orthogonal when every chosen ``Y_i`` comes from an orthogonal network)
     n_dims : int, optional, leading latent dimensions used for the nearest-neighbour maps and the
         comparison of candidates (default all)
     n_sweeps : int
@@ -221,4 +222,4 @@ def select_per_shape(nets: list, n_dims: int | None = None, n_sweeps: int = 2, s
             break
     log.info("per-shape selection: choice %s (%d pair scores)", choice, len(cache))
     Y = np.stack([nets[c].Y[i] for i, c in enumerate(choice)])
-    return FunctionalMapNetwork(bases, Y, ref), choice
+    return FunctionalMapNetwork(bases, Y, ref, orthogonal=all(nets[c].orthogonal for c in set(choice.tolist()))), choice

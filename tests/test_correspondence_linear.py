@@ -262,5 +262,6 @@ def test_repass_select_keeps_the_orthogonal_maps_on_isometric_copies_and_is_numb
     net_p, pick_p = select_per_shape([Op, Lp], w_orient=10.0, same_tol=0.0)
     assert pick.tolist() == [0, 1, 0] or pick.tolist() == [0, 1, 1]  # the stretched shape takes the non-orthogonal map
     assert np.array_equal(pick, pick_p) and np.array_equal(net.Y, net_p.Y)
+    assert MatchConfig().repass_select
     with pytest.raises(ValueError, match="repass_select"):
         match_shapes(V, F, replace(SMALL, repass_select=2))

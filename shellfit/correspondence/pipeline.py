@@ -89,7 +89,10 @@ class MatchConfig:
         (before the second pass) or its non-orthogonal one, whichever has the lower Dirichlet / orientation score of the
         full-size point maps to its neighbours (:func:`.selection.select_per_shape` on the two networks; both share
         ``Y_ref = I``, so any mix is cycle-consistent, ``C_ij = Y_j Y_i^{-1}``); ties keep the orthogonal map.
-        Only when the orthogonal maps have size ``k_final`` (``k_select`` off)
+        Only when the orthogonal maps have size ``k_final`` (``k_select`` off). Development data (scratch harness, not
+        recorded): 10 development seeds mean 0.0201 orthogonal / 0.0173 second pass / 0.0170 chosen, largest worst
+        pair 0.082 / 0.047 / 0.047; the choice follows the better of the two on most seeds, on both generated
+        families of different people and of one person in several poses
     fmap, group : weights of the pairwise and groupwise energies
     """
 
@@ -119,7 +122,7 @@ class MatchConfig:
     agree_tol: float = 0.15  # stage: per-shape selection
     repass_k: int | None = 20  # stage: refinement (second pass, non-orthogonal)
     linear_iter: int = 3  # stage: refinement (linear, after the consistent ZoomOut)
-    repass_select: bool = False  # stage: refinement (orthogonal or second-pass maps, per shape)
+    repass_select: bool = True  # stage: refinement (orthogonal or second-pass maps, per shape)
     fmap: FMapConfig = field(default_factory=FMapConfig)  # stage: pairwise maps
     group: GroupwiseConfig = field(default_factory=GroupwiseConfig)  # stage: groupwise maps
 

@@ -90,6 +90,12 @@ def main(argv=None) -> int:
         k, v = s.split("=", 1)
         over[k] = ast.literal_eval(v)
     cfg = replace(MatchConfig(), **over)
+    import subprocess
+
+    # the commit when the run starts (a commit made while it runs is not its code)
+    commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "HEAD"], capture_output=True, text=True,
+                            check=False).stdout.strip()
+    load_start = list(os.getloadavg())
     rows = []
     for seed in [int(s) for s in args.seeds.split(",")]:
         r = run(seed, args.n, cfg, Path(args.cache))
@@ -105,13 +111,9 @@ def main(argv=None) -> int:
           f"seeds with mean > 0.015: {sum(m > 0.015 for m in means)}, worst > 0.030: {sum(w > 0.03 for w in worsts)}, "
           f"cpu {sum(r['cpu'] for r in rows):.1f}; overrides {over}; load {os.getloadavg()[0]:.1f}", flush=True)
     if args.json:
-        import subprocess
-
-        commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "HEAD"], capture_output=True, text=True,
-                                check=False).stdout.strip()
         prov = {"command": " ".join(["python", "experiments/correspondence_dev_seeds.py", *(argv or sys.argv[1:])]),
                 "commit": commit, "seed_role": "development", "geodesics": "heat (quick protocol), 64 anchors",
-                "load_average_end": list(os.getloadavg()), "settings": repr(cfg)}
+                "load_average_start": load_start, "load_average_end": list(os.getloadavg()), "settings": repr(cfg)}
         Path(args.json).write_text(json.dumps({"provenance": prov, "overrides": {k: repr(v) for k, v in over.items()},
                                                "runs": rows}, indent=1, default=float))
     return 0

@@ -82,6 +82,9 @@ def main(argv=None) -> int:
     torch.set_num_threads(1)
     lo, hi = (int(x) for x in args.vertices.split(","))
     cfg = MatchConfig()
+    # the commit when the run starts (a commit made while it runs is not its code)
+    commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "HEAD"], capture_output=True, text=True,
+                            check=False).stdout.strip()
     rows = []
     for n in [int(s) for s in args.sizes.split(",")]:
         fam = make_family(n, args.seed, vertex_range=(lo, hi))
@@ -119,8 +122,6 @@ def main(argv=None) -> int:
                   f"{r['basis_ours_wall_cpu_s'][1] / r['basis_pyfm_wall_cpu_s'][1]:.2f}")
         prev = r
     print(f"load average {os.getloadavg()[0]:.2f} ({os.cpu_count()} cores, shared); 1 thread")
-    commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "HEAD"], capture_output=True, text=True,
-                            check=False).stdout.strip()
     out = {"command": " ".join(["python", "experiments/benchmarks/bench_correspondence.py", *argv]),
            "commit": commit, "seed": args.seed, "split": "development (timing only)", "settings": repr(cfg),
            "rows": rows}

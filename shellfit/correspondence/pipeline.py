@@ -65,8 +65,9 @@ class MatchConfig:
         one per run); None or ``>= k_final``: every run is refined to ``k_final`` and mixed at the end. With the
         second pass (``repass_k <= k_select``) the mix is not refined on orthogonally: the second pass takes it from
         its leading block to ``k_final``. Off by default: on development seed 13 the choice made at size 60 was worse
-        (0.037 against 0.017), and with the second pass sizes 40 / 60 were worse on the 13 development seeds (mean
-        0.0177 / 0.0178 against 0.0167 from size 150; scratch harness, not recorded)
+        (0.037 against 0.017), and with the second pass sizes 40 / 60 / 100 were worse on the development seeds (13 seeds:
+        mean 0.0188 / 0.0193 against 0.0167 from size 150; 100 worse on the 3 seeds tried; scratch harness, not
+        recorded)
     select_orient : float, weight of the orientation check in the per-shape selection (``w_orient`` of
         :func:`.selection.select_per_shape`: maps that reverse the orientation on part of a shape, i.e.
         mirrored limbs, are penalised); 0 uses the Dirichlet ratio alone

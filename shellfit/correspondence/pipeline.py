@@ -85,7 +85,7 @@ class MatchConfig:
         'zoomout'`` only): the same objective at size ``k_final`` without the orthogonality of the ``Y_i``, so that
         maps between bodies of different proportions need not preserve area; 0 turns it off (orthogonal ``Y_i``
         unless the second pass ran). After the second pass the iterations change little (13 development seeds,
-        scratch harness: mean 0.0168 / 0.0167 / 0.0167 after 0 / 1 / 3 iterations, 0.0166 after 12), so 3
+        scratch harness: mean 0.0168 / 0.0167 / 0.0167 after 0 / 1 / 3 iterations, 0.0166 after 12), so the default is 3
     repass_select : bool, after the second pass (and ``linear_iter``), keep for each shape either its orthogonal map
         (before the second pass) or its non-orthogonal one, whichever has the lower Dirichlet / orientation score of the
         full-size point maps to its neighbours (:func:`.selection.select_per_shape` on the two networks; both share

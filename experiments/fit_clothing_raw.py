@@ -97,6 +97,21 @@ def evaluate_sequence(folder, fitter, segment_factory, seg_only: bool = False) -
     est = fitter(scans, seg)
     row["cpu_seconds_per_frame"] = (time.process_time() - c0) / len(scans)
     row["wall_seconds_per_frame"] = (time.perf_counter() - w0) / len(scans)
+    if "variants" in est:           # one fit, several joint stages: a row per variant, its own CPU seconds
+        out = {}
+        for name, e in est["variants"].items():
+            r = {**row, "variant": name, "cpu_seconds_per_frame": e["cpu_seconds"] / len(scans)}
+            r.pop("wall_seconds_per_frame")
+            out[name] = _measure(r, e, gt)
+        return {"variants": out, "wall_seconds_per_frame": row["wall_seconds_per_frame"]}
+    return _measure(row, est, gt)
+
+
+def _measure(row: dict, est: dict, gt: dict) -> dict:
+    """Fill ``row`` with the errors of one estimate against the ground truth ``gt``."""
+    from shellfit.fitting.scans import segmentation_accuracy, surface_error
+
+    Fb = gt["body_faces"]
     Fe = np.asarray(est["faces"])
     rest_true = gt["rest_vertices"]
     rest_est = np.asarray(est["rest_vertices"], dtype=np.float64)
@@ -139,30 +154,53 @@ def template_fitter(model):
     return fit
 
 
-def engine_fitter(model, config=None):
+def engine_fitter(model, config=None, variants=None):
     """The method: :class:`shellfit.fitting.clothing.ShapeUnderClothing` on the engine with no labels;
     the ``segment`` hook re-estimates the skin/cloth split between its rounds. The final labels of
-    every scan point come from the hook against the fitted posed body."""
+    every scan point come from the hook against the fitted posed body.
+
+    ``variants`` (dict name -> ClothingConfig): the fit runs once, then the joint stage of every
+    variant from the same pre-joint state (:meth:`ShapeUnderClothing.joint_stage`); the fitter then
+    returns ``{"variants": {name: estimate}}``, each estimate with its own ``cpu_seconds`` (the
+    shared stages plus its joint stage)."""
     from shellfit.fitting.clothing import ClothingConfig, ShapeUnderClothing
 
     suc = ShapeUnderClothing(model, config or ClothingConfig())
+    pre = ShapeUnderClothing(model, suc.config.replace_flat(joint_iterations=0))   # the stages before the joint
     F = model.faces.numpy()
 
     def fit(scans, segment):
         pts = [s.points for s in scans]
-        res = suc.fit(pts, labels=None, segment=segment)
-        rest = suc.body.rest(res["shape"])[0].detach().numpy()
-        posed = res["vertices"].detach().numpy()
-        skin = [segment(p, posed[t], F) for t, p in enumerate(pts)]
-        out = {"rest_vertices": rest, "faces": F, "posed_vertices": posed, "skin": skin,
-               "stages": res["stages"], "stage_seconds": res["stage_seconds"]}
-        if res.get("before_joint") is not None:
-            out["posed_vertices_before_joint"] = res["before_joint"]["vertices"].detach().numpy()
-            out["posed_vertices_stages"] = {k: v["vertices"].detach().numpy()
-                                            for k, v in res.get("joint_snapshots", {}).items()}
-            out["joint_info"] = _plain(res.get("joint_info", {}))
-        return out
+        if variants:
+            c0 = time.process_time()
+            base = pre.fit(pts, labels=None, segment=segment)
+            shared = time.process_time() - c0
+            out = {}
+            for name, vc in variants.items():
+                c1 = time.process_time()
+                res = suc.joint_stage(base, vc)
+                est = _estimate(suc, res, pts, segment, F)
+                est["cpu_seconds"] = shared + time.process_time() - c1
+                est["stage_seconds"] = {**base["stage_seconds"], **res["stage_seconds"]}
+                out[name] = est
+            return {"variants": out}
+        return _estimate(suc, suc.fit(pts, labels=None, segment=segment), pts, segment, F)
     return fit
+
+
+def _estimate(suc, res, pts, segment, F) -> dict:
+    """The fitter's output dict of one pipeline result (see the module docstring)."""
+    rest = suc.body.rest(res["shape"])[0].detach().numpy()
+    posed = res["vertices"].detach().numpy()
+    skin = [segment(p, posed[t], F) for t, p in enumerate(pts)]
+    out = {"rest_vertices": rest, "faces": F, "posed_vertices": posed, "skin": skin,
+           "stages": res["stages"], "stage_seconds": res["stage_seconds"]}
+    if res.get("before_joint") is not None:
+        out["posed_vertices_before_joint"] = res["before_joint"]["vertices"].detach().numpy()
+        out["posed_vertices_stages"] = {k: v["vertices"].detach().numpy()
+                                        for k, v in res.get("joint_snapshots", {}).items()}
+        out["joint_info"] = _plain(res.get("joint_info", {}))
+    return out
 
 
 def _plain(x):
@@ -210,6 +248,9 @@ def main(argv=None) -> int:
     p.add_argument("--segmentation-only", action="store_true")
     p.add_argument("--methods", default="ours,naive", help="comma list of ours, naive")
     p.add_argument("--config", default=None, help="JSON of ClothingConfig settings by their flat names")
+    p.add_argument("--variants", default=None,
+                   help="JSON {name: {flat joint_*/restart_* settings}}: ours fitted once, the joint stage of every "
+                        "variant run from the same pre-joint state (rows 'ours:NAME'); the naive baseline as usual")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--out", default=None, help="results JSON (default: print only)")
     args = p.parse_args(argv)
@@ -223,8 +264,16 @@ def main(argv=None) -> int:
     folders = generate(data, args.role, args.subjects, args.motions, args.frames, args.styles.split(","), args.model)
     model = BodyModel.default(dtype=torch.float64)
     from shellfit.fitting.clothing import ClothingConfig
+    from shellfit.fitting.clothing.config import FLAT_NAMES
     config = ClothingConfig.from_flat(**json.loads(args.config)) if args.config else ClothingConfig()
-    fit = engine_fitter(model, config) if args.fitter == "engine" else template_fitter(model)
+    variants = None
+    if args.variants:
+        variants = {k: config.replace_flat(**v) for k, v in json.loads(args.variants).items()}
+        bad = sorted({n for v in json.loads(args.variants).values() for n in v
+                      if FLAT_NAMES[n][0] not in ("joint", "restart")})
+        if bad:
+            raise ValueError(f"--variants: only joint_* / restart_* settings may differ, got {bad}")
+    fit = engine_fitter(model, config, variants) if args.fitter == "engine" else template_fitter(model)
     # the naive baseline has no cloth term: never the cloth-only start
     naive_fit = engine_fitter(model, config.replace_flat(segment_inside=False)) \
         if args.fitter == "engine" and config.align.segment_inside else fit
@@ -238,11 +287,12 @@ def main(argv=None) -> int:
     for folder in folders:
         for name, factory in methods.items():
             row = evaluate_sequence(folder, naive_fit if name == "naive" else fit, factory, args.segmentation_only)
-            row["method"] = name
-            rows.append(row)
-            log.info("%s %s: %s", row["sequence"], name, {k: v for k, v in row.items() if k not in ("sequence",)})
+            for r in (row["variants"].values() if "variants" in row else [row]):
+                r["method"] = name if "variant" not in r else f"{name}:{r['variant']}"
+                rows.append(r)
+                log.info("%s %s: %s", r["sequence"], r["method"], {k: v for k, v in r.items() if k != "sequence"})
     payload = {"role": args.role, "fitter": args.fitter, "segmentation_only": args.segmentation_only,
-               "config": config.flat(),
+               "config": config.flat(), "variants": json.loads(args.variants) if args.variants else None,
                "what": ("segmentation against the TRUE posed body (upper bound of that step)" if args.segmentation_only
                         else "errors against the independent generator's ground truth"),
                "targets": {"rest_shape_rms_mm": {"tight": 5, "loose": 8}, "posed_rms_mm": {"tight": 3, "loose": 6},

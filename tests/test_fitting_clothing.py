@@ -13,7 +13,7 @@ from shellfit.fitting.clothing import (ClothingConfig, JointTerms, RestartConfig
                                        ShapeUnderClothing, SkinnedBody, TrackTerms, chain_skin_gaps, cloth_penalty,
                                        fit_canonical_shape, fit_shape, freeform_offsets, joint_cost,
                                        joint_sequence_fit, limb_chains, limb_restarts, point_to_surface_rms,
-                                       frame_costs, keep_lower_frames,
+                                       frame_costs, keep_covered_frames, keep_lower_frames,
                                        pose_points, template_offsets, track, unpose_points)
 from shellfit.fitting.clothing.fusion import uniform_laplacian
 from shellfit.fitting.engine import SOLVER_NAME
@@ -175,6 +175,77 @@ def test_canonical_shape_from_skin_and_cloth_points(model, body):
     err = point_to_surface_rms(rv, body.rest(z)[0], model.faces)
     base = point_to_surface_rms(rv, body.rest(torch.zeros(6, dtype=D))[0], model.faces)
     assert err < 2e-3 and err < 0.25 * base, (err, base)
+
+
+def test_keep_covered_frames_undoes_exactly_the_frames_whose_coverage_worsened(model, body):
+    """Frame 0 improved by the update (kept), frame 1's arm moved 1.2 rad off (its coverage score rises:
+    put back), frame 2 unchanged (a tie, kept); the scores are those of CoverageScore of the posed
+    clothed template; validation."""
+    from shellfit.fitting.clothing.initialise import CoverageScore
+    from shellfit.fitting.clothing.joint import pose_coverage
+    z, C, Rs, R0, ts, pts, labs, skin_v, skin_f = _fast_arm_case(model, body)
+    Rs, R0, ts = torch.stack(Rs), torch.stack(R0), torch.stack(ts)
+    prev, new = Rs.clone(), Rs.clone()
+    prev[0] = R0[1].clone()
+    new[1] = R0[1].clone()
+    cache = {}
+    R, t, undone, scores = keep_covered_frames(body, pts, z, C, new, ts, prev, ts, tau=0.08, scorers=cache)
+    assert undone.tolist() == [False, True, False]
+    assert torch.equal(R, Rs) and torch.equal(t, ts)
+    assert scores[0, 0] < scores[0, 1] and scores[1, 0] > scores[1, 1] and scores[2, 0] == scores[2, 1]
+    direct = CoverageScore(pts[1], tau=0.08, reverse=0.5, num_points=0)
+    rv, rj = body.rest(z)
+    v = body.pose_frames(rj, new[1:2], ts[1:2]).apply(C).numpy()
+    np.testing.assert_allclose(scores[1, 0], direct(v)[0])
+    np.testing.assert_allclose(pose_coverage(body, cache[1], z, C, new[1:2], ts[1:2]), direct(v))
+    # without a template the naked body is scored
+    _, _, undone_naked, sn = keep_covered_frames(body, pts, z, None, new, ts, prev, ts, tau=0.08)
+    assert undone_naked[1] and not np.allclose(sn, scores)
+    with pytest.raises(ValueError, match="tau"):
+        keep_covered_frames(body, pts, z, C, new, ts, prev, ts, tau=0.0)
+    with pytest.raises(ValueError, match="R_prev"):
+        keep_covered_frames(body, pts, z, C, new, ts, prev[:2], ts, tau=0.08)
+    with pytest.raises(ValueError, match="transl"):
+        keep_covered_frames(body, pts, z, C, new, ts[:2], prev, ts, tau=0.08)
+
+
+def test_shape_only_joint_solve_keeps_every_pose(model, body):
+    """``fix_poses``: the same joint objective for the shape only: every pose returned unchanged, the
+    objective lowered, the shape moved towards the truth; both fixes at once is an error."""
+    z_true, C, Rs, ts, pts, labs, skin_f, g = _joint_case(model, body, n=500)
+    z0 = z_true + torch.tensor([0.0, 0.0, 0.3, -0.3, 0.0, 0.0], dtype=D)
+    Rs, ts = torch.stack(Rs), torch.stack(ts)
+    frames = _frames(pts, labs)
+    terms = JointTerms()
+    r = joint_sequence_fit(body, frames, z0, C, Rs, ts, terms, iterations=4, skin_faces=skin_f, fix_poses=True)
+    assert torch.equal(r.R, Rs) and torch.equal(r.transl, ts)
+    assert r.cost < joint_cost(body, frames, z0, C, Rs, ts, terms, skin_faces=skin_f)
+    err = lambda z: float((body.rest(z)[0] - body.rest(z_true)[0]).norm(dim=1).pow(2).mean().sqrt())  # noqa: E731
+    assert err(r.z) < 0.7 * err(z0), (err(z0), err(r.z))          # 1.14 -> 0.72 mm when written
+    with pytest.raises(ValueError, match="fix_shape, fix_poses"):
+        joint_sequence_fit(body, frames, z0, C, Rs, ts, terms, fix_shape=True, fix_poses=True)
+
+
+def test_joint_stage_reruns_the_joint_stage_from_the_pre_joint_state(model, tiny_fit):
+    """``joint_stage`` with the fit's own settings reproduces its result; ``joint_shape_only`` keeps the
+    pre-joint poses (restarts off); ``joint_coverage`` records its checks and keeps only frames whose
+    coverage score did not rise."""
+    suc = ShapeUnderClothing(model, _CFG)
+    again = suc.joint_stage(tiny_fit, _CFG)
+    torch.testing.assert_close(again["vertices"], tiny_fit["vertices"])
+    torch.testing.assert_close(again["shape"], tiny_fit["shape"])
+    so = suc.joint_stage(tiny_fit, _CFG.replace_flat(restart_refine=0, joint_shape_only=True))
+    torch.testing.assert_close(so["pose"], tiny_fit["before_joint"]["pose"])
+    torch.testing.assert_close(so["transl"], tiny_fit["before_joint"]["transl"])
+    assert not torch.equal(so["shape"], tiny_fit["before_joint"]["shape"])
+    cov = suc.joint_stage(tiny_fit, _CFG.replace_flat(restart_refine=0, joint_coverage=0.08))
+    j = cov["joint_info"]["joint"]
+    sc = np.asarray(j["coverage_after_before"])
+    assert sc.shape == (2, 2) and all(sc[f, 0] <= sc[f, 1] for f in range(2) if f not in j["coverage_undone"])
+    with pytest.raises(ValueError, match="result"):
+        suc.joint_stage({"shape": tiny_fit["shape"]}, _CFG)
+    with pytest.raises(ValueError, match="config"):
+        suc.joint_stage(tiny_fit, {})
 
 
 # ------------------------------------------------------------------ the pipeline

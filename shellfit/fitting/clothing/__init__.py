@@ -28,8 +28,8 @@ from shellfit.fitting.clothing.terms import ScanFrames, SequenceProblem
 from shellfit.fitting.clothing.tracking import TrackTerms, track
 from shellfit.fitting.clothing.fusion import fit_canonical_shape, fit_shape, freeform_offsets, fusion_points
 from shellfit.fitting.clothing.template import template_offsets, track_template, vertex_labels
-from shellfit.fitting.clothing.joint import (JointTerms, frame_costs, joint_cost, joint_sequence_fit, keep_lower_frames,
-                                            temporal_targets)
+from shellfit.fitting.clothing.joint import (JointTerms, frame_costs, joint_cost, joint_sequence_fit, keep_covered_frames,
+                                            keep_lower_frames, temporal_targets)
 from shellfit.fitting.clothing.restart import RestartConfig, chain_skin_gaps, limb_chains, limb_restarts, restart_sequence
 from shellfit.fitting.clothing.pipeline import ShapeUnderClothing, estimate_shape, garment_prior_scale
 from shellfit.fitting.clothing.io import (estimate_shape_from_folder, estimate_shape_from_scans, load_scan_folder,
@@ -38,7 +38,8 @@ from shellfit.fitting.clothing.io import (estimate_shape_from_folder, estimate_s
 __all__ = ["SkinnedBody", "cloth_penalty", "pose_points", "unpose_points", "surface_query", "ClothingConfig",
            "SequenceState", "ScanFrames", "SequenceProblem", "TrackTerms", "track", "fit_canonical_shape",
            "fit_shape", "freeform_offsets", "fusion_points", "template_offsets", "track_template", "vertex_labels",
-           "JointTerms", "joint_cost", "joint_sequence_fit", "temporal_targets", "frame_costs", "keep_lower_frames", "RestartConfig", "chain_skin_gaps",
+           "JointTerms", "joint_cost", "joint_sequence_fit", "temporal_targets", "frame_costs", "keep_lower_frames",
+           "keep_covered_frames", "RestartConfig", "chain_skin_gaps",
            "limb_chains", "limb_restarts", "restart_sequence", "ShapeUnderClothing",
            "estimate_shape", "garment_prior_scale", "estimate_shape_from_folder", "estimate_shape_from_scans",
            "load_scan_folder", "read_frame_labels", "read_truth", "point_to_surface_rms"]

@@ -186,6 +186,9 @@ class JointConfig:
     skin: float = 3.0  # weight of the skin term
     guard: bool = True  # never worsen a frame: a limb restart must not raise its frame's own objective, and a
     # frame whose own objective the joint solve raised gets its previous pose back (joint.keep_lower_frames)
+    shape_only: bool = False  # solve the shape only, every frame's pose kept (joint_sequence_fit(fix_poses=True))
+    coverage: float = 0.0  # > 0: a frame whose coverage score (truncation in metres) the joint solve raised gets its
+    # previous pose back (joint.keep_covered_frames); 0: off
 
     def __post_init__(self):
         check_fields(self)
@@ -272,7 +275,7 @@ _SAME_NAME = {
 }
 _PREFIXED = {
     "template": ("rounds", "inner", "sigma", "normal", "neighbours", "skin_pull", "lost", "skin_faces"),
-    "joint": ("iterations", "template", "skin", "guard"),
+    "joint": ("iterations", "template", "skin", "guard", "shape_only", "coverage"),
     "restart": ("gate", "refine", "hops", "coverage"),
 }
 FLAT_NAMES = {**{n: (sec, n) for sec, names in _SAME_NAME.items() for n in names},

@@ -35,7 +35,7 @@ from shellfit.fitting.clothing.tracking import estimated_joints, prior_weights, 
 from shellfit.fitting.engine import LMConfig, solve_least_squares
 
 __all__ = ["JointTerms", "JointResult", "joint_problem", "joint_sequence_fit", "joint_cost", "temporal_targets",
-           "frame_costs", "keep_lower_frames"]
+           "frame_costs", "keep_lower_frames", "pose_coverage", "keep_covered_frames"]
 
 
 @dataclass(frozen=True)
@@ -133,16 +133,22 @@ def joint_cost(body: SkinnedBody, frames: ScanFrames, z, C, R, transl, terms: Jo
 
 def joint_sequence_fit(body: SkinnedBody, frames: ScanFrames, z, C, R, transl, terms: JointTerms = JointTerms(),
                        iterations: int = 10, targets=None, groups=(0, 1, 2, 3), skin_faces=None,
-                       fix_shape: bool = False, lam: float = 1e-3) -> JointResult:
+                       fix_shape: bool = False, lam: float = 1e-3, fix_poses: bool = False) -> JointResult:
     """Levenberg–Marquardt on the shared shape and all poses (module docstring) through the engine.
 
     ``fix_shape``: the same objective for the poses only (the frames decouple and are solved batched).
+    ``fix_poses``: the same objective for the shape only (every frame's rotations and translation
+    kept; the returned ``R``, ``transl`` are copies of the inputs).
     Returns a :class:`JointResult` (its ``result.solver`` is the engine's).
     """
-    free = ("rot", "transl") if fix_shape else ("rot", "transl", "shape")
+    if fix_shape and fix_poses:
+        raise ValueError("fix_shape, fix_poses: at most one of them may be True")
+    free = ("rot", "transl") if fix_shape else (("shape",) if fix_poses else ("rot", "transl", "shape"))
     sp = joint_problem(body, frames, z, C, R, transl, terms, targets, groups, skin_faces, free)
     res = solve_least_squares(sp.problem, list(free), LMConfig(iterations=iterations, lam=lam, ftol=1e-6))
     R1, t1, z1 = sp.unpack(res.values)
+    if fix_poses:
+        R1, t1 = R.clone(), transl.clone()
     return JointResult(z1, R1, t1, float(res.cost), res)
 
 
@@ -200,3 +206,79 @@ def keep_lower_frames(body: SkinnedBody, frames: ScanFrames, z, C, R, transl, R_
     m = torch.as_tensor(undone)
     R[m], transl[m] = R_prev[m], transl_prev[m]
     return R, transl, undone, np.stack([new, old], 1)
+
+
+def pose_coverage(body: SkinnedBody, scorer, z, C, R, transl) -> np.ndarray:
+    """Coverage scores ``(n,)`` (:class:`~shellfit.fitting.clothing.initialise.CoverageScore` ``scorer``
+    of one scan) of ``n`` poses ``R (n, J, 3, 3)``, ``transl (n, 3)`` of the body of shape ``z``: of
+    the posed clothed template ``C`` (V, 3) when given, else of the naked body ``T(z)``."""
+    rv, rj = body.rest(z)
+    x = rv if C is None else C
+    with torch.no_grad():
+        v = body.pose_frames(rj, R, transl).apply(x).numpy()
+    return scorer(v)
+
+
+def keep_covered_frames(body: SkinnedBody, points, z, C, R, transl, R_prev, transl_prev, tau: float,
+                        reverse: float = 0.5, scorers=None):
+    """Undo the update of every frame whose coverage score it increased.
+
+    The robust objective saturates, so an update can lower a frame's objective and still move a
+    limb into a wrong basin (a part of the scan no body part explains any more, a limb in empty
+    space). The coverage score (:class:`~shellfit.fitting.clothing.initialise.CoverageScore`, the
+    two-sided truncated distance of the scan points and the vertices of the posed clothed template
+    ``C``, or of the naked body without one) sees that. Per frame ``f`` the pose after the update is
+    kept when ``S_f(z, R_f, t_f) <= S_f(z, R^prev_f, t^prev_f)`` (both at the same shape ``z``),
+    otherwise the previous pose is put back. Nothing here uses the ground truth.
+
+    Parameters
+    ----------
+    body : SkinnedBody
+    points : sequence of (N_f, 3) arrays
+        The scan points of the ``T`` frames.
+    z : (P,) tensor
+        The shape after the update.
+    C : (V, 3) tensor or None
+        Clothed template.
+    R, R_prev : (T, J, 3, 3) tensors
+        Local rotations after and before the update.
+    transl, transl_prev : (T, 3) tensors
+    tau : float
+        Truncation distance of the score (metres), > 0.
+    reverse : float
+        Weight of the body-to-scan half of the score.
+    scorers : dict or None
+        Cache ``frame -> CoverageScore`` (filled when given).
+
+    Returns
+    -------
+    R : (T, J, 3, 3) tensor
+    transl : (T, 3) tensor
+    undone : (T,) bool array
+        Frames put back to their previous pose.
+    scores : (T, 2) float array
+        Coverage score after (column 0) and before (column 1) the update.
+    """
+    from shellfit.fitting.clothing.initialise import CoverageScore
+
+    T = len(points)
+    if not (np.isfinite(tau) and tau > 0):
+        raise ValueError(f"tau: expected a positive truncation distance, got {tau!r}")
+    for name, a in (("R", R), ("R_prev", R_prev)):
+        if a.shape != (T, body.model.num_joints, 3, 3):
+            raise ValueError(f"{name}: expected shape ({T}, {body.model.num_joints}, 3, 3), got {tuple(a.shape)}")
+    for name, a in (("transl", transl), ("transl_prev", transl_prev)):
+        if a.shape != (T, 3):
+            raise ValueError(f"{name}: expected shape ({T}, 3), got {tuple(a.shape)}")
+    scorers = {} if scorers is None else scorers
+    scores = np.zeros((T, 2))
+    for f in range(T):
+        if f not in scorers:
+            scorers[f] = CoverageScore(points[f], tau=tau, reverse=reverse, num_points=0)
+        scores[f] = pose_coverage(body, scorers[f], z, C, torch.stack([R[f], R_prev[f]]),
+                                  torch.stack([transl[f], transl_prev[f]]))
+    undone = ~(scores[:, 0] <= scores[:, 1])
+    R, transl = R.clone(), transl.clone()
+    m = torch.as_tensor(undone)
+    R[m], transl[m] = R_prev[m], transl_prev[m]
+    return R, transl, undone, scores

@@ -42,7 +42,7 @@ import torch
 from shellfit.fitting.clothing.align import align_sequence, stage_terms
 from shellfit.fitting.clothing.config import ClothingConfig
 from shellfit.fitting.clothing.fusion import fit_canonical_shape, fit_shape, freeform_offsets, fusion_points, uniform_laplacian
-from shellfit.fitting.clothing.joint import JointTerms, joint_sequence_fit, keep_lower_frames
+from shellfit.fitting.clothing.joint import JointTerms, joint_sequence_fit, keep_covered_frames, keep_lower_frames
 from shellfit.fitting.clothing.restart import RestartConfig, restart_sequence
 from shellfit.fitting.scans.segment import ScanSegmenter
 from shellfit.fitting.clothing.state import SequenceState
@@ -307,7 +307,8 @@ class ShapeUnderClothing:
             state.shape = zn
             self._template_round(state, skin, cfg.template.inner, f"track{r}", False, later, times, callbacks)
             self._segment(state, segment, f"shape-{r}")
-        out = {"garment_offsets": None, "pose_prior_scale": prior_scale}
+        out = {"garment_offsets": None, "pose_prior_scale": prior_scale,
+               "joint_inputs": (state.copy(), skin, tc.pose_prior * prior_scale, keep)}
         if cfg.joint.iterations > 0:
             out["before_joint"] = self._snapshot(state)
             out["joint_snapshots"], out["joint_info"] = {}, {}
@@ -325,11 +326,39 @@ class ShapeUnderClothing:
         return {"shape": state.shape.clone(), "transl": state.transl.clone(),
                 "pose": matrix_to_axis_angle(state.rotations), "vertices": v}
 
-    def _joint(self, state: SequenceState, skin, pose_prior, keep, times, snapshots, info) -> SequenceState:
-        """Limb restarts, joint solve of the shape with all poses, limb restarts (``joint.guard``: none of
-        them may raise a frame's own objective); ``snapshots`` / ``info`` (dicts) receive the state after
-        each step and the restarts' and guard's records."""
-        cfg, tc = self.config, self.config.terms
+    def joint_stage(self, result: dict, config: ClothingConfig) -> dict:
+        """The joint stage (limb restarts, joint solve, guards) of ``config`` run again from the state a
+        :meth:`fit` ``result`` of the template scheme had before its joint stage; only ``config.joint``
+        and ``config.restart`` matter (the earlier stages are those of ``result``). Returns a result
+        dict like :meth:`fit` (``stage_seconds`` of the joint stage only). For experiments that compare
+        joint-stage settings on the same earlier stages."""
+        if not isinstance(config, ClothingConfig):
+            raise ValueError(f"config: expected a ClothingConfig, got {type(config).__name__}")
+        if result.get("joint_inputs") is None:
+            raise ValueError("result: expected a fit() result of the template scheme (with 'joint_inputs')")
+        t0 = time.perf_counter()
+        state, skin, pose_prior, keep = result["joint_inputs"]
+        state = state.copy()
+        out = {"garment_offsets": None, "pose_prior_scale": result.get("pose_prior_scale"),
+               "joint_inputs": result["joint_inputs"]}
+        times = {}
+        if config.joint.iterations > 0:
+            out["before_joint"] = self._snapshot(state)
+            out["joint_snapshots"], out["joint_info"] = {}, {}
+            state = self._joint(state, skin, pose_prior, keep, times, out["joint_snapshots"], out["joint_info"], config)
+        out["garment_offsets"] = state.offsets
+        out["state"] = state
+        return self._result(out, times, t0)
+
+    def _joint(self, state: SequenceState, skin, pose_prior, keep, times, snapshots, info,
+               config: ClothingConfig = None) -> SequenceState:
+        """Limb restarts, joint solve of the shape with all poses (``joint.shape_only``: the shape only),
+        limb restarts (``joint.guard``: none of them may raise a frame's own objective; ``joint.coverage``:
+        a frame whose coverage score the joint solve raised gets its previous pose back);
+        ``snapshots`` / ``info`` (dicts) receive the state after each step and the restarts' and guards'
+        records. ``config`` (default ``self.config``) gives the joint and restart sections."""
+        cfg = self.config if config is None else config
+        tc = self.config.terms
         ta = time.perf_counter()
         jt = JointTerms(template=cfg.joint.template, skin=cfg.joint.skin, sigma_template=cfg.template.sigma,
                         sigma_skin=tc.sigma_skin, sigma_cloth=tc.sigma_shape, pose_prior=pose_prior,
@@ -351,13 +380,21 @@ class ShapeUnderClothing:
             snapshots["after_restart0"] = self._snapshot(state)
         frames = state.frames()
         r = joint_sequence_fit(self.body, frames, state.shape, state.template, state.rotations, state.transl,
-                               jt, iterations=cfg.joint.iterations, skin_faces=state.skin_faces)
+                               jt, iterations=cfg.joint.iterations, skin_faces=state.skin_faces,
+                               fix_poses=cfg.joint.shape_only)
         R, t = r.R, r.transl
-        if guard:
+        info["joint"] = {}
+        if guard and not cfg.joint.shape_only:
             R, t, undone, costs = keep_lower_frames(self.body, frames, r.z, state.template, R, t, state.rotations,
                                                     state.transl, jt, state.skin_faces)
-            info["joint"] = {"undone": np.flatnonzero(undone).tolist(), "own_after_before": costs.tolist()}
+            info["joint"].update({"undone": np.flatnonzero(undone).tolist(), "own_after_before": costs.tolist()})
             log.info("joint: frames put back (own objective rose) %s", info["joint"]["undone"])
+        if cfg.joint.coverage > 0 and not cfg.joint.shape_only:
+            R, t, undone, scores = keep_covered_frames(self.body, frames.points, r.z, state.template, R, t,
+                                                       state.rotations, state.transl, cfg.joint.coverage)
+            info["joint"].update({"coverage_undone": np.flatnonzero(undone).tolist(),
+                                  "coverage_after_before": scores.tolist()})
+            log.info("joint: frames put back (coverage score rose) %s", info["joint"]["coverage_undone"])
         state.shape, state.rotations, state.transl = r.z, R, t
         state.record("joint", r.result.solver)
         snapshots["after_joint"] = self._snapshot(state)

@@ -31,7 +31,8 @@ import torch
 
 from shellfit.body.rotations import axis_angle_to_matrix, matrix_to_axis_angle
 from shellfit.fitting.clothing.body import SkinnedBody
-from shellfit.fitting.clothing.joint import JointTerms, joint_cost, joint_sequence_fit, keep_lower_frames, temporal_targets
+from shellfit.fitting.clothing.joint import (JointTerms, joint_cost, joint_sequence_fit, keep_lower_frames, pose_coverage,
+                                            temporal_targets)
 from shellfit.fitting.clothing.state import SequenceState
 from shellfit.fitting.clothing.terms import ScanFrames
 
@@ -284,11 +285,7 @@ def limb_restarts(body: SkinnedBody, state: SequenceState, terms: JointTerms = J
         from shellfit.fitting.clothing.initialise import CoverageScore
         if f not in scorers:
             scorers[f] = CoverageScore(frames.points[f], tau=config.coverage, reverse=0.5, num_points=0)
-        rv, rj = body.rest(out.shape)
-        x = rv if out.template is None else out.template
-        with torch.no_grad():
-            v = body.pose_frames(rj, Rn, tn).apply(x).numpy()
-        return scorers[f](v)
+        return pose_coverage(body, scorers[f], out.shape, out.template, Rn, tn)
 
     def total(f, Rf, own_f):
         Rn = R.clone()

@@ -35,6 +35,7 @@ Usage::
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
 import time
@@ -251,6 +252,8 @@ def main(argv=None) -> int:
     p.add_argument("--variants", default=None,
                    help="JSON {name: {flat joint_*/restart_* settings}}: ours fitted once, the joint stage of every "
                         "variant run from the same pre-joint state (rows 'ours:NAME'); the naive baseline as usual")
+    p.add_argument("--segmentation", default=None,
+                   help="JSON of SegmentationConfig fields of the method's segmentation hook (default: its defaults)")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--out", default=None, help="results JSON (default: print only)")
     args = p.parse_args(argv)
@@ -279,8 +282,11 @@ def main(argv=None) -> int:
         if args.fitter == "engine" and config.align.segment_inside else fit
     wanted = args.methods.split(",")
     methods = {}
+    from shellfit.fitting.scans import SegmentationConfig
+    seg_cfg = SegmentationConfig(**{k: tuple(v) if isinstance(v, list) else v
+                                    for k, v in json.loads(args.segmentation or "{}").items()})
     if "ours" in wanted or args.segmentation_only:
-        methods["ours"] = lambda scans: ScanSegmenter(scans=scans)
+        methods["ours"] = lambda scans: ScanSegmenter(seg_cfg, scans=scans)
     if "naive" in wanted and not args.segmentation_only:
         methods["naive"] = lambda scans: naive_segment
     rows = []
@@ -292,7 +298,7 @@ def main(argv=None) -> int:
                 rows.append(r)
                 log.info("%s %s: %s", r["sequence"], r["method"], {k: v for k, v in r.items() if k != "sequence"})
     payload = {"role": args.role, "fitter": args.fitter, "segmentation_only": args.segmentation_only,
-               "config": config.flat(), "variants": json.loads(args.variants) if args.variants else None,
+               "config": config.flat(), "segmentation": dataclasses.asdict(seg_cfg), "variants": json.loads(args.variants) if args.variants else None,
                "what": ("segmentation against the TRUE posed body (upper bound of that step)" if args.segmentation_only
                         else "errors against the independent generator's ground truth"),
                "targets": {"rest_shape_rms_mm": {"tight": 5, "loose": 8}, "posed_rms_mm": {"tight": 3, "loose": 6},

@@ -103,14 +103,16 @@ def evaluate_sequence(folder, fitter, segment_factory, seg_only: bool = False) -
         for name, e in est["variants"].items():
             r = {**row, "variant": name, "cpu_seconds_per_frame": e["cpu_seconds"] / len(scans)}
             r.pop("wall_seconds_per_frame")
-            out[name] = _measure(r, e, gt)
+            out[name] = _measure(r, e, gt, scans)
         return {"variants": out, "wall_seconds_per_frame": row["wall_seconds_per_frame"]}
-    return _measure(row, est, gt)
+    return _measure(row, est, gt, scans)
 
 
-def _measure(row: dict, est: dict, gt: dict) -> dict:
-    """Fill ``row`` with the errors of one estimate against the ground truth ``gt``."""
-    from shellfit.fitting.scans import segmentation_accuracy, surface_error
+def _measure(row: dict, est: dict, gt: dict, scans=None) -> dict:
+    """Fill ``row`` with the errors of one estimate against the ground truth ``gt`` (``scans``: also the
+    per-frame segmentation detail: skin / cloth recall, the confusion counts and the median signed
+    distance of the true skin and true cloth points to the estimated posed body)."""
+    from shellfit.fitting.scans import body_residuals, segmentation_accuracy, surface_error
 
     Fb = gt["body_faces"]
     Fe = np.asarray(est["faces"])
@@ -144,6 +146,20 @@ def _measure(row: dict, est: dict, gt: dict) -> dict:
     if est.get("skin") is not None:
         row["segmentation_accuracy"] = float(np.mean([segmentation_accuracy(p, gt["labels"][t]).accuracy
                                                       for t, p in enumerate(est["skin"])]))
+        if scans is not None and est.get("posed_vertices") is not None:
+            detail = []
+            for t, p in enumerate(est["skin"]):
+                y = np.asarray(gt["labels"][t])
+                sc = segmentation_accuracy(p, y)
+                ps = np.asarray(p) >= 0.5
+                sd, _ = body_residuals(scans[t].points, np.asarray(est["posed_vertices"][t]), Fe)
+                detail.append({"skin_recall": sc.skin_recall, "cloth_recall": sc.cloth_recall,
+                               "true_skin_as_skin_cloth": [int(np.sum((y == 0) & ps)), int(np.sum((y == 0) & ~ps))],
+                               "true_cloth_as_skin_cloth": [int(np.sum((y == 1) & ps)), int(np.sum((y == 1) & ~ps))],
+                               "signed_distance_to_fit_median_mm": {
+                                   "skin": 1000 * float(np.median(sd[y == 0])) if (y == 0).any() else None,
+                                   "cloth": 1000 * float(np.median(sd[y == 1])) if (y == 1).any() else None}})
+            row["segmentation_detail"] = detail
     return row
 
 

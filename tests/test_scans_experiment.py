@@ -25,6 +25,24 @@ def test_truth_fitter_scores_zero_and_hooks_run(tmp_path):
     row = evaluate_sequence(folder, truth, lambda scans: ScanSegmenter(scans=scans))
     assert row["rest_shape"]["rms_mm"] == 0.0 and row["posed"]["rms_mm"] < 1e-3   # float32 storage
     assert row["segmentation_accuracy"] > 0.9
+    # the per-frame detail: confusion counts of all points, and against the true body skin lies on it,
+    # (loose) cloth centimetres outside
+    for t, d in enumerate(row["segmentation_detail"]):
+        y = gt["labels"][t]
+        assert sum(d["true_skin_as_skin_cloth"]) == int((y == 0).sum())
+        assert sum(d["true_cloth_as_skin_cloth"]) == int((y == 1).sum())
+        med = d["signed_distance_to_fit_median_mm"]
+        assert abs(med["skin"]) < 1.0 and med["cloth"] > 5.0
+    # a fitter with variants gives one row per variant, each with its own CPU seconds
+
+    def two(scans, segment):
+        a = truth(scans, segment)
+        return {"variants": {"a": {**a, "cpu_seconds": 2.0}, "b": {**a, "cpu_seconds": 4.0}}}
+
+    rows = evaluate_sequence(folder, two, lambda scans: ScanSegmenter(scans=scans))["variants"]
+    assert set(rows) == {"a", "b"} and rows["a"]["variant"] == "a"
+    assert rows["b"]["cpu_seconds_per_frame"] == pytest.approx(4.0 / len(gt["labels"]))
+    assert rows["a"]["rest_shape"]["rms_mm"] == 0.0
     naive = evaluate_sequence(folder, truth, lambda scans: naive_segment)
     assert naive["segmentation_accuracy"] == pytest.approx(float(np.mean([1 - lab.mean() for lab in gt["labels"]])))
     row["method"], naive["method"] = "ours", "naive"

@@ -160,6 +160,24 @@ def frame_costs(body: SkinnedBody, frames: ScanFrames, z, C, R, transl, terms: J
                       per_frame=True)
 
 
+def _check_updates(body: SkinnedBody, T: int, R, transl, R_prev, transl_prev) -> None:
+    """ValueError unless the poses after / before an update have shapes ``(T, J, 3, 3)`` and ``(T, 3)``."""
+    for name, a in (("R", R), ("R_prev", R_prev)):
+        if a.shape != (T, body.model.num_joints, 3, 3):
+            raise ValueError(f"{name}: expected shape ({T}, {body.model.num_joints}, 3, 3), got {tuple(a.shape)}")
+    for name, a in (("transl", transl), ("transl_prev", transl_prev)):
+        if a.shape != (T, 3):
+            raise ValueError(f"{name}: expected shape ({T}, 3), got {tuple(a.shape)}")
+
+
+def _put_back(R, transl, R_prev, transl_prev, undone):
+    """Copies of ``R, transl`` with the frames ``undone`` (bool ``(T,)``) replaced by the previous poses."""
+    R, transl = R.clone(), transl.clone()
+    m = torch.as_tensor(undone)
+    R[m], transl[m] = R_prev[m], transl_prev[m]
+    return R, transl
+
+
 def keep_lower_frames(body: SkinnedBody, frames: ScanFrames, z, C, R, transl, R_prev, transl_prev,
                       terms: JointTerms = JointTerms(), skin_faces=None):
     """Undo the update of every frame whose own objective it increased.
@@ -193,19 +211,11 @@ def keep_lower_frames(body: SkinnedBody, frames: ScanFrames, z, C, R, transl, R_
         Own objective after (column 0) and before (column 1) the update.
     """
     T = len(frames)
-    for name, a in (("R", R), ("R_prev", R_prev)):
-        if a.shape != (T, body.model.num_joints, 3, 3):
-            raise ValueError(f"{name}: expected shape ({T}, {body.model.num_joints}, 3, 3), got {tuple(a.shape)}")
-    for name, a in (("transl", transl), ("transl_prev", transl_prev)):
-        if a.shape != (T, 3):
-            raise ValueError(f"{name}: expected shape ({T}, 3), got {tuple(a.shape)}")
+    _check_updates(body, T, R, transl, R_prev, transl_prev)
     new = frame_costs(body, frames, z, C, R, transl, terms, skin_faces)
     old = frame_costs(body, frames, z, C, R_prev, transl_prev, terms, skin_faces)
     undone = ~(new <= old)
-    R, transl = R.clone(), transl.clone()
-    m = torch.as_tensor(undone)
-    R[m], transl[m] = R_prev[m], transl_prev[m]
-    return R, transl, undone, np.stack([new, old], 1)
+    return (*_put_back(R, transl, R_prev, transl_prev, undone), undone, np.stack([new, old], 1))
 
 
 def pose_coverage(body: SkinnedBody, scorer, z, C, R, transl) -> np.ndarray:
@@ -264,12 +274,7 @@ def keep_covered_frames(body: SkinnedBody, points, z, C, R, transl, R_prev, tran
     T = len(points)
     if not (np.isfinite(tau) and tau > 0):
         raise ValueError(f"tau: expected a positive truncation distance, got {tau!r}")
-    for name, a in (("R", R), ("R_prev", R_prev)):
-        if a.shape != (T, body.model.num_joints, 3, 3):
-            raise ValueError(f"{name}: expected shape ({T}, {body.model.num_joints}, 3, 3), got {tuple(a.shape)}")
-    for name, a in (("transl", transl), ("transl_prev", transl_prev)):
-        if a.shape != (T, 3):
-            raise ValueError(f"{name}: expected shape ({T}, 3), got {tuple(a.shape)}")
+    _check_updates(body, T, R, transl, R_prev, transl_prev)
     scorers = {} if scorers is None else scorers
     scores = np.zeros((T, 2))
     for f in range(T):
@@ -278,7 +283,4 @@ def keep_covered_frames(body: SkinnedBody, points, z, C, R, transl, R_prev, tran
         scores[f] = pose_coverage(body, scorers[f], z, C, torch.stack([R[f], R_prev[f]]),
                                   torch.stack([transl[f], transl_prev[f]]))
     undone = ~(scores[:, 0] <= scores[:, 1])
-    R, transl = R.clone(), transl.clone()
-    m = torch.as_tensor(undone)
-    R[m], transl[m] = R_prev[m], transl_prev[m]
-    return R, transl, undone, scores
+    return (*_put_back(R, transl, R_prev, transl_prev, undone), undone, scores)

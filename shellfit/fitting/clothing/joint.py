@@ -262,10 +262,8 @@ def keep_covered_frames(body: SkinnedBody, points, z, C, R, transl, R_prev, tran
 
     Returns
     -------
-    R : (T, J, 3, 3) tensor
-    transl : (T, 3) tensor
-    undone : (T,) bool array
-        Frames put back to their previous pose.
+    R, transl, undone
+        As :func:`keep_lower_frames`.
     scores : (T, 2) float array
         Coverage score after (column 0) and before (column 1) the update.
     """

@@ -188,7 +188,9 @@ class JointConfig:
     # frame whose own objective the joint solve raised gets its previous pose back (joint.keep_lower_frames)
     shape_only: bool = False  # solve the shape only, every frame's pose kept (joint_sequence_fit(fix_poses=True))
     coverage: float = 0.0  # > 0: a frame whose coverage score (truncation in metres) the joint solve raised gets its
-    # previous pose back (joint.keep_covered_frames); 0: off
+    # previous pose back (joint.keep_covered_frames); 0: off. Both options off by default: on the development seeds
+    # 11-13 (fitting_clothing_raw_dev_s111213_joint_{tight,loose}.json, mean of 6 sequences, rest / posed RMS) the
+    # full solve gave 11.1 / 17.3 mm, shape_only 14.0 / 18.3 mm, coverage 0.08 11.1 / 18.0 mm (it put back most frames)
 
     def __post_init__(self):
         check_fields(self)

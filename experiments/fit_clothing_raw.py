@@ -55,12 +55,15 @@ def naive_segment(points, body_vertices, body_faces) -> np.ndarray:
 
 
 def generate(data, role: str = "evaluation", subjects: int = 3, motions: int = 2, frames: int = 10,
-             styles=("tight", "loose"), model_path=None) -> list:
-    """The sequence folders under ``data`` (generated when missing)."""
+             styles=("tight", "loose"), model_path=None, first: int = 0) -> list:
+    """The sequence folders under ``data`` (generated when missing): the role's seeds ``first`` to
+    ``first + subjects - 1`` (0-based positions in its seed list)."""
     from data_tools.clothed_scans import DEVELOPMENT_SEEDS, EVALUATION_SEEDS, body_model, clothed_sequence, \
         write_sequence
 
-    seeds = (EVALUATION_SEEDS if role == "evaluation" else DEVELOPMENT_SEEDS)[:subjects]
+    if first < 0:
+        raise ValueError(f"first: expected >= 0, got {first}")
+    seeds = (EVALUATION_SEEDS if role == "evaluation" else DEVELOPMENT_SEEDS)[first:first + subjects]
     model = source = None
     folders = []
     for style in styles:
@@ -258,6 +261,7 @@ def main(argv=None) -> int:
     p.add_argument("--data", default=None, help="sequence folder (default /tmp/clothed_scans_<role>)")
     p.add_argument("--model", default=None, help="generator body-model file (default: full-resolution Anny)")
     p.add_argument("--subjects", type=int, default=3)
+    p.add_argument("--first-subject", type=int, default=0, help="position of the first seed in the role's seed list")
     p.add_argument("--motions", type=int, default=2)
     p.add_argument("--frames", type=int, default=10)
     p.add_argument("--styles", default="tight,loose")
@@ -280,7 +284,8 @@ def main(argv=None) -> int:
     from shellfit.fitting.scans import ScanSegmenter
 
     data = Path(args.data or f"/tmp/clothed_scans_{args.role}")
-    folders = generate(data, args.role, args.subjects, args.motions, args.frames, args.styles.split(","), args.model)
+    folders = generate(data, args.role, args.subjects, args.motions, args.frames, args.styles.split(","), args.model,
+                       args.first_subject)
     model = BodyModel.default(dtype=torch.float64)
     from shellfit.fitting.clothing import ClothingConfig
     from shellfit.fitting.clothing.config import FLAT_NAMES

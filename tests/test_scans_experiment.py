@@ -52,3 +52,9 @@ def test_truth_fitter_scores_zero_and_hooks_run(tmp_path):
     mtime = (folder / "ground_truth.npz").stat().st_mtime_ns
     generate(tmp_path, "development", subjects=1, motions=1, frames=2, styles=("loose",), model_path=BUNDLED)
     assert (folder / "ground_truth.npz").stat().st_mtime_ns == mtime
+    # another seed of the role's list
+    (second,) = generate(tmp_path, "development", subjects=1, motions=1, frames=2, styles=("loose",),
+                         model_path=BUNDLED, first=1)
+    assert second.name == "s12_m0" and read_ground_truth(second)["meta"]["seed"] == 12
+    with pytest.raises(ValueError, match="first"):
+        generate(tmp_path, "development", subjects=1, first=-1)

@@ -35,6 +35,7 @@ Usage::
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
 import time
@@ -54,12 +55,15 @@ def naive_segment(points, body_vertices, body_faces) -> np.ndarray:
 
 
 def generate(data, role: str = "evaluation", subjects: int = 3, motions: int = 2, frames: int = 10,
-             styles=("tight", "loose"), model_path=None) -> list:
-    """The sequence folders under ``data`` (generated when missing)."""
+             styles=("tight", "loose"), model_path=None, first: int = 0) -> list:
+    """The sequence folders under ``data`` (generated when missing): the role's seeds ``first`` to
+    ``first + subjects - 1`` (0-based positions in its seed list)."""
     from data_tools.clothed_scans import DEVELOPMENT_SEEDS, EVALUATION_SEEDS, body_model, clothed_sequence, \
         write_sequence
 
-    seeds = (EVALUATION_SEEDS if role == "evaluation" else DEVELOPMENT_SEEDS)[:subjects]
+    if first < 0:
+        raise ValueError(f"first: expected >= 0, got {first}")
+    seeds = (EVALUATION_SEEDS if role == "evaluation" else DEVELOPMENT_SEEDS)[first:first + subjects]
     model = source = None
     folders = []
     for style in styles:
@@ -97,6 +101,23 @@ def evaluate_sequence(folder, fitter, segment_factory, seg_only: bool = False) -
     est = fitter(scans, seg)
     row["cpu_seconds_per_frame"] = (time.process_time() - c0) / len(scans)
     row["wall_seconds_per_frame"] = (time.perf_counter() - w0) / len(scans)
+    if "variants" in est:           # one fit, several joint stages: a row per variant, its own CPU seconds
+        out = {}
+        for name, e in est["variants"].items():
+            r = {**row, "variant": name, "cpu_seconds_per_frame": e["cpu_seconds"] / len(scans)}
+            r.pop("wall_seconds_per_frame")
+            out[name] = _measure(r, e, gt, scans)
+        return {"variants": out, "wall_seconds_per_frame": row["wall_seconds_per_frame"]}
+    return _measure(row, est, gt, scans)
+
+
+def _measure(row: dict, est: dict, gt: dict, scans=None) -> dict:
+    """Fill ``row`` with the errors of one estimate against the ground truth ``gt`` (``scans``: also the
+    per-frame segmentation detail: skin / cloth recall, the confusion counts and the median signed
+    distance of the true skin and true cloth points to the estimated posed body)."""
+    from shellfit.fitting.scans import body_residuals, segmentation_accuracy, surface_error
+
+    Fb = gt["body_faces"]
     Fe = np.asarray(est["faces"])
     rest_true = gt["rest_vertices"]
     rest_est = np.asarray(est["rest_vertices"], dtype=np.float64)
@@ -128,6 +149,20 @@ def evaluate_sequence(folder, fitter, segment_factory, seg_only: bool = False) -
     if est.get("skin") is not None:
         row["segmentation_accuracy"] = float(np.mean([segmentation_accuracy(p, gt["labels"][t]).accuracy
                                                       for t, p in enumerate(est["skin"])]))
+        if scans is not None and est.get("posed_vertices") is not None:
+            detail = []
+            for t, p in enumerate(est["skin"]):
+                y = np.asarray(gt["labels"][t])
+                sc = segmentation_accuracy(p, y)
+                ps = np.asarray(p) >= 0.5
+                sd, _ = body_residuals(scans[t].points, np.asarray(est["posed_vertices"][t]), Fe)
+                detail.append({"skin_recall": sc.skin_recall, "cloth_recall": sc.cloth_recall,
+                               "true_skin_as_skin_cloth": [int(np.sum((y == 0) & ps)), int(np.sum((y == 0) & ~ps))],
+                               "true_cloth_as_skin_cloth": [int(np.sum((y == 1) & ps)), int(np.sum((y == 1) & ~ps))],
+                               "signed_distance_to_fit_median_mm": {
+                                   "skin": 1000 * float(np.median(sd[y == 0])) if (y == 0).any() else None,
+                                   "cloth": 1000 * float(np.median(sd[y == 1])) if (y == 1).any() else None}})
+            row["segmentation_detail"] = detail
     return row
 
 
@@ -139,30 +174,53 @@ def template_fitter(model):
     return fit
 
 
-def engine_fitter(model, config=None):
+def engine_fitter(model, config=None, variants=None):
     """The method: :class:`shellfit.fitting.clothing.ShapeUnderClothing` on the engine with no labels;
     the ``segment`` hook re-estimates the skin/cloth split between its rounds. The final labels of
-    every scan point come from the hook against the fitted posed body."""
+    every scan point come from the hook against the fitted posed body.
+
+    ``variants`` (dict name -> ClothingConfig): the fit runs once, then the joint stage of every
+    variant from the same pre-joint state (:meth:`ShapeUnderClothing.joint_stage`); the fitter then
+    returns ``{"variants": {name: estimate}}``, each estimate with its own ``cpu_seconds`` (the
+    shared stages plus its joint stage)."""
     from shellfit.fitting.clothing import ClothingConfig, ShapeUnderClothing
 
     suc = ShapeUnderClothing(model, config or ClothingConfig())
+    pre = ShapeUnderClothing(model, suc.config.replace_flat(joint_iterations=0))   # the stages before the joint
     F = model.faces.numpy()
 
     def fit(scans, segment):
         pts = [s.points for s in scans]
-        res = suc.fit(pts, labels=None, segment=segment)
-        rest = suc.body.rest(res["shape"])[0].detach().numpy()
-        posed = res["vertices"].detach().numpy()
-        skin = [segment(p, posed[t], F) for t, p in enumerate(pts)]
-        out = {"rest_vertices": rest, "faces": F, "posed_vertices": posed, "skin": skin,
-               "stages": res["stages"], "stage_seconds": res["stage_seconds"]}
-        if res.get("before_joint") is not None:
-            out["posed_vertices_before_joint"] = res["before_joint"]["vertices"].detach().numpy()
-            out["posed_vertices_stages"] = {k: v["vertices"].detach().numpy()
-                                            for k, v in res.get("joint_snapshots", {}).items()}
-            out["joint_info"] = _plain(res.get("joint_info", {}))
-        return out
+        if variants:
+            c0 = time.process_time()
+            base = pre.fit(pts, labels=None, segment=segment)
+            shared = time.process_time() - c0
+            out = {}
+            for name, vc in variants.items():
+                c1 = time.process_time()
+                res = suc.joint_stage(base, vc)
+                est = _estimate(suc, res, pts, segment, F)
+                est["cpu_seconds"] = shared + time.process_time() - c1
+                est["stage_seconds"] = {**base["stage_seconds"], **res["stage_seconds"]}
+                out[name] = est
+            return {"variants": out}
+        return _estimate(suc, suc.fit(pts, labels=None, segment=segment), pts, segment, F)
     return fit
+
+
+def _estimate(suc, res, pts, segment, F) -> dict:
+    """The fitter's output dict of one pipeline result (see the module docstring)."""
+    rest = suc.body.rest(res["shape"])[0].detach().numpy()
+    posed = res["vertices"].detach().numpy()
+    skin = [segment(p, posed[t], F) for t, p in enumerate(pts)]
+    out = {"rest_vertices": rest, "faces": F, "posed_vertices": posed, "skin": skin,
+           "stages": res["stages"], "stage_seconds": res["stage_seconds"]}
+    if res.get("before_joint") is not None:
+        out["posed_vertices_before_joint"] = res["before_joint"]["vertices"].detach().numpy()
+        out["posed_vertices_stages"] = {k: v["vertices"].detach().numpy()
+                                        for k, v in res.get("joint_snapshots", {}).items()}
+        out["joint_info"] = _plain(res.get("joint_info", {}))
+    return out
 
 
 def _plain(x):
@@ -203,6 +261,7 @@ def main(argv=None) -> int:
     p.add_argument("--data", default=None, help="sequence folder (default /tmp/clothed_scans_<role>)")
     p.add_argument("--model", default=None, help="generator body-model file (default: full-resolution Anny)")
     p.add_argument("--subjects", type=int, default=3)
+    p.add_argument("--first-subject", type=int, default=0, help="position of the first seed in the role's seed list")
     p.add_argument("--motions", type=int, default=2)
     p.add_argument("--frames", type=int, default=10)
     p.add_argument("--styles", default="tight,loose")
@@ -210,6 +269,11 @@ def main(argv=None) -> int:
     p.add_argument("--segmentation-only", action="store_true")
     p.add_argument("--methods", default="ours,naive", help="comma list of ours, naive")
     p.add_argument("--config", default=None, help="JSON of ClothingConfig settings by their flat names")
+    p.add_argument("--variants", default=None,
+                   help="JSON {name: {flat joint_*/restart_* settings}}: ours fitted once, the joint stage of every "
+                        "variant run from the same pre-joint state (rows 'ours:NAME'); the naive baseline as usual")
+    p.add_argument("--segmentation", default=None,
+                   help="JSON of SegmentationConfig fields of the method's segmentation hook (default: its defaults)")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--out", default=None, help="results JSON (default: print only)")
     args = p.parse_args(argv)
@@ -220,29 +284,42 @@ def main(argv=None) -> int:
     from shellfit.fitting.scans import ScanSegmenter
 
     data = Path(args.data or f"/tmp/clothed_scans_{args.role}")
-    folders = generate(data, args.role, args.subjects, args.motions, args.frames, args.styles.split(","), args.model)
+    folders = generate(data, args.role, args.subjects, args.motions, args.frames, args.styles.split(","), args.model,
+                       args.first_subject)
     model = BodyModel.default(dtype=torch.float64)
     from shellfit.fitting.clothing import ClothingConfig
+    from shellfit.fitting.clothing.config import FLAT_NAMES
     config = ClothingConfig.from_flat(**json.loads(args.config)) if args.config else ClothingConfig()
-    fit = engine_fitter(model, config) if args.fitter == "engine" else template_fitter(model)
+    variants = None
+    if args.variants:
+        variants = {k: config.replace_flat(**v) for k, v in json.loads(args.variants).items()}
+        bad = sorted({n for v in json.loads(args.variants).values() for n in v
+                      if FLAT_NAMES[n][0] not in ("joint", "restart")})
+        if bad:
+            raise ValueError(f"--variants: only joint_* / restart_* settings may differ, got {bad}")
+    fit = engine_fitter(model, config, variants) if args.fitter == "engine" else template_fitter(model)
     # the naive baseline has no cloth term: never the cloth-only start
     naive_fit = engine_fitter(model, config.replace_flat(segment_inside=False)) \
         if args.fitter == "engine" and config.align.segment_inside else fit
     wanted = args.methods.split(",")
     methods = {}
+    from shellfit.fitting.scans import SegmentationConfig
+    seg_cfg = SegmentationConfig(**{k: tuple(v) if isinstance(v, list) else v
+                                    for k, v in json.loads(args.segmentation or "{}").items()})
     if "ours" in wanted or args.segmentation_only:
-        methods["ours"] = lambda scans: ScanSegmenter(scans=scans)
+        methods["ours"] = lambda scans: ScanSegmenter(seg_cfg, scans=scans)
     if "naive" in wanted and not args.segmentation_only:
         methods["naive"] = lambda scans: naive_segment
     rows = []
     for folder in folders:
         for name, factory in methods.items():
             row = evaluate_sequence(folder, naive_fit if name == "naive" else fit, factory, args.segmentation_only)
-            row["method"] = name
-            rows.append(row)
-            log.info("%s %s: %s", row["sequence"], name, {k: v for k, v in row.items() if k not in ("sequence",)})
+            for r in (row["variants"].values() if "variants" in row else [row]):
+                r["method"] = name if "variant" not in r else f"{name}:{r['variant']}"
+                rows.append(r)
+                log.info("%s %s: %s", r["sequence"], r["method"], {k: v for k, v in r.items() if k != "sequence"})
     payload = {"role": args.role, "fitter": args.fitter, "segmentation_only": args.segmentation_only,
-               "config": config.flat(),
+               "config": config.flat(), "segmentation": dataclasses.asdict(seg_cfg), "variants": json.loads(args.variants) if args.variants else None,
                "what": ("segmentation against the TRUE posed body (upper bound of that step)" if args.segmentation_only
                         else "errors against the independent generator's ground truth"),
                "targets": {"rest_shape_rms_mm": {"tight": 5, "loose": 8}, "posed_rms_mm": {"tight": 3, "loose": 6},

@@ -186,6 +186,11 @@ class JointConfig:
     skin: float = 3.0  # weight of the skin term
     guard: bool = True  # never worsen a frame: a limb restart must not raise its frame's own objective, and a
     # frame whose own objective the joint solve raised gets its previous pose back (joint.keep_lower_frames)
+    shape_only: bool = False  # solve the shape only, every frame's pose kept (joint_sequence_fit(fix_poses=True))
+    coverage: float = 0.0  # > 0: a frame whose coverage score (truncation in metres) the joint solve raised gets its
+    # previous pose back (joint.keep_covered_frames); 0: off. Both options off by default: on the development seeds
+    # 11-13 (fitting_clothing_raw_dev_s111213_joint_{tight,loose}.json, mean of 6 sequences, rest / posed RMS) the
+    # full solve gave 11.1 / 17.3 mm, shape_only 14.0 / 18.3 mm, coverage 0.08 11.1 / 18.0 mm (it put back most frames)
 
     def __post_init__(self):
         check_fields(self)
@@ -272,7 +277,7 @@ _SAME_NAME = {
 }
 _PREFIXED = {
     "template": ("rounds", "inner", "sigma", "normal", "neighbours", "skin_pull", "lost", "skin_faces"),
-    "joint": ("iterations", "template", "skin", "guard"),
+    "joint": ("iterations", "template", "skin", "guard", "shape_only", "coverage"),
     "restart": ("gate", "refine", "hops", "coverage"),
 }
 FLAT_NAMES = {**{n: (sec, n) for sec, names in _SAME_NAME.items() for n in names},

@@ -439,8 +439,9 @@ def test_fit_mocap_checkpoint_resumes_after_an_interrupt(tmp_path):
     model, ms = BodyModel.default(dtype=torch.float64), MarkerSet.default_cmu()
     with torch.no_grad():
         v = model(torch.zeros(1, model.num_betas, dtype=torch.float64)).vertices
-    obs = ms.positions(v, model.faces).numpy().repeat(12, 0)
-    obs += 0.002 * np.arange(12)[:, None, None]
+    T = 40                                      # enough stage II windows left after the first checkpoint to interrupt
+    obs = ms.positions(v, model.faces).numpy().repeat(T, 0)
+    obs += 0.002 * np.arange(T)[:, None, None]
     f = write_c3d(tmp_path / "walk.c3d", obs, ["S:" + n for n in ms.names], rate=120.0)
     out = tmp_path / "fit"
     args = [sys.executable, "-m", "shellfit", "fit-mocap", str(f), "--out", str(out), "--checkpoint",
@@ -453,7 +454,7 @@ def test_fit_mocap_checkpoint_resumes_after_an_interrupt(tmp_path):
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]
     r = subprocess.run(args + ["--json"], capture_output=True, text=True, env=env)
     assert r.returncode == 0, r.stderr
-    assert "resuming" in r.stderr and json.loads(r.stdout)["frames"] == 12
+    assert "resuming" in r.stderr and json.loads(r.stdout)["frames"] == T
 
 
 # ---------------------------------------------------------------- item 5 / issue 21: cheap imports, layering

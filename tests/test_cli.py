@@ -378,6 +378,12 @@ def test_real_c3d_header_matches_its_size(datadir):
 
 
 # ---------------------------------------------------------------- item 12: Ctrl-C
+def _sigint_default():
+    """Child-process set-up: SIGINT at its default disposition. A shell starts a background job with
+    SIGINT ignored, children inherit that, and Python then installs no KeyboardInterrupt handler."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _interrupt_when(proc, ready, timeout=300.0):
     t0 = time.time()
     while not ready():
@@ -393,7 +399,8 @@ def test_sigint_exit_130_no_traceback_no_temp_files(tmp_path):
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     out = tmp_path / "demo"
     proc = subprocess.Popen([sys.executable, "-m", "shellfit", "demo", "--out", str(out), "--shapes", "8"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+                            preexec_fn=_sigint_default)
     # interrupt once the staged folder holds the generated inputs (the model is being built)
     _, err = _interrupt_when(proc, lambda: any(tmp_path.glob(".demo.tmp-*/inputs/shape_07.ply")))
     assert proc.returncode == 130, err
@@ -416,7 +423,7 @@ def test_sigint_held_back_during_imports_is_delivered_after():
             "    print('interrupt after'); sys.exit(0)\n"
             "sys.exit(4)\n")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                       env={**os.environ, "PYTHONPATH": str(ROOT)})
+                       env={**os.environ, "PYTHONPATH": str(ROOT)}, preexec_fn=_sigint_default)
     assert r.returncode == 0 and r.stdout.split() == ["import", "done", "interrupt", "after"], (r.stdout, r.stderr)
 
 
@@ -447,7 +454,8 @@ def test_fit_mocap_checkpoint_resumes_after_an_interrupt(tmp_path):
     args = [sys.executable, "-m", "shellfit", "fit-mocap", str(f), "--out", str(out), "--checkpoint",
             "--window", "1", "--shape-frames", "2", "--stage1-rounds", "1", "--meshes-every", "0", "-v"]
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+                            preexec_fn=_sigint_default)
     _, err = _interrupt_when(proc, lambda: (out / "stage2_checkpoint.pt").is_file())
     assert proc.returncode == 130 and "Traceback" not in err, err
     assert sorted(p.name for p in out.iterdir()) == ["stage2_checkpoint.pt"]

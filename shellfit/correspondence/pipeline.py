@@ -314,9 +314,9 @@ def match_shapes(verts: list, faces: list | None = None, cfg: MatchConfig = Matc
             sizes = sizes[:1]
     net, initial, pairwise = runs[0]
     choice = (cfg.k,) * n
+    pairs = pair_graph(n, cfg.max_neighbors, ref) if cfg.max_neighbors is not None else None  # scored pairs
     if len(runs) > 1:
         t0 = time.perf_counter()
-        pairs = pair_graph(n, cfg.max_neighbors, ref) if cfg.max_neighbors is not None else None
         net, pick = select_per_shape([r[0] for r in runs], n_dims=cfg.k, pairs=pairs, w_orient=cfg.select_orient)
         choice = tuple(sizes[c] for c in pick)
         timings["select"] = time.perf_counter() - t0
@@ -341,7 +341,6 @@ def match_shapes(verts: list, faces: list | None = None, cfg: MatchConfig = Matc
         # shape by shape, the orthogonal maps (before the second pass) or the non-orthogonal ones, by the
         # Dirichlet / orientation score of the full-size point maps; ties keep the orthogonal map
         t0 = time.perf_counter()
-        pairs = pair_graph(n, cfg.max_neighbors, ref) if cfg.max_neighbors is not None else None
         net, pick = select_per_shape([orth, net], pairs=pairs, w_orient=cfg.select_orient, same_tol=0.0)
         diagnostics.update(repass_choice=["orthogonal" if c == 0 else "non-orthogonal" for c in pick.tolist()])
         timings["repass_select"] = time.perf_counter() - t0

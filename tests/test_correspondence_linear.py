@@ -255,6 +255,13 @@ def test_repass_select_keeps_the_orthogonal_maps_on_isometric_copies_and_is_numb
     assert not L.orthogonal and np.abs(L.Y - O.Y).max() > 1e-3
     net, pick = select_per_shape([O, L], w_orient=10.0, same_tol=0.0)
     assert net.orthogonal == (pick.tolist().count(1) == 0)
+    frames = {}  # shared frames (as match_shapes passes to both selections): filled once, reused, same choice
+    _, pick_f = select_per_shape([O, L], w_orient=10.0, same_tol=0.0, frames=frames)
+    assert sorted(frames) == [0, 1, 2] and np.array_equal(pick_f, pick)
+    kept = {k: id(v) for k, v in frames.items()}
+    net_f, pick_f = select_per_shape([O, L], w_orient=10.0, same_tol=0.0, frames=frames)
+    assert {k: id(v) for k, v in frames.items()} == kept and np.array_equal(pick_f, pick)
+    assert np.array_equal(net_f.Y, net.Y)
     perm = np.random.default_rng(7).permutation(len(w2))
     bases = list(O.bases)
     bases[1] = _permuted_basis(bases[1], perm)

@@ -181,6 +181,31 @@ def test_nearest_neighbor_chunking_gives_the_same_maps():
             nearest_neighbors_both(a, b, chunk=bad)
 
 
+def test_nearest_neighbors_both_one_product_path_equals_a_naive_loop():
+    """From 48 dimensions on one product serves both directions (column maxima merged over the chunks): the
+    maps equal a naive loop for every chunk size, on both paths (just below and at the switch); with duplicated
+    rows (exact ties) each match is one of the tied copies (a product may round equal rows apart)."""
+    from shellfit.correspondence.p2p import _ONE_PRODUCT_MIN_DIM, nearest_neighbors_both
+
+    rng = np.random.default_rng(3)
+    for d in (_ONE_PRODUCT_MIN_DIM - 1, _ONE_PRODUCT_MIN_DIM, 150):
+        a = rng.standard_normal((230, d))
+        b = np.concatenate([a[rng.permutation(230)[:120]] + 0.3 * rng.standard_normal((120, d)),
+                            rng.standard_normal((60, d))])
+        naive_ab = np.array([np.argmin(((b - x) ** 2).sum(1)) for x in a])
+        naive_ba = np.array([np.argmin(((a - y) ** 2).sum(1)) for y in b])
+        for chunk in (None, 1, 7, 64, 10_000):
+            ab, ba = nearest_neighbors_both(a, b, chunk=chunk)
+            assert np.array_equal(ab, naive_ab) and np.array_equal(ba, naive_ba), (d, chunk)
+        ba_t, ab_t = nearest_neighbors_both(b, a)  # swapping the arguments swaps the maps
+        assert np.array_equal(ab_t, naive_ab) and np.array_equal(ba_t, naive_ba)
+        a[200:], b[150:] = a[0], b[3]  # exact duplicates: ties in both directions
+        ab, ba = nearest_neighbors_both(a, b, chunk=7)
+        dab = ((a - b[ab]) ** 2).sum(1) - np.array([((b - x) ** 2).sum(1).min() for x in a])
+        dba = ((b - a[ba]) ** 2).sum(1) - np.array([((a - y) ** 2).sum(1).min() for y in b])
+        assert np.abs(dab).max() < 1e-9 and np.abs(dba).max() < 1e-9, d
+
+
 def test_pair_score_with_cached_frames_is_unchanged():
     """The orientation check with the per-shape frames cached (as in the selection) gives the value of
     the uncached :func:`reversed_fraction` formula, call after call."""

@@ -52,40 +52,66 @@ def nearest_neighbors(query, ref, method: str = "auto", chunk: int | None = None
         raise ValueError(f"method: expected 'auto', 'kdtree' or 'brute', got {method!r}")
     q32, r32 = q.astype(np.float32), r.astype(np.float32)
     rn = np.einsum("nd,nd->n", r32, r32)
+    r32t = np.ascontiguousarray(r32.T)  # (d, n): faster products than the transposed view
     out = np.empty(q.shape[0], dtype=np.int64)
     chunk = _chunk_rows(chunk, r.shape[0])
     for s in range(0, q.shape[0], chunk):
-        out[s:s + chunk] = (rn[None, :] - 2.0 * (q32[s:s + chunk] @ r32.T)).argmin(1)
+        out[s:s + chunk] = (rn[None, :] - 2.0 * (q32[s:s + chunk] @ r32t)).argmin(1)
     return out
+
+
+_ONE_PRODUCT_MIN_DIM = 48  # from this dimension on, one product serves both directions (faster; below, two are)
 
 
 def nearest_neighbors_both(a, b, chunk: int | None = None) -> tuple:
     """Nearest neighbours in both directions, ``(a -> b (m,), b -> a (n,))`` for ``a (m, d)``, ``b (n, d)``.
 
-    Brute force in float32: for each direction one chunked product of the points with one appended
-    column (``[a, 1] [b, -|b|^2/2]^T``), maximised along its rows. ``chunk``: rows per product (default:
-    about 2M distances per chunk, see :func:`nearest_neighbors`).
+    Brute force in float32, through ``argmin_v |a_u - b_v|^2 = argmax_v (a_u . b_v - |b_v|^2 / 2)``: for a
+    chunk of rows of ``a`` the block ``S = [a, 1] [b, -|b|^2/2]^T`` is maximised along its rows (``a -> b``).
+    From ``d = 48`` on the same block also gives ``b -> a``: ``S_uv - |a_u|^2/2`` differs from
+    ``a_u . b_v - |a_u|^2/2`` by a constant per column, so its column maxima, merged with the best rows of the
+    earlier chunks (a column's best row is looked up only where the chunk improves on it), are the nearest rows
+    of ``a`` (one product instead of two, about 2x faster at ``d = 150``). Below, the second direction has its
+    own product (the extra passes over the block cost more than a product in few dimensions). Ties go to the
+    lowest index, as in :func:`numpy.argmin`. The right factors are transposed once into contiguous arrays
+    (faster products than transposed views). ``chunk``: rows per product (default: about 2M distances per
+    chunk, see :func:`nearest_neighbors`).
     """
     a = np.ascontiguousarray(a, dtype=np.float32)
     b = np.ascontiguousarray(b, dtype=np.float32)
     if a.ndim != 2 or b.ndim != 2 or a.shape[1] != b.shape[1]:
         raise ValueError(f"a, b: expected (m, d) and (n, d) with the same d, got {a.shape} and {b.shape}")
-    # argmin_j |a_i - b_j|^2 = argmax_j (a_i . b_j - |b_j|^2 / 2): one product with an appended column per
-    # direction, reduced along contiguous rows (a column-wise argmin of one shared product is several
-    # times slower in numpy than a second product)
-    ones_a = np.ones((a.shape[0], 1), dtype=np.float32)
-    ones_b = np.ones((b.shape[0], 1), dtype=np.float32)
-    a1 = np.hstack([a, ones_a])
-    b1 = np.hstack([b, -0.5 * np.einsum("nd,nd->n", b, b)[:, None]])
-    a2 = np.hstack([a, -0.5 * np.einsum("md,md->m", a, a)[:, None]])
-    b2 = np.hstack([b, ones_b])
-    ab = np.empty(a.shape[0], dtype=np.int64)
-    ba = np.empty(b.shape[0], dtype=np.int64)
-    ca, cb = _chunk_rows(chunk, b.shape[0]), _chunk_rows(chunk, a.shape[0])
-    for s in range(0, a.shape[0], ca):
-        ab[s:s + ca] = (a1[s:s + ca] @ b1.T).argmax(1)
-    for s in range(0, b.shape[0], cb):
-        ba[s:s + cb] = (b2[s:s + cb] @ a2.T).argmax(1)
+    (m, d), n = a.shape, b.shape[0]
+    half_a = 0.5 * np.einsum("md,md->m", a, a)  # (m,)
+    half_b = 0.5 * np.einsum("nd,nd->n", b, b)  # (n,)
+    a1 = np.empty((m, d + 1), dtype=np.float32)
+    a1[:, :d], a1[:, d] = a, 1.0
+    b1t = np.empty((d + 1, n), dtype=np.float32)  # contiguous [b, -|b|^2/2]^T
+    b1t[:d], b1t[d] = b.T, -half_b
+    ab = np.empty(m, dtype=np.int64)
+    ba = np.zeros(n, dtype=np.int64)
+    step = _chunk_rows(chunk, n)
+    if d < _ONE_PRODUCT_MIN_DIM:
+        for s in range(0, m, step):
+            ab[s:s + step] = (a1[s:s + step] @ b1t).argmax(1)
+        b1 = np.empty((n, d + 1), dtype=np.float32)
+        b1[:, :d], b1[:, d] = b, 1.0
+        a1t = np.empty((d + 1, m), dtype=np.float32)  # contiguous [a, -|a|^2/2]^T
+        a1t[:d], a1t[d] = a.T, -half_a
+        step = _chunk_rows(chunk, m)
+        for s in range(0, n, step):
+            ba[s:s + step] = (b1[s:s + step] @ a1t).argmax(1)
+        return ab, ba
+    best = np.full(n, -np.inf, dtype=np.float32)  # per column v: the best S_uv - |a_u|^2/2 so far
+    for s in range(0, m, step):
+        S = a1[s:s + step] @ b1t  # (rows, n)
+        ab[s:s + step] = S.argmax(1)
+        S -= half_a[s:s + step, None]
+        top = S.max(0)  # (n,)
+        upd = np.flatnonzero(top > best)  # strict: ties keep the earlier (lower) row
+        if upd.size:
+            ba[upd] = s + S[:, upd].argmax(0)
+            best[upd] = top[upd]
     return ab, ba
 
 

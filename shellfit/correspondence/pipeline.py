@@ -315,9 +315,11 @@ def match_shapes(verts: list, faces: list | None = None, cfg: MatchConfig = Matc
     net, initial, pairwise = runs[0]
     choice = (cfg.k,) * n
     pairs = pair_graph(n, cfg.max_neighbors, ref) if cfg.max_neighbors is not None else None  # scored pairs
+    frames = {}  # the orientation check's per-shape frames, shared by both per-shape selections
     if len(runs) > 1:
         t0 = time.perf_counter()
-        net, pick = select_per_shape([r[0] for r in runs], n_dims=cfg.k, pairs=pairs, w_orient=cfg.select_orient)
+        net, pick = select_per_shape([r[0] for r in runs], n_dims=cfg.k, pairs=pairs, w_orient=cfg.select_orient,
+                                     frames=frames)
         choice = tuple(sizes[c] for c in pick)
         timings["select"] = time.perf_counter() - t0
     repass = cfg.refine == "zoomout" and cfg.repass_k is not None and cfg.repass_k < cfg.k_final
@@ -341,7 +343,8 @@ def match_shapes(verts: list, faces: list | None = None, cfg: MatchConfig = Matc
         # shape by shape, the orthogonal maps (before the second pass) or the non-orthogonal ones, by the
         # Dirichlet / orientation score of the full-size point maps; ties keep the orthogonal map
         t0 = time.perf_counter()
-        net, pick = select_per_shape([orth, net], pairs=pairs, w_orient=cfg.select_orient, same_tol=0.0)
+        net, pick = select_per_shape([orth, net], pairs=pairs, w_orient=cfg.select_orient, same_tol=0.0,
+                                     frames=frames)
         diagnostics.update(repass_choice=["orthogonal" if c == 0 else "non-orthogonal" for c in pick.tolist()])
         timings["repass_select"] = time.perf_counter() - t0
     return MatchResult(net, initial, pairwise, timings, choice, meshes, diagnostics)

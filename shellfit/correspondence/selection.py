@@ -139,7 +139,7 @@ def _pair_score(bases, i, j, Ei, Ej, w_orient: float = 0.0, frames: dict | None 
 
 
 def select_per_shape(nets: list, n_dims: int | None = None, n_sweeps: int = 2, same_tol: float = 0.1,
-                     pairs: list | None = None, w_orient: float = 0.0) -> tuple:
+                     pairs: list | None = None, w_orient: float = 0.0, frames: dict | None = None) -> tuple:
     """Mix several networks shape by shape, minimising the Dirichlet ratio of the maps.
 
     Starts from ``nets[0]`` (the primary run); then, in up to ``n_sweeps`` sweeps over the non-reference
@@ -161,6 +161,9 @@ def select_per_shape(nets: list, n_dims: int | None = None, n_sweeps: int = 2, s
     w_orient : float, each pair's Dirichlet ratio is multiplied by ``1 + w_orient * r``, ``r`` the two-way
         :func:`reversed_fraction` of its maps: a map with mirrored parts (legs, arms) is continuous almost
         everywhere, so its Dirichlet ratio hardly shows it, but it reverses the orientation there
+    frames : dict or None, the map-independent parts of the orientation check per shape (they depend on the
+        meshes only): a dict passed to several selections on the same bases is filled once and reused (same
+        values); None: computed for this call
 
     Returns
     -------
@@ -196,7 +199,8 @@ def select_per_shape(nets: list, n_dims: int | None = None, n_sweeps: int = 2, s
             emb[(i, r)] = bases[i].evecs[:, :K] @ nets[r].Y[i][:, :d]
         return emb[(i, r)]
 
-    cache, frames = {}, {}
+    cache = {}
+    frames = {} if frames is None else frames
 
     def score(i, r, j, c):
         key = (i, r, j, c) if i < j else (j, c, i, r)

@@ -262,3 +262,30 @@ def test_runs_agree_and_third_size_skipped():
     assert np.abs(skip.network.Y - two.network.Y).max() < 1e-10 and skip.choice == two.choice
     with pytest.raises(ValueError, match="agree_tol"):
         match_shapes(V, F, replace(cfg, agree_tol=-1.0))
+
+
+def test_refinement_samples_are_computed_once_per_array_and_dropped_with_it(monkeypatch):
+    """The refinement's farthest-point samples are cached per (vertex array, n, seed): the same indices as the
+    sampler, one computation for repeated calls, a fresh one for another array or seed, and the entry goes when
+    its array is freed."""
+    import gc
+
+    from shellfit.correspondence import refine
+
+    calls = []
+    real = refine.farthest_point_sampling
+    monkeypatch.setattr(refine, "farthest_point_sampling", lambda v, n, seed=0: calls.append(seed) or real(v, n, seed))
+    v = np.random.default_rng(0).standard_normal((400, 3))
+    a = refine._cached_samples(v, 50, 2)
+    assert np.array_equal(a, real(v, 50, seed=2)) and calls == [2]
+    a[:] = -1  # a copy: the cached indices are not changed through it
+    assert np.array_equal(refine._cached_samples(v, 50, 2), real(v, 50, seed=2)) and calls == [2]
+    refine._cached_samples(v, 50, 3)
+    w = v.copy()
+    refine._cached_samples(w, 50, 2)
+    assert calls == [2, 3, 2]
+    key = id(w)
+    assert key in refine._SAMPLES
+    del w
+    gc.collect()
+    assert key not in refine._SAMPLES

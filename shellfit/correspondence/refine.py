@@ -32,6 +32,7 @@ ZoomOut (Huang, Ren & Ovsjanikov 2020) without the latent-basis eigenproblem.
 from __future__ import annotations
 
 import logging
+import weakref
 
 import numpy as np
 
@@ -66,6 +67,23 @@ def farthest_point_sampling(verts, n: int, seed: int = 0) -> np.ndarray:
             sq += tmp * tmp
         np.minimum(d, sq, out=d)
     return idx
+
+
+_SAMPLES: dict = {}  # id(verts) -> {(n, seed): indices}; an entry goes when its vertex array is freed
+
+
+def _cached_samples(verts: np.ndarray, n: int, seed: int) -> np.ndarray:
+    """:func:`farthest_point_sampling` of a basis's vertex array, computed once per ``(array, n, seed)``: every
+    refinement call samples the same shapes with the same seeds (the greedy loop is ~0.3 s per 10k-vertex shape).
+    Keyed by the array's identity and dropped when the array is freed (``weakref.finalize``); a copy is returned."""
+    key = id(verts)
+    entry = _SAMPLES.get(key)
+    if entry is None:
+        entry = _SAMPLES[key] = {}
+        weakref.finalize(verts, _SAMPLES.pop, key, None)
+    if (n, seed) not in entry:
+        entry[(n, seed)] = farthest_point_sampling(verts, n, seed=seed)
+    return entry[(n, seed)].copy()
 
 
 def pair_graph(n: int, max_neighbors: int | None = None, reference: int = 0, seed: int = 0) -> list:
@@ -161,7 +179,7 @@ def _groupwise(net: FunctionalMapNetwork, sizes: list, subsample: int, max_neigh
     kmax = min(b.k for b in bases)
     if max(sizes) > kmax:
         raise ValueError(f"k_final: {max(sizes)} exceeds the {kmax} eigenpairs available on every shape")
-    subs = [farthest_point_sampling(b.verts, subsample, seed=seed + i) for i, b in enumerate(bases)]
+    subs = [_cached_samples(b.verts, subsample, seed + i) for i, b in enumerate(bases)]
     pairs = pair_graph(n, max_neighbors, net.reference, seed)
     Y = net.Y.copy()
     self_gram = None

@@ -204,6 +204,9 @@ def test_nearest_neighbors_both_one_product_path_equals_a_naive_loop():
         dab = ((a - b[ab]) ** 2).sum(1) - np.array([((b - x) ** 2).sum(1).min() for x in a])
         dba = ((b - a[ba]) ** 2).sum(1) - np.array([((a - y) ** 2).sum(1).min() for y in b])
         assert np.abs(dab).max() < 1e-9 and np.abs(dba).max() < 1e-9, d
+    for empty in ((np.zeros((0, 60)), np.ones((5, 60))), (np.ones((5, 60)), np.zeros((0, 60)))):
+        with pytest.raises(ValueError, match="at least one row"):
+            nearest_neighbors_both(*empty)
 
 
 def test_pair_score_with_cached_frames_is_unchanged():

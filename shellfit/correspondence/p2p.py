@@ -82,6 +82,8 @@ def nearest_neighbors_both(a, b, chunk: int | None = None) -> tuple:
     if a.ndim != 2 or b.ndim != 2 or a.shape[1] != b.shape[1]:
         raise ValueError(f"a, b: expected (m, d) and (n, d) with the same d, got {a.shape} and {b.shape}")
     (m, d), n = a.shape, b.shape[0]
+    if m == 0 or n == 0:
+        raise ValueError(f"a, b: expected at least one row each, got {a.shape} and {b.shape}")
     half_a = 0.5 * np.einsum("md,md->m", a, a)  # (m,)
     half_b = 0.5 * np.einsum("nd,nd->n", b, b)  # (n,)
     a1 = np.empty((m, d + 1), dtype=np.float32)

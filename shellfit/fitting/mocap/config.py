@@ -115,6 +115,15 @@ class MocapConfig:
     stage II's markers: held-out markers masked, outlier anchors dropped), or ``"stage1"``, stage I's poses of those
     frames (fitted with every marker). Without held-out markers the two see the same data; in a held-out evaluation
     ``"stage1"`` lets the held-out markers inform stage II's poses through the prior, so it is not the default."""
+    holdout_placement: str = "anchors"
+    """Placement of the held-out markers of a fit with ``holdout`` markers (:meth:`MocapFitter.fit`, ``fit_folds``):
+    ``"anchors"``, re-estimated from their observations in the stage I frames on stage II's poses of those frames,
+    fitted without them (:func:`~shellfit.fitting.mocap.placement.refit_placement`, stage I's placement objective);
+    ``"stage1"``, stage I's placement, estimated with poses fitted with every marker. Either way the held-out
+    markers inform only their own placement, from the shape frames, never a pose; ``"anchors"`` places them on
+    the body the other markers give, as they are predicted. No effect without held-out markers. Chosen on 05_03
+    (8 folds by limb, every 4th frame held out; development runs, not recorded): held-out markers 17.1 mm with
+    ``"stage1"`` (recorded, ``fitting_mocap_heldout_8fold_s12_anchors.json``), 15.9 with ``"anchors"``."""
     stage1_pose_prior: float | None = 0.5
     """Final pose prior weight of stage I (None: ``pose_prior``); stronger than stage II's so that the shape and
     placement, shared by all frames, are not fitted to contorted poses of a few frames."""

@@ -33,6 +33,12 @@ the markers of a frame do not hold (a hand with one of its markers missing) foll
 rather than returning to the rest pose. It is learned from stage II's own refits of those frames
 (``subject_prior_from="anchors"``), so in a held-out evaluation the held-out markers never inform it;
 ``"stage1"`` learns it from stage I's poses, which saw every marker.
+
+Held-out evaluation (``holdout`` markers): stage I places every marker, held-out ones included, from the shape
+frames; stage II fits the poses without the held-out markers. Each held-out marker is then placed again from its
+observations in the same shape frames, on stage II's poses of those frames (:attr:`MocapConfig.holdout_placement`,
+:func:`~shellfit.fitting.mocap.placement.refit_placement`), so that it is predicted where the body the other markers
+give puts it. The masked markers cannot move a pose, so they inform only their own placement.
 """
 from __future__ import annotations
 
@@ -50,6 +56,7 @@ from shellfit.fitting.mocap.body import MarkerBody, rigid_init
 from shellfit.fitting.mocap.config import MocapConfig, _as_tuple, select_frames
 from shellfit.fitting.mocap.result import MocapFit
 from shellfit.fitting.mocap.holdout import consistent_interpolation, holdout_frame_mask, marker_folds, spread_markers
+from shellfit.fitting.mocap.placement import refit_placement
 from shellfit.fitting.mocap.problems import TRANSL_SCALE, hinge_projectors, pose_problem
 from shellfit.fitting.mocap.tracking import track_poses
 
@@ -117,6 +124,9 @@ class MocapFitter:
         if config.subject_prior_from not in ("stage1", "anchors"):
             raise ValueError(f"config.subject_prior_from: expected 'stage1' or 'anchors', got "
                              f"{config.subject_prior_from!r}")
+        if config.holdout_placement not in ("stage1", "anchors"):
+            raise ValueError(f"config.holdout_placement: expected 'stage1' or 'anchors', got "
+                             f"{config.holdout_placement!r}")
         if not config.learned_prior >= 0 or not config.learned_min_std > 0:
             raise ValueError(f"config: learned_prior must be >= 0 and learned_min_std > 0, got "
                              f"{config.learned_prior!r}, {config.learned_min_std!r}")
@@ -240,6 +250,13 @@ class MocapFitter:
             obs2[:, held] = float("nan")                                              # stage II without them
             orient, pose, transl = self._stage2(body, obs2, rest_v, rest_j, normal, slide, first, checkpoint)
             t2, c2 = time.perf_counter(), time.process_time()
+            fold_normal, fold_slide = normal, slide
+            if held and cfg.holdout_placement == "anchors":      # the held-out markers placed on stage II's poses
+                sel = first["frames"]
+                fold_normal, fold_slide = refit_placement(
+                    body, rest_v, rest_j, torch.cat([orient[sel, None], pose[sel]], 1).detach(), transl[sel].detach(),
+                    obs[rows][sel], held, normal, slide, offset=cfg.offset, offset_std=cfg.offset_std,
+                    slide_std=cfg.slide_std, noise=cfg.noise, sigma=cfg.sigma)
             with torch.no_grad():
                 full = body.full_pose(orient, pose)
                 transl = transl.detach()
@@ -247,11 +264,11 @@ class MocapFitter:
                     held_t = torch.as_tensor(np.flatnonzero(~fitted))
                     hp, ht, _ = consistent_interpolation(rows.numpy(), full, transl, held_t.numpy(), lambda f, t:
                                                          body.markers_at(rest_v, rest_j, f[:, 0], f[:, body.kept[1:]],
-                                                                         t, normal, slide))
+                                                                         t, fold_normal, fold_slide))
                     full = full.new_zeros(len(idx), *full.shape[1:]).index_copy(0, rows, full).index_copy(0, held_t, hp)
                     transl = transl.new_zeros(len(idx), 3).index_copy(0, rows, transl).index_copy(0, held_t, ht)
                     orient, pose = full[:, 0], full[:, body.kept[1:]]
-                pred = body.markers_at(rest_v, rest_j, orient, pose, transl, normal, slide)
+                pred = body.markers_at(rest_v, rest_j, orient, pose, transl, fold_normal, fold_slide)
                 dist, vis = marker_residuals(pred, obs)
                 dist = torch.where(vis, dist, torch.full_like(dist, float("nan"))).numpy()
             is_held = np.zeros(len(names), dtype=bool)
@@ -261,7 +278,9 @@ class MocapFitter:
                        "fps": T / max(t2 - t1, 1e-9), "stage1_cpu_s": c1 - c0 if not out else
                        out[0].timings["stage1_cpu_s"], "stage2_cpu_s": c2 - c1, "fps_cpu": T / max(c2 - c1, 1e-9)}
             out.append(MocapFit(betas=betas.detach(), shape=shape.detach(), pose=full, transl=transl,
-                                markers=placed, slide=slide.detach(),
+                                markers=placed if fold_normal is normal else
+                                MarkerSet(tuple(names), body.markers.faces, body.markers.bary, fold_normal.clone()),
+                                slide=fold_slide.detach(),
                                 residuals=np.where(fitted[:, None] & ~is_held[None], dist, np.nan), frames=idx,
                                 timings=timings, predicted=pred.detach().numpy(), observed=obs.numpy(),
                                 stages=sorted(set(self.stage1_stages) | set(self.last_stages)),

@@ -172,3 +172,22 @@ def test_held_out_placement_never_changes_the_poses_and_is_refitted_on_the_stage
     plain = [MocapFitter(model, markers, dataclasses.replace(cfg, holdout_placement=m)).fit(
         obs, markers.names, shape=truth["logit"]) for m in ("stage1", "anchors")]
     assert torch.equal(plain[0].pose, plain[1].pose) and torch.equal(plain[0].slide, plain[1].slide)
+
+
+def test_masked_start_lets_no_held_out_marker_inform_a_pose(model, markers, truth):
+    """With the shape known and the placement fixed, the held-out markers' observations can reach stage II's poses
+    only through its start: with ``holdout_start="masked"`` the poses do not depend on them at all (moved by 3 cm in
+    every frame: bitwise the same poses); with ``"stage1"`` they do (the anchors start from poses that saw them)."""
+    held = ["LSHO", "RFIN", "LKNE"]
+    cols = [markers.names.index(n) for n in held]
+    moved = truth["obs"].copy()
+    moved[:, cols] += np.array([0.03, -0.02, 0.025])
+    poses = {}
+    for mode in ("masked", "stage1"):
+        cfg = MocapConfig(**{**_TIGHT, "holdout_start": mode, "gn_iters": 3})
+        poses[mode] = [MocapFitter(model, markers, cfg).fit(o, markers.names, shape=truth["logit"], holdout=held).pose
+                       for o in (truth["obs"], moved)]
+    assert torch.equal(poses["masked"][0], poses["masked"][1])
+    assert (poses["stage1"][0] - poses["stage1"][1]).abs().max() > 1e-6
+    with pytest.raises(ValueError, match="holdout_start"):
+        MocapFitter(model, markers, MocapConfig(holdout_start="fold"))

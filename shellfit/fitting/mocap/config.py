@@ -115,6 +115,15 @@ class MocapConfig:
     stage II's markers: held-out markers masked, outlier anchors dropped), or ``"stage1"``, stage I's poses of those
     frames (fitted with every marker). Without held-out markers the two see the same data; in a held-out evaluation
     ``"stage1"`` lets the held-out markers inform stage II's poses through the prior, so it is not the default."""
+    holdout_start: str = "masked"
+    """Start of stage II in a fit with ``holdout`` markers: ``"masked"``, the poses of the stage I frames fitted
+    again by stage I's schedule with the held-out markers masked (the shape kept; the placement it re-estimates is
+    discarded; ``timings["holdout_start_s"]``), or ``"stage1"``, stage I's poses of those frames, fitted with every
+    marker. Stage II refits its anchors from this start, and where the other markers hold a joint only loosely
+    (a shoulder with its marker out) the refit stops near the start: with ``"stage1"`` the held-out markers then
+    inform stage II's poses. On 05_03 (development, not recorded) the held-out error with ``"stage1"`` grew from
+    17.1 to 17.9 mm when the anchor refit ran 40 or 100 iterations instead of 12, and was 17.8 mm from the
+    ``"masked"`` start: that 0.7 mm came from the held-out markers. No effect without held-out markers."""
     holdout_placement: str = "anchors"
     """Placement of the held-out markers of a fit with ``holdout`` markers (:meth:`MocapFitter.fit`, ``fit_folds``):
     ``"anchors"``, re-estimated from their observations in the stage I frames on stage II's poses of those frames,

@@ -35,7 +35,9 @@ rather than returning to the rest pose. It is learned from stage II's own refits
 ``"stage1"`` learns it from stage I's poses, which saw every marker.
 
 Held-out evaluation (``holdout`` markers): stage I places every marker, held-out ones included, from the shape
-frames; stage II fits the poses without the held-out markers. Each held-out marker is then placed again from its
+frames; stage II fits the poses without the held-out markers, from the shape frames' poses fitted again without
+them by stage I's schedule (shape and placement kept; :attr:`MocapConfig.holdout_start`: a start that saw the
+held-out markers carries them into the poses where the other markers hold a joint only loosely). Each held-out marker is then placed again from its
 observations in the same shape frames, on stage II's poses of those frames (:attr:`MocapConfig.holdout_placement`,
 :func:`~shellfit.fitting.mocap.placement.refit_placement`), so that it is predicted where the body the other markers
 give puts it. The masked markers cannot move a pose, so they inform only their own placement.
@@ -124,6 +126,8 @@ class MocapFitter:
         if config.subject_prior_from not in ("stage1", "anchors"):
             raise ValueError(f"config.subject_prior_from: expected 'stage1' or 'anchors', got "
                              f"{config.subject_prior_from!r}")
+        if config.holdout_start not in ("stage1", "masked"):
+            raise ValueError(f"config.holdout_start: expected 'stage1' or 'masked', got {config.holdout_start!r}")
         if config.holdout_placement not in ("stage1", "anchors"):
             raise ValueError(f"config.holdout_placement: expected 'stage1' or 'anchors', got "
                              f"{config.holdout_placement!r}")
@@ -248,7 +252,11 @@ class MocapFitter:
             t1, c1 = time.perf_counter(), time.process_time()
             obs2 = obs[rows].clone()
             obs2[:, held] = float("nan")                                              # stage II without them
-            orient, pose, transl = self._stage2(body, obs2, rest_v, rest_j, normal, slide, first, checkpoint)
+            start = first
+            if held and cfg.holdout_start == "masked":       # the shape frames' poses refitted without them
+                start = self._stage1(body, obs2, names, shape, dbeta, frames=first["frames"])[4]
+            t15, c15 = time.perf_counter(), time.process_time()
+            orient, pose, transl = self._stage2(body, obs2, rest_v, rest_j, normal, slide, start, checkpoint)
             t2, c2 = time.perf_counter(), time.process_time()
             fold_normal, fold_slide = normal, slide
             if held and cfg.holdout_placement == "anchors":      # the held-out markers placed on stage II's poses
@@ -274,9 +282,10 @@ class MocapFitter:
             is_held = np.zeros(len(names), dtype=bool)
             is_held[held] = True
             T = int(fitted.sum())
-            timings = {"stage1_s": t1 - t0 if not out else out[0].timings["stage1_s"], "stage2_s": t2 - t1,
-                       "fps": T / max(t2 - t1, 1e-9), "stage1_cpu_s": c1 - c0 if not out else
-                       out[0].timings["stage1_cpu_s"], "stage2_cpu_s": c2 - c1, "fps_cpu": T / max(c2 - c1, 1e-9)}
+            timings = {"stage1_s": t1 - t0 if not out else out[0].timings["stage1_s"], "stage2_s": t2 - t15,
+                       "fps": T / max(t2 - t15, 1e-9), "stage1_cpu_s": c1 - c0 if not out else
+                       out[0].timings["stage1_cpu_s"], "stage2_cpu_s": c2 - c15, "fps_cpu": T / max(c2 - c15, 1e-9),
+                       "holdout_start_s": t15 - t1, "holdout_start_cpu_s": c15 - c1}
             out.append(MocapFit(betas=betas.detach(), shape=shape.detach(), pose=full, transl=transl,
                                 markers=placed if fold_normal is normal else
                                 MarkerSet(tuple(names), body.markers.faces, body.markers.bary, fold_normal.clone()),
@@ -295,9 +304,9 @@ class MocapFitter:
             return torch.zeros(len(self.model.extras["anny_phenotype_labels"]), dtype=self.dtype)
         return torch.zeros(self.model.num_betas, dtype=self.dtype)
 
-    def _stage1(self, body: MarkerBody, obs: torch.Tensor, names, known=None):
+    def _stage1(self, body: MarkerBody, obs: torch.Tensor, names, known=None, known_dbeta=None, frames=None):
         cfg = self.config
-        sel = torch.as_tensor(select_frames(obs, cfg.shape_frames))
+        sel = torch.as_tensor(select_frames(obs, cfg.shape_frames) if frames is None else frames)
         sub = obs[sel]
         shape0 = self._initial_shape() if known is None else torch.as_tensor(known, dtype=self.dtype).reshape(-1)
         with torch.no_grad():
@@ -396,6 +405,9 @@ class MocapFitter:
             starts = starts[:1]
         for pp_start in starts:                              # restarts: the lowest final objective wins
             prm = _ShapeParams(shape0, body.num_markers, o0, t0, body.num_joints, cfg.offset, nb)
+            if known_dbeta is not None and nb:
+                with torch.no_grad():
+                    prm.dbeta.copy_(known_dbeta)
             hist = Trainer(prm, terms, schedule(float(pp_start)), seed=cfg.seed).fit().history
             self.stage1_stages = sorted({(h["stage"], h["solver"]) for h in hist})
             for h in hist:

@@ -487,7 +487,8 @@ def test_mocap_fit_save_load_amass_roundtrip(tmp_path, model, markers, truth):
         torch.testing.assert_close(getattr(back, k), getattr(fit, k), rtol=0, atol=0)
     assert back.markers.names == fit.markers.names and torch.equal(back.markers.faces, fit.markers.faces)
     np.testing.assert_array_equal(back.residuals, fit.residuals)
-    timing = ("stage1_s", "stage2_s", "fps", "stage1_cpu_s", "stage2_cpu_s", "fps_cpu")   # not stored
+    timing = ("stage1_s", "stage2_s", "fps", "stage1_cpu_s", "stage2_cpu_s", "fps_cpu", "holdout_start_s",
+              "holdout_start_cpu_s")                                                    # not stored
     assert back.summary() == {k: v for k, v in fit.summary().items() if k not in timing}
     with torch.no_grad():                                          # the body of a frame is reproduced
         v0 = model(fit.betas, fit.pose[2:3], fit.transl[2:3]).vertices

@@ -77,12 +77,8 @@ def refit_placement(body, rest_verts, rest_joints, rot, transl, obs, columns, no
 
     Parameters
     ----------
-    body : MarkerBody
-    rest_verts : (S, 3) float tensor
-    rest_joints : (Jr, 3) float tensor
-    rot : (K, Jr, 3) float tensor
-    transl : (K, 3) float tensor
-        Poses of the ``K`` frames.
+    body, rest_verts, rest_joints, rot, transl
+        The body, its rest shape and the poses of the ``K`` frames, as :func:`placement_basis`.
     obs : (K, M, 3) float tensor
         Observed markers of those frames (all ``M`` columns of ``body``), NaN where missing.
     columns : (H,) int sequence

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from shellfit.fitting import MarkerBody, MocapConfig, MocapFitter
-from shellfit.fitting.mocap.placement import placement_basis, refit_placement
+from shellfit.fitting.mocap.placement import binding_candidates, placement_basis, refit_binding, refit_placement
 from shellfit.body.rotations import axis_angle_to_matrix
 
 from .test_fitting_mocap import _TIGHT, markers, model, truth  # noqa: F401 (fixtures of the mocap tests)
@@ -148,10 +148,12 @@ def test_held_out_placement_never_changes_the_poses_and_is_refitted_on_the_stage
     obs = truth["obs"].copy()
     cols = [markers.names.index(n) for n in held]
     obs[:, cols] += np.array([0.006, -0.004, 0.005])                      # the held-out markers sit off the model's
-    fits = {m: MocapFitter(model, markers, dataclasses.replace(cfg, holdout_placement=m)).fit(
-        obs, markers.names, shape=truth["logit"], holdout=held) for m in ("stage1", "anchors")}
-    a, s = fits["anchors"], fits["stage1"]
+    modes = {"stage1": dict(holdout_placement="stage1"), "anchors": dict(holdout_binding=False), "binding": {}}
+    fits = {m: MocapFitter(model, markers, dataclasses.replace(cfg, **kw)).fit(
+        obs, markers.names, shape=truth["logit"], holdout=held) for m, kw in modes.items()}
+    a, s, ab = fits["anchors"], fits["stage1"], fits["binding"]
     assert torch.equal(a.pose, s.pose) and torch.equal(a.transl, s.transl)
+    assert torch.equal(ab.pose, s.pose) and torch.equal(ab.transl, s.transl)
     others = [i for i in range(len(markers.names)) if i not in cols]
     assert torch.equal(a.markers.offsets[others], s.markers.offsets[others])
     assert torch.equal(a.slide[others], s.slide[others]) and not torch.equal(a.slide[cols], s.slide[cols])
@@ -168,6 +170,15 @@ def test_held_out_placement_never_changes_the_poses_and_is_refitted_on_the_stage
                             slide_std=cfg.slide_std, noise=cfg.noise, sigma=cfg.sigma)
     torch.testing.assert_close(n, a.markers.offsets.to(D), rtol=0, atol=1e-9)
     torch.testing.assert_close(sl, a.slide, rtol=0, atol=1e-9)
+    # with the binding (the default): refit_binding's placement, and its body predicts the held-out markers
+    pb, n, sl, bones = refit_binding(body, rv, rj, rot, a.transl[k], torch.as_tensor(obs[a.shape_frames]), cols,
+                                     s.markers.offsets.to(D), s.slide, offset=cfg.offset, offset_std=cfg.offset_std,
+                                     slide_std=cfg.slide_std, noise=cfg.noise, sigma=cfg.sigma)
+    torch.testing.assert_close(n, ab.markers.offsets.to(D), rtol=0, atol=1e-9)
+    torch.testing.assert_close(sl, ab.slide, rtol=0, atol=1e-9)
+    full = torch.cat([ab.pose[:, :1], ab.pose[:, body.kept[1:]]], 1)
+    pred = pb.skin(pb.rest_markers(rv, n, sl), rj, full, ab.transl)
+    np.testing.assert_allclose(ab.predicted[:, cols], pred[:, cols].numpy(), rtol=0, atol=1e-9)
     # without held-out markers the setting changes nothing
     plain = [MocapFitter(model, markers, dataclasses.replace(cfg, holdout_placement=m)).fit(
         obs, markers.names, shape=truth["logit"]) for m in ("stage1", "anchors")]
@@ -191,3 +202,58 @@ def test_masked_start_lets_no_held_out_marker_inform_a_pose(model, markers, trut
     assert (poses["stage1"][0] - poses["stage1"][1]).abs().max() > 1e-6
     with pytest.raises(ValueError, match="holdout_start"):
         MocapFitter(model, markers, MocapConfig(holdout_start="fold"))
+
+
+def test_with_rigid_binds_only_the_given_markers_and_leaves_the_body_alone(model, markers):
+    body, rv, rj, rot, tr, normal, slide, _ = _case(model, markers, seed=3)
+    c = markers.names.index("RTHI")
+    d = int(torch.argmax(body.skin_weights[c]))                                      # upperleg01.R
+    bound = body.with_rigid([c], [d])
+    assert int(bound.rigid_bone[c]) == d and int(body.rigid_bone[c]) == -1            # the original is unchanged
+    rm = body.rest_markers(rv, normal, slide)
+    a, b = body.skin(rm, rj, rot, tr), bound.skin(rm, rj, rot, tr)
+    others = [i for i in range(body.num_markers) if i != c]
+    torch.testing.assert_close(b[:, others], a[:, others], rtol=0, atol=0)
+    # closed form: the rigid marker is W_d (p - j_d) + x_d of its rest point p, bone d's world rotation and joint
+    _, wr, wj = bound.transforms(rj, rot, tr)
+    p = (rm[c, :3] * body.bary[c][:, None]).sum(0) + rm[c, 3]
+    want = (wr[:, d] @ (p - rj[d])[:, None])[..., 0] + wj[:, d]
+    torch.testing.assert_close(b[:, c], want, rtol=0, atol=1e-12)
+    assert (b[:, c] - a[:, c]).norm(dim=-1).max() > 1e-3                             # the binding matters here
+    # -1 keeps the marker's skinning; the Jacobian of the bound body still equals autograd
+    torch.testing.assert_close(body.with_rigid([c], [-1]).skin(rm, rj, rot, tr), a, rtol=0, atol=0)
+    m, dr, _ = bound.skin_jacobian(rm, rj, rot[:1], tr[:1])
+    jac = torch.autograd.functional.jacobian(lambda r: bound.skin(rm, rj, r, tr[:1]), rot[:1])   # (1, M, 3, 1, Jr, 3)
+    torch.testing.assert_close(dr[0, c], jac[0, c, :, 0], rtol=0, atol=1e-10)
+    for cols, bones in (([c], [d, d]), ([10_000], [0]), ([c], [body.num_joints])):
+        with pytest.raises(ValueError, match="bones"):
+            body.with_rigid(cols, bones)
+
+
+def test_refit_binding_finds_the_bone_that_made_the_markers(model, markers):
+    body, rv, rj, rot, tr, normal, slide, g = _case(model, markers, seed=4, frames=8)
+    names = ("RTHI", "LSHO", "LKNE")
+    cols = [markers.names.index(n) for n in names]
+    cands = {c: binding_candidates(body, c) for c in cols}
+    assert all(v[0] == -1 and len(v) >= 3 for v in cands.values())                  # the skin and >= 2 bones
+    truth_bones = [cands[cols[0]][1], cands[cols[1]][2], -1]                       # two rigid, one skinned
+    made = body.with_rigid(cols, truth_bones)
+    obs = made.skin(made.rest_markers(rv, normal, slide), rj, rot, tr)
+    kw = dict(offset=0.0095, offset_std=0.003, slide_std=0.02, noise=1e-4, sigma=0.1)
+    start = (torch.full_like(normal, 0.0095), torch.zeros_like(slide))
+    out, n, s, bones = refit_binding(body, rv, rj, rot, tr, obs, cols, *start, **kw)
+    assert bones.tolist() == truth_bones
+    torch.testing.assert_close(n[cols], normal[cols], rtol=0, atol=1e-6)
+    torch.testing.assert_close(s[cols], slide[cols], rtol=0, atol=1e-6)
+    pred = out.skin(out.rest_markers(rv, n, s), rj, rot, tr)
+    torch.testing.assert_close(pred[:, cols], obs[:, cols], rtol=0, atol=1e-6)
+    assert int(out.rigid_bone[cols[2]]) == -1 and int(body.rigid_bone[cols[0]]) == -1
+    # the objective it compares: refit_placement's cost equals the placement objective evaluated directly
+    noisy = obs + 0.004 * torch.randn(obs.shape, generator=g, dtype=D)
+    kw2 = {**kw, "noise": 0.005}
+    n2, s2, cost = refit_placement(body, rv, rj, rot, tr, noisy, cols, *start, return_cost=True, **kw2)
+    p = body.skin(body.rest_markers(rv, n2, s2), rj, rot, tr)[:, cols]
+    r2 = ((p - noisy[:, cols]) ** 2).sum(-1)
+    want = (0.01 * r2 / (r2 + 0.01)).sum(0) / 0.005 ** 2 + ((n2[cols] - 0.0095) / 0.003) ** 2 + \
+        ((s2[cols] / 0.02) ** 2).sum(-1)
+    torch.testing.assert_close(cost, want, rtol=1e-10, atol=0)

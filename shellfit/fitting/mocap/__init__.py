@@ -7,7 +7,7 @@ from shellfit.fitting.mocap.result import MocapFit
 from shellfit.fitting.mocap.holdout import (consistent_interpolation, holdout_frame_mask, interpolate_poses,
                                             marker_folds, spread_markers)
 from shellfit.fitting.mocap.outliers import outlier_report
-from shellfit.fitting.mocap.placement import placement_basis, refit_placement
+from shellfit.fitting.mocap.placement import binding_candidates, placement_basis, refit_binding, refit_placement
 from shellfit.fitting.mocap.prior import GaussianPosePrior, combine_gaussians, learn_pose_prior
 from shellfit.fitting.mocap.report import render_mocap_report
 from shellfit.fitting.mocap.tracking import chain_plan, seam_windows, track_poses
@@ -31,7 +31,9 @@ __all__ = [
     "marker_folds",
     "spread_markers",
     "outlier_report",
+    "binding_candidates",
     "placement_basis",
+    "refit_binding",
     "refit_placement",
     "GaussianPosePrior",
     "combine_gaussians",

@@ -10,6 +10,8 @@ which the engine's frame residuals take instead of autograd.
 """
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 import torch
 
@@ -113,6 +115,40 @@ class MarkerBody:
         self.descendants = desc
         self._sparse_layout()
         self.anny = is_anny_model(model)
+
+    def with_rigid(self, columns, bones) -> "MarkerBody":
+        """A copy in which markers ``columns`` are skinned rigidly with the kept joints ``bones`` (-1: as this body).
+
+        Parameters
+        ----------
+        columns : (H,) int sequence
+            Markers (columns of this body).
+        bones : (H,) int sequence
+            Their bones (indices into the reduced tree, :attr:`kept`), or -1 to keep a marker's skinning.
+
+        Returns
+        -------
+        MarkerBody
+            Every other marker, the tree and the folded weights are shared with this body; the bound markers' corners
+            weigh their barycentric coordinates on their bone (as :attr:`MocapConfig.rigid` binds them).
+        """
+        cols, bones = [int(c) for c in columns], [int(b) for b in bones]
+        if len(cols) != len(bones):
+            raise ValueError(f"bones: expected {len(cols)} bones, one per column, got {len(bones)}")
+        bad = [(c, b) for c, b in zip(cols, bones) if not (0 <= c < self.num_markers and -1 <= b < self.num_joints)]
+        if bad:
+            raise ValueError(f"columns, bones: {bad} are not (marker, bone) pairs of {self.num_markers} markers and "
+                             f"{self.num_joints} joints")
+        out = copy.copy(self)
+        corner, bone = self.corner_weights.clone(), self.rigid_bone.clone()
+        for c, b in zip(cols, bones):
+            if b >= 0:
+                corner[c] = 0.0
+                corner[c, torch.arange(3), b] = self.bary[c]
+                bone[c] = b
+        out.corner_weights, out.marker_weights, out.rigid_bone = corner, corner.sum(1), bone
+        out._sparse_layout()
+        return out
 
     def _sparse_layout(self) -> None:
         """Index sets of the sparse skinning: marker ``m`` moves with the few bones ``slot_bone[m]``

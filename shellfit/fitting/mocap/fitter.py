@@ -39,8 +39,9 @@ frames; stage II fits the poses without the held-out markers, from the shape fra
 them by stage I's schedule (shape and placement kept; :attr:`MocapConfig.holdout_start`: a start that saw the
 held-out markers carries them into the poses where the other markers hold a joint only loosely). Each held-out marker is then placed again from its
 observations in the same shape frames, on stage II's poses of those frames (:attr:`MocapConfig.holdout_placement`,
-:func:`~shellfit.fitting.mocap.placement.refit_placement`), so that it is predicted where the body the other markers
-give puts it. The masked markers cannot move a pose, so they inform only their own placement.
+:func:`~shellfit.fitting.mocap.placement.refit_placement`), with the skinning, the model's or rigid with one of its
+bones, that fits those frames best (:attr:`MocapConfig.holdout_binding`), so that it is predicted where the body the
+other markers give puts it (the fold's ``MocapFit.predicted``; ``MocapFit.markers`` holds its placement). The masked markers cannot move a pose, so they inform only their own placement.
 """
 from __future__ import annotations
 
@@ -58,7 +59,7 @@ from shellfit.fitting.mocap.body import MarkerBody, rigid_init
 from shellfit.fitting.mocap.config import MocapConfig, _as_tuple, select_frames
 from shellfit.fitting.mocap.result import MocapFit
 from shellfit.fitting.mocap.holdout import consistent_interpolation, holdout_frame_mask, marker_folds, spread_markers
-from shellfit.fitting.mocap.placement import refit_placement
+from shellfit.fitting.mocap.placement import refit_binding, refit_placement
 from shellfit.fitting.mocap.problems import TRANSL_SCALE, hinge_projectors, pose_problem
 from shellfit.fitting.mocap.tracking import track_poses
 
@@ -258,25 +259,29 @@ class MocapFitter:
             t15, c15 = time.perf_counter(), time.process_time()
             orient, pose, transl = self._stage2(body, obs2, rest_v, rest_j, normal, slide, start, checkpoint)
             t2, c2 = time.perf_counter(), time.process_time()
-            fold_normal, fold_slide = normal, slide
+            fold_normal, fold_slide, pbody = normal, slide, body
             if held and cfg.holdout_placement == "anchors":      # the held-out markers placed on stage II's poses
                 sel = first["frames"]
-                fold_normal, fold_slide = refit_placement(
-                    body, rest_v, rest_j, torch.cat([orient[sel, None], pose[sel]], 1).detach(), transl[sel].detach(),
-                    obs[rows][sel], held, normal, slide, offset=cfg.offset, offset_std=cfg.offset_std,
-                    slide_std=cfg.slide_std, noise=cfg.noise, sigma=cfg.sigma)
+                args = (rest_v, rest_j, torch.cat([orient[sel, None], pose[sel]], 1).detach(), transl[sel].detach(),
+                        obs[rows][sel], held, normal, slide)
+                kw = dict(offset=cfg.offset, offset_std=cfg.offset_std, slide_std=cfg.slide_std, noise=cfg.noise,
+                          sigma=cfg.sigma)
+                if cfg.holdout_binding:                          # and skinned as those frames fit them best
+                    pbody, fold_normal, fold_slide, _ = refit_binding(body, *args, **kw)
+                else:
+                    fold_normal, fold_slide = refit_placement(body, *args, **kw)
             with torch.no_grad():
                 full = body.full_pose(orient, pose)
                 transl = transl.detach()
                 if not fitted.all():                                                  # held-out frames
                     held_t = torch.as_tensor(np.flatnonzero(~fitted))
                     hp, ht, _ = consistent_interpolation(rows.numpy(), full, transl, held_t.numpy(), lambda f, t:
-                                                         body.markers_at(rest_v, rest_j, f[:, 0], f[:, body.kept[1:]],
-                                                                         t, fold_normal, fold_slide))
+                                                         pbody.markers_at(rest_v, rest_j, f[:, 0], f[:, body.kept[1:]],
+                                                                          t, fold_normal, fold_slide))
                     full = full.new_zeros(len(idx), *full.shape[1:]).index_copy(0, rows, full).index_copy(0, held_t, hp)
                     transl = transl.new_zeros(len(idx), 3).index_copy(0, rows, transl).index_copy(0, held_t, ht)
                     orient, pose = full[:, 0], full[:, body.kept[1:]]
-                pred = body.markers_at(rest_v, rest_j, orient, pose, transl, fold_normal, fold_slide)
+                pred = pbody.markers_at(rest_v, rest_j, orient, pose, transl, fold_normal, fold_slide)
                 dist, vis = marker_residuals(pred, obs)
                 dist = torch.where(vis, dist, torch.full_like(dist, float("nan"))).numpy()
             is_held = np.zeros(len(names), dtype=bool)

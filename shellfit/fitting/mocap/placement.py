@@ -27,8 +27,9 @@ from __future__ import annotations
 import torch
 
 from shellfit.fitting.engine import Block, LMConfig, Problem, Residual, Robust, solve_least_squares
+from shellfit.fitting.losses import robust
 
-__all__ = ["placement_basis", "refit_placement"]
+__all__ = ["binding_candidates", "placement_basis", "refit_binding", "refit_placement"]
 
 
 def placement_basis(body, rest_verts, rest_joints, rot, transl, columns):
@@ -72,7 +73,8 @@ def placement_basis(body, rest_verts, rest_joints, rot, transl, columns):
 
 
 def refit_placement(body, rest_verts, rest_joints, rot, transl, obs, columns, normal, slide, *, offset: float,
-                    offset_std: float, slide_std: float, noise: float, sigma: float, iterations: int = 20):
+                    offset_std: float, slide_std: float, noise: float, sigma: float, iterations: int = 20,
+                    return_cost: bool = False):
     """Placements of some markers fitted to their observations in frames of known pose (module docstring).
 
     Parameters
@@ -96,11 +98,16 @@ def refit_placement(body, rest_verts, rest_joints, rot, transl, obs, columns, no
     iterations : int
         Levenberg–Marquardt iterations.
 
+    return_cost : bool
+        Also return each marker's objective at its placement.
+
     Returns
     -------
     normal : (M,) float tensor
     slide : (M, 2) float tensor
         Copies with the ``columns`` re-estimated (a marker never observed in the frames gets the prior mean).
+    cost : (H,) float tensor
+        With ``return_cost``: the objective of each of the ``columns`` at its placement.
     """
     K = rot.shape[0]
     if rot.dim() != 3 or rot.shape[2] != 3 or transl.shape != (K, 3):
@@ -120,7 +127,7 @@ def refit_placement(body, rest_verts, rest_joints, rot, transl, obs, columns, no
     cols = list(columns)
     normal, slide = normal.detach().clone(), slide.detach().clone()
     if not cols:
-        return normal, slide
+        return (normal, slide, torch.zeros(0, dtype=normal.dtype)) if return_cost else (normal, slide)
     bad = [c for c in cols if not 0 <= int(c) < body.num_markers]
     if bad:
         raise ValueError(f"columns: {bad} are not markers of the body (0..{body.num_markers - 1})")
@@ -168,4 +175,73 @@ def refit_placement(body, rest_verts, rest_joints, rot, transl, obs, columns, no
     idx = torch.as_tensor(cols, dtype=torch.long)
     normal[idx] = offset + offset_std * sol["u"][:, 0].to(normal)
     slide[idx] = slide_std * sol["w"].to(slide)
-    return normal, slide
+    if not return_cost:
+        return normal, slide
+    with torch.no_grad():                                                         # the objective per marker
+        z = torch.cat([sol["u"], sol["w"]], 1)
+        r = (base + torch.einsum("hkxy,hy->hkx", G, x0 + std * z) - o).norm(dim=-1)
+        cost = (robust(r, "gm", sigma, "sigma2") * vis).sum(1) / noise ** 2 + (z ** 2).sum(1)
+    return normal, slide, cost
+
+
+def binding_candidates(body, column: int, top: int = 3, min_weight: float = 0.05) -> list:
+    """Bindings a marker may get (:func:`refit_binding`): -1 (the body's skinning) and each of its ``top`` most
+    weighted bones (the model's skinning weights, :attr:`MarkerBody.skin_weights`) that weighs at least
+    ``min_weight``, as a rigid binding (:meth:`MarkerBody.with_rigid`).
+
+    Returns
+    -------
+    list of int
+        ``[-1, bone, ...]`` (indices into the reduced tree), without the marker's current rigid bone.
+    """
+    w = body.skin_weights[int(column)]                                            # (Jr,)
+    order = torch.argsort(w, descending=True)[:int(top)].tolist()
+    current = int(body.rigid_bone[int(column)])
+    return [-1] + [int(b) for b in order if float(w[b]) >= min_weight and int(b) != current]
+
+
+def refit_binding(body, rest_verts, rest_joints, rot, transl, obs, columns, normal, slide, *, top: int = 3,
+                  min_weight: float = 0.05, **placement):
+    r"""Placement *and* skinning of some markers, chosen on their observations in frames of known pose.
+
+    For every marker of ``columns`` and every binding of :func:`binding_candidates` (the body's skinning, or rigid
+    with one of the bones the model's skin gives it), the placement is fitted by :func:`refit_placement`; the binding
+    with the lowest placement objective is kept. Each candidate has the same three placement unknowns, so the
+    objectives compare like for like. A marker's binding moves only its own prediction.
+
+    Parameters
+    ----------
+    body, rest_verts, rest_joints, rot, transl, obs, columns, normal, slide
+        As :func:`refit_placement`.
+    top, min_weight : int, float
+        The candidates (:func:`binding_candidates`).
+    **placement
+        ``offset, offset_std, slide_std, noise, sigma`` (and ``iterations``) of :func:`refit_placement`.
+
+    Returns
+    -------
+    body : MarkerBody
+        ``body`` with the chosen rigid bindings (:meth:`MarkerBody.with_rigid`; ``body`` itself when none is chosen).
+    normal : (M,) float tensor
+    slide : (M, 2) float tensor
+        The placements, ``columns`` re-estimated with their chosen binding.
+    bones : (H,) int64 tensor
+        The chosen binding of each of ``columns`` (-1: the body's skinning).
+    """
+    cols = [int(c) for c in columns]
+    normal, slide = normal.detach().clone(), slide.detach().clone()
+    chosen = []
+    for c in cols:
+        best = None
+        for b in binding_candidates(body, c, top, min_weight):
+            cand = body if b < 0 else body.with_rigid([c], [b])
+            n, s, cost = refit_placement(cand, rest_verts, rest_joints, rot, transl, obs, [c], normal, slide,
+                                         return_cost=True, **placement)
+            if best is None or float(cost[0]) < best[0]:
+                best = (float(cost[0]), b, n[c], s[c])
+        chosen.append(best[1])
+        normal[c], slide[c] = best[2], best[3]
+    bones = torch.as_tensor(chosen, dtype=torch.long)
+    bound = [(c, b) for c, b in zip(cols, chosen) if b >= 0]
+    out = body.with_rigid([c for c, _ in bound], [b for _, b in bound]) if bound else body
+    return out, normal, slide, bones

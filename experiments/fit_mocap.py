@@ -19,8 +19,9 @@ to different folds, so a fold removes at most one marker of a limb with at most 
 included, once per file (:meth:`~shellfit.fitting.mocap.MocapFitter.fit_folds`: it sees the same frames
 and markers for every fold), stage II fits the poses without the fold, from the stage I frames' poses fitted again
 without the fold (``MocapConfig.holdout_start``), and the fold's markers are then placed from their observations in
-the stage I frames on stage II's poses of those frames (``MocapConfig.holdout_placement``): held-out markers inform
-their own placement only, never a pose; in the same fits every
+the stage I frames on stage II's poses of those frames (``MocapConfig.holdout_placement``), with the skinning that
+fits those frames best (``MocapConfig.holdout_binding``): held-out markers inform their own placement only, never a
+pose; in the same fits every
 ``--holdout-frames``-th frame (default 4) is fitted by neither stage and its pose is interpolated
 (:func:`~shellfit.fitting.mocap.holdout.consistent_interpolation`). Per
 file the JSON reports, pooled over the folds: the fit residual (fitted markers in fitted frames), the
@@ -123,9 +124,10 @@ def fold_rule(args) -> str:
     if not args.folds:
         return "none"
     return (f"{args.folds}-fold over markers, seed {args.seed}, the markers of one limb dealt to different folds "
-            f"({'MarkerBody.segments' if not args.farthest else 'farthest-point rounds'}); stage I shared by the folds; "
-            f"stage II from the stage I frames' poses refitted without the fold, the fold's markers placed on stage "
-            f"II's poses of the stage I frames (MocapConfig.holdout_start / holdout_placement, see mocap_config)")
+            f"({'MarkerBody.segments' if not args.farthest else 'farthest-point rounds'}); "
+            f"stage I shared by the folds; stage II from the stage I frames' poses refitted without the fold, the "
+            f"fold's markers placed (and skinned) on stage II's poses of the stage I frames (MocapConfig.holdout_start "
+            f"/ holdout_placement / holdout_binding, see mocap_config)")
 
 
 def main(argv=None) -> int:

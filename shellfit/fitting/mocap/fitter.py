@@ -37,11 +37,13 @@ rather than returning to the rest pose. It is learned from stage II's own refits
 Held-out evaluation (``holdout`` markers): stage I places every marker, held-out ones included, from the shape
 frames; stage II fits the poses without the held-out markers, from the shape frames' poses fitted again without
 them by stage I's schedule (shape and placement kept; :attr:`MocapConfig.holdout_start`: a start that saw the
-held-out markers carries them into the poses where the other markers hold a joint only loosely). Each held-out marker is then placed again from its
-observations in the same shape frames, on stage II's poses of those frames (:attr:`MocapConfig.holdout_placement`,
-:func:`~shellfit.fitting.mocap.placement.refit_placement`), with the skinning, the model's or rigid with one of its
-bones, that fits those frames best (:attr:`MocapConfig.holdout_binding`), so that it is predicted where the body the
-other markers give puts it (the fold's ``MocapFit.predicted``; ``MocapFit.markers`` holds its placement). The masked markers cannot move a pose, so they inform only their own placement.
+held-out markers carries them into the poses where the other markers hold a joint only loosely). Each held-out
+marker is then placed again from its observations in the same shape frames, on stage II's poses of those frames
+(:attr:`MocapConfig.holdout_placement`, :func:`~shellfit.fitting.mocap.placement.refit_placement`), with the
+skinning, the model's or rigid with one of its bones, that fits those frames best
+(:attr:`MocapConfig.holdout_binding`), so that it is predicted where the body the other markers give puts it (the
+fold's ``MocapFit.predicted``; ``MocapFit.markers`` holds its placement). The masked markers cannot move a pose,
+so they inform only their own placement.
 """
 from __future__ import annotations
 

@@ -115,6 +115,32 @@ class MocapConfig:
     stage II's markers: held-out markers masked, outlier anchors dropped), or ``"stage1"``, stage I's poses of those
     frames (fitted with every marker). Without held-out markers the two see the same data; in a held-out evaluation
     ``"stage1"`` lets the held-out markers inform stage II's poses through the prior, so it is not the default."""
+    holdout_start: str = "masked"
+    """Start of stage II in a fit with ``holdout`` markers: ``"masked"``, the poses of the stage I frames fitted
+    again by stage I's schedule with the held-out markers masked (the shape kept; the placement it re-estimates is
+    discarded; ``timings["holdout_start_s"]``), or ``"stage1"``, stage I's poses of those frames, fitted with every
+    marker. Stage II refits its anchors from this start, and where the other markers hold a joint only loosely
+    (a shoulder with its marker out) the refit stops near the start: with ``"stage1"`` the held-out markers then
+    inform stage II's poses. On 05_03 (development, not recorded) the held-out error with ``"stage1"`` grew from
+    17.1 to 17.9 mm when the anchor refit ran 40 or 100 iterations instead of 12, and was 17.8 mm from the
+    ``"masked"`` start: that 0.7 mm came from the held-out markers. No effect without held-out markers."""
+    holdout_placement: str = "anchors"
+    """Placement of the held-out markers of a fit with ``holdout`` markers (:meth:`MocapFitter.fit`, ``fit_folds``):
+    ``"anchors"``, re-estimated from their observations in the stage I frames on stage II's poses of those frames,
+    fitted without them (:func:`~shellfit.fitting.mocap.placement.refit_placement`, stage I's placement objective);
+    ``"stage1"``, stage I's placement, estimated with poses fitted with every marker. Either way the held-out
+    markers inform only their own placement, from the shape frames, never a pose; ``"anchors"`` places them on
+    the body the other markers give, as they are predicted. No effect without held-out markers. Chosen on 05_03
+    (8 folds by limb, every 4th frame held out; development runs, not recorded): held-out markers 17.1 mm with
+    ``"stage1"`` (recorded, ``fitting_mocap_heldout_8fold_s12_anchors.json``), 15.9 with ``"anchors"``."""
+    holdout_binding: bool = True
+    """With ``holdout_placement="anchors"``: each held-out marker's *skinning* is chosen in the same fit as its
+    placement (:func:`~shellfit.fitting.mocap.placement.refit_binding`): the model's skin, or rigid with one of the
+    three bones the model's skin weighs most (>= 0.05), whichever fits its observations in the stage I frames best
+    (the lowest placement objective, three unknowns each). Anny blends the thigh markers with the pelvis bone and the
+    shoulder markers with the upper arm; bound to the femur / scapula they follow the body that the other markers
+    give. It moves only the held-out markers' predictions. Chosen on 05_03 (development, not recorded):
+    held-out markers 16.7 mm with the placement alone, 15.8 with the binding."""
     stage1_pose_prior: float | None = 0.5
     """Final pose prior weight of stage I (None: ``pose_prior``); stronger than stage II's so that the shape and
     placement, shared by all frames, are not fitted to contorted poses of a few frames."""

@@ -33,6 +33,17 @@ the markers of a frame do not hold (a hand with one of its markers missing) foll
 rather than returning to the rest pose. It is learned from stage II's own refits of those frames
 (``subject_prior_from="anchors"``), so in a held-out evaluation the held-out markers never inform it;
 ``"stage1"`` learns it from stage I's poses, which saw every marker.
+
+Held-out evaluation (``holdout`` markers): stage I places every marker, held-out ones included, from the shape
+frames; stage II fits the poses without the held-out markers, from the shape frames' poses fitted again without
+them by stage I's schedule (shape and placement kept; :attr:`MocapConfig.holdout_start`: a start that saw the
+held-out markers carries them into the poses where the other markers hold a joint only loosely). Each held-out
+marker is then placed again from its observations in the same shape frames, on stage II's poses of those frames
+(:attr:`MocapConfig.holdout_placement`, :func:`~shellfit.fitting.mocap.placement.refit_placement`), with the
+skinning, the model's or rigid with one of its bones, that fits those frames best
+(:attr:`MocapConfig.holdout_binding`), so that it is predicted where the body the other markers give puts it (the
+fold's ``MocapFit.predicted``; ``MocapFit.markers`` holds its placement). The masked markers cannot move a pose,
+so they inform only their own placement.
 """
 from __future__ import annotations
 
@@ -50,6 +61,7 @@ from shellfit.fitting.mocap.body import MarkerBody, rigid_init
 from shellfit.fitting.mocap.config import MocapConfig, _as_tuple, select_frames
 from shellfit.fitting.mocap.result import MocapFit
 from shellfit.fitting.mocap.holdout import consistent_interpolation, holdout_frame_mask, marker_folds, spread_markers
+from shellfit.fitting.mocap.placement import refit_binding, refit_placement
 from shellfit.fitting.mocap.problems import TRANSL_SCALE, hinge_projectors, pose_problem
 from shellfit.fitting.mocap.tracking import track_poses
 
@@ -117,6 +129,11 @@ class MocapFitter:
         if config.subject_prior_from not in ("stage1", "anchors"):
             raise ValueError(f"config.subject_prior_from: expected 'stage1' or 'anchors', got "
                              f"{config.subject_prior_from!r}")
+        if config.holdout_start not in ("stage1", "masked"):
+            raise ValueError(f"config.holdout_start: expected 'stage1' or 'masked', got {config.holdout_start!r}")
+        if config.holdout_placement not in ("stage1", "anchors"):
+            raise ValueError(f"config.holdout_placement: expected 'stage1' or 'anchors', got "
+                             f"{config.holdout_placement!r}")
         if not config.learned_prior >= 0 or not config.learned_min_std > 0:
             raise ValueError(f"config: learned_prior must be >= 0 and learned_min_std > 0, got "
                              f"{config.learned_prior!r}, {config.learned_min_std!r}")
@@ -238,30 +255,48 @@ class MocapFitter:
             t1, c1 = time.perf_counter(), time.process_time()
             obs2 = obs[rows].clone()
             obs2[:, held] = float("nan")                                              # stage II without them
-            orient, pose, transl = self._stage2(body, obs2, rest_v, rest_j, normal, slide, first, checkpoint)
+            start = first
+            if held and cfg.holdout_start == "masked":       # the shape frames' poses refitted without them
+                start = self._stage1(body, obs2, names, shape, dbeta, frames=first["frames"])[4]
+            t15, c15 = time.perf_counter(), time.process_time()
+            orient, pose, transl = self._stage2(body, obs2, rest_v, rest_j, normal, slide, start, checkpoint)
             t2, c2 = time.perf_counter(), time.process_time()
+            fold_normal, fold_slide, pbody = normal, slide, body
+            if held and cfg.holdout_placement == "anchors":      # the held-out markers placed on stage II's poses
+                sel = first["frames"]
+                args = (rest_v, rest_j, torch.cat([orient[sel, None], pose[sel]], 1).detach(), transl[sel].detach(),
+                        obs[rows][sel], held, normal, slide)
+                kw = dict(offset=cfg.offset, offset_std=cfg.offset_std, slide_std=cfg.slide_std, noise=cfg.noise,
+                          sigma=cfg.sigma)
+                if cfg.holdout_binding:                          # and skinned as those frames fit them best
+                    pbody, fold_normal, fold_slide, _ = refit_binding(body, *args, **kw)
+                else:
+                    fold_normal, fold_slide = refit_placement(body, *args, **kw)
             with torch.no_grad():
                 full = body.full_pose(orient, pose)
                 transl = transl.detach()
                 if not fitted.all():                                                  # held-out frames
                     held_t = torch.as_tensor(np.flatnonzero(~fitted))
                     hp, ht, _ = consistent_interpolation(rows.numpy(), full, transl, held_t.numpy(), lambda f, t:
-                                                         body.markers_at(rest_v, rest_j, f[:, 0], f[:, body.kept[1:]],
-                                                                         t, normal, slide))
+                                                         pbody.markers_at(rest_v, rest_j, f[:, 0], f[:, body.kept[1:]],
+                                                                          t, fold_normal, fold_slide))
                     full = full.new_zeros(len(idx), *full.shape[1:]).index_copy(0, rows, full).index_copy(0, held_t, hp)
                     transl = transl.new_zeros(len(idx), 3).index_copy(0, rows, transl).index_copy(0, held_t, ht)
                     orient, pose = full[:, 0], full[:, body.kept[1:]]
-                pred = body.markers_at(rest_v, rest_j, orient, pose, transl, normal, slide)
+                pred = pbody.markers_at(rest_v, rest_j, orient, pose, transl, fold_normal, fold_slide)
                 dist, vis = marker_residuals(pred, obs)
                 dist = torch.where(vis, dist, torch.full_like(dist, float("nan"))).numpy()
             is_held = np.zeros(len(names), dtype=bool)
             is_held[held] = True
             T = int(fitted.sum())
-            timings = {"stage1_s": t1 - t0 if not out else out[0].timings["stage1_s"], "stage2_s": t2 - t1,
-                       "fps": T / max(t2 - t1, 1e-9), "stage1_cpu_s": c1 - c0 if not out else
-                       out[0].timings["stage1_cpu_s"], "stage2_cpu_s": c2 - c1, "fps_cpu": T / max(c2 - c1, 1e-9)}
+            timings = {"stage1_s": t1 - t0 if not out else out[0].timings["stage1_s"], "stage2_s": t2 - t15,
+                       "fps": T / max(t2 - t15, 1e-9), "stage1_cpu_s": c1 - c0 if not out else
+                       out[0].timings["stage1_cpu_s"], "stage2_cpu_s": c2 - c15, "fps_cpu": T / max(c2 - c15, 1e-9),
+                       "holdout_start_s": t15 - t1, "holdout_start_cpu_s": c15 - c1}
             out.append(MocapFit(betas=betas.detach(), shape=shape.detach(), pose=full, transl=transl,
-                                markers=placed, slide=slide.detach(),
+                                markers=placed if fold_normal is normal else
+                                MarkerSet(tuple(names), body.markers.faces, body.markers.bary, fold_normal.clone()),
+                                slide=fold_slide.detach(),
                                 residuals=np.where(fitted[:, None] & ~is_held[None], dist, np.nan), frames=idx,
                                 timings=timings, predicted=pred.detach().numpy(), observed=obs.numpy(),
                                 stages=sorted(set(self.stage1_stages) | set(self.last_stages)),
@@ -276,9 +311,9 @@ class MocapFitter:
             return torch.zeros(len(self.model.extras["anny_phenotype_labels"]), dtype=self.dtype)
         return torch.zeros(self.model.num_betas, dtype=self.dtype)
 
-    def _stage1(self, body: MarkerBody, obs: torch.Tensor, names, known=None):
+    def _stage1(self, body: MarkerBody, obs: torch.Tensor, names, known=None, known_dbeta=None, frames=None):
         cfg = self.config
-        sel = torch.as_tensor(select_frames(obs, cfg.shape_frames))
+        sel = torch.as_tensor(select_frames(obs, cfg.shape_frames) if frames is None else frames)
         sub = obs[sel]
         shape0 = self._initial_shape() if known is None else torch.as_tensor(known, dtype=self.dtype).reshape(-1)
         with torch.no_grad():
@@ -377,6 +412,9 @@ class MocapFitter:
             starts = starts[:1]
         for pp_start in starts:                              # restarts: the lowest final objective wins
             prm = _ShapeParams(shape0, body.num_markers, o0, t0, body.num_joints, cfg.offset, nb)
+            if known_dbeta is not None and nb:
+                with torch.no_grad():
+                    prm.dbeta.copy_(known_dbeta)
             hist = Trainer(prm, terms, schedule(float(pp_start)), seed=cfg.seed).fit().history
             self.stage1_stages = sorted({(h["stage"], h["solver"]) for h in hist})
             for h in hist:

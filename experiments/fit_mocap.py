@@ -19,8 +19,8 @@ to different folds, so a fold removes at most one marker of a limb with at most 
 included, once per file (:meth:`~shellfit.fitting.mocap.MocapFitter.fit_folds`: it sees the same frames
 and markers for every fold), stage II fits the poses without the fold, from the stage I frames' poses fitted again
 without the fold (``MocapConfig.holdout_start``), and the fold's markers are then placed from their observations in
-the stage I frames on stage II's poses of those frames (``MocapConfig.holdout_placement``), with the skinning that
-fits those frames best (``MocapConfig.holdout_binding``): held-out markers inform their own placement only, never a
+the stage I frames on stage II's poses of those frames (``MocapConfig.holdout_placement``; the skinning choice
+``MocapConfig.holdout_binding`` is off by default): held-out markers inform their own placement only, never a
 pose; in the same fits every
 ``--holdout-frames``-th frame (default 4) is fitted by neither stage and its pose is interpolated
 (:func:`~shellfit.fitting.mocap.holdout.consistent_interpolation`). Per

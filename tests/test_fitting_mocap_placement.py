@@ -148,7 +148,7 @@ def test_held_out_placement_never_changes_the_poses_and_is_refitted_on_the_stage
     obs = truth["obs"].copy()
     cols = [markers.names.index(n) for n in held]
     obs[:, cols] += np.array([0.006, -0.004, 0.005])                      # the held-out markers sit off the model's
-    modes = {"stage1": dict(holdout_placement="stage1"), "anchors": dict(holdout_binding=False), "binding": {}}
+    modes = {"stage1": dict(holdout_placement="stage1"), "anchors": {}, "binding": dict(holdout_binding=True)}
     fits = {m: MocapFitter(model, markers, dataclasses.replace(cfg, **kw)).fit(
         obs, markers.names, shape=truth["logit"], holdout=held) for m, kw in modes.items()}
     a, s, ab = fits["anchors"], fits["stage1"], fits["binding"]
@@ -170,7 +170,7 @@ def test_held_out_placement_never_changes_the_poses_and_is_refitted_on_the_stage
                             slide_std=cfg.slide_std, noise=cfg.noise, sigma=cfg.sigma)
     torch.testing.assert_close(n, a.markers.offsets.to(D), rtol=0, atol=1e-9)
     torch.testing.assert_close(sl, a.slide, rtol=0, atol=1e-9)
-    # with the binding (the default): refit_binding's placement, and its body predicts the held-out markers
+    # with the binding (holdout_binding=True): refit_binding's placement, and its body predicts the held-out markers
     pb, n, sl, bones = refit_binding(body, rv, rj, rot, a.transl[k], torch.as_tensor(obs[a.shape_frames]), cols,
                                      s.markers.offsets.to(D), s.slide, offset=cfg.offset, offset_std=cfg.offset_std,
                                      slide_std=cfg.slide_std, noise=cfg.noise, sigma=cfg.sigma)

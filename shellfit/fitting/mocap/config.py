@@ -133,14 +133,14 @@ class MocapConfig:
     the body the other markers give, as they are predicted. No effect without held-out markers. Chosen on 05_03
     (8 folds by limb, every 4th frame held out; development runs, not recorded): held-out markers 17.1 mm with
     ``"stage1"`` (recorded, ``fitting_mocap_heldout_8fold_s12_anchors.json``), 15.9 with ``"anchors"``."""
-    holdout_binding: bool = True
-    """With ``holdout_placement="anchors"``: each held-out marker's *skinning* is chosen in the same fit as its
-    placement (:func:`~shellfit.fitting.mocap.placement.refit_binding`): the model's skin, or rigid with one of the
-    three bones the model's skin weighs most (>= 0.05), whichever fits its observations in the stage I frames best
-    (the lowest placement objective, three unknowns each). Anny blends the thigh markers with the pelvis bone and the
-    shoulder markers with the upper arm; bound to the femur / scapula they follow the body that the other markers
-    give. It moves only the held-out markers' predictions. Chosen on 05_03 (development, not recorded):
-    held-out markers 16.7 mm with the placement alone, 15.8 with the binding."""
+    holdout_binding: bool = False
+    """With ``holdout_placement="anchors"``: each held-out marker's *skinning* is also chosen from its observations
+    in the stage I frames (:func:`~shellfit.fitting.mocap.placement.refit_binding`): the model's skin, or rigid with
+    one of the three bones the model's skin weighs most (>= 0.05), whichever fits those frames best (the lowest
+    placement objective, three unknowns each). Off by default: a fit without held-out markers skins every marker
+    with the model's skin, so with the binding the held-out markers would be predicted by a marker model the fit
+    itself does not use. A variant for studying the marker model: on 05_03 (development) held-out markers 16.72 mm
+    without it, 15.83 with it (``fitting_mocap_heldout_8fold_s13.json`` / ``_s13b.json``)."""
     stage1_pose_prior: float | None = 0.5
     """Final pose prior weight of stage I (None: ``pose_prior``); stronger than stage II's so that the shape and
     placement, shared by all frames, are not fitted to contorted poses of a few frames."""

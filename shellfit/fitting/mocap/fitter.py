@@ -39,9 +39,9 @@ frames; stage II fits the poses without the held-out markers, from the shape fra
 them by stage I's schedule (shape and placement kept; :attr:`MocapConfig.holdout_start`: a start that saw the
 held-out markers carries them into the poses where the other markers hold a joint only loosely). Each held-out
 marker is then placed again from its observations in the same shape frames, on stage II's poses of those frames
-(:attr:`MocapConfig.holdout_placement`, :func:`~shellfit.fitting.mocap.placement.refit_placement`), with the
-skinning, the model's or rigid with one of its bones, that fits those frames best
-(:attr:`MocapConfig.holdout_binding`), so that it is predicted where the body the other markers give puts it (the
+(:attr:`MocapConfig.holdout_placement`, :func:`~shellfit.fitting.mocap.placement.refit_placement`; optionally
+with the skinning, the model's or rigid with one of its bones, that fits those frames best,
+:attr:`MocapConfig.holdout_binding`), so that it is predicted where the body the other markers give puts it (the
 fold's ``MocapFit.predicted``; ``MocapFit.markers`` holds its placement). The masked markers cannot move a pose,
 so they inform only their own placement.
 """

@@ -16,8 +16,10 @@ Rows (default path, no flags: ``DiscreteShell(faces)`` eager kernels, ``NewtonSe
   gradient norm;
 * models -- FAUST 9-shape Shell PGA (wall), optionally (``--cactus-pga``) the cactus 10-pose
   Shell PGA on 2 worker processes; with the mean's energy, the spider iterations and, as a
-  load-independent measure of the work, the sparse factorisations (by matrix size) and assembled
-  Hessian blocks made in this process (summed over ``--repeats``; worker processes not counted).
+  load-independent measure of the work, the sparse factorisations (by matrix size), assembled
+  Hessian blocks (``DiscreteShell.hessian`` calls) and, in newer code, the one-pass diagonal blocks
+  (``DiscreteShell.hessian_sum`` calls and the terms they sum) made in this process (summed over
+  ``--repeats``; worker processes not counted).
 
 The script measures the ``shellfit`` it imports: run it with ``PYTHONPATH=OTHER_CHECKOUT`` to time
 another commit's library with the same script (``meta.library`` / ``meta.library_commit`` record it;
@@ -184,14 +186,14 @@ class _WorkCounter:
     process while active: a load-independent measure of the work of a fit (any library version)."""
 
     def __init__(self):
-        self.factorisations, self.hessians = {}, 0
+        self.factorisations, self.hessians, self.hessian_sums, self.hessian_sum_terms = {}, 0, 0, 0
 
     def __enter__(self):
         from shellfit.linalg import SparseSPDSolver
         from shellfit.shell import DiscreteShell
 
-        self._saved = (SparseSPDSolver.__init__, DiscreteShell.hessian)
-        init, hess = self._saved
+        self._saved = (SparseSPDSolver.__init__, DiscreteShell.hessian, getattr(DiscreteShell, "hessian_sum", None))
+        init, hess, hsum = self._saved
 
         def counted_init(solver, A, *a, **k):
             n = int(A.shape[0])
@@ -202,14 +204,24 @@ class _WorkCounter:
             self.hessians += 1
             return hess(shell, *a, **k)
 
+        def counted_sum(shell, x, refs=None, ref_weights=None, deformeds=None, deformed_weights=None):
+            # newer code: one pass for the diagonal block of several terms (counted apart)
+            self.hessian_sums += 1
+            self.hessian_sum_terms += sum(0 if s is None else int(s.shape[0]) for s in (refs, deformeds))
+            return hsum(shell, x, refs, ref_weights, deformeds, deformed_weights)
+
         SparseSPDSolver.__init__, DiscreteShell.hessian = counted_init, counted_hessian
+        if hsum is not None:
+            DiscreteShell.hessian_sum = counted_sum
         return self
 
     def __exit__(self, *exc):
         from shellfit.linalg import SparseSPDSolver
         from shellfit.shell import DiscreteShell
 
-        SparseSPDSolver.__init__, DiscreteShell.hessian = self._saved
+        SparseSPDSolver.__init__, DiscreteShell.hessian = self._saved[:2]
+        if self._saved[2] is not None:
+            DiscreteShell.hessian_sum = self._saved[2]
 
 
 def model_row(name, verts, faces, eta, repeats, executor="serial", workers=None):
@@ -223,7 +235,8 @@ def model_row(name, verts, faces, eta, repeats, executor="serial", workers=None)
             "wall_s": wall, "cpu_s_this_process": cpu, "modes": int(m.n_modes),
             "mean_energy": float(m.mean_energy), "spider_iterations": timings.get("spider_iterations"),
             "factorisations_this_process_by_size": {str(k): v for k, v in sorted(work.factorisations.items())},
-            "hessian_blocks_this_process": work.hessians, "repeats": repeats,
+            "hessian_blocks_this_process": work.hessians, "hessian_sum_calls_this_process": work.hessian_sums,
+            "hessian_sum_terms_this_process": work.hessian_sum_terms, "repeats": repeats,
             "target_s": TARGETS.get(name), "load": _load()}
 
 
@@ -342,7 +355,8 @@ def _report(args, rows, load_start):
             print(f"{r['problem']:<42} wall {r['wall_s']:7.2f} s  cpu(this process) {r['cpu_s_this_process']:7.2f} s"
                   f"  target {_fmt(r['target_s'])} s  load {r['load']:.1f}  E {r['mean_energy']:.13f}"
                   f"  spider it {r['spider_iterations']}  factorisations {r['factorisations_this_process_by_size']}"
-                  f"  Hessian blocks {r['hessian_blocks_this_process']}")
+                  f"  Hessian blocks {r['hessian_blocks_this_process']}"
+                  f" + one-pass sums {r['hessian_sum_calls_this_process']} ({r['hessian_sum_terms_this_process']} terms)")
     if args.json:
         commit = _git_head(ROOT)
         LIB = Path(__import__("shellfit").__file__).resolve().parent  # the library measured (PYTHONPATH)

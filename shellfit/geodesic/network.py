@@ -122,6 +122,21 @@ class ShellNetwork:
                        for blk, (ks, ins) in plan.items() if ks}, _multi_pattern(self.shell, nf, couplings))
         return self._plan
 
+    def _diagonal_terms(self):
+        """Per free shape ``i``: the edges where it is the deformed shape (their references and
+        weights) and where it is the reference (their deformed shapes and weights), built once."""
+        if getattr(self, "_diag", None) is None:
+            diag = []
+            for i in range(self.num_free):
+                dd = [(e.ref, e.weight) for e in self.edges if e.deformed == i]
+                rr = [(e.deformed, e.weight) for e in self.edges if e.ref == i]
+                diag.append((torch.tensor([a for a, _ in dd], dtype=torch.long),
+                             torch.tensor([w for _, w in dd], dtype=torch.float64),
+                             torch.tensor([b for b, _ in rr], dtype=torch.long),
+                             torch.tensor([w for _, w in rr], dtype=torch.float64)))
+            self._diag = diag
+        return self._diag
+
     def hessian(self, x: torch.Tensor, projection: str | None = None) -> sp.csr_matrix:
         """Exact (or element-wise projected) Hessian ``(3 V num_free)^2`` (dof order: shape, vertex,
         coordinate).
@@ -149,14 +164,20 @@ class ShellNetwork:
                 raise ValueError(f"projection: expected None, 'clamp' or 'abs', got {projection!r}")
             return mp.assemble(self._projected_contributions(y, plan, projection), dtype=y.dtype, device=y.device)
         if y.device.type == "cpu":
-            # one fused assembly per term and block type (the native kernels write CSR values
-            # directly), summed per block instance: no (3, 3, k, k, E, N) element tensors
+            # one assembly per diagonal block (DiscreteShell.hessian_sum: all terms of a free shape
+            # in one pass over the elements) and one per coupling term (the native kernels write
+            # CSR values directly): no (3, 3, k, k, E, N) element tensors
             tperm = mp.transpose_perm.numpy()
-            vals = np.zeros((mp.num_instances, mp.pattern.nnz))
-            for blk, (ks, inst) in plan.items():
-                for k, i in zip(ks.tolist(), inst.tolist()):
+            vals = np.empty((mp.num_instances, mp.pattern.nnz))
+            for i, (ra, rw, db, dw) in enumerate(self._diagonal_terms()):
+                vals[i] = self.shell.hessian_sum(y[i], y[ra], rw, y[db], dw).data
+            vals[self.num_free:] = 0.0
+            for blk in ("rd", "dr"):
+                if blk not in plan:
+                    continue
+                for k, i in zip(plan[blk][0].tolist(), plan[blk][1].tolist()):
                     e = self.edges[k]
-                    v = self.shell.hessian(y[e.ref], y[e.deformed], "rd" if blk == "dr" else blk).data
+                    v = self.shell.hessian(y[e.ref], y[e.deformed], "rd").data
                     vals[i] += e.weight * (v[tperm] if blk == "dr" else v)  # "dr": transpose of the (b, a) coupling
             return mp.matrix(vals)
         w = self._w.to(device=y.device, dtype=y.dtype)

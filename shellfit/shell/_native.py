@@ -38,7 +38,7 @@ logger = logging.getLogger(__name__)
 _SRC_DIR = Path(__file__).with_name("csrc")
 _SOURCES = ("shell_kernels.cpp", "shell_derivs.h")
 _FLAGS = ["-O3", "-std=c++17", "-fPIC", "-shared", "-fno-math-errno", "-fvisibility=hidden"]
-_ABI = 1
+_ABI = 2
 
 _lock = threading.Lock()
 _lib = None
@@ -53,6 +53,7 @@ _SIGS = {
     "energy_grad": [_I, _I, _P, _I, _P, _I, _I, _P, _I, _P, _D, _D, _D, _P, _P, _P],
     "element_hessians": [_I, _P, _I, _P, _I, _I, _P, _I, _P, _D, _D, _D, ctypes.c_int, _P, _P],
     "assemble": [_P, _P, _I, _P, _I, _P, _D, _D, _D, ctypes.c_int, _P, _P, _P, _I, _P],
+    "assemble_sum": [_P, _I, _P, _P, _I, _P, _P, _I, _I, _P, _I, _P, _D, _D, _D, _P, _P, _P, _I, _P],
 }
 
 
@@ -254,3 +255,15 @@ def assemble(ref, deformed, faces, hinges, eta, mu, lam, block: str, fpos, hpos,
                                     _ptr(rstride), nnz, _ptr(vals))
     return vals
 
+
+
+def assemble_sum(x, refs, ref_weights, defs, def_weights, faces, hinges, eta, mu, lam, fpos, hpos, rstride, nnz):
+    """CSR values ``(nnz,)`` of ``sum_j a_j d2W/dS~2[refs_j, x] + sum_j b_j d2W/dS2[x, defs_j]``
+    in one pass over the elements; ``x (V, 3)``, ``refs (nd, V, 3)``, ``defs (nr, V, 3)``
+    contiguous of ``x``'s dtype, weights float64 ``(nd,)`` / ``(nr,)`` (see :func:`assemble`)."""
+    vals = torch.empty(nnz, dtype=x.dtype)
+    V = x.shape[-2]
+    _fn("assemble_sum", x.dtype)(_ptr(x), refs.shape[0], _ptr(refs), _ptr(ref_weights), defs.shape[0], _ptr(defs),
+                                 _ptr(def_weights), V, faces.shape[0], _ptr(faces), hinges.shape[0], _ptr(hinges),
+                                 eta, mu, lam, _ptr(fpos), _ptr(hpos), _ptr(rstride), nnz, _ptr(vals))
+    return vals

@@ -516,6 +516,43 @@ class DiscreteShell(nn.Module):
         """``d2W/dS dS~`` (rows: reference dofs), see :meth:`hessian`."""
         return self.hessian(ref, deformed, "rd", layout)
 
+    def hessian_sum(self, x, refs=None, ref_weights=None, deformeds=None, deformed_weights=None):
+        """Assembled ``sum_j a_j d2W/dS~2[refs_j, x] + sum_j b_j d2W/dS2[x, deformeds_j]``: the
+        diagonal block of shape ``x`` in a weighted sum of energies (elastic average, path, mean).
+
+        ``x (V, 3)``; ``refs (n, V, 3)`` with ``ref_weights (n,)``, ``deformeds (m, V, 3)`` with
+        ``deformed_weights (m,)`` (either may be ``None``). Equal to the weighted sum of
+        :meth:`hessian` blocks (to rounding); the native kernel makes one pass over the elements,
+        summing the terms' element Hessians before one scatter and computing the angle (and
+        weight) Hessian of ``x`` once per hinge. Returns a ``(3V, 3V)`` ``scipy.sparse.csr_matrix``.
+        """
+        x = torch.as_tensor(x)
+        terms = []
+        for name, S, wname, w in (("refs", refs, "ref_weights", ref_weights),
+                                  ("deformeds", deformeds, "deformed_weights", deformed_weights)):
+            S = torch.zeros(0, self.num_verts, 3, dtype=x.dtype) if S is None else torch.as_tensor(S).to(x.dtype)
+            if S.dim() != 3 or S.shape[1:] != (self.num_verts, 3):
+                raise ValueError(f"{name}: expected shape (n, {self.num_verts}, 3), got {tuple(S.shape)}")
+            w = torch.ones(S.shape[0], dtype=torch.float64) if w is None else torch.as_tensor(w, dtype=torch.float64)
+            if w.shape != (S.shape[0],):
+                raise ValueError(f"{wname}: expected shape ({S.shape[0]},), got {tuple(w.shape)}")
+            terms.append((S, w.detach().cpu().contiguous()))
+        (R, wr), (D, wd) = terms
+        P = self.pattern()
+        if x.dim() == 2 and self._use_native(x, R, D):
+            (fpos, *hp), rstride = P.csr_positions()
+            f, h = self._nidx()
+            vals = _native.assemble_sum(x.detach().contiguous(), R.detach().contiguous(), wr,
+                                        D.detach().contiguous(), wd, f, h, self.eta, self.mu, self.lam, fpos,
+                                        hp[0] if h.shape[0] else fpos[:0], rstride, P.nnz)
+            return P.matrix(vals)
+        vals = np.zeros(P.nnz)
+        for j in range(R.shape[0]):
+            vals += float(wr[j]) * self.hessian(R[j], x, "dd").data
+        for j in range(D.shape[0]):
+            vals += float(wd[j]) * self.hessian(x, D[j], "rr").data
+        return P.matrix(torch.as_tensor(vals))
+
     def hvp(self, ref, deformed, v: torch.Tensor, block: str = "dd") -> torch.Tensor:
         """Matrix-free Hessian-vector product ``H v`` with ``v (V, 3)`` (no global assembly).
 

@@ -578,6 +578,83 @@ void assemble(const T* ref, const T* def, int64_t F, const int64_t* faces, int64
     }
 }
 
+// one diagonal block of a sum of shell energies in one pass: the CSR values (nnz) of
+//   sum_j wd_j d2W/dS~2[R_j, x] + sum_j wr_j d2W/dS2[x, D_j]
+// for nd references R (nd, V, 3) and nr deformed shapes D (nr, V, 3), all sharing the shape x.
+// Per element the partners' element Hessians are summed in the element variables before the
+// corner expansion and the CSR scatter (once per element, not once per term); per hinge the
+// angle Hessian of x (and, with nr > 0, its weight Hessian) is computed once: the partners
+// enter the bending blocks only through their dihedral angles and hinge weights (dd) or angles (rr).
+template <typename T>
+void assemble_sum(const T* x, int64_t nd, const T* R, const double* wd, int64_t nr, const T* D,
+                  const double* wr, int64_t V, int64_t F, const int64_t* faces, int64_t H,
+                  const int64_t* hinges, double eta, double mu, double lam, const int64_t* fpos,
+                  const int64_t* hpos, const int64_t* rstride, int64_t nnz, T* vals) {
+    std::memset(vals, 0, sizeof(T) * nnz);
+    const int64_t sv = 3 * V;
+    double C[144], E[81], xv[12], yv[12], up[36], acc[36];
+    for (int64_t f = 0; f < F; ++f) {
+        const int64_t* s = faces + 3 * f;
+        for (int i = 0; i < 21; ++i) acc[i] = 0.0;
+        for (int64_t j = 0; j < nd; ++j) {
+            tri_vars(R + j * sv, x, s, xv);
+            membrane_hess_dd(xv, mu, lam, up);
+            for (int i = 0; i < 21; ++i) acc[i] += wd[j] * up[i];
+        }
+        for (int64_t j = 0; j < nr; ++j) {
+            tri_vars(x, D + j * sv, s, xv);
+            membrane_hess_rr(xv, mu, lam, up);
+            for (int i = 0; i < 21; ++i) acc[i] += wr[j] * up[i];
+        }
+        sym_from_upper(acc, 6, E);
+        corner_hessian(E, 3, C);
+        add_to_csr<3>(C, s, fpos + 9 * f, rstride, vals);
+    }
+    double th[55], wh[55];
+    for (int64_t h = 0; h < H; ++h) {
+        const int64_t* s = hinges + 4 * h;
+        hinge_vars(x, s, xv);
+        theta_hess(xv, th);
+        const double* g = th + 1;
+        // dd: sum_j wd_j 2 eta w_j (g g^T - d_j H_theta), d_j = theta(R_j) - theta(x)
+        double A = 0.0, Bd = 0.0;
+        for (int64_t j = 0; j < nd; ++j) {
+            hinge_vars(R + j * sv, s, yv);
+            double w;
+            const double tr = hinge_angle(yv, &w);
+            const double c = 2.0 * eta * w * wd[j];
+            A += c;
+            Bd += c * wrap(tr - th[0]);
+        }
+        // rr: sum_j wr_j eta (d_j^2 H_w + 2 d_j (g_w g^T + g g_w^T) + 2 w g g^T + 2 w d_j H_theta),
+        // d_j = theta(x) - theta(D_j)
+        double S0 = 0.0, S1 = 0.0, S2 = 0.0;
+        for (int64_t j = 0; j < nr; ++j) {
+            hinge_vars(D + j * sv, s, yv);
+            const double d = wrap(th[0] - hinge_angle(yv, nullptr));
+            S0 += wr[j];
+            S1 += wr[j] * d;
+            S2 += wr[j] * d * d;
+        }
+        int it = 0;
+        if (nr > 0) {
+            weight_hess(xv, wh);
+            const double w = wh[0];
+            const double* gw = wh + 1;
+            const double k2 = eta * S2, k1 = 2.0 * eta * S1, k0 = 2.0 * eta * w * S0 + A, kt = 2.0 * eta * w * S1 - Bd;
+            for (int i = 0; i < 9; ++i)
+                for (int j = i; j < 9; ++j, ++it)
+                    E[i * 9 + j] = E[j * 9 + i] = k2 * wh[10 + it] + k1 * (gw[i] * g[j] + g[i] * gw[j]) +
+                                                  k0 * g[i] * g[j] + kt * th[10 + it];
+        } else {
+            for (int i = 0; i < 9; ++i)
+                for (int j = i; j < 9; ++j, ++it) E[i * 9 + j] = E[j * 9 + i] = A * g[i] * g[j] - Bd * th[10 + it];
+        }
+        corner_hessian(E, 4, C);
+        add_to_csr<4>(C, s, hpos + 16 * h, rstride, vals);
+    }
+}
+
 }  // namespace
 
 #define SK_EXPORT(T, SFX)                                                                                       \
@@ -610,9 +687,17 @@ void assemble(const T* ref, const T* def, int64_t F, const int64_t* faces, int64
                                       const int64_t* fpos, const int64_t* hpos, const int64_t* rstride,         \
                                       int64_t nnz, T* vals) {                                                   \
         assemble<T>(ref, def, F, faces, H, hinges, eta, mu, lam, block, fpos, hpos, rstride, nnz, vals);     \
+    }                                                                                                           \
+    extern "C" SK_API void sk_assemble_sum_##SFX(const T* x, int64_t nd, const T* R, const double* wd, int64_t nr,    \
+                                          const T* D, const double* wr, int64_t V, int64_t F,                 \
+                                          const int64_t* faces, int64_t H, const int64_t* hinges, double eta, \
+                                          double mu, double lam, const int64_t* fpos, const int64_t* hpos,    \
+                                          const int64_t* rstride, int64_t nnz, T* vals) {                     \
+        assemble_sum<T>(x, nd, R, wd, nr, D, wr, V, F, faces, H, hinges, eta, mu, lam, fpos, hpos, rstride, nnz, \
+                        vals);                                                                                  \
     }
 
 SK_EXPORT(double, f64)
 SK_EXPORT(float, f32)
 
-extern "C" SK_API int sk_abi_version() { return 1; }
+extern "C" SK_API int sk_abi_version() { return 2; }

@@ -246,15 +246,75 @@ def _flops_per_entry(factor) -> float:
     return float(counts @ counts) / max(L.nnz, 1)
 
 
-def _as_csc(A):
+def _canonical_info(A):
+    """:func:`_pattern_info` of a canonical float64 CSR matrix with a symmetric pattern, else ``None``."""
+    if sp.isspmatrix_csr(A) and A.dtype == np.float64 and A.has_canonical_format:
+        info = _pattern_info(A)
+        if info.transpose is not None:
+            return info
+    return None
+
+
+def _as_csc(A, info=None):
     """``A`` as a float64 CSC matrix (CHOLMOD and cholespy take CSC).
 
     A true conversion, not the CSR arrays read as CSC (the transpose): the Hessians are
     symmetric only to rounding (~1e-13), and on the FAUST path systems that rounding difference
     alone changes the Newton trajectory in its strongly regularised phase (mean -> low_reg_003:
-    22 vs 35 iterations, same minimum). The conversion costs ~5-10 ms per factorisation.
+    22 vs 35 iterations, same minimum). A canonical CSR matrix whose sparsity pattern is symmetric
+    (every Hessian of this library) is converted by one gather of its values with the pattern's
+    cached transpose permutation (:func:`_pattern_info`): the CSC index arrays of such a matrix are
+    its CSR ones, and the values are the same numbers as those of a general conversion.
     """
+    info = _canonical_info(A) if info is None else info
+    if info is not None:
+        return sp.csc_matrix((A.data[info.transpose], A.indices, A.indptr), shape=A.shape)
     return sp.csc_matrix(A, dtype=np.float64)
+
+
+class _PatternInfo:
+    """What the solvers derive from one sparsity pattern, computed once: the transpose permutation
+    (``None`` when the pattern is not symmetric) and, per pivot set, the KKT masks."""
+
+    def __init__(self, A):
+        n, nnz = A.shape[0], A.nnz
+        self.rows = np.repeat(np.arange(n), np.diff(A.indptr))  # (nnz,) row of every entry
+        t = sp.csr_matrix((np.arange(nnz, dtype=np.float64), A.indices, A.indptr), shape=A.shape).T.tocsr()
+        t.sort_indices()
+        same = (A.shape[0] == A.shape[1] and np.array_equal(t.indptr, A.indptr)
+                and np.array_equal(t.indices, A.indices))
+        self.transpose = t.data.astype(np.int64) if same else None
+        self.hashes = _array_hashes(A)
+        self.kkt = {}
+
+
+_PATTERNS: dict = {}
+_PATTERN_CACHE_SIZE = 16
+
+
+def _array_hashes(A):
+    """Hashes of the index arrays of a compressed sparse matrix (its exact pattern)."""
+    return hash(A.indptr.tobytes()), hash(A.indices.tobytes())
+
+
+def _pattern_info(A) -> _PatternInfo:
+    """The cached :class:`_PatternInfo` of the canonical CSR matrix ``A``, keyed by its exact index
+    arrays (their contents; the assembled Hessians of one pattern share the array objects, which
+    are found first without hashing); the few most recently used patterns are kept."""
+    for key, info in _PATTERNS.items():  # a handful of entries
+        if info.indptr is A.indptr and info.indices is A.indices:
+            break
+    else:
+        key = (A.shape, A.nnz, A.indptr.dtype.str, A.indices.dtype.str, *_array_hashes(A))
+        info = _PATTERNS.get(key)
+        if info is None:
+            info = _PatternInfo(A)
+            while len(_PATTERNS) >= _PATTERN_CACHE_SIZE:
+                _PATTERNS.pop(next(iter(_PATTERNS)))
+        info.indptr, info.indices = A.indptr, A.indices  # the arrays last seen (kept alive: ids stay unique)
+    _PATTERNS.pop(key, None)
+    _PATTERNS[key] = info  # (re)inserted last: most recently used
+    return info
 
 
 class SparseSPDSolver:
@@ -291,14 +351,16 @@ class SparseSPDSolver:
             raise ValueError(f"mode: expected 'supernodal' or 'auto', got {mode!r}")
         self.n = A.shape[0]
         self.backend = _resolve(backend)
-        A = _as_csc(A)
+        info = _canonical_info(A)
+        A = _as_csc(A, info)
         if self.backend == "cholmod":
             from sksparse.cholmod import CholmodNotPositiveDefiniteError, analyze, cholesky
 
             try:
                 with capture_c_stdout():
                     if symbolic_cache is not None:
-                        key = (A.shape[0], A.nnz, hash(A.indptr.tobytes()), hash(A.indices.tobytes()), mode)
+                        # the CSC index arrays are the CSR ones when info is given: the same hashes
+                        key = (A.shape[0], A.nnz, *(info.hashes if info is not None else _array_hashes(A)), mode)
                         sym = symbolic_cache.pop(key, None)
                         if sym is None:
                             # new pattern: supernodal, or simplicial when that factor has few flops
@@ -357,6 +419,27 @@ def solve_spd(A, b, backend: str = "auto") -> np.ndarray:
     return SparseSPDSolver(A, backend).solve(b)
 
 
+def _kkt_masks(H, p, is_p):
+    """For the canonical CSR ``H`` and pivots ``p``: the value positions in a pivot row or column,
+    those on a pivot's diagonal, and the positions, rows and pivot numbers of the entries of the
+    pivot columns (cached per pattern and pivots)."""
+    info = _pattern_info(H)
+    key = p.tobytes()
+    out = info.kkt.get(key)
+    if out is None:
+        rows, cols = info.rows, H.indices
+        zero = np.flatnonzero(is_p[rows] | is_p[cols])
+        one = np.flatnonzero(is_p[rows] & (rows == cols))
+        k_of = np.full(H.shape[0], -1, dtype=np.int64)
+        k_of[p] = np.arange(p.shape[0])
+        col_pos = np.flatnonzero(is_p[cols])
+        out = (zero, one, col_pos, rows[col_pos], k_of[cols[col_pos]])
+        if len(info.kkt) >= 8:
+            info.kkt.pop(next(iter(info.kkt)))
+        info.kkt[key] = out
+    return out
+
+
 class KKTSolver:
     """Exact solver for ``[[H, C^T], [C, 0]] [x; lam] = [g; r]`` with few dense constraints.
 
@@ -382,7 +465,7 @@ class KKTSolver:
         if p.shape != (m,) or len(np.unique(p)) != m:
             raise ValueError(f"pivots: expected {m} distinct indices, got {p.shape}")
         H = sp.csr_matrix(H, dtype=np.float64)
-        H.sort_indices()
+        H.sum_duplicates()  # canonical: sorted indices, no duplicates (a no-op for assembled Hessians)
         is_p = np.zeros(n, dtype=bool)
         is_p[p] = True
         self.n, self.m, self.p, self.is_p, self.H = n, m, p, is_p, H
@@ -393,14 +476,16 @@ class KKTSolver:
         self.K = np.linalg.inv(Cp)  # (m, m)
         self.Cf = C.copy()
         self.Cf[:, p] = 0.0  # C restricted to the free unknowns, embedded in R^n
-        # H0 = H_ff on the free unknowns and the identity on the pivots, same sparsity pattern as H
-        rows = np.repeat(np.arange(n), np.diff(H.indptr))
-        cols = H.indices
+        # H0 = H_ff on the free unknowns and the identity on the pivots, same sparsity pattern as H;
+        # the entries to clear / set and those of the pivot columns depend only on the pattern and
+        # the pivots (cached)
+        zero, one, col_pos, col_rows, col_k = _kkt_masks(H, p, is_p)
         data = H.data.copy()
-        data[is_p[rows] | is_p[cols]] = 0.0
-        data[is_p[rows] & (rows == cols)] = 1.0
-        H0 = sp.csr_matrix((data, cols, H.indptr), shape=(n, n))
-        Hcols = H[:, p].toarray()  # (n, m)
+        data[zero] = 0.0
+        data[one] = 1.0
+        H0 = sp.csr_matrix((data, H.indices, H.indptr), shape=(n, n))
+        Hcols = np.zeros((n, m))  # H[:, p], the same numbers as a column slice
+        Hcols[col_rows, col_k] = H.data[col_pos]
         Hfp = Hcols.copy()
         Hfp[p] = 0.0
         Hpp = Hcols[p]

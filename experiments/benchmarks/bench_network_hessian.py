@@ -24,7 +24,6 @@ import argparse
 import json
 import os
 import statistics
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -32,15 +31,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-ROOT = Path(__file__).resolve().parents[2]
-
-
-def _git_head(path):
-    try:
-        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=path, capture_output=True, text=True).stdout.strip()
-    except OSError:
-        return None
-    return out or None
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_core import ROOT, _git_head  # noqa: E402  (the sibling benchmark's helpers)
 
 
 def networks(data):

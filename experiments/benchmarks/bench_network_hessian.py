@@ -31,8 +31,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_core import ROOT, _git_head  # noqa: E402  (the sibling benchmark's helpers)
+try:  # run as a script: its own directory is on sys.path
+    from bench_core import ROOT, _git_head
+except ImportError:  # python -m experiments.benchmarks.bench_network_hessian
+    from experiments.benchmarks.bench_core import ROOT, _git_head
 
 
 def networks(data):

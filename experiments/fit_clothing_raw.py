@@ -55,15 +55,22 @@ def naive_segment(points, body_vertices, body_faces) -> np.ndarray:
 
 
 def generate(data, role: str = "evaluation", subjects: int = 3, motions: int = 2, frames: int = 10,
-             styles=("tight", "loose"), model_path=None, first: int = 0) -> list:
+             styles=("tight", "loose"), model_path=None, first: int = 0, seeds=None) -> list:
     """The sequence folders under ``data`` (generated when missing): the role's seeds ``first`` to
-    ``first + subjects - 1`` (0-based positions in its seed list)."""
+    ``first + subjects - 1`` (0-based positions in its seed list); ``seeds`` (development only): these
+    generator seeds instead (never an evaluation seed)."""
     from data_tools.clothed_scans import DEVELOPMENT_SEEDS, EVALUATION_SEEDS, body_model, clothed_sequence, \
         write_sequence
 
     if first < 0:
         raise ValueError(f"first: expected >= 0, got {first}")
-    seeds = (EVALUATION_SEEDS if role == "evaluation" else DEVELOPMENT_SEEDS)[first:first + subjects]
+    if seeds is not None:
+        bad = sorted(set(seeds) & set(EVALUATION_SEEDS))
+        if role != "development" or bad:
+            raise ValueError(f"seeds: only with role 'development' and never an evaluation seed; got role {role!r}, "
+                             f"evaluation seeds {bad}")
+    else:
+        seeds = (EVALUATION_SEEDS if role == "evaluation" else DEVELOPMENT_SEEDS)[first:first + subjects]
     model = source = None
     folders = []
     for style in styles:
@@ -128,6 +135,9 @@ def _measure(row: dict, est: dict, gt: dict, scans=None) -> dict:
     rest = surface_error(rest_est, Fe, rest_true, Fb, parts_est, gt["body_parts"], names)
     row["rest_shape"] = {"rms_mm": 1000 * rest.rms, "mean_mm": 1000 * rest.mean,
                          "parts_rms_mm": {k: 1000 * v["rms"] for k, v in rest.parts.items()}}
+    if scans is not None and est.get("up") is not None:     # ground-truth-free: fitted height vs the scans' extent
+        from shellfit.fitting.scans import height_check
+        row["height_check"] = height_check(rest_est, [s.points for s in scans], est["up"]).as_dict()
     if est.get("posed_vertices") is not None:
         per = [surface_error(np.asarray(v), Fe, gt["body_vertices"][t], Fb)
                for t, v in enumerate(est["posed_vertices"])]
@@ -170,7 +180,8 @@ def template_fitter(model):
     """The fitter's template body in zero pose: a do-nothing reference (rest-shape error only)."""
     def fit(scans, segment):
         v = model.rest_shape(torch.zeros(1, model.num_betas, dtype=torch.float64)).vertices[0].numpy()
-        return {"rest_vertices": v, "faces": model.faces.numpy(), "posed_vertices": None}
+        up = {"x": 0, "y": 1, "z": 2}[str(model.meta.get("up_axis", "y")).lower()]
+        return {"rest_vertices": v, "faces": model.faces.numpy(), "posed_vertices": None, "up": up}
     return fit
 
 
@@ -214,7 +225,7 @@ def _estimate(suc, res, pts, segment, F) -> dict:
     posed = res["vertices"].detach().numpy()
     skin = [segment(p, posed[t], F) for t, p in enumerate(pts)]
     out = {"rest_vertices": rest, "faces": F, "posed_vertices": posed, "skin": skin,
-           "stages": res["stages"], "stage_seconds": res["stage_seconds"]}
+           "stages": res["stages"], "stage_seconds": res["stage_seconds"], "up": suc.up}
     if res.get("before_joint") is not None:
         out["posed_vertices_before_joint"] = res["before_joint"]["vertices"].detach().numpy()
         out["posed_vertices_stages"] = {k: v["vertices"].detach().numpy()
@@ -262,6 +273,8 @@ def main(argv=None) -> int:
     p.add_argument("--model", default=None, help="generator body-model file (default: full-resolution Anny)")
     p.add_argument("--subjects", type=int, default=3)
     p.add_argument("--first-subject", type=int, default=0, help="position of the first seed in the role's seed list")
+    p.add_argument("--seeds", default=None, help="development only: comma list of generator seeds to use instead of "
+                                                 "the development seed list (never an evaluation seed)")
     p.add_argument("--motions", type=int, default=2)
     p.add_argument("--frames", type=int, default=10)
     p.add_argument("--styles", default="tight,loose")
@@ -285,7 +298,7 @@ def main(argv=None) -> int:
 
     data = Path(args.data or f"/tmp/clothed_scans_{args.role}")
     folders = generate(data, args.role, args.subjects, args.motions, args.frames, args.styles.split(","), args.model,
-                       args.first_subject)
+                       args.first_subject, [int(s) for s in args.seeds.split(",")] if args.seeds else None)
     model = BodyModel.default(dtype=torch.float64)
     from shellfit.fitting.clothing import ClothingConfig
     from shellfit.fitting.clothing.config import FLAT_NAMES

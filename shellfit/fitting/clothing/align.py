@@ -7,6 +7,13 @@ all candidates tracked in one batched engine solve), later frames from the previ
 (``predict``) its constant-velocity prediction and the prior mean pose; each start is aligned
 coarse-to-fine over the kinematic tree (root; torso and proximal limbs; distal limbs; fingers and
 toes) with a per-frame shape, and the start with the lowest final objective is kept.
+
+**Height search** (``align.init_heights``): the alignment stays in the basin of its start shape (its
+2 cm Geman–McClure kernel gets no pull from scan points beyond the head and feet), so frame 0's pose
+search also starts from shapes whose rest height matches factors of the scan's up extent
+(:func:`height_shape`, a 1-D bisection along the rest height's gradient in shape space); the
+candidates of all starts are pooled and the refined one of lowest coverage score is kept, so a
+ground-truth-free score chooses the height.
 """
 from __future__ import annotations
 
@@ -21,8 +28,9 @@ from shellfit.fitting.clothing.config import ClothingConfig
 from shellfit.fitting.clothing.initialise import PoseSearch
 from shellfit.fitting.clothing.terms import ScanFrames
 from shellfit.fitting.clothing.tracking import TrackTerms, track
+from shellfit.fitting.scans.checks import scan_extent
 
-__all__ = ["stage_terms", "align_sequence"]
+__all__ = ["stage_terms", "align_sequence", "rest_height", "height_shape"]
 
 log = logging.getLogger(__name__)
 
@@ -40,6 +48,64 @@ def stage_terms(cfg: ClothingConfig, mode: str) -> TrackTerms:
     return TrackTerms("track", sigma_skin=t.sigma_skin, reverse=t.reverse, skin=t.skin_weight,
                       sigma_cloth=t.sigma_shape if mode == "shape" else t.sigma_track,
                       pose_prior=t.pose_prior, fine_prior=t.fine_prior, shape_prior=t.shape_prior, **caps)
+
+
+def rest_height(body: SkinnedBody, z: torch.Tensor, up: int) -> float:
+    """Extent (metres) of the rest body of shape ``z (P,)`` along the up axis ``up``."""
+    with torch.no_grad():
+        rv = body.rest(z)[0][:, up]
+    return float(rv.max() - rv.min())
+
+
+def height_shape(body: SkinnedBody, z: torch.Tensor, height: float, up: int, span: float = 8.0,
+                 steps: int = 40) -> torch.Tensor:
+    r"""Shape ``z + s d`` whose rest height (:func:`rest_height`) is ``height`` (metres).
+
+    ``d`` is the unit gradient of the rest height at ``z`` (the up-coordinate tangents of the
+    highest minus the lowest rest vertex, :meth:`SkinnedBody.rest_tangents`), so the other shape
+    directions move as little as possible; ``s`` in ``[-span, span]`` by bisection of
+    ``h(s) - height`` (``steps`` halvings); a height out of reach gives the nearer end.
+
+    Parameters
+    ----------
+    body : SkinnedBody
+    z : (P,) float64 tensor
+        Shape to start from.
+    height : float
+        Target rest height (metres), > 0.
+    up : int
+        Up axis (0, 1, 2).
+
+    Returns
+    -------
+    (P,) float64 tensor
+    """
+    if not (np.isfinite(height) and height > 0):
+        raise ValueError(f"height: expected a positive height in metres, got {height!r}")
+    if up not in (0, 1, 2):
+        raise ValueError(f"up: expected 0, 1 or 2, got {up!r}")
+    z = z.detach()
+    with torch.no_grad():
+        rv = body.rest(z)[0]
+    T = body.rest_tangents(z)[0]                                        # (P, V, 3)
+    g = T[:, int(rv[:, up].argmax()), up] - T[:, int(rv[:, up].argmin()), up]
+    if not float(g.norm()) > 0:
+        log.warning("height_shape: the rest height does not change with the shape; start unchanged")
+        return z.clone()
+    d = g / g.norm()
+    f = lambda s: rest_height(body, z + s * d, up) - height            # noqa: E731
+    a, b = -float(span), float(span)
+    if f(a) >= 0:
+        return z + a * d
+    if f(b) <= 0:
+        return z + b * d
+    for _ in range(steps):
+        m = 0.5 * (a + b)
+        if f(m) < 0:
+            a = m
+        else:
+            b = m
+    return z + 0.5 * (a + b) * d
 
 
 def _init_rigid(body: SkinnedBody, cfg: ClothingConfig, z, frame: ScanFrames, up: int):
@@ -94,19 +160,35 @@ def _starts(cfg: ClothingConfig, Rs, ts, frames: ScanFrames, f: int):
     return out
 
 
-def _searched(body, cfg: ClothingConfig, z, frame: ScanFrames, up: int, warm=None, search: PoseSearch | None = None):
+def _searched(body, cfg: ClothingConfig, z, frame: ScanFrames, up: int, warm=None, search: PoseSearch | None = None,
+              heights: bool = False):
     """The frame aligned from the coverage-scored pose search (:mod:`~shellfit.fitting.clothing.initialise`;
     ``search``: one already set up for this scan): the search from the zero pose (and, ``warm = (z, R, t)``,
     from the warm-started alignment with its orientation kept), its ``init_refine`` best candidates refined by
-    :func:`_align`; the result of lowest coverage score (``warm`` included) as ``(z, R, t, score)``."""
+    :func:`_align`; the result of lowest coverage score (``warm`` included) as ``(z, R, t, score)``.
+
+    ``heights`` (frame 0): the search also starts from the shapes of rest height ``align.init_heights`` x the
+    scan's up extent (:func:`height_shape`); the candidates of all starts are pooled, the ``init_refine``
+    best of them and the best of ``z``'s own start are refined, each from its start's shape."""
     if search is None:
         search = PoseSearch(body, frame.points[0], up, cfg.align, seed=cfg.sampling.seed)
-    cands = search.search(z)
+    cands = [(z, c) for c in search.search(z)]
     if warm is not None:
-        cands = sorted(cands + search.search(warm[0], warm[1], warm[2], orientation=False), key=lambda r: r.score)
+        cands += [(z, c) for c in search.search(warm[0], warm[1], warm[2], orientation=False)]
+    extra = heights and bool(cfg.align.init_heights)
+    if extra:
+        ext = scan_extent(frame.points[0], up)
+        for h in cfg.align.init_heights:
+            zh = height_shape(body, z, h * ext, up)
+            cands += [(zh, c) for c in search.search(zh)]
+    order = sorted(range(len(cands)), key=lambda i: cands[i][1].score)    # stable: ties keep the earlier start
+    pick = order[: cfg.align.init_refine]
+    if extra and 0 not in pick:                        # the best candidate of z's own start (search sorts it first)
+        pick.append(0)
     out = [] if warm is None else [tuple(warm) + (search.score_pose(*warm),)]
-    for c in cands[: cfg.align.init_refine]:
-        z1, R1, t1, _ = _align(body, cfg, z, c.R, c.transl, frame, first=False)
+    for i in pick:
+        zc, c = cands[i]
+        z1, R1, t1, _ = _align(body, cfg, zc, c.R, c.transl, frame, first=False)
         out.append((z1, R1, t1, search.score_pose(z1, R1, t1)))
     log.debug("searched frame: scores %s", [round(o[3], 4) for o in out])
     return min(out, key=lambda o: o[3])
@@ -126,7 +208,9 @@ def align_sequence(body: SkinnedBody, cfg: ClothingConfig, frames: ScanFrames, u
         z0 = z
         ps = PoseSearch(body, frame.points[0], up, cfg.align, seed=cfg.sampling.seed) if search else None
         if f == 0 and search:
-            z, R, t, prev = _searched(body, cfg, z0, frame, up, search=ps)
+            z, R, t, prev = _searched(body, cfg, z0, frame, up, search=ps, heights=True)
+            log.info("frame 0 aligned: rest height %.3f m, scan up extent %.3f m", rest_height(body, z, up),
+                     scan_extent(frame.points[0], up))
         else:
             starts = [_init_rigid(body, cfg, z, frame, up)] if f == 0 else _starts(cfg, Rs, ts, frames, f)
             z, R, t, _ = min((_align(body, cfg, z0, R, t, frame, first=f == 0) for R, t in starts),

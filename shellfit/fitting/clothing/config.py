@@ -106,10 +106,21 @@ class AlignConfig:
     # conservative start of BUFF: the body inside the scan instead of on the cloth). Default chosen on the development
     # seed 11 (fitting_clothing_raw_dev_s11_norestart{,_inside}.json): loose rest 22.2 -> 16.6 mm, tight 7.4 -> 8.0 mm
     lost_ratio: float = 0.0  # a warm-started frame is searched too when its coverage score exceeds lost_ratio x the previous frame's (0: every frame)
+    init_heights: tuple = (1.0,)  # frame 0's pose search also starts from shapes whose rest height is these factors x the
+    # scan's up extent (align.height_shape), besides the default start; () = the default start only (the template's
+    # height: the alignment then stays within ~15 cm of it, so tall / short subjects fail; scans7b's diagnosis)
+    inside_starts: int = 0  # random multi-start shapes of the all-cloth start (segment_inside); 0: a local fit from the
+    # aligned shape (32, the former value, collapsed tall subjects to a child-sized body: the smallest body no scan point
+    # penetrates wins)
+    inside_shrink: float = 0.05  # the all-cloth start may lower the rest height by at most this fraction of the aligned
+    # shape's (larger steps are cut back along the line to the aligned shape); >= 1: no guard
 
     def __post_init__(self):
         check_fields(self, at_least_one=("iterations", "init_yaws", "init_beams", "init_refine"),
-                     positive=("init_tau",))
+                     positive=("init_tau", "inside_shrink"))
+        h = self.init_heights
+        if not isinstance(h, (tuple, list)) or not all(isinstance(a, (int, float)) and 0.3 <= a <= 3 for a in h):
+            raise ValueError(f"AlignConfig.init_heights: expected a tuple of factors in [0.3, 3], got {h!r}")
         if self.initialise not in ("search", "yaw"):
             raise ValueError(f"AlignConfig.initialise: expected 'search' or 'yaw', got {self.initialise!r}")
         for name in ("init_angles", "init_steps"):
@@ -270,7 +281,7 @@ _SAME_NAME = {
     "align": ("iterations", "first_frame_factor", "yaw_candidates", "robust_levels", "predict", "initialise",
               "init_tau", "init_reverse", "init_points", "init_yaws", "init_beams", "init_angles", "init_steps",
               "init_joints", "init_screen", "init_refine", "lost_ratio",
-              "segment_after", "segment_inside"),
+              "segment_after", "segment_inside", "init_heights", "inside_starts", "inside_shrink"),
     "track": ("offset_laplacian",),
     "fusion": ("rounds", "shape_frames"),
     "template": ("shape_rounds", "prior_thickness", "prior_min_scale"),

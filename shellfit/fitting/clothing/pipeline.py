@@ -39,7 +39,7 @@ import time
 import numpy as np
 import torch
 
-from shellfit.fitting.clothing.align import align_sequence, stage_terms
+from shellfit.fitting.clothing.align import align_sequence, rest_height, stage_terms
 from shellfit.fitting.clothing.config import ClothingConfig
 from shellfit.fitting.clothing.fusion import fit_canonical_shape, fit_shape, freeform_offsets, fusion_points, uniform_laplacian
 from shellfit.fitting.clothing.joint import JointTerms, joint_sequence_fit, keep_covered_frames, keep_lower_frames
@@ -51,7 +51,7 @@ from shellfit.fitting.clothing.terms import ScanFrames
 from shellfit.fitting.clothing.tracking import TrackTerms, track
 from shellfit.fitting.engine import SOLVER_NAME
 
-__all__ = ["ShapeUnderClothing", "estimate_shape", "garment_prior_scale"]
+__all__ = ["ShapeUnderClothing", "estimate_shape", "garment_prior_scale", "limit_shrink"]
 
 log = logging.getLogger(__name__)
 
@@ -66,6 +66,32 @@ def garment_prior_scale(D: torch.Tensor, thickness: float, min_scale: float) -> 
     if h.numel() == 0:
         return 1.0
     return float(min(1.0, max(min_scale, float(h.median()) / thickness)))
+
+
+def limit_shrink(body, z_from: torch.Tensor, z_to: torch.Tensor, up: int, shrink: float, steps: int = 30) -> torch.Tensor:
+    """``z_from + a (z_to - z_from)`` with the largest ``a`` in [0, 1] (bisection, ``steps`` halvings) whose rest
+    height (:func:`~shellfit.fitting.clothing.align.rest_height`) is at least ``(1 - shrink)`` times that of
+    ``z_from`` (a trust region against collapsing the body; ``shrink >= 1``: ``z_to`` unchanged). A step cut
+    back is logged as a warning."""
+    if not (np.isfinite(shrink) and shrink > 0):
+        raise ValueError(f"shrink: expected a positive fraction, got {shrink!r}")
+    if shrink >= 1:
+        return z_to
+    h0 = rest_height(body, z_from, up)
+    floor = (1 - shrink) * h0
+    h1 = rest_height(body, z_to, up)
+    if h1 >= floor:
+        return z_to
+    a, b = 0.0, 1.0                                   # height(a) >= floor > height(b)
+    for _ in range(steps):
+        m = 0.5 * (a + b)
+        if rest_height(body, z_from + m * (z_to - z_from), up) >= floor:
+            a = m
+        else:
+            b = m
+    log.warning("all-cloth start: rest height %.3f -> %.3f m exceeds the %.0f %% shrink limit; step cut to %.3f",
+                h0, h1, 100 * shrink, a)
+    return z_from + a * (z_to - z_from)
 
 
 def _subsample(rng, labels, n, n_skin):
@@ -193,11 +219,15 @@ class ShapeUnderClothing:
         """The conservative start of BUFF: the shape fitted (:func:`fit_shape`, poses fixed) with every scan
         point cloth, i.e. only the clothing term, which keeps the body inside the scan and pulls it
         weakly towards it; the first segmentation is then made against a body under the cloth, not
-        on it."""
-        tc = self.config.terms
+        on it. The fit is local (``align.inside_starts`` random starts, default 0) and may not lower the
+        rest height by more than ``align.inside_shrink`` (:func:`limit_shrink`): the objective only
+        penalises penetration, so a multi-start finds the smallest body no scan point penetrates."""
+        tc, ca = self.config.terms, self.config.align
         cloth = ScanFrames(state.points, [np.ones(len(p), dtype=np.int64) for p in state.points])
         z = fit_shape(self.body, cloth, state.shape, state.rotations, state.transl, sigma_skin=tc.sigma_skin,
-                      sigma_cloth=tc.sigma_shape, shape_prior=tc.shape_prior, seed=self.config.sampling.seed)
+                      sigma_cloth=tc.sigma_shape, shape_prior=tc.shape_prior, seed=self.config.sampling.seed,
+                      starts=ca.inside_starts)
+        z = limit_shrink(self.body, state.shape, z, self.up, ca.inside_shrink)
         state.record("shape-inside", SOLVER_NAME)
         return z
 

@@ -9,7 +9,10 @@
   ``segment(points, body_vertices, body_faces)`` hook.
 - :mod:`~shellfit.fitting.scans.metrics`: two-sided vertex-to-surface errors (RMS, mean, per part)
   and segmentation accuracy.
+- :mod:`~shellfit.fitting.scans.checks`: ground-truth-free checks (:func:`height_check`: the fitted rest
+  height against the scans' vertical extent).
 """
+from shellfit.fitting.scans.checks import HeightCheck, height_check, scan_extent
 from shellfit.fitting.scans.io import (
     SCAN_SUFFIXES,
     UNIT_SCALES,
@@ -44,4 +47,5 @@ __all__ = [
     "SegmentationConfig", "SegmentationResult", "segment_scan", "body_residuals", "unary_log_odds", "knn_graph",
     "smooth_labels", "ScanSegmenter",
     "SurfaceError", "SegmentationScore", "point_surface_distance", "surface_error", "segmentation_accuracy",
+    "HeightCheck", "height_check", "scan_extent",
 ]

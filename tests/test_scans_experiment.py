@@ -20,10 +20,16 @@ def test_truth_fitter_scores_zero_and_hooks_run(tmp_path):
     def truth(scans, segment):
         skin = [segment(s.points, gt["body_vertices"][t], gt["body_faces"]) for t, s in enumerate(scans)]
         return {"rest_vertices": gt["rest_vertices"], "faces": gt["body_faces"],
-                "posed_vertices": gt["body_vertices"], "skin": skin}
+                "posed_vertices": gt["body_vertices"], "skin": skin, "up": 2}
 
     row = evaluate_sequence(folder, truth, lambda scans: ScanSegmenter(scans=scans))
     assert row["rest_shape"]["rms_mm"] == 0.0 and row["posed"]["rms_mm"] < 1e-3   # float32 storage
+    # the ground-truth-free height check: the true body passes, a body shrunk by 25 % is flagged
+    assert row["height_check"]["ok"] and 0.97 < row["height_check"]["ratio"] < 1.1
+    small = evaluate_sequence(folder, lambda sc, sg: {**truth(sc, sg), "rest_vertices": 0.75 * gt["rest_vertices"]},
+                              lambda scans: naive_segment)
+    assert not small["height_check"]["ok"]
+    assert small["height_check"]["ratio"] == pytest.approx(0.75 * row["height_check"]["ratio"], rel=1e-6)
     assert row["segmentation_accuracy"] > 0.9
     # the per-frame detail: confusion counts of all points, and against the true body skin lies on it,
     # (loose) cloth centimetres outside
@@ -58,3 +64,11 @@ def test_truth_fitter_scores_zero_and_hooks_run(tmp_path):
     assert second.name == "s12_m0" and read_ground_truth(second)["meta"]["seed"] == 12
     with pytest.raises(ValueError, match="first"):
         generate(tmp_path, "development", subjects=1, first=-1)
+    # explicit development seeds; never an evaluation seed, never with the evaluation role
+    (other,) = generate(tmp_path, "development", motions=1, frames=2, styles=("loose",), model_path=BUNDLED,
+                        seeds=[25])
+    assert other.name == "s25_m0" and read_ground_truth(other)["meta"]["seed"] == 25
+    with pytest.raises(ValueError, match="seeds"):
+        generate(tmp_path, "development", seeds=[25, 102])
+    with pytest.raises(ValueError, match="seeds"):
+        generate(tmp_path, "evaluation", seeds=[25])

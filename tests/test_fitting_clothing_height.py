@@ -16,6 +16,8 @@ from shellfit.fitting.clothing.state import SequenceState
 from shellfit.fitting.clothing.terms import ScanFrames
 from shellfit.fitting.scans import height_check, scan_extent
 
+from .test_fitting_clothing_initialise import _surface_samples as _samples
+
 D = torch.float64
 UP = 2
 
@@ -35,17 +37,6 @@ def _posed(body, z, yaw=0.6, transl=(0.2, -0.1, 0.05)):
     t = torch.tensor(transl, dtype=D)
     rv, rj = body.rest(z)
     return R, t, body.pose_frames(rj, R[None], t[None]).apply(rv)[0].detach().numpy()
-
-
-def _samples(body, v, n=1500, seed=1):
-    rng = np.random.default_rng(seed)
-    tri = v[body.faces_np]
-    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-    f = rng.choice(len(tri), n, p=area / area.sum())
-    u = rng.random((n, 2))
-    flip = u.sum(1) > 1
-    u[flip] = 1 - u[flip]
-    return tri[f, 0] + u[:, :1] * (tri[f, 1] - tri[f, 0]) + u[:, 1:] * (tri[f, 2] - tri[f, 0])
 
 
 # ------------------------------------------------------------------ height_shape

@@ -749,6 +749,8 @@ def test_cli_estimate_shape(tmp_path, case):
     assert rc == 0
     summary = json.loads((out / "summary.json").read_text())
     assert summary["frames"] == 1 and summary["labels"] == "given"
+    hc = summary["height_check"]           # the ground-truth-free check: fitted rest height vs the scans' extent
+    assert hc["ratio"] == pytest.approx(hc["rest_height"] / hc["scan_extent"]) and hc["scan_extent"] > 0
     for name in ("shape.ply", "params.npz", "labels_000.npy", "meshes/body_000.ply"):
         assert (out / name).is_file(), name
     assert np.array_equal(np.load(out / "labels_000.npy"), scans.labels[0].astype(np.int8))

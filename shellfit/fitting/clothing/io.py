@@ -196,7 +196,7 @@ def _write_summary(out: Path, summary: dict) -> None:
 def _fit_and_write(scans, out: Path, model, indices, config, labels, segment):
     """Fit, write params, shape, meshes and labels; returns ``(summary, points, skin, posed, rest)``."""
     from shellfit.fitting.clothing.pipeline import ShapeUnderClothing
-    from shellfit.fitting.scans import ScanSegmenter
+    from shellfit.fitting.scans import ScanSegmenter, height_check
     from shellfit.mesh.io import atomic_path, save_mesh
     if labels is None and segment is None:
         segment = ScanSegmenter(scans=scans)
@@ -225,7 +225,8 @@ def _fit_and_write(scans, out: Path, model, indices, config, labels, segment):
     summary = {"frames": T, "seconds": res["seconds"], "seconds_per_frame": res["seconds"] / T,
                "labels": "given" if labels is not None else "estimated",
                "cloth_fraction": [float(np.mean(s < 0.5)) for s in skin],
-               "stages": [list(x) for x in res["stages"]]}
+               "stages": [list(x) for x in res["stages"]],
+               "height_check": height_check(rest, points, suc.up).as_dict()}   # warns when far off the scans
     return summary, points, skin, posed, rest
 
 

@@ -324,6 +324,17 @@ def main(argv=None) -> int:
     if "naive" in wanted and not args.segmentation_only:
         methods["naive"] = lambda scans: naive_segment
     rows = []
+
+    def payload(done: bool) -> dict:
+        return {"role": args.role, "fitter": args.fitter, "segmentation_only": args.segmentation_only,
+                "config": config.flat(), "segmentation": dataclasses.asdict(seg_cfg),
+                "variants": json.loads(args.variants) if args.variants else None,
+                "what": ("segmentation against the TRUE posed body (upper bound of that step)" if args.segmentation_only
+                         else "errors against the independent generator's ground truth"),
+                "targets": {"rest_shape_rms_mm": {"tight": 5, "loose": 8}, "posed_rms_mm": {"tight": 3, "loose": 6},
+                            "segmentation_accuracy": 0.95},
+                "complete": done, "rows": rows, "summary": summarise(rows)}
+
     for folder in folders:
         for name, factory in methods.items():
             row = evaluate_sequence(folder, naive_fit if name == "naive" else fit, factory, args.segmentation_only)
@@ -331,16 +342,11 @@ def main(argv=None) -> int:
                 r["method"] = name if "variant" not in r else f"{name}:{r['variant']}"
                 rows.append(r)
                 log.info("%s %s: %s", r["sequence"], r["method"], {k: v for k, v in r.items() if k != "sequence"})
-    payload = {"role": args.role, "fitter": args.fitter, "segmentation_only": args.segmentation_only,
-               "config": config.flat(), "segmentation": dataclasses.asdict(seg_cfg), "variants": json.loads(args.variants) if args.variants else None,
-               "what": ("segmentation against the TRUE posed body (upper bound of that step)" if args.segmentation_only
-                        else "errors against the independent generator's ground truth"),
-               "targets": {"rest_shape_rms_mm": {"tight": 5, "loose": 8}, "posed_rms_mm": {"tight": 3, "loose": 6},
-                           "segmentation_accuracy": 0.95},
-               "rows": rows, "summary": summarise(rows)}
+            if args.out:            # after every sequence (``complete`` false until the last), so a stopped run keeps its rows
+                run.write_json(Path(args.out), payload(False))
     if args.out:
-        run.write_json(Path(args.out), payload)
-    for k, v in payload["summary"].items():
+        run.write_json(Path(args.out), payload(True))
+    for k, v in payload(True)["summary"].items():
         print(k, v)
     return 0
 

@@ -10,8 +10,7 @@ from shellfit.mesh import cylinder
 from shellfit.shell import DiscreteShell, _native
 
 from .test_shell import ellipsoid_pair
-
-needs_native = pytest.mark.skipif(_native._compiler() is None, reason="no C++ compiler on this machine")
+from .test_shell_native import needs_native
 
 
 def _shapes(kind, n=5, seed=0):

@@ -28,6 +28,7 @@ from shellfit.fitting.clothing.config import ClothingConfig
 from shellfit.fitting.clothing.initialise import PoseSearch
 from shellfit.fitting.clothing.terms import ScanFrames
 from shellfit.fitting.clothing.tracking import TrackTerms, track
+from shellfit.fitting.scans._validate import up_axis
 from shellfit.fitting.scans.checks import scan_extent
 
 __all__ = ["stage_terms", "align_sequence", "rest_height", "height_shape"]
@@ -57,6 +58,18 @@ def rest_height(body: SkinnedBody, z: torch.Tensor, up: int) -> float:
     return float(rv.max() - rv.min())
 
 
+def bisect(inside, a: float, b: float, steps: int) -> tuple[float, float]:
+    """``(a, b)`` after ``steps`` halvings of ``[a, b]`` that keep ``inside(a)`` true and ``inside(b)``
+    false (``inside`` monotone on the interval)."""
+    for _ in range(steps):
+        m = 0.5 * (a + b)
+        if inside(m):
+            a = m
+        else:
+            b = m
+    return a, b
+
+
 def height_shape(body: SkinnedBody, z: torch.Tensor, height: float, up: int, span: float = 8.0,
                  steps: int = 40) -> torch.Tensor:
     r"""Shape ``z + s d`` whose rest height (:func:`rest_height`) is ``height`` (metres).
@@ -82,8 +95,7 @@ def height_shape(body: SkinnedBody, z: torch.Tensor, height: float, up: int, spa
     """
     if not (np.isfinite(height) and height > 0):
         raise ValueError(f"height: expected a positive height in metres, got {height!r}")
-    if up not in (0, 1, 2):
-        raise ValueError(f"up: expected 0, 1 or 2, got {up!r}")
+    up = up_axis(up)
     z = z.detach()
     with torch.no_grad():
         rv = body.rest(z)[0]
@@ -99,12 +111,7 @@ def height_shape(body: SkinnedBody, z: torch.Tensor, height: float, up: int, spa
         return z + a * d
     if f(b) <= 0:
         return z + b * d
-    for _ in range(steps):
-        m = 0.5 * (a + b)
-        if f(m) < 0:
-            a = m
-        else:
-            b = m
+    a, b = bisect(lambda s: f(s) < 0, a, b, steps)
     return z + 0.5 * (a + b) * d
 
 

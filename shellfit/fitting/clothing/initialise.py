@@ -43,6 +43,7 @@ import torch
 from scipy.spatial import cKDTree
 
 from shellfit.body.rotations import axis_angle_to_matrix
+from shellfit.fitting.scans._validate import up_axis
 
 __all__ = ["CoverageScore", "PoseSearch", "SearchResult", "coverage_score", "search_directions"]
 
@@ -180,9 +181,7 @@ class PoseSearch:
     """
 
     def __init__(self, body, points, up: int, config, seed: int = 0):
-        if up not in (0, 1, 2):
-            raise ValueError(f"up: expected 0, 1 or 2, got {up!r}")
-        self.body, self.up, self.cfg = body, int(up), config
+        self.body, self.up, self.cfg = body, up_axis(up), config
         self.score = CoverageScore(points, config.init_tau, config.init_reverse, config.init_points, seed)
         self.joints = self._match(config.init_joints, "init_joints")
         self.screen = self._match(config.init_screen, "init_screen")

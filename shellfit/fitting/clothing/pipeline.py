@@ -39,7 +39,7 @@ import time
 import numpy as np
 import torch
 
-from shellfit.fitting.clothing.align import align_sequence, rest_height, stage_terms
+from shellfit.fitting.clothing.align import align_sequence, bisect, rest_height, stage_terms
 from shellfit.fitting.clothing.config import ClothingConfig
 from shellfit.fitting.clothing.fusion import fit_canonical_shape, fit_shape, freeform_offsets, fusion_points, uniform_laplacian
 from shellfit.fitting.clothing.joint import JointTerms, joint_sequence_fit, keep_covered_frames, keep_lower_frames
@@ -82,13 +82,7 @@ def limit_shrink(body, z_from: torch.Tensor, z_to: torch.Tensor, up: int, shrink
     h1 = rest_height(body, z_to, up)
     if h1 >= floor:
         return z_to
-    a, b = 0.0, 1.0                                   # height(a) >= floor > height(b)
-    for _ in range(steps):
-        m = 0.5 * (a + b)
-        if rest_height(body, z_from + m * (z_to - z_from), up) >= floor:
-            a = m
-        else:
-            b = m
+    a, _ = bisect(lambda m: rest_height(body, z_from + m * (z_to - z_from), up) >= floor, 0.0, 1.0, steps)
     log.warning("all-cloth start: rest height %.3f -> %.3f m exceeds the %.0f %% shrink limit; step cut to %.3f",
                 h0, h1, 100 * shrink, a)
     return z_from + a * (z_to - z_from)

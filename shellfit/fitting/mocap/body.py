@@ -31,6 +31,17 @@ held-out frames 24 -> 6.2 mm, fit residual 3.4 -> 4.8 mm)."""
 _TORSO = ("C7", "CLAV", "STRN", "T10", "LFWT", "RFWT", "LBWT", "RBWT", "LSHO", "RSHO", "RBAC", "LFHD", "RFHD",
           "LBHD", "RBHD")
 
+def _rigid_corners(corner: torch.Tensor, bary: torch.Tensor, rows: torch.Tensor, bones: torch.Tensor) -> torch.Tensor:
+    """Corner weights ``(M, 3, Jr)`` with the markers ``rows`` rigid on ``bones``: corner ``c`` of such a marker
+    weighs its barycentric coordinate ``b_c`` on its bone and nothing elsewhere (``corner`` itself without rows)."""
+    if not rows.numel():
+        return corner
+    corner = corner.clone()
+    corner[rows] = 0.0
+    corner[rows[:, None], torch.arange(3)[None], bones[:, None]] = bary[rows]
+    return corner
+
+
 class MarkerBody:
     """Markers attached to a body model, skinned on their own (set-up once per model and marker set).
 
@@ -99,10 +110,7 @@ class MarkerBody:
             bone[hit & (bone < 0)] = kept_names.index(target.lower())
         self.rigid_bone = bone                                                   # (M,) -1: skinned as the model
         r = torch.nonzero(bone >= 0).flatten()
-        if r.numel():                                        # a rigid marker: corner c weighs b_c, on its bone
-            corner = corner.clone()
-            corner[r] = 0.0
-            corner[r[:, None], torch.arange(3)[None], bone[r][:, None]] = self.bary[r]
+        corner = _rigid_corners(corner, self.bary, r, bone[r])                  # a rigid marker: b_c on its bone
         self.corner_weights = corner                                             # (M, 3, Jr)
         self.marker_weights = corner.sum(1)                                      # (M, Jr)
         rp = self.tree.parents
@@ -140,12 +148,12 @@ class MarkerBody:
             raise ValueError(f"columns, bones: {bad} are not (marker, bone) pairs of {self.num_markers} markers and "
                              f"{self.num_joints} joints")
         out = copy.copy(self)
-        corner, bone = self.corner_weights.clone(), self.rigid_bone.clone()
-        for c, b in zip(cols, bones):
-            if b >= 0:
-                corner[c] = 0.0
-                corner[c, torch.arange(3), b] = self.bary[c]
-                bone[c] = b
+        pairs = [(c, b) for c, b in zip(cols, bones) if b >= 0]
+        r = torch.tensor([c for c, _ in pairs], dtype=torch.long)
+        d = torch.tensor([b for _, b in pairs], dtype=torch.long)
+        bone = self.rigid_bone.clone()
+        bone[r] = d
+        corner = _rigid_corners(self.corner_weights, self.bary, r, d)
         out.corner_weights, out.marker_weights, out.rigid_bone = corner, corner.sum(1), bone
         out._sparse_layout()
         return out

@@ -16,6 +16,13 @@ def as_points(x, name: str = "points", min_points: int = 1) -> np.ndarray:
     return np.ascontiguousarray(a)
 
 
+def up_axis(up) -> int:
+    """The up axis ``up`` (0, 1 or 2) as an int."""
+    if up not in (0, 1, 2):
+        raise ValueError(f"up: expected 0, 1 or 2, got {up!r}")
+    return int(up)
+
+
 def as_faces(f, num_verts: int, name: str = "faces") -> np.ndarray:
     """A non-empty integer ``(F, 3)`` int64 array of indices in ``[0, num_verts)``."""
     a = np.asarray(f.detach().cpu().numpy() if hasattr(f, "detach") else f)

@@ -13,24 +13,18 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from ._validate import as_points
+from ._validate import as_points, up_axis
 
 __all__ = ["HeightCheck", "height_check", "scan_extent"]
 
 log = logging.getLogger(__name__)
 
 
-def _validate_up(up) -> int:
-    if up not in (0, 1, 2):
-        raise ValueError(f"up: expected 0, 1 or 2, got {up!r}")
-    return int(up)
-
-
 def scan_extent(points, up: int, quantile: float = 0.002) -> float:
     """Extent of ``points (N, 3)`` along the axis ``up`` between the ``quantile`` and ``1 - quantile``
     quantiles of that coordinate (robust to a few stray points; ``quantile = 0``: max - min)."""
     x = as_points(points, "points", min_points=2)
-    up = _validate_up(up)
+    up = up_axis(up)
     if not (np.isfinite(quantile) and 0 <= quantile < 0.5):
         raise ValueError(f"quantile: expected in [0, 0.5), got {quantile!r}")
     lo, hi = np.quantile(x[:, up], [quantile, 1 - quantile])
@@ -75,7 +69,7 @@ def height_check(rest_vertices, scans, up: int, bounds=(0.93, 1.15), quantile: f
         A ratio outside ``bounds`` is also logged as a warning.
     """
     rv = as_points(rest_vertices, "rest_vertices", min_points=2)
-    up = _validate_up(up)
+    up = up_axis(up)
     if len(scans) == 0:
         raise ValueError("scans: expected at least one frame, got none")
     lo, hi = (float(b) for b in bounds)
